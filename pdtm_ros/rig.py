@@ -261,12 +261,9 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     env = ros_environment()
     cfg = cfg.with_overrides(clock_mode=clock, ac_mode=ac, record=True)
     cfg.sections["recorder"]["output"] = str((out / "bag").resolve())
-    if clock == "sim":
-        # The lockstep runs on the tick stamps of the messages; ROS time from /clock is what the recorder
-        # stamps the bag with. (Every other subscriber of /clock would cost
-        # a callback per servo tick.)
-        for node in ("recorder",):
-            cfg.sections[node]["use_sim_time"] = True
+    # Sim clock: the lockstep runs on the tick stamps of the messages, and the recorder stamps the bag with
+    # the /clock it records (see nodes/recorder.py); no node needs rclpy's own /clock reader, which would
+    # cost one more delivery and callback per servo tick.
     run = RigRun(cfg, out, ac, clock, env)
     stop_signal: list[str] = []
 

@@ -23,8 +23,9 @@ from trajectory_msgs.msg import JointTrajectory
 
 from .. import assembly
 from ..config import ConfigError
-from .common import (STEP_QOS, T_COMMAND, T_CURRENT, T_DAQ, LabNode, RealTimeLoop, as_array,
-                     joint_state, run_node, stamp_seconds)
+from .common import (STEP_QOS, T_COMMAND, T_CURRENT, T_DAQ, LabNode, RealTimeLoop, as_array, run_node,
+                     stamp_seconds)
+from .wire import JointStateWire, Sample
 
 
 class ActuatorControllerNode(LabNode):
@@ -44,7 +45,10 @@ class ActuatorControllerNode(LabNode):
         self.controller.current(np.zeros(self.n), np.zeros(self.n), np.zeros(self.n))  # load the kernel now
         self.schedule = assembly.make_schedule(self.cfg)
         self.pub = self.create_publisher(JointState, T_CURRENT, self.servo_qos)
-        self.sub_daq = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos)
+        # servo messages as CDR bytes (nodes/wire.py)
+        self.sub_daq = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos, raw=True)
+        self.daq_wire = JointStateWire(self.names, ("position", "effort"))
+        self.current_wire = JointStateWire(self.names, ("effort",))
         self.sub_cmd = self.create_subscription(JointTrajectory, T_COMMAND, self.on_command, STEP_QOS)
         self.commands: deque = deque()  # (start tick or time, d_prev, d_next)
         self.active = None
@@ -69,9 +73,10 @@ class ActuatorControllerNode(LabNode):
         if self.sim:
             self.drain()
 
-    def on_daq(self, msg: JointState) -> None:
+    def on_daq(self, data: bytes) -> None:
+        msg = self.daq_wire.decode(data)
         if self.sim:
-            self.samples.append((self.ticks.tick_of(msg.header.stamp), msg))
+            self.samples.append((self.ticks.tick_of_ns(msg.stamp_ns), msg))
             self.drain()
         else:
             self.latest = msg
@@ -96,25 +101,28 @@ class ActuatorControllerNode(LabNode):
             if d is None:
                 return
             self.samples.popleft()
-            u = self.controller.current(as_array(msg.position), as_array(msg.effort), d)
-            self.pub.publish(joint_state(self.names, msg.header.stamp, effort=u))
-            self.count(T_CURRENT)
+            self.send_current(msg, d)
+
+    def send_current(self, msg: Sample, d: np.ndarray) -> None:
+        """Eq. (1) on the DAQ sample ``msg`` against the target ``d`` (m); the current (A) goes out stamped
+        with the sample it answers."""
+        u = self.controller.current(msg.position, msg.effort, d)
+        self.send(self.pub, self.current_wire.encode(msg.stamp_ns, effort=u), T_CURRENT)
 
     def real_tick(self, k: int) -> None:
         msg = self.latest
         if msg is None:
             return
-        d = self._command_for(stamp_seconds(msg.header.stamp))
+        t_sample = msg.stamp_ns * 1e-9
+        d = self._command_for(t_sample)
         if d is None:
             if self.active is None:
                 return
             d = self.active[2]  # hold the last target until the next command arrives
             self.waiting_ticks += 1
-        u = self.controller.current(as_array(msg.position), as_array(msg.effort), d)
-        self.pub.publish(joint_state(self.names, msg.header.stamp, effort=u))
-        self.count(T_CURRENT)
+        self.send_current(msg, d)
         now = time.monotonic()
-        self.latency.append(self.get_clock().now().nanoseconds * 1e-9 - stamp_seconds(msg.header.stamp))
+        self.latency.append(self.now_ns() * 1e-9 - t_sample)
         if self._last_out is not None:
             self.periods.append(now - self._last_out)
         self._last_out = now

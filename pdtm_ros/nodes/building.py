@@ -23,8 +23,9 @@ from trajectory_msgs.msg import JointTrajectory
 from .. import assembly
 from ..core.building import SpecimenDynamics
 from .common import (LATCHED_QOS, STEP_QOS, T_CLOCK, T_COMMAND, T_DAQ, T_FORCE,
-                     T_POSITION, T_READY, T_TRUE_STATE, LabNode, RealTimeLoop, as_array, joint_state,
-                     required_peers, run_node)
+                     T_POSITION, T_READY, T_TRUE_STATE, LabNode, RealTimeLoop, as_array, required_peers,
+                     run_node)
+from .wire import ClockWire, JointStateWire
 
 
 class BuildingNode(LabNode):
@@ -44,6 +45,12 @@ class BuildingNode(LabNode):
         self.pub_daq = self.create_publisher(JointState, T_DAQ, self.servo_qos)
         self.pub_true = self.create_publisher(JointState, T_TRUE_STATE, self.servo_qos)
         self.pub_clock = self.create_publisher(Clock, T_CLOCK, self.servo_qos) if self.sim else None
+        # servo messages go out as ready CDR bytes (nodes/wire.py: 3 µs instead of ~40 µs each)
+        self.daq_wire = JointStateWire(self.names, ("position", "effort"))
+        self.true_wire = JointStateWire(self.names, ("position", "velocity", "effort"))
+        self.position_wire = JointStateWire(self.names, ("position",))
+        self.force_wire = JointStateWire(self.names, ("position", "effort"))
+        self.clock_wire = ClockWire()
         self.ready_seen: set[str] = set()
         self.create_subscription(String, T_READY, lambda m: self.ready_seen.add(m.data), LATCHED_QOS)
         if self.ideal:
@@ -54,7 +61,7 @@ class BuildingNode(LabNode):
             tick_fn = self.real_tick_ideal
         else:
             self.pub_pos = self.create_publisher(JointState, T_POSITION, self.servo_qos)
-            self.sub = self.create_subscription(JointState, T_FORCE, self.on_force, self.servo_qos)
+            self.sub = self.create_subscription(JointState, T_FORCE, self.on_force, self.servo_qos, raw=True)
             tick_fn = self.real_tick
         if not self.sim:
             self.loop = RealTimeLoop(self, self.ticks.h, tick_fn)
@@ -92,46 +99,47 @@ class BuildingNode(LabNode):
     def publish_tick(self) -> None:
         """Steps 1 and 3 of the servo tick: the DAQ sample of tick k, then the predicted x_{k+1}.
 
-        What the next node in the chain waits for goes out first (DAQ → AC, position → actuators);
-        the true state and /clock, which only the recorder and tools read, follow."""
+        Both are computed first; then what the next node waits for goes out first: the position (the
+        actuators need it now), the DAQ (the AC's answer reaches the valves only one tick later),
+        and last the true state and /clock, which only the recorder and tools read."""
         sp = self.specimen
-        stamp = self.publish_daq(self.k, sp.x, self.force)
-        true_state = joint_state(self.names, stamp, position=sp.x, velocity=sp.v, effort=sp.restoring)
+        stamp = self.stamp_of(self.k)
+        daq = self.daq_message(stamp, sp.x, self.force)
+        true_state = self.true_wire.encode(stamp, sp.x, sp.v, sp.restoring)
         sp.predict()
-        next_stamp = self.ticks.stamp(self.k + 1) if self.sim else self.now_stamp()
-        self.pub_pos.publish(joint_state(self.names, next_stamp, position=sp.x))
-        self.count(T_POSITION)
-        self.publish_truth(true_state)
+        self.send(self.pub_pos, self.position_wire.encode(self.stamp_of(self.k + 1), position=sp.x), T_POSITION)
+        self.send(self.pub_daq, daq, T_DAQ)
+        self.publish_truth(true_state, stamp)
 
-    def publish_daq(self, k: int, x_true, f_true):
-        """DAQ reading of the transducers (x_true, m) and load cells (f_true, N); returns its stamp."""
+    def stamp_of(self, k: int) -> int:
+        """Stamp (ns) of tick k: k / servo rate (sim clock) or now (real clock)."""
+        return self.ticks.stamp_ns(k) if self.sim else self.now_ns()
+
+    def daq_message(self, stamp_ns: int, x_true, f_true) -> bytes:
+        """DAQ reading of the transducers (x_true, m) and load cells (f_true, N), as CDR bytes."""
         x_m, f_m = self.instruments.read(x_true, f_true)
-        stamp = self.ticks.stamp(k) if self.sim else self.now_stamp()
-        self.pub_daq.publish(joint_state(self.names, stamp, position=x_m, effort=f_m))
-        self.count(T_DAQ)
-        return stamp
+        return self.daq_wire.encode(stamp_ns, position=x_m, effort=f_m)
 
-    def publish_truth(self, true_state: JointState) -> None:
+    def publish_truth(self, true_state: bytes, stamp_ns: int) -> None:
         """The true state (analysis only) and, in sim mode, /clock at its time."""
-        self.pub_true.publish(true_state)
-        self.count(T_TRUE_STATE)
+        self.send(self.pub_true, true_state, T_TRUE_STATE)
         if self.pub_clock is not None:
-            self.pub_clock.publish(Clock(clock=true_state.header.stamp))
-            self.count(T_CLOCK)
+            self.send(self.pub_clock, self.clock_wire.encode(stamp_ns), T_CLOCK)
 
     def publish_sample(self, k: int, x_imposed, restoring) -> None:
         """Ideal AC: the DAQ reading and the true state of the imposed displacement."""
-        stamp = self.publish_daq(k, x_imposed, restoring)
-        self.publish_truth(joint_state(self.names, stamp, position=x_imposed, velocity=np.zeros(self.n),
-                                       effort=restoring))
+        stamp = self.stamp_of(k)
+        self.send(self.pub_daq, self.daq_message(stamp, x_imposed, restoring), T_DAQ)
+        self.publish_truth(self.true_wire.encode(stamp, x_imposed, np.zeros(self.n), restoring), stamp)
 
-    def on_force(self, msg: JointState) -> None:
+    def on_force(self, data: bytes) -> None:
         """Step 5: the actuator forces at x_{k+1} finish the specimen's step."""
+        msg = self.force_wire.decode(data)
         self.force[:] = msg.effort
         if not self.sim:
             self.force_fresh = True
             return
-        k = self.ticks.tick_of(msg.header.stamp)
+        k = self.ticks.tick_of_ns(msg.stamp_ns)
         if k != self.k + 1:
             self.abort(f"actuator forces for tick {k} arrived while tick {self.k + 1} was due")
             return

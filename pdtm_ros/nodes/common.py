@@ -26,6 +26,7 @@ import rclpy  # noqa: E402
 import rclpy.duration  # noqa: E402
 from builtin_interfaces.msg import Time  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # noqa: E402
+from rclpy._rclpy_pybind11 import RCLError  # noqa: E402
 from rclpy.experimental import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
@@ -123,12 +124,17 @@ class TickClock:
         self.rate = rate_hz
         self.h = 1.0 / rate_hz
 
+    def stamp_ns(self, k: int) -> int:
+        return int(round(k * 1e9 / self.rate))
+
     def stamp(self, k: int) -> Time:
-        ns = int(round(k * 1e9 / self.rate))
-        return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+        return Time(sec=(ns := self.stamp_ns(k)) // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+    def tick_of_ns(self, stamp_ns: int) -> int:
+        return int(round(stamp_ns * self.rate / 1e9))
 
     def tick_of(self, stamp: Time) -> int:
-        return int(round((stamp.sec * 1_000_000_000 + stamp.nanosec) * self.rate / 1e9))
+        return self.tick_of_ns(stamp.sec * 1_000_000_000 + stamp.nanosec)
 
 
 def stamp_seconds(stamp: Time) -> float:
@@ -162,6 +168,7 @@ class LabNode(Node):
         self.ticks = TickClock(self.cfg.shared["servo_rate_hz"])
         self.servo_qos = servo_qos(self.sim)
         self.published: dict[str, int] = {}
+        self.blocked_publishes = 0  # sim clock: publishes that waited for a slow reader (see send)
         self._diag_pub = self.create_publisher(DiagnosticArray, T_DIAGNOSTICS, STEP_QOS)
         self._ready_pub = self.create_publisher(String, T_READY, LATCHED_QOS)
         self.stop_reason: str | None = None
@@ -189,6 +196,9 @@ class LabNode(Node):
     def now_stamp(self) -> Time:
         return self.get_clock().now().to_msg()
 
+    def now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
     def abort(self, reason: str) -> None:
         """Stop with an error (non-zero exit), saying why on the log and on /diagnostics."""
         self.get_logger().error(reason)
@@ -211,6 +221,31 @@ class LabNode(Node):
     def count(self, topic: str) -> None:
         self.published[topic] = self.published.get(topic, 0) + 1
 
+    def send(self, pub, msg, topic: str) -> None:
+        """Publish ``msg`` (a message or its CDR bytes) on ``pub`` and count it.
+
+        A reliable KEEP_ALL writer (sim clock) whose slowest reader is a full history behind blocks for
+        Fast DDS's max_blocking_time (100 ms) and then fails: in lockstep that is back-pressure from a
+        slow reader on a busy machine, not a fault, so the sample is offered again until the reader
+        catches up; only a reader stuck for ``peer_timeout`` s stops the node."""
+        try:
+            pub.publish(msg)
+        except RCLError:
+            self._publish_when_readers_catch_up(pub, msg, topic)
+        self.published[topic] = self.published.get(topic, 0) + 1
+
+    def _publish_when_readers_catch_up(self, pub, msg, topic: str) -> None:
+        deadline = time.monotonic() + self.peer_timeout
+        while True:
+            self.blocked_publishes += 1
+            try:
+                pub.publish(msg)
+                return
+            except RCLError as exc:
+                if self.stop_reason is not None or time.monotonic() > deadline:
+                    raise PeerError(f"{self.get_name()}: a reader of {topic} took no sample for "
+                                    f"{self.peer_timeout:.0f} s ({exc}); is a node stalled?") from exc
+
     def diagnostics(self, level: int, message: str, values: dict) -> None:
         st = DiagnosticStatus(level=bytes([level]), name=self.get_name(), message=message,
                               hardware_id="pdtm_ros")
@@ -223,7 +258,10 @@ class LabNode(Node):
     def figures(self) -> dict:
         """Figures so far, for /diagnostics (counts of what was published, timing): every second while
         the node runs, and once more when it stops."""
-        return {f"published {k}": v for k, v in self.published.items()}
+        figures = {f"published {k}": v for k, v in self.published.items()}
+        if self.blocked_publishes:
+            figures["publishes blocked by a slow reader (100 ms each)"] = self.blocked_publishes
+        return figures
 
     def stop(self, reason: str) -> None:
         self.stop_reason = reason

@@ -19,7 +19,8 @@ import numpy as np
 from sensor_msgs.msg import JointState
 
 from .. import assembly
-from .common import T_CURRENT, T_FORCE, T_POSITION, LabNode, as_array, joint_state, run_node
+from .common import T_CURRENT, T_FORCE, T_POSITION, LabNode, run_node
+from .wire import JointStateWire, Sample
 
 
 class HydraulicActuatorsNode(LabNode):
@@ -29,8 +30,12 @@ class HydraulicActuatorsNode(LabNode):
         super().__init__("hydraulic_actuators")
         self.actuators = assembly.make_actuators(self.cfg)
         self.pub = self.create_publisher(JointState, T_FORCE, self.servo_qos)
-        self.sub_u = self.create_subscription(JointState, T_CURRENT, self.on_current, self.servo_qos)
-        self.sub_x = self.create_subscription(JointState, T_POSITION, self.on_position, self.servo_qos)
+        # servo messages as CDR bytes (nodes/wire.py)
+        self.sub_u = self.create_subscription(JointState, T_CURRENT, self.on_current, self.servo_qos, raw=True)
+        self.sub_x = self.create_subscription(JointState, T_POSITION, self.on_position, self.servo_qos, raw=True)
+        self.current_wire = JointStateWire(self.names, ("effort",))
+        self.position_wire = JointStateWire(self.names, ("position",))
+        self.force_wire = JointStateWire(self.names, ("position", "effort"))
         self.currents: deque = deque()
         self.positions: deque = deque()
         self.x_prev = np.zeros(self.n)
@@ -43,14 +48,16 @@ class HydraulicActuatorsNode(LabNode):
         rec = int(self.recording)
         self.wait_for_peers([(self.pub, 1 + rec)], [(self.sub_u, 1), (self.sub_x, 1)], self.peer_timeout)
 
-    def on_current(self, msg: JointState) -> None:
+    def on_current(self, data: bytes) -> None:
+        msg = self.current_wire.decode(data)
         if self.sim:
             self.currents.append(msg)
             self.advance()
         else:
-            self.u = as_array(msg.effort)
+            self.u = msg.effort
 
-    def on_position(self, msg: JointState) -> None:
+    def on_position(self, data: bytes) -> None:
+        msg = self.position_wire.decode(data)
         if self.sim:
             self.positions.append(msg)
             self.advance()
@@ -60,25 +67,24 @@ class HydraulicActuatorsNode(LabNode):
     def advance(self) -> None:
         """Sim: tick k pairs x_{k+1} with the current of DAQ sample k-1 (zero current at tick 0)."""
         while self.positions:
-            k = self.ticks.tick_of(self.positions[0].header.stamp) - 1
+            k = self.ticks.tick_of_ns(self.positions[0].stamp_ns) - 1
             if k == 0:
                 u = np.zeros(self.n)
             else:
                 if not self.currents:
                     return
-                ku = self.ticks.tick_of(self.currents[0].header.stamp)
+                ku = self.ticks.tick_of_ns(self.currents[0].stamp_ns)
                 if ku != k - 1:
                     self.abort(f"valve current of DAQ sample {ku} arrived when tick {k} needed sample {k - 1}")
                     return
-                u = as_array(self.currents.popleft().effort)
+                u = self.currents.popleft().effort
             self.step(u, self.positions.popleft())
 
-    def step(self, u: np.ndarray, pos: JointState) -> None:
-        x = as_array(pos.position)
+    def step(self, u: np.ndarray, pos: Sample) -> None:
+        x = pos.position
         self.actuators.step(u, x - self.x_prev, x)
         self.x_prev = x
-        self.pub.publish(joint_state(self.names, pos.header.stamp, position=x, effort=self.actuators.force))
-        self.count(T_FORCE)
+        self.send(self.pub, self.force_wire.encode(pos.stamp_ns, position=x, effort=self.actuators.force), T_FORCE)
         self.k += 1
 
     def figures(self) -> dict:

@@ -26,7 +26,8 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from .. import assembly
 from ..history import STATE_FIELDS, state_layout, state_size
 from .common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, STEP_QOS, T_COMMAND,
-                     T_DAQ, T_PARAMETERS, T_PSD_STATE, T_STATUS, LabNode, as_array, run_node, stamp_seconds)
+                     T_DAQ, T_PARAMETERS, T_PSD_STATE, T_STATUS, LabNode, run_node)
+from .wire import JointStateWire, Sample
 
 def _duration(seconds: float) -> Duration:
     ns = int(round(seconds * 1e9))
@@ -48,7 +49,9 @@ class PdtcNode(LabNode):
         self.pub_state = self.create_publisher(Float64MultiArray, T_PSD_STATE, STEP_QOS)
         self.pub_status = self.create_publisher(DiagnosticArray, T_STATUS, LATCHED_QOS)
         self.pub_params = self.create_publisher(String, T_PARAMETERS, LATCHED_QOS)
-        self.sub = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos)
+        # the DAQ at the servo rate, as CDR bytes (nodes/wire.py); one sample per step is used
+        self.sub = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos, raw=True)
+        self.daq_wire = JointStateWire(self.names, ("position", "effort"))
         self.layout = state_layout(self.n)
         self.step = 0  # steps completed
         self.read_at = 0  # sim: DAQ tick to read next; real: earliest DAQ time (s)
@@ -64,15 +67,17 @@ class PdtcNode(LabNode):
         self.publish_status(STATUS_RUNNING, "waiting for the first DAQ sample")
 
     # -- the PsD step loop -------------------------------------------------------------------------
-    def on_daq(self, msg: JointState) -> None:
+    def on_daq(self, data: bytes) -> None:
         if self.stop_reason is not None or self.step > self.steps:
             return
+        msg: Sample = self.daq_wire.decode(data)
+        t_daq = msg.stamp_ns * 1e-9
         if self.sim:
-            if self.ticks.tick_of(msg.header.stamp) != self.read_at:
+            if self.ticks.tick_of_ns(msg.stamp_ns) != self.read_at:
                 return
-        elif self.started and stamp_seconds(msg.header.stamp) < self.read_at:
+        elif self.started and t_daq < self.read_at:
             return
-        x_m, f_m = as_array(msg.position), as_array(msg.effort)
+        x_m, f_m = msg.position, msg.effort
         if not np.all(np.isfinite(f_m)):
             self.abort(f"non-finite measured force {f_m.tolist()} at step {self.step}: test aborted")
             self.publish_status(STATUS_ABORTED, self.stop_reason)
@@ -84,23 +89,24 @@ class PdtcNode(LabNode):
         else:
             state = self.integrator.correct(f_m)
             self.step += 1
-        self.publish_state(state, x_m, f_m, stamp_seconds(msg.header.stamp))
+        self.publish_state(state, x_m, f_m, t_daq)
         if self.step >= self.steps:
             self.publish_status(STATUS_DONE, f"{self.steps} steps completed")
             self.stop("test done")
             return
         self.d_prev = self.d_cmd
         self.d_cmd = self.integrator.predict(self.ag[self.step + 1])
-        self.publish_command(msg.header.stamp)
+        self.publish_command(msg.stamp_ns)
         if self.sim:
-            self.read_at = self.ticks.tick_of(msg.header.stamp) + self.schedule.ticks
+            self.read_at = self.ticks.tick_of_ns(msg.stamp_ns) + self.schedule.ticks
         else:
-            self.read_at = stamp_seconds(msg.header.stamp) + (self.schedule.ticks - 0.5) * self.ticks.h
+            self.read_at = t_daq + (self.schedule.ticks - 0.5) * self.ticks.h
         self.publish_status(STATUS_RUNNING, f"step {self.step + 1}/{self.steps}")
 
-    def publish_command(self, stamp) -> None:
+    def publish_command(self, stamp_ns: int) -> None:
+        """The step's ramp + hold trajectory (m), stamped with the DAQ sample it follows."""
         traj = JointTrajectory()
-        traj.header.stamp = stamp
+        traj.header.stamp.sec, traj.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
         traj.header.frame_id = f"psd_step {self.step}"
         traj.joint_names = self.names
         h = self.ticks.h

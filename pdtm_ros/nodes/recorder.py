@@ -1,7 +1,10 @@
 """`recorder` node: writes every rig topic to a rosbag2 directory with MCAP storage.
 
 CDR bytes are stored as received (raw subscriptions) with receive time
-stamps (the node's clock: /clock in sim mode, wall clock in real mode).  On
+stamps: the wall clock in real mode; in sim mode the newest /clock received,
+which is what ``use_sim_time`` gives a node, taken from the /clock messages
+the recorder records anyway (rclpy's time source would add a second /clock
+reader, one more delivery and callback per servo tick).  On
 stop it closes the bag with, in its custom data, the test's status
 (completed / aborted and why), the count of messages recorded per topic and
 the count each publisher reported in its final /diagnostics; any difference
@@ -10,13 +13,15 @@ is reported as dropped messages, loudly.
 from __future__ import annotations
 
 import json
+import struct
+import time
 from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.serialization import deserialize_message
 
 from ..bag import BagWriter, TopicInfo
-from .common import (T_DIAGNOSTICS, T_STATUS, DurabilityPolicy, HistoryPolicy, LabNode, QoSProfile,
+from .common import (T_CLOCK, T_DIAGNOSTICS, T_STATUS, DurabilityPolicy, HistoryPolicy, LabNode, QoSProfile,
                      ReliabilityPolicy, msg_class,
                      rig_topics, run_node)
 
@@ -35,6 +40,7 @@ class RecorderNode(LabNode):
             raise ConfigError(f"recorder.topics: {unknown} are not rig topics in this mode "
                               f"(known: {', '.join(sorted(available))})")
         self.bag = BagWriter(Path(p["output"]))
+        self.sim_now_ns = 0  # sim clock: the newest /clock (ns)
         self.subs = []
         self.test_status = ("unknown", "no status from the pdtc")
         self.reported: dict[str, dict[str, int]] = {}
@@ -48,18 +54,29 @@ class RecorderNode(LabNode):
             self.subs.append(self.create_subscription(msg_class(msgtype), topic, self._writer_for(topic),
                                                       reader_qos, raw=True))
 
+    def receive_time_ns(self) -> int:
+        """Receive time stamp: the newest /clock (sim clock) or the system clock (real clock), ns."""
+        return self.sim_now_ns if self.sim else time.time_ns()
+
     def _writer_for(self, topic: str):
         add = self.bag.add
-        clock = self.get_clock()
-        if topic == T_STATUS:
+        now = self.receive_time_ns
+        if topic == T_CLOCK and self.sim:
+            stamp = struct.Struct("<iI")  # CDR: encapsulation header, builtin_interfaces/Time
+
             def cb(data):
-                add(topic, data, clock.now().nanoseconds)
+                sec, nanosec = stamp.unpack_from(data, 4)
+                self.sim_now_ns = sec * 1_000_000_000 + nanosec
+                add(topic, data, self.sim_now_ns)
+        elif topic == T_STATUS:
+            def cb(data):
+                add(topic, data, now())
                 st = deserialize_message(data, DiagnosticArray).status[0]
                 detail = {kv.key: kv.value for kv in st.values}.get("detail", "")
                 self.test_status = (st.message, detail)
         elif topic == T_DIAGNOSTICS:
             def cb(data):
-                add(topic, data, clock.now().nanoseconds)
+                add(topic, data, now())
                 for st in deserialize_message(data, DiagnosticArray).status:
                     if not st.message.startswith("stopped"):
                         continue  # counts so far; only a node's final report is compared
@@ -67,9 +84,12 @@ class RecorderNode(LabNode):
                               if kv.key.startswith("published ")}
                     if counts:
                         self.reported[st.name] = counts
+        elif self.sim:
+            def cb(data):
+                add(topic, data, self.sim_now_ns)
         else:
             def cb(data):
-                add(topic, data, clock.now().nanoseconds)
+                add(topic, data, time.time_ns())
         return cb
 
     def start(self) -> None:
