@@ -48,6 +48,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "use_sim_time": (_B, "any", False),
         "record": (_B, "any", False),
         "peer_timeout": (_F, "pos", 60.0),
+        "fault_plan": (_S, "any", ""),
     },
     "pdtc": {
         "integrator": (_S, ("explicit_newmark", "alpha_os"), "explicit_newmark"),

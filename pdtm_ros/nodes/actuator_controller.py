@@ -49,6 +49,7 @@ class ActuatorControllerNode(LabNode):
         self.sub_daq = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos, raw=True)
         self.daq_wire = JointStateWire(self.names, ("position", "effort"))
         self.current_wire = JointStateWire(self.names, ("effort",))
+        self.inject_faults_on(T_CURRENT)
         self.sub_cmd = self.create_subscription(JointTrajectory, T_COMMAND, self.on_command, STEP_QOS)
         self.commands: deque = deque()  # (start tick or time, d_prev, d_next)
         self.active = None

@@ -22,6 +22,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from .. import assembly
 from ..core.building import SpecimenDynamics
+from ..core.faults import SensorFaults
 from .common import (LATCHED_QOS, STEP_QOS, T_CLOCK, T_COMMAND, T_DAQ, T_FORCE,
                      T_POSITION, T_READY, T_TRUE_STATE, LabNode, RealTimeLoop, as_array, required_peers,
                      run_node)
@@ -51,6 +52,8 @@ class BuildingNode(LabNode):
         self.position_wire = JointStateWire(self.names, ("position",))
         self.force_wire = JointStateWire(self.names, ("position", "effort"))
         self.clock_wire = ClockWire()
+        self.sensor_faults = SensorFaults(self.fault_plan, self.ticks.h)
+        self.inject_faults_on(T_DAQ)
         self.ready_seen: set[str] = set()
         self.create_subscription(String, T_READY, lambda m: self.ready_seen.add(m.data), LATCHED_QOS)
         if self.ideal:
@@ -118,6 +121,8 @@ class BuildingNode(LabNode):
     def daq_message(self, stamp_ns: int, x_true, f_true) -> bytes:
         """DAQ reading of the transducers (x_true, m) and load cells (f_true, N), as CDR bytes."""
         x_m, f_m = self.instruments.read(x_true, f_true)
+        if self.sensor_faults:
+            self.sensor_faults.apply(self.k * self.ticks.h, x_m, f_m)
         return self.daq_wire.encode(stamp_ns, position=x_m, effort=f_m)
 
     def publish_truth(self, true_state: bytes, stamp_ns: int) -> None:

@@ -10,7 +10,9 @@ recovers k in sim mode.
 """
 from __future__ import annotations
 
+import heapq
 import importlib
+import itertools
 import signal
 import sys
 import time
@@ -34,6 +36,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
 from ..config import ConfigError, LabConfig, node_config  # noqa: E402
+from ..core.faults import FaultPlan, FaultPlanError, TopicFaults  # noqa: E402
 
 # QoS, chosen per kind of stream (see the README topic map)
 def servo_qos(sim: bool) -> QoSProfile:
@@ -68,6 +71,11 @@ T_POSITION = "/building/position"
 T_TRUE_STATE = "/building/true_state"
 T_DIAGNOSTICS = "/diagnostics"
 T_READY = "/pdtm/ready"
+
+
+# The lab's signal paths, where a rehearsal can add latency, jitter or losses: PDTC -> AC, DAQ -> AC/PDTC,
+# AC -> servo valves.  (Position and force between the emulated building and actuators are physics.)
+FAULTABLE_TOPICS = (T_COMMAND, T_DAQ, T_CURRENT)
 
 
 def rig_topics(cfg: LabConfig) -> dict[str, tuple[str, QoSProfile]]:
@@ -176,6 +184,33 @@ class LabNode(Node):
         self.peer_timeout = float(self.cfg.shared["peer_timeout"])
         self.loop: RealTimeLoop | None = None
         self.recording = bool(self.cfg.shared["record"])
+        self.fault_plan = self._load_fault_plan()
+        self.topic_faults: dict[str, TopicFaults] = {}  # topics this node publishes with injected faults
+        self.fault_drops: dict[str, int] = {}
+        self._delayed: list = []  # heap of (release time, seq, publisher, message, topic)
+        self._seq = itertools.count()
+        self.t_start = time.monotonic()
+
+    def _load_fault_plan(self) -> FaultPlan:
+        path = self.cfg.shared["fault_plan"]
+        if not path or self.n == 0:  # the recorder injects nothing
+            return FaultPlan([])
+        wires = [t for t in FAULTABLE_TOPICS if t in rig_topics(self.cfg)]
+        try:
+            return FaultPlan.load(path, self.n, topics=wires, real_clock=not self.sim)
+        except FaultPlanError as exc:
+            raise ConfigError(str(exc)) from exc
+
+    def inject_faults_on(self, *topics: str) -> None:
+        """Apply the fault plan's latency / jitter / drop faults to what this node publishes on ``topics``."""
+        for topic in topics:
+            faults = TopicFaults(self.fault_plan, topic)
+            if faults:
+                self.topic_faults[topic] = faults
+
+    def lab_time(self) -> float:
+        """s since this node started its test (real clock: the lab time fault windows refer to)."""
+        return time.monotonic() - self.t_start
 
     def start(self) -> None:
         """Wait for peers, announce readiness; subclasses extend it."""
@@ -228,11 +263,27 @@ class LabNode(Node):
         Fast DDS's max_blocking_time (100 ms) and then fails: in lockstep that is back-pressure from a
         slow reader on a busy machine, not a fault, so the sample is offered again until the reader
         catches up; only a reader stuck for ``peer_timeout`` s stops the node."""
+        if self.topic_faults and topic in self.topic_faults:
+            delay = self.topic_faults[topic].delay(self.lab_time())
+            if delay is None:  # lost on purpose: not published, counted apart
+                self.fault_drops[topic] = self.fault_drops.get(topic, 0) + 1
+                return
+            if delay > 0.0:
+                heapq.heappush(self._delayed, (time.monotonic() + delay, next(self._seq), pub, msg, topic))
+                return
         try:
             pub.publish(msg)
         except RCLError:
             self._publish_when_readers_catch_up(pub, msg, topic)
         self.published[topic] = self.published.get(topic, 0) + 1
+
+    def release_delayed(self) -> float:
+        """Publish the messages a latency / jitter fault held back whose time has come; s to the next one."""
+        while self._delayed and self._delayed[0][0] <= time.monotonic():
+            _, _, pub, msg, topic = heapq.heappop(self._delayed)
+            pub.publish(msg)
+            self.published[topic] = self.published.get(topic, 0) + 1
+        return self._delayed[0][0] - time.monotonic() if self._delayed else 1.0
 
     def _publish_when_readers_catch_up(self, pub, msg, topic: str) -> None:
         deadline = time.monotonic() + self.peer_timeout
@@ -261,6 +312,8 @@ class LabNode(Node):
         figures = {f"published {k}": v for k, v in self.published.items()}
         if self.blocked_publishes:
             figures["publishes blocked by a slow reader (100 ms each)"] = self.blocked_publishes
+        for topic, n in self.fault_drops.items():
+            figures[f"fault-dropped {topic}"] = n
         return figures
 
     def stop(self, reason: str) -> None:
@@ -373,6 +426,7 @@ def run_node(factory: Callable[[], LabNode], args=None) -> int:
         executor.add_node(node)
         node.executor_ = executor
         node.start()
+        node.t_start = time.monotonic()
         node.announce_ready()
         next_report = time.monotonic() + 1.0
         while node.stop_reason is None:
@@ -381,11 +435,12 @@ def run_node(factory: Callable[[], LabNode], args=None) -> int:
                 node.diagnostics(0, "running", node.figures())
                 next_report += 1.0
             try:
+                wait = node.release_delayed() if node._delayed else 0.05
                 if loop is not None and loop.running:
-                    executor.spin_once(timeout_sec=min(max(loop.time_to_next(), 0.0), 0.05))
+                    executor.spin_once(timeout_sec=min(max(loop.time_to_next(), 0.0), wait, 0.05))
                     loop.poll()
                 else:
-                    executor.spin_once(timeout_sec=0.05)
+                    executor.spin_once(timeout_sec=min(max(wait, 0.0), 0.05))
             except Exception as exc:  # an error in a callback ends the node, loudly and with a reason
                 node.get_logger().error("".join(traceback.format_exception(exc)))
                 node.abort(f"{type(exc).__name__}: {exc}")

@@ -19,6 +19,7 @@ import numpy as np
 from sensor_msgs.msg import JointState
 
 from .. import assembly
+from ..core.faults import ActuatorFaults
 from .common import T_CURRENT, T_FORCE, T_POSITION, LabNode, run_node
 from .wire import JointStateWire, Sample
 
@@ -36,6 +37,7 @@ class HydraulicActuatorsNode(LabNode):
         self.current_wire = JointStateWire(self.names, ("effort",))
         self.position_wire = JointStateWire(self.names, ("position",))
         self.force_wire = JointStateWire(self.names, ("position", "effort"))
+        self.faults = ActuatorFaults(self.fault_plan, self.actuators.p)
         self.currents: deque = deque()
         self.positions: deque = deque()
         self.x_prev = np.zeros(self.n)
@@ -82,6 +84,8 @@ class HydraulicActuatorsNode(LabNode):
 
     def step(self, u: np.ndarray, pos: Sample) -> None:
         x = pos.position
+        if self.faults:
+            self.faults.apply(self.k * self.ticks.h)
         self.actuators.step(u, x - self.x_prev, x)
         self.x_prev = x
         self.send(self.pub, self.force_wire.encode(pos.stamp_ns, position=x, effort=self.actuators.force), T_FORCE)

@@ -52,6 +52,7 @@ class PdtcNode(LabNode):
         # the DAQ at the servo rate, as CDR bytes (nodes/wire.py); one sample per step is used
         self.sub = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos, raw=True)
         self.daq_wire = JointStateWire(self.names, ("position", "effort"))
+        self.inject_faults_on(T_COMMAND)
         self.layout = state_layout(self.n)
         self.step = 0  # steps completed
         self.read_at = 0  # sim: DAQ tick to read next; real: earliest DAQ time (s)
@@ -113,8 +114,7 @@ class PdtcNode(LabNode):
         for t, d in ((0.0, self.d_prev), (self.schedule.ramp_ticks * h, self.d_cmd),
                      (self.schedule.ticks * h, self.d_cmd)):
             traj.points.append(JointTrajectoryPoint(positions=[float(v) for v in d], time_from_start=_duration(t)))
-        self.pub_cmd.publish(traj)
-        self.count(T_COMMAND)
+        self.send(self.pub_cmd, traj, T_COMMAND)
 
     def publish_state(self, state, x_m, f_m, t_daq: float) -> None:
         n = self.step

@@ -1,0 +1,99 @@
+"""Fault plans (core/faults.py): reading them, and what each fault does to a sample, a limit, a message."""
+import numpy as np
+import pytest
+import yaml
+
+from pdtm_ros.core.actuator import ActuatorParams
+from pdtm_ros.core.faults import ActuatorFaults, FaultPlan, FaultPlanError, SensorFaults, TopicFaults
+
+TOPICS = ["/daq/measurement", "/ac/valve_current", "/pdtc/command"]
+
+
+def plan(tmp_path, faults, seed=0, real_clock=True, n=2) -> FaultPlan:
+    path = tmp_path / "faults.yaml"
+    path.write_text(yaml.safe_dump({"seed": seed, "faults": faults}))
+    return FaultPlan.load(path, n, topics=TOPICS, real_clock=real_clock)
+
+
+@pytest.mark.parametrize("faults, needle", [
+    ([{"kind": "latency", "topic": "/daq/measurement"}], "'delay' is required"),
+    ([{"kind": "latency", "topic": "/nope", "delay": 0.01}], "not a rig topic"),
+    ([{"kind": "drop", "topic": "/daq/measurement", "rate": 1.5}], "rate: expected a number in [0, 1]"),
+    ([{"kind": "sensor", "channel": "force", "floor": 3, "mode": "bias", "value": 1.0}], "floor: expected a number in [1, 2]"),
+    ([{"kind": "sensor", "channel": "strain", "floor": 1, "mode": "bias", "value": 1.0}], "channel: expected one of"),
+    ([{"kind": "sensor", "channel": "force", "floor": 1, "mode": "stuck", "value": 1.0}], "do not apply"),
+    ([{"kind": "actuator", "floor": 1, "mode": "capacity", "value": 1e5, "start": 2, "end": 1}], "must come after start"),
+    ([{"kind": "earthquake"}], "kind: expected one of"),
+])
+def test_bad_plans_say_what_is_wrong(tmp_path, faults, needle):
+    with pytest.raises(FaultPlanError, match="faults\\[0\\]") as err:
+        plan(tmp_path, faults)
+    assert needle in str(err.value)
+
+
+def test_unreadable_plan_and_topic_faults_in_lockstep(tmp_path):
+    with pytest.raises(FaultPlanError, match="cannot read it"):
+        FaultPlan.load(tmp_path / "missing.yaml", 2)
+    with pytest.raises(FaultPlanError, match="needs the real clock"):
+        plan(tmp_path, [{"kind": "drop", "topic": "/daq/measurement", "rate": 0.1}], real_clock=False)
+
+
+def test_sensor_faults_act_only_in_their_window(tmp_path):
+    p = plan(tmp_path, [
+        {"kind": "sensor", "channel": "displacement", "floor": 1, "mode": "bias", "value": 0.002, "start": 1, "end": 2},
+        {"kind": "sensor", "channel": "force", "floor": 2, "mode": "stuck", "start": 1, "end": 2},
+        {"kind": "sensor", "channel": "force", "floor": 1, "mode": "dropout", "start": 3},
+    ])
+    faults = SensorFaults(p, 1 / 1024)
+    out = []
+    for t in (0.5, 1.0, 1.5, 2.5, 3.5):
+        x, f = np.array([0.01, 0.02]), np.array([100.0 * t, 200.0 * t])
+        faults.apply(t, x, f)
+        out.append((x.copy(), f.copy()))
+    assert out[0][0][0] == 0.01 and out[1][0][0] == pytest.approx(0.012) and out[3][0][0] == 0.01
+    assert out[1][1][1] == 200.0 and out[2][1][1] == 200.0  # stuck at its reading when the fault began
+    assert out[3][1][1] == 500.0  # free again after the window
+    assert np.isnan(out[4][1][0]) and not np.isnan(out[3][1][0])
+
+
+def test_spikes_come_at_their_rate(tmp_path):
+    p = plan(tmp_path, [{"kind": "sensor", "channel": "force", "floor": 1, "mode": "spike", "value": 5e4, "rate": 20}])
+    faults, h = SensorFaults(p, 1 / 1024), 1 / 1024
+    spikes = 0
+    for k in range(1024 * 20):
+        x, f = np.zeros(2), np.zeros(2)
+        faults.apply(k * h, x, f)
+        spikes += f[0] != 0.0
+        assert abs(f[0]) in (0.0, 5e4)
+    assert 300 < spikes < 500  # 20 per s over 20 s = 400 expected
+
+
+def test_topic_faults_delay_and_drop(tmp_path):
+    p = plan(tmp_path, [{"kind": "latency", "topic": "/daq/measurement", "delay": 0.005},
+                        {"kind": "jitter", "topic": "/daq/measurement", "sigma": 0.002, "start": 10},
+                        {"kind": "drop", "topic": "/ac/valve_current", "rate": 0.1}], seed=3)
+    daq, cur = TopicFaults(p, "/daq/measurement"), TopicFaults(p, "/ac/valve_current")
+    assert not TopicFaults(p, "/pdtc/command")
+    assert daq.delay(1.0) == 0.005
+    late = np.array([daq.delay(11.0) for _ in range(4000)]) - 0.005
+    assert late.min() >= 0 and late.mean() == pytest.approx(0.002 * np.sqrt(2 / np.pi), rel=0.05)
+    lost = sum(cur.delay(1.0) is None for _ in range(10000))
+    assert 900 < lost < 1100
+    drops = [{"kind": "drop", "topic": "/ac/valve_current", "rate": 0.3}]
+    faults = [TopicFaults(plan(tmp_path, drops, seed=seed), "/ac/valve_current") for seed in (5, 5, 6)]
+    runs = [[f.delay(0.0) for _ in range(200)] for f in faults]
+    assert runs[0] == runs[1] != runs[2]  # a rehearsal repeats exactly with the same seed
+
+
+def test_actuator_faults_lower_limits_and_restore_them(tmp_path):
+    params = ActuatorParams(kh=np.full(2, 1e9), kq=np.full(2, 3.0), u_max=np.full(2, 0.1), tau=np.zeros(2),
+                            c_leak=np.zeros(2), f_max=np.full(2, 5e5), stroke=np.full(2, 0.1))
+    p = plan(tmp_path, [{"kind": "actuator", "floor": 2, "mode": "capacity", "value": 1e5, "start": 1, "end": 2},
+                        {"kind": "actuator", "floor": 1, "mode": "saturation", "value": 0.02, "start": 1.5}])
+    faults = ActuatorFaults(p, params)
+    faults.apply(0.5)
+    assert params.f_max.tolist() == [5e5, 5e5] and params.u_max.tolist() == [0.1, 0.1]
+    faults.apply(1.6)
+    assert params.f_max.tolist() == [5e5, 1e5] and params.u_max.tolist() == [0.02, 0.1]
+    faults.apply(2.5)
+    assert params.f_max.tolist() == [5e5, 5e5] and params.u_max.tolist() == [0.02, 0.1]
