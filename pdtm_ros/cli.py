@@ -150,6 +150,37 @@ def cmd_rig(args) -> int:
     return 0
 
 
+def cmd_rehearse(args) -> int:
+    """A test on the rig under a fault plan: which interlocks fired, when, and did the test complete."""
+    from .rehearsal import load_plan, report
+    from .rig import run_rig
+
+    cfg = _config_with_motion(args)
+    _check_startable(cfg, args.ac)
+    plan = load_plan(cfg, args.faults, args.clock, args.ac)
+    cfg.shared["fault_plan"] = str(Path(args.faults).resolve())
+    out = _out_dir(args, "rehearse")
+    code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout)
+    if not find_bag_in(out):
+        print(f"pdtm rehearse: ABORTED before a bag was written: {result.get('reason')}", file=sys.stderr)
+        return code or 1
+    r = report(out, plan, result)
+    print(f"pdtm rehearse: {len(plan.faults)} faults; test {'completed' if r['completed'] else 'DID NOT COMPLETE'} "
+          f"({r['steps_completed']}/{r['steps']} steps: {r['outcome']})")
+    for e in r["interlocks"]:
+        print(f"  t = {e['t_s']:8.3f} s  {e['node']}: {e['cause']}")
+    if not r["interlocks"]:
+        print("  no interlock fired")
+    print(f"pdtm rehearse: report in {out / 'rehearsal.md'} (+ .json, .png); bag in {out / 'bag'}")
+    return 0 if r["completed"] else 1
+
+
+def find_bag_in(out: Path) -> bool:
+    from .bag import find_bag
+
+    return find_bag(out) is not None and (find_bag(out) / "metadata.yaml").is_file()
+
+
 def cmd_demo(args) -> int:
     """The main job: the default test on the distributed rig (sim clock, realistic AC), checked
     number for number against the single-process reference run of the same test."""
@@ -342,6 +373,15 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--building", choices=["qhyst", "elastic", "both"], default="both",
                     help="story hysteresis of the specimen (default: both)")
     sp.set_defaults(func=cmd_study)
+
+    sp = sub.add_parser("rehearse", help="a test on the rig under a fault plan: interlocks fired, completion")
+    add_config(sp)
+    add_motion(sp)
+    sp.add_argument("--faults", required=True, help="fault plan YAML (see pdtm_ros/core/faults.py)")
+    sp.add_argument("--clock", choices=["sim", "real"], default="real",
+                    help="real (default: faults on the signal paths need it) or sim (sensor/actuator faults only)")
+    sp.add_argument("--timeout", type=float, help="stop the rehearsal after TIMEOUT s of wall time")
+    sp.set_defaults(func=cmd_rehearse)
 
     sp = sub.add_parser("rig", help="the distributed rig: every lab node as its own ROS 2 process, with a bag")
     add_config(sp)

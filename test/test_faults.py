@@ -1,7 +1,10 @@
 """Fault plans (core/faults.py): reading them, and what each fault does to a sample, a limit, a message."""
+import json
+
 import numpy as np
 import pytest
 import yaml
+from conftest import pdtm
 
 from pdtm_ros.core.actuator import ActuatorParams
 from pdtm_ros.core.faults import ActuatorFaults, FaultPlan, FaultPlanError, SensorFaults, TopicFaults
@@ -97,3 +100,36 @@ def test_actuator_faults_lower_limits_and_restore_them(tmp_path):
     assert params.f_max.tolist() == [5e5, 1e5] and params.u_max.tolist() == [0.02, 0.1]
     faults.apply(2.5)
     assert params.f_max.tolist() == [5e5, 5e5] and params.u_max.tolist() == [0.02, 0.1]
+
+
+def test_rehearsal_on_the_rig_reports_faults_and_completion(tmp_path, ros_env):
+    """Real clock, a short motion: lost DAQ samples and a biased load cell are injected, counted by the
+    building, none is mistaken for a recording drop, and the report says the test completed."""
+    faults = tmp_path / "faults.yaml"
+    faults.write_text(yaml.safe_dump({"seed": 2, "faults": [
+        {"kind": "drop", "topic": "/daq/measurement", "rate": 0.05},
+        {"kind": "sensor", "channel": "force", "floor": 1, "mode": "bias", "value": 2000.0, "start": 0.2}]}))
+    out = tmp_path / "reh"
+    proc = pdtm("rehearse", "--faults", faults, "--duration", "0.2", "--out", out, "--quiet", env=ros_env, timeout=240)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    r = json.loads((out / "rehearsal.json").read_text())
+    assert r["completed"] and r["steps_completed"] == r["steps"] == 19
+    assert r["faults"][0].startswith("drop on /daq/measurement")
+    assert int(r["fault_effects"]["building: fault-dropped /daq/measurement"]) > 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["dropped_messages"] in ("{}", {}), result["dropped_messages"]
+    assert (out / "rehearsal.png").stat().st_size > 10_000 and "COMPLETED" in (out / "rehearsal.md").read_text()
+
+
+def test_rehearsal_refuses_a_bad_plan_before_starting(tmp_path, ros_env):
+    faults = tmp_path / "faults.yaml"
+    faults.write_text(yaml.safe_dump({"faults": [{"kind": "latency", "topic": "/building/position", "delay": 0.01}]}))
+    proc = pdtm("rehearse", "--faults", faults, "--duration", "0.2", "--out", tmp_path / "x", env=ros_env, timeout=60)
+    assert proc.returncode == 2 and "not a rig topic" in proc.stderr and not (tmp_path / "x").exists()
+
+
+def test_shipped_example_plan_is_valid():
+    from conftest import ROOT
+
+    p = FaultPlan.load(ROOT / "config" / "faults_example.yaml", 2, topics=TOPICS)
+    assert [f.kind for f in p.faults] == ["jitter", "drop", "sensor", "sensor", "actuator"]

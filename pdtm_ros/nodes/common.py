@@ -218,6 +218,10 @@ class LabNode(Node):
     def shutdown(self) -> None:
         """Publish the final report on /diagnostics (what was published, timing figures) and make sure
         the readers have it before the node goes away."""
+        deadline = time.monotonic() + 3.0  # first let the readers (the recorder) take what is still in flight
+        for pub in self.publishers:
+            if pub is not self._diag_pub and time.monotonic() < deadline:
+                pub.wait_for_all_acked(timeout=rclpy.duration.Duration(seconds=max(deadline - time.monotonic(), 0.0)))
         level = 2 if self.failed else 0
         self.diagnostics(level, f"stopped: {self.stop_reason}", self.figures())
         if not self._diag_pub.wait_for_all_acked(timeout=rclpy.duration.Duration(seconds=0.5)):

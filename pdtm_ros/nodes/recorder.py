@@ -95,7 +95,21 @@ class RecorderNode(LabNode):
     def start(self) -> None:
         self.wait_for_peers([], [(s, 1) for s in self.subs], self.peer_timeout)
 
+    def drain(self, quiet: float = 0.3, limit: float = 6.0) -> None:
+        """Before closing: take every message still queued for the recorder (on a busy machine it may run
+        behind the test), until nothing came for ``quiet`` s or ``limit`` s passed."""
+        end = time.monotonic() + limit
+        last, idle_since = -1, time.monotonic()
+        while time.monotonic() < end:
+            self.executor_.spin_once(timeout_sec=0.05)
+            total = sum(i.count for i in self.bag.topics.values())
+            if total != last:
+                last, idle_since = total, time.monotonic()
+            elif time.monotonic() - idle_since > quiet:
+                return
+
     def shutdown(self) -> None:
+        self.drain()
         status, detail = self.test_status
         completed = status == "done"
         published: dict[str, int] = {}

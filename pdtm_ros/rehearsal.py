@@ -1,0 +1,145 @@
+"""`pdtm rehearse`: a test on the rig under a fault plan, and what the lab's safety made of it.
+
+The rig runs with the plan (core/faults.py) given to every node; afterwards
+the bag says which interlocks fired, when (s of lab time since the first PsD
+command) and why, and whether the test completed.  Written next to the bag:
+``rehearsal.json``, ``rehearsal.md`` (the table) and ``rehearsal.png``
+(per floor: PDTC displacement and measured displacement per step, fault
+windows shaded, trips marked).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .bag import BagError, bag_metadata, custom_data, deserialize, find_bag, read_messages
+from .config import ConfigError, LabConfig
+from .core.faults import FaultPlan, FaultPlanError
+
+T_INTERLOCK = "/pdtm/interlock"  # latched trips, when the controllers publish them
+ERROR = 2
+
+
+def load_plan(cfg: LabConfig, path: str, clock: str, ac: str) -> FaultPlan:
+    """The fault plan, checked against this rig (its signal paths, floors, clock) before anything starts."""
+    from .nodes.common import FAULTABLE_TOPICS, rig_topics
+
+    present = rig_topics(cfg.with_overrides(clock_mode=clock, ac_mode=ac))
+    try:
+        return FaultPlan.load(path, cfg.n_floors, topics=[t for t in FAULTABLE_TOPICS if t in present],
+                              real_clock=clock == "real")
+    except FaultPlanError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+def events_from_bag(bag: Path) -> tuple[list[dict], list[dict], float]:
+    """(interlock / error events, PDTC status changes, t0 ns) from a rig bag; times in s since t0 =
+    the first PsD command."""
+    meta = bag_metadata(bag)
+    present = {t["topic_metadata"]["name"]: t["topic_metadata"]["type"] for t in meta["topics_with_message_count"]}
+    wanted = [t for t in ("/pdtc/command", "/pdtc/status", "/diagnostics", T_INTERLOCK) if t in present]
+    t0 = None
+    events, statuses, seen = [], [], set()
+    for topic, t, raw in read_messages(bag, wanted):
+        if topic == "/pdtc/command":
+            t0 = t if t0 is None else t0
+            continue
+        msg = deserialize(raw, present[topic])
+        when = (t - t0) * 1e-9 if t0 is not None else 0.0
+        for st in msg.status:
+            values = {kv.key: kv.value for kv in st.values}
+            if topic == "/pdtc/status":
+                if not statuses or statuses[-1]["status"] != st.message:
+                    statuses.append({"t_s": when, "status": st.message, "step": int(values.get("step", 0)),
+                                     "detail": values.get("detail", "")})
+            elif _level(st) >= ERROR or topic == T_INTERLOCK:
+                key = (st.name, st.message)
+                if key in seen:
+                    continue
+                seen.add(key)
+                events.append({"t_s": when, "node": st.name, "cause": st.message, "topic": topic,
+                               "values": {k: v for k, v in values.items() if not k.startswith("published ")}})
+    return events, statuses, (t0 or 0)
+
+
+def _level(status) -> int:
+    """DiagnosticStatus.level (a ROS ``byte``: int or bytes depending on the reader)."""
+    return status.level if isinstance(status.level, int) else status.level[0]
+
+
+def report(out: Path, plan: FaultPlan, result: dict) -> dict:
+    """rehearsal.json / .md / .png for a rig run in ``out`` under ``plan``."""
+    bag = find_bag(out)
+    if bag is None:
+        raise BagError(f"{out}: no bag to report on")
+    events, statuses, _ = events_from_bag(bag)
+    final = statuses[-1] if statuses else {"status": "unknown", "step": 0, "detail": "no status from the pdtc"}
+    reports = result.get("node_reports", {})
+    effects = {f"{node}: {k}": v for node, rep in reports.items() for k, v in rep.items()
+               if k.startswith("fault-dropped") or k in ("valve saturated ticks", "stroke exceeded ticks",
+                                                          "late ticks", "waits for actuator forces")
+               and str(v) not in ("0", "0.0")}
+    rehearsal = {
+        "faults": [f.describe() for f in plan.faults],
+        "interlocks": events,
+        "status_changes": statuses,
+        "completed": final["status"] == "done" and result.get("status") == "completed",
+        "steps_completed": final["step"],
+        "steps": result.get("steps"),
+        "outcome": final["detail"] or final["status"],
+        "fault_effects": effects,
+        "bag": str(bag),
+        "bag_status": custom_data(bag).get("pdtm.status"),
+    }
+    (out / "rehearsal.json").write_text(json.dumps(rehearsal, indent=2, default=str))
+    (out / "rehearsal.md").write_text(_markdown(rehearsal))
+    _plot(out / "rehearsal.png", bag, result, plan, events)
+    return rehearsal
+
+
+def _markdown(r: dict) -> str:
+    lines = ["# Rehearsal", "", f"Test {'COMPLETED' if r['completed'] else 'DID NOT COMPLETE'}: "
+             f"{r['steps_completed']} of {r['steps']} PsD steps; {r['outcome']}.", "", "## Faults injected", ""]
+    lines += [f"- {f}" for f in r["faults"]] or ["- none"]
+    lines += ["", "## Interlocks and errors", "", "| t (s) | node | cause |", "|---|---|---|"]
+    lines += [f"| {e['t_s']:.3f} | {e['node']} | {e['cause']} |" for e in r["interlocks"]] or ["| – | – | none fired |"]
+    if r["fault_effects"]:
+        lines += ["", "## Effects counted by the nodes", ""] + [f"- {k}: {v}" for k, v in r["fault_effects"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def _plot(path: Path, bag: Path, result: dict, plan: FaultPlan, events: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .history import history_from_bag
+
+    n = len(result.get("peak_displacement") or [1])
+    hist = history_from_bag(bag, n, float(result.get("servo_rate_hz", 1024.0)))
+    step_lab_s = (result.get("ramp_ticks", 0) + result.get("hold_ticks", 0)) / float(result.get("servo_rate_hz", 1024.0))
+    t_lab = np.arange(len(hist.d)) * step_lab_s
+    fig, axes = plt.subplots(n, 1, figsize=(10, 2.6 * n), sharex=True, squeeze=False)
+    for i, ax in enumerate(axes[:, 0]):
+        ax.plot(t_lab, hist.d[:, i] * 1e3, label="PDTC displacement d")
+        ax.plot(t_lab, hist.x_meas[:, i] * 1e3, "--", label="measured (end of hold)")
+        for f in plan.faults:
+            if f.kind in ("sensor", "actuator") and f.floor != i:
+                continue  # a floor's own faults, and the signal-path faults on every floor
+            ax.axvspan(f.start, min(f.end, t_lab[-1] if len(t_lab) else f.start),
+                       color="orange" if f.kind in ("sensor", "actuator") else "grey", alpha=0.15)
+        for e in events:
+            ax.axvline(e["t_s"], color="red", lw=1)
+        ax.set_ylabel(f"floor {i + 1} (mm)")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="upper right", fontsize=8)
+    axes[0, 0].set_title("rehearsal: sensor/actuator faults orange, signal-path faults grey, interlocks / errors red")
+    axes[-1, 0].set_xlabel("lab time (s)")
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
