@@ -138,7 +138,8 @@ def cmd_rig(args) -> int:
     cfg = _config_with_motion(args)
     _check_startable(cfg, args.ac)
     out = _out_dir(args, "rig")
-    code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout)
+    code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout,
+                           hosts=args.host, host_shm=args.host_shm)
     if code:
         print(f"pdtm rig: ABORTED: {result['reason']}", file=sys.stderr)
         print(f"pdtm rig: bag (aborted) in {out / 'bag'}; logs in {out / 'logs'}", file=sys.stderr)
@@ -179,6 +180,21 @@ def find_bag_in(out: Path) -> bool:
     from .bag import find_bag
 
     return find_bag(out) is not None and (find_bag(out) / "metadata.yaml").is_file()
+
+
+def cmd_dds_profile(args) -> int:
+    """Fast DDS profile of one host of a multi-host rig (unicast to static peers, no multicast)."""
+    from .multihost import profile_xml
+
+    text = profile_xml(args.address, args.peer, shm=args.shm)
+    if args.out:
+        Path(args.out).write_text(text)
+        print(f"pdtm dds-profile: wrote {args.out}; on this host: export FASTRTPS_DEFAULT_PROFILES_FILE="
+              f"{Path(args.out).resolve()} ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT (docs/multihost.md)",
+              file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+    return 0
 
 
 def cmd_demo(args) -> int:
@@ -389,7 +405,20 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--clock", choices=["sim", "real"], default="sim",
                     help="sim: deterministic lockstep on /clock; real: wall clock at the servo rate")
     sp.add_argument("--timeout", type=float, help="abort the rig after TIMEOUT s of wall time")
+    sp.add_argument("--host", action="append", metavar="NODE=NETNS",
+                    help="run NODE (or 'lab': every node but the pdtc) in network namespace NETNS; "
+                         "give one per host, e.g. --host pdtc=ns_a --host lab=ns_b (root; see docs/multihost.md)")
+    sp.add_argument("--host-shm", action="store_true",
+                    help="with --host: shared memory between the nodes of one host (UDP between hosts)")
     sp.set_defaults(func=cmd_rig)
+
+    sp = sub.add_parser("dds-profile", help="Fast DDS profile of one host of a multi-host rig (no multicast)")
+    sp.add_argument("--address", required=True, help="this host's IPv4 address (UDP is bound to it only)")
+    sp.add_argument("--peer", action="append", required=True, help="another host's IPv4 address (repeat)")
+    sp.add_argument("--shm", action="store_true",
+                    help="also shared memory between this host's own processes (real machines only)")
+    sp.add_argument("--out", help="write the XML to this file (default: standard output)")
+    sp.set_defaults(func=cmd_dds_profile)
     return p
 
 

@@ -7,7 +7,8 @@ ticks), a clean stop of every node, and ``result.json`` next to the bag.
 Ctrl-C, SIGTERM or any node dying stops the rest (the recorder last, so the
 bag is finalised as aborted), names the node with its last log lines, and
 exits non-zero.  Every child gets PR_SET_PDEATHSIG, so none outlives the
-launcher even if it is killed.
+launcher even if it is killed.  ``hosts`` places nodes on network namespaces (multi-host rig,
+:mod:`pdtm_ros.multihost`): each such node runs under ``ip netns exec`` with its host's DDS profile.
 """
 from __future__ import annotations
 
@@ -146,6 +147,7 @@ class RigRun:
     clock: str
     env: dict
     procs: dict[str, NodeProcess] = field(default_factory=dict)
+    hosts: dict = field(default_factory=dict)  # netns -> multihost.Host; empty: every node here
     failure: str | None = None
     interrupted: str | None = None
     cpu: dict[str, float] = field(default_factory=dict)
@@ -157,6 +159,9 @@ class RigRun:
     def params_file(self) -> Path:
         return self.out / "params.yaml"
 
+    def host_of(self, node: str):
+        return next((h for h in self.hosts.values() if node in h.nodes), None)
+
     def start(self) -> None:
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.params_file().write_text(self.cfg.to_params_yaml())
@@ -165,8 +170,11 @@ class RigRun:
             fh = open(log, "wb")
             cmd = [sys.executable, "-m", f"pdtm_ros.nodes.{name}", "--ros-args",
                    "--params-file", str(self.params_file())]
+            env, host = self.env, self.host_of(name)
+            if host is not None:
+                cmd, env = host.command(cmd), host.env(self.env)
             popen = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     env=self.env, preexec_fn=_child_setup(name))
+                                     env=env, preexec_fn=_child_setup(name))
             fh.close()
             self.procs[name] = NodeProcess(name, popen, log)
 
@@ -250,14 +258,19 @@ class _Watcher:
 
 
 def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
-            timeout: float | None = None) -> tuple[int, dict]:
-    """Run the rig to the end; returns (exit code, result dict). result.json is written in ``out``."""
+            timeout: float | None = None, hosts: list[str] | None = None,
+            host_shm: bool = False) -> tuple[int, dict]:
+    """Run the rig to the end; returns (exit code, result dict). result.json is written in ``out``.
+    ``hosts``: ``NODE=NETNS`` placements (``lab`` = every node but the PDTC), see :mod:`.multihost`;
+    ``host_shm``: shared memory between the nodes of one host (UDP between hosts all the same)."""
     from tqdm import tqdm
 
     from .results import write_outputs
 
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"--out {out}: exists and is not empty; choose a new directory (runs never overwrite)")
+    if host_shm and not hosts:
+        raise ConfigError("--host-shm applies to a multi-host rig only: give the --host placements too")
     env = ros_environment()
     cfg = cfg.with_overrides(clock_mode=clock, ac_mode=ac, record=True)
     cfg.sections["recorder"]["output"] = str((out / "bag").resolve())
@@ -265,6 +278,10 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     # the /clock it records (see nodes/recorder.py); no node needs rclpy's own /clock reader, which would
     # cost one more delivery and callback per servo tick.
     run = RigRun(cfg, out, ac, clock, env)
+    if hosts:
+        from .multihost import plan_hosts
+
+        run.hosts = plan_hosts(hosts, rig_nodes(ac), out / "dds", shm=host_shm)
     stop_signal: list[str] = []
 
     def on_signal(signum, _frame):
@@ -274,7 +291,7 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     watcher = None
     t0 = time.monotonic()
     try:
-        watcher = _Watcher(env)  # first, so that it has discovered the nodes before a short test ends
+        watcher = _make_watcher(run)  # first, so that it has discovered the nodes before a short test ends
         run.start()
         bar = tqdm(total=None, unit="step", desc=f"rig ({clock} clock, {ac} AC)", disable=quiet, mininterval=0.5)
         last = 0
@@ -316,17 +333,33 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
         for s, h in old.items():
             signal.signal(s, h)
     wall = time.monotonic() - t0
+    placement = {ns: {"address": h.address, "nodes": h.nodes, "dds_profile": str(h.profile)}
+                 for ns, h in run.hosts.items()}
     if run.failure or run.interrupted:
         result = {"status": "aborted", "reason": run.failure or run.interrupted, "ac": ac, "clock": clock,
                   "bag": str(run.bag_path), "wall_time_s": wall, "node_reports": reports}
+        if placement:
+            result["hosts"] = placement
         write_outputs(out, result)
         return 1, result
     result = rig_result(cfg, run.bag_path, ac, clock, wall, reports)
     result["cpu_share"] = run.cpu
+    if placement:
+        result["hosts"] = placement
     if result["status"] != "completed":
         result["reason"] = f"the bag says {result.get('bag_status')!r}: {custom_reason(run.bag_path)}"
     write_outputs(out, result)
     return (0 if result["status"] == "completed" else 1), result
+
+
+def _make_watcher(run: RigRun):
+    """The launcher's watcher, on the recorder's host (the lab's console) in a multi-host rig."""
+    host = run.host_of("recorder")
+    if host is None:
+        return _Watcher(run.env)
+    from .multihost import NetnsWatcher
+
+    return NetnsWatcher(lambda: _Watcher(host.env(run.env)), host.netns)
 
 
 def custom_reason(bag: Path) -> str:

@@ -1,0 +1,132 @@
+"""Benchmark of the multi-host rig: prints figures (not a test).  Needs root (ip netns).
+
+    .venv/bin/python bench/bench_multihost.py [--duration S] [--real-duration S]
+
+Two network namespaces joined by a veth pair (made here, removed at the end), the PDTC in one, the
+lab (AC, actuators, building, recorder) in the other, DDS over UDP unicast between them:
+
+1. sim clock, realistic AC: servo ticks per second through the rig on one host (shared memory),
+   across the two namespaces (UDP only, the `pdtm rig --host` default) and across them with shared
+   memory inside each (``--host-shm``); the extra time per servo tick; datagrams and bytes over the
+   veth per tick; the largest difference of the per-step results from the one-host rig.
+2. real clock, realistic AC, one host vs two: the AC's closure latency (DAQ sample -> valve current;
+   the AC and the plant share the lab host either way) and late ticks, and the PDTC's turnaround per
+   PsD step: the recorder's arrival time of the command that answers a DAQ sample minus that of the
+   sample (lab -> PDTC host -> lab, plus the PDTC's step), p50 / p99.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
+
+from pdtm_ros.bag import read_messages, stamp_ns  # noqa: E402
+from pdtm_ros.history import history_from_bag  # noqa: E402
+from pdtm_ros.multihost import create_host_pair, delete_hosts  # noqa: E402
+
+KEYS = ("d", "v", "a", "d_cmd", "x_meas", "f_meas")
+
+
+def pdtm(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pdtm_ros.cli", *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True)
+
+
+def veth_stats(netns: str) -> dict:
+    out = subprocess.run(["ip", "-n", netns, "-s", "-j", "link", "show", "veth0"], capture_output=True,
+                         text=True, check=True)
+    return json.loads(out.stdout)[0]["stats64"]
+
+
+def rig(out: Path, clock: str, duration: float, hosts: tuple[str, str] | None = None, shm: bool = False) -> dict:
+    args = ["rig", CONFIG, "--clock", clock, "--duration", duration, "--out", out, "--quiet"]
+    if hosts:
+        args += ["--host", f"pdtc={hosts[0]}", "--host", f"lab={hosts[1]}"] + (["--host-shm"] if shm else [])
+        before = veth_stats(hosts[0])
+    proc = pdtm(*args)
+    if proc.returncode:
+        raise SystemExit(f"rig failed:\n{proc.stdout}\n{proc.stderr}")
+    result = json.loads((out / "result.json").read_text())
+    if hosts:
+        after = veth_stats(hosts[0])
+        result["veth"] = {d: {k: after[d][k] - before[d][k] for k in ("bytes", "packets")} for d in ("rx", "tx")}
+    return result
+
+
+def turnaround(bag: Path) -> np.ndarray:
+    """Per PsD step: arrival (recorder clock) of the command minus that of the DAQ sample it answers (s)."""
+    daq, cmd = {}, []
+    for topic, t, raw in read_messages(bag, ["/daq/measurement", "/pdtc/command"]):
+        if topic == "/daq/measurement":
+            daq[stamp_ns(raw)] = t
+        else:
+            cmd.append((stamp_ns(raw), t))
+    return np.array([t - daq[s] for s, t in cmd if s in daq]) * 1e-9
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=2.0, help="s of El Centro for the sim rigs (default 2)")
+    ap.add_argument("--real-duration", type=float, default=1.0, help="s of El Centro for the real-clock rigs")
+    args = ap.parse_args()
+    if os.geteuid() != 0:
+        raise SystemExit("bench_multihost: needs root (it creates network namespaces with ip netns)")
+    tmp = Path(tempfile.mkdtemp(prefix="pdtm-bench-mh-"))
+    names = (f"pdtmb{os.getpid() % 100000}a", f"pdtmb{os.getpid() % 100000}b")
+    create_host_pair(names)
+    print(f"pdtm_ros multi-host benchmark ({time.strftime('%Y-%m-%d %H:%M')}), namespaces {names[0]} "
+          f"(pdtc, 10.231.0.1) and {names[1]} (lab, 10.231.0.2), outputs in {tmp}")
+    try:
+        runs = {
+            "one host (SHM)": rig(tmp / "sim-one", "sim", args.duration),
+            "two hosts, UDP only": rig(tmp / "sim-two", "sim", args.duration, names),
+            "two hosts, SHM in each": rig(tmp / "sim-two-shm", "sim", args.duration, names, shm=True),
+        }
+        one = runs["one host (SHM)"]
+        base_tps = one["servo_ticks"] / float(one["node_reports"]["pdtc"]["wall time s"])
+        ref = history_from_bag(Path(one["bag"]), 2, 1024.0)
+        print(f"\n1. sim clock, realistic AC, {args.duration:g} s of El Centro ({one['steps']} steps, "
+              f"{one['servo_ticks']} ticks)")
+        print("   rig                       ticks/s   extra per tick   veth datagrams/tick  bytes/tick   max |diff|")
+        for name, res in runs.items():
+            ticks = res["servo_ticks"]
+            tps = ticks / float(res["node_reports"]["pdtc"]["wall time s"])
+            hist = history_from_bag(Path(res["bag"]), 2, 1024.0)
+            diff = max(float(np.abs(getattr(hist, k) - getattr(ref, k)).max()) for k in KEYS)
+            if "veth" in res:
+                v = res["veth"]
+                wire = (f"{(v['rx']['packets'] + v['tx']['packets']) / ticks:8.1f}         "
+                        f"{(v['rx']['bytes'] + v['tx']['bytes']) / ticks:7.0f}")
+            else:
+                wire = f"{'-':>8}         {'-':>7}"
+            extra = f"{1e6 * (1 / tps - 1 / base_tps):+8.0f} us" if res is not one else f"{'-':>11}"
+            print(f"   {name:24s} {tps:7.0f}   {extra}      {wire}     {diff:.1e}")
+
+        print(f"\n2. real clock, realistic AC, {args.real_duration:g} s of El Centro")
+        print("   rig                  AC late   plant late  closure p50/p99      PDTC turnaround p50/p99")
+        for name, hosts in (("one host", None), ("two hosts, UDP", names)):
+            res = rig(tmp / f"real-{'two' if hosts else 'one'}", "real", args.real_duration, hosts)
+            ac, plant = res["node_reports"]["actuator_controller"], res["node_reports"]["building"]
+            turn = turnaround(Path(res["bag"]))
+            print(f"   {name:18s} {100 * float(ac['late fraction']):6.2f} %   {100 * float(plant['late fraction']):6.2f} %"
+                  f"   {1e3 * float(ac['closure latency p50 s']):6.3f}/{1e3 * float(ac['closure latency p99 s']):7.2f} ms"
+                  f"   {1e3 * np.percentile(turn, 50):6.2f}/{1e3 * np.percentile(turn, 99):7.2f} ms"
+                  f" ({len(turn)} steps)")
+        print("   (one servo period: 0.977 ms; the PDTC's turnaround includes its integrator step)")
+    finally:
+        delete_hosts(names)
+
+
+if __name__ == "__main__":
+    main()
