@@ -59,10 +59,9 @@ def profile_xml(address: str, peers: list[str], shm: bool = False, max_peers: in
     """Fast DDS XML profile (default participant profile) of a host with IPv4 ``address`` whose
     participants discover those at ``peers`` (the other hosts; ``address`` itself is added, for the
     host's own processes) by unicast only.  ``shm`` adds shared memory between this host's own
-    processes; only for real machines (a kernel shared by network namespaces would let it cross)."""
+    processes (Fast DDS offers it only to participants with its own host id, see :func:`plan_hosts`)."""
     address = _ipv4(address, "own address")
-    peer_list = [_ipv4(p, "peer address") for p in peers]
-    peer_list = [p for p in dict.fromkeys(peer_list + [address])]
+    peer_list = list(dict.fromkeys([_ipv4(p, "peer address") for p in peers] + [address]))
     root = ET.Element("dds", {"xmlns": FASTDDS_NS})
     profiles = ET.SubElement(root, "profiles")
     descs = ET.SubElement(profiles, "transport_descriptors")
@@ -122,27 +121,20 @@ def profile_summary(xml_text: str) -> dict:
     root = ET.fromstring(xml_text)
     for el in root.iter():
         el.tag = el.tag.rpartition("}")[2]  # with or without the Fast DDS XML namespace
-    q = ""
 
     def addrs(node, tag):
-        lst = node.find(f"{q}{tag}") if node is not None else None
-        if lst is None:
-            return []
-        return [a.text for a in lst.iter(f"{q}address")]
+        lst = node.find(tag) if node is not None else None
+        return [] if lst is None else [a.text for a in lst.iter("address")]
 
-    transports = {}
-    for d in root.iter(f"{q}transport_descriptor"):
-        transports[d.findtext(f"{q}transport_id")] = {
-            "type": d.findtext(f"{q}type"),
-            "whitelist": addrs(d, "interfaceWhiteList"),
-        }
-    part = next(p for p in root.iter(f"{q}participant") if p.get("is_default_profile") == "true")
-    rtps = part.find(f"{q}rtps")
-    builtin = rtps.find(f"{q}builtin")
+    transports = {d.findtext("transport_id"): {"type": d.findtext("type"), "whitelist": addrs(d, "interfaceWhiteList")}
+                  for d in root.iter("transport_descriptor")}
+    part = next(p for p in root.iter("participant") if p.get("is_default_profile") == "true")
+    rtps = part.find("rtps")
+    builtin = rtps.find("builtin")
     return {
         "transports": transports,
-        "user_transports": [t.text for t in rtps.iter(f"{q}transport_id")],
-        "builtin_transports": rtps.findtext(f"{q}useBuiltinTransports", "true").strip().lower() != "false",
+        "user_transports": [t.text for t in rtps.iter("transport_id")],
+        "builtin_transports": rtps.findtext("useBuiltinTransports", "true").strip().lower() != "false",
         "metatraffic_unicast": addrs(builtin, "metatrafficUnicastLocatorList"),
         "metatraffic_multicast": addrs(builtin, "metatrafficMulticastLocatorList"),
         "initial_peers": addrs(builtin, "initialPeersList"),

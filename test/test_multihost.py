@@ -112,8 +112,7 @@ def two_hosts():
 @dataclass
 class Sniffer:
     """Every frame on the veth, seen from inside one namespace (AF_PACKET socket of a thread that
-    entered it): UDP datagrams counted by (src, dst, dst port), payload bytes by direction, the rest by
-    kind."""
+    entered it): UDP datagrams and their payload bytes by (src, dst, dst port), the rest by kind."""
 
     netns: str
     ifname: str = "veth0"
@@ -152,11 +151,11 @@ class Sniffer:
                 continue
             if struct.unpack("!H", ip[6:8])[0] & 0x1FFF:  # a later fragment of a large datagram: no UDP header
                 self.udp[(src, dst, "fragment")] += 1
-                self.udp_bytes[(src, dst)] += len(ip) - ihl
+                self.udp_bytes[(src, dst, "fragment")] += len(ip) - ihl
                 continue
             dport = struct.unpack("!H", ip[ihl + 2:ihl + 4])[0]
             self.udp[(src, dst, dport)] += 1
-            self.udp_bytes[(src, dst)] += len(ip) - ihl - 8
+            self.udp_bytes[(src, dst, dport)] += len(ip) - ihl - 8
         sock.close()
 
     def stop(self):
@@ -236,11 +235,18 @@ def test_two_host_sim_rig_equals_single_host(tmp_path, ros_env, two_hosts):
     assert {(s, d) for s, d, _ in sniffer.udp} <= {ADDR, ADDR[::-1]}, sniffer.udp.keys()
     allowed = {("ethertype", "0806")} | {("ip proto", 1, 3, *pair) for pair in (ADDR, ADDR[::-1])}
     assert set(sniffer.other) <= allowed, sniffer.other
-    # the PDTC read every DAQ sample over UDP: at least that many bytes went lab -> PDTC host
+    # the PDTC read every DAQ sample over UDP: at least that many bytes went from the lab to the PDTC
+    # participant's user-data port (RTPS: 7400 + 250 domain + 11 + 2 id; the PDTC is participant 0 of
+    # its host), not counting discovery traffic (which goes to the even, metatraffic ports)
+    pdtc_data_port = 7400 + 250 * int(ros_env["ROS_DOMAIN_ID"]) + 11
     daq = next(raw for _t, _ts, raw in read_messages(out / "bag", ["/daq/measurement"]))
-    assert sniffer.udp_bytes[ADDR[::-1]] >= counts["/daq/measurement"] * len(daq)
-    # ... and the commands and states PDTC -> lab
-    assert sniffer.udp_bytes[ADDR] >= 2 * steps * 64
+    assert sniffer.udp_bytes[(*ADDR[::-1], pdtc_data_port)] >= counts["/daq/measurement"] * len(daq)
+    assert sniffer.udp[(*ADDR[::-1], pdtc_data_port)] >= counts["/daq/measurement"] / 2  # a few per datagram at most
+    # ... and its states to the lab's user-data ports (the recorder's among them)
+    lab_data_ports = {pdtc_data_port + 2 * i for i in range(32)}
+    state = next(raw for _t, _ts, raw in read_messages(out / "bag", ["/pdtc/state"]))
+    to_lab = sum(n for (src, _dst, port), n in sniffer.udp_bytes.items() if src == ADDR[0] and port in lab_data_ports)
+    assert to_lab >= counts["/pdtc/state"] * len(state)
     # every socket of the rig is bound to its host's own address: none on 0.0.0.0, 127.0.0.1 or multicast
     for ns, addr in zip((two_hosts.pdtc, two_hosts.lab), ADDR):
         assert sockets[ns] and {s.rsplit(":", 1)[0] for s in sockets[ns]} == {addr}, sockets[ns]
