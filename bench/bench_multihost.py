@@ -1,6 +1,6 @@
 """Benchmark of the multi-host rig: prints figures (not a test).  Needs root (ip netns).
 
-    .venv/bin/python bench/bench_multihost.py [--duration S] [--real-duration S]
+    .venv/bin/python bench/bench_multihost.py [--duration S] [--real-duration S] [--repeat N]
 
 Two network namespaces joined by a veth pair (made here, removed at the end), the PDTC in one, the
 lab (AC, actuators, building, recorder) in the other, DDS over UDP unicast between them:
@@ -9,10 +9,13 @@ lab (AC, actuators, building, recorder) in the other, DDS over UDP unicast betwe
    across the two namespaces (UDP only, the `pdtm rig --host` default) and across them with shared
    memory inside each (``--host-shm``); the extra time per servo tick; datagrams and bytes over the
    veth per tick; the largest difference of the per-step results from the one-host rig.
-2. real clock, realistic AC, one host vs two: the AC's closure latency (DAQ sample -> valve current;
-   the AC and the plant share the lab host either way) and late ticks, and the PDTC's turnaround per
-   PsD step: the recorder's arrival time of the command that answers a DAQ sample minus that of the
-   sample (lab -> PDTC host -> lab, plus the PDTC's step), p50 / p99.
+2. real clock, realistic AC, the same three rigs: the AC's closure latency (DAQ sample -> valve
+   current; the AC and the plant share the lab host either way) and late ticks, and the PDTC's
+   turnaround per PsD step: the recorder's arrival time of the command that answers a DAQ sample minus
+   that of the sample (lab -> PDTC host -> lab, plus the PDTC's step), p50 / p99.
+
+Each rig runs ``--repeat`` times, the three kinds interleaved (the machine's load drifts); every run
+is printed.
 """
 from __future__ import annotations
 
@@ -50,6 +53,7 @@ def veth_stats(netns: str) -> dict:
 
 
 def rig(out: Path, clock: str, duration: float, hosts: tuple[str, str] | None = None, shm: bool = False) -> dict:
+    """One `pdtm rig` run (on this host, or PDTC / lab on ``hosts``); adds the veth's traffic."""
     args = ["rig", CONFIG, "--clock", clock, "--duration", duration, "--out", out, "--quiet"]
     if hosts:
         args += ["--host", f"pdtc={hosts[0]}", "--host", f"lab={hosts[1]}"] + (["--host-shm"] if shm else [])
@@ -62,6 +66,11 @@ def rig(out: Path, clock: str, duration: float, hosts: tuple[str, str] | None = 
         after = veth_stats(hosts[0])
         result["veth"] = {d: {k: after[d][k] - before[d][k] for k in ("bytes", "packets")} for d in ("rx", "tx")}
     return result
+
+
+def tps(result: dict) -> float:
+    """Servo ticks per second of the test phase (the PDTC's first DAQ sample to its last step)."""
+    return result["servo_ticks"] / float(result["node_reports"]["pdtc"]["wall time s"])
 
 
 def turnaround(bag: Path) -> np.ndarray:
@@ -79,6 +88,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=2.0, help="s of El Centro for the sim rigs (default 2)")
     ap.add_argument("--real-duration", type=float, default=1.0, help="s of El Centro for the real-clock rigs")
+    ap.add_argument("--repeat", type=int, default=2, help="runs of each rig (default 2)")
     args = ap.parse_args()
     if os.geteuid() != 0:
         raise SystemExit("bench_multihost: needs root (it creates network namespaces with ip netns)")
@@ -86,22 +96,21 @@ def main() -> None:
     names = (f"pdtmb{os.getpid() % 100000}a", f"pdtmb{os.getpid() % 100000}b")
     create_host_pair(names)
     print(f"pdtm_ros multi-host benchmark ({time.strftime('%Y-%m-%d %H:%M')}), namespaces {names[0]} "
-          f"(pdtc, 10.231.0.1) and {names[1]} (lab, 10.231.0.2), outputs in {tmp}")
+          f"(pdtc, 10.231.0.1) and {names[1]} (lab, 10.231.0.2), outputs in {tmp}; load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    kinds = {"one host (SHM)": {}, "two hosts, UDP only": {"hosts": names},
+             "two hosts, SHM in each": {"hosts": names, "shm": True}}
     try:
-        runs = {
-            "one host (SHM)": rig(tmp / "sim-one", "sim", args.duration),
-            "two hosts, UDP only": rig(tmp / "sim-two", "sim", args.duration, names),
-            "two hosts, SHM in each": rig(tmp / "sim-two-shm", "sim", args.duration, names, shm=True),
-        }
-        one = runs["one host (SHM)"]
-        base_tps = one["servo_ticks"] / float(one["node_reports"]["pdtc"]["wall time s"])
-        ref = history_from_bag(Path(one["bag"]), 2, 1024.0)
-        print(f"\n1. sim clock, realistic AC, {args.duration:g} s of El Centro ({one['steps']} steps, "
-              f"{one['servo_ticks']} ticks)")
+        runs = [(kind, rig(tmp / f"sim-{i}-{n}", "sim", args.duration, **kw))
+                for n in range(args.repeat) for i, (kind, kw) in enumerate(kinds.items())]
+        ones = [res for kind, res in runs if kind == "one host (SHM)"]
+        base_tps = np.median([tps(res) for res in ones])
+        ref = history_from_bag(Path(ones[0]["bag"]), 2, 1024.0)
+        print(f"\n1. sim clock, realistic AC, {args.duration:g} s of El Centro ({ones[0]['steps']} steps, "
+              f"{ones[0]['servo_ticks']} ticks); extra per tick against the median of the one-host runs")
         print("   rig                       ticks/s   extra per tick   veth datagrams/tick  bytes/tick   max |diff|")
-        for name, res in runs.items():
+        for kind, res in runs:
             ticks = res["servo_ticks"]
-            tps = ticks / float(res["node_reports"]["pdtc"]["wall time s"])
             hist = history_from_bag(Path(res["bag"]), 2, 1024.0)
             diff = max(float(np.abs(getattr(hist, k) - getattr(ref, k)).max()) for k in KEYS)
             if "veth" in res:
@@ -110,19 +119,21 @@ def main() -> None:
                         f"{(v['rx']['bytes'] + v['tx']['bytes']) / ticks:7.0f}")
             else:
                 wire = f"{'-':>8}         {'-':>7}"
-            extra = f"{1e6 * (1 / tps - 1 / base_tps):+8.0f} us" if res is not one else f"{'-':>11}"
-            print(f"   {name:24s} {tps:7.0f}   {extra}      {wire}     {diff:.1e}")
+            print(f"   {kind:24s} {tps(res):7.0f}   {1e6 * (1 / tps(res) - 1 / base_tps):+8.0f} us      {wire}"
+                  f"     {diff:.1e}")
 
         print(f"\n2. real clock, realistic AC, {args.real_duration:g} s of El Centro")
-        print("   rig                  AC late   plant late  closure p50/p99      PDTC turnaround p50/p99")
-        for name, hosts in (("one host", None), ("two hosts, UDP", names)):
-            res = rig(tmp / f"real-{'two' if hosts else 'one'}", "real", args.real_duration, hosts)
-            ac, plant = res["node_reports"]["actuator_controller"], res["node_reports"]["building"]
-            turn = turnaround(Path(res["bag"]))
-            print(f"   {name:18s} {100 * float(ac['late fraction']):6.2f} %   {100 * float(plant['late fraction']):6.2f} %"
-                  f"   {1e3 * float(ac['closure latency p50 s']):6.3f}/{1e3 * float(ac['closure latency p99 s']):7.2f} ms"
-                  f"   {1e3 * np.percentile(turn, 50):6.2f}/{1e3 * np.percentile(turn, 99):7.2f} ms"
-                  f" ({len(turn)} steps)")
+        print("   rig                       AC late   plant late  closure p50/p99      PDTC turnaround p50/p99")
+        for n in range(args.repeat):
+            for i, (kind, kw) in enumerate(kinds.items()):
+                res = rig(tmp / f"real-{i}-{n}", "real", args.real_duration, **kw)
+                ac, plant = res["node_reports"]["actuator_controller"], res["node_reports"]["building"]
+                turn = turnaround(Path(res["bag"]))
+                print(f"   {kind:24s} {100 * float(ac['late fraction']):6.2f} %   "
+                      f"{100 * float(plant['late fraction']):6.2f} %"
+                      f"   {1e3 * float(ac['closure latency p50 s']):6.3f}/{1e3 * float(ac['closure latency p99 s']):7.2f} ms"
+                      f"   {1e3 * np.percentile(turn, 50):6.2f}/{1e3 * np.percentile(turn, 99):7.2f} ms"
+                      f" ({len(turn)} steps)")
         print("   (one servo period: 0.977 ms; the PDTC's turnaround includes its integrator step)")
     finally:
         delete_hosts(names)

@@ -71,6 +71,15 @@ def test_bad_placements_are_refused(specs, needle):
         parse_hosts(specs, rig_nodes("realistic"))
 
 
+def test_rig_with_a_missing_namespace_never_starts(tmp_path, ros_env):
+    out = tmp_path / "never"
+    proc = pdtm("rig", CONFIG, "--duration", SHORT, "--out", out, "--quiet", "--host", "pdtc=pdtm_no_such_ns_a",
+                "--host", "lab=pdtm_no_such_ns_b", env=ros_env, timeout=60)
+    assert proc.returncode == 2 and proc.stderr.startswith("pdtm: error: --host"), proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not out.exists()
+
+
 def test_lab_group_places_the_ideal_rig_too():
     assert parse_hosts(["pdtc=a", "lab=b"], rig_nodes("ideal")) == {"pdtc": "a", "recorder": "b", "building": "b"}
 
@@ -169,15 +178,18 @@ def _bound_sockets(netns: str) -> set[str]:
     return {line.split()[3] for line in out.stdout.splitlines() if line.strip()}
 
 
-def _start_rig(tmp_path, env, hosts, name, duration=SHORT, clock="sim"):
+def _start_rig(tmp_path, env, hosts, name, duration=SHORT, clock="sim", host_shm=False):
     out = tmp_path / name
     cmd = [sys.executable, "-m", "pdtm_ros.cli", "rig", str(CONFIG), "--duration", duration, "--clock", clock,
            "--out", str(out), "--quiet", "--timeout", "400",
-           "--host", f"pdtc={hosts.pdtc}", "--host", f"lab={hosts.lab}"]
+           "--host", f"pdtc={hosts.pdtc}", "--host", f"lab={hosts.lab}"] + (["--host-shm"] if host_shm else [])
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), out
 
 
-def test_two_host_sim_rig_equals_single_host(tmp_path, ros_env, two_hosts):
+@pytest.mark.parametrize("host_shm", [False, True], ids=["udp-only", "shm-within-each-host"])
+def test_two_host_sim_rig_equals_single_host(tmp_path, ros_env, two_hosts, host_shm):
+    """With --host-shm the nodes of one host share memory; Fast DDS must still not use it across the
+    namespaces (its host id differs), so the data checks on the veth are the same."""
     # nothing can leave the namespaces: lo and the veth only, one link route, no default route
     for ns, addr in zip((two_hosts.pdtc, two_hosts.lab), ADDR):
         links = subprocess.run(["ip", "-n", ns, "-o", "link"], capture_output=True, text=True).stdout
@@ -187,7 +199,7 @@ def test_two_host_sim_rig_equals_single_host(tmp_path, ros_env, two_hosts):
 
     sniffer = Sniffer(two_hosts.pdtc)
     sockets: dict[str, set[str]] = {two_hosts.pdtc: set(), two_hosts.lab: set()}
-    proc, out = _start_rig(tmp_path, ros_env, two_hosts, "two-host")
+    proc, out = _start_rig(tmp_path, ros_env, two_hosts, "two-host", host_shm=host_shm)
     try:
         while proc.poll() is None:
             for ns in sockets:
@@ -227,7 +239,8 @@ def test_two_host_sim_rig_equals_single_host(tmp_path, ros_env, two_hosts):
     for ns, addr in zip((two_hosts.pdtc, two_hosts.lab), ADDR):
         prof = profile_summary((out / "dds" / f"{ns}.xml").read_text())
         assert prof["metatraffic_multicast"] == [] and not prof["builtin_transports"]
-        assert [t["whitelist"] for t in prof["transports"].values()] == [[addr]]
+        kinds = {t["type"]: t["whitelist"] for t in prof["transports"].values()}
+        assert kinds == ({"UDPv4": [addr], "SHM": []} if host_shm else {"UDPv4": [addr]})
 
     # on the wire: UDP unicast between the two addresses only; besides, ARP, and the ICMP "port
     # unreachable" answers to discovery probes of participant ports nobody holds
