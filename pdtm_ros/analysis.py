@@ -13,12 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .assembly import make_schedule
-from .bag import BagError, deserialize, find_bag, read_messages
-from .config import parse_params
+from .assembly import make_schedule, make_test, pdtc_matrices
+from .bag import T_PARAMS_FILE, BagError, deserialize, find_bag, read_messages
+from .config import LabConfig, load_config, parse_params
 from .core import metrics as M
 from .core.psd_test import RunHistory
 from .history import history_from_bag
+
+T_PARAMETERS = "/pdtm/test_parameters"  # the PDTC's parameters (shared keys and its own section)
 
 
 @dataclass
@@ -28,7 +30,15 @@ class Run:
     dt: float  # T_e, s
     servo_rate_hz: float | None
     servo: dict[str, np.ndarray] | None  # t, d_cmd, x_meas, u (per tick x floor)
-    pdtc_mc: tuple[np.ndarray, np.ndarray] | None = None  # the PDTC's M (kg) and C (N s/m), if known
+    # the run's parameters: the whole test's where the run carries them (a rig bag's /pdtm/params_file,
+    # a simulate result.json's params), else at least the PDTC's (M, C, K for the energy balance)
+    cfg: LabConfig | None = None
+
+    @property
+    def whole_test(self) -> bool:
+        """True if ``cfg`` holds every section, so that the reference run of the test can be built."""
+        return self.cfg is not None and all(s in self.cfg.sections for s in ("building", "hydraulic_actuators",
+                                                                               "actuator_controller"))
 
 
 def load_run(path: str | Path) -> Run:
@@ -49,24 +59,25 @@ def _load_simulate(path: Path) -> Run:
     servo = None
     if "servo_t" in z:
         servo = {k: z[f"servo_{k}"] for k in ("t", "d_cmd", "x_meas", "u")}
-    mc = None
+    cfg = None
     cfg_path = Path(result.get("config", ""))
-    if cfg_path.is_file():
-        from .assembly import pdtc_matrices
-        from .config import load_config
-
-        m, c, _k = pdtc_matrices(load_config(cfg_path))
-        mc = (m, c)
-    return Run(path.name, hist, result["dt"], result.get("servo_rate_hz") if servo else None, servo, mc)
+    if "params" in result:
+        cfg = parse_params(result["params"], str(cfg_path))
+    elif cfg_path.is_file():  # an output of an older pdtm: the config file without the CLI's overrides
+        full = load_config(cfg_path)
+        cfg = LabConfig(full.path, full.shared, {"pdtc": full.sections["pdtc"]})
+    return Run(path.name, hist, result["dt"], result.get("servo_rate_hz") if servo else None, servo, cfg)
 
 
 def _load_bag(bag: Path, name: str) -> Run:
-    params = None
+    params = params_file = None
     commands, daq, currents = [], [], []
-    topics = ["/pdtm/test_parameters", "/pdtc/command", "/daq/measurement", "/ac/valve_current"]
+    topics = [T_PARAMETERS, T_PARAMS_FILE, "/pdtc/command", "/daq/measurement", "/ac/valve_current"]
     for topic, _t, raw in read_messages(bag, topics):
-        if topic == "/pdtm/test_parameters":
+        if topic == T_PARAMETERS:
             params = deserialize(raw, "std_msgs/msg/String").data
+        elif topic == T_PARAMS_FILE:
+            params_file = deserialize(raw, "std_msgs/msg/String").data
         elif topic == "/pdtc/command":
             commands.append(deserialize(raw, "trajectory_msgs/msg/JointTrajectory"))
         elif topic == "/daq/measurement":
@@ -74,17 +85,37 @@ def _load_bag(bag: Path, name: str) -> Run:
         else:
             currents.append(deserialize(raw, "sensor_msgs/msg/JointState"))
     if params is None:
-        raise BagError(f"{bag}: no /pdtm/test_parameters message: not a pdtm_ros rig bag")
-    cfg = parse_params(params, f"{bag} /pdtm/test_parameters", partial=True)
+        raise BagError(f"{bag}: no {T_PARAMETERS} message: not a pdtm_ros rig bag")
+    cfg = parse_params(params, f"{bag} {T_PARAMETERS}", partial=True)
+    if params_file is not None:
+        cfg = parse_params(params_file, f"{bag} {T_PARAMS_FILE}")
     rate = cfg.shared["servo_rate_hz"]
     hist = history_from_bag(bag, cfg.n_floors, rate)
     servo = None
     if currents and cfg.shared["clock_mode"] == "sim":
         servo = _servo_series(commands, daq, currents, rate, cfg)
-    from .assembly import pdtc_matrices
+    return Run(name, hist, cfg.shared["time_step"], rate if servo else None, servo, cfg)
 
-    m, c, _k = pdtc_matrices(cfg)
-    return Run(name, hist, cfg.shared["time_step"], rate if servo else None, servo, (m, c))
+
+def reference_run(cfg: LabConfig, out: Path, ac: str = "ideal") -> Run:
+    """Run the single-process reference of the test ``cfg`` (``pdtm simulate``), write its result.json and
+    history.npz to ``out`` and load it as a Run."""
+    from .core.psd_test import run
+    from .results import summarise, write_outputs
+
+    test = make_test(cfg, ac)
+    hist, wall = run(test, ac)
+    write_outputs(out, summarise(test, hist, ac, wall, cfg), hist)
+    return load_run(out)
+
+
+def against_reference(run: Run, out: Path) -> Run:
+    """The ideal-AC reference run of ``run``'s own test (Figure 2 compares the realistic AC with the
+    ideal), written to ``out/reference-ideal``."""
+    if not run.whole_test:
+        raise BagError(f"{run.name}: the run does not carry its whole test's parameters (bags and simulate "
+                       "outputs of older pdtm versions do not): use --against with an ideal-AC run of the test")
+    return reference_run(run.cfg, out / "reference-ideal", "ideal")
 
 
 def _servo_series(commands, daq, currents, rate, cfg) -> dict[str, np.ndarray]:
@@ -130,6 +161,29 @@ def global_errors(run: Run, reference: Run) -> list[dict]:
             for i in range(run.hist.d.shape[1])]
 
 
+def energy(run: Run) -> tuple[dict, dict]:
+    """Energy balance of the PsD equation along the run (J): metrics.json's ``energy`` (values at the
+    end, per story and in total) and the histories.  The restoring work of the measured force is split
+    per story into recoverable strain energy ½V²/k with the PDTC's initial-stiffness estimate k and
+    hysteretic energy (see :func:`pdtm_ros.core.metrics.story_energy` for the assumption)."""
+    h = run.hist
+    m, c, _k = pdtc_matrices(run.cfg)
+    eb = M.energy_balance(m, c, h.ag, h.d, h.v, h.f_meas)
+    eb["story"] = M.story_energy(h.d, h.f_meas, run.cfg.sections["pdtc"]["story_stiffness"])
+    eb["recoverable"] = eb["story"]["recoverable"].sum(axis=1)
+    eb["hysteretic"] = eb["story"]["hysteretic"].sum(axis=1)
+    scale = max(float(np.max(np.abs(eb["input"]))), 1e-30)
+    out = {k: float(eb[k][-1]) for k in ("input", "kinetic", "damping", "restoring", "recoverable", "hysteretic",
+                                          "error")}
+    out["relative_error"] = eb["relative_error"]
+    out["hysteretic_of_peak_input"] = out["hysteretic"] / scale
+    out["stories"] = [{"story": j + 1, **{k: float(eb["story"][k][-1, j]) for k in ("restoring", "recoverable",
+                                                                                   "hysteretic")},
+                       "peak_recoverable": float(eb["story"]["recoverable"][:, j].max())}
+                      for j in range(h.d.shape[1])]
+    return out, eb
+
+
 def analyze(run: Run, out: Path, against: Run | None = None) -> dict:
     """Write the figures, metrics.json and summary.md of ``run`` (and Figure 2 against ``against``)."""
     import matplotlib
@@ -158,8 +212,7 @@ def analyze(run: Run, out: Path, against: Run | None = None) -> dict:
     fig.tight_layout()
     figures.append(_save(fig, out / "displacement_tracking.png"))
 
-    drift = np.diff(np.concatenate([np.zeros((len(h.x_meas), 1)), h.x_meas], axis=1), axis=1)
-    shear = np.cumsum(h.f_meas[:, ::-1], axis=1)[:, ::-1]  # story shear = sum of the floor forces above
+    drift, shear = M.story_drift_shear(h.x_meas, h.f_meas)
     fig, axes = plt.subplots(1, nf, figsize=(5.5 * nf, 4.2), squeeze=False)
     for i in range(nf):
         axes[0, i].plot(1e3 * drift[:, i], 1e-3 * shear[:, i], lw=0.7)
@@ -180,16 +233,24 @@ def analyze(run: Run, out: Path, against: Run | None = None) -> dict:
         figures.append(_save(fig, out / "valve_currents.png"))
 
     result = {"run": run.name, "steps": len(h.d) - 1, "dt": run.dt, "tracking": tracking_metrics(run)}
-    if run.pdtc_mc is not None:
-        eb = M.energy_balance(run.pdtc_mc[0], run.pdtc_mc[1], h.ag, h.d, h.v, h.f_meas)
-        result["energy"] = {k: float(v[-1]) if isinstance(v, np.ndarray) else v for k, v in eb.items()}
-        fig, ax = plt.subplots(figsize=(12, 3.8))
-        for key in ("input", "kinetic", "damping", "restoring", "error"):
+    if run.cfg is not None:
+        result["energy"], eb = energy(run)
+        fig, axes = plt.subplots(2, 1, figsize=(12, 7), sharex=True)
+        ax = axes[0]
+        for key in ("input", "kinetic", "damping", "recoverable", "hysteretic", "error"):
             ax.plot(h.t, 1e-3 * eb[key], lw=1, label=key)
-        ax.set_xlabel("earthquake time t (s)")
+        ax.plot(h.t, 1e-3 * eb["restoring"], "k:", lw=0.8, label="restoring = recoverable + hysteretic")
         ax.set_ylabel("energy (kJ)")
         ax.set_title(f"{run.name}: energy balance of the PsD equation (measured restoring force)")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, ncol=2)
+        ax = axes[1]
+        for j in range(nf):
+            line, = ax.plot(h.t, 1e-3 * eb["story"]["hysteretic"][:, j], lw=1, label=f"story {j + 1} hysteretic")
+            ax.plot(h.t, 1e-3 * eb["story"]["recoverable"][:, j], lw=0.7, ls="--", color=line.get_color(),
+                    label=f"story {j + 1} recoverable (½V²/k)")
+        ax.set_xlabel("earthquake time t (s)")
+        ax.set_ylabel("energy per story (kJ)")
+        ax.legend(fontsize=8, ncol=2)
         fig.tight_layout()
         figures.append(_save(fig, out / "energy.png"))
     if against is not None:
@@ -234,8 +295,11 @@ def _summary(r: dict) -> str:
         lines += [f"| {g['floor']} | {g['rms_error_pct']:.2f} | {g['peak_error_pct']:.2f} |" for g in r["global_errors"]]
     if "energy" in r:
         e = r["energy"]
-        lines += ["", f"Energy at the end (kJ): input {e['input'] / 1e3:.2f}, kinetic {e['kinetic'] / 1e3:.2f}, "
-                  f"damping {e['damping'] / 1e3:.2f}, restoring {e['restoring'] / 1e3:.2f}; "
+        kj = lambda v: f"{v / 1e3:.4g}"  # noqa: E731
+        per_story = ", ".join(kj(st["hysteretic"]) for st in e["stories"])
+        lines += ["", f"Energy at the end (kJ): input {kj(e['input'])}, kinetic {kj(e['kinetic'])}, "
+                  f"damping {kj(e['damping'])}, restoring {kj(e['restoring'])} = recoverable "
+                  f"{kj(e['recoverable'])} + hysteretic {kj(e['hysteretic'])} (per story {per_story}); "
                   f"balance error {100 * e['relative_error']:.2f} % of the peak input energy."]
     lines += ["", "TI < 0: the measurement lags the command (damping removed); TI > 0: it leads.", ""]
     lines += [f"![{Path(f).stem}]({Path(f).name})" for f in r["figures"]]

@@ -19,6 +19,10 @@ from rosbags.typesys import Stores, get_typestore
 
 _TYPESTORE = None
 
+# Written into the bag by the recorder itself (no DDS topic): the text of the params file it was
+# started with, which for a rig is the whole test's (std_msgs/msg/String, one message per file).
+T_PARAMS_FILE = "/pdtm/params_file"
+
 
 def typestore():
     global _TYPESTORE

@@ -97,7 +97,7 @@ def cmd_simulate(args) -> int:
 
     hist, wall = run(test, args.ac, progress)
     bar.close()
-    result = summarise(test, hist, args.ac, wall, cfg.path)
+    result = summarise(test, hist, args.ac, wall, cfg)
     write_outputs(out, result, hist)
     print(f"pdtm simulate: {test.steps} steps, {args.ac} AC, peak floor displacement {_peak_mm(result)}, "
           f"{wall:.2f} s wall")
@@ -200,7 +200,7 @@ def cmd_demo(args) -> int:
           f"{test.steps * test.schedule.ticks} servo ticks at {test.servo_rate_hz:g} Hz")
     print("pdtm demo: 1/3 single-process reference run ...")
     hist, wall = run(test, "realistic")
-    write_outputs(out / "reference", summarise(test, hist, "realistic", wall, cfg.path), hist)
+    write_outputs(out / "reference", summarise(test, hist, "realistic", wall, cfg), hist)
     print(f"pdtm demo:     {wall:.1f} s wall -> {out / 'reference'}")
     print("pdtm demo: 2/3 distributed rig (one process per node, sim clock) ...")
     code, result = run_rig(cfg, out / "rig", "realistic", "sim", quiet=args.quiet)
@@ -215,12 +215,9 @@ def cmd_demo(args) -> int:
           f"peak floor displacement {_peak_mm(result)}")
     print(f"pdtm demo: rig vs reference, largest relative difference of d, v, a, x_meas, f_meas: {diff:.1e}")
     print("pdtm demo: 3/3 the paper's Figure 2: the rig's bag against the ideal-AC test ...")
-    from .analysis import analyze, load_run
+    from .analysis import analyze, load_run, reference_run
 
-    ideal = assembly.make_test(cfg, "ideal")
-    ideal_hist, ideal_wall = run(ideal, "ideal")
-    write_outputs(out / "ideal", summarise(ideal, ideal_hist, "ideal", ideal_wall, cfg.path), ideal_hist)
-    analysis = analyze(load_run(out / "rig"), out / "analysis", load_run(out / "ideal"))
+    analysis = analyze(load_run(out / "rig"), out / "analysis", reference_run(cfg, out / "ideal", "ideal"))
     for g in analysis["global_errors"]:
         print(f"pdtm demo:     floor {g['floor']}: realistic vs ideal AC, RMS error {g['rms_error_pct']:.2f} %, "
               f"peak error {g['peak_error_pct']:.2f} %")
@@ -255,16 +252,20 @@ def cmd_study(args) -> int:
 
 
 def cmd_analyze(args) -> int:
-    """Figures and tracking metrics of a run; Figure 2 with --against."""
-    from .analysis import analyze, load_run
+    """Figures and tracking metrics of a run; Figure 2 with --against or --against-reference."""
+    from .analysis import against_reference, analyze, load_run
     from .bag import BagError
 
+    out = Path(args.out) if args.out else Path(args.run) / "analysis"
     try:
         run = load_run(args.run)
         against = load_run(args.against) if args.against else None
+        if args.against_reference:
+            against = against_reference(run, out)
+            print(f"pdtm analyze: ran the ideal-AC reference of the test ({len(against.hist.d) - 1} steps) "
+                  f"-> {out / 'reference-ideal'}")
     except (BagError, OSError, KeyError) as exc:
         raise ConfigError(f"{exc}") from None
-    out = Path(args.out) if args.out else Path(args.run) / "analysis"
     result = analyze(run, out, against)
     for t in result["tracking"]:
         print(f"pdtm analyze: floor {t['floor']}: J1 {1e3 * t['J1_delay_s']:.1f} ms, J2 {t['J2_rms_pct']:.2f} %, "
@@ -345,7 +346,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("analyze", help="figures and tracking metrics of a rig bag or a simulate output")
     sp.add_argument("run", help="a `pdtm rig` output or bag directory, or a `pdtm simulate` output directory")
-    sp.add_argument("--against", help="a second run (e.g. the ideal-AC test): Figure 2 and global errors")
+    versus = sp.add_mutually_exclusive_group()
+    versus.add_argument("--against", help="a second run (e.g. the ideal-AC test): Figure 2 and global errors")
+    versus.add_argument("--against-reference", action="store_true",
+                        help="run the single-process ideal-AC reference of RUN's own test and compare with it "
+                             "(Figure 2 and global errors; the reference goes to OUT/reference-ideal)")
     sp.add_argument("--out", help="output directory (default RUN/analysis)")
     sp.set_defaults(func=cmd_analyze)
 

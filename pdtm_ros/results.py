@@ -11,15 +11,17 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import LabConfig
 from .core.psd_test import PsDTest, RunHistory
 
 
-def summarise(test: PsDTest, hist: RunHistory, ac: str, wall_time: float, config_path: str) -> dict:
-    """The result.json fields (SI units; per-floor lists)."""
+def summarise(test: PsDTest, hist: RunHistory, ac: str, wall_time: float, cfg: LabConfig) -> dict:
+    """The result.json fields (SI units; per-floor lists); ``params`` is the test's whole params file
+    (with the command line's overrides), from which `pdtm analyze --against-reference` rebuilds it."""
     drift = np.diff(np.concatenate([np.zeros((len(hist.d), 1)), hist.d], axis=1), axis=1)
     res = {
         "status": "completed",
-        "config": str(config_path),
+        "config": str(cfg.path),
         "ac": ac,
         "integrator": test.integrator.name,
         "dt": test.integrator.dt,
@@ -33,6 +35,7 @@ def summarise(test: PsDTest, hist: RunHistory, ac: str, wall_time: float, config
         "peak_measured_displacement": np.abs(hist.x_meas).max(axis=0).tolist(),
         "peak_measured_force": np.abs(hist.f_meas).max(axis=0).tolist(),
         "wall_time_s": wall_time,
+        "params": cfg.to_params_yaml(),
     }
     if ac == "realistic":
         ticks = test.steps * test.schedule.ticks

@@ -353,7 +353,7 @@ def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, repo
         rep = reports.get("hydraulic_actuators", {})
         test.actuators.saturated_ticks = int(rep.get("valve saturated ticks", 0))
         test.actuators.stroke_exceeded = int(rep.get("stroke exceeded ticks", 0))
-    result = summarise(test, hist, ac, wall, cfg.path)
+    result = summarise(test, hist, ac, wall, cfg)
     meta = custom_data(bag)
     result.update({
         "clock": clock,

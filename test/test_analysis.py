@@ -39,6 +39,71 @@ def test_analyze_simulate_output_against_ideal(runs):
     assert "| floor |" in (dest / "summary.md").read_text()
 
 
+def test_against_reference_runs_the_ideal_ac_test_of_the_run(runs):
+    """--against-reference rebuilds the run's own test from its result.json, runs it with the ideal AC and
+    gives the same Figure 2 and global errors as --against an ideal-AC `pdtm simulate` of that test."""
+    base, out = runs
+    pdtm("analyze", out["sim-realistic"], "--against", out["sim-ideal"], "--out", base / "an-against", check=True)
+    dest = base / "an-ref"
+    proc = pdtm("analyze", out["sim-realistic"], "--against-reference", "--out", dest, check=True)
+    assert "ideal-AC reference" in proc.stdout and "RMS error" in proc.stdout
+    ref = json.loads((dest / "reference-ideal" / "result.json").read_text())
+    assert ref["ac"] == "ideal" and ref["steps"] == 399
+    got = json.loads((dest / "metrics.json").read_text())
+    want = json.loads((base / "an-against" / "metrics.json").read_text())
+    assert got["against"] == "reference-ideal"
+    assert got["global_errors"] == want["global_errors"]
+    assert (dest / "figure2.png").stat().st_size > 10_000
+    proc = pdtm("analyze", out["sim-realistic"], "--against", out["sim-ideal"], "--against-reference")
+    assert proc.returncode == 2 and "not allowed with" in proc.stderr
+
+
+def test_against_reference_needs_the_whole_test(runs, tmp_path):
+    """An output without its test's parameters (an older pdtm's) is refused in one line, not guessed."""
+    _base, out = runs
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "history.npz").write_bytes((out["sim-ideal"] / "history.npz").read_bytes())
+    result = json.loads((out["sim-ideal"] / "result.json").read_text())
+    del result["params"]
+    (old / "result.json").write_text(json.dumps(result))
+    proc = pdtm("analyze", old, "--against-reference")
+    assert proc.returncode == 2 and "whole test's parameters" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def _elastic_config(tmp_path):
+    text = CONFIG.read_text()
+    assert "hysteresis: [qhyst, qhyst]" in text
+    cfg = tmp_path / "elastic.yaml"
+    cfg.write_text(text.replace("hysteresis: [qhyst, qhyst]", "hysteresis: [elastic, elastic]"))
+    return cfg
+
+
+def test_energy_split_elastic_vs_qhyst(runs, tmp_path):
+    """The restoring work splits into recoverable + hysteretic per story: an elastic building dissipates
+    (almost) nothing, the Q-hyst building a large share of the input."""
+    base, out = runs
+    cfg = _elastic_config(tmp_path)
+    energies = {}
+    for ac in ("ideal", "realistic"):
+        pdtm("simulate", cfg, "--duration", 4, "--ac", ac, "--out", tmp_path / f"el-{ac}", "--quiet", check=True)
+        pdtm("analyze", tmp_path / f"el-{ac}", "--out", tmp_path / f"an-el-{ac}", check=True)
+        energies[f"elastic-{ac}"] = json.loads((tmp_path / f"an-el-{ac}" / "metrics.json").read_text())["energy"]
+    pdtm("analyze", out["sim-realistic"], "--out", base / "an-qhyst", check=True)
+    energies["qhyst-realistic"] = json.loads((base / "an-qhyst" / "metrics.json").read_text())["energy"]
+    for e in energies.values():
+        assert e["restoring"] == pytest.approx(e["recoverable"] + e["hysteretic"], rel=1e-9, abs=1e-6)
+        assert e["restoring"] == pytest.approx(sum(s["restoring"] for s in e["stories"]), rel=1e-9, abs=1e-6)
+        assert all(s["peak_recoverable"] > 0 for s in e["stories"])
+    # ideal AC: only the instruments' noise (0.2 % of the input here)
+    assert abs(energies["elastic-ideal"]["hysteretic_of_peak_input"]) < 0.01
+    # realistic AC: also the load cells' inertia and damping share and the tracking error (about 3 %)
+    assert abs(energies["elastic-realistic"]["hysteretic_of_peak_input"]) < 0.06
+    qh = energies["qhyst-realistic"]
+    assert qh["hysteretic_of_peak_input"] > 0.2
+    assert qh["stories"][0]["hysteretic"] > 0 and qh["stories"][0]["hysteretic"] > 10 * qh["stories"][0]["recoverable"]
+
+
 def test_figure2_from_two_real_bags(runs, ros_env):
     base, out = runs
     for ac in ("ideal", "realistic"):
@@ -50,6 +115,13 @@ def test_figure2_from_two_real_bags(runs, ros_env):
     metrics = json.loads((dest / "metrics.json").read_text())
     assert (dest / "figure2.png").stat().st_size > 10_000
     assert metrics["steps"] == 29
+    # the bag carries its whole test (the recorder stores the params file): the ideal-AC reference run of it
+    # equals the ideal-AC rig (bit-identical, so the same global errors)
+    pdtm("analyze", base / "rig-realistic", "--against-reference", "--out", base / "an-rig-ref", check=True)
+    ref = json.loads((base / "an-rig-ref" / "metrics.json").read_text())
+    for g, r in zip(metrics["global_errors"], ref["global_errors"]):
+        assert g["rms_error_pct"] == pytest.approx(r["rms_error_pct"], rel=1e-9)
+        assert g["peak_error_pct"] == pytest.approx(r["peak_error_pct"], rel=1e-9)
     # the servo series rebuilt from the bag equal those the reference run keeps
     pdtm("simulate", CONFIG, "--duration", 0.3, "--out", base / "ref", "--quiet", check=True)
     rig, ref = load_run(base / "rig-realistic"), load_run(base / "ref")

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from pdtm_ros.core.metrics import (global_errors, normalised_peak_error, normalised_rms_error, power_law_fit,
-                                   tracking_delay, tracking_indicator)
+from pdtm_ros.core.metrics import (energy_balance, global_errors, normalised_peak_error, normalised_rms_error,
+                                   power_law_fit, story_energy, tracking_delay, tracking_indicator)
 
 DT = 1.0 / 1024
 
@@ -76,3 +76,43 @@ def test_energy_balance_closes_for_a_damped_oscillator():
     total = eb["kinetic"] + eb["damping"] + eb["restoring"]
     assert np.max(np.abs(total - e0)) < 1e-3 * e0
     assert eb["damping"][-1] > 0.99 * e0  # three seconds at 5 % damping: nearly all of it dissipated
+
+
+def _epp_cycle(k=2.0e6, fy=1.0e4, n=400):
+    """One story, elastic-perfectly-plastic (yield drift fy/k), driven 0 -> +2y -> -2y -> 0 with the kinks
+    on samples: drift (m), shear (N) and the plastic deformation accumulated so far (m)."""
+    y = fy / k
+    knots_d = np.array([0, y, 2 * y, 0, -2 * y, 0.0])  # yield, plastic, unload to -fy at 0, plastic, unload
+    knots_v = np.array([0, fy, fy, -fy, -fy, fy])
+    plastic = np.array([0, 0, y, y, 3 * y, 3 * y])
+    s = np.linspace(0, len(knots_d) - 1, n * (len(knots_d) - 1) + 1)
+    idx = np.arange(len(knots_d))
+    return np.interp(s, idx, knots_d), np.interp(s, idx, knots_v), np.interp(s, idx, plastic)
+
+
+def test_story_energy_of_a_known_hysteresis_loop():
+    """Elastic-perfectly-plastic: dissipated = fy x accumulated plastic deformation, recoverable = V²/2k."""
+    k, fy = 2.0e6, 1.0e4
+    drift, shear, plastic = _epp_cycle(k, fy)
+    e = story_energy(drift[:, None], shear[:, None], [k])
+    np.testing.assert_allclose(e["hysteretic"][:, 0], fy * plastic, atol=1e-9 * fy * plastic[-1])
+    np.testing.assert_allclose(e["recoverable"][:, 0], 0.5 * shear ** 2 / k)
+    assert e["hysteretic"][-1, 0] == pytest.approx(3 * fy * fy / k)
+
+
+def test_story_energy_of_elastic_stories_is_all_recoverable():
+    """Two elastic stories under an arbitrary drift history: nothing is dissipated; floor forces are turned
+    into story shears (the floor-wise work equals the sum of the stories')."""
+    rng = np.random.default_rng(3)
+    k = np.array([24e6, 18e6])
+    drift = np.cumsum(rng.normal(0, 1e-4, (500, 2)), axis=0)
+    drift -= drift[0]  # from rest
+    shear = drift * k
+    d = np.cumsum(drift, axis=1)  # floor displacements
+    f = shear - np.concatenate([shear[:, 1:], np.zeros((500, 1))], axis=1)  # floor forces
+    e = story_energy(d, f, k)
+    scale = e["recoverable"].max()
+    assert np.abs(e["hysteretic"]).max() < 1e-9 * scale
+    m = np.diag([3e4, 3e4])
+    eb = energy_balance(m, np.zeros((2, 2)), np.zeros(500), d, np.zeros((500, 2)), f)
+    np.testing.assert_allclose(e["restoring"].sum(axis=1), eb["restoring"], atol=1e-9 * scale)

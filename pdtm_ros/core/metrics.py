@@ -12,6 +12,8 @@
 * Global errors of a response against a reference (as J4–J9 of the
   benchmark): RMS and peak of the difference, normalised by the reference's.
 * The paper's error-growth finding: a power-law fit ``var ~ n^p`` with R².
+* Energy balance of the PsD equation, and the split of the restoring work
+  into recoverable strain energy and hysteretic (dissipated) energy per story.
 """
 from __future__ import annotations
 
@@ -99,3 +101,34 @@ def energy_balance(m: np.ndarray, c: np.ndarray, ag: np.ndarray, d: np.ndarray, 
     scale = max(float(np.max(np.abs(e_in))), 1e-30)
     return {"input": e_in, "kinetic": e_k, "damping": e_d, "restoring": e_r, "error": err,
             "relative_error": float(np.max(np.abs(err)) / scale)}
+
+
+def story_drift_shear(d: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Story drifts ``d_j - d_(j-1)`` (m) and story shears ``Σ_(i>=j) f_i`` (N) of a shear building from
+    floor displacements and floor forces (steps x floors)."""
+    d = np.asarray(d, float)
+    f = np.asarray(f, float)
+    return np.diff(d, axis=1, prepend=0.0), np.cumsum(f[:, ::-1], axis=1)[:, ::-1]
+
+
+def story_energy(d: np.ndarray, f: np.ndarray, k_story) -> dict[str, np.ndarray]:
+    """Restoring work of a shear building per story, split into recoverable and hysteretic parts (J).
+
+    ``d`` floor displacements (m) and ``f`` floor restoring forces (N), steps x floors.  Story j has the
+    drift ``δ_j = d_j - d_(j-1)`` and the shear ``V_j = Σ_(i>=j) f_i`` (the floor forces above it), so
+    the floor-wise work ``∫ f·dd`` equals ``Σ_j ∫ V_j dδ_j`` (trapezoidal rule, exactly).
+
+    Assumption: the story unloads elastically along its initial stiffness ``k_story`` (N/m; the PDTC's
+    estimate), so the energy it would give back at time t is ``E_s = ½ V_j² / k_j``; what the work does
+    not store that way is dissipated, ``E_h = ∫ V_j dδ_j − E_s``.  Exact for an elastic story (E_h = 0)
+    and for a bilinear one (it unloads with k_j).  A Q-hyst story unloads softer, with
+    ``k_j (d_y/d_max)^0.5``: it gives back more than ½V²/k_j, so near a peak E_h is overstated by up to
+    ½V²(1/k_u − 1/k_j) and dips by that much while the story unloads.  With a measured force, whatever in
+    it is not F(x) (noise, the specimen's inertia and damping, the effect of a tracking error) ends up
+    in E_h too.
+    """
+    drift, shear = story_drift_shear(d, f)
+    steps = 0.5 * (shear[1:] + shear[:-1]) * np.diff(drift, axis=0)
+    work = np.concatenate([np.zeros((1, d.shape[1])), np.cumsum(steps, axis=0)])
+    recoverable = 0.5 * shear ** 2 / np.asarray(k_story, float)[None, :]
+    return {"restoring": work, "recoverable": recoverable, "hysteretic": work - recoverable}

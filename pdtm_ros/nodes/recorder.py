@@ -8,22 +8,28 @@ reader, one more delivery and callback per servo tick).  On
 stop it closes the bag with, in its custom data, the test's status
 (completed / aborted and why), the count of messages recorded per topic and
 the count each publisher reported in its final /diagnostics; any difference
-is reported as dropped messages, loudly.
+is reported as dropped messages, loudly.  Before closing (the test's end, SIGINT
+or SIGTERM) it takes every message still queued for it, then destroys its
+readers, so that it has acknowledged nothing it did not record.  A recorder
+stopped before the test started closes its bag as aborted too.  The bag also
+holds, on ``/pdtm/params_file``, the text of the params file(s) the recorder was
+started with (for a rig: the whole test).
 """
 from __future__ import annotations
 
 import json
 import struct
+import sys
 import time
 from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
+from std_msgs.msg import String
 
-from ..bag import BagWriter, TopicInfo
-from .common import (T_CLOCK, T_DIAGNOSTICS, T_STATUS, DurabilityPolicy, HistoryPolicy, LabNode, QoSProfile,
-                     ReliabilityPolicy, msg_class,
-                     rig_topics, run_node)
+from ..bag import T_PARAMS_FILE, BagWriter, TopicInfo
+from .common import (LATCHED_QOS, T_CLOCK, T_DIAGNOSTICS, T_STATUS, DurabilityPolicy, HistoryPolicy, LabNode,
+                     PeerError, QoSProfile, ReliabilityPolicy, Stopped, msg_class, rig_topics, run_node)
 
 
 class RecorderNode(LabNode):
@@ -44,6 +50,7 @@ class RecorderNode(LabNode):
         self.subs = []
         self.test_status = ("unknown", "no status from the pdtc")
         self.reported: dict[str, dict[str, int]] = {}
+        self._store_params_files()
         for topic in wanted:
             msgtype, qos = available[topic]
             self.bag.add_topic(TopicInfo(topic, msgtype, qos.reliability == ReliabilityPolicy.RELIABLE,
@@ -92,8 +99,23 @@ class RecorderNode(LabNode):
                 add(topic, data, time.time_ns())
         return cb
 
+    def _store_params_files(self) -> None:
+        """Write the text of every ``--params-file`` of this process into the bag (T_PARAMS_FILE)."""
+        argv = sys.argv
+        files = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "--params-file"]
+        if not files:
+            return
+        self.bag.add_topic(TopicInfo(T_PARAMS_FILE, "std_msgs/msg/String", True, True, LATCHED_QOS.depth))
+        for f in files:
+            self.bag.add(T_PARAMS_FILE, serialize_message(String(data=Path(f).read_text())), self.receive_time_ns())
+
     def start(self) -> None:
-        self.wait_for_peers([], [(s, 1) for s in self.subs], self.peer_timeout)
+        try:
+            self.wait_for_peers([], [(s, 1) for s in self.subs], self.peer_timeout)
+        except (Stopped, PeerError) as exc:
+            self.stop_reason = self.stop_reason or f"{exc}"
+            self._close()
+            raise
 
     def drain(self, quiet: float = 0.3, limit: float = 6.0) -> None:
         """Before closing: take every message still queued for the recorder (on a busy machine it may run
@@ -109,7 +131,16 @@ class RecorderNode(LabNode):
                 return
 
     def shutdown(self) -> None:
-        self.drain()
+        try:
+            self.drain()
+        except Exception as exc:  # noqa: BLE001 - the bag must be closed whatever a late callback did
+            self.get_logger().error(f"while taking the last messages: {type(exc).__name__}: {exc}")
+        for sub in self.subs:  # acknowledge nothing more than what is in the bag
+            self.destroy_subscription(sub)
+        self._close()
+        super().shutdown()
+
+    def _close(self) -> None:
         status, detail = self.test_status
         completed = status == "done"
         published: dict[str, int] = {}
@@ -132,7 +163,6 @@ class RecorderNode(LabNode):
         })
         self.get_logger().info(f"bag {self.bag.path} closed: {'completed' if completed else 'aborted'}, "
                                f"{sum(recorded.values())} messages")
-        super().shutdown()
 
 
 def main(args=None) -> int:
