@@ -228,10 +228,10 @@ def cmd_demo(args) -> int:
 
 
 def cmd_study(args) -> int:
-    """Monte Carlo error-growth study on the reference run."""
+    """Monte Carlo error-growth study on the reference run (or, --rig, on the sim-clock rig)."""
     from tqdm import tqdm
 
-    from .study import error_growth, write_study
+    from .study import StudyError, error_growth, write_study
 
     cfg = _config_with_motion(args)
     _check_startable(cfg, args.ac)
@@ -239,9 +239,18 @@ def cmd_study(args) -> int:
         raise ConfigError(f"--runs {args.runs}: the study needs at least 2 runs")
     kinds = ("qhyst", "elastic") if args.building == "both" else (args.building,)
     out = Path(args.out) if args.out else Path("bags") / f"error-growth-{time.strftime('%Y%m%d-%H%M%S')}"
-    bar = tqdm(total=args.runs * len(kinds), unit="run", desc="error growth", disable=args.quiet)
-    study = error_growth(cfg, args.runs, args.seed, args.ac, kinds, progress=bar.update)
-    bar.close()
+    bar = tqdm(total=(args.runs + 1) * len(kinds), unit="run", desc="error growth" + (" (rig)" if args.rig else ""),
+               disable=args.quiet)
+    try:
+        study = error_growth(cfg, args.runs, args.seed, args.ac, kinds, progress=bar.update,
+                             rig_dir=out / "rig-runs" if args.rig else None)
+    except StudyError as exc:
+        print(f"pdtm study: ABORTED: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        bar.close()
+    if args.rig:
+        (out / "rig-runs").rmdir()  # every run's directory was removed once read
     metrics = write_study(study, out, cfg.shared["time_step"])
     for kind, res in metrics["buildings"].items():
         fits = ", ".join(f"floor {f['floor']}: " + (f"p = {f['p']:.2f} (R² {f['r2']:.3f})" if f["p"] is not None
@@ -377,6 +386,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--seed", type=int, default=0, help="first noise seed (runs use seed, seed+1, ...)")
     sp.add_argument("--building", choices=["qhyst", "elastic", "both"], default="both",
                     help="story hysteresis of the specimen (default: both)")
+    sp.add_argument("--rig", action="store_true",
+                    help="run every test on the sim-clock rig (one process per node, as `pdtm rig`), one after "
+                         "the other, instead of the single-process reference: slow, keep --duration short")
     sp.set_defaults(func=cmd_study)
 
     sp = sub.add_parser("rehearse", help="a test on the rig under a fault plan: interlocks fired, completion")

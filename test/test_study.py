@@ -38,3 +38,21 @@ def test_study_needs_two_runs(tmp_path):
     assert proc.returncode == 2 and "at least 2 runs" in proc.stderr
     with pytest.raises(ValueError, match="at least 2"):
         error_growth(load_config(CONFIG), runs=1)
+
+
+def test_rig_study_equals_the_reference_study(tmp_path, ros_env):
+    """--rig: the same Monte Carlo with every run (the noise-free one too) on the sim-clock rig gives the
+    reference study's per-step variances (the sim rig reproduces the reference exactly)."""
+    out = tmp_path / "rig-study"
+    proc = pdtm("study", "error-growth", CONFIG, "--rig", "--runs", 2, "--seed", 5, "--duration", 0.5,
+                "--building", "qhyst", "--out", out, env=ros_env, timeout=400, check=True)
+    assert "var ~ n^p" in proc.stdout
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["on"] == "rig" and list(metrics["buildings"]) == ["qhyst"]
+    assert not (out / "rig-runs").exists()  # each run's bag is removed once read
+    var = np.load(out / "variance.npz")["qhyst_variance"]
+    cfg = load_config(CONFIG)
+    cfg.sections["pdtc"]["motion.duration"] = 0.5
+    ref = error_growth(cfg, runs=2, seed=5, buildings=("qhyst",), workers=1)["buildings"]["qhyst"]["variance"]
+    assert var.shape == ref.shape == (50, 2) and np.all(ref[-1] > 0)
+    np.testing.assert_allclose(var, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
