@@ -1,4 +1,4 @@
-"""Bags: round trip, a recorder killed mid-test, torn chunks, repair."""
+"""Bags: round trip, a recorder killed mid-test or stopped by a signal, torn chunks, repair."""
 import json
 import os
 import shutil
@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from conftest import CONFIG, ROOT, pdtm, project_processes
-from pdtm_ros.bag import BagError, BagWriter, TopicInfo, bag_metadata, custom_data, read_messages, repair, typestore
+from pdtm_ros.bag import (BagError, BagWriter, TopicInfo, bag_metadata, custom_data, deserialize, read_messages,
+                          repair, typestore)
+from pdtm_ros.config import load_config
 from pdtm_ros.history import history_from_bag
 
 
@@ -135,3 +137,62 @@ def test_replay_republishes_recorded_bytes_with_timing(tmp_path, ros_env):
     assert got == [float(i) for i in range(300)]
     played = float(out.split(" in ")[-1].split(" s")[0])
     assert 0.55 < played < 3.0  # 0.299 s of bag at half speed = 0.6 s (loose above: a shared machine)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_recorder_stopped_by_a_signal_keeps_every_acknowledged_message(tmp_path, ros_env, sig):
+    """The recorder alone, recording a servo stream, gets SIGINT / SIGTERM mid-recording: it takes what its
+    reader still holds, finalises the bag (metadata.yaml, status aborted, the signal as reason), and every
+    message it had acknowledged is in the bag, readable by rosbags, in order; so are the params it was
+    started with."""
+    import rclpy
+    from rclpy.duration import Duration
+    from std_msgs.msg import String
+
+    from pdtm_ros.nodes.common import LATCHED_QOS, T_DAQ, T_READY, JointState, joint_state, servo_qos
+
+    cfg = load_config(CONFIG)
+    bag = tmp_path / "bag"
+    cfg.sections["recorder"] = {"topics": [T_DAQ], "output": str(bag)}
+    params = tmp_path / "params.yaml"
+    params.write_text(cfg.to_params_yaml())
+    rec = subprocess.Popen([sys.executable, "-m", "pdtm_ros.nodes.recorder", "--ros-args", "--params-file",
+                            str(params)], cwd=ROOT, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                           text=True)
+    acked = 3000
+    rclpy.init(args=[])
+    try:
+        node = rclpy.create_node("signal_probe")
+        pub = node.create_publisher(JointState, T_DAQ, servo_qos(True))
+        ready = []
+        node.create_subscription(String, T_READY, lambda m: ready.append(m.data), LATCHED_QOS)
+        deadline = time.monotonic() + 60
+        while "recorder" not in ready:
+            assert time.monotonic() < deadline and rec.poll() is None, "the recorder did not get ready"
+            rclpy.spin_once(node, timeout_sec=0.05)
+        names = ["floor_1", "floor_2"]
+
+        def send(i):
+            pub.publish(joint_state(names, node.get_clock().now().to_msg(), (i * 1e-6, -i * 1e-6), (), (i, 2 * i)))
+
+        for i in range(acked):
+            send(i)
+        rec.send_signal(sig)  # mid-stream: most of these are still on their way or in the reader's queue
+        assert pub.wait_for_all_acked(Duration(seconds=30)), "the recorder did not acknowledge them all"
+        log, _ = rec.communicate(timeout=60)
+        node.destroy_node()
+    finally:
+        rclpy.shutdown()
+        if rec.poll() is None:
+            rec.kill()
+    assert rec.returncode == 0, log
+    meta = bag_metadata(bag)  # metadata.yaml is there
+    data = custom_data(bag)
+    assert data["pdtm.status"] == "aborted" and f"signal {sig.name}" in data["pdtm.reason"]
+    got = [deserialize(raw, "sensor_msgs/msg/JointState").effort[0]
+           for _t, _ts, raw in read_messages(bag, [T_DAQ])]
+    assert got == [float(i) for i in range(acked)]  # every acknowledged one, in order
+    assert json.loads(data["pdtm.recorded_counts"])[T_DAQ] == len(got)
+    assert meta["message_count"] == len(got) + 1  # and the params file
+    text = [deserialize(raw, "std_msgs/msg/String").data for _t, _ts, raw in read_messages(bag, ["/pdtm/params_file"])]
+    assert text == [params.read_text()]
