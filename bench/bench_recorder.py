@@ -178,7 +178,8 @@ def main() -> None:
     env = ros_environment()
     tmp = Path(tempfile.mkdtemp(prefix="pdtm-bench-recorder-"))
     print(f"pdtm_ros recorder benchmark ({time.strftime('%Y-%m-%d %H:%M')}), {len(STREAMS)} servo streams, "
-          f"{args.seconds:g} s per rate, {args.publishers} publisher process(es), recorder at nice {args.nice}, domain {env['ROS_DOMAIN_ID']}, bags in {tmp}")
+          f"{args.seconds:g} s per rate, {args.publishers} publisher process(es), recorder at nice {args.nice}, "
+          f"domain {env['ROS_DOMAIN_ID']}, bags in {tmp}")
     print("  rate/stream   msg/s sent   recorded/sent   dropped   recorder CPU   publisher CPU (busiest)")
     best = None
     for rate in args.rates:
@@ -192,7 +193,8 @@ def main() -> None:
         print("no rate was recorded without drops")
     else:
         print(f"highest rate recorded with zero drops: {best['msg_per_s']:.0f} msg/s "
-              f"({best['rate']:g} Hz x {len(STREAMS)} streams), recorder CPU {100 * best['recorder_cpu']:.0f} % of a core")
+              f"({best['rate']:g} Hz x {len(STREAMS)} streams), "
+              f"recorder CPU {100 * best['recorder_cpu']:.0f} % of a core")
     print("(1024 Hz is the rig's full servo rate; a publisher CPU near 100 % means the publisher, not the "
           "recorder, set the pace: msg/s sent below rate x streams)")
 

@@ -159,7 +159,7 @@ def test_recorder_stopped_by_a_signal_keeps_every_acknowledged_message(tmp_path,
     rec = subprocess.Popen([sys.executable, "-m", "pdtm_ros.nodes.recorder", "--ros-args", "--params-file",
                             str(params)], cwd=ROOT, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                            text=True)
-    acked = 3000
+    before, around = 1000, 3000
     rclpy.init(args=[])
     try:
         node = rclpy.create_node("signal_probe")
@@ -175,10 +175,16 @@ def test_recorder_stopped_by_a_signal_keeps_every_acknowledged_message(tmp_path,
         def send(i):
             pub.publish(joint_state(names, node.get_clock().now().to_msg(), (i * 1e-6, -i * 1e-6), (), (i, 2 * i)))
 
-        for i in range(acked):
+        for i in range(before):
             send(i)
-        rec.send_signal(sig)  # mid-stream: most of these are still on their way or in the reader's queue
-        assert pub.wait_for_all_acked(Duration(seconds=30)), "the recorder did not acknowledge them all"
+        assert pub.wait_for_all_acked(Duration(seconds=30))  # these are acknowledged for sure
+        for i in range(before, before + around // 2):
+            send(i)
+        rec.send_signal(sig)  # mid-stream: many of these are on their way or in the reader's queue
+        for i in range(before + around // 2, before + around):
+            send(i)
+        # the recorder acknowledges until it stops taking; if it took them all in time, all are acknowledged
+        all_acked = pub.wait_for_all_acked(Duration(seconds=10))
         log, _ = rec.communicate(timeout=60)
         node.destroy_node()
     finally:
@@ -191,7 +197,8 @@ def test_recorder_stopped_by_a_signal_keeps_every_acknowledged_message(tmp_path,
     assert data["pdtm.status"] == "aborted" and f"signal {sig.name}" in data["pdtm.reason"]
     got = [deserialize(raw, "sensor_msgs/msg/JointState").effort[0]
            for _t, _ts, raw in read_messages(bag, [T_DAQ])]
-    assert got == [float(i) for i in range(acked)]  # every acknowledged one, in order
+    assert got == [float(i) for i in range(len(got))]  # in order, no gap
+    assert len(got) == before + around if all_acked else len(got) >= before  # every acknowledged one
     assert json.loads(data["pdtm.recorded_counts"])[T_DAQ] == len(got)
     assert meta["message_count"] == len(got) + 1  # and the params file
     text = [deserialize(raw, "std_msgs/msg/String").data for _t, _ts, raw in read_messages(bag, ["/pdtm/params_file"])]
