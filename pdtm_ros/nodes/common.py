@@ -42,11 +42,12 @@ from ..core.faults import FaultPlan, FaultPlanError, TopicFaults  # noqa: E402
 def servo_qos(sim: bool) -> QoSProfile:
     """Servo-rate streams. Sim clock: reliable KEEP_ALL, so a reader that falls behind (the recorder
     on a busy machine) holds the lockstep back instead of losing samples. Real clock: reliable
-    KEEP_LAST of one second at 1 kHz, so a stalled reader can never stall the servo loop."""
+    KEEP_LAST 5000 (about 5 s at 1 kHz): a stalled reader can never stall the servo loop, and the nice-10
+    recorder rides out stalls of a busy machine (1000, one second, lost samples at load average 12)."""
     if sim:
         return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 
 
