@@ -2,22 +2,33 @@
 
 The reference run and every rig node call these same factories, so both
 stand on identical numbers.
+
+The controllers' factories (integrator, motion, step schedule, AC) need no
+model of the plant, and importing this module loads none: the plant's
+factories (specimen, actuators, instruments, loop design, whole test) import
+theirs when called.  So the PDTC and AC nodes run on a lab's controller PC
+with nothing of the emulated plant (docs/hardware.md, test/test_contract.py).
 """
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .config import ConfigError, LabConfig
-from .core.actuator import ActuatorParams, HydraulicActuators
-from .core.building import ShearBuilding, shear_stiffness
-from .core.controller import ActuatorController, LoopDesign, analyse_loop
+from .core.controller import ActuatorController
 from .core.ground_motion import GroundMotion, GroundMotionError, load_from_config
-from .core.hysteresis import StorySpring
-from .core.instruments import ChannelSpec, Instruments
 from .core.integrators import UnstableTimeStepError, make_integrator, numerical_damping
-from .core.psd_test import PsDTest, StepSchedule
+from .core.steps import StepSchedule
+from .core.structure import shear_stiffness
+
+if TYPE_CHECKING:  # the plant's types, for annotations only
+    from .core.actuator import ActuatorParams, HydraulicActuators
+    from .core.building import ShearBuilding
+    from .core.instruments import Instruments
+    from .core.loop_design import LoopDesign
+    from .core.psd_test import PsDTest
 
 
 def _vec(section: dict, key: str) -> np.ndarray:
@@ -26,6 +37,9 @@ def _vec(section: dict, key: str) -> np.ndarray:
 
 def make_building(cfg: LabConfig) -> ShearBuilding:
     """The physical specimen (building section)."""
+    from .core.building import ShearBuilding
+    from .core.hysteresis import StorySpring
+
     b = cfg.sections["building"]
     springs = [StorySpring(kind, k0, fy, alpha) for kind, k0, fy, alpha in
                zip(b["hysteresis"], b["story_stiffness"], b["yield_force"], b["post_yield_ratio"])]
@@ -33,12 +47,16 @@ def make_building(cfg: LabConfig) -> ShearBuilding:
 
 
 def actuator_params(cfg: LabConfig) -> ActuatorParams:
+    from .core.actuator import ActuatorParams
+
     a = cfg.sections["hydraulic_actuators"]
     return ActuatorParams(_vec(a, "kh"), _vec(a, "kq"), _vec(a, "u_max"), _vec(a, "valve_tau"),
                           _vec(a, "leakage"), _vec(a, "f_max"), _vec(a, "stroke"))
 
 
 def make_actuators(cfg: LabConfig) -> HydraulicActuators:
+    from .core.actuator import HydraulicActuators
+
     return HydraulicActuators(actuator_params(cfg), 1.0 / cfg.shared["servo_rate_hz"])
 
 
@@ -48,6 +66,8 @@ def make_controller(cfg: LabConfig) -> ActuatorController:
 
 
 def make_instruments(cfg: LabConfig) -> Instruments:
+    from .core.instruments import ChannelSpec, Instruments
+
     b = cfg.sections["building"]
 
     def spec(prefix: str) -> ChannelSpec:
@@ -103,6 +123,8 @@ def make_motion(cfg: LabConfig, override: dict | None = None) -> GroundMotion:
 
 def loop_design(cfg: LabConfig) -> LoopDesign:
     """Design analysis of the inner loop with the specimen's initial stiffness."""
+    from .core.loop_design import analyse_loop
+
     b = make_building(cfg)
     ac = cfg.sections["actuator_controller"]
     return analyse_loop(b.M, b.C, b.K, actuator_params(cfg), ac["gd"], ac["gf"],
@@ -136,6 +158,8 @@ def make_schedule(cfg: LabConfig) -> StepSchedule:
 
 def make_test(cfg: LabConfig, ac: str, motion: GroundMotion | None = None) -> PsDTest:
     """Assemble a PsD test; ``ac`` is 'ideal' or 'realistic'."""
+    from .core.psd_test import PsDTest
+
     motion = motion or make_motion(cfg)
     test = PsDTest(make_building(cfg), make_integrator_from(cfg), motion, make_instruments(cfg),
                    make_schedule(cfg), cfg.shared["servo_rate_hz"])

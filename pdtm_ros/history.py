@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .bag import BagError, deserialize, read_messages, stamp_ns
-from .core.psd_test import RunHistory
+from .core.steps import RunHistory
 
 STATE_FIELDS = ("step", "t", "ag", "t_daq", "d", "v", "a", "f_meas", "d_cmd", "x_meas")
 _SCALARS = ("step", "t", "ag", "t_daq")

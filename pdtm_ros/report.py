@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from .config import LabConfig
-from .core.controller import LoopDesign
+from .core.loop_design import LoopDesign
 
 
 def design_table(cfg: LabConfig, d: LoopDesign) -> str:

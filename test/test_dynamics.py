@@ -13,7 +13,7 @@ from pdtm_ros import assembly
 from pdtm_ros.config import load_config
 from pdtm_ros.core.actuator import ActuatorParams, HydraulicActuators
 from pdtm_ros.core.building import ShearBuilding, SpecimenDynamics
-from pdtm_ros.core.controller import ActuatorController, analyse_loop, sampled_loop
+from pdtm_ros.core.controller import ActuatorController
 from pdtm_ros.core.ground_motion import GroundMotion
 from pdtm_ros.core.hysteresis import StorySpring
 from pdtm_ros.core.instruments import ChannelSpec, Instruments
@@ -24,6 +24,7 @@ from pdtm_ros.core.integrators import (
     explicit_newmark_limit,
     numerical_damping,
 )
+from pdtm_ros.core.loop_design import analyse_loop, sampled_loop
 from pdtm_ros.core.psd_test import PsDTest, ServoLoop, StepSchedule, run_ideal
 
 CONFIG = "config/two_story_qhyst.yaml"

@@ -18,6 +18,7 @@ import numpy as np
 from numba import njit
 
 from .hysteresis import StorySpring, initial_state, spring_trial
+from .structure import natural_frequencies, rayleigh_damping, shear_stiffness
 
 
 @njit(cache=True)
@@ -70,40 +71,6 @@ def specimen_correct(h, x, v, a, f_act, minv_eff, c, kinds, params, committed, t
             an += minv_eff[i, j] * rhs[j]
         v[i] += 0.5 * h * (a[i] + an)
         a[i] = an
-
-
-def rayleigh_damping(m: np.ndarray, k: np.ndarray, zeta: float) -> np.ndarray:
-    """Rayleigh damping matrix C = a0 M + a1 K with ratio zeta on the first and last modes."""
-    if zeta == 0.0:
-        return np.zeros_like(k)
-    w = natural_frequencies(m, k)
-    wi, wj = w[0], w[-1]
-    if len(w) == 1:
-        return 2.0 * zeta * wi * m
-    a0 = 2.0 * zeta * wi * wj / (wi + wj)
-    a1 = 2.0 * zeta / (wi + wj)
-    return a0 * m + a1 * k
-
-
-def natural_frequencies(m: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """Circular natural frequencies (rad/s), ascending, of M x'' + K x = 0."""
-    from scipy.linalg import eigh
-
-    lam = eigh(k, m, eigvals_only=True)
-    return np.sqrt(np.clip(lam, 0.0, None))
-
-
-def shear_stiffness(k_story) -> np.ndarray:
-    """Tridiagonal stiffness matrix (N/m) of a shear building from story stiffnesses."""
-    k_story = np.asarray(k_story, dtype=float)
-    n = len(k_story)
-    k = np.zeros((n, n))
-    for i in range(n):
-        k[i, i] += k_story[i]
-        if i + 1 < n:
-            k[i, i] += k_story[i + 1]
-            k[i, i + 1] = k[i + 1, i] = -k_story[i + 1]
-    return k
 
 
 class ShearBuilding:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .building import natural_frequencies
+from .structure import natural_frequencies, rayleigh_damping
 
 
 class UnstableTimeStepError(ValueError):
@@ -31,8 +31,6 @@ def numerical_damping(m: np.ndarray, k: np.ndarray, zeta: float, kind: str = "ra
     if zeta == 0.0:
         return np.zeros_like(k)
     if kind == "rayleigh":
-        from .building import rayleigh_damping
-
         return rayleigh_damping(m, k, zeta)
     if kind == "modal":
         from scipy.linalg import eigh

@@ -26,7 +26,7 @@ step's first tick).  Units: SI; lab time in s at the servo rate.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -37,41 +37,7 @@ from .controller import ActuatorController
 from .ground_motion import GroundMotion
 from .instruments import Instruments
 from .integrators import PsDIntegrator
-
-
-RAMP_SHAPES = ("cosine", "linear")
-
-
-@dataclass(frozen=True)
-class StepSchedule:
-    """Ramp and hold of each PsD step, in servo ticks.
-
-    ``cosine`` ramps (zero velocity at both ends) excite the oil-column mode
-    of the actuator/specimen far less than ``linear`` ones, so the measured
-    force at the end of the hold carries less of the specimen's inertia.
-    """
-
-    ramp_ticks: int
-    hold_ticks: int
-    shape: str = "cosine"
-
-    def __post_init__(self):
-        if self.shape not in RAMP_SHAPES:
-            raise ValueError(f"ramp shape {self.shape!r}: use one of {RAMP_SHAPES}")
-        fractions = np.arange(1, self.ramp_ticks + 1) / self.ramp_ticks
-        if self.shape == "cosine":
-            fractions = 0.5 - 0.5 * np.cos(np.pi * fractions)
-        object.__setattr__(self, "_fractions", fractions)
-
-    @property
-    def ticks(self) -> int:
-        return self.ramp_ticks + self.hold_ticks
-
-    def command(self, d_prev: np.ndarray, d_next: np.ndarray, j: int) -> np.ndarray:
-        """Command (m) at tick j (0-based) of a step from d_prev to d_next."""
-        if j + 1 >= self.ramp_ticks:
-            return d_next
-        return d_prev + (d_next - d_prev) * self._fractions[j]
+from .steps import RAMP_SHAPES, RunHistory, StepSchedule  # noqa: F401 (part of this module's API)
 
 
 class ServoLoop:
@@ -90,37 +56,19 @@ class ServoLoop:
         x, f = self.instruments.read(self.specimen.x, self.actuators.force)
         return x.copy(), f.copy()
 
+    def plant_step(self, u_valve) -> None:
+        """Steps 3–5 of the tick with the valve currents u_valve (A) held: x_{k+1}, f_{k+1}, and the
+        specimen's step (what a lab device does between two DAQ samples)."""
+        dx = self.specimen.predict()
+        self.actuators.step(u_valve, dx, self.specimen.x)
+        self.specimen.correct(self.actuators.force)
+
     def advance(self, x_meas, f_meas, d_cmd) -> np.ndarray:
         """Steps 2–5 of the tick; returns the currents (A) the AC computed from this sample."""
         u_now = self.u_valve
         self.u_valve = self.controller.current(x_meas, f_meas, d_cmd).copy()
-        dx = self.specimen.predict()
-        self.actuators.step(u_now, dx, self.specimen.x)
-        self.specimen.correct(self.actuators.force)
+        self.plant_step(u_now)
         return self.u_valve
-
-
-@dataclass
-class RunHistory:
-    """Per-step arrays (index 0 = initial state) and, for realistic AC, per-tick arrays."""
-
-    t: np.ndarray  # s (earthquake time)
-    ag: np.ndarray  # m/s^2
-    d: np.ndarray  # PDTC displacement state, m
-    d_cmd: np.ndarray  # command imposed during the step ending at this index, m
-    x_meas: np.ndarray  # measured displacement at end of hold, m
-    f_meas: np.ndarray  # measured restoring force at end of hold, N
-    v: np.ndarray  # m/s
-    a: np.ndarray  # m/s^2
-    x_true: np.ndarray  # true specimen displacement at end of hold, m
-    r_true: np.ndarray  # true restoring force F(x_true) at end of hold, N
-    servo: dict[str, np.ndarray] = field(default_factory=dict)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        out = {k: getattr(self, k) for k in ("t", "ag", "d", "d_cmd", "x_meas", "f_meas", "v", "a", "x_true",
-                                            "r_true")}
-        out.update({f"servo_{k}": v for k, v in self.servo.items()})
-        return out
 
 
 @dataclass

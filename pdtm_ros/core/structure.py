@@ -1,0 +1,43 @@
+"""Linear structural matrices of a shear building: stiffness, Rayleigh damping, natural frequencies.
+
+What the specimen (:mod:`.building`) and the PDTC's numerical model
+(:mod:`.integrators`, :func:`pdtm_ros.assembly.pdtc_matrices`) both need;
+ROS-free and free of any plant model.  Units: kg, N/m, N s/m, rad/s.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def rayleigh_damping(m: np.ndarray, k: np.ndarray, zeta: float) -> np.ndarray:
+    """Rayleigh damping matrix C = a0 M + a1 K with ratio zeta on the first and last modes."""
+    if zeta == 0.0:
+        return np.zeros_like(k)
+    w = natural_frequencies(m, k)
+    wi, wj = w[0], w[-1]
+    if len(w) == 1:
+        return 2.0 * zeta * wi * m
+    a0 = 2.0 * zeta * wi * wj / (wi + wj)
+    a1 = 2.0 * zeta / (wi + wj)
+    return a0 * m + a1 * k
+
+
+def natural_frequencies(m: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Circular natural frequencies (rad/s), ascending, of M x'' + K x = 0."""
+    from scipy.linalg import eigh
+
+    lam = eigh(k, m, eigvals_only=True)
+    return np.sqrt(np.clip(lam, 0.0, None))
+
+
+def shear_stiffness(k_story) -> np.ndarray:
+    """Tridiagonal stiffness matrix (N/m) of a shear building from story stiffnesses."""
+    k_story = np.asarray(k_story, dtype=float)
+    n = len(k_story)
+    k = np.zeros((n, n))
+    for i in range(n):
+        k[i, i] += k_story[i]
+        if i + 1 < n:
+            k[i, i] += k_story[i + 1]
+            k[i, i + 1] = k[i + 1, i] = -k_story[i + 1]
+    return k
