@@ -4,7 +4,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = "pdtm_ros"
-NODES = ["pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder"]
+NODES = ["pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder", "hardware_bridge"]
 
 setup(
     name=PACKAGE,
@@ -24,7 +24,7 @@ setup(
     license="Apache-2.0",
     python_requires=">=3.10",
     entry_points={
-        "console_scripts": ["pdtm = pdtm_ros.cli:main"]
+        "console_scripts": ["pdtm = pdtm_ros.cli:main", "lab_device = pdtm_ros.device:main"]
         + [f"{node} = pdtm_ros.nodes.{node}:main" for node in NODES],
     },
 )

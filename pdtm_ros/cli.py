@@ -138,7 +138,8 @@ def cmd_rig(args) -> int:
     cfg = _config_with_motion(args)
     _check_startable(cfg, args.ac)
     out = _out_dir(args, "rig")
-    code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout)
+    code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout,
+                           plant=args.plant, link=args.link)
     if code:
         print(f"pdtm rig: ABORTED: {result['reason']}", file=sys.stderr)
         print(f"pdtm rig: bag (aborted) in {out / 'bag'}; logs in {out / 'logs'}", file=sys.stderr)
@@ -146,6 +147,10 @@ def cmd_rig(args) -> int:
     _warn_drops(result)
     print(f"pdtm rig: {result['steps']} steps, {args.clock} clock, {args.ac} AC, peak floor displacement "
           f"{_peak_mm(result)}, {result['wall_time_s']:.1f} s wall")
+    if "bridge" in result:
+        b = result["bridge"]
+        print(f"pdtm rig: {b['link']} link to the lab device, round trip per tick p50 "
+              f"{1e6 * b['round_trip_p50_s']:.0f} us, p99 {1e6 * b['round_trip_p99_s']:.0f} us")
     print(f"pdtm rig: bag in {out / 'bag'}, result in {out / 'result.json'}")
     return 0
 
@@ -389,6 +394,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--clock", choices=["sim", "real"], default="sim",
                     help="sim: deterministic lockstep on /clock; real: wall clock at the servo rate")
     sp.add_argument("--timeout", type=float, help="abort the rig after TIMEOUT s of wall time")
+    sp.add_argument("--plant", choices=["ros", "bridge"], default="ros",
+                    help="ros: the emulated building and hydraulic_actuators nodes; bridge: a lab device process "
+                         "behind the hardware link (docs/hardware.md)")
+    sp.add_argument("--link", choices=["tcp", "udp"], help="--plant bridge: the link (default hardware_bridge.link)")
     sp.set_defaults(func=cmd_rig)
     return p
 

@@ -10,6 +10,7 @@ Layout (``ros2 run ... --ros-args --params-file FILE`` reads the same file)::
     hydraulic_actuators: ...
     building: ...
     recorder: ...
+    hardware_bridge: {link, host, port, ...}   # only for a lab device behind the hardware link
 
 Nested mappings are ROS parameter namespaces (``motion.source``).  Every key is
 validated on load; a violation raises :class:`ConfigError` whose one-line
@@ -25,7 +26,7 @@ from typing import Any
 
 import yaml
 
-NODES = ("pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder")
+NODES = ("pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder", "hardware_bridge")
 SHARED = "/**"
 
 
@@ -100,6 +101,16 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     "recorder": {
         "topics": (_L, "any", []),
         "output": (_S, "any", "bags/rig"),
+    },
+    # the link to a lab device (docs/hardware.md); the device reads this section too
+    "hardware_bridge": {
+        "link": (_S, ("tcp", "udp"), "tcp"),
+        "host": (_S, "any", "127.0.0.1"),
+        "port": (_I, "nonneg", 0),
+        "floors": (_I, "nonneg", 0),
+        "resend_timeout": (_F, "pos", 0.02),
+        "link_timeout": (_F, "pos", 10.0),
+        "drop_every": (_I, "nonneg", 0),
     },
 }
 
@@ -314,6 +325,13 @@ def _cross_checks(cfg: LabConfig) -> None:
             if abs(a - b) > 1e-9 * abs(b):
                 raise ConfigError(f"{p}: actuator_controller.kh[{i}]: the AC's Kh ({a:g} N/m) must equal the "
                                   f"emulated actuators' hydraulic_actuators.kh[{i}] ({b:g} N/m)")
+    hb = sec.get("hardware_bridge")
+    if hb is not None:
+        if hb["port"] > 65535:
+            raise ConfigError(f"{p}: hardware_bridge.port: at most 65535, got {hb['port']}")
+        if hb["drop_every"] and hb["link"] != "udp":
+            raise ConfigError(f"{p}: hardware_bridge.drop_every: datagram loss is a UDP fault; set link: udp "
+                              "or drop_every: 0")
     if "pdtc" not in sec:
         _check_schedule(cfg)
         return

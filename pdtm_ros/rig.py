@@ -29,13 +29,16 @@ import numpy as np
 from .config import ConfigError, LabConfig
 
 NODE_ORDER = ("recorder", "building", "hydraulic_actuators", "actuator_controller", "pdtc")
+# --plant bridge: the lab device (a plain process) and the hardware_bridge node replace the emulated plant
+BRIDGE_PLANT = {"building": "lab_device", "hydraulic_actuators": "hardware_bridge"}
+PLANT_TOPICS = ("/actuators/force", "/building/position")  # between the emulated plant's two nodes only
 
 
-def rig_nodes(ac: str) -> list[str]:
+def rig_nodes(ac: str, plant: str = "ros") -> list[str]:
     """Nodes of a rig, in start order (the recorder first, the PDTC last)."""
     if ac == "ideal":
         return ["recorder", "building", "pdtc"]
-    return list(NODE_ORDER)
+    return [BRIDGE_PLANT.get(n, n) if plant == "bridge" else n for n in NODE_ORDER]
 
 
 def domain_in_use(domain: int) -> bool:
@@ -146,6 +149,8 @@ class RigRun:
     clock: str
     env: dict
     procs: dict[str, NodeProcess] = field(default_factory=dict)
+    plant: str = "ros"
+    device_socket: socket.socket | None = None  # --plant bridge: the lab device's bound socket
     failure: str | None = None
     interrupted: str | None = None
     cpu: dict[str, float] = field(default_factory=dict)
@@ -160,15 +165,22 @@ class RigRun:
     def start(self) -> None:
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.params_file().write_text(self.cfg.to_params_yaml())
-        for name in rig_nodes(self.ac):
+        for name in rig_nodes(self.ac, self.plant):
             log = self.out / "logs" / f"{name}.log"
             fh = open(log, "wb")
             cmd = [sys.executable, "-m", f"pdtm_ros.nodes.{name}", "--ros-args",
                    "--params-file", str(self.params_file())]
+            fds = ()
+            if name == "lab_device":  # not a ROS node: it serves the socket bound for it
+                fds = (self.device_socket.fileno(),)
+                cmd = [sys.executable, "-m", "pdtm_ros.device", "--params-file", str(self.params_file()),
+                       "--listen-fd", str(fds[0])]
             popen = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     env=self.env, preexec_fn=_child_setup(name))
+                                     env=self.env, preexec_fn=_child_setup(name), pass_fds=fds)
             fh.close()
             self.procs[name] = NodeProcess(name, popen, log)
+        if self.device_socket is not None:
+            self.device_socket.close()  # the device holds it now
 
     def dead_node(self) -> NodeProcess | None:
         """A node that exited although the test is not over (the PDTC may end with code 0 when done)."""
@@ -182,10 +194,10 @@ class RigRun:
         return None
 
     def stop_all(self, grace: float = 8.0) -> None:
-        """SIGINT every node (the recorder last), escalate to SIGTERM then SIGKILL; reap them all."""
-        order = [n for n in reversed(list(self.procs)) if n != "recorder"] + \
-            (["recorder"] if "recorder" in self.procs else [])
-        for group in ([n for n in order if n != "recorder"], ["recorder"]):
+        """SIGINT every node (the lab device after the bridge has said STOP to it, the recorder last),
+        escalate to SIGTERM then SIGKILL; reap them all."""
+        last = ("lab_device", "recorder")
+        for group in ([n for n in reversed(list(self.procs)) if n not in last], ["lab_device"], ["recorder"]):
             procs = [self.procs[n] for n in group if n in self.procs]
             for p in procs:
                 if p.alive():
@@ -250,21 +262,29 @@ class _Watcher:
 
 
 def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
-            timeout: float | None = None) -> tuple[int, dict]:
-    """Run the rig to the end; returns (exit code, result dict). result.json is written in ``out``."""
+            timeout: float | None = None, plant: str = "ros", link: str | None = None) -> tuple[int, dict]:
+    """Run the rig to the end; returns (exit code, result dict). result.json is written in ``out``.
+
+    ``plant`` 'bridge': a lab device process behind the hardware link (``link`` tcp | udp) instead of
+    the emulated building and hydraulic_actuators nodes."""
     from tqdm import tqdm
 
     from .results import write_outputs
 
+    if plant == "bridge" and ac != "realistic":
+        raise ConfigError("--plant bridge: needs --ac realistic (the lab device runs the servo-rate plant)")
+    if plant != "bridge" and link is not None:
+        raise ConfigError("--link: only with --plant bridge")
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"--out {out}: exists and is not empty; choose a new directory (runs never overwrite)")
     env = ros_environment()
     cfg = cfg.with_overrides(clock_mode=clock, ac_mode=ac, record=True)
     cfg.sections["recorder"]["output"] = str((out / "bag").resolve())
+    device_socket = bridge_setup(cfg, link) if plant == "bridge" else None
     # Sim clock: the lockstep runs on the tick stamps of the messages, and the recorder stamps the bag with
     # the /clock it records (see nodes/recorder.py); no node needs rclpy's own /clock reader, which would
     # cost one more delivery and callback per servo tick.
-    run = RigRun(cfg, out, ac, clock, env)
+    run = RigRun(cfg, out, ac, clock, env, plant=plant, device_socket=device_socket)
     stop_signal: list[str] = []
 
     def on_signal(signum, _frame):
@@ -329,6 +349,24 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     return (0 if result["status"] == "completed" else 1), result
 
 
+def bridge_setup(cfg: LabConfig, link: str | None) -> socket.socket:
+    """--plant bridge: bind the lab device's socket on 127.0.0.1 (handed to the device process, so the
+    port is known before either end starts), point the bridge at it, and record only the topics that
+    exist without the emulated plant."""
+    from .link import listener
+    from .nodes.common import rig_topics
+
+    hb = cfg.sections["hardware_bridge"]
+    hb["link"] = link or hb["link"]
+    if hb["drop_every"] and hb["link"] != "udp":
+        raise ConfigError("hardware_bridge.drop_every: datagram loss is a UDP fault; use --link udp")
+    sock = listener(hb["link"], "127.0.0.1", 0)
+    hb.update(host="127.0.0.1", port=sock.getsockname()[1], floors=cfg.n_floors)
+    rec = cfg.sections["recorder"]
+    rec["topics"] = [t for t in (rec["topics"] or list(rig_topics(cfg))) if t not in PLANT_TOPICS]
+    return sock
+
+
 def custom_reason(bag: Path) -> str:
     from .bag import custom_data
 
@@ -350,7 +388,7 @@ def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, repo
     test = assembly.make_test(cfg, ac)
     hist = history_from_bag(bag, cfg.n_floors, test.servo_rate_hz)
     if ac == "realistic":
-        rep = reports.get("hydraulic_actuators", {})
+        rep = reports.get("hydraulic_actuators") or reports.get("hardware_bridge", {})
         test.actuators.saturated_ticks = int(rep.get("valve saturated ticks", 0))
         test.actuators.stroke_exceeded = int(rep.get("stroke exceeded ticks", 0))
     result = summarise(test, hist, ac, wall, cfg.path)
@@ -370,6 +408,12 @@ def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, repo
                     "loop period mean s", "loop period p99 s"):
             if key in ac_rep:
                 result[f"ac_{key.replace(' ', '_')}"] = float(ac_rep[key])
+        bridge = reports.get("hardware_bridge")
+        if bridge is not None:
+            result["bridge"] = {"link": bridge.get("link"), **{
+                key.replace(" ", "_"): float(bridge[key]) for key in
+                ("round trip p50 s", "round trip p99 s", "round trips", "resends", "frames rejected",
+                 "device late ticks") if key in bridge}}
     if result["status"] == "completed" and meta.get("pdtm.status") != "completed":
         result["status"] = "aborted"
     if np.isnan(result["peak_displacement"]).any():

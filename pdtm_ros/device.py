@@ -1,0 +1,281 @@
+"""Emulated lab device: the plant behind the hardware link, as a real servo controller would be reached.
+
+A plain Python process, no ROS: the hydraulic actuators, the specimen and its
+instruments (:mod:`pdtm_ros.core`, the same calls as the reference run's
+servo tick, steps 1, 3, 4, 5) behind a socket that speaks :mod:`pdtm_ros.link`
+to the ``hardware_bridge`` node::
+
+    python -m pdtm_ros.device --params-file FILE [--link tcp|udp] [--port P]
+
+(``pdtm rig --plant bridge`` starts it on a socket it binds itself.)  It
+serves one bridge session and exits: 0 after the bridge's STOP (or SIGINT /
+SIGTERM), 1 if the link fails, 2 for bad parameters.
+
+Sim clock (lockstep): START is answered by DAQ sample 0; CURRENT k (the AC's
+answer to sample k, or k = -1 with zero currents before its first one) drives
+the plant from tick k+1 to k+2 and is answered by DAQ sample k+2.  A CURRENT
+that comes again (a UDP resend) is answered again from a cache, never applied
+twice.  Real clock: after START the device samples and steps on its own
+servo-rate deadlines (never skipping, late ticks counted), holding the newest
+current it has (zero-order hold), and sends every DAQ sample unasked.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import signal
+import socket
+import sys
+import time
+
+import numpy as np
+
+from . import assembly
+from .config import ConfigError, LabConfig, load_config
+from .link import (CLOCKS, REPORT_FIELDS, FrameError, Link, LinkError, MsgType, accept, expect_values,
+                   listener)
+
+
+class DevicePlant:
+    """Actuators + specimen + instruments of the lab, advanced tick by tick (SI units)."""
+
+    def __init__(self, cfg: LabConfig):
+        from .core.building import SpecimenDynamics
+        from .core.psd_test import ServoLoop
+
+        h = 1.0 / cfg.shared["servo_rate_hz"]
+        self.loop = ServoLoop(SpecimenDynamics(assembly.make_building(cfg), h), assembly.make_actuators(cfg),
+                              None, assembly.make_instruments(cfg))
+        self.n = self.loop.specimen.x.shape[0]
+        self.payload = np.empty(5 * self.n)
+        self.ticks = 0
+
+    def warm_up(self) -> None:
+        """Run the compiled kernels once on throw-away copies, so tick 0 does not pay for loading them."""
+        spare = copy.deepcopy(self)
+        spare.sample()
+        spare.step(np.zeros(self.n))
+
+    def sample(self) -> np.ndarray:
+        """Step 1 of the tick: the DAQ sample (x_meas m, f_meas N) and the true state (x m, v m/s, F(x) N),
+        as one DAQ payload (reused: send it before the next call)."""
+        sp, n = self.loop.specimen, self.n
+        x_m, f_m = self.loop.instruments.read(sp.x, self.loop.actuators.force)
+        out = self.payload
+        out[:n], out[n:2 * n] = x_m, f_m
+        out[2 * n:3 * n], out[3 * n:4 * n], out[4 * n:] = sp.x, sp.v, sp.restoring
+        return out
+
+    def step(self, u: np.ndarray) -> None:
+        """Steps 3-5: one servo tick with the valve currents u (A) held."""
+        self.loop.plant_step(u)
+        self.ticks += 1
+
+
+class Device:
+    """One bridge session over ``link``: handshake, then the sim lockstep or the real-time loop."""
+
+    def __init__(self, cfg: LabConfig, link: Link, log=print):
+        self.cfg, self.link, self.log = cfg, link, log
+        self.rate = cfg.shared["servo_rate_hz"]
+        self.clock = cfg.shared["clock_mode"]
+        self.link_timeout = cfg.sections["hardware_bridge"]["link_timeout"]
+        self.plant = DevicePlant(cfg)
+        self.plant.warm_up()
+        self.n = self.plant.n
+        self.rejected = 0
+        self.resent = 0
+        self.late = 0
+        self.stopping = False  # set by SIGINT / SIGTERM
+
+    def report(self) -> list[float]:
+        acts = self.plant.loop.actuators
+        return [self.plant.ticks, acts.saturated_ticks, acts.stroke_exceeded, self.late, self.rejected,
+                self.resent, self.link.dropped]
+
+    def next_frame(self, timeout: float | None):
+        """The next well-formed frame (None on timeout). Over UDP a malformed datagram is logged,
+        counted and dropped; over TCP it ends the session (FrameError)."""
+        while True:
+            try:
+                return self.link.recv(timeout)
+            except FrameError as exc:
+                self.rejected += 1
+                if self.link.stream:
+                    raise
+                self.log(f"lab_device: rejected a datagram: {exc}")
+
+    def run(self) -> int:
+        frame = None
+        while frame is None or frame.type != MsgType.HELLO:
+            if self.stopping:
+                return 0
+            frame = self.next_frame(0.2)
+        self.welcome(frame)
+        while True:
+            frame = self.next_frame(0.2)
+            if self.stopping:
+                return 0
+            if frame is None:
+                continue
+            if frame.type == MsgType.HELLO:  # a UDP resend: our WELCOME was lost
+                self.welcome(frame)
+            elif frame.type == MsgType.START:
+                break
+            elif frame.type == MsgType.STOP:
+                return self.stop()
+            else:
+                raise LinkError(f"{frame.type.name} frame before START")
+        self.log(f"lab_device: START ({self.clock} clock, {self.n} floors, {self.rate:g} Hz)")
+        return self.lockstep() if self.clock == "sim" else self.realtime()
+
+    def welcome(self, hello) -> None:
+        rate, clock, floors = expect_values(hello, 3, "servo_rate_hz, clock, floors")
+        self.link.send(MsgType.WELCOME, values=(self.rate, CLOCKS.index(self.clock), self.n, 1.0))
+        if rate != self.rate or CLOCKS[int(clock)] != self.clock or floors not in (0, self.n):
+            self.log(f"lab_device: the bridge wants {rate:g} Hz, {CLOCKS[int(clock)]} clock, {floors:g} floors; "
+                     f"this device runs {self.rate:g} Hz, {self.clock} clock, {self.n} floors")
+
+    def stop(self) -> int:
+        self.link.send(MsgType.REPORT, values=self.report())
+        self.log("lab_device: STOP: " + ", ".join(f"{k} {v:g}" for k, v in zip(REPORT_FIELDS, self.report())))
+        return 0
+
+    # -- sim clock: one DAQ sample per CURRENT ---------------------------------------------------
+    def lockstep(self) -> int:
+        plant, link = self.plant, self.link
+        link.send(MsgType.DAQ, 0, -1, plant.sample())
+        replies = {-2: link.last_sent}  # answer of each CURRENT tick (START = -2), for resends
+        expected = -1  # the next CURRENT to apply
+        last = time.monotonic()
+        while True:
+            frame = self.next_frame(0.2)
+            if self.stopping:
+                return 0
+            if frame is None:
+                if time.monotonic() - last > self.link_timeout:
+                    raise LinkError(f"no frame from the bridge for {self.link_timeout:g} s (CURRENT {expected} due)")
+                continue
+            last = time.monotonic()
+            kind = frame.type
+            if kind == MsgType.CURRENT and frame.tick == expected:
+                u = expect_values(frame, self.n, "one valve current per floor, A")
+                plant.step(u)
+                link.send(MsgType.DAQ, expected + 2, expected, plant.sample())
+                replies[expected] = link.last_sent
+                replies.pop(expected - 8, None)
+                expected += 1
+            elif kind in (MsgType.CURRENT, MsgType.START) and not link.stream:
+                key = frame.tick if kind == MsgType.CURRENT else -2
+                if key not in replies:
+                    raise LinkError(f"CURRENT {frame.tick} while {expected} was due")
+                link.send_bytes(replies[key])  # a resend: its answer was lost
+                self.resent += 1
+            elif kind == MsgType.STOP:
+                return self.stop()
+            else:
+                raise LinkError(f"{kind.name} frame (tick {frame.tick}) while CURRENT {expected} was due")
+
+    # -- real clock: the device's own servo-rate deadlines ---------------------------------------
+    def realtime(self) -> int:
+        plant, link = self.plant, self.link
+        h = 1.0 / self.rate
+        u = np.zeros(self.n)
+        u_tick = -1
+        t0 = time.monotonic()
+        k = 0
+        last = t0
+        while not self.stopping:
+            now = time.monotonic()
+            due = t0 + k * h
+            if now >= due:
+                if k > 0:
+                    plant.step(u)
+                link.send(MsgType.DAQ, k, u_tick, plant.sample())
+                if now - due > h:
+                    self.late += 1
+                k += 1
+                continue
+            frame = self.next_frame(due - now)
+            if frame is None:
+                if now - last > self.link_timeout:
+                    raise LinkError(f"no frame from the bridge for {self.link_timeout:g} s (tick {k})")
+                continue
+            last = time.monotonic()
+            if frame.type == MsgType.CURRENT:
+                if frame.tick >= u_tick:
+                    u = expect_values(frame, self.n, "one valve current per floor, A").copy()
+                    u_tick = frame.tick
+            elif frame.type == MsgType.STOP:
+                return self.stop()
+            elif frame.type not in (MsgType.START, MsgType.HELLO):
+                raise LinkError(f"{frame.type.name} frame at tick {k}")
+        return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="lab_device", description=__doc__.splitlines()[0])
+    ap.add_argument("--params-file", required=True, help="the test's params file (building, hydraulic_actuators, "
+                    "hardware_bridge sections and the shared keys)")
+    ap.add_argument("--link", choices=("tcp", "udp"), help="default: hardware_bridge.link of the params file")
+    ap.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    ap.add_argument("--port", type=int, help="port to listen on (default: hardware_bridge.port)")
+    ap.add_argument("--listen-fd", type=int, help="an already bound socket to serve on (what pdtm rig passes)")
+    args = ap.parse_args(argv)
+    try:
+        cfg = load_config(args.params_file)
+        hb = cfg.sections["hardware_bridge"]
+        kind = args.link or hb["link"]
+        if args.listen_fd is not None:
+            sock = socket.socket(fileno=args.listen_fd)
+            want = socket.SOCK_STREAM if kind == "tcp" else socket.SOCK_DGRAM
+            if sock.type != want:
+                raise ConfigError(f"--listen-fd {args.listen_fd}: not a {kind} socket")
+        else:
+            port = hb["port"] if args.port is None else args.port
+            if not port:
+                raise ConfigError(f"{args.params_file}: hardware_bridge.port: 0; give the port to listen on "
+                                  "(--port P or hardware_bridge.port)")
+            sock = listener(kind, args.host, port)
+    except (ConfigError, OSError) as exc:
+        print(f"lab_device: error: {exc}", file=sys.stderr)
+        return 2
+    log = lambda msg: print(msg, flush=True)  # noqa: E731
+    host, port = sock.getsockname()[:2]
+    log(f"lab_device: {kind}://{host}:{port}, {cfg.shared['clock_mode']} clock, waiting for the bridge")
+    stopping = []
+
+    def on_signal(signum, _frame):
+        stopping.append(signal.Signals(signum).name)
+        if device is not None:
+            device.stopping = True
+
+    device = None
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    link = None
+    try:
+        while link is None and not stopping:
+            link = accept(sock, kind, 0.2, drop_every=hb["drop_every"])
+        if link is None:
+            return 0
+        device = Device(cfg, link, log)
+        device.stopping = bool(stopping)
+        code = device.run()
+        if stopping:
+            log(f"lab_device: stopped by {stopping[0]}")
+        return code
+    except FrameError as exc:
+        print(f"lab_device: error: frame from the bridge rejected: {exc}", file=sys.stderr)
+        return 1
+    except (LinkError, OSError) as exc:
+        print(f"lab_device: error: link to the bridge failed: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if link is not None:
+            link.close()
+        sock.close()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
