@@ -1,0 +1,257 @@
+"""The hardware bridge: the rig through a framed TCP / UDP link to a lab device process (docs/hardware.md).
+
+Sim-clock runs through the link must equal the reference run (and so the all-ROS rig, test_rig.py) to 1e-9;
+a device that dies stops the rig and is named; malformed frames are rejected with a clear message on both
+ends; the bridge keeps the lab's side of the contract table.
+"""
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import CONFIG, ROOT, pdtm, project_processes
+from pdtm_ros import link as L
+from pdtm_ros.bag import custom_data
+from pdtm_ros.history import history_from_bag
+from test_contract import _graph, _params, _stop_nodes, check_node_against_table, doc_table
+
+pytestmark = pytest.mark.filterwarnings("ignore:module 'sre_:DeprecationWarning")
+
+SHORT = "0.3"  # s of El Centro: 29 PsD steps, 4640 servo ticks
+KEYS = ("d", "v", "a", "d_cmd", "x_meas", "f_meas", "x_true", "r_true", "t", "ag")
+
+
+def _config(tmp_path, **bridge) -> str:
+    doc = yaml.safe_load(CONFIG.read_text())
+    doc["hardware_bridge"] = {"ros__parameters": bridge}
+    path = tmp_path / "bridge.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return str(path)
+
+
+def _bridge_rig(tmp_path, env, link, cfg=CONFIG, clock="sim", duration=SHORT):
+    out = tmp_path / f"rig-{link}-{clock}"
+    proc = pdtm("rig", cfg, "--duration", duration, "--clock", clock, "--plant", "bridge", "--link", link,
+                "--out", out, "--quiet", "--timeout", 200, env=env, timeout=240)
+    return proc, out
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "ref"
+    pdtm("simulate", CONFIG, "--duration", SHORT, "--ac", "realistic", "--out", out, "--quiet", check=True)
+    return np.load(out / "history.npz"), json.loads((out / "result.json").read_text())
+
+
+@pytest.mark.parametrize("link", ["tcp", "udp"])
+def test_sim_rig_through_the_link_equals_the_reference(tmp_path, ros_env, reference, link):
+    # UDP with every 40th datagram of each end dropped: the resends must keep the lockstep exact
+    cfg = _config(tmp_path, link="udp", drop_every=40) if link == "udp" else CONFIG
+    proc, out = _bridge_rig(tmp_path, ros_env, link, cfg)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    ref, ref_result = reference
+    result = json.loads((out / "result.json").read_text())
+    assert result["status"] == "completed" and result["bag_status"] == "completed"
+    assert json.loads(result["dropped_messages"]) == {}
+    hist = history_from_bag(out / "bag", 2, 1024.0)
+    assert len(hist.d) == ref_result["steps"] + 1
+    for key in KEYS:
+        scale = max(np.abs(ref[key]).max(), 1e-300)
+        assert np.abs(getattr(hist, key) - ref[key]).max() <= 1e-9 * scale, key
+    ticks = ref_result["steps"] * (ref_result["ramp_ticks"] + ref_result["hold_ticks"])
+    bridge = result["bridge"]
+    assert bridge["link"] == link and bridge["round_trips"] == ticks + 1  # CURRENT -1 .. ticks-1
+    assert 0 < bridge["round_trip_p50_s"] <= bridge["round_trip_p99_s"]
+    rep = result["node_reports"]["hardware_bridge"]
+    assert int(rep["device servo ticks"]) == ticks + 1
+    if link == "udp":
+        assert int(rep["datagrams dropped"]) > 0 and int(rep["device datagrams dropped"]) > 0
+        assert bridge["resends"] >= int(rep["datagrams dropped"]) + int(rep["device datagrams dropped"])
+    assert "building" not in result["node_reports"] and "hydraulic_actuators" not in result["node_reports"]
+    assert "round trip per tick" in proc.stdout, proc.stdout
+    assert project_processes(str(out)) == []
+
+
+def test_real_clock_rig_through_tcp_completes(tmp_path, ros_env):
+    proc, out = _bridge_rig(tmp_path, ros_env, "tcp", clock="real", duration="0.2")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    result = json.loads((out / "result.json").read_text())
+    assert result["status"] == "completed" and np.isfinite(result["peak_displacement"]).all()
+    rep = result["node_reports"]["hardware_bridge"]
+    assert int(rep["published /daq/measurement"]) == int(rep["device servo ticks"]) + 1
+    assert float(result["bridge"]["round_trip_p50_s"]) < 0.05  # a loose band on this shared machine
+    assert project_processes(str(out)) == []
+
+
+def test_dead_device_stops_the_rig(tmp_path, ros_env):
+    out = tmp_path / "dead"
+    proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", str(CONFIG), "--duration", "3",
+                             "--plant", "bridge", "--out", str(out), "--quiet"], cwd=ROOT, env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        log = out / "logs" / "hardware_bridge.log"
+        deadline = time.monotonic() + 120
+        while not (log.exists() and "tick 0" in log.read_text(errors="replace")):
+            assert proc.poll() is None, f"rig ended early: {proc.communicate()}"
+            assert time.monotonic() < deadline, "the bridge never started its test"
+            time.sleep(0.2)
+        time.sleep(1.0)
+        device = [int(line.split(":", 1)[0]) for line in project_processes(str(out)) if "pdtm_ros.device" in line]
+        assert len(device) == 1
+        os.kill(device[0], signal.SIGKILL)
+        _stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode != 0
+    assert "'lab_device' died" in stderr, stderr
+    result = json.loads((out / "result.json").read_text())
+    assert result["status"] == "aborted" and "lab_device" in result["reason"]
+    assert custom_data(out / "bag")["pdtm.status"] == "aborted"
+    assert project_processes(str(out)) == []
+
+
+# --------------------------------------------------------------------------- malformed frames
+
+def test_frame_round_trip_and_rejections():
+    frame = L.decode(L.encode(L.MsgType.DAQ, 7, 5, [1.5, -2.0, 3.0, 4.0]))
+    assert (frame.type, frame.tick, frame.ack, frame.values.tolist()) == (L.MsgType.DAQ, 7, 5, [1.5, -2.0, 3.0, 4.0])
+    good = L.encode(L.MsgType.CURRENT, 3, -1, [0.1, 0.2])
+    assert len(good) == 24 + 16 and good[:4] == b"PDTM"
+    cases = {
+        b"XXXX" + good[4:]: "bad magic b'XXXX' (expected b'PDTM')",
+        good[:4] + bytes([9]) + good[5:]: "link protocol version 9",
+        good[:5] + bytes([99]) + good[6:]: "unknown message type 99",
+        good[:-3]: "wrong length: CURRENT frame of 37 bytes, its header announces 2 float64 values (40 bytes)",
+        good + b"\0" * 8: "wrong length: CURRENT frame of 48 bytes",
+        good[:10]: "short frame: 10 bytes",
+    }
+    for data, needle in cases.items():
+        with pytest.raises(L.FrameError) as err:
+            L.decode(data)
+        assert needle in str(err.value), str(err.value)
+    with pytest.raises(L.FrameError, match="expected 3"):
+        L.expect_values(L.decode(good), 3, "one valve current per floor")
+
+
+def _device(tmp_path, kind):
+    """A lab_device process serving a socket bound here (as pdtm rig does)."""
+    sock = L.listener(kind)
+    params = tmp_path / "device.yaml"
+    params.write_text(open(_config(tmp_path, link=kind)).read())
+    log = open(tmp_path / f"device-{kind}.log", "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.device", "--params-file", str(params), "--listen-fd",
+                             str(sock.fileno())], pass_fds=(sock.fileno(),), cwd=ROOT, stdout=log,
+                            stderr=subprocess.STDOUT)
+    log.close()
+    port = sock.getsockname()[1]
+    sock.close()
+    return proc, port, params
+
+
+def test_device_rejects_a_malformed_frame_over_tcp(tmp_path):
+    proc, port, _ = _device(tmp_path, "tcp")
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=30) as s:
+            s.sendall(b"XXXX" + L.encode(L.MsgType.HELLO, values=(1024.0, 0, 0))[4:])
+            code = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log = (tmp_path / "device-tcp.log").read_text()
+    assert code == 1, log
+    assert "lab_device: error: frame from the bridge rejected: bad magic b'XXXX'" in log, log
+
+
+def test_device_drops_a_malformed_datagram_and_goes_on(tmp_path):
+    proc, port, _ = _device(tmp_path, "udp")
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            s.settimeout(60)
+            peer = ("127.0.0.1", port)
+            s.sendto(L.encode(L.MsgType.HELLO, values=(1024.0, 0, 0))[:-8], peer)  # one value short
+            s.sendto(L.encode(L.MsgType.HELLO, values=(1024.0, 0, 0)), peer)
+            welcome = L.decode(s.recv(65536))
+            assert welcome.type == L.MsgType.WELCOME and welcome.values.tolist() == [1024.0, 0.0, 2.0, 1.0]
+            s.sendto(L.encode(L.MsgType.STOP), peer)
+            report = dict(zip(L.REPORT_FIELDS, L.decode(s.recv(65536)).values))
+        code = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log = (tmp_path / "device-udp.log").read_text()
+    assert code == 0, log
+    assert report["frames rejected"] == 1, report
+    assert "rejected a datagram: wrong length: HELLO frame of 40 bytes, its header announces 3 float64 values" \
+        in log, log
+
+
+@pytest.mark.parametrize("answer, needle", [
+    (b"XXXX" + L.encode(L.MsgType.WELCOME, values=(1024.0, 0, 2, 1))[4:], "bad magic b'XXXX'"),
+    (L.encode(L.MsgType.WELCOME, values=(1024.0, 0, 2)), "WELCOME frame (tick 0) with 3 values, expected 4"),
+])
+def test_bridge_rejects_a_malformed_frame_from_the_device(tmp_path, ros_env, answer, needle):
+    """A broken device (this test) answers the bridge's HELLO with a bad frame: the bridge exits, saying why."""
+    server = L.listener("tcp")
+    params = tmp_path / "bridge-params.yaml"
+    from pdtm_ros.config import load_config
+
+    cfg = load_config(_config(tmp_path, link="tcp", port=server.getsockname()[1])).with_overrides(record=False)
+    params.write_text(cfg.to_params_yaml())
+    proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.nodes.hardware_bridge", "--ros-args", "--params-file",
+                             str(params)], cwd=ROOT, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    try:
+        server.settimeout(60)
+        conn, _ = server.accept()
+        with conn:
+            hello = conn.recv(65536)
+            assert L.decode(hello).type == L.MsgType.HELLO
+            conn.sendall(answer)
+            output, _ = proc.communicate(timeout=60)
+    finally:
+        server.close()
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 3, output
+    assert needle in output and "link to the device at tcp://127.0.0.1" in output, output
+
+
+def test_link_types_table_is_the_code():
+    rows = doc_table("link:types")
+    assert [(int(r["code"]), r["type"]) for r in rows] == [(t.value, t.name) for t in L.MsgType]
+    report = next(r for r in rows if r["type"] == "REPORT")["values"]
+    assert [f.strip() for f in report.split(",")] == list(L.REPORT_FIELDS)
+    assert L.HEADER.size == 24 and L.HEADER.format == "<4sBBHqq"
+
+
+def test_bridge_keeps_the_lab_side_of_the_contract(tmp_path, ros_env):
+    """The bridge, linked to a device and waiting for the controllers, has the lab's topics of the table."""
+    from pdtm_ros.config import load_config
+
+    dev, port, dev_params = _device(tmp_path, "tcp")
+    cfg = load_config(str(_params(tmp_path, "sim")))
+    cfg.sections["hardware_bridge"].update(port=port, floors=2)
+    params = tmp_path / "bridge-params.yaml"
+    params.write_text(cfg.to_params_yaml())
+    log = open(tmp_path / "hardware_bridge.log", "wb")
+    bridge = subprocess.Popen([sys.executable, "-m", "pdtm_ros.nodes.hardware_bridge", "--ros-args",
+                               "--params-file", str(params)], cwd=ROOT, env=ros_env, stdout=log,
+                              stderr=subprocess.STDOUT)
+    log.close()
+    procs = {"hardware_bridge": bridge, "lab_device": dev}
+    try:
+        graph = _graph(ros_env, ["hardware_bridge"])
+        assert bridge.poll() is None, (tmp_path / "hardware_bridge.log").read_text()
+    finally:
+        _stop_nodes(procs)
+    check_node_against_table("hardware_bridge", "lab", graph["hardware_bridge"], "sim", optional_ok=True)
+    assert "2 floors" in (tmp_path / "hardware_bridge.log").read_text()

@@ -1,0 +1,347 @@
+"""The hardware contract (docs/hardware.md): what the PDTC and AC nodes need from a lab, and nothing more.
+
+* imports: neither controller loads any module of the emulated plant, by an AST scan of every module it
+  imports inside pdtm_ros (at import time), and in a process that runs both on a DAQ sample;
+* topics: started as processes, each controller publishes and subscribes exactly the doc's table (types,
+  reliability, durability), offers only the standard parameter services and calls none;
+* the doc's QoS and parameter tables are the code's.
+"""
+import ast
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import CONFIG, ROOT
+
+pytestmark = pytest.mark.filterwarnings("ignore:module 'sre_:DeprecationWarning")
+
+DOC = ROOT / "docs" / "hardware.md"
+PACKAGE = ROOT / "pdtm_ros"
+CONTROLLERS = ("pdtc", "actuator_controller")
+# the emulated plant: what a lab replaces
+PLANT = {"pdtm_ros.nodes.building", "pdtm_ros.nodes.hydraulic_actuators", "pdtm_ros.core.building",
+         "pdtm_ros.core.actuator", "pdtm_ros.core.hysteresis", "pdtm_ros.core.instruments",
+         "pdtm_ros.core.psd_test", "pdtm_ros.core.loop_design"}
+ROS_OWN = {"/rosout", "/parameter_events"}  # every ROS 2 node's
+PARAM_SERVICES = {"describe_parameters", "get_parameter_types", "get_parameters", "get_type_description",
+                  "list_parameters", "set_parameters", "set_parameters_atomically"}
+
+
+# --------------------------------------------------------------------------- the doc's tables
+
+def doc_table(marker: str) -> list[dict[str, str]]:
+    """Rows of the markdown table between <!-- marker --> and <!-- /marker --> (backticks stripped)."""
+    text = DOC.read_text()
+    m = re.search(rf"<!-- {re.escape(marker)} -->\n(.*?)\n<!-- /{re.escape(marker)} -->", text, re.S)
+    assert m, f"{DOC}: no table marked {marker}"
+    lines = [ln.strip() for ln in m.group(1).strip().splitlines()]
+    cells = [[c.strip().replace("`", "") for c in re.split(r"(?<!\\)\|", ln.strip("|"))] for ln in lines]
+    head, rows = cells[0], cells[2:]
+    assert all(set(c) <= set("-: ") for c in cells[1]), "second line of a table is its rule"
+    return [dict(zip(head, r)) for r in rows]
+
+
+def roles(cell: str) -> set[str]:
+    """'sub, pub?' -> {'sub', 'pub?'}; '–' -> {}."""
+    return {r.strip() for r in cell.split(",") if r.strip() not in ("–", "-", "")}
+
+
+def topic_rows() -> dict[str, dict[str, str]]:
+    return {r["topic"]: r for r in doc_table("contract:topics")}
+
+
+def qos_profiles() -> dict[str, dict[str, str]]:
+    return {r["profile"]: r for r in doc_table("contract:qos")}
+
+
+def profile_name(cell: str, writer: bool, clock: str) -> str:
+    """The profile a topic's writer (or reader) uses: 'latched / step' -> latched or step."""
+    parts = [p.strip() for p in cell.split("/")]
+    name = parts[0] if writer or len(parts) == 1 else parts[1]
+    return f"servo ({clock} clock)" if name == "servo" else name
+
+
+# --------------------------------------------------------------------------- imports
+
+def _module_file(name: str) -> Path | None:
+    rel = Path(*name.split("."))
+    for cand in (ROOT / rel.with_suffix(".py"), ROOT / rel / "__init__.py"):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def _is_type_checking(test: ast.expr) -> bool:
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or \
+        (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+
+
+def _import_time_nodes(body):
+    """Statements executed when the module is imported: not function bodies, not `if TYPE_CHECKING:`."""
+    for node in body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        if isinstance(node, ast.If) and _is_type_checking(node.test):
+            yield from _import_time_nodes(node.orelse)
+            continue
+        yield node
+        for field in ("body", "orelse", "finalbody"):  # if / try / with / for / class bodies run too
+            yield from _import_time_nodes(getattr(node, field, None) or [])
+        for handler in getattr(node, "handlers", None) or []:
+            yield from _import_time_nodes(handler.body)
+
+
+def imports_of(name: str) -> set[str]:
+    """pdtm_ros modules that importing ``name`` executes an import of (its packages included)."""
+    path = _module_file(name)
+    tree = ast.parse(path.read_text())
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = set()
+    for node in _import_time_nodes(tree.body):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                parts = parts[: len(parts) - (node.level - 1)]
+                base = ".".join(parts + ([node.module] if node.module else []))
+            found.add(base)
+            found |= {f"{base}.{a.name}" for a in node.names if _module_file(f"{base}.{a.name}")}
+    out = set()
+    for mod in found:
+        if not mod.startswith("pdtm_ros"):
+            continue
+        parts = mod.split(".")
+        out |= {".".join(parts[:i]) for i in range(1, len(parts) + 1) if _module_file(".".join(parts[:i]))}
+    return out
+
+
+def import_closure(name: str) -> set[str]:
+    seen, todo = set(), [name]
+    while todo:
+        mod = todo.pop()
+        if mod in seen:
+            continue
+        seen.add(mod)
+        todo.extend(imports_of(mod) - seen)
+    return seen
+
+
+@pytest.mark.parametrize("node", CONTROLLERS)
+def test_controllers_import_nothing_of_the_plant(node):
+    closure = import_closure(f"pdtm_ros.nodes.{node}")
+    assert "pdtm_ros.assembly" in closure and "pdtm_ros.core.controller" in closure  # the scan follows imports
+    assert not closure & PLANT, f"{node} imports the emulated plant: {sorted(closure & PLANT)}"
+
+
+def test_the_scan_sees_a_plant_import():
+    """The same scan finds the plant where it is imported (so the test above can fail)."""
+    assert "pdtm_ros.core.building" in import_closure("pdtm_ros.nodes.building")
+    assert {"pdtm_ros.core.actuator", "pdtm_ros.core.hysteresis"} <= import_closure("pdtm_ros.core.psd_test")
+
+
+RUN_BOTH = r"""
+import json, sys, time
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from sensor_msgs.msg import JointState
+from pdtm_ros.nodes.actuator_controller import ActuatorControllerNode
+from pdtm_ros.nodes.common import T_CURRENT, T_DAQ, joint_state, servo_qos, floor_names, TickClock
+from pdtm_ros.nodes.pdtc import PdtcNode
+
+rclpy.init(args=["--ros-args", "--params-file", sys.argv[1]])
+pdtc, ac = PdtcNode(), ActuatorControllerNode()
+lab = rclpy.create_node("contract_lab")
+qos = servo_qos(True)
+daq = lab.create_publisher(JointState, T_DAQ, qos)
+currents = []
+lab.create_subscription(JointState, T_CURRENT, currents.append, qos)
+ex = SingleThreadedExecutor()
+for n in (pdtc, ac, lab):
+    ex.add_node(n)
+deadline = time.monotonic() + 30
+while daq.get_subscription_count() < 2 or ac.pub.get_subscription_count() < 1:
+    ex.spin_once(timeout_sec=0.05)
+    assert time.monotonic() < deadline, "the controllers never matched the lab's DAQ writer"
+daq.publish(joint_state(floor_names(2), TickClock(1024.0).stamp(0), position=[0.0, 0.0], effort=[0.0, 0.0]))
+while not currents and time.monotonic() < deadline:
+    ex.spin_once(timeout_sec=0.05)
+print(json.dumps({"modules": sorted(m for m in sys.modules if m.startswith("pdtm_ros")),
+                  "currents": [list(m.effort) for m in currents], "stamp": [currents[0].header.stamp.sec,
+                  currents[0].header.stamp.nanosec] if currents else None, "steps": pdtc.steps}))
+"""
+
+
+def _params(tmp_path, clock: str) -> Path:
+    from pdtm_ros.config import load_config
+
+    cfg = load_config(CONFIG).with_overrides(clock_mode=clock, ac_mode="realistic", record=False,
+                                             peer_timeout=60.0)
+    path = tmp_path / f"params-{clock}.yaml"
+    path.write_text(cfg.to_params_yaml())
+    return path
+
+
+def test_controllers_run_on_the_contract_alone(tmp_path, ros_env):
+    """Both controllers in one process, a DAQ sample in: a valve current out, and not one plant module loaded."""
+    proc = subprocess.run([sys.executable, "-c", RUN_BOTH, str(_params(tmp_path, "sim"))], env=ros_env, cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert len(out["currents"]) == 1 and len(out["currents"][0]) == 2, out
+    assert out["stamp"] == [0, 0]  # the current answers DAQ sample 0
+    assert "pdtm_ros.core.controller" in out["modules"] and "pdtm_ros.core.integrators" in out["modules"]
+    loaded = set(out["modules"]) & PLANT
+    assert not loaded, f"running the controllers loaded the plant's {sorted(loaded)}"
+
+
+# --------------------------------------------------------------------------- topics, via the graph API
+
+def _graph(ros_env, names, timeout=60.0):
+    """{node: (publishers, subscribers, services, clients, {(topic, 'pub'|'sub'): (reliability, durability)})}
+    once the nodes' endpoints have stopped changing."""
+    import rclpy
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(ros_env["ROS_DOMAIN_ID"]))
+    try:
+        probe = rclpy.create_node("contract_probe", context=ctx, start_parameter_services=False)
+        deadline = time.monotonic() + timeout
+        last = None
+        while time.monotonic() < deadline:
+            time.sleep(1.0)
+            present = {n for n, _ns in probe.get_node_names_and_namespaces()}
+            if not set(names) <= present:
+                continue
+            snap = {}
+            for n in names:
+                pubs = {t: tuple(ty) for t, ty in probe.get_publisher_names_and_types_by_node(n, "/")}
+                subs = {t: tuple(ty) for t, ty in probe.get_subscriber_names_and_types_by_node(n, "/")}
+                srvs = {s for s, _ in probe.get_service_names_and_types_by_node(n, "/")}
+                clients = {s for s, _ in probe.get_client_names_and_types_by_node(n, "/")}
+                qos = {}
+                for t in pubs:
+                    for info in probe.get_publishers_info_by_topic(t):
+                        if info.node_name == n:
+                            qos[(t, "pub")] = (info.qos_profile.reliability, info.qos_profile.durability)
+                for t in subs:
+                    for info in probe.get_subscriptions_info_by_topic(t):
+                        if info.node_name == n:
+                            qos[(t, "sub")] = (info.qos_profile.reliability, info.qos_profile.durability)
+                snap[n] = (pubs, subs, srvs, clients, qos)
+            if snap == last and all(len(s[4]) == len(s[0]) + len(s[1]) for s in snap.values()):
+                return snap
+            last = snap
+        raise AssertionError(f"the graph of {names} did not settle within {timeout:.0f} s: {last}")
+    finally:
+        ctx.try_shutdown()
+
+
+def _start_nodes(names, params, env, tmp_path):
+    procs = {}
+    for n in names:
+        log = open(tmp_path / f"{n}.log", "wb")
+        procs[n] = subprocess.Popen([sys.executable, "-m", f"pdtm_ros.nodes.{n}", "--ros-args", "--params-file",
+                                     str(params)], env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        log.close()
+    return procs
+
+
+def _stop_nodes(procs):
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in procs.values():
+        try:
+            p.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def _qos_enums(profile: dict[str, str]):
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    return (ReliabilityPolicy[profile["reliability"].upper()], DurabilityPolicy[profile["durability"].upper()])
+
+
+def check_node_against_table(node: str, column: str, graph_entry, clock: str, optional_ok: bool) -> None:
+    """The node's topics are the table's rows with ``column`` pub / sub (types and QoS too); with
+    ``optional_ok`` the rows marked pub? / sub? may be there or not."""
+    rows, profiles = topic_rows(), qos_profiles()
+    pubs, subs, _srvs, _clients, qos = graph_entry
+    for kind, have in (("pub", pubs), ("sub", subs)):
+        want = {t for t, r in rows.items() if kind in roles(r[column])}
+        maybe = {t for t, r in rows.items() if f"{kind}?" in roles(r[column])} if optional_ok else set()
+        got = set(have) - ROS_OWN
+        assert want <= got <= want | maybe, (f"{node} {kind}: the graph has {sorted(got)}, docs/hardware.md "
+                                             f"lists {sorted(want)}" + (f" (+ optional {sorted(maybe)})" if maybe else ""))
+        for t in got:
+            assert have[t] == (rows[t]["type"],), f"{node} {kind} {t}: type {have[t]}, the doc says {rows[t]['type']}"
+            profile = profiles[profile_name(rows[t]["QoS"], kind == "pub", clock)]
+            assert qos[(t, kind)] == _qos_enums(profile), f"{node} {kind} {t}: QoS {qos[(t, kind)]} vs {profile}"
+
+
+@pytest.mark.parametrize("clock", ["sim", "real"])
+def test_controllers_topics_are_the_table(tmp_path, ros_env, clock):
+    procs = _start_nodes(CONTROLLERS, _params(tmp_path, clock), ros_env, tmp_path)
+    try:
+        graph = _graph(ros_env, CONTROLLERS)
+        for n, p in procs.items():
+            assert p.poll() is None, f"{n} exited ({p.returncode}):\n{(tmp_path / f'{n}.log').read_text()}"
+    finally:
+        _stop_nodes(procs)
+    for node in CONTROLLERS:
+        check_node_against_table(node, node, graph[node], clock, optional_ok=False)
+        _pubs, _subs, srvs, clients, _qos = graph[node]
+        assert srvs == {f"/{node}/{s}" for s in PARAM_SERVICES}, srvs
+        assert not clients, f"{node} calls services: {clients}"
+
+
+def test_every_rig_topic_of_the_controllers_is_in_the_table():
+    """The table covers what the code's topic map gives the controllers and the lab."""
+    from pdtm_ros.config import load_config
+    from pdtm_ros.nodes.common import rig_topics
+
+    cfg = load_config(CONFIG).with_overrides(clock_mode="sim", ac_mode="realistic")
+    rows = topic_rows()
+    internal = {"/actuators/force", "/building/position"}  # between the emulated plant's own nodes
+    for topic, (msgtype, _qos) in rig_topics(cfg).items():
+        if topic in internal:
+            assert topic not in rows
+            continue
+        assert topic in rows and rows[topic]["type"] == msgtype, topic
+
+
+# --------------------------------------------------------------------------- QoS and parameters vs the code
+
+def test_qos_table_is_the_code():
+    from rclpy.qos import HistoryPolicy
+
+    from pdtm_ros.nodes.common import LATCHED_QOS, STEP_QOS, servo_qos
+
+    code = {"servo (sim clock)": servo_qos(True), "servo (real clock)": servo_qos(False), "step": STEP_QOS,
+            "latched": LATCHED_QOS}
+    profiles = qos_profiles()
+    assert set(profiles) == set(code)
+    for name, q in code.items():
+        row = profiles[name]
+        assert (q.reliability, q.durability) == _qos_enums(row), name
+        assert q.history == HistoryPolicy[row["history"].upper()], name
+        if q.history == HistoryPolicy.KEEP_LAST:
+            assert str(q.depth) == row["depth"], name
+
+
+def test_parameter_table_is_the_schema():
+    from pdtm_ros.config import SCHEMA, SHARED
+
+    doc = {(r["section"], r["key"]) for r in doc_table("contract:parameters")}
+    code = {(sec, key) for sec in (SHARED, *CONTROLLERS) for key in SCHEMA[sec]}
+    assert doc == code, f"only in the doc: {sorted(doc - code)}; only in the schema: {sorted(code - doc)}"
