@@ -61,3 +61,8 @@ building:
 recorder:
   ros__parameters: {}
     # topics: [/daq/measurement]    # a list to record only some topics; left out = every rig topic
+hardware_bridge:
+  ros__parameters:
+    link: tcp                      # tcp | udp: the link to a lab device (pdtm rig --plant bridge, docs/hardware.md)
+    host: 127.0.0.1                # the device's address
+    port: 0                        # the device's port (pdtm rig --plant bridge sets it)
