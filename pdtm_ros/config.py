@@ -111,6 +111,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "resend_timeout": (_F, "pos", 0.02),
         "link_timeout": (_F, "pos", 10.0),
         "drop_every": (_I, "nonneg", 0),
+        "current_lag_ticks": (_I, "nonneg", 2),
     },
 }
 

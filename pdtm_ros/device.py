@@ -17,7 +17,9 @@ the plant from tick k+1 to k+2 and is answered by DAQ sample k+2.  A CURRENT
 that comes again (a UDP resend) is answered again from a cache, never applied
 twice.  Real clock: after START the device samples and steps on its own
 servo-rate deadlines (never skipping, late ticks counted), holding the newest
-current it has (zero-order hold), and sends every DAQ sample unasked.
+current it has (zero-order hold), and sends every DAQ sample unasked; it waits
+(counted) rather than run more than ``current_lag_ticks`` ahead of the newest
+current, so it never runs open-loop through a stall of the controllers.
 """
 from __future__ import annotations
 
@@ -86,11 +88,12 @@ class Device:
         self.rejected = 0
         self.resent = 0
         self.late = 0
+        self.waits = 0  # real clock: ticks that waited for a fresh current
         self.stopping = False  # set by SIGINT / SIGTERM
 
     def report(self) -> list[float]:
         acts = self.plant.loop.actuators
-        return [self.plant.ticks, acts.saturated_ticks, acts.stroke_exceeded, self.late, self.rejected,
+        return [self.plant.ticks, acts.saturated_ticks, acts.stroke_exceeded, self.late, self.waits, self.rejected,
                 self.resent, self.link.dropped]
 
     def next_frame(self, timeout: float | None):
@@ -178,39 +181,56 @@ class Device:
 
     # -- real clock: the device's own servo-rate deadlines ---------------------------------------
     def realtime(self) -> int:
+        """Tick k at ``t0 + k h``: advance with the newest current held, sample, send DAQ k.  The emulated
+        plant never runs open-loop through a stall of the controllers: a tick whose newest current answers
+        a sample more than ``current_lag_ticks`` older than the last one sent waits for a fresher current
+        (counted), so the lab time then runs slower than the wall clock."""
         plant, link = self.plant, self.link
         h = 1.0 / self.rate
-        u = np.zeros(self.n)
-        u_tick = -1
+        lag_max = self.cfg.sections["hardware_bridge"]["current_lag_ticks"]
+        self.u, self.u_tick = np.zeros(self.n), -1
         t0 = time.monotonic()
         k = 0
         last = t0
+        waiting = False
         while not self.stopping:
             now = time.monotonic()
             due = t0 + k * h
             if now >= due:
-                if k > 0:
-                    plant.step(u)
-                link.send(MsgType.DAQ, k, u_tick, plant.sample())
-                if now - due > h:
-                    self.late += 1
-                k += 1
-                continue
-            frame = self.next_frame(due - now)
+                stale = lag_max and k > 0 and (k - 1) - self.u_tick > lag_max
+                if not stale:
+                    waiting = False
+                    if k > 0:
+                        plant.step(self.u)
+                    link.send(MsgType.DAQ, k, self.u_tick, plant.sample())
+                    if now - due > h:
+                        self.late += 1
+                    k += 1
+                    continue
+                if not waiting:
+                    self.waits += 1
+                    waiting = True
+            frame = self.next_frame(max(due - now, 0.0) if not waiting else 0.05)
             if frame is None:
-                if now - last > self.link_timeout:
+                if time.monotonic() - last > self.link_timeout:
                     raise LinkError(f"no frame from the bridge for {self.link_timeout:g} s (tick {k})")
                 continue
             last = time.monotonic()
-            if frame.type == MsgType.CURRENT:
-                if frame.tick >= u_tick:
-                    u = expect_values(frame, self.n, "one valve current per floor, A").copy()
-                    u_tick = frame.tick
-            elif frame.type == MsgType.STOP:
+            if self.take_realtime(frame, k):
                 return self.stop()
-            elif frame.type not in (MsgType.START, MsgType.HELLO):
-                raise LinkError(f"{frame.type.name} frame at tick {k}")
         return 0
+
+    def take_realtime(self, frame, k: int) -> bool:
+        """Real clock: a frame from the bridge; True if it is STOP."""
+        if frame.type == MsgType.CURRENT:
+            if frame.tick >= self.u_tick:
+                self.u = expect_values(frame, self.n, "one valve current per floor, A").copy()
+                self.u_tick = frame.tick
+        elif frame.type == MsgType.STOP:
+            return True
+        elif frame.type not in (MsgType.START, MsgType.HELLO):
+            raise LinkError(f"{frame.type.name} frame at tick {k}")
+        return False
 
 
 def main(argv=None) -> int:

@@ -40,7 +40,8 @@ LINKS = ("tcp", "udp")
 CLOCKS = ("sim", "real")  # clock mode as sent in HELLO / WELCOME: its index
 # the device's final figures (REPORT payload, in this order)
 REPORT_FIELDS = ("servo ticks", "valve saturated ticks", "stroke exceeded ticks", "late ticks",
-                 "frames rejected", "replies resent", "datagrams dropped")
+                 "waits for a current", "frames rejected", "replies resent", "datagrams dropped")
+UDP_BUFFER = 1 << 20  # bytes of socket buffer asked for a UDP end (a burst after a stall must fit)
 
 
 class MsgType(IntEnum):
@@ -137,6 +138,9 @@ class Link:
         self._buf = bytearray()
         if self.stream:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        else:  # the kernel caps these at net.core.rmem_max / wmem_max
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_BUFFER)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, UDP_BUFFER)
 
     def send(self, kind: MsgType, tick: int = 0, ack: int = -1, values=()) -> None:
         self.send_bytes(encode(kind, tick, ack, values))

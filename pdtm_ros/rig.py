@@ -413,7 +413,7 @@ def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, repo
             result["bridge"] = {"link": bridge.get("link"), **{
                 key.replace(" ", "_"): float(bridge[key]) for key in
                 ("round trip p50 s", "round trip p99 s", "round trips", "resends", "frames rejected",
-                 "device late ticks") if key in bridge}}
+                 "device late ticks", "device waits for a current") if key in bridge}}
     if result["status"] == "completed" and meta.get("pdtm.status") != "completed":
         result["status"] = "aborted"
     if np.isnan(result["peak_displacement"]).any():

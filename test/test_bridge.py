@@ -4,6 +4,7 @@ Sim-clock runs through the link must equal the reference run (and so the all-ROS
 a device that dies stops the rig and is named; malformed frames are rejected with a clear message on both
 ends; the bridge keeps the lab's side of the contract table.
 """
+import contextlib
 import json
 import os
 import signal
@@ -141,8 +142,9 @@ def test_frame_round_trip_and_rejections():
         L.expect_values(L.decode(good), 3, "one valve current per floor")
 
 
+@contextlib.contextmanager
 def _device(tmp_path, kind):
-    """A lab_device process serving a socket bound here (as pdtm rig does)."""
+    """A lab_device process serving a socket bound here (as pdtm rig does): (process, port); killed at exit."""
     sock = L.listener(kind)
     params = tmp_path / "device.yaml"
     params.write_text(open(_config(tmp_path, link=kind)).read())
@@ -153,40 +155,35 @@ def _device(tmp_path, kind):
     log.close()
     port = sock.getsockname()[1]
     sock.close()
-    return proc, port, params
-
-
-def test_device_rejects_a_malformed_frame_over_tcp(tmp_path):
-    proc, port, _ = _device(tmp_path, "tcp")
     try:
-        with socket.create_connection(("127.0.0.1", port), timeout=30) as s:
-            s.sendall(b"XXXX" + L.encode(L.MsgType.HELLO, values=(1024.0, 0, 0))[4:])
-            code = proc.wait(timeout=60)
+        yield proc, port
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait()
+
+
+def test_device_rejects_a_malformed_frame_over_tcp(tmp_path):
+    with _device(tmp_path, "tcp") as (proc, port), socket.create_connection(("127.0.0.1", port), timeout=30) as s:
+        s.sendall(b"XXXX" + L.encode(L.MsgType.HELLO, values=(1024.0, 0, 0))[4:])
+        code = proc.wait(timeout=60)
     log = (tmp_path / "device-tcp.log").read_text()
     assert code == 1, log
     assert "lab_device: error: frame from the bridge rejected: bad magic b'XXXX'" in log, log
 
 
 def test_device_drops_a_malformed_datagram_and_goes_on(tmp_path):
-    proc, port, _ = _device(tmp_path, "udp")
-    try:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            s.settimeout(60)
-            peer = ("127.0.0.1", port)
-            s.sendto(L.encode(L.MsgType.HELLO, values=(1024.0, 0, 0))[:-8], peer)  # one value short
-            s.sendto(L.encode(L.MsgType.HELLO, values=(1024.0, 0, 0)), peer)
-            welcome = L.decode(s.recv(65536))
-            assert welcome.type == L.MsgType.WELCOME and welcome.values.tolist() == [1024.0, 0.0, 2.0, 1.0]
-            s.sendto(L.encode(L.MsgType.STOP), peer)
-            report = dict(zip(L.REPORT_FIELDS, L.decode(s.recv(65536)).values))
+    with _device(tmp_path, "udp") as (proc, port), socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        s.settimeout(60)
+        peer = ("127.0.0.1", port)
+        s.sendto(L.encode(L.MsgType.HELLO, values=(1024.0, 0, 0))[:-8], peer)  # one value short
+        s.sendto(L.encode(L.MsgType.HELLO, values=(1024.0, 0, 0)), peer)
+        welcome = L.decode(s.recv(65536))
+        assert welcome.type == L.MsgType.WELCOME and welcome.values.tolist() == [1024.0, 0.0, 2.0, 1.0]
+        s.sendto(L.encode(L.MsgType.STOP), peer)
+        report = dict(zip(L.REPORT_FIELDS, L.decode(s.recv(65536)).values))
         code = proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
     log = (tmp_path / "device-udp.log").read_text()
     assert code == 0, log
     assert report["frames rejected"] == 1, report
@@ -237,21 +234,23 @@ def test_bridge_keeps_the_lab_side_of_the_contract(tmp_path, ros_env):
     """The bridge, linked to a device and waiting for the controllers, has the lab's topics of the table."""
     from pdtm_ros.config import load_config
 
-    dev, port, dev_params = _device(tmp_path, "tcp")
     cfg = load_config(str(_params(tmp_path, "sim")))
-    cfg.sections["hardware_bridge"].update(port=port, floors=2)
-    params = tmp_path / "bridge-params.yaml"
-    params.write_text(cfg.to_params_yaml())
-    log = open(tmp_path / "hardware_bridge.log", "wb")
-    bridge = subprocess.Popen([sys.executable, "-m", "pdtm_ros.nodes.hardware_bridge", "--ros-args",
-                               "--params-file", str(params)], cwd=ROOT, env=ros_env, stdout=log,
-                              stderr=subprocess.STDOUT)
-    log.close()
-    procs = {"hardware_bridge": bridge, "lab_device": dev}
-    try:
-        graph = _graph(ros_env, ["hardware_bridge"])
-        assert bridge.poll() is None, (tmp_path / "hardware_bridge.log").read_text()
-    finally:
-        _stop_nodes(procs)
+    with _device(tmp_path, "tcp") as (dev, port):
+        cfg.sections["hardware_bridge"].update(port=port, floors=2)
+        params = tmp_path / "bridge-params.yaml"
+        params.write_text(cfg.to_params_yaml())
+        log = open(tmp_path / "hardware_bridge.log", "wb")
+        bridge = subprocess.Popen([sys.executable, "-m", "pdtm_ros.nodes.hardware_bridge", "--ros-args",
+                                   "--params-file", str(params)], cwd=ROOT, env=ros_env, stdout=log,
+                                  stderr=subprocess.STDOUT)
+        log.close()
+        try:
+            graph = _graph(ros_env, {"hardware_bridge": "lab"})
+            deadline = time.monotonic() + 60  # and the link's handshake is done: it waits for the controllers
+            while "2 floors" not in (tmp_path / "hardware_bridge.log").read_text() and time.monotonic() < deadline:
+                assert bridge.poll() is None, (tmp_path / "hardware_bridge.log").read_text()
+                time.sleep(0.2)
+        finally:
+            _stop_nodes({"hardware_bridge": bridge, "lab_device": dev})
     check_node_against_table("hardware_bridge", "lab", graph["hardware_bridge"], "sim", optional_ok=True)
     assert "2 floors" in (tmp_path / "hardware_bridge.log").read_text()

@@ -204,9 +204,11 @@ def test_controllers_run_on_the_contract_alone(tmp_path, ros_env):
 
 # --------------------------------------------------------------------------- topics, via the graph API
 
-def _graph(ros_env, names, timeout=60.0):
+def _graph(ros_env, columns: dict[str, str], timeout=60.0):
     """{node: (publishers, subscribers, services, clients, {(topic, 'pub'|'sub'): (reliability, durability)})}
-    once the nodes' endpoints have stopped changing."""
+    once each node has the endpoints its column of the doc's table requires (a node creates them over its
+    start-up, which takes seconds) and they stay the same for a second."""
+    names = list(columns)
     import rclpy
 
     ctx = rclpy.Context()
@@ -236,12 +238,22 @@ def _graph(ros_env, names, timeout=60.0):
                         if info.node_name == n:
                             qos[(t, "sub")] = (info.qos_profile.reliability, info.qos_profile.durability)
                 snap[n] = (pubs, subs, srvs, clients, qos)
-            if snap == last and all(len(s[4]) == len(s[0]) + len(s[1]) for s in snap.values()):
+            if snap == last and all(len(s[4]) == len(s[0]) + len(s[1]) and _has_required(s, columns[n])
+                                    for n, s in snap.items()):
                 return snap
             last = snap
         raise AssertionError(f"the graph of {names} did not settle within {timeout:.0f} s: {last}")
     finally:
         ctx.try_shutdown()
+
+
+def _required(column: str, kind: str) -> set[str]:
+    return {t for t, r in topic_rows().items() if kind in roles(r[column])}
+
+
+def _has_required(entry, column: str) -> bool:
+    pubs, subs = entry[0], entry[1]
+    return _required(column, "pub") <= set(pubs) and _required(column, "sub") <= set(subs)
 
 
 def _start_nodes(names, params, env, tmp_path):
@@ -278,7 +290,7 @@ def check_node_against_table(node: str, column: str, graph_entry, clock: str, op
     rows, profiles = topic_rows(), qos_profiles()
     pubs, subs, _srvs, _clients, qos = graph_entry
     for kind, have in (("pub", pubs), ("sub", subs)):
-        want = {t for t, r in rows.items() if kind in roles(r[column])}
+        want = _required(column, kind)
         maybe = {t for t, r in rows.items() if f"{kind}?" in roles(r[column])} if optional_ok else set()
         got = set(have) - ROS_OWN
         assert want <= got <= want | maybe, (f"{node} {kind}: the graph has {sorted(got)}, docs/hardware.md "
@@ -293,7 +305,7 @@ def check_node_against_table(node: str, column: str, graph_entry, clock: str, op
 def test_controllers_topics_are_the_table(tmp_path, ros_env, clock):
     procs = _start_nodes(CONTROLLERS, _params(tmp_path, clock), ros_env, tmp_path)
     try:
-        graph = _graph(ros_env, CONTROLLERS)
+        graph = _graph(ros_env, {n: n for n in CONTROLLERS})
         for n, p in procs.items():
             assert p.poll() is None, f"{n} exited ({p.returncode}):\n{(tmp_path / f'{n}.log').read_text()}"
     finally:
