@@ -39,16 +39,26 @@ from .link import (CLOCKS, REPORT_FIELDS, FrameError, Link, LinkError, MsgType, 
 
 
 class DevicePlant:
-    """Actuators + specimen + instruments of the lab, advanced tick by tick (SI units)."""
+    """Actuators + specimen + instruments of the lab, advanced tick by tick (SI units), with the fault
+    plan's sensor and actuator faults (``/**.fault_plan``) applied as the emulated plant's nodes do."""
 
     def __init__(self, cfg: LabConfig):
         from .core.building import SpecimenDynamics
+        from .core.faults import ActuatorFaults, FaultPlan, FaultPlanError, SensorFaults
         from .core.psd_test import ServoLoop
 
-        h = 1.0 / cfg.shared["servo_rate_hz"]
+        self.h = h = 1.0 / cfg.shared["servo_rate_hz"]
         self.loop = ServoLoop(SpecimenDynamics(assembly.make_building(cfg), h), assembly.make_actuators(cfg),
                               None, assembly.make_instruments(cfg))
         self.n = self.loop.specimen.x.shape[0]
+        plan = FaultPlan([])
+        if cfg.shared["fault_plan"]:
+            try:
+                plan = FaultPlan.load(cfg.shared["fault_plan"], self.n, real_clock=cfg.shared["clock_mode"] == "real")
+            except FaultPlanError as exc:
+                raise ConfigError(str(exc)) from None
+        self.sensor_faults = SensorFaults(plan, h)
+        self.actuator_faults = ActuatorFaults(plan, self.loop.actuators.p)
         self.payload = np.empty(5 * self.n)
         self.ticks = 0
 
@@ -63,6 +73,8 @@ class DevicePlant:
         as one DAQ payload (reused: send it before the next call)."""
         sp, n = self.loop.specimen, self.n
         x_m, f_m = self.loop.instruments.read(sp.x, self.loop.actuators.force)
+        if self.sensor_faults:
+            self.sensor_faults.apply(self.ticks * self.h, x_m, f_m)
         out = self.payload
         out[:n], out[n:2 * n] = x_m, f_m
         out[2 * n:3 * n], out[3 * n:4 * n], out[4 * n:] = sp.x, sp.v, sp.restoring
@@ -70,6 +82,8 @@ class DevicePlant:
 
     def step(self, u: np.ndarray) -> None:
         """Steps 3-5: one servo tick with the valve currents u (A) held."""
+        if self.actuator_faults:
+            self.actuator_faults.apply(self.ticks * self.h)
         self.loop.plant_step(u)
         self.ticks += 1
 
@@ -77,13 +91,11 @@ class DevicePlant:
 class Device:
     """One bridge session over ``link``: handshake, then the sim lockstep or the real-time loop."""
 
-    def __init__(self, cfg: LabConfig, link: Link, log=print):
-        self.cfg, self.link, self.log = cfg, link, log
+    def __init__(self, cfg: LabConfig, link: Link, plant: DevicePlant, log=print):
+        self.cfg, self.link, self.plant, self.log = cfg, link, plant, log
         self.rate = cfg.shared["servo_rate_hz"]
         self.clock = cfg.shared["clock_mode"]
         self.link_timeout = cfg.sections["hardware_bridge"]["link_timeout"]
-        self.plant = DevicePlant(cfg)
-        self.plant.warm_up()
         self.n = self.plant.n
         self.rejected = 0
         self.resent = 0
@@ -257,6 +269,8 @@ def main(argv=None) -> int:
                 raise ConfigError(f"{args.params_file}: hardware_bridge.port: 0; give the port to listen on "
                                   "(--port P or hardware_bridge.port)")
             sock = listener(kind, args.host, port)
+        plant = DevicePlant(cfg)
+        plant.warm_up()
     except (ConfigError, OSError) as exc:
         print(f"lab_device: error: {exc}", file=sys.stderr)
         return 2
@@ -279,7 +293,7 @@ def main(argv=None) -> int:
             link = accept(sock, kind, 0.2, drop_every=hb["drop_every"])
         if link is None:
             return 0
-        device = Device(cfg, link, log)
+        device = Device(cfg, link, plant, log)
         device.stopping = bool(stopping)
         code = device.run()
         if stopping:

@@ -353,9 +353,17 @@ def bridge_setup(cfg: LabConfig, link: str | None) -> socket.socket:
     """--plant bridge: bind the lab device's socket on 127.0.0.1 (handed to the device process, so the
     port is known before either end starts), point the bridge at it, and record only the topics that
     exist without the emulated plant."""
+    from .core.faults import FaultPlan, FaultPlanError
     from .link import listener
     from .nodes.common import rig_topics
+    from .nodes.hardware_bridge import refuse_daq_faults
 
+    if cfg.shared["fault_plan"]:
+        try:
+            refuse_daq_faults(FaultPlan.load(cfg.shared["fault_plan"], cfg.n_floors,
+                                             real_clock=cfg.shared["clock_mode"] == "real"))
+        except FaultPlanError as exc:
+            raise ConfigError(str(exc)) from None
     hb = cfg.sections["hardware_bridge"]
     hb["link"] = link or hb["link"]
     if hb["drop_every"] and hb["link"] != "udp":

@@ -80,6 +80,30 @@ def test_sim_rig_through_the_link_equals_the_reference(tmp_path, ros_env, refere
     assert project_processes(str(out)) == []
 
 
+def test_device_applies_the_fault_plan_as_the_ros_plant_does(tmp_path, ros_env):
+    """Sensor and actuator faults: through the bridge the same numbers as through the emulated plant's nodes."""
+    plan = tmp_path / "faults.yaml"
+    plan.write_text(yaml.safe_dump({"seed": 3, "faults": [
+        {"kind": "sensor", "channel": "displacement", "floor": 1, "mode": "bias", "value": 2e-5},
+        {"kind": "sensor", "channel": "force", "floor": 2, "mode": "noise", "value": 500.0, "start": 0.02},
+        {"kind": "actuator", "floor": 1, "mode": "saturation", "value": 1e-4, "start": 0.05}]}))
+    doc = yaml.safe_load(CONFIG.read_text())
+    doc["/**"]["ros__parameters"]["fault_plan"] = str(plan)
+    cfg = tmp_path / "faulty.yaml"
+    cfg.write_text(yaml.safe_dump(doc))
+    runs = {}
+    for plant in ("ros", "bridge"):
+        out = tmp_path / plant
+        proc = pdtm("rig", cfg, "--duration", "0.1", "--plant", plant, "--out", out, "--quiet", "--timeout", 200,
+                    env=ros_env, timeout=240)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        runs[plant] = (history_from_bag(out / "bag", 2, 1024.0), json.loads((out / "result.json").read_text()))
+    (ros, ros_result), (bridge, bridge_result) = runs["ros"], runs["bridge"]
+    for key in KEYS:
+        np.testing.assert_array_equal(getattr(bridge, key), getattr(ros, key), err_msg=key)
+    assert bridge_result["valve_saturated_ticks"] == ros_result["valve_saturated_ticks"] > 0
+
+
 def test_real_clock_rig_through_tcp_completes(tmp_path, ros_env):
     proc, out = _bridge_rig(tmp_path, ros_env, "tcp", clock="real", duration="0.2")
     assert proc.returncode == 0, proc.stdout + proc.stderr

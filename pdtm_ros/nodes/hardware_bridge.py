@@ -17,6 +17,9 @@ from its cache).  Real clock: the device runs its own servo-rate loop and
 sends every sample; a reader thread publishes each as it arrives, stamped
 with this node's clock.  Round trip per tick (current out -> the first DAQ
 sample that reflects it back in) is reported as p50/p99 on /diagnostics.
+Servo messages go out and come in as CDR bytes (:mod:`.wire`).  The fault
+plan's sensor and actuator faults are the device's to apply; topic faults on
+``/daq/measurement`` are refused (use ``drop_every`` on a UDP link instead).
 """
 from __future__ import annotations
 
@@ -25,6 +28,7 @@ import time
 from collections import deque
 
 import numpy as np
+import rclpy.duration
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -33,7 +37,15 @@ from ..config import ConfigError
 from ..link import (CLOCKS, REPORT_FIELDS, FrameError, LinkError, MsgType, connect, encode, expect_values,
                     percentiles)
 from .common import (LATCHED_QOS, T_CLOCK, T_CURRENT, T_DAQ, T_READY, T_TRUE_STATE, LabNode, PeerError,
-                     Stopped, floor_names, joint_state, required_peers, run_node)
+                     Stopped, floor_names, required_peers, run_node)
+from .wire import ClockWire, JointStateWire
+
+
+def refuse_daq_faults(plan) -> None:
+    """ConfigError if a fault plan has a topic fault on the DAQ (the bridge publishes it from the link)."""
+    if any(f.topic == T_DAQ for f in plan.faults):
+        raise ConfigError(f"{plan.source}: a topic fault on {T_DAQ} is not applied through the hardware bridge; "
+                          "use hardware_bridge.drop_every on a UDP link, or --plant ros")
 
 
 class HardwareBridgeNode(LabNode):
@@ -52,7 +64,7 @@ class HardwareBridgeNode(LabNode):
         self.pub_daq = self.create_publisher(JointState, T_DAQ, self.servo_qos)
         self.pub_true = self.create_publisher(JointState, T_TRUE_STATE, self.servo_qos)
         self.pub_clock = self.create_publisher(Clock, T_CLOCK, self.servo_qos) if self.sim else None
-        self.sub = self.create_subscription(JointState, T_CURRENT, self.on_current, self.servo_qos)
+        self.sub = self.create_subscription(JointState, T_CURRENT, self.on_current, self.servo_qos, raw=True)
         self.ready_seen: set[str] = set()
         self.create_subscription(String, T_READY, lambda m: self.ready_seen.add(m.data), LATCHED_QOS)
         self.link = None
@@ -118,6 +130,12 @@ class HardwareBridgeNode(LabNode):
             raise ConfigError(f"hardware_bridge.floors: {p['floors']}, but {where} has {floors:g} floors")
         self.n, self.truth = int(floors), bool(truth)
         self.names = floor_names(self.n)
+        self.daq_wire = JointStateWire(self.names, ("position", "effort"))
+        self.true_wire = JointStateWire(self.names, ("position", "velocity", "effort"))
+        self.current_wire = JointStateWire(self.names, ("effort",))
+        self.clock_wire = ClockWire()
+        self.fault_plan = self._load_fault_plan()  # now that the floor count is known
+        refuse_daq_faults(self.fault_plan)
         self.get_logger().info(f"{where}: {self.n} floors, {rate:g} Hz, {CLOCKS[int(clock)]} clock"
                                + (", sends the true state" if self.truth else ""))
 
@@ -151,21 +169,21 @@ class HardwareBridgeNode(LabNode):
                 self.resends += 1
 
     # -- sim clock: lockstep -----------------------------------------------------------------------
-    def on_current(self, msg: JointState) -> None:
+    def on_current(self, data: bytes) -> None:
+        msg = self.current_wire.decode(data)
         if self.sim:
-            k = self.ticks.tick_of(msg.header.stamp)
+            k = self.ticks.tick_of_ns(msg.stamp_ns)
             if k != self.next_current:
                 self.abort(f"valve current of DAQ sample {k} arrived while sample {self.next_current} was due")
                 return
             try:
-                self.forward(k, np.asarray(msg.effort, dtype=float))
+                self.forward(k, msg.effort)
             except Stopped:
                 pass  # told to stop while waiting for the device: the spin loop ends
             return
-        ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        k = self.stamp_tick.get(ns)
+        k = self.stamp_tick.get(msg.stamp_ns)
         if k is None:
-            return  # a current for a sample older than the map keeps (counted by the device as late)
+            return  # a current for a sample older than the map keeps
         self.sent_at.append((k, time.perf_counter()))
         self.link.send(MsgType.CURRENT, k, -1, msg.effort)
 
@@ -186,21 +204,24 @@ class HardwareBridgeNode(LabNode):
                             ) from None
         if frame.tick != tick:
             raise LinkError(f"the device sent DAQ sample {frame.tick} while {tick} was due")
-        self.publish_sample(tick, self.ticks.stamp(tick), frame)
+        self.publish_sample(self.ticks.stamp_ns(tick), frame, self.send)
 
-    def publish_sample(self, tick: int, stamp, frame) -> None:
-        """DAQ first (the AC and the PDTC wait for it), then the true state and /clock."""
+    def publish_sample(self, stamp_ns: int, frame, send) -> None:
+        """DAQ first (the AC and the PDTC wait for it), then the true state and /clock, with ``send``."""
         n = self.n
         v = expect_values(frame, 5 * n if self.truth else 2 * n, "DAQ: x_meas, f_meas (+ x, v, F(x)) per floor")
-        self.pub_daq.publish(joint_state(self.names, stamp, position=v[:n], effort=v[n:2 * n]))
-        self.count(T_DAQ)
+        send(self.pub_daq, self.daq_wire.encode(stamp_ns, position=v[:n], effort=v[n:2 * n]), T_DAQ)
         if self.truth:
-            self.pub_true.publish(joint_state(self.names, stamp, position=v[2 * n:3 * n], velocity=v[3 * n:4 * n],
-                                              effort=v[4 * n:]))
-            self.count(T_TRUE_STATE)
+            send(self.pub_true, self.true_wire.encode(stamp_ns, v[2 * n:3 * n], v[3 * n:4 * n], v[4 * n:]),
+                 T_TRUE_STATE)
         if self.pub_clock is not None:
-            self.pub_clock.publish(Clock(clock=stamp))
-            self.count(T_CLOCK)
+            send(self.pub_clock, self.clock_wire.encode(stamp_ns), T_CLOCK)
+
+    def send_from_reader(self, pub, data: bytes, topic: str) -> None:
+        """Real clock, reader thread: publish at once (the DAQ carries no topic faults here, see above) and
+        count on the topic's own key, which only this thread writes."""
+        pub.publish(data)
+        self.published[topic] += 1
 
     # -- real clock: the device's samples as they come ---------------------------------------------
     def read_samples(self) -> None:
@@ -230,13 +251,12 @@ class HardwareBridgeNode(LabNode):
                     k, sent = self.sent_at.popleft()
                     if k == frame.ack:  # the current the device applied (older ones it never took)
                         self.rtt.append(time.perf_counter() - sent)
-                stamp = self.now_stamp()
-                ns = stamp.sec * 1_000_000_000 + stamp.nanosec
+                ns = self.now_ns()
                 self.stamp_tick[ns] = frame.tick
                 self._stamps.append(ns)
                 if len(self._stamps) > 4096:
                     self.stamp_tick.pop(self._stamps.popleft(), None)
-                self.publish_sample(frame.tick, stamp, frame)
+                self.publish_sample(ns, frame, self.send_from_reader)
         except (LinkError, FrameError, OSError) as exc:
             if not self._closing:
                 self.reader_error = f"link to the device at {self.kind}://{self.host}:{self.port}: {exc}"
@@ -267,6 +287,11 @@ class HardwareBridgeNode(LabNode):
             if self.reader is not None:
                 self.reader.join(1.0)
             self.link.close()
+        # every sample must reach its readers before this writer leaves: a reader still waiting for a
+        # repair (reliable delivery is in order) or behind (the recorder, niced) would lose the rest
+        for pub in (self.pub_daq, self.pub_true, self.pub_clock):
+            if pub is not None and not pub.wait_for_all_acked(timeout=rclpy.duration.Duration(seconds=3.0)):
+                self.get_logger().warning(f"{pub.topic_name}: not every sample acknowledged by its readers in 3 s")
         super().shutdown()
 
     def figures(self) -> dict:
