@@ -28,7 +28,6 @@ import time
 from collections import deque
 
 import numpy as np
-import rclpy.duration
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -287,12 +286,7 @@ class HardwareBridgeNode(LabNode):
             if self.reader is not None:
                 self.reader.join(1.0)
             self.link.close()
-        # every sample must reach its readers before this writer leaves: a reader still waiting for a
-        # repair (reliable delivery is in order) or behind (the recorder, niced) would lose the rest
-        for pub in (self.pub_daq, self.pub_true, self.pub_clock):
-            if pub is not None and not pub.wait_for_all_acked(timeout=rclpy.duration.Duration(seconds=3.0)):
-                self.get_logger().warning(f"{pub.topic_name}: not every sample acknowledged by its readers in 3 s")
-        super().shutdown()
+        super().shutdown()  # which lets the readers take every sample still in flight first
 
     def figures(self) -> dict:
         rep = super().figures()
