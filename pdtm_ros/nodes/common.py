@@ -10,6 +10,7 @@ recovers k in sim mode.
 """
 from __future__ import annotations
 
+import gc
 import heapq
 import importlib
 import itertools
@@ -432,6 +433,7 @@ def run_node(factory: Callable[[], LabNode], args=None) -> int:
         node.executor_ = executor
         node.start()
         node.t_start = time.monotonic()
+        gc.freeze()  # what start-up built (rclpy, numba, the models) is never scanned again by the collector
         node.announce_ready()
         next_report = time.monotonic() + 1.0
         while node.stop_reason is None:
