@@ -12,6 +12,7 @@
     ramp_shape: cosine         # cosine (smooth, zero end velocity) | linear
     clock_mode: sim            # rig clock: sim (lockstep on /clock) | real (wall clock)
     ac_mode: realistic         # realistic (servo loop) | ideal (command imposed exactly)
+    heartbeat_timeout: 1.0     # s without a peer's heartbeat (every node beats at 10 Hz) before the AC trips / the PDTC pauses
 pdtc:
   ros__parameters:
     integrator: explicit_newmark   # explicit_newmark | alpha_os
@@ -30,6 +31,16 @@ actuator_controller:
     gd: [30.0, 30.0]               # displacement gain G^d, A/m
     kh: [1.2e+9, 1.2e+9]           # Kh of the actuators driven (data sheet), N/m: for the condition (5) check
     gf: [7.0e-8, 7.0e-8]           # force gain G^f, A/N  (Kh*Gf = 84 A/m > Gd: condition 5, margin 2.8)
+    limits:                        # interlocks, per actuator: beyond one, the AC trips and holds
+      displacement: [0.2, 0.2]     # |x| measured, m: 80 % of the 0.25 m half stroke (this test: 38 mm)
+      force: [8.0e+5, 8.0e+5]      # |f| load cell, N: 80 % of the 1 MN capacity (this test: 197 kN)
+      tracking_error: [5.0e-3, 5.0e-3]  # |d - x|, m: below the stories' yield drift, 6.1 mm (this test: 1.3 mm)
+      current: [0.08, 0.08]        # |u| AC output, A: 80 % of the 0.1 A rated current (this test: 0.031 A)
+    trip_ramp_time: 0.125          # after a trip the target ramps to the last completed step's command in this time, s
+    watchdog:                      # trip instead of carrying on; the defaults ride out the machine's 250 ms stalls
+      daq_periods: 512             # real clock: no DAQ sample for this many servo periods (0.5 s)
+      command_timeout: 0.5         # real clock: the next step's command this late, s
+      peers: [building, hydraulic_actuators, pdtc]  # heartbeats watched, both clocks (/**.heartbeat_timeout)
 hydraulic_actuators:
   ros__parameters:
     kh: [1.2e+9, 1.2e+9]           # hydraulic stiffness K_h, N/m (29x the building's largest, 4.2e7)

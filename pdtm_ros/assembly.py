@@ -17,6 +17,7 @@ from .core.ground_motion import GroundMotion, GroundMotionError, load_from_confi
 from .core.hysteresis import StorySpring
 from .core.instruments import ChannelSpec, Instruments
 from .core.integrators import UnstableTimeStepError, make_integrator, numerical_damping
+from .core.interlocks import LIMITS, Limits, ServoGuard
 from .core.psd_test import PsDTest, StepSchedule
 
 
@@ -45,6 +46,15 @@ def make_actuators(cfg: LabConfig) -> HydraulicActuators:
 def make_controller(cfg: LabConfig) -> ActuatorController:
     ac = cfg.sections["actuator_controller"]
     return ActuatorController(ac["gd"], ac["gf"])
+
+
+def make_guard(cfg: LabConfig, controller: ActuatorController | None = None) -> ServoGuard:
+    """Eq. (1) with the AC's interlocks (actuator_controller.limits.*) and its safe hold, whose target
+    ramp lasts trip_ramp_time (rounded to whole servo periods, at least one)."""
+    ac = cfg.sections["actuator_controller"]
+    limits = Limits(*(_vec(ac, f"limits.{name}") for name in LIMITS))
+    ramp_ticks = max(1, int(round(ac["trip_ramp_time"] * cfg.shared["servo_rate_hz"])))
+    return ServoGuard(controller or make_controller(cfg), limits, ramp_ticks)
 
 
 def make_instruments(cfg: LabConfig) -> Instruments:

@@ -278,6 +278,29 @@ def cmd_replay(args) -> int:
     return 0
 
 
+def cmd_operator(args) -> int:
+    """pdtm pause | resume | reset | estop | status: one request to a running rig."""
+    from .nodes.safety import S_PAUSE, S_RESET, S_RESUME
+    from .operator import Operator, OperatorError, rig_domain
+
+    op = Operator(rig_domain(args.run, args.domain), args.timeout)
+    try:
+        if args.command == "status":
+            print("\n".join(f"pdtm status: {line}" for line in op.status()))
+            return 0
+        if args.command == "estop":
+            print(f"pdtm estop: {op.estop(args.reason)}")
+            return 0
+        ok, message = op.call({"pause": S_PAUSE, "resume": S_RESUME, "reset": S_RESET}[args.command])
+    except OperatorError as exc:
+        print(f"pdtm {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        op.close()
+    print(f"pdtm {args.command}: {message}", file=sys.stdout if ok else sys.stderr)
+    return 0 if ok else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pdtm", description="pdtm_ros: rehearse a pseudo-dynamic structural test.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -350,6 +373,19 @@ def build_parser() -> argparse.ArgumentParser:
                     help="sim: deterministic lockstep on /clock; real: wall clock at the servo rate")
     sp.add_argument("--timeout", type=float, help="abort the rig after TIMEOUT s of wall time")
     sp.set_defaults(func=cmd_rig)
+
+    for name, text in (("pause", "hold a running rig's test after the step in progress (PDTC)"),
+                       ("resume", "go on after a pause (refused while the interlock is tripped)"),
+                       ("reset", "clear the AC's interlock trip once its cause is gone; the test then resumes"),
+                       ("estop", "emergency stop: trip the AC's interlock (the AC holds, the PDTC pauses)"),
+                       ("status", "the PDTC's test status and the interlock's state")):
+        sp = sub.add_parser(name, help=text)
+        sp.add_argument("run", nargs="?", help="the rig's output directory (it holds ros_domain_id)")
+        sp.add_argument("--domain", type=int, help="the rig's ROS_DOMAIN_ID instead of RUN")
+        sp.add_argument("--timeout", type=float, default=10.0, help="s to wait for the rig's answer (10)")
+        if name == "estop":
+            sp.add_argument("--reason", default="operator e-stop", help="why (shown on /diagnostics)")
+        sp.set_defaults(func=cmd_operator)
     return p
 
 

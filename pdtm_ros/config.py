@@ -27,6 +27,9 @@ import yaml
 
 NODES = ("pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder")
 SHARED = "/**"
+WATCHED_PEERS = ("building", "hydraulic_actuators", "pdtc")  # whose heartbeat the AC watches by default
+# interlock limits of the AC that must stay within what the actuators can do: limit key -> actuator key
+_LIMIT_CAPS = {"limits.displacement": ("stroke", "m"), "limits.force": ("f_max", "N"), "limits.current": ("u_max", "A")}
 
 
 class ConfigError(ValueError):
@@ -48,6 +51,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "use_sim_time": (_B, "any", False),
         "record": (_B, "any", False),
         "peer_timeout": (_F, "pos", 60.0),
+        "heartbeat_timeout": (_F, "pos", 1.0),
     },
     "pdtc": {
         "integrator": (_S, ("explicit_newmark", "alpha_os"), "explicit_newmark"),
@@ -69,6 +73,14 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "gd": (_V, "any", None),
         "gf": (_V, "any", None),
         "kh": (_V, "pos", None),
+        "limits.displacement": (_V, "pos", None),
+        "limits.force": (_V, "pos", None),
+        "limits.tracking_error": (_V, "pos", None),
+        "limits.current": (_V, "pos", None),
+        "trip_ramp_time": (_F, "pos", 0.125),
+        "watchdog.daq_periods": (_I, "pos", 512),
+        "watchdog.command_timeout": (_F, "pos", 0.5),
+        "watchdog.peers": (_L, "any", list(WATCHED_PEERS)),
     },
     "hydraulic_actuators": {
         "kh": (_V, "pos", None),
@@ -308,11 +320,21 @@ def node_config(node: str, params: dict[str, Any], source: str) -> LabConfig:
 def _cross_checks(cfg: LabConfig) -> None:
     p = cfg.path
     sec = cfg.sections
+    if "actuator_controller" in sec:
+        for peer in sec["actuator_controller"]["watchdog.peers"]:
+            if peer not in NODES or peer == "actuator_controller":
+                raise ConfigError(f"{p}: actuator_controller.watchdog.peers: {peer!r} is not a peer node "
+                                  f"(use some of {', '.join(n for n in NODES if n != 'actuator_controller')})")
     if "actuator_controller" in sec and "hydraulic_actuators" in sec:
         for i, (a, b) in enumerate(zip(sec["actuator_controller"]["kh"], sec["hydraulic_actuators"]["kh"])):
             if abs(a - b) > 1e-9 * abs(b):
                 raise ConfigError(f"{p}: actuator_controller.kh[{i}]: the AC's Kh ({a:g} N/m) must equal the "
                                   f"emulated actuators' hydraulic_actuators.kh[{i}] ({b:g} N/m)")
+        for key, (cap, unit) in _LIMIT_CAPS.items():
+            for i, (a, b) in enumerate(zip(sec["actuator_controller"][key], sec["hydraulic_actuators"][cap])):
+                if a > b:
+                    raise ConfigError(f"{p}: actuator_controller.{key}[{i}]: {a:g} {unit} exceeds the actuators' "
+                                      f"hydraulic_actuators.{cap}[{i}] = {b:g} {unit}; a limit must lie within it")
     if "pdtc" not in sec:
         _check_schedule(cfg)
         return

@@ -214,7 +214,7 @@ class _Watcher:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.experimental import EventsExecutor
 
-        from .nodes.common import LATCHED_QOS, STEP_QOS, T_DIAGNOSTICS, T_STATUS
+        from .nodes.common import LATCHED_QOS, STEP_QOS, T_DIAGNOSTICS, T_INTERLOCK, T_STATUS
 
         self.rclpy = rclpy
         rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
@@ -223,17 +223,30 @@ class _Watcher:
         self.step = 0
         self.steps = 0
         self.reports: dict[str, dict[str, str]] = {}
+        self.events: list[str] = []  # trips, resets, pauses: told to the operator as they happen
+        self._interlock = "armed"
         self.node.create_subscription(DiagnosticArray, T_STATUS, self._on_status, LATCHED_QOS)
         self.node.create_subscription(DiagnosticArray, T_DIAGNOSTICS, self._on_diag, STEP_QOS)
+        self.node.create_subscription(DiagnosticArray, T_INTERLOCK, self._on_interlock, LATCHED_QOS)
         self.executor = EventsExecutor()
         self.executor.add_node(self.node)
 
     def _on_status(self, msg) -> None:
         st = msg.status[0]
         vals = {kv.key: kv.value for kv in st.values}
+        if st.message == "paused" or self.status == "paused" and st.message != "paused":
+            self.events.append(f"PDTC {st.message}: {vals.get('detail', '')}")
         self.status = st.message
         self.step, self.steps = int(vals.get("step", 0)), int(vals.get("steps", 0))
         self.detail = vals.get("detail", "")
+
+    def _on_interlock(self, msg) -> None:
+        st = msg.status[0]
+        state = "armed" if st.message == "armed" else "tripped"
+        if state != self._interlock:
+            detail = {kv.key: kv.value for kv in st.values}.get("detail", "")
+            self.events.append(f"INTERLOCK TRIPPED: {detail}" if state == "tripped" else f"interlock {detail}")
+        self._interlock = state
 
     def _on_diag(self, msg) -> None:
         for st in msg.status:
@@ -259,6 +272,10 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"--out {out}: exists and is not empty; choose a new directory (runs never overwrite)")
     env = ros_environment()
+    _write_domain(out, env["ROS_DOMAIN_ID"])
+    if not quiet:
+        print(f"pdtm rig: ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}; operator commands: pdtm pause|resume|estop|reset|status "
+              f"{out}", file=sys.stderr)
     cfg = cfg.with_overrides(clock_mode=clock, ac_mode=ac, record=True)
     cfg.sections["recorder"]["output"] = str((out / "bag").resolve())
     if clock == "sim":
@@ -283,6 +300,9 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
         last = 0
         while True:
             watcher.spin(0.1)
+            for event in watcher.events:
+                bar.write(f"pdtm rig: {event} (operator commands: pdtm status|reset|resume {out})", file=sys.stderr)
+            watcher.events.clear()
             if watcher.steps and bar.total is None:
                 bar.total = watcher.steps
             if watcher.step != last:
@@ -330,6 +350,16 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
         result["reason"] = f"the bag says {result.get('bag_status')!r}: {custom_reason(run.bag_path)}"
     write_outputs(out, result)
     return (0 if result["status"] == "completed" else 1), result
+
+
+def _write_domain(out: Path, domain: str) -> None:
+    """OUT/ros_domain_id: the rig's DDS domain, for the operator commands (pdtm pause OUT, ...)."""
+    from .operator import DOMAIN_FILE
+
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / f"{DOMAIN_FILE}.partial"
+    tmp.write_text(f"{domain}\n")
+    os.replace(tmp, out / DOMAIN_FILE)
 
 
 def custom_reason(bag: Path) -> str:

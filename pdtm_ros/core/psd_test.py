@@ -115,6 +115,7 @@ class RunHistory:
     x_true: np.ndarray  # true specimen displacement at end of hold, m
     r_true: np.ndarray  # true restoring force F(x_true) at end of hold, N
     servo: dict[str, np.ndarray] = field(default_factory=dict)
+    trip: object = None  # with a guard: the interlock's Trip that ended the run early (core.interlocks)
 
     def arrays(self) -> dict[str, np.ndarray]:
         out = {k: getattr(self, k) for k in ("t", "ag", "d", "d_cmd", "x_meas", "f_meas", "v", "a", "x_true",
@@ -178,14 +179,24 @@ def run_ideal(test: PsDTest, progress: Callable[[int], None] | None = None) -> R
 
 
 def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
-                  keep_servo: bool = True) -> RunHistory:
-    """Realistic AC: every step runs the servo loop for ramp + hold ticks (see module doc)."""
+                  keep_servo: bool = True, guard=None) -> RunHistory:
+    """Realistic AC: every step runs the servo loop for ramp + hold ticks (see module doc).
+
+    ``guard`` (a :class:`pdtm_ros.core.interlocks.ServoGuard`) takes the place of the bare eq. (1), as
+    in the AC node: every tick is checked against the limits and the sample that ends each step is
+    verified before the PDTC integrates it.  On a trip the hold law runs, as the sim rig's AC runs it,
+    until the hold position is reached and held for the step's hold ticks; the run then ends with the
+    steps completed before the trip (``hist.trip`` says why)."""
     loop = test.servo_loop()
+    if guard is not None:
+        loop.controller = guard
     integ, sched = test.integrator, test.schedule
     n = test.building.n
     ag = test.motion.accel
     hist = _new_history(test.steps, n, ag, integ.dt)
     total = test.steps * sched.ticks
+    if guard is not None:  # room for the hold after a trip in the last step
+        total += guard.ramp.ramp_ticks + sched.hold_ticks
     servo = {k: np.zeros((total, n)) for k in ("d_cmd", "x_meas", "f_meas", "u", "x_true", "f_true")} \
         if keep_servo else None
     x_m, f_m = loop.sample()
@@ -193,7 +204,12 @@ def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
     _store(hist, 0, state, np.zeros(n), x_m, f_m, loop.specimen.x, loop.specimen.restoring)
     d_prev = np.zeros(n)
     k = 0
+    done = 0
+    if guard is not None:
+        guard.verify(x_m, f_m, d_prev, 0)
     for step in range(test.steps):
+        if guard is not None and guard.trip is not None:
+            break
         d_next = integ.predict(ag[step + 1])
         for j in range(sched.ticks):
             d = sched.command(d_prev, d_next, j)
@@ -203,17 +219,49 @@ def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
             u = loop.advance(x_m, f_m, d)
             if servo is not None:
                 servo["u"][k] = u
+                if guard is not None:
+                    servo["d_cmd"][k] = guard.target
             x_m, f_m = loop.sample()
             k += 1
+            if guard is not None and guard.trip is not None:
+                break
+        if guard is not None and (guard.trip is not None or not guard.verify(x_m, f_m, d_next, k)):
+            break
         state = integ.correct(f_m)
         _store(hist, step + 1, state, d_next, x_m, f_m, loop.specimen.x, loop.specimen.restoring)
         d_prev = d_next
+        done = step + 1
         if progress:
             progress(step + 1)
+    if guard is not None and guard.trip is not None:
+        k = _hold(loop, guard, sched.hold_ticks, servo, k, x_m, f_m)
+        hist = _truncated(hist, done)
+        hist.trip = guard.trip
     if servo is not None:
-        servo["t"] = np.arange(total) / test.servo_rate_hz
-        hist.servo = servo
+        hist.servo = {key: v[:k] for key, v in servo.items()}
+        hist.servo["t"] = np.arange(k) / test.servo_rate_hz
     return hist
+
+
+def _hold(loop: ServoLoop, guard, settle_ticks: int, servo, k: int, x_m, f_m) -> int:
+    """After a trip: the servo ticks of the hold law until it is done (see ServoGuard.hold_done)."""
+    while not guard.hold_done(settle_ticks):
+        if servo is not None:
+            servo["x_meas"][k], servo["f_meas"][k] = x_m, f_m
+            servo["x_true"][k], servo["f_true"][k] = loop.specimen.x, loop.actuators.force
+        u = loop.advance(x_m, f_m, guard.target)
+        if servo is not None:
+            servo["u"][k], servo["d_cmd"][k] = u, guard.target
+        x_m, f_m = loop.sample()
+        k += 1
+    return k
+
+
+def _truncated(hist: RunHistory, done: int) -> RunHistory:
+    """The history of the first ``done`` steps (index 0 .. done)."""
+    keep = {name: getattr(hist, name)[: done + 1] for name in ("t", "ag", "d", "d_cmd", "x_meas", "f_meas",
+                                                                "v", "a", "x_true", "r_true")}
+    return RunHistory(**keep)
 
 
 def run(test: PsDTest, ac: str, progress=None, keep_servo: bool = True) -> tuple[RunHistory, float]:

@@ -1,4 +1,4 @@
-"""`actuator_controller` node: the AC electronics box, eq. (1) at the servo rate.
+"""`actuator_controller` node: the AC electronics box, eq. (1) at the servo rate, with its interlocks.
 
 Inputs: the PDTC's step command (``/pdtc/command``, a ramp + hold trajectory)
 and the DAQ (``/daq/measurement``).  Output: servo-valve currents
@@ -11,6 +11,14 @@ boundary the sample waits until the next command is there (lockstep).  Real
 clock: a wall-clock loop at the servo rate uses the newest sample, holds the
 last target when a command is late (counted), and measures its loop period
 and the closure latency (DAQ sample time → current out).
+
+Interlocks (:mod:`pdtm_ros.core.interlocks`, README "Safety"): every sample answered is checked
+against the per-actuator limits, the sample ending each step is verified before the PDTC may
+integrate it (``/pdtm/interlock`` says so), and a limit, an e-stop (``/pdtm/estop``) or a watchdog
+trips the AC into its safe hold and pauses the PDTC.  Watchdogs: heartbeats of the peers (both
+clocks); real clock only, a stale DAQ and a late command.  Sim clock: the hold runs for its ramp and
+the step's hold ticks, then the lockstep waits.  ``/pdtm/reset`` (std_srvs/Trigger) clears a trip
+once no cause remains.  Malformed messages are refused at the boundary (:mod:`.boundary`).
 """
 from __future__ import annotations
 
@@ -18,22 +26,30 @@ import time
 from collections import deque
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
+from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
 from .. import assembly
 from ..config import ConfigError
-from .common import (STEP_QOS, T_COMMAND, T_CURRENT, T_DAQ, LabNode, RealTimeLoop, as_array,
-                     joint_state, run_node, stamp_seconds)
+from .boundary import JointStateGate, TrajectoryGate, stamp_ns
+from .common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, STEP_QOS, T_COMMAND,
+                     T_CURRENT, T_DAQ, T_ESTOP, T_INTERLOCK, T_STATUS, LabNode, RealTimeLoop, joint_state,
+                     run_node, stamp_seconds)
+from .safety import (S_RESET, HeartbeatMonitor, InterlockState, SafetyReporting, trigger_service,
+                     watchdog_timer)
+
+WATCH_PERIOD = 0.05  # s between watchdog checks
 
 
-class ActuatorControllerNode(LabNode):
+class ActuatorControllerNode(SafetyReporting, LabNode):
     section = "actuator_controller"
 
     def __init__(self):
         super().__init__("actuator_controller")
         p = self.params()
-        gd, gf, kh = as_array(p["gd"]), as_array(p["gf"]), as_array(p["kh"])
+        gd, gf, kh = (np.asarray(p[k], dtype=float) for k in ("gd", "gf", "kh"))
         bad = np.flatnonzero(~((kh * gf > gd) & (gd > 0)))
         if len(bad):
             i = int(bad[0])
@@ -41,15 +57,40 @@ class ActuatorControllerNode(LabNode):
                               f"(Kh*Gf = {kh[i] * gf[i]:.4g} A/m, Gd = {gd[i]:.4g} A/m): raise gf or lower gd; "
                               "the AC refuses to start")
         self.controller = assembly.make_controller(self.cfg)
-        self.controller.current(np.zeros(self.n), np.zeros(self.n), np.zeros(self.n))  # load the kernel now
+        self.guard = assembly.make_guard(self.cfg, self.controller)
+        spare, z = assembly.make_guard(self.cfg), np.zeros(self.n)  # load the compiled kernels now
+        spare.verify(z, z, z, 0)
+        spare.current(z, z, z)
         self.schedule = assembly.make_schedule(self.cfg)
+        self.settle_ticks = self.schedule.hold_ticks  # sim: the hold is held this long, then the lockstep waits
+        self.daq_periods = p["watchdog.daq_periods"]
+        self.daq_timeout = self.daq_periods * self.ticks.h
+        self.command_timeout = p["watchdog.command_timeout"]
+        rejects = self.init_rejects()
+        self.daq_gate = JointStateGate(T_DAQ, self.names, rejects)
+        self.cmd_gate = TrajectoryGate(T_COMMAND, self.names, rejects)
         self.pub = self.create_publisher(JointState, T_CURRENT, self.servo_qos)
+        self.pub_interlock = self.create_publisher(DiagnosticArray, T_INTERLOCK, LATCHED_QOS)
         self.sub_daq = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos)
         self.sub_cmd = self.create_subscription(JointTrajectory, T_COMMAND, self.on_command, STEP_QOS)
+        self.create_subscription(String, T_ESTOP, self.on_estop, STEP_QOS)
+        self.create_subscription(DiagnosticArray, T_STATUS, self.on_pdtc_status, LATCHED_QOS)
+        self.heartbeats = HeartbeatMonitor(self, p["watchdog.peers"], self.cfg.shared["heartbeat_timeout"])
+        trigger_service(self, S_RESET, self.on_reset)
+        watchdog_timer(self, WATCH_PERIOD, self.watch)
+        self.lock = InterlockState()
+        self._reported_trips = 0
         self.commands: deque = deque()  # (start tick or time, d_prev, d_next)
         self.active = None
+        self.verified = False  # the sample that ends the active step (or starts the test) has been verified
         self.samples: deque = deque()  # sim: DAQ samples waiting for their command
-        self.latest = None  # real: newest DAQ sample
+        self.next_tick = 0  # sim: the next DAQ tick to answer
+        self.min_start = -1  # ns: commands stamped earlier are from before the last reset (dropped)
+        self.latest = None  # newest DAQ sample (stamp ns, x, f)
+        self.latest_stamp = None  # its stamp
+        self.latest_t = None  # its arrival, monotonic s
+        self.pdtc_status = ""
+        self.ignored_commands = 0
         self.waiting_ticks = 0
         self.latency: list[float] = []
         self.periods: list[float] = []
@@ -60,26 +101,61 @@ class ActuatorControllerNode(LabNode):
     def start(self) -> None:
         rec = int(self.recording)
         self.wait_for_peers([(self.pub, 1 + rec)], [(self.sub_daq, 1), (self.sub_cmd, 1)], self.peer_timeout)
+        self.publish_interlock()
         if self.loop is not None:
             self.loop.start()
 
+    # -- inputs -----------------------------------------------------------------------------------
     def on_command(self, msg: JointTrajectory) -> None:
-        start = self.ticks.tick_of(msg.header.stamp) if self.sim else stamp_seconds(msg.header.stamp)
-        self.commands.append((start, as_array(msg.points[0].positions), as_array(msg.points[-1].positions)))
+        got = self.cmd_gate.accept(msg)
+        if got is None:
+            return
+        ns, d_prev, d_next = got
+        if self.guard.trip is not None or ns < self.min_start:
+            self.ignored_commands += 1  # a step abandoned at a trip, or sent before the last reset
+            return
+        if self.sim:
+            start = self.ticks.tick_of(msg.header.stamp)
+            if start < self.next_tick:
+                self.trip("watchdog", f"stale command: it starts at tick {start}, the AC is at tick {self.next_tick}")
+                return
+        else:
+            start = ns * 1e-9
+            age = (self.latest[0] - ns) * 1e-9 if self.latest is not None else 0.0
+            if age > self.command_timeout:
+                self.trip("watchdog", f"stale command: {age:.3f} s old on arrival "
+                                      f"(limit watchdog.command_timeout = {self.command_timeout:g} s)")
+                return
+        self.commands.append((start, d_prev, d_next))
         if self.sim:
             self.drain()
 
     def on_daq(self, msg: JointState) -> None:
+        got = self.daq_gate.accept(msg)
+        if got is None:
+            return
+        if self.latest is None:
+            self.heartbeats.arm()  # the test is under way
+        stamp = msg.header.stamp
+        self.latest, self.latest_stamp, self.latest_t = got, stamp, time.monotonic()
         if self.sim:
-            self.samples.append((self.ticks.tick_of(msg.header.stamp), msg))
+            self.samples.append((self.ticks.tick_of(stamp), got, stamp))
             self.drain()
-        else:
-            self.latest = msg
 
+    def on_estop(self, msg: String) -> None:
+        self.trip("estop", f"e-stop: {msg.data or 'no reason given'}")
+
+    def on_pdtc_status(self, msg: DiagnosticArray) -> None:
+        self.pdtc_status = msg.status[0].message
+        if self.pdtc_status in (STATUS_DONE, STATUS_ABORTED):
+            self.heartbeats.forget("pdtc")  # the PDTC leaves when its test is over
+
+    # -- the servo law ----------------------------------------------------------------------------
     def _command_for(self, when) -> np.ndarray | None:
         """Command at tick (sim) or time (real) ``when``; None if the step's command is not there yet."""
         while self.commands and self.commands[0][0] <= when:
             self.active = self.commands.popleft()
+            self.verified = False
         if self.active is None:
             return None
         start, d_prev, d_next = self.active
@@ -89,38 +165,176 @@ class ActuatorControllerNode(LabNode):
         return self.schedule.command(d_prev, d_next, j)
 
     def drain(self) -> None:
-        """Sim: answer queued DAQ samples in order while their step's command is known."""
+        """Sim: answer queued DAQ samples in order while their step's command is known (or the hold
+        runs); at a step boundary verify the sample that ends the step, then wait for the command."""
+        g = self.guard
         while self.samples:
-            k, msg = self.samples[0]
-            d = self._command_for(k)
-            if d is None:
-                return
+            k, (ns, x, f), stamp = self.samples[0]
+            if g.trip is None:
+                d = self._command_for(k)
+                if d is None:
+                    if self.verify_boundary(ns, k, x, f):
+                        return
+                    continue  # it tripped on this sample: the hold answers it
+            elif g.hold_done(self.settle_ticks):
+                return  # held: the lockstep waits for a reset
+            else:
+                d = None
             self.samples.popleft()
-            u = self.controller.current(as_array(msg.position), as_array(msg.effort), d)
-            self.pub.publish(joint_state(self.names, msg.header.stamp, effort=u))
+            u = g.current(x, f, d, k)
+            self.check_trip()
+            self.pub.publish(joint_state(self.names, stamp, effort=u))
             self.count(T_CURRENT)
+            self.next_tick = k + 1
+
+    def verify_boundary(self, ns: int, k: int, x, f) -> bool:
+        """Once per step boundary: the sample (x, f) that ends the active step, against the step's command
+        (at the start: the hold position); a verdict on /pdtm/interlock, or a trip (False)."""
+        if self.verified:
+            return True
+        self.verified = True
+        d = self.active[2] if self.active is not None else self.guard.hold_position
+        if self.guard.verify(x, f, d, k):
+            self.lock.checked_ns, self.lock.checked_trips = ns, self.guard.trips
+            self.publish_interlock()
+            return True
+        self.check_trip()
+        return False
 
     def real_tick(self, k: int) -> None:
-        msg = self.latest
-        if msg is None:
+        latest = self.latest
+        if latest is None:
             return
-        d = self._command_for(stamp_seconds(msg.header.stamp))
-        if d is None:
-            if self.active is None:
-                return
-            d = self.active[2]  # hold the last target until the next command arrives
-            self.waiting_ticks += 1
-        u = self.controller.current(as_array(msg.position), as_array(msg.effort), d)
-        self.pub.publish(joint_state(self.names, msg.header.stamp, effort=u))
+        ns, x, f = latest
+        g = self.guard
+        if g.trip is None:
+            d = self._command_for(ns * 1e-9)
+            if d is None:
+                if self.active is None:  # before the first command: verify the first sample, no output yet
+                    self.verify_boundary(ns, k, x, f)
+                    return
+                d = self.active[2]  # hold the last target until the next command arrives
+                self.waiting_ticks += 1
+                self.verify_boundary(ns, k, x, f)
+        else:
+            d = None
+            if not g.feedback and time.monotonic() - self.latest_t <= self.daq_timeout:
+                g.regain_feedback(x, f)
+        u = g.current(x, f, d, k)
+        self.check_trip()
+        stamp = self.latest_stamp
+        self.pub.publish(joint_state(self.names, stamp, effort=u))
         self.count(T_CURRENT)
         now = time.monotonic()
-        self.latency.append(self.get_clock().now().nanoseconds * 1e-9 - stamp_seconds(msg.header.stamp))
+        self.latency.append(self.get_clock().now().nanoseconds * 1e-9 - stamp_seconds(stamp))
         if self._last_out is not None:
             self.periods.append(now - self._last_out)
         self._last_out = now
 
+    # -- trips, watchdogs, reset ------------------------------------------------------------------
+    def trip(self, cause: str, detail: str) -> None:
+        """Trip from outside the servo law (e-stop, watchdog); the first cause is kept."""
+        self.guard.trip_now(cause, detail, self.tick_now())
+        self.check_trip()
+        if self.sim:
+            self.drain()
+
+    def tick_now(self) -> int:
+        """The servo tick a trip from outside takes effect at (the next sample the AC answers)."""
+        if self.sim:
+            return self.next_tick
+        return self.loop.k if self.loop is not None else 0
+
+    def check_trip(self) -> None:
+        """Report a new trip: /pdtm/interlock (latched), /diagnostics (ERROR), the log."""
+        g = self.guard
+        if g.trips == self._reported_trips:
+            return
+        self._reported_trips = g.trips
+        self.commands.clear()
+        trip = g.trip
+        self.lock.armed, self.lock.trips, self.lock.resume_ns = False, g.trips, -1
+        self.lock.detail, self.lock.trip = trip.detail, trip.report()
+        self.publish_interlock()
+        self.get_logger().error(f"INTERLOCK TRIPPED: {trip.detail}; holding (pdtm reset clears it once the cause "
+                                "is gone)")
+        self.diagnostics(2, f"TRIPPED: {trip.detail}", {**trip.report(), **self.figures()})
+
+    def publish_interlock(self) -> None:
+        self.pub_interlock.publish(self.lock.to_msg(self.now_stamp()))
+        self.count(T_INTERLOCK)
+
+    def watch(self) -> None:
+        """Watchdogs (every WATCH_PERIOD s): silent peers; real clock, a stale DAQ and a late command."""
+        silent = self.heartbeats.silent()
+        if silent:
+            self.trip("watchdog", self.heartbeats.describe(silent))
+        if self.sim or self.latest_t is None:
+            return
+        age = time.monotonic() - self.latest_t
+        if age > self.daq_timeout and self.guard.feedback:
+            self.guard.lose_feedback(f"DAQ stale: no sample for {age:.3f} s (limit watchdog.daq_periods = "
+                                     f"{self.daq_periods} servo periods, {self.daq_timeout:.3f} s)", self.tick_now())
+            self.check_trip()
+        if self.guard.trip is None and self.active is not None and not self.commands \
+                and self.pdtc_status == STATUS_RUNNING:
+            late = self.latest[0] * 1e-9 - (self.active[0] + self.schedule.ticks * self.ticks.h)
+            if late > self.command_timeout:
+                self.trip("watchdog", f"command late: no command for the next step {late:.3f} s after the last "
+                                      f"step ended (limit watchdog.command_timeout = {self.command_timeout:g} s)")
+
+    def reset_blockers(self) -> list[str]:
+        out = []
+        silent = self.heartbeats.silent()
+        if silent:
+            out.append(self.heartbeats.describe(silent))
+        if self.latest is None:
+            return out + ["no DAQ sample yet"]
+        if not self.sim and time.monotonic() - self.latest_t > self.daq_timeout:
+            out.append(f"DAQ stale: no sample for {time.monotonic() - self.latest_t:.3f} s")
+        _ns, x, f = self.latest
+        return out + self.guard.reset_blockers(x, f)
+
+    def on_reset(self) -> tuple[bool, str]:
+        """/pdtm/reset: clear the trip if no cause remains; the next command ramps from the hold position."""
+        g = self.guard
+        if g.trip is None:
+            return True, "the interlock is armed: nothing to reset"
+        blockers = self.reset_blockers()
+        if blockers:
+            return False, f"reset refused: {'; '.join(blockers)}"
+        was = g.trip.detail
+        g.reset()
+        self.commands.clear()
+        hp = g.hold_position
+        if self.sim:
+            self.active = None
+            resume_ns = stamp_ns(self.ticks.stamp(self.next_tick))
+        else:
+            resume_ns = self.latest[0]
+            self.active = (resume_ns * 1e-9 - self.schedule.ticks * self.ticks.h, hp, hp)  # hold until a command
+        self.min_start = resume_ns
+        self.verified = False
+        self.lock.armed, self.lock.resume_ns, self.lock.detail = True, resume_ns, f"reset after: {was}"
+        self.publish_interlock()
+        self.get_logger().info(f"interlock reset (was: {was})")
+        self.diagnostics(0, f"interlock reset (was: {was})", self.figures())
+        if self.sim:
+            self.drain()
+        return True, f"interlock reset (was: {was}); the PDTC resumes from its last completed step unless paused"
+
+    # -- reports ----------------------------------------------------------------------------------
+    def trouble(self) -> tuple[int, str] | None:
+        return (2, f"tripped: {self.guard.trip.detail}") if self.guard.trip is not None else None
+
     def figures(self) -> dict:
         rep = super().figures()
+        g = self.guard
+        rep.update({"interlock": "tripped" if g.trip is not None else "armed", "trips": g.trips,
+                    "commands ignored": self.ignored_commands})
+        if g.trip is not None:
+            rep.update({"trip cause": g.trip.cause, "trip tick": g.trip.tick, "trip detail": g.trip.detail})
+        rep.update(self.rejects.figures())
         if self.loop is not None:
             rep.update(self.loop.report())
             lat = np.asarray(self.latency) if self.latency else np.zeros(1)

@@ -67,6 +67,10 @@ T_POSITION = "/building/position"
 T_TRUE_STATE = "/building/true_state"
 T_DIAGNOSTICS = "/diagnostics"
 T_READY = "/pdtm/ready"
+T_INTERLOCK = "/pdtm/interlock"
+T_ESTOP = "/pdtm/estop"
+T_HEARTBEAT = "/pdtm/heartbeat"
+HEARTBEAT_PERIOD = 0.1  # s between a node's heartbeats (nodes/safety.py watches them)
 
 
 def rig_topics(cfg: LabConfig) -> dict[str, tuple[str, QoSProfile]]:
@@ -83,13 +87,14 @@ def rig_topics(cfg: LabConfig) -> dict[str, tuple[str, QoSProfile]]:
         T_TRUE_STATE: (js, servo),
     }
     if cfg.shared["ac_mode"] == "realistic":
-        topics.update({T_CURRENT: (js, servo), T_FORCE: (js, servo), T_POSITION: (js, servo)})
+        topics.update({T_CURRENT: (js, servo), T_FORCE: (js, servo), T_POSITION: (js, servo),
+                       T_INTERLOCK: ("diagnostic_msgs/msg/DiagnosticArray", LATCHED_QOS)})
     if cfg.shared["clock_mode"] == "sim":
         topics[T_CLOCK] = ("rosgraph_msgs/msg/Clock", servo)
     return topics
 
 
-STATUS_RUNNING, STATUS_DONE, STATUS_ABORTED = "running", "done", "aborted"
+STATUS_RUNNING, STATUS_DONE, STATUS_ABORTED, STATUS_PAUSED = "running", "done", "aborted", "paused"
 
 
 def msg_class(msgtype: str):
@@ -164,6 +169,8 @@ class LabNode(Node):
         self.published: dict[str, int] = {}
         self._diag_pub = self.create_publisher(DiagnosticArray, T_DIAGNOSTICS, STEP_QOS)
         self._ready_pub = self.create_publisher(String, T_READY, LATCHED_QOS)
+        beat, beat_pub = String(data=name), self.create_publisher(String, T_HEARTBEAT, STEP_QOS)
+        self.create_timer(HEARTBEAT_PERIOD, lambda: beat_pub.publish(beat))  # the watchdogs' sign of life
         self.stop_reason: str | None = None
         self.failed = False
         self.peer_timeout = float(self.cfg.shared["peer_timeout"])

@@ -5,19 +5,29 @@ alpha-OS) from the *measured* restoring force; it never models F(x).  Per
 step it publishes the command (``/pdtc/command``: a ramp + hold trajectory
 from d_n to d_{n+1}, stamped with the DAQ sample it follows) and, once the
 DAQ sample at the end of the hold is in, its PsD state (``/pdtc/state``).
-The test status (running / done / aborted) is latched on ``/pdtc/status``
+The test status (running / paused / done / aborted) is latched on ``/pdtc/status``
 and the test parameters on ``/pdtm/test_parameters``.
 
 /pdtc/state layout (std_msgs/Float64MultiArray, n floors):
 ``[step, t (s), ag (m/s^2), t_daq (stamp of the DAQ sample read, s), d (n, m),
 v (n, m/s), a (n, m/s^2), f_meas (n, N), d_cmd (n, m), x_meas (n, m)]``.
+
+Safety (README "Safety"): with the realistic AC, a step is complete only when the AC's interlock
+(``/pdtm/interlock``) has verified the DAQ sample that ends it, in the same trip epoch as the step's
+command: a step in progress at a trip is abandoned, never integrated from a measurement taken after
+the trip, and issued again from the last completed step once the interlock is reset.  The PDTC holds
+only *between* steps: an operator pause (``/pdtm/pause``, std_srvs/Trigger) lets the step in progress
+finish and withholds the next command until ``/pdtm/resume``; a silent AC (heartbeat) pauses it too.
+In sim clock mode no lab time passes while it holds, so a paused test ends exactly as an uninterrupted
+one.  Malformed DAQ samples are refused at the boundary (:mod:`.boundary`).
 """
 from __future__ import annotations
 
 import time
+from collections import deque
 
 import numpy as np
-from builtin_interfaces.msg import Duration
+from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
@@ -25,15 +35,22 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from .. import assembly
 from ..history import STATE_FIELDS, state_layout, state_size
-from .common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, STEP_QOS, T_COMMAND,
-                     T_DAQ, T_PARAMETERS, T_PSD_STATE, T_STATUS, LabNode, as_array, run_node, stamp_seconds)
+from .boundary import JointStateGate, stamp_ns
+from .common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_PAUSED, STATUS_RUNNING, STEP_QOS,
+                     T_COMMAND, T_DAQ, T_ESTOP, T_INTERLOCK, T_PARAMETERS, T_PSD_STATE, T_STATUS, LabNode,
+                     run_node, stamp_seconds)
+from .safety import (S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, SafetyReporting, trigger_service,
+                     watchdog_timer)
+
+RECENT = 1024  # DAQ samples kept (the start after a trip before the first step may need a past one)
+
 
 def _duration(seconds: float) -> Duration:
     ns = int(round(seconds * 1e9))
     return Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
-class PdtcNode(LabNode):
+class PdtcNode(SafetyReporting, LabNode):
     section = "pdtc"
 
     def __init__(self):
@@ -44,18 +61,37 @@ class PdtcNode(LabNode):
         self.ag = self.motion.accel
         self.steps = self.motion.npts - 1
         self.schedule = assembly.make_schedule(cfg)
+        self.interlocked = cfg.shared["ac_mode"] == "realistic"  # the AC verifies each step's end sample
+        self.gate = JointStateGate(T_DAQ, self.names, self.init_rejects())
         self.pub_cmd = self.create_publisher(JointTrajectory, T_COMMAND, LATCHED_QOS)
         self.pub_state = self.create_publisher(Float64MultiArray, T_PSD_STATE, STEP_QOS)
         self.pub_status = self.create_publisher(DiagnosticArray, T_STATUS, LATCHED_QOS)
         self.pub_params = self.create_publisher(String, T_PARAMETERS, LATCHED_QOS)
         self.sub = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos)
+        trigger_service(self, S_PAUSE, self.on_pause)
+        trigger_service(self, S_RESUME, self.on_resume)
+        self.heartbeats = None
+        if self.interlocked:
+            self.create_subscription(DiagnosticArray, T_INTERLOCK, self.on_interlock, LATCHED_QOS)
+            self.heartbeats = HeartbeatMonitor(self, ["actuator_controller"], cfg.shared["heartbeat_timeout"])
+            watchdog_timer(self, 0.1, self.watch)
+        else:  # no AC, no interlock: an e-stop pauses the PDTC itself
+            self.create_subscription(String, T_ESTOP, self.on_estop, STEP_QOS)
         self.layout = state_layout(self.n)
         self.step = 0  # steps completed
-        self.read_at = 0  # sim: DAQ tick to read next; real: earliest DAQ time (s)
         self.d_prev = np.zeros(self.n)
         self.d_cmd = np.zeros(self.n)
         self.started = False
         self.t_wall0 = None
+        self.recent: deque = deque(maxlen=RECENT)  # accepted DAQ samples (stamp ns, x, f, stamp)
+        self.read_ns: int | None = 0  # the step's end sample is the first with a stamp >= this (None: not known)
+        self.pending = None  # that sample, once in
+        self.issued = False  # the command of step self.step + 1 is out: the step is in progress
+        self.next_stamp = None  # the stamp the next command follows (the sample just integrated)
+        self.lock: InterlockState | None = None  # the AC's interlock as last heard
+        self.cmd_trips = 0  # the AC's trip count when the step in progress was commanded
+        self.paused: dict[str, str] = {}  # why the PDTC holds: operator, watchdog, estop (ideal AC)
+        self._status_sent = None
 
     def start(self) -> None:
         rec = int(self.recording)
@@ -63,20 +99,85 @@ class PdtcNode(LabNode):
         self.wait_for_peers([(self.pub_cmd, 1 + rec), (self.pub_state, rec)], [(self.sub, 1)], self.peer_timeout)
         self.publish_status(STATUS_RUNNING, "waiting for the first DAQ sample")
 
-    # -- the PsD step loop -------------------------------------------------------------------------
+    # -- inputs -----------------------------------------------------------------------------------
     def on_daq(self, msg: JointState) -> None:
-        if self.stop_reason is not None or self.step > self.steps:
+        if self.stop_reason is not None:
             return
-        if self.sim:
-            if self.ticks.tick_of(msg.header.stamp) != self.read_at:
+        got = self.gate.accept(msg)
+        if got is None:
+            return
+        if not self.recent and self.heartbeats is not None:
+            self.heartbeats.arm()
+        sample = (*got, msg.header.stamp)
+        self.recent.append(sample)
+        if self.pending is None and self.read_ns is not None and got[0] >= self.read_ns:
+            self.pending = sample
+            self.advance()
+
+    def on_interlock(self, msg: DiagnosticArray) -> None:
+        lock = InterlockState.from_msg(msg)
+        if lock is not None:
+            self.lock = lock
+            self.advance()
+
+    def on_estop(self, msg: String) -> None:
+        self.paused["estop"] = f"e-stop: {msg.data or 'no reason given'}"
+        self.get_logger().error(f"{self.paused['estop']}: holding after step {self.step}")
+        self.advance()
+
+    def watch(self) -> None:
+        silent = self.heartbeats.silent()
+        if silent and "watchdog" not in self.paused:
+            self.paused["watchdog"] = self.heartbeats.describe(silent)
+            self.get_logger().error(f"{self.paused['watchdog']}: the PDTC holds (pdtm resume once it is back)")
+            self.diagnostics(2, f"paused: {self.paused['watchdog']}", self.figures())
+            self.advance()
+
+    # -- the PsD step loop -------------------------------------------------------------------------
+    def advance(self) -> None:
+        """Complete the step in progress if its end sample is in (and verified), then issue the next
+        command unless the PDTC holds."""
+        if self.stop_reason is not None:
+            return
+        lock = self.lock
+        if self.interlocked:
+            if lock is None:
                 return
-        elif self.started and stamp_seconds(msg.header.stamp) < self.read_at:
-            return
-        x_m, f_m = as_array(msg.position), as_array(msg.effort)
-        if not np.all(np.isfinite(f_m)):
-            self.abort(f"non-finite measured force {f_m.tolist()} at step {self.step}: test aborted")
-            self.publish_status(STATUS_ABORTED, self.stop_reason)
-            return
+            if lock.trips != self.cmd_trips:
+                self.abandon(lock)
+            if lock.armed and self.read_ns is None and not self.started:
+                self.read_ns = lock.resume_ns  # start from the sample the AC resumes at
+                self.find_pending()
+        s = self.pending
+        if s is not None and (self.issued or not self.started):
+            if not self.interlocked or (lock.checked_ns >= s[0] and lock.checked_trips == self.cmd_trips):
+                self.pending = None
+                self.complete(s)
+                if self.stop_reason is not None:
+                    return
+        if self.started and not self.issued and self.held() is None:
+            self.issue()
+        self.publish_hold_status()
+
+    def abandon(self, lock: InterlockState) -> None:
+        """The AC tripped since the step in progress was commanded: that step is void."""
+        if self.issued or not self.started:
+            what = f"step {self.step + 1}" if self.started else "the start"
+            self.get_logger().warning(f"interlock tripped during {what}: abandoned; it runs again from step "
+                                      f"{self.step} once the interlock is reset")
+        self.cmd_trips = lock.trips
+        self.issued = False
+        self.pending = None
+        self.read_ns = None
+        self.next_stamp = None
+
+    def find_pending(self) -> None:
+        if self.recent and self.recent[-1][0] >= self.read_ns:
+            self.pending = next(s for s in self.recent if s[0] >= self.read_ns)
+
+    def complete(self, sample) -> None:
+        """Integrate the step's end sample (the first DAQ sample at the start); predict the next command."""
+        _ns, x_m, f_m, stamp = sample
         if not self.started:
             self.started = True
             self.t_wall0 = time.monotonic()
@@ -84,20 +185,91 @@ class PdtcNode(LabNode):
         else:
             state = self.integrator.correct(f_m)
             self.step += 1
-        self.publish_state(state, x_m, f_m, stamp_seconds(msg.header.stamp))
+        self.issued = False
+        self.read_ns = None  # nothing to read until the next command is out
+        self.publish_state(state, x_m, f_m, stamp_seconds(stamp))
         if self.step >= self.steps:
             self.publish_status(STATUS_DONE, f"{self.steps} steps completed")
             self.stop("test done")
             return
         self.d_prev = self.d_cmd
         self.d_cmd = self.integrator.predict(self.ag[self.step + 1])
-        self.publish_command(msg.header.stamp)
-        if self.sim:
-            self.read_at = self.ticks.tick_of(msg.header.stamp) + self.schedule.ticks
-        else:
-            self.read_at = stamp_seconds(msg.header.stamp) + (self.schedule.ticks - 0.5) * self.ticks.h
-        self.publish_status(STATUS_RUNNING, f"step {self.step + 1}/{self.steps}")
+        self.next_stamp = stamp
 
+    def issue(self) -> None:
+        """Publish the command of step self.step + 1, following the sample just integrated or, after a
+        hold, the sample the AC resumes at (sim) / the newest sample (real)."""
+        stamp = self.next_stamp
+        if stamp is None:
+            if self.sim:
+                sec, nsec = divmod(self.lock.resume_ns, 1_000_000_000)
+                stamp = Time(sec=sec, nanosec=nsec)
+            else:
+                stamp = self.recent[-1][3]
+        self.next_stamp = None
+        self.publish_command(stamp)
+        self.issued = True
+        if self.interlocked:
+            self.cmd_trips = self.lock.trips
+        if self.sim:
+            self.read_ns = stamp_ns(self.ticks.stamp(self.ticks.tick_of(stamp) + self.schedule.ticks))
+        else:
+            self.read_ns = stamp_ns(stamp) + int((self.schedule.ticks - 0.5) * self.ticks.h * 1e9)
+        self.publish_status(STATUS_RUNNING, f"step {self.step + 1}/{self.steps}")
+        self.pending = None
+        self.find_pending()
+
+    # -- holding ----------------------------------------------------------------------------------
+    def held(self) -> str | None:
+        """Why the PDTC holds between steps (None: it goes on)."""
+        why = list(self.paused.values())
+        if self.interlocked and self.lock is not None and not self.lock.armed:
+            why.append(f"interlock tripped: {self.lock.detail}")
+        return "; ".join(why) if why else None
+
+    def publish_hold_status(self) -> None:
+        why = self.held()
+        if why is None:
+            return
+        detail = f"holding after step {self.step}/{self.steps}" + \
+            (f", step {self.step + 1} in progress" if self.issued else "") + f": {why}"
+        if detail != self._status_sent:
+            self._status_sent = detail
+            self.publish_status(STATUS_PAUSED, detail)
+
+    def on_pause(self) -> tuple[bool, str]:
+        if self.step >= self.steps or self.stop_reason is not None:
+            return False, "pause refused: the test is over"
+        first = "operator" not in self.paused
+        self.paused["operator"] = "operator pause"
+        self.advance()
+        if first:
+            self.get_logger().info(f"operator pause at step {self.step}/{self.steps}")
+        if self.issued:
+            return True, f"pausing: step {self.step + 1}/{self.steps} is in progress, the PDTC holds after it"
+        return True, f"paused after step {self.step}/{self.steps}"
+
+    def on_resume(self) -> tuple[bool, str]:
+        if self.stop_reason is not None:
+            return False, "resume refused: the test is over"
+        if self.interlocked:
+            if self.lock is not None and not self.lock.armed:
+                return False, f"resume refused: the interlock is tripped ({self.lock.detail}); pdtm reset first"
+            silent = self.heartbeats.silent()
+            if silent:
+                return False, f"resume refused: {self.heartbeats.describe(silent)}"
+        if not self.paused:
+            return True, f"not paused (step {self.step}/{self.steps})"
+        was = "; ".join(self.paused.values())
+        self.paused.clear()
+        self._status_sent = None
+        if not self.sim and not self.issued:
+            self.next_stamp = None  # time went on: the next command follows the newest sample
+        self.get_logger().info(f"resumed after step {self.step}/{self.steps} (was: {was})")
+        self.advance()
+        return True, f"resumed after step {self.step}/{self.steps} (was: {was})"
+
+    # -- outputs ----------------------------------------------------------------------------------
     def publish_command(self, stamp) -> None:
         traj = JointTrajectory()
         traj.header.stamp = stamp
@@ -131,6 +303,8 @@ class PdtcNode(LabNode):
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_status.publish(arr)
+        if status != STATUS_PAUSED:
+            self._status_sent = None
 
     def shutdown(self) -> None:
         if self.step < self.steps:
@@ -138,9 +312,16 @@ class PdtcNode(LabNode):
             self.publish_status(STATUS_ABORTED, f"stopped at step {self.step}/{self.steps}: {self.stop_reason}")
         super().shutdown()
 
+    def trouble(self) -> tuple[int, str] | None:
+        why = self.held()
+        if why is None:
+            return None
+        return (1 if set(self.paused) == {"operator"} else 2), f"paused: {why}"
+
     def figures(self) -> dict:
         rep = super().figures()
-        rep.update({"steps completed": self.step, "steps": self.steps})
+        rep.update({"steps completed": self.step, "steps": self.steps, "paused": self.held() or ""})
+        rep.update(self.rejects.figures())
         if self.t_wall0 is not None:
             rep["wall time s"] = time.monotonic() - self.t_wall0
         return rep

@@ -1,0 +1,153 @@
+"""Safety plumbing of the controller nodes: the interlock state, heartbeats, operator services.
+
+| name | type | what |
+|---|---|---|
+| ``/pdtm/interlock`` | diagnostic_msgs/DiagnosticArray, latched | the AC's interlock: on every change and at every step end |
+| ``/pdtm/estop`` | std_msgs/String | an e-stop with its reason (momentary: the trip stays until a reset) |
+| ``/pdtm/heartbeat`` | std_msgs/String | every node's name every 0.1 s (:class:`~.common.LabNode`) |
+| ``/pdtm/reset`` | std_srvs/Trigger, AC | clear a trip once no cause remains |
+| ``/pdtm/pause``, ``/pdtm/resume`` | std_srvs/Trigger, PDTC | hold between PsD steps / go on |
+
+The interlock message also tells the PDTC which steps are complete: ``checked_ns`` is the stamp of the
+last DAQ sample the AC verified at the end of a step (within every limit), ``checked_trips`` the AC's
+trip count at that moment.  The PDTC integrates a step's end sample only when it is covered by such a
+verdict given in the same trip epoch as the step's command: never a measurement taken after a trip,
+whatever order the messages arrive in.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from .boundary import Rejects
+from .common import STEP_QOS, T_HEARTBEAT
+
+S_RESET, S_PAUSE, S_RESUME = "/pdtm/reset", "/pdtm/pause", "/pdtm/resume"
+INTERLOCK_NAME = "actuator_controller/interlock"
+_INT_KEYS = ("trips", "checked_ns", "checked_trips", "resume_ns")
+
+
+@dataclass
+class InterlockState:
+    """What /pdtm/interlock carries (stamps in ns of the DAQ samples' time stamps)."""
+
+    armed: bool = True
+    trips: int = 0  # trips since the AC started
+    checked_ns: int = -1  # the last DAQ sample verified at a step end
+    checked_trips: int = 0  # trips counted when it was verified
+    resume_ns: int = -1  # after a reset: sim, the sample the next command starts at; real, the newest sample
+    detail: str = ""  # one line: the trip, or what the interlock is doing
+    trip: dict = field(default_factory=dict)  # core Trip.report() of the latest trip
+
+    def to_msg(self, stamp) -> DiagnosticArray:
+        st = DiagnosticStatus(level=bytes([0 if self.armed else 2]), name=INTERLOCK_NAME,
+                              message="armed" if self.armed else f"tripped: {self.detail}", hardware_id="pdtm_ros")
+        vals = {"state": "armed" if self.armed else "tripped", "detail": self.detail}
+        vals.update({k: str(getattr(self, k)) for k in _INT_KEYS})
+        vals.update({f"trip {k}": v for k, v in self.trip.items()})
+        st.values = [KeyValue(key=k, value=v) for k, v in vals.items()]
+        arr = DiagnosticArray(status=[st])
+        arr.header.stamp = stamp
+        return arr
+
+    @classmethod
+    def from_msg(cls, msg: DiagnosticArray) -> "InterlockState | None":
+        for st in msg.status:
+            if st.name != INTERLOCK_NAME:
+                continue
+            vals = {kv.key: kv.value for kv in st.values}
+            return cls(armed=vals.get("state") == "armed", detail=vals.get("detail", ""),
+                       trip={k[5:]: v for k, v in vals.items() if k.startswith("trip ")},
+                       **{k: int(vals.get(k, -1)) for k in _INT_KEYS})
+        return None
+
+
+class HeartbeatMonitor:
+    """The last heartbeat (monotonic s) of each watched node; :meth:`silent` lists those that stopped."""
+
+    def __init__(self, node, peers, timeout: float):
+        self.timeout = float(timeout)
+        self.peers = set(peers)
+        self.seen: dict[str, float] = {}
+        self.armed_at: float | None = None
+        node.create_subscription(String, T_HEARTBEAT, self._beat, STEP_QOS)
+
+    def _beat(self, msg: String) -> None:
+        self.seen[msg.data] = time.monotonic()
+
+    def arm(self) -> None:
+        """Start watching (the test is under way); a peer not heard from yet counts from now."""
+        if self.armed_at is None:
+            self.armed_at = time.monotonic()
+
+    def forget(self, name: str) -> None:
+        self.peers.discard(name)
+
+    def silent(self) -> list[tuple[str, float]]:
+        """(node, s since its last heartbeat) of every watched node silent for longer than the timeout."""
+        if self.armed_at is None:
+            return []
+        now = time.monotonic()
+        ages = ((p, now - self.seen.get(p, self.armed_at)) for p in sorted(self.peers))
+        return [(p, age) for p, age in ages if age > self.timeout]
+
+    def describe(self, silent: list[tuple[str, float]]) -> str:
+        return ", ".join(f"no heartbeat from {p} for {age:.2f} s (limit {self.timeout:g} s)" for p, age in silent)
+
+
+def watchdog_timer(node, period: float, check: Callable[[], None]):
+    """A timer that runs ``check`` every ``period`` s, skipping once after the node itself was held up
+    (more than three periods since the last run), so that what arrived meanwhile is handled first and
+    the node's own stall never reads as a silent peer."""
+    last = [None]
+
+    def run():
+        now = time.monotonic()
+        late = last[0] is not None and now - last[0] > 3 * period
+        last[0] = now
+        if not late:
+            check()
+
+    return node.create_timer(period, run)
+
+
+def trigger_service(node, name: str, handler: Callable[[], tuple[bool, str]]):
+    """A std_srvs/Trigger service whose answer is ``handler() -> (success, message)``."""
+    def serve(_request, response):
+        response.success, response.message = handler()
+        return response
+
+    return node.create_service(Trigger, name, serve)
+
+
+class SafetyReporting:
+    """Mixin for the controller nodes (before LabNode in the bases): malformed messages refused at the
+    boundary are counted (``self.rejects``) and reported; the periodic "running" diagnostics say why
+    while the test stands still (:meth:`trouble`: ERROR for a trip or a watchdog, WARN for an operator
+    pause), and take level WARN once anything was refused."""
+
+    def init_rejects(self) -> Rejects:
+        self.rejects = Rejects(self._first_reject)
+        return self.rejects
+
+    def _first_reject(self, topic: str, reason: str, detail: str) -> None:
+        self.get_logger().warning(f"rejected a message on {topic} ({reason}): {detail}; further ones are counted")
+        self.diagnostics(1, f"rejected {topic}: {reason}", {"detail": detail, **self.rejects.figures()})
+
+    def trouble(self) -> tuple[int, str] | None:
+        """(level, message) while the test stands still (tripped, paused), or None."""
+        return None
+
+    def diagnostics(self, level: int, message: str, values: dict) -> None:
+        if message == "running":
+            held = self.trouble()
+            if held:
+                level, message = max(level, held[0]), held[1]
+            elif self.rejects.total:
+                level, message = max(level, 1), "running; malformed messages rejected"
+        super().diagnostics(level, message, values)

@@ -1,0 +1,159 @@
+"""The operator's commands for a running rig: ``pdtm pause | resume | reset | estop | status``.
+
+Each is a small rclpy client in the rig's DDS domain (read from ``OUT/ros_domain_id``, which
+``pdtm rig`` writes, or given with ``--domain`` / ``ROS_DOMAIN_ID``), with the rig's conventions:
+localhost discovery and the loopback-only Fast DDS profile unless the user set them.
+"""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+from .config import ConfigError
+
+DOMAIN_FILE = "ros_domain_id"
+
+
+class OperatorError(RuntimeError):
+    """The rig did not answer, or refused."""
+
+
+def rig_domain(run: str | None, domain: int | None) -> str:
+    """The ROS_DOMAIN_ID of the rig to talk to."""
+    if domain is not None:
+        if not 0 <= domain <= 232:
+            raise ConfigError(f"--domain {domain}: a ROS_DOMAIN_ID lies in 0..232")
+        return str(domain)
+    if run:
+        path = Path(run) / DOMAIN_FILE
+        if not path.is_file():
+            raise ConfigError(f"{run}: no {DOMAIN_FILE} file there; give the output directory of a running "
+                              "`pdtm rig` (or --domain N)")
+        return path.read_text().strip()
+    if os.environ.get("ROS_DOMAIN_ID"):
+        return os.environ["ROS_DOMAIN_ID"]
+    raise ConfigError("which rig? give its output directory (pdtm rig writes OUT/ros_domain_id), "
+                      "--domain N, or set ROS_DOMAIN_ID")
+
+
+class Operator:
+    """One rclpy node in the rig's domain for the operator's requests."""
+
+    def __init__(self, domain: str, timeout: float = 10.0):
+        from .nodes.dds import keep_dds_local
+
+        os.environ["ROS_DOMAIN_ID"] = domain
+        keep_dds_local()
+        import rclpy
+        from rclpy.experimental import EventsExecutor
+
+        self.rclpy = rclpy
+        self.domain, self.timeout = domain, timeout
+        rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(f"pdtm_operator_{os.getpid()}")
+        self.executor = EventsExecutor()
+        self.executor.add_node(self.node)
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        self.rclpy.shutdown()
+
+    def spin_until(self, done, seconds: float) -> bool:
+        end = time.monotonic() + seconds
+        while not done():
+            if time.monotonic() > end:
+                return False
+            self.executor.spin_once(timeout_sec=0.05)
+        return True
+
+    def call(self, service: str) -> tuple[bool, str]:
+        """Call a std_srvs/Trigger service of the rig: (success, message)."""
+        from std_srvs.srv import Trigger
+
+        client = self.node.create_client(Trigger, service)
+        if not self.spin_until(client.service_is_ready, self.timeout):
+            raise OperatorError(f"nothing answers {service} on ROS_DOMAIN_ID {self.domain} within {self.timeout:g} s: "
+                                "is the rig running (and, for reset, with the realistic AC)?")
+        future = client.call_async(Trigger.Request())
+        if not self.spin_until(future.done, self.timeout):
+            raise OperatorError(f"{service} did not answer within {self.timeout:g} s")
+        res = future.result()
+        return res.success, res.message
+
+    def latched(self, topic: str, settle: float = 0.5) -> list:
+        """The messages a latched DiagnosticArray topic holds (waits for discovery, then ``settle`` s)."""
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from .nodes.common import LATCHED_QOS
+
+        got: list = []
+        sub = self.node.create_subscription(DiagnosticArray, topic, got.append, LATCHED_QOS)
+        self.spin_until(lambda: self.node.count_publishers(topic) > 0, self.timeout)
+        self.spin_until(lambda: False, settle)
+        self.node.destroy_subscription(sub)
+        return got
+
+    def status(self) -> list[str]:
+        """Lines: the PDTC's test status and the AC's interlock, as the rig has them now."""
+        from .nodes.common import T_INTERLOCK, T_STATUS
+        from .nodes.safety import InterlockState
+
+        lines = []
+        status = self.latched(T_STATUS)
+        if status:
+            st = status[-1].status[0]
+            vals = {kv.key: kv.value for kv in st.values}
+            lines.append(f"pdtc: {st.message}, step {vals.get('step')}/{vals.get('steps')}: {vals.get('detail', '')}")
+        else:
+            raise OperatorError(f"no PDTC status on ROS_DOMAIN_ID {self.domain} within {self.timeout:g} s: "
+                                "is the rig running?")
+        locks = [s for s in (InterlockState.from_msg(m) for m in self.latched(T_INTERLOCK, settle=0.2)) if s]
+        if locks:
+            lock = locks[-1]
+            lines.append(f"interlock: {'armed' if lock.armed else 'TRIPPED'}, {lock.trips} trip(s)"
+                         + (f": {lock.detail}" if lock.detail else ""))
+        return lines
+
+    def estop(self, reason: str) -> str:
+        """Send an e-stop on /pdtm/estop and wait for the interlock (ideal AC: the PDTC) to confirm it."""
+        from diagnostic_msgs.msg import DiagnosticArray
+        from std_msgs.msg import String
+
+        from .nodes.common import LATCHED_QOS, STEP_QOS, T_ESTOP, T_INTERLOCK, T_STATUS
+        from .nodes.safety import InterlockState
+
+        locks: list = []  # the interlock's states in order (the latched history first)
+        paused: list[str] = []
+
+        def on_status(msg):
+            st = msg.status[0]
+            detail = {kv.key: kv.value for kv in st.values}.get("detail", "")
+            if st.message == "paused" and "e-stop" in detail:
+                paused.append(detail)
+
+        pub = self.node.create_publisher(String, T_ESTOP, STEP_QOS)
+        self.node.create_subscription(DiagnosticArray, T_INTERLOCK,
+                                      lambda m: locks.append(InterlockState.from_msg(m)), LATCHED_QOS)
+        self.node.create_subscription(DiagnosticArray, T_STATUS, on_status, LATCHED_QOS)
+        if not self.spin_until(lambda: pub.get_subscription_count() > 0, self.timeout):
+            raise OperatorError(f"nobody listens on {T_ESTOP} on ROS_DOMAIN_ID {self.domain} within "
+                                f"{self.timeout:g} s: is the rig running?")
+        self.spin_until(lambda: False, 0.5)  # the latched history first
+        before = locks[-1] if locks else None
+        paused.clear()
+        pub.publish(String(data=reason))
+
+        def confirmed() -> bool:
+            if paused:
+                return True
+            last = locks[-1] if locks else None
+            return last is not None and not last.armed and (before is None or not before.armed
+                                                            or last.trips > before.trips)
+
+        if not self.spin_until(confirmed, self.timeout):
+            raise OperatorError(f"e-stop sent to {pub.get_subscription_count()} node(s) but nothing confirmed it "
+                                f"within {self.timeout:g} s")
+        if paused:
+            return f"the PDTC holds: {paused[-1]}"
+        return f"interlock tripped: {locks[-1].detail}"
