@@ -81,16 +81,23 @@ class Operator:
         res = future.result()
         return res.success, res.message
 
-    def latched(self, topic: str, settle: float = 0.5) -> list:
-        """The messages a latched DiagnosticArray topic holds (waits for discovery, then ``settle`` s)."""
+    def latched(self, topic: str, quiet: float = 0.3) -> list:
+        """The messages a latched DiagnosticArray topic holds: once the first is in, until none came
+        for ``quiet`` s; empty if no writer of it turns up within the timeout."""
         from diagnostic_msgs.msg import DiagnosticArray
 
         from .nodes.common import LATCHED_QOS
 
         got: list = []
         sub = self.node.create_subscription(DiagnosticArray, topic, got.append, LATCHED_QOS)
-        self.spin_until(lambda: self.node.count_publishers(topic) > 0, self.timeout)
-        self.spin_until(lambda: False, settle)
+        end = time.monotonic() + self.timeout
+        if self.spin_until(lambda: self.node.count_publishers(topic) > 0, self.timeout):
+            self.spin_until(lambda: bool(got), max(end - time.monotonic(), 0.0))
+        while got:
+            n = len(got)
+            self.spin_until(lambda: len(got) > n, quiet)
+            if len(got) == n:
+                break
         self.node.destroy_subscription(sub)
         return got
 
@@ -108,7 +115,7 @@ class Operator:
         else:
             raise OperatorError(f"no PDTC status on ROS_DOMAIN_ID {self.domain} within {self.timeout:g} s: "
                                 "is the rig running?")
-        locks = [s for s in (InterlockState.from_msg(m) for m in self.latched(T_INTERLOCK, settle=0.2)) if s]
+        locks = [s for s in (InterlockState.from_msg(m) for m in self.latched(T_INTERLOCK)) if s]
         if locks:
             lock = locks[-1]
             lines.append(f"interlock: {'armed' if lock.armed else 'TRIPPED'}, {lock.trips} trip(s)"

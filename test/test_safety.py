@@ -288,3 +288,331 @@ def test_trajectory_gate_refuses_malformed_commands():
     assert gate.accept(traj(100, [[0.0, 0.0], [0.0, 0.0]])) is None
     assert rejects.counts == {"/pdtc/command nan_inf": 1, "/pdtc/command length": 2,
                               "/pdtc/command unknown_joint": 1, "/pdtc/command stamp_backwards": 1}
+
+
+# --------------------------------------------------------------------------- the rig: real node processes
+
+def _start_rig(tmp_path, env, name, duration, config=CONFIG, clock="sim"):
+    out = tmp_path / name
+    proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", str(config), "--duration", duration,
+                             "--clock", clock, "--out", str(out), "--quiet", "--timeout", "400"], cwd=ROOT,
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return proc, out
+
+
+def _wait_for_tick0(out, proc, timeout=150.0):
+    deadline = time.monotonic() + timeout
+    log = out / "logs" / "building.log"
+    while time.monotonic() < deadline:
+        if log.exists() and "tick 0" in log.read_text(errors="replace"):
+            return
+        if proc.poll() is not None:
+            pytest.fail(f"rig ended early: {proc.communicate()}")
+        time.sleep(0.2)
+    pytest.fail("rig did not start its test in time")
+
+
+def _status(env, *where) -> str:
+    res = pdtm("status", *where, env=env, timeout=60)
+    assert res.returncode == 0, res.stderr
+    return res.stdout
+
+
+def _wait_status(env, where, needle, timeout=120.0) -> str:
+    deadline = time.monotonic() + timeout
+    while True:
+        text = _status(env, *where)
+        if needle in text:
+            return text
+        if time.monotonic() > deadline:
+            pytest.fail(f"{needle!r} never showed in pdtm status: {text}")
+        time.sleep(0.5)
+
+
+def _stop(proc, timeout=300):
+    try:
+        return proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
+def _reference(tmp_path, duration):
+    out = tmp_path / "reference"
+    pdtm("simulate", CONFIG, "--duration", duration, "--out", out, "--quiet", check=True)
+    return np.load(out / "history.npz")
+
+
+def _assert_equal_runs(hist, ref):
+    """The test's result equals the reference run's (the sim rig is bit-identical; 1e-9 as test_rig)."""
+    assert len(hist.d) == len(ref["d"])
+    for key in ("d", "v", "a", "d_cmd", "x_meas", "f_meas", "x_true", "r_true", "t", "ag"):
+        scale = max(np.abs(ref[key]).max(), 1e-300)
+        assert np.abs(getattr(hist, key) - ref[key]).max() <= 1e-9 * scale, key
+
+
+def _steps_in_bag(bag) -> list[int]:
+    return [int(deserialize(raw, "std_msgs/msg/Float64MultiArray").data[0])
+            for _t, _s, raw in read_messages(bag, ["/pdtc/state"])]
+
+
+def _interlock_states(bag) -> list[dict]:
+    out = []
+    for _t, _s, raw in read_messages(bag, ["/pdtm/interlock"]):
+        st = deserialize(raw, "diagnostic_msgs/msg/DiagnosticArray").status[0]
+        out.append({kv.key: kv.value for kv in st.values})
+    return out
+
+
+def _currents(bag, rate=1024.0):
+    """(tick, u) of every /ac/valve_current message in the bag, in tick order."""
+    ticks, u = [], []
+    for _t, _s, raw in read_messages(bag, ["/ac/valve_current"]):
+        msg = deserialize(raw, "sensor_msgs/msg/JointState")
+        ticks.append(int(round((msg.header.stamp.sec * 1e9 + msg.header.stamp.nanosec) * rate / 1e9)))
+        u.append(msg.effort)
+    order = np.argsort(ticks, kind="stable")
+    return np.asarray(ticks)[order], np.asarray(u)[order]
+
+
+def test_pause_and_resume_end_exactly_as_an_uninterrupted_run(tmp_path, ros_env):
+    proc, out = _start_rig(tmp_path, ros_env, "paused", "1.0")
+    try:
+        _wait_for_tick0(out, proc)
+        res = pdtm("pause", out, env=ros_env, timeout=60)
+        assert res.returncode == 0, res.stderr
+        paused_at = res.stdout
+        first = _wait_status(ros_env, [out], "pdtc: paused")
+        time.sleep(2.0)
+        assert _status(ros_env, out) == first  # held: no step taken meanwhile
+        assert "holding after step" in first and "operator pause" in first
+        res = pdtm("resume", out, env=ros_env, timeout=60)
+        assert res.returncode == 0 and "resumed after step" in res.stdout, res.stdout + res.stderr
+        stdout, stderr = _stop(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    held = int(res.stdout.split("resumed after step ")[1].split("/")[0])
+    assert 0 < held < 99 and f"step {held}/99" in paused_at, (paused_at, res.stdout)  # paused mid-test
+    result = json.loads((out / "result.json").read_text())
+    assert result["status"] == "completed" and result["bag_status"] == "completed"
+    assert _steps_in_bag(out / "bag") == list(range(100))  # no step lost or doubled
+    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), _reference(tmp_path, "1.0"))
+
+
+def test_estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
+    proc, out = _start_rig(tmp_path, ros_env, "estop", "1.0")
+    try:
+        _wait_for_tick0(out, proc)
+        res = pdtm("estop", out, "--reason", "rehearsal", env=ros_env, timeout=60)
+        assert res.returncode == 0 and "interlock tripped: e-stop: rehearsal" in res.stdout, res.stdout + res.stderr
+        text = _wait_status(ros_env, [out], "pdtc: paused")
+        assert "interlock: TRIPPED, 1 trip(s): e-stop: rehearsal" in text and "interlock tripped" in text, text
+        res = pdtm("resume", out, env=ros_env, timeout=60)
+        assert res.returncode == 1 and "pdtm reset first" in res.stderr  # nothing resumes without a reset
+        for _ in range(5):  # the hold ramp lasts 128 ticks: a reset before its end is refused
+            res = pdtm("reset", out, env=ros_env, timeout=60)
+            if res.returncode == 0 or "hold ramp in progress" not in res.stderr:
+                break
+            time.sleep(1.0)
+        assert res.returncode == 0 and "interlock reset" in res.stdout, res.stdout + res.stderr
+        stdout, stderr = _stop(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    result = json.loads((out / "result.json").read_text())
+    assert result["status"] == "completed"
+    assert result["node_reports"]["actuator_controller"]["trips"] == "1"
+    assert _steps_in_bag(out / "bag") == list(range(100))  # the abandoned step ran again, once
+    hist = history_from_bag(out / "bag", 2, 1024.0)
+    assert np.isfinite(hist.d).all()
+    trips = [s for s in _interlock_states(out / "bag") if s["state"] == "tripped"]
+    assert trips and trips[0]["trip cause"] == "estop" and trips[0]["detail"] == "e-stop: rehearsal"
+    k_trip = int(trips[0]["trip tick"])
+    ticks, u = _currents(out / "bag")
+    np.testing.assert_array_equal(ticks, np.arange(len(ticks)))  # every tick answered once, none twice
+    du = np.abs(np.diff(u, axis=0)).max(axis=1)
+    normal = du[: k_trip - 1].max()
+    assert du[k_trip - 1: k_trip + RAMP + SETTLE].max() <= 3 * normal  # no step change of current
+
+
+def _config_with(tmp_path, **limits):
+    doc = _doc()
+    doc["actuator_controller"]["ros__parameters"]["limits"].update(limits)
+    path = tmp_path / "limits.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def test_a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
+    """A displacement limit the 0.3 s test crosses: the sim rig's AC trips on the same sample as the
+    reference with the same guard, holds with the same currents, bit for bit, and the PDTC pauses
+    with the steps completed before the trip."""
+    path = _config_with(tmp_path, displacement=[3.0e-5, 3.0e-5])
+    cfg = load_config(path)
+    cfg.sections["pdtc"]["motion.duration"] = 0.3
+    test = assembly.make_test(cfg, "realistic")
+    ref = run_realistic(test, guard=assembly.make_guard(cfg, test.controller))
+    assert ref.trip is not None and ref.trip.cause == "displacement"
+    proc, out = _start_rig(tmp_path, ros_env, "limit", "0.3", config=path)
+    try:
+        _wait_for_tick0(out, proc)
+        text = _wait_status(ros_env, [out], "interlock: TRIPPED")
+        assert "displacement limit on floor" in text
+        _wait_status(ros_env, [out], "pdtc: paused")
+        time.sleep(5.0)  # the hold is over (224 ticks) and the recorder has caught up
+        proc.send_signal(signal.SIGINT)
+        _stop(proc, timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode != 0  # the test did not finish
+    assert custom_data(out / "bag")["pdtm.status"] == "aborted"
+    trips = [s for s in _interlock_states(out / "bag") if s["state"] == "tripped"]
+    assert int(trips[0]["trip tick"]) == ref.trip.tick and trips[0]["trip floor"] == repr(ref.trip.floor)
+    ticks, u = _currents(out / "bag")
+    np.testing.assert_array_equal(ticks, np.arange(ref.trip.tick + RAMP + SETTLE))  # then the AC stopped
+    np.testing.assert_array_equal(u, ref.servo["u"])
+    assert _steps_in_bag(out / "bag") == list(range(len(ref.d)))
+    assert project_processes(str(out)) == []
+
+
+_INJECT = textwrap.dedent("""
+    import time
+    from pdtm_ros.nodes.common import LATCHED_QOS, servo_qos  # (and localhost-only DDS, as the rig's)
+    import rclpy
+    from builtin_interfaces.msg import Time
+    from sensor_msgs.msg import JointState
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+    rclpy.init()
+    node = rclpy.create_node("bad_data_injector")
+    daq = node.create_publisher(JointState, "/daq/measurement", servo_qos(True))
+    cmd = node.create_publisher(JointTrajectory, "/pdtc/command", LATCHED_QOS)
+    end = time.monotonic() + 30
+    while (daq.get_subscription_count() < 3 or cmd.get_subscription_count() < 2) and time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    far = Time(sec=10_000)  # a stamp no sample of the test reaches: only the content makes these bad
+    def js(names, pos, eff, stamp=far):
+        m = JointState(name=names, position=pos, effort=eff)
+        m.header.stamp = stamp
+        return m
+    ok = ["floor_1", "floor_2"]
+    daq.publish(js(ok, [float("nan"), 0.0], [0.0, 0.0]))
+    daq.publish(js(ok, [0.0, 0.0], [float("inf"), 0.0]))
+    daq.publish(js(ok, [0.0], [0.0, 0.0]))
+    daq.publish(js(["floor_1", "roof"], [0.0, 0.0], [0.0, 0.0]))
+    daq.publish(js(["floor_1"], [0.0], [0.0]))
+    daq.publish(js(ok, [0.0, 0.0], [0.0, 0.0], Time(sec=0)))  # the start of the test: gone backwards
+    bad = JointTrajectory(joint_names=ok)
+    bad.header.stamp = far
+    bad.points = [JointTrajectoryPoint(positions=[0.0, 0.0]), JointTrajectoryPoint(positions=[float("nan"), 0.0])]
+    cmd.publish(bad)
+    short = JointTrajectory(joint_names=ok)
+    short.header.stamp = far
+    short.points = [JointTrajectoryPoint(positions=[0.0]), JointTrajectoryPoint(positions=[0.1])]
+    cmd.publish(short)
+    end = time.monotonic() + 10
+    while not (daq.wait_for_all_acked(rclpy.duration.Duration(seconds=0.1))
+               and cmd.wait_for_all_acked(rclpy.duration.Duration(seconds=0.1))) and time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    print("injected", daq.get_subscription_count(), cmd.get_subscription_count())
+""")
+
+
+def test_bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, ros_env):
+    proc, out = _start_rig(tmp_path, ros_env, "bad-data", "1.0")
+    try:
+        _wait_for_tick0(out, proc)
+        time.sleep(1.0)  # under way: the stamp-0 sample is then behind every node's last one
+        inj = subprocess.run([sys.executable, "-c", _INJECT], env=ros_env, cwd=ROOT, capture_output=True, text=True,
+                             timeout=90)
+        assert inj.returncode == 0 and "injected 3 2" in inj.stdout, inj.stdout + inj.stderr
+        stdout, stderr = _stop(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    result = json.loads((out / "result.json").read_text())
+    assert result["status"] == "completed"
+    ac, pdtc = result["node_reports"]["actuator_controller"], result["node_reports"]["pdtc"]
+    for report in (ac, pdtc):
+        assert report["rejected /daq/measurement nan_inf"] == "2"
+        assert report["rejected /daq/measurement length"] == "1"
+        assert report["rejected /daq/measurement unknown_joint"] == "1"
+        assert report["rejected /daq/measurement missing_joint"] == "1"
+        assert report["rejected /daq/measurement stamp_backwards"] == "1"
+    assert ac["rejected /pdtc/command nan_inf"] == "1" and ac["rejected /pdtc/command length"] == "1"
+    assert ac["trips"] == "0"
+    # none of it reached a valve current or the integrator: the run is the reference's
+    assert _steps_in_bag(out / "bag") == list(range(100))
+    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), _reference(tmp_path, "1.0"))
+
+
+def _rig_nodes(tmp_path, env, name, clock, duration=3.0):
+    """The rig's node processes as `pdtm rig` starts them, without the launcher (which would stop the
+    rig at once when a node dies): the tests below watch what the others do about a dead one."""
+    from pdtm_ros.rig import RigRun
+
+    cfg = load_config(CONFIG)
+    cfg.sections["pdtc"]["motion.duration"] = duration
+    cfg = cfg.with_overrides(clock_mode=clock, ac_mode="realistic", record=True)
+    out = tmp_path / name
+    cfg.sections["recorder"]["output"] = str(out / "bag")
+    cfg.sections["recorder"]["use_sim_time"] = clock == "sim"
+    run = RigRun(cfg, out, "realistic", clock, env)
+    run.start()
+    return run, out, ["--domain", env["ROS_DOMAIN_ID"]]
+
+
+def _kill(run, node):
+    p = run.procs[node].popen
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+
+
+def test_a_killed_building_trips_the_daq_watchdog_and_pauses_the_pdtc_real_clock(tmp_path, ros_env):
+    run, out, where = _rig_nodes(tmp_path, ros_env, "killed-real", "real")
+    try:
+        _wait_for_tick0(out, run.procs["building"].popen)
+        before = _wait_status(ros_env, where, "pdtc: running, step")
+        assert "interlock: armed, 0 trip(s)" in before  # no false trip from the machine's own stalls
+        _kill(run, "building")
+        killed = time.monotonic()
+        text = _wait_status(ros_env, where, "interlock: TRIPPED", timeout=60)
+        seen = time.monotonic() - killed
+        assert "DAQ stale: no sample for" in text, text
+        stale = float(text.split("no sample for ")[1].split(" s")[0])
+        assert stale >= 0.5  # the watchdog's 512 servo periods, not earlier
+        text = _wait_status(ros_env, where, "pdtc: paused")
+        assert "interlock tripped: DAQ stale" in text
+        res = pdtm("reset", *where, env=ros_env, timeout=60)
+        assert res.returncode == 1 and "reset refused" in res.stderr and "no heartbeat from building" in res.stderr
+        print(f"building killed: interlock trip seen by pdtm status {seen:.1f} s later (DAQ silent {stale:.3f} s)")
+    finally:
+        run.stop_all()
+    assert project_processes(str(out)) == []
+
+
+def test_killed_nodes_trip_the_heartbeat_watchdogs_sim_clock(tmp_path, ros_env):
+    """Sim clock: no wall-clock DAQ or command watchdog (a slow machine is not a fault), but a dead peer
+    is: the AC trips on the building's silence; the PDTC then also holds on the AC's."""
+    run, out, where = _rig_nodes(tmp_path, ros_env, "killed-sim", "sim")
+    try:
+        _wait_for_tick0(out, run.procs["building"].popen)
+        _wait_status(ros_env, where, "pdtc: running, step")
+        _kill(run, "building")
+        text = _wait_status(ros_env, where, "interlock: TRIPPED", timeout=60)
+        assert "no heartbeat from building for" in text and "(limit 1 s)" in text, text
+        text = _wait_status(ros_env, where, "pdtc: paused")
+        assert "interlock tripped: no heartbeat from building" in text
+        _kill(run, "actuator_controller")
+        text = _wait_status(ros_env, where, "no heartbeat from actuator_controller", timeout=60)
+        assert "pdtc: paused" in text
+        res = pdtm("resume", *where, env=ros_env, timeout=60)
+        assert res.returncode == 1 and "resume refused" in res.stderr
+    finally:
+        run.stop_all()
+    assert project_processes(str(out)) == []

@@ -89,6 +89,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.latest = None  # newest DAQ sample (stamp ns, x, f)
         self.latest_stamp = None  # its stamp
         self.latest_t = None  # its arrival, monotonic s
+        self.daq_gap = 0.0  # the longest time without a DAQ sample so far, s
         self.pdtc_status = ""
         self.ignored_commands = 0
         self.waiting_ticks = 0
@@ -136,8 +137,10 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
             return
         if self.latest is None:
             self.heartbeats.arm()  # the test is under way
-        stamp = msg.header.stamp
-        self.latest, self.latest_stamp, self.latest_t = got, stamp, time.monotonic()
+        stamp, now = msg.header.stamp, time.monotonic()
+        if self.latest_t is not None and now - self.latest_t > self.daq_gap:
+            self.daq_gap = now - self.latest_t
+        self.latest, self.latest_stamp, self.latest_t = got, stamp, now
         if self.sim:
             self.samples.append((self.ticks.tick_of(stamp), got, stamp))
             self.drain()
@@ -331,7 +334,8 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         rep = super().figures()
         g = self.guard
         rep.update({"interlock": "tripped" if g.trip is not None else "armed", "trips": g.trips,
-                    "commands ignored": self.ignored_commands})
+                    "commands ignored": self.ignored_commands, "longest DAQ gap s": self.daq_gap,
+                    "longest heartbeat gap s": self.heartbeats.longest})
         if g.trip is not None:
             rep.update({"trip cause": g.trip.cause, "trip tick": g.trip.tick, "trip detail": g.trip.detail})
         rep.update(self.rejects.figures())

@@ -27,6 +27,7 @@ import time
 from collections import deque
 
 import numpy as np
+import rclpy.duration
 from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
@@ -310,6 +311,9 @@ class PdtcNode(SafetyReporting, LabNode):
         if self.step < self.steps:
             self.failed = True  # exit non-zero: the test did not finish
             self.publish_status(STATUS_ABORTED, f"stopped at step {self.step}/{self.steps}: {self.stop_reason}")
+        for pub in (self.pub_state, self.pub_status):  # the recorder (niced) must have the last step and status
+            if not pub.wait_for_all_acked(timeout=rclpy.duration.Duration(seconds=2.0)):
+                self.get_logger().warning(f"{pub.topic_name}: not acknowledged by every reader within 2 s")
         super().shutdown()
 
     def trouble(self) -> tuple[int, str] | None:
@@ -321,6 +325,8 @@ class PdtcNode(SafetyReporting, LabNode):
     def figures(self) -> dict:
         rep = super().figures()
         rep.update({"steps completed": self.step, "steps": self.steps, "paused": self.held() or ""})
+        if self.heartbeats is not None:
+            rep["longest heartbeat gap s"] = self.heartbeats.longest
         rep.update(self.rejects.figures())
         if self.t_wall0 is not None:
             rep["wall time s"] = time.monotonic() - self.t_wall0

@@ -75,6 +75,7 @@ class HeartbeatMonitor:
         self.peers = set(peers)
         self.seen: dict[str, float] = {}
         self.armed_at: float | None = None
+        self.longest = 0.0  # the longest silence of a watched peer seen at a check, s
         node.create_subscription(String, T_HEARTBEAT, self._beat, STEP_QOS)
 
     def _beat(self, msg: String) -> None:
@@ -93,7 +94,8 @@ class HeartbeatMonitor:
         if self.armed_at is None:
             return []
         now = time.monotonic()
-        ages = ((p, now - self.seen.get(p, self.armed_at)) for p in sorted(self.peers))
+        ages = [(p, now - self.seen.get(p, self.armed_at)) for p in sorted(self.peers)]
+        self.longest = max([self.longest] + [age for _p, age in ages])
         return [(p, age) for p, age in ages if age > self.timeout]
 
     def describe(self, silent: list[tuple[str, float]]) -> str:
