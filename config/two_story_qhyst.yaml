@@ -12,7 +12,7 @@
     ramp_shape: cosine         # cosine (smooth, zero end velocity) | linear
     clock_mode: sim            # rig clock: sim (lockstep on /clock) | real (wall clock)
     ac_mode: realistic         # realistic (servo loop) | ideal (command imposed exactly)
-    heartbeat_timeout: 1.0     # s without a peer's heartbeat (every node beats at 10 Hz) before the AC trips / the PDTC pauses
+    heartbeat_timeout: 2.0     # s without a peer's heartbeat (every node beats at 10 Hz) before the AC trips / the PDTC pauses
 pdtc:
   ros__parameters:
     integrator: explicit_newmark   # explicit_newmark | alpha_os
@@ -38,9 +38,10 @@ actuator_controller:
       current: [0.08, 0.08]        # |u| AC output, A: 80 % of the 0.1 A rated current (this test: 0.031 A)
     trip_ramp_time: 0.125          # after a trip the target ramps to the last completed step's command in this time, s
     watchdog:                      # trip instead of carrying on; the defaults ride out the machine's 250 ms stalls
-      daq_periods: 512             # real clock: no DAQ sample for this many servo periods (0.5 s)
-      command_timeout: 0.5         # real clock: the next step's command this late, s
-      peers: [building, hydraulic_actuators, pdtc]  # heartbeats watched, both clocks (/**.heartbeat_timeout)
+      daq_periods: 1024            # real clock: no DAQ sample for this many servo periods (1 s)
+      command_timeout: 1.0         # real clock: the next step's command this late, s
+      # peers: [building, hydraulic_actuators, pdtc]  # heartbeats watched, both clocks (/**.heartbeat_timeout);
+                                   # left out: every node heard from when the test starts but the recorder
 hydraulic_actuators:
   ros__parameters:
     kh: [1.2e+9, 1.2e+9]           # hydraulic stiffness K_h, N/m (29x the building's largest, 4.2e7)

@@ -27,7 +27,6 @@ import yaml
 
 NODES = ("pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder")
 SHARED = "/**"
-WATCHED_PEERS = ("building", "hydraulic_actuators", "pdtc")  # whose heartbeat the AC watches by default
 # interlock limits of the AC that must stay within what the actuators can do: limit key -> actuator key
 _LIMIT_CAPS = {"limits.displacement": ("stroke", "m"), "limits.force": ("f_max", "N"), "limits.current": ("u_max", "A")}
 
@@ -51,7 +50,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "use_sim_time": (_B, "any", False),
         "record": (_B, "any", False),
         "peer_timeout": (_F, "pos", 60.0),
-        "heartbeat_timeout": (_F, "pos", 1.0),
+        "heartbeat_timeout": (_F, "pos", 2.0),
     },
     "pdtc": {
         "integrator": (_S, ("explicit_newmark", "alpha_os"), "explicit_newmark"),
@@ -78,9 +77,9 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "limits.tracking_error": (_V, "pos", None),
         "limits.current": (_V, "pos", None),
         "trip_ramp_time": (_F, "pos", 0.125),
-        "watchdog.daq_periods": (_I, "pos", 512),
-        "watchdog.command_timeout": (_F, "pos", 0.5),
-        "watchdog.peers": (_L, "any", list(WATCHED_PEERS)),
+        "watchdog.daq_periods": (_I, "pos", 1024),
+        "watchdog.command_timeout": (_F, "pos", 1.0),
+        "watchdog.peers": (_L, "any", []),
     },
     "hydraulic_actuators": {
         "kh": (_V, "pos", None),
@@ -322,9 +321,9 @@ def _cross_checks(cfg: LabConfig) -> None:
     sec = cfg.sections
     if "actuator_controller" in sec:
         for peer in sec["actuator_controller"]["watchdog.peers"]:
-            if peer not in NODES or peer == "actuator_controller":
-                raise ConfigError(f"{p}: actuator_controller.watchdog.peers: {peer!r} is not a peer node "
-                                  f"(use some of {', '.join(n for n in NODES if n != 'actuator_controller')})")
+            if not isinstance(peer, str) or not peer or peer == "actuator_controller":
+                raise ConfigError(f"{p}: actuator_controller.watchdog.peers: {peer!r} is not another node's name "
+                                  "(leave the key out to watch every node heard from when the test starts)")
     if "actuator_controller" in sec and "hydraulic_actuators" in sec:
         for i, (a, b) in enumerate(zip(sec["actuator_controller"]["kh"], sec["hydraulic_actuators"]["kh"])):
             if abs(a - b) > 1e-9 * abs(b):

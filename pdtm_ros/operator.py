@@ -81,9 +81,9 @@ class Operator:
         res = future.result()
         return res.success, res.message
 
-    def latched(self, topic: str, quiet: float = 0.3) -> list:
-        """The messages a latched DiagnosticArray topic holds: once the first is in, until none came
-        for ``quiet`` s; empty if no writer of it turns up within the timeout."""
+    def latched(self, topic: str, settle: float = 0.3) -> list:
+        """The messages a latched DiagnosticArray topic holds: its history arrives as one burst once the
+        first message is in, so collect for ``settle`` s more; empty if no writer turns up in time."""
         from diagnostic_msgs.msg import DiagnosticArray
 
         from .nodes.common import LATCHED_QOS
@@ -91,13 +91,9 @@ class Operator:
         got: list = []
         sub = self.node.create_subscription(DiagnosticArray, topic, got.append, LATCHED_QOS)
         end = time.monotonic() + self.timeout
-        if self.spin_until(lambda: self.node.count_publishers(topic) > 0, self.timeout):
-            self.spin_until(lambda: bool(got), max(end - time.monotonic(), 0.0))
-        while got:
-            n = len(got)
-            self.spin_until(lambda: len(got) > n, quiet)
-            if len(got) == n:
-                break
+        if self.spin_until(lambda: self.node.count_publishers(topic) > 0, self.timeout) and \
+                self.spin_until(lambda: bool(got), max(end - time.monotonic(), 0.0)):
+            self.spin_until(lambda: False, settle)
         self.node.destroy_subscription(sub)
         return got
 

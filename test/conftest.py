@@ -2,6 +2,7 @@
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -38,6 +39,28 @@ def pdtm(*args, env=None, timeout=300, check=False) -> subprocess.CompletedProce
         raise AssertionError(f"pdtm {' '.join(map(str, args))} failed ({proc.returncode}):\n"
                              f"{proc.stdout}\n{proc.stderr}")
     return proc
+
+
+def start_rig(out, env, duration, config=CONFIG, clock="sim", timeout=None) -> subprocess.Popen:
+    """`pdtm rig` in the background (output to ``out``)."""
+    extra = ["--timeout", str(timeout)] if timeout is not None else []
+    return subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", str(config), "--duration", duration,
+                             "--clock", clock, "--out", str(out), "--quiet", *extra], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for_tick0(out, proc, timeout=150.0) -> None:
+    """Block until the rig's building has started tick 0 (the test is under way)."""
+    deadline = time.monotonic() + timeout
+    log = out / "logs" / "building.log"
+    while time.monotonic() < deadline:
+        if log.exists() and "tick 0" in log.read_text(errors="replace"):
+            return
+        if proc.poll() is not None:
+            pytest.fail(f"rig ended early: {proc.communicate()}")
+        time.sleep(0.2)
+    proc.kill()
+    pytest.fail("rig did not start its test in time")
 
 
 def project_processes(marker: str) -> list[str]:

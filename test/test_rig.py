@@ -7,15 +7,13 @@ couple of minutes; node start-up (imports, DDS discovery) dominates.
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, ROOT, pdtm, project_processes
+from conftest import CONFIG, pdtm, project_processes, start_rig, wait_for_tick0
 from pdtm_ros.bag import bag_metadata, custom_data
 from pdtm_ros.history import history_from_bag
 from pdtm_ros.rig import free_domain
@@ -92,25 +90,13 @@ def test_real_clock_rig_completes_at_servo_rate(tmp_path, ros_env):
 
 def _start_rig(tmp_path, env, name, duration="3"):
     out = tmp_path / name
-    proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", str(CONFIG), "--duration", duration,
-                             "--out", str(out), "--quiet"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    return proc, out
+    return start_rig(out, env, duration), out
 
 
 def _wait_for_steps(out, proc, timeout=120.0):
-    """Block until the PDTC has logged a few running steps (the test is under way)."""
-    deadline = time.monotonic() + timeout
-    log = out / "logs" / "building.log"
-    while time.monotonic() < deadline:
-        if log.exists() and "tick 0" in log.read_text(errors="replace"):
-            time.sleep(2.0)
-            return
-        if proc.poll() is not None:
-            pytest.fail(f"rig ended early: {proc.communicate()}")
-        time.sleep(0.2)
-    proc.kill()
-    pytest.fail("rig did not start its test in time")
+    """Block until the test is under way and has run a few steps."""
+    wait_for_tick0(out, proc, timeout)
+    time.sleep(2.0)
 
 
 def _node_pid(out, node):

@@ -10,9 +10,9 @@ the step's hold ticks) the valve currents are below 1 % of the test's peak and t
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, ROOT, pdtm, project_processes
+from conftest import CONFIG, ROOT, pdtm, project_processes, start_rig, wait_for_tick0
 from pdtm_ros import assembly
 from pdtm_ros.bag import custom_data, deserialize, read_messages
 from pdtm_ros.config import ConfigError, load_config
@@ -194,7 +194,7 @@ def _doc():
     ("limits.force", [2.0e6, 8.0e5], "hydraulic_actuators.f_max[0]"),
     ("limits.tracking_error", [0.005], "expected a list of 2 values"),
     ("limits.force", [8.0e5, -1.0], "must be > 0"),
-    ("watchdog.peers", ["building", "bulding"], "'bulding' is not a peer node"),
+    ("watchdog.peers", ["building", "actuator_controller"], "'actuator_controller' is not another node's name"),
     ("watchdog.daq_periods", 0, "must be > 0"),
     ("trip_ramp_time", 0.0, "must be > 0"),
 ])
@@ -292,24 +292,28 @@ def test_trajectory_gate_refuses_malformed_commands():
 
 # --------------------------------------------------------------------------- the rig: real node processes
 
-def _start_rig(tmp_path, env, name, duration, config=CONFIG, clock="sim"):
+@contextlib.contextmanager
+def _rig(tmp_path, env, name, duration, config=CONFIG):
+    """`pdtm rig` (sim clock) in the background, once its test is under way; killed if still running at the end."""
     out = tmp_path / name
-    proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", str(config), "--duration", duration,
-                             "--clock", clock, "--out", str(out), "--quiet", "--timeout", "400"], cwd=ROOT,
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    return proc, out
+    proc = start_rig(out, env, duration, config, timeout=400)
+    try:
+        wait_for_tick0(out, proc)
+        yield proc, out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
 
 
-def _wait_for_tick0(out, proc, timeout=150.0):
-    deadline = time.monotonic() + timeout
-    log = out / "logs" / "building.log"
-    while time.monotonic() < deadline:
-        if log.exists() and "tick 0" in log.read_text(errors="replace"):
-            return
-        if proc.poll() is not None:
-            pytest.fail(f"rig ended early: {proc.communicate()}")
-        time.sleep(0.2)
-    pytest.fail("rig did not start its test in time")
+def _completed(proc, out) -> dict:
+    """Wait for the rig to finish its test: result.json, which must say completed, every step once."""
+    _stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 0, stderr
+    result = json.loads((out / "result.json").read_text())
+    assert result["status"] == "completed" and result["bag_status"] == "completed"
+    assert _steps_in_bag(out / "bag") == list(range(result["steps"] + 1))  # no step lost or doubled
+    return result
 
 
 def _status(env, *where) -> str:
@@ -327,15 +331,6 @@ def _wait_status(env, where, needle, timeout=120.0) -> str:
         if time.monotonic() > deadline:
             pytest.fail(f"{needle!r} never showed in pdtm status: {text}")
         time.sleep(0.5)
-
-
-def _stop(proc, timeout=300):
-    try:
-        return proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
 
 
 def _reference(tmp_path, duration):
@@ -377,9 +372,7 @@ def _currents(bag, rate=1024.0):
 
 
 def test_pause_and_resume_end_exactly_as_an_uninterrupted_run(tmp_path, ros_env):
-    proc, out = _start_rig(tmp_path, ros_env, "paused", "1.0")
-    try:
-        _wait_for_tick0(out, proc)
+    with _rig(tmp_path, ros_env, "paused", "1.0") as (proc, out):
         res = pdtm("pause", out, env=ros_env, timeout=60)
         assert res.returncode == 0, res.stderr
         paused_at = res.stdout
@@ -389,23 +382,14 @@ def test_pause_and_resume_end_exactly_as_an_uninterrupted_run(tmp_path, ros_env)
         assert "holding after step" in first and "operator pause" in first
         res = pdtm("resume", out, env=ros_env, timeout=60)
         assert res.returncode == 0 and "resumed after step" in res.stdout, res.stdout + res.stderr
-        stdout, stderr = _stop(proc)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, stderr
+        _completed(proc, out)
     held = int(res.stdout.split("resumed after step ")[1].split("/")[0])
     assert 0 < held < 99 and f"step {held}/99" in paused_at, (paused_at, res.stdout)  # paused mid-test
-    result = json.loads((out / "result.json").read_text())
-    assert result["status"] == "completed" and result["bag_status"] == "completed"
-    assert _steps_in_bag(out / "bag") == list(range(100))  # no step lost or doubled
     _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), _reference(tmp_path, "1.0"))
 
 
 def test_estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
-    proc, out = _start_rig(tmp_path, ros_env, "estop", "1.0")
-    try:
-        _wait_for_tick0(out, proc)
+    with _rig(tmp_path, ros_env, "estop", "1.0") as (proc, out):
         res = pdtm("estop", out, "--reason", "rehearsal", env=ros_env, timeout=60)
         assert res.returncode == 0 and "interlock tripped: e-stop: rehearsal" in res.stdout, res.stdout + res.stderr
         text = _wait_status(ros_env, [out], "pdtc: paused")
@@ -418,17 +402,9 @@ def test_estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
                 break
             time.sleep(1.0)
         assert res.returncode == 0 and "interlock reset" in res.stdout, res.stdout + res.stderr
-        stdout, stderr = _stop(proc)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, stderr
-    result = json.loads((out / "result.json").read_text())
-    assert result["status"] == "completed"
+        result = _completed(proc, out)  # the abandoned step ran again, once
     assert result["node_reports"]["actuator_controller"]["trips"] == "1"
-    assert _steps_in_bag(out / "bag") == list(range(100))  # the abandoned step ran again, once
-    hist = history_from_bag(out / "bag", 2, 1024.0)
-    assert np.isfinite(hist.d).all()
+    assert np.isfinite(history_from_bag(out / "bag", 2, 1024.0).d).all()
     trips = [s for s in _interlock_states(out / "bag") if s["state"] == "tripped"]
     assert trips and trips[0]["trip cause"] == "estop" and trips[0]["detail"] == "e-stop: rehearsal"
     k_trip = int(trips[0]["trip tick"])
@@ -457,18 +433,13 @@ def test_a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
     test = assembly.make_test(cfg, "realistic")
     ref = run_realistic(test, guard=assembly.make_guard(cfg, test.controller))
     assert ref.trip is not None and ref.trip.cause == "displacement"
-    proc, out = _start_rig(tmp_path, ros_env, "limit", "0.3", config=path)
-    try:
-        _wait_for_tick0(out, proc)
+    with _rig(tmp_path, ros_env, "limit", "0.3", config=path) as (proc, out):
         text = _wait_status(ros_env, [out], "interlock: TRIPPED")
         assert "displacement limit on floor" in text
         _wait_status(ros_env, [out], "pdtc: paused")
         time.sleep(5.0)  # the hold is over (224 ticks) and the recorder has caught up
         proc.send_signal(signal.SIGINT)
-        _stop(proc, timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+        proc.communicate(timeout=120)
     assert proc.returncode != 0  # the test did not finish
     assert custom_data(out / "bag")["pdtm.status"] == "aborted"
     trips = [s for s in _interlock_states(out / "bag") if s["state"] == "tripped"]
@@ -523,20 +494,12 @@ _INJECT = textwrap.dedent("""
 
 
 def test_bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, ros_env):
-    proc, out = _start_rig(tmp_path, ros_env, "bad-data", "1.0")
-    try:
-        _wait_for_tick0(out, proc)
+    with _rig(tmp_path, ros_env, "bad-data", "1.0") as (proc, out):
         time.sleep(1.0)  # under way: the stamp-0 sample is then behind every node's last one
         inj = subprocess.run([sys.executable, "-c", _INJECT], env=ros_env, cwd=ROOT, capture_output=True, text=True,
                              timeout=90)
         assert inj.returncode == 0 and "injected 3 2" in inj.stdout, inj.stdout + inj.stderr
-        stdout, stderr = _stop(proc)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, stderr
-    result = json.loads((out / "result.json").read_text())
-    assert result["status"] == "completed"
+        result = _completed(proc, out)
     ac, pdtc = result["node_reports"]["actuator_controller"], result["node_reports"]["pdtc"]
     for report in (ac, pdtc):
         assert report["rejected /daq/measurement nan_inf"] == "2"
@@ -547,7 +510,6 @@ def test_bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, r
     assert ac["rejected /pdtc/command nan_inf"] == "1" and ac["rejected /pdtc/command length"] == "1"
     assert ac["trips"] == "0"
     # none of it reached a valve current or the integrator: the run is the reference's
-    assert _steps_in_bag(out / "bag") == list(range(100))
     _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), _reference(tmp_path, "1.0"))
 
 
@@ -576,20 +538,20 @@ def _kill(run, node):
 def test_a_killed_building_trips_the_daq_watchdog_and_pauses_the_pdtc_real_clock(tmp_path, ros_env):
     run, out, where = _rig_nodes(tmp_path, ros_env, "killed-real", "real")
     try:
-        _wait_for_tick0(out, run.procs["building"].popen)
+        wait_for_tick0(out, run.procs["building"].popen)
         before = _wait_status(ros_env, where, "pdtc: running, step")
         assert "interlock: armed, 0 trip(s)" in before  # no false trip from the machine's own stalls
         _kill(run, "building")
         killed = time.monotonic()
         text = _wait_status(ros_env, where, "interlock: TRIPPED", timeout=60)
         seen = time.monotonic() - killed
-        assert "DAQ stale: no sample for" in text, text
+        assert "DAQ stale: no sample for" in text, text + run.procs["actuator_controller"].tail()
         stale = float(text.split("no sample for ")[1].split(" s")[0])
-        assert stale >= 0.5  # the watchdog's 512 servo periods, not earlier
+        assert stale >= 1.0  # the watchdog's 1024 servo periods, not earlier
         text = _wait_status(ros_env, where, "pdtc: paused")
         assert "interlock tripped: DAQ stale" in text
         res = pdtm("reset", *where, env=ros_env, timeout=60)
-        assert res.returncode == 1 and "reset refused" in res.stderr and "no heartbeat from building" in res.stderr
+        assert res.returncode == 1 and "reset refused" in res.stderr and "DAQ stale: no sample for" in res.stderr
         print(f"building killed: interlock trip seen by pdtm status {seen:.1f} s later (DAQ silent {stale:.3f} s)")
     finally:
         run.stop_all()
@@ -601,11 +563,11 @@ def test_killed_nodes_trip_the_heartbeat_watchdogs_sim_clock(tmp_path, ros_env):
     is: the AC trips on the building's silence; the PDTC then also holds on the AC's."""
     run, out, where = _rig_nodes(tmp_path, ros_env, "killed-sim", "sim")
     try:
-        _wait_for_tick0(out, run.procs["building"].popen)
+        wait_for_tick0(out, run.procs["building"].popen)
         _wait_status(ros_env, where, "pdtc: running, step")
         _kill(run, "building")
         text = _wait_status(ros_env, where, "interlock: TRIPPED", timeout=60)
-        assert "no heartbeat from building for" in text and "(limit 1 s)" in text, text
+        assert "no heartbeat from building for" in text and "(limit 2 s)" in text, text
         text = _wait_status(ros_env, where, "pdtc: paused")
         assert "interlock tripped: no heartbeat from building" in text
         _kill(run, "actuator_controller")

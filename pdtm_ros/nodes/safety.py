@@ -68,10 +68,15 @@ class InterlockState:
 
 
 class HeartbeatMonitor:
-    """The last heartbeat (monotonic s) of each watched node; :meth:`silent` lists those that stopped."""
+    """The last heartbeat (monotonic s) of each watched node; :meth:`silent` lists those that stopped.
+    ``peers`` empty: every other node heard from when :meth:`arm` is called (the test starts — by then
+    the whole rig has been up and beating: the building starts tick 0 only when all are ready), but the
+    recorder, which is off the loop and runs at a low priority."""
 
     def __init__(self, node, peers, timeout: float):
         self.timeout = float(timeout)
+        self.own = node.get_name()
+        self.auto = not peers
         self.peers = set(peers)
         self.seen: dict[str, float] = {}
         self.armed_at: float | None = None
@@ -85,6 +90,8 @@ class HeartbeatMonitor:
         """Start watching (the test is under way); a peer not heard from yet counts from now."""
         if self.armed_at is None:
             self.armed_at = time.monotonic()
+            if self.auto:
+                self.peers = set(self.seen) - {self.own, "recorder"}
 
     def forget(self, name: str) -> None:
         self.peers.discard(name)
