@@ -144,7 +144,7 @@ class PdtcNode(SafetyReporting, LabNode):
         if self.interlocked:
             if lock is None:
                 return
-            if lock.trips != self.cmd_trips:
+            if lock.trips != self.cmd_trips and not self.end_verified(lock):
                 self.abandon(lock)
             if lock.armed and self.read_ns is None and not self.started:
                 self.read_ns = lock.resume_ns  # start from the sample the AC resumes at
@@ -159,6 +159,12 @@ class PdtcNode(SafetyReporting, LabNode):
         if self.started and not self.issued and self.held() is None:
             self.issue()
         self.publish_hold_status()
+
+    def end_verified(self, lock: InterlockState) -> bool:
+        """The AC verified the end of the step in progress (or the start) before any trip since its
+        command: that step is complete, even if the AC tripped afterwards (its hold goes to this step's
+        command), and is integrated once its DAQ sample is in."""
+        return self.read_ns is not None and lock.checked_trips == self.cmd_trips and lock.checked_ns >= self.read_ns
 
     def abandon(self, lock: InterlockState) -> None:
         """The AC tripped since the step in progress was commanded: that step is void."""
@@ -199,9 +205,9 @@ class PdtcNode(SafetyReporting, LabNode):
 
     def issue(self) -> None:
         """Publish the command of step self.step + 1, following the sample just integrated or, after a
-        hold, the sample the AC resumes at (sim) / the newest sample (real)."""
+        trip or (real clock) a pause, the sample the AC resumes at (sim) / the newest sample (real)."""
         stamp = self.next_stamp
-        if stamp is None:
+        if stamp is None or self.interlocked and self.lock.trips != self.cmd_trips:  # after a hold
             if self.sim:
                 sec, nsec = divmod(self.lock.resume_ns, 1_000_000_000)
                 stamp = Time(sec=sec, nanosec=nsec)
