@@ -28,6 +28,8 @@ import yaml
 
 NODES = ("pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder", "hardware_bridge")
 SHARED = "/**"
+# interlock limits of the AC that must stay within what the actuators can do: limit key -> actuator key
+_LIMIT_CAPS = {"limits.displacement": ("stroke", "m"), "limits.force": ("f_max", "N"), "limits.current": ("u_max", "A")}
 
 
 class ConfigError(ValueError):
@@ -50,6 +52,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "record": (_B, "any", False),
         "peer_timeout": (_F, "pos", 60.0),
         "fault_plan": (_S, "any", ""),
+        "heartbeat_timeout": (_F, "pos", 2.0),
     },
     "pdtc": {
         "integrator": (_S, ("explicit_newmark", "alpha_os"), "explicit_newmark"),
@@ -71,6 +74,14 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "gd": (_V, "any", None),
         "gf": (_V, "any", None),
         "kh": (_V, "pos", None),
+        "limits.displacement": (_V, "pos", None),
+        "limits.force": (_V, "pos", None),
+        "limits.tracking_error": (_V, "pos", None),
+        "limits.current": (_V, "pos", None),
+        "trip_ramp_time": (_F, "pos", 0.125),
+        "watchdog.daq_periods": (_I, "pos", 1024),
+        "watchdog.command_timeout": (_F, "pos", 1.0),
+        "watchdog.peers": (_L, "any", []),
     },
     "hydraulic_actuators": {
         "kh": (_V, "pos", None),
@@ -321,11 +332,21 @@ def node_config(node: str, params: dict[str, Any], source: str) -> LabConfig:
 def _cross_checks(cfg: LabConfig) -> None:
     p = cfg.path
     sec = cfg.sections
+    if "actuator_controller" in sec:
+        for peer in sec["actuator_controller"]["watchdog.peers"]:
+            if not isinstance(peer, str) or not peer or peer == "actuator_controller":
+                raise ConfigError(f"{p}: actuator_controller.watchdog.peers: {peer!r} is not another node's name "
+                                  "(leave the key out to watch every node heard from when the test starts)")
     if "actuator_controller" in sec and "hydraulic_actuators" in sec:
         for i, (a, b) in enumerate(zip(sec["actuator_controller"]["kh"], sec["hydraulic_actuators"]["kh"])):
             if abs(a - b) > 1e-9 * abs(b):
                 raise ConfigError(f"{p}: actuator_controller.kh[{i}]: the AC's Kh ({a:g} N/m) must equal the "
                                   f"emulated actuators' hydraulic_actuators.kh[{i}] ({b:g} N/m)")
+        for key, (cap, unit) in _LIMIT_CAPS.items():
+            for i, (a, b) in enumerate(zip(sec["actuator_controller"][key], sec["hydraulic_actuators"][cap])):
+                if a > b:
+                    raise ConfigError(f"{p}: actuator_controller.{key}[{i}]: {a:g} {unit} exceeds the actuators' "
+                                      f"hydraulic_actuators.{cap}[{i}] = {b:g} {unit}; a limit must lie within it")
     hb = sec.get("hardware_bridge")
     if hb is not None:
         if hb["port"] > 65535:

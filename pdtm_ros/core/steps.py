@@ -62,6 +62,7 @@ class RunHistory:
     x_true: np.ndarray  # true specimen displacement at end of hold, m
     r_true: np.ndarray  # true restoring force F(x_true) at end of hold, N
     servo: dict[str, np.ndarray] = field(default_factory=dict)
+    trip: object = None  # with a guard: the interlock's Trip that ended the run early (core.interlocks)
 
     def arrays(self) -> dict[str, np.ndarray]:
         out = {k: getattr(self, k) for k in ("t", "ag", "d", "d_cmd", "x_meas", "f_meas", "v", "a", "x_true",

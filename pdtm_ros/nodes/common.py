@@ -52,12 +52,12 @@ def servo_qos(sim: bool) -> QoSProfile:
                       durability=DurabilityPolicy.VOLATILE)
 
 
-STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 # Latched (transient local) streams: the per-step command and status, the test parameters, readiness.
-# Depth 100, not 1: a writer of depth 1 replaces a sample that a reader has not yet acknowledged (the
+# Depth 1000, not 1: a writer of depth 1 replaces a sample that a reader has not yet acknowledged (the
 # recorder lost commands that way), and a reader of depth 1 keeps only the last of several writers'.
-LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 # Topic names (the README's topic map)
@@ -73,6 +73,10 @@ T_POSITION = "/building/position"
 T_TRUE_STATE = "/building/true_state"
 T_DIAGNOSTICS = "/diagnostics"
 T_READY = "/pdtm/ready"
+T_INTERLOCK = "/pdtm/interlock"
+T_ESTOP = "/pdtm/estop"
+T_HEARTBEAT = "/pdtm/heartbeat"
+HEARTBEAT_PERIOD = 0.1  # s between a node's heartbeats (nodes/safety.py watches them)
 
 
 # The lab's signal paths, where a rehearsal can add latency, jitter or losses: PDTC -> AC, DAQ -> AC/PDTC,
@@ -94,13 +98,14 @@ def rig_topics(cfg: LabConfig) -> dict[str, tuple[str, QoSProfile]]:
         T_TRUE_STATE: (js, servo),
     }
     if cfg.shared["ac_mode"] == "realistic":
-        topics.update({T_CURRENT: (js, servo), T_FORCE: (js, servo), T_POSITION: (js, servo)})
+        topics.update({T_CURRENT: (js, servo), T_FORCE: (js, servo), T_POSITION: (js, servo),
+                       T_INTERLOCK: ("diagnostic_msgs/msg/DiagnosticArray", LATCHED_QOS)})
     if cfg.shared["clock_mode"] == "sim":
         topics[T_CLOCK] = ("rosgraph_msgs/msg/Clock", servo)
     return topics
 
 
-STATUS_RUNNING, STATUS_DONE, STATUS_ABORTED = "running", "done", "aborted"
+STATUS_RUNNING, STATUS_DONE, STATUS_ABORTED, STATUS_PAUSED = "running", "done", "aborted", "paused"
 
 
 def msg_class(msgtype: str):
@@ -138,10 +143,14 @@ class TickClock:
         return int(round(k * 1e9 / self.rate))
 
     def stamp(self, k: int) -> Time:
-        return Time(sec=(ns := self.stamp_ns(k)) // 1_000_000_000, nanosec=ns % 1_000_000_000)
+        return self.time_of_ns(self.stamp_ns(k))
 
     def tick_of_ns(self, stamp_ns: int) -> int:
         return int(round(stamp_ns * self.rate / 1e9))
+
+    @staticmethod
+    def time_of_ns(stamp_ns: int) -> Time:
+        return Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
 
     def tick_of(self, stamp: Time) -> int:
         return self.tick_of_ns(stamp.sec * 1_000_000_000 + stamp.nanosec)
@@ -181,6 +190,8 @@ class LabNode(Node):
         self.blocked_publishes = 0  # sim clock: publishes that waited for a slow reader (see send)
         self._diag_pub = self.create_publisher(DiagnosticArray, T_DIAGNOSTICS, STEP_QOS)
         self._ready_pub = self.create_publisher(String, T_READY, LATCHED_QOS)
+        beat, beat_pub = String(data=name), self.create_publisher(String, T_HEARTBEAT, STEP_QOS)
+        self.create_timer(HEARTBEAT_PERIOD, lambda: beat_pub.publish(beat))  # the watchdogs' sign of life
         self.stop_reason: str | None = None
         self.failed = False
         self.peer_timeout = float(self.cfg.shared["peer_timeout"])
