@@ -224,17 +224,24 @@ def test_limits_are_required(tmp_path):
 
 # --------------------------------------------------------------------------- boundary validation
 
-def _js(names, position, effort, k, rate=1024.0):
-    """A DAQ message as the controllers get it: its CDR bytes decoded by nodes/wire.py."""
+def _daq_bytes(names, position, effort, k, rate=1024.0) -> bytes:
+    """A DAQ message's CDR bytes, as a raw subscription delivers them."""
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import JointState
 
     from pdtm_ros.nodes.common import TickClock
-    from pdtm_ros.nodes.wire import JointStateWire
 
     msg = JointState(name=list(names), position=list(map(float, position)), effort=list(map(float, effort)))
     msg.header.stamp = TickClock(rate).stamp(k)
-    return JointStateWire(["floor_1", "floor_2"], ("position", "effort")).decode(bytes(serialize_message(msg)))
+    return bytes(serialize_message(msg))
+
+
+def _js(names, position, effort, k, rate=1024.0):
+    """A DAQ message as the controllers' gates get it: its CDR bytes decoded by nodes/wire.py."""
+    from pdtm_ros.nodes.wire import JointStateWire
+
+    return JointStateWire(["floor_1", "floor_2"], ("position", "effort")).decode(
+        _daq_bytes(names, position, effort, k, rate))
 
 
 def test_joint_state_gate_refuses_and_counts_each_kind():
@@ -621,7 +628,7 @@ def _ns(k):
 
 def _samples(node, ks):
     for k in ks:
-        node.on_daq(_js(["floor_1", "floor_2"], [1e-6 * k, 2e-6 * k], [10.0 * k, 20.0 * k], k))
+        node.on_daq(_daq_bytes(["floor_1", "floor_2"], [1e-6 * k, 2e-6 * k], [10.0 * k, 20.0 * k], k))
 
 
 def test_pdtc_integrates_only_verified_steps_of_the_same_trip_epoch(pdtc_node):

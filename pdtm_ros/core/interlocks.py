@@ -26,7 +26,7 @@ import numpy as np
 from numba import njit
 
 from .controller import ActuatorController, ac_current
-from .psd_test import StepSchedule
+from .steps import StepSchedule
 
 LIMITS = ("displacement", "force", "tracking_error", "current")
 _UNITS = {"displacement": "m", "force": "N", "tracking_error": "m", "current": "A"}
