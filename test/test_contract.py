@@ -2,8 +2,9 @@
 
 * imports: neither controller loads any module of the emulated plant, by an AST scan of every module it
   imports inside pdtm_ros (at import time), and in a process that runs both on a DAQ sample;
-* topics: started as processes, each controller publishes and subscribes exactly the doc's table (types,
-  reliability, durability), offers only the standard parameter services and calls none;
+* topics and services: started as processes, each controller publishes and subscribes exactly the doc's
+  table (types, reliability, durability), offers exactly the standard parameter services and the doc's
+  services table (types), and calls none;
 * the doc's QoS and parameter tables are the code's.
 """
 import ast
@@ -54,6 +55,10 @@ def roles(cell: str) -> set[str]:
 
 def topic_rows() -> dict[str, dict[str, str]]:
     return {r["topic"]: r for r in doc_table("contract:topics")}
+
+
+def service_rows() -> dict[str, dict[str, str]]:
+    return {r["service"]: r for r in doc_table("contract:services")}
 
 
 def qos_profiles() -> dict[str, dict[str, str]]:
@@ -205,7 +210,8 @@ def test_controllers_run_on_the_contract_alone(tmp_path, ros_env):
 # --------------------------------------------------------------------------- topics, via the graph API
 
 def _graph(ros_env, columns: dict[str, str], timeout=60.0):
-    """{node: (publishers, subscribers, services, clients, {(topic, 'pub'|'sub'): (reliability, durability)})}
+    """{node: (publishers, subscribers, services, clients, {(topic, 'pub'|'sub'): (reliability, durability)})},
+    publishers, subscribers and services as {name: (type, ...)}, clients as a set of names,
     once each node has the endpoints its column of the doc's table requires (a node creates them over its
     start-up, which takes seconds) and they stay the same for a second."""
     names = list(columns)
@@ -226,7 +232,7 @@ def _graph(ros_env, columns: dict[str, str], timeout=60.0):
             for n in names:
                 pubs = {t: tuple(ty) for t, ty in probe.get_publisher_names_and_types_by_node(n, "/")}
                 subs = {t: tuple(ty) for t, ty in probe.get_subscriber_names_and_types_by_node(n, "/")}
-                srvs = {s for s, _ in probe.get_service_names_and_types_by_node(n, "/")}
+                srvs = {s: tuple(ty) for s, ty in probe.get_service_names_and_types_by_node(n, "/")}
                 clients = {s for s, _ in probe.get_client_names_and_types_by_node(n, "/")}
                 qos = {}
                 for t in pubs:
@@ -313,8 +319,25 @@ def test_controllers_topics_are_the_table(tmp_path, ros_env, clock):
     for node in CONTROLLERS:
         check_node_against_table(node, node, graph[node], clock, optional_ok=False)
         _pubs, _subs, srvs, clients, _qos = graph[node]
-        assert srvs == {f"/{node}/{s}" for s in PARAM_SERVICES}, srvs
+        check_services_against_table(node, srvs)
         assert not clients, f"{node} calls services: {clients}"
+
+
+def check_services_against_table(node: str, srvs: dict[str, tuple]) -> None:
+    """The node offers its parameter services and exactly the services table's rows it provides (types too)."""
+    params = {f"/{node}/{s}" for s in PARAM_SERVICES}
+    want = {s: r for s, r in service_rows().items() if r["provider"] == node}
+    got = set(srvs) - params
+    assert params <= set(srvs), f"{node}: parameter services missing: {sorted(params - set(srvs))}"
+    assert got == set(want), f"{node} services: the graph has {sorted(got)}, docs/hardware.md lists {sorted(want)}"
+    for s, r in want.items():
+        assert srvs[s] == (r["type"],), f"{node} service {s}: type {srvs[s]}, the doc says {r['type']}"
+
+
+def test_services_table_names_the_controllers():
+    """Every row of the services table is offered by one of the controllers (so the check above covers it)."""
+    rows = service_rows()
+    assert rows and {r["provider"] for r in rows.values()} <= set(CONTROLLERS), rows
 
 
 def test_every_rig_topic_of_the_controllers_is_in_the_table():
