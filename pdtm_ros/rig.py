@@ -307,10 +307,6 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
         raise ConfigError("--host with --plant bridge: not supported (the lab device is reached on 127.0.0.1); "
                           "run the multi-host rig with the emulated plant nodes")
     env = ros_environment()
-    _write_domain(out, env["ROS_DOMAIN_ID"])
-    if not quiet:
-        print(f"pdtm rig: ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}; operator commands: pdtm pause|resume|estop|reset|status "
-              f"{out}", file=sys.stderr)
     cfg = cfg.with_overrides(clock_mode=clock, ac_mode=ac, record=True)
     cfg.sections["recorder"]["output"] = str((out / "bag").resolve())
     device_socket = bridge_setup(cfg, link) if plant == "bridge" else None
@@ -322,6 +318,10 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
         from .multihost import plan_hosts
 
         run.hosts = plan_hosts(hosts, rig_nodes(ac, plant), out / "dds", shm=host_shm)
+    _write_domain(out, env["ROS_DOMAIN_ID"])  # only once the rig is sure to start: a refused rig writes nothing
+    if not quiet:
+        print(f"pdtm rig: ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}; operator commands: pdtm pause|resume|estop|reset|status "
+              f"{out}", file=sys.stderr)
     stop_signal: list[str] = []
 
     def on_signal(signum, _frame):
