@@ -28,6 +28,8 @@ sys.path.insert(0, str(ROOT))
 from pdtm_ros import link as L  # noqa: E402
 from pdtm_ros.history import history_from_bag  # noqa: E402
 
+from bench_rig import pdtm  # noqa: E402  (the same `pdtm` runner as the rig benchmark; bench/ is on sys.path)
+
 
 def link_alone(kind: str, ticks: int) -> dict:
     """Lockstep through a device process with zero currents, as the bridge drives it but without ROS."""
@@ -70,8 +72,7 @@ def link_alone(kind: str, ticks: int) -> dict:
 
 
 def rig(out: Path, duration: float, *extra) -> dict:
-    proc = subprocess.run([sys.executable, "-m", "pdtm_ros.cli", "rig", str(CONFIG), "--duration", str(duration),
-                           "--out", str(out), "--quiet", *extra], cwd=ROOT, capture_output=True, text=True)
+    proc = pdtm("rig", CONFIG, "--duration", duration, "--out", out, "--quiet", *extra)
     if proc.returncode:
         raise SystemExit(f"rig {' '.join(extra)} failed:\n{proc.stdout}\n{proc.stderr}")
     return json.loads((out / "result.json").read_text())

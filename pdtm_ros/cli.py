@@ -183,7 +183,8 @@ def cmd_rehearse(args) -> int:
 def find_bag_in(out: Path) -> bool:
     from .bag import find_bag
 
-    return find_bag(out) is not None and (find_bag(out) / "metadata.yaml").is_file()
+    bag = find_bag(out)
+    return bag is not None and (bag / "metadata.yaml").is_file()
 
 
 def cmd_dds_profile(args) -> int:

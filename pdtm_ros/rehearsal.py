@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from .bag import BagError, bag_metadata, custom_data, deserialize, find_bag, read_messages
-from .config import ConfigError, LabConfig
-from .core.faults import FaultPlan, FaultPlanError
+from .config import LabConfig
+from .core.faults import FaultPlan
 
 T_INTERLOCK = "/pdtm/interlock"  # latched trips, when the controllers publish them
 ERROR = 2
@@ -24,19 +24,14 @@ ERROR = 2
 
 def load_plan(cfg: LabConfig, path: str, clock: str, ac: str) -> FaultPlan:
     """The fault plan, checked against this rig (its signal paths, floors, clock) before anything starts."""
-    from .nodes.common import FAULTABLE_TOPICS, rig_topics
+    from .nodes.common import load_fault_plan
 
-    present = rig_topics(cfg.with_overrides(clock_mode=clock, ac_mode=ac))
-    try:
-        return FaultPlan.load(path, cfg.n_floors, topics=[t for t in FAULTABLE_TOPICS if t in present],
-                              real_clock=clock == "real")
-    except FaultPlanError as exc:
-        raise ConfigError(str(exc)) from exc
+    return load_fault_plan(cfg.with_overrides(clock_mode=clock, ac_mode=ac), path)
 
 
-def events_from_bag(bag: Path) -> tuple[list[dict], list[dict], float]:
-    """(interlock / error events, PDTC status changes, t0 ns) from a rig bag; times in s since t0 =
-    the first PsD command."""
+def events_from_bag(bag: Path) -> tuple[list[dict], list[dict]]:
+    """(interlock / error events, PDTC status changes) from a rig bag; times in s since the first PsD
+    command."""
     meta = bag_metadata(bag)
     present = {t["topic_metadata"]["name"]: t["topic_metadata"]["type"] for t in meta["topics_with_message_count"]}
     wanted = [t for t in ("/pdtc/command", "/pdtc/status", "/diagnostics", T_INTERLOCK) if t in present]
@@ -61,7 +56,7 @@ def events_from_bag(bag: Path) -> tuple[list[dict], list[dict], float]:
                 seen.add(key)
                 events.append({"t_s": when, "node": st.name, "cause": st.message, "topic": topic,
                                "values": {k: v for k, v in values.items() if not k.startswith("published ")}})
-    return events, statuses, (t0 or 0)
+    return events, statuses
 
 
 def _level(status) -> int:
@@ -74,7 +69,7 @@ def report(out: Path, plan: FaultPlan, result: dict) -> dict:
     bag = find_bag(out)
     if bag is None:
         raise BagError(f"{out}: no bag to report on")
-    events, statuses, _ = events_from_bag(bag)
+    events, statuses = events_from_bag(bag)
     final = statuses[-1] if statuses else {"status": "unknown", "step": 0, "detail": "no status from the pdtc"}
     reports = result.get("node_reports", {})
     effects = {f"{node}: {k}": v for node, rep in reports.items() for k, v in rep.items()

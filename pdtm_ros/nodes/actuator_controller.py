@@ -266,8 +266,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.diagnostics(2, f"TRIPPED: {trip.detail}", {**trip.report(), **self.figures()})
 
     def publish_interlock(self) -> None:
-        self.pub_interlock.publish(self.lock.to_msg(self.now_stamp()))
-        self.count(T_INTERLOCK)
+        self.send(self.pub_interlock, self.lock.to_msg(self.now_stamp()), T_INTERLOCK)
 
     def watch(self) -> None:
         """Watchdogs (every WATCH_PERIOD s): silent peers; real clock, a stale DAQ and a late command."""

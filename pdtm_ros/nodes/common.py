@@ -84,6 +84,15 @@ HEARTBEAT_PERIOD = 0.1  # s between a node's heartbeats (nodes/safety.py watches
 FAULTABLE_TOPICS = (T_COMMAND, T_DAQ, T_CURRENT)
 
 
+def load_fault_plan(cfg: LabConfig, path: str) -> FaultPlan:
+    """The fault plan at ``path``, checked against this rig (its signal paths, floors, clock mode)."""
+    wires = [t for t in FAULTABLE_TOPICS if t in rig_topics(cfg)]
+    try:
+        return FaultPlan.load(path, cfg.n_floors, topics=wires, real_clock=cfg.shared["clock_mode"] == "real")
+    except FaultPlanError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
 def rig_topics(cfg: LabConfig) -> dict[str, tuple[str, QoSProfile]]:
     """Every topic a rig in this configuration carries: name -> (ROS type, QoS offered)."""
     js = "sensor_msgs/msg/JointState"
@@ -208,11 +217,7 @@ class LabNode(Node):
         path = self.cfg.shared["fault_plan"]
         if not path or self.n == 0:  # the recorder injects nothing
             return FaultPlan([])
-        wires = [t for t in FAULTABLE_TOPICS if t in rig_topics(self.cfg)]
-        try:
-            return FaultPlan.load(path, self.n, topics=wires, real_clock=not self.sim)
-        except FaultPlanError as exc:
-            raise ConfigError(str(exc)) from exc
+        return load_fault_plan(self.cfg, path)
 
     def inject_faults_on(self, *topics: str) -> None:
         """Apply the fault plan's latency / jitter / drop faults to what this node publishes on ``topics``."""
@@ -234,7 +239,9 @@ class LabNode(Node):
         deadline = time.monotonic() + 3.0  # first let the readers (the recorder) take what is still in flight
         for pub in self.publishers:
             if pub is not self._diag_pub and time.monotonic() < deadline:
-                pub.wait_for_all_acked(timeout=rclpy.duration.Duration(seconds=max(deadline - time.monotonic(), 0.0)))
+                left = rclpy.duration.Duration(seconds=max(deadline - time.monotonic(), 0.0))
+                if not pub.wait_for_all_acked(timeout=left):
+                    self.get_logger().warning(f"{pub.topic_name}: not acknowledged by every reader within 3 s")
         level = 2 if self.failed else 0
         self.diagnostics(level, f"stopped: {self.stop_reason}", self.figures())
         if not self._diag_pub.wait_for_all_acked(timeout=rclpy.duration.Duration(seconds=0.5)):
@@ -269,9 +276,6 @@ class LabNode(Node):
 
     def params(self) -> dict:
         return self.cfg.node(self.section)
-
-    def count(self, topic: str) -> None:
-        self.published[topic] = self.published.get(topic, 0) + 1
 
     def send(self, pub, msg, topic: str) -> None:
         """Publish ``msg`` (a message or its CDR bytes) on ``pub`` and count it.

@@ -27,7 +27,6 @@ import time
 from collections import deque
 
 import numpy as np
-import rclpy.duration
 from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
@@ -303,8 +302,7 @@ class PdtcNode(SafetyReporting, LabNode):
         data[L["f_meas"]], data[L["d_cmd"]], data[L["x_meas"]] = f_m, self.d_cmd, x_m
         msg = Float64MultiArray(data=data.tolist())
         msg.layout.dim = [MultiArrayDimension(label=",".join(STATE_FIELDS), size=len(data), stride=len(data))]
-        self.pub_state.publish(msg)
-        self.count(T_PSD_STATE)
+        self.send(self.pub_state, msg, T_PSD_STATE)
 
     def publish_status(self, status: str, message: str) -> None:
         level = {STATUS_RUNNING: 0, STATUS_DONE: 0, STATUS_ABORTED: 2}.get(status, 1)
@@ -321,10 +319,7 @@ class PdtcNode(SafetyReporting, LabNode):
         if self.step < self.steps:
             self.failed = True  # exit non-zero: the test did not finish
             self.publish_status(STATUS_ABORTED, f"stopped at step {self.step}/{self.steps}: {self.stop_reason}")
-        for pub in (self.pub_state, self.pub_status):  # the recorder (niced) must have the last step and status
-            if not pub.wait_for_all_acked(timeout=rclpy.duration.Duration(seconds=2.0)):
-                self.get_logger().warning(f"{pub.topic_name}: not acknowledged by every reader within 2 s")
-        super().shutdown()
+        super().shutdown()  # lets the readers (the niced recorder) take the last state and status first
 
     def trouble(self) -> tuple[int, str] | None:
         why = self.held()
