@@ -26,7 +26,7 @@ def load_plan(cfg: LabConfig, path: str, clock: str, ac: str) -> FaultPlan:
     """The fault plan, checked against this rig (its signal paths, floors, clock) before anything starts."""
     from .nodes.common import load_fault_plan
 
-    return load_fault_plan(cfg.with_overrides(clock_mode=clock, ac_mode=ac), path)
+    return load_fault_plan(cfg.with_overrides(clock_mode=clock, ac_mode=ac), path, cfg.n_floors)
 
 
 def events_from_bag(bag: Path) -> tuple[list[dict], list[dict]]:

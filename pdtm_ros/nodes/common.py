@@ -84,11 +84,11 @@ HEARTBEAT_PERIOD = 0.1  # s between a node's heartbeats (nodes/safety.py watches
 FAULTABLE_TOPICS = (T_COMMAND, T_DAQ, T_CURRENT)
 
 
-def load_fault_plan(cfg: LabConfig, path: str) -> FaultPlan:
-    """The fault plan at ``path``, checked against this rig (its signal paths, floors, clock mode)."""
+def load_fault_plan(cfg: LabConfig, path: str, n_floors: int) -> FaultPlan:
+    """The fault plan at ``path``, checked against this rig (its signal paths, ``n_floors``, clock mode)."""
     wires = [t for t in FAULTABLE_TOPICS if t in rig_topics(cfg)]
     try:
-        return FaultPlan.load(path, cfg.n_floors, topics=wires, real_clock=cfg.shared["clock_mode"] == "real")
+        return FaultPlan.load(path, n_floors, topics=wires, real_clock=cfg.shared["clock_mode"] == "real")
     except FaultPlanError as exc:
         raise ConfigError(str(exc)) from exc
 
@@ -217,7 +217,7 @@ class LabNode(Node):
         path = self.cfg.shared["fault_plan"]
         if not path or self.n == 0:  # the recorder injects nothing
             return FaultPlan([])
-        return load_fault_plan(self.cfg, path)
+        return load_fault_plan(self.cfg, path, self.n)  # (the bridge learns n from its parameters)
 
     def inject_faults_on(self, *topics: str) -> None:
         """Apply the fault plan's latency / jitter / drop faults to what this node publishes on ``topics``."""
