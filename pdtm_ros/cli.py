@@ -133,13 +133,16 @@ def _check_startable(cfg: LabConfig, ac: str) -> None:
 
 def cmd_rig(args) -> int:
     """Distributed rig: one OS process per lab node."""
-    from .rig import run_rig
+    from .rig import request_resume, run_rig
 
+    if args.resume:
+        return request_resume(Path(args.resume), quiet=args.quiet, timeout=args.timeout)
     cfg = _config_with_motion(args)
     _check_startable(cfg, args.ac)
     out = _out_dir(args, "rig")
     code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout,
-                           hosts=args.host, host_shm=args.host_shm, plant=args.plant, link=args.link)
+                           hosts=args.host, host_shm=args.host_shm, plant=args.plant, link=args.link,
+                           pdtc_wait=args.pdtc_wait)
     if code:
         print(f"pdtm rig: ABORTED: {result['reason']}", file=sys.stderr)
         print(f"pdtm rig: bag (aborted) in {out / 'bag'}; logs in {out / 'logs'}", file=sys.stderr)
@@ -459,6 +462,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="ros: the emulated building and hydraulic_actuators nodes; bridge: a lab device process "
                          "behind the hardware link (docs/hardware.md)")
     sp.add_argument("--link", choices=["tcp", "udp"], help="--plant bridge: the link (default hardware_bridge.link)")
+    sp.add_argument("--resume", metavar="RUN",
+                    help="the PDTC of the running rig with output RUN died: start it again from its checkpoint "
+                         "(same test, same bag) and follow the test to its end")
+    sp.add_argument("--pdtc-wait", type=float, default=600.0, metavar="S",
+                    help="after the PDTC died, how long the rig holds waiting for --resume (default 600 s)")
     sp.set_defaults(func=cmd_rig)
 
     sp = sub.add_parser("dds-profile", help="Fast DDS profile of one host of a multi-host rig (no multicast)")

@@ -69,6 +69,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "motion.duration": (_F, "nonneg", 0.0),
         "motion.seed": (_I, "nonneg", 0),
         "motion.pga": (_F, "pos", 3.0),
+        "checkpoint": (_S, "any", ""),  # file the PDTC rewrites after every step ('' = none)
+        "resume": (_B, "any", False),  # start from that file (pdtm rig --resume)
     },
     "actuator_controller": {
         "gd": (_V, "any", None),

@@ -9,11 +9,18 @@ bag is finalised as aborted), names the node with its last log lines, and
 exits non-zero.  Every child gets PR_SET_PDEATHSIG, so none outlives the
 launcher even if it is killed.  ``hosts`` places nodes on network namespaces (multi-host rig,
 :mod:`pdtm_ros.multihost`): each such node runs under ``ip netns exec`` with its host's DDS profile.
+
+A PDTC that crashes (realistic AC, after its first checkpoint) does not end the rig: the lab holds
+(sim clock: the lockstep waits at the step boundary; real clock: the AC's watchdogs trip it into its
+hold), the launcher says so and waits up to ``pdtc_wait`` s for ``pdtm rig --resume OUT``
+(:func:`request_resume`, a SIGUSR1 to the launcher), which starts the PDTC again from its checkpoint
+into the same bag (see nodes/pdtc.py).  Any other node dying still stops the rig.
 """
 from __future__ import annotations
 
 import ctypes
 import fcntl
+import json
 import os
 import random
 import signal
@@ -33,6 +40,9 @@ NODE_ORDER = ("recorder", "building", "hydraulic_actuators", "actuator_controlle
 # --plant bridge: the lab device (a plain process) and the hardware_bridge node replace the emulated plant
 BRIDGE_PLANT = {"building": "lab_device", "hydraulic_actuators": "hardware_bridge"}
 PLANT_TOPICS = ("/actuators/force", "/building/position")  # between the emulated plant's two nodes only
+CHECKPOINT_FILE = "pdtc_checkpoint.json"  # OUT/...: the PDTC's per-step checkpoint (realistic AC)
+LAUNCHER_FILE = "launcher.pid"  # OUT/...: the running launcher, for pdtm rig --resume
+LOST_FILE = "pdtc_lost"  # OUT/...: present while the launcher waits for a restarted PDTC
 
 
 def rig_nodes(ac: str, plant: str = "ros") -> list[str]:
@@ -156,6 +166,9 @@ class RigRun:
     failure: str | None = None
     interrupted: str | None = None
     cpu: dict[str, float] = field(default_factory=dict)
+    pdtc_lost: float | None = None  # monotonic s since the PDTC died (waiting for pdtm rig --resume)
+    pdtc_restarts: int = 0
+    cpu_done: float = 0.0  # CPU s of node processes that have been replaced
 
     @property
     def bag_path(self) -> Path:
@@ -171,24 +184,49 @@ class RigRun:
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.params_file().write_text(self.cfg.to_params_yaml())
         for name in rig_nodes(self.ac, self.plant):
-            log = self.out / "logs" / f"{name}.log"
-            fh = open(log, "wb")
-            cmd = [sys.executable, "-m", f"pdtm_ros.nodes.{name}", "--ros-args",
-                   "--params-file", str(self.params_file())]
-            env, host = self.env, self.host_of(name)
-            if host is not None:
-                cmd, env = host.command(cmd), host.env(self.env)
-            fds = ()
-            if name == "lab_device":  # not a ROS node: it serves the socket bound for it
-                fds = (self.device_socket.fileno(),)
-                cmd = [sys.executable, "-m", "pdtm_ros.device", "--params-file", str(self.params_file()),
-                       "--listen-fd", str(fds[0])]
-            popen = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     env=env, preexec_fn=_child_setup(name), pass_fds=fds)
-            fh.close()
-            self.procs[name] = NodeProcess(name, popen, log)
+            self._spawn(name, self.out / "logs" / f"{name}.log")
         if self.device_socket is not None:
             self.device_socket.close()  # the device holds it now
+
+    def _spawn(self, name: str, log: Path, ros_args: tuple = ()) -> None:
+        fh = open(log, "wb")
+        cmd = [sys.executable, "-m", f"pdtm_ros.nodes.{name}", "--ros-args",
+               "--params-file", str(self.params_file()), *ros_args]
+        env, host = self.env, self.host_of(name)
+        if host is not None:
+            cmd, env = host.command(cmd), host.env(self.env)
+        fds = ()
+        if name == "lab_device":  # not a ROS node: it serves the socket bound for it
+            fds = (self.device_socket.fileno(),)
+            cmd = [sys.executable, "-m", "pdtm_ros.device", "--params-file", str(self.params_file()),
+                   "--listen-fd", str(fds[0])]
+        popen = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                 env=env, preexec_fn=_child_setup(name), pass_fds=fds)
+        fh.close()
+        self.procs[name] = NodeProcess(name, popen, log)
+
+    def resumable(self) -> bool:
+        """A dead PDTC can be started again from its checkpoint (realistic AC, one step done)."""
+        return self.ac == "realistic" and (self.out / CHECKPOINT_FILE).is_file()
+
+    def lose_pdtc(self, step: int) -> str:
+        """The PDTC died: keep the lab holding and wait for pdtm rig --resume; the message to show."""
+        p = self.procs["pdtc"]
+        self.pdtc_lost = time.monotonic()
+        self.cpu_done += p.cpu_seconds() or 0.0
+        _write_atomic(self.out / LOST_FILE, f"{p.popen.returncode}\n")
+        return (f"node 'pdtc' died (exit code {p.popen.returncode}) at step {step}; last lines of {p.log_path}:\n"
+                f"{p.tail(6)}\nthe lab holds; continue the test with: pdtm rig --resume {self.out}")
+
+    def restart_pdtc(self) -> None:
+        """Start the PDTC again from its checkpoint (nodes/pdtc.py, pdtc.resume)."""
+        self.pdtc_restarts += 1
+        resume = self.out / "params.resume.yaml"  # after params.yaml: its pdtc.resume wins
+        resume.write_text("pdtc:\n  ros__parameters:\n    resume: true\n")
+        self._spawn("pdtc", self.out / "logs" / f"pdtc.restart-{self.pdtc_restarts}.log",
+                    ("--params-file", str(resume)))
+        self.pdtc_lost = None
+        (self.out / LOST_FILE).unlink(missing_ok=True)
 
     def dead_node(self) -> NodeProcess | None:
         """A node that exited although the test is not over (the PDTC may end with code 0 when done)."""
@@ -196,7 +234,7 @@ class RigRun:
             code = p.popen.poll()
             if code is None:
                 continue
-            if p.name == "pdtc" and code == 0:
+            if p.name == "pdtc" and (code == 0 or self.pdtc_lost is not None):
                 continue
             return p
         return None
@@ -284,16 +322,16 @@ class _Watcher:
 
 def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             timeout: float | None = None, hosts: list[str] | None = None,
-            host_shm: bool = False, plant: str = "ros", link: str | None = None) -> tuple[int, dict]:
+            host_shm: bool = False, plant: str = "ros", link: str | None = None,
+            pdtc_wait: float = 600.0) -> tuple[int, dict]:
     """Run the rig to the end; returns (exit code, result dict). result.json is written in ``out``.
 
     ``hosts``: ``NODE=NETNS`` placements (``lab`` = every node but the PDTC), see :mod:`.multihost`;
     ``host_shm``: shared memory between the nodes of one host (UDP between hosts all the same).
     ``plant`` 'bridge': a lab device process behind the hardware link (``link`` tcp | udp) instead of
-    the emulated building and hydraulic_actuators nodes."""
+    the emulated building and hydraulic_actuators nodes.  ``pdtc_wait``: s to wait for pdtm rig --resume
+    after the PDTC died (see the module doc)."""
     from tqdm import tqdm
-
-    from .results import write_outputs
 
     if plant == "bridge" and ac != "realistic":
         raise ConfigError("--plant bridge: needs --ac realistic (the lab device runs the servo-rate plant)")
@@ -309,6 +347,8 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     env = ros_environment()
     cfg = cfg.with_overrides(clock_mode=clock, ac_mode=ac, record=True)
     cfg.sections["recorder"]["output"] = str((out / "bag").resolve())
+    if ac == "realistic":
+        cfg.sections["pdtc"]["checkpoint"] = str((out / CHECKPOINT_FILE).resolve())
     device_socket = bridge_setup(cfg, link) if plant == "bridge" else None
     # Sim clock: the lockstep runs on the tick stamps of the messages, and the recorder stamps the bag with
     # the /clock it records (see nodes/recorder.py); no node needs rclpy's own /clock reader, which would
@@ -322,12 +362,15 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     if not quiet:
         print(f"pdtm rig: ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}; operator commands: pdtm pause|resume|estop|reset|status "
               f"{out}", file=sys.stderr)
+    _write_atomic(out / LAUNCHER_FILE, f"{os.getpid()}\n")
     stop_signal: list[str] = []
+    resume_asked: list[int] = []
 
     def on_signal(signum, _frame):
         stop_signal.append(signal.Signals(signum).name)
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    old[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda *_: resume_asked.append(1))
     watcher = None
     t0 = time.monotonic()
     try:
@@ -354,6 +397,18 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             if run.procs["pdtc"].popen.poll() == 0:
                 break  # the PDTC exits by itself, with code 0, only when its last step is done
             dead = run.dead_node()
+            if dead is not None and dead.name == "pdtc" and run.resumable():
+                bar.write(f"pdtm rig: {run.lose_pdtc(watcher.step)} (within {pdtc_wait:.0f} s)", file=sys.stderr)
+                dead = None
+            if run.pdtc_lost is not None:
+                if resume_asked:
+                    bar.write(f"pdtm rig: restarting the PDTC from {out / CHECKPOINT_FILE}", file=sys.stderr)
+                    run.restart_pdtc()
+                elif time.monotonic() - run.pdtc_lost > pdtc_wait:
+                    run.failure = (f"node 'pdtc' died at step {watcher.step} and was not resumed within "
+                                   f"{pdtc_wait:.0f} s (pdtm rig --resume {out})")
+                    break
+            resume_asked.clear()
             if dead is not None:
                 code = dead.popen.returncode
                 run.failure = (f"node '{dead.name}' died (exit code {code}) at step {watcher.step}; "
@@ -366,7 +421,10 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     finally:
         test_wall = time.monotonic() - t0
         run.cpu = {n: c / test_wall for n, p in run.procs.items() if (c := p.cpu_seconds()) is not None}
+        if "pdtc" in run.cpu:
+            run.cpu["pdtc"] += run.cpu_done / test_wall
         run.stop_all()
+        (out / LOST_FILE).unlink(missing_ok=True)
         if watcher is not None:
             watcher.spin(0.3)
             reports = dict(watcher.reports)
@@ -383,16 +441,26 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
                   "bag": str(run.bag_path), "wall_time_s": wall, "node_reports": reports}
         if placement:
             result["hosts"] = placement
-        write_outputs(out, result)
+        _finish(out, result)
         return 1, result
     result = rig_result(cfg, run.bag_path, ac, clock, wall, reports)
     result["cpu_share"] = run.cpu
+    if run.pdtc_restarts:
+        result["pdtc_restarts"] = run.pdtc_restarts
     if placement:
         result["hosts"] = placement
     if result["status"] != "completed":
         result["reason"] = f"the bag says {result.get('bag_status')!r}: {custom_reason(run.bag_path)}"
-    write_outputs(out, result)
+    _finish(out, result)
     return (0 if result["status"] == "completed" else 1), result
+
+
+def _finish(out: Path, result: dict) -> None:
+    """result.json, then the launcher's pid file goes (pdtm rig --resume waits for that order)."""
+    from .results import write_outputs
+
+    write_outputs(out, result)
+    (out / LAUNCHER_FILE).unlink(missing_ok=True)
 
 
 def _make_watcher(run: RigRun):
@@ -436,9 +504,60 @@ def _write_domain(out: Path, domain: str) -> None:
     from .operator import DOMAIN_FILE
 
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / f"{DOMAIN_FILE}.partial"
-    tmp.write_text(f"{domain}\n")
-    os.replace(tmp, out / DOMAIN_FILE)
+    _write_atomic(out / DOMAIN_FILE, f"{domain}\n")
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _launcher_of(out: Path) -> int | None:
+    """pid of the `pdtm rig` that is running with output ``out`` (None: none is)."""
+    try:
+        pid = int((out / LAUNCHER_FILE).read_text())
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except (OSError, ValueError):
+        return None
+    return pid if b"rig" in cmd else None  # (a stale file's pid reused by another program: not a rig)
+
+
+def request_resume(out: Path, quiet: bool = False, timeout: float | None = None) -> int:
+    """`pdtm rig --resume OUT`: have the running rig of OUT start its PDTC again from the checkpoint,
+    then follow the test to its end; exit code 0 if it completed.  ConfigError when there is nothing
+    to resume."""
+    from .checkpoint import CheckpointError, read
+
+    out = Path(out)
+    pid = _launcher_of(out)
+    if pid is None:
+        done = out / "result.json"
+        if done.is_file():
+            raise ConfigError(f"--resume {out}: that rig has ended (result.json says "
+                              f"{json.loads(done.read_text()).get('status')!r}); nothing to resume")
+        raise ConfigError(f"--resume {out}: no `pdtm rig` is running with that output directory. Only a PDTC "
+                          "that died inside a running rig can be resumed: the emulated specimen's state goes with "
+                          "the rig's processes, so a whole-rig restart starts the test again")
+    if not (out / LOST_FILE).exists():
+        raise ConfigError(f"--resume {out}: its PDTC is running (pdtm status {out}); nothing to resume")
+    try:
+        ck = read(out / CHECKPOINT_FILE)
+    except CheckpointError as exc:
+        raise ConfigError(f"--resume: {exc}") from None
+    if not quiet:
+        print(f"pdtm rig: resuming {out} after step {ck['step']}/{ck['steps']}", file=sys.stderr)
+    os.kill(pid, signal.SIGUSR1)
+    t0 = time.monotonic()
+    while _launcher_of(out) == pid:  # the launcher ends with the test
+        if timeout is not None and time.monotonic() - t0 > timeout:
+            raise ConfigError(f"--resume {out}: the rig did not finish within {timeout:.0f} s (it runs on)")
+        time.sleep(0.5)
+    result = json.loads((out / "result.json").read_text()) if (out / "result.json").is_file() else {}
+    if not quiet:
+        print(f"pdtm rig: {out}: {result.get('status', 'no result.json')}"
+              + (f" ({result['reason']})" if result.get("reason") else ""), file=sys.stderr)
+    return 0 if result.get("status") == "completed" else 1
 
 
 def custom_reason(bag: Path) -> str:

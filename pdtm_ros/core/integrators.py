@@ -96,6 +96,36 @@ class PsDIntegrator:
         self._p_prev = self.load(ag0)
         return self.state
 
+    # what changes from step to step (the rest is fixed by the test's M, C, K and T_e)
+    _STEP_STATE = ("_r_prev", "_d_pred_prev", "_p_prev", "_ag_next")
+
+    def checkpoint(self) -> dict:
+        """The integrator's whole step-to-step state as plain numbers (JSON-safe; floats round-trip
+        exactly): after ``predict`` it includes the prediction, so :meth:`restore` into an integrator
+        of the same test continues with ``correct`` bit for bit as this one would."""
+        if self.state is None:
+            raise ValueError("checkpoint: the integrator has not started")
+        s = self.state
+        out = {"name": self.name, "dt": self.dt, "n": s.n,
+               **{k: np.asarray(getattr(s, k)).tolist() for k in ("d", "v", "a", "r")}}
+        for key in self._STEP_STATE:
+            if hasattr(self, key):
+                val = getattr(self, key)
+                out[key] = float(val) if np.ndim(val) == 0 else np.asarray(val).tolist()
+        return out
+
+    def restore(self, ckpt: dict) -> PsDState:
+        """Take the state of :meth:`checkpoint` (refused if from another integrator or time step)."""
+        if ckpt.get("name") != self.name or ckpt.get("dt") != self.dt:
+            raise ValueError(f"checkpoint of a {ckpt.get('name')} integrator with T_e = {ckpt.get('dt')} s does "
+                             f"not fit this {self.name} with T_e = {self.dt} s")
+        arr = lambda key: np.asarray(ckpt[key], dtype=float)  # noqa: E731
+        self.state = PsDState(int(ckpt["n"]), arr("d"), arr("v"), arr("a"), arr("r"))
+        for key in self._STEP_STATE:
+            if key in ckpt:
+                setattr(self, key, ckpt[key] if key == "_ag_next" else arr(key))
+        return self.state
+
     def predict(self, ag_next: float) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
@@ -107,6 +137,7 @@ class ExplicitNewmark(PsDIntegrator):
     """Explicit Newmark (gamma = 1/2, beta = 0): d_{n+1} needs only state n."""
 
     name = "explicit_newmark"
+    _STEP_STATE = PsDIntegrator._STEP_STATE + ("_d_next",)
 
     def __init__(self, m, c, k, dt, iota=None):
         super().__init__(m, c, k, dt, iota)
@@ -138,6 +169,7 @@ class AlphaOS(PsDIntegrator):
     """alpha-OS with the initial stiffness K; the command is the predictor d~_{n+1}."""
 
     name = "alpha_os"
+    _STEP_STATE = PsDIntegrator._STEP_STATE + ("_d_pred", "_v_pred")
 
     def __init__(self, m, c, k, dt, iota=None, alpha: float = 2.0 / 3.0):
         super().__init__(m, c, k, dt, iota)

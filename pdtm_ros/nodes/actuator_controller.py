@@ -41,6 +41,7 @@ from .safety import (S_RESET, HeartbeatMonitor, InterlockState, SafetyReporting,
                      watchdog_timer)
 
 WATCH_PERIOD = 0.05  # s between watchdog checks
+ACCEPTED_KEPT = 1024  # accepted commands remembered, to know a re-sent one (pdtc.KEPT of them at most)
 
 
 class ActuatorControllerNode(SafetyReporting, LabNode):
@@ -79,7 +80,10 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.sub_cmd = self.create_subscription(JointTrajectory, T_COMMAND, self.on_command, STEP_QOS)
         self.create_subscription(String, T_ESTOP, self.on_estop, STEP_QOS)
         self.create_subscription(DiagnosticArray, T_STATUS, self.on_pdtc_status, LATCHED_QOS)
-        self.heartbeats = HeartbeatMonitor(self, p["watchdog.peers"], self.cfg.shared["heartbeat_timeout"])
+        # sim clock: a silent PDTC only stalls the lockstep at the next step boundary, where no lab time
+        # passes; the AC waits there (no trip, no hold ticks) for it or a restarted one (pdtm rig --resume)
+        self.heartbeats = HeartbeatMonitor(self, p["watchdog.peers"], self.cfg.shared["heartbeat_timeout"],
+                                           unwatched=("pdtc",) if self.sim else ())
         trigger_service(self, S_RESET, self.on_reset)
         watchdog_timer(self, WATCH_PERIOD, self.watch)
         self.lock = InterlockState()
@@ -96,6 +100,8 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.daq_gap = 0.0  # the longest time without a DAQ sample so far, s
         self.pdtc_status = ""
         self.ignored_commands = 0
+        self.duplicate_commands = 0
+        self._accepted: dict = {}  # stamp ns -> (d_prev, d_next) of the newest accepted commands
         self.waiting_ticks = 0
         self.latency: list[float] = []
         self.periods: list[float] = []
@@ -119,6 +125,10 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         if self.guard.trip is not None or ns < self.min_start:
             self.ignored_commands += 1  # a step abandoned at a trip, or sent before the last reset
             return
+        seen = self._accepted.get(ns)
+        if seen is not None and np.array_equal(d_prev, seen[0]) and np.array_equal(d_next, seen[1]):
+            self.duplicate_commands += 1  # the same command again (a restarted PDTC's re-send): already taken
+            return
         if self.sim:
             start = self.ticks.tick_of(msg.header.stamp)
             if start < self.next_tick:
@@ -132,6 +142,11 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
                                       f"(limit watchdog.command_timeout = {self.command_timeout:g} s)")
                 return
         self.commands.append((start, d_prev, d_next))
+        self._accepted[ns] = (d_prev, d_next)
+        while len(self._accepted) > ACCEPTED_KEPT:
+            self._accepted.pop(next(iter(self._accepted)))
+        self.lock.command_ns = ns
+        self.publish_interlock()  # a restarted PDTC learns from it that this command arrived
         if self.sim:
             self.drain()
 
@@ -202,6 +217,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         d = self.active[2] if self.active is not None else self.guard.hold_position
         if self.guard.verify(x, f, d, k):
             self.lock.checked_ns, self.lock.checked_trips = ns, self.guard.trips
+            self.lock.checked_x, self.lock.checked_f = [float(v) for v in x], [float(v) for v in f]
             self.publish_interlock()
             return True
         self.check_trip()
@@ -335,7 +351,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         rep = super().figures()
         g = self.guard
         rep.update({"interlock": "tripped" if g.trip is not None else "armed", "trips": g.trips,
-                    "commands ignored": self.ignored_commands, "longest DAQ gap s": self.daq_gap,
+                    "commands ignored": self.ignored_commands, "duplicate commands": self.duplicate_commands, "longest DAQ gap s": self.daq_gap,
                     "longest heartbeat gap s": self.heartbeats.longest})
         if g.trip is not None:
             rep.update({"trip cause": g.trip.cause, "trip tick": g.trip.tick, "trip detail": g.trip.detail})

@@ -200,7 +200,8 @@ class LabNode(Node):
         self._diag_pub = self.create_publisher(DiagnosticArray, T_DIAGNOSTICS, STEP_QOS)
         self._ready_pub = self.create_publisher(String, T_READY, LATCHED_QOS)
         beat, beat_pub = String(data=name), self.create_publisher(String, T_HEARTBEAT, STEP_QOS)
-        self.create_timer(HEARTBEAT_PERIOD, lambda: beat_pub.publish(beat))  # the watchdogs' sign of life
+        self._beat = lambda: beat_pub.publish(beat)
+        self.create_timer(HEARTBEAT_PERIOD, self._beat)  # the watchdogs' sign of life
         self.stop_reason: str | None = None
         self.failed = False
         self.peer_timeout = float(self.cfg.shared["peer_timeout"])
@@ -282,8 +283,9 @@ class LabNode(Node):
 
         A reliable KEEP_ALL writer (sim clock) whose slowest reader is a full history behind blocks for
         Fast DDS's max_blocking_time (100 ms) and then fails: in lockstep that is back-pressure from a
-        slow reader on a busy machine, not a fault, so the sample is offered again until the reader
-        catches up; only a reader stuck for ``peer_timeout`` s stops the node."""
+        slow reader on a busy machine (or a dead one DDS still counts), not a fault, so the sample is
+        offered again until the reader catches up or is dropped; only a reader stuck for
+        ``peer_timeout`` s stops the node."""
         if self.topic_faults and topic in self.topic_faults:
             delay = self.topic_faults[topic].delay(self.lab_time())
             if delay is None:  # lost on purpose: not published, counted apart
@@ -310,6 +312,10 @@ class LabNode(Node):
         deadline = time.monotonic() + self.peer_timeout
         while True:
             self.blocked_publishes += 1
+            # alive, only held up: no spinning here (no callback runs inside another), but the heartbeat
+            # goes on (each try blocks ~100 ms), so that the watchdogs do not read back-pressure as death —
+            # e.g. a crashed reader whose participant DDS has not dropped yet (its lease, ~20 s)
+            self._beat()
             try:
                 pub.publish(msg)
                 return

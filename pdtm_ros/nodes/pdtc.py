@@ -20,6 +20,18 @@ only *between* steps: an operator pause (``/pdtm/pause``, std_srvs/Trigger) lets
 finish and withholds the next command until ``/pdtm/resume``; a silent AC (heartbeat) pauses it too.
 In sim clock mode no lab time passes while it holds, so a paused test ends exactly as an uninterrupted
 one.  Malformed DAQ samples are refused at the boundary (:mod:`.boundary`).
+
+Checkpoint and restart (``pdtc.checkpoint``, ``pdtc.resume``; :mod:`pdtm_ros.checkpoint`): after each
+completed step (its state published, the next command predicted) the PDTC rewrites its checkpoint.  A
+PDTC started with ``resume`` takes it up, waits until it holds the AC's present interlock message (the
+latched backlog delivered: 0.5 s without a new one) and learns from it whether its predecessor's last
+command reached the AC (``command_ns``): if so the step is in progress and its end sample is the one
+the AC verified (``checked_x``/``checked_f``: the DAQ is not latched, that sample went by while no PDTC
+listened) or, not yet verified, the DAQ's; if not, it issues that command.  So no step is lost or done
+twice, and in sim clock the test ends exactly as an uninterrupted one (the AC does not trip on a silent
+PDTC there: the lockstep waits at the step boundary with no lab time passing).  Real clock: the AC's
+command watchdog has tripped it into its hold by then; the PDTC holds until ``pdtm reset``.  Needs the
+realistic AC (the ideal-AC rig has no AC to keep the missed sample).
 """
 from __future__ import annotations
 
@@ -27,13 +39,16 @@ import time
 from collections import deque
 
 import numpy as np
-from builtin_interfaces.msg import Duration, Time
+import rclpy.duration
+from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from .. import assembly
+from .. import assembly, checkpoint
+from ..config import ConfigError
 from ..history import STATE_FIELDS, state_layout, state_size
 from .boundary import JointStateGate, stamp_ns
 from .common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_PAUSED, STATUS_RUNNING, STEP_QOS,
@@ -44,6 +59,9 @@ from .safety import (S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, Safety
                      watchdog_timer)
 
 RECENT = 1024  # DAQ samples kept (the start after a trip before the first step may need a past one)
+BACKLOG_QUIET = 0.5  # s without an interlock message: a resumed PDTC holds the AC's present one
+KEPT = 512  # unacknowledged step messages kept for a restart at most (~25 s of a recorder's lag)
+NO_WAIT = rclpy.duration.Duration(seconds=0)
 
 
 def _duration(seconds: float) -> Duration:
@@ -96,12 +114,86 @@ class PdtcNode(SafetyReporting, LabNode):
         self.cmd_trips = 0  # the AC's trip count when the step in progress was commanded
         self.paused: dict[str, str] = {}  # why the PDTC holds: operator, watchdog, estop (ideal AC)
         self._status_sent = None
+        p = self.params()
+        self.fingerprint = checkpoint.fingerprint_of(cfg.shared, p)
+        self.checkpoint_path = p["checkpoint"] or None
+        self.resumed: dict | None = None  # the checkpoint taken up, until the AC's interlock told how to go on
+        self.samples_from_ac = 0  # step end samples taken from the AC's verdict, not from the DAQ
+        self.unacked: list[tuple[str, bytes]] = []  # step messages some reader has not acknowledged yet
+        self._lock_heard = 0.0  # monotonic s of the last interlock message
+        if p["resume"]:
+            self._take_up_checkpoint()
+
+    # -- checkpoint and restart -------------------------------------------------------------------
+    def write_checkpoint(self) -> None:
+        """After a completed step: what a restarted PDTC needs (see the module doc)."""
+        if self.checkpoint_path is None:
+            return
+        self.drop_acknowledged()
+        checkpoint.write(self.checkpoint_path, self.fingerprint, step=self.step, steps=self.steps,
+                         integrator=self.integrator.checkpoint(), d_prev=self.d_prev.tolist(),
+                         d_cmd=self.d_cmd.tolist(), follows_ns=stamp_ns(self.next_stamp), cmd_trips=self.cmd_trips,
+                         published=self.published, unacked=[(t, d.hex()) for t, d in self.unacked])
+
+    def _take_up_checkpoint(self) -> None:
+        if self.checkpoint_path is None:
+            raise ConfigError("pdtc.resume: needs pdtc.checkpoint, the file to resume from")
+        if not self.interlocked:
+            raise ConfigError("pdtc.resume: needs the realistic AC (ac_mode realistic): without an AC nothing "
+                              "keeps the end-of-step DAQ sample the restarted PDTC missed; rerun the ideal-AC test")
+        try:
+            ck = checkpoint.read(self.checkpoint_path, self.fingerprint)
+        except checkpoint.CheckpointError as exc:
+            raise ConfigError(f"pdtc.resume: {exc}") from None
+        if ck["steps"] != self.steps or not 0 <= ck["step"] < self.steps:
+            raise ConfigError(f"pdtc.resume: {self.checkpoint_path} is at step {ck['step']}/{ck['steps']}, this "
+                              f"test has {self.steps} steps: nothing to resume")
+        self.integrator.restore(ck["integrator"])
+        self.step, self.cmd_trips = int(ck["step"]), int(ck["cmd_trips"])
+        self.d_prev, self.d_cmd = np.asarray(ck["d_prev"], float), np.asarray(ck["d_cmd"], float)
+        self.published = {k: int(v) for k, v in ck["published"].items()}
+        self.started, self.read_ns = True, None
+        self.resumed = ck
+        self.create_timer(0.1, self._resume_when_known)
+
+    def _resume_when_known(self) -> None:
+        """Resumed: once the AC's present interlock message is in, go on from the checkpoint."""
+        ck, lock = self.resumed, self.lock
+        if ck is None or lock is None or time.monotonic() - self._lock_heard < BACKLOG_QUIET:
+            return
+        if not self.sim and not self.recent:
+            return  # real clock: the next command follows the newest DAQ sample
+        follows = int(ck["follows_ns"])
+        self.resend_unacknowledged((t, bytes.fromhex(d)) for t, d in ck["unacked"])
+        if lock.command_ns >= follows:  # the predecessor's command reached the AC: the step is in progress
+            self.published[T_COMMAND] = self.published.get(T_COMMAND, 0) + 1
+            if lock.command_ns == follows:  # as it was sent (the recorder may not have had it)
+                self.resend_unacknowledged([(T_COMMAND, serialize_message(self.command_msg(
+                    self.ticks.time_of_ns(follows))))])
+            self.issued = True
+            self.read_ns = self._end_of_step_ns(lock.command_ns)
+            self.find_pending()
+            how = f"step {self.step + 1} was in progress"
+        else:
+            # real clock: time went on, the command follows the newest sample
+            self.next_stamp = self.ticks.time_of_ns(follows) if self.sim else None
+            how = f"step {self.step + 1} was not commanded yet"
+        self.resumed = None
+        self.t_wall0 = time.monotonic()
+        self.heartbeats.arm()
+        self.get_logger().info(f"resumed from {self.checkpoint_path} after step {self.step}/{self.steps} ({how})")
+        self.publish_status(STATUS_RUNNING, f"resumed after step {self.step}/{self.steps}: {how}")
+        self.advance()
 
     def start(self) -> None:
         rec = int(self.recording)
         self.pub_params.publish(String(data=self.cfg.to_params_yaml()))
         self.wait_for_peers([(self.pub_cmd, 1 + rec), (self.pub_state, rec)], [(self.sub, 1)], self.peer_timeout)
-        self.publish_status(STATUS_RUNNING, "waiting for the first DAQ sample")
+        if self.resumed is not None:
+            self.publish_status(STATUS_RUNNING, f"restarted at step {self.step}/{self.steps}: waiting for the AC's "
+                                                "interlock state")
+        else:
+            self.publish_status(STATUS_RUNNING, "waiting for the first DAQ sample")
 
     # -- inputs -----------------------------------------------------------------------------------
     def on_daq(self, data: bytes) -> None:
@@ -123,6 +215,7 @@ class PdtcNode(SafetyReporting, LabNode):
         lock = InterlockState.from_msg(msg)
         if lock is not None:
             self.lock = lock
+            self._lock_heard = time.monotonic()
             self.advance()
 
     def on_estop(self, msg: String) -> None:
@@ -142,7 +235,7 @@ class PdtcNode(SafetyReporting, LabNode):
     def advance(self) -> None:
         """Complete the step in progress if its end sample is in (and verified), then issue the next
         command unless the PDTC holds."""
-        if self.stop_reason is not None:
+        if self.stop_reason is not None or self.resumed is not None:
             return
         lock = self.lock
         if self.interlocked:
@@ -153,6 +246,8 @@ class PdtcNode(SafetyReporting, LabNode):
             if lock.armed and self.read_ns is None and not self.started:
                 self.read_ns = lock.resume_ns  # start from the sample the AC resumes at
                 self.find_pending()
+        if self.interlocked and self.pending is None and self.issued and self.end_verified(lock) and lock.checked_x:
+            self.take_verified_sample(lock)
         s = self.pending
         if s is not None and (self.issued or not self.started):
             if not self.interlocked or (lock.checked_ns >= s[0] and lock.checked_trips == self.cmd_trips):
@@ -169,6 +264,13 @@ class PdtcNode(SafetyReporting, LabNode):
         command: that step is complete, even if the AC tripped afterwards (its hold goes to this step's
         command), and is integrated once its DAQ sample is in."""
         return self.read_ns is not None and lock.checked_trips == self.cmd_trips and lock.checked_ns >= self.read_ns
+
+    def take_verified_sample(self, lock: InterlockState) -> None:
+        """The step's end sample as the AC verified it (on /pdtm/interlock), when the DAQ's own copy is not
+        here: a restarted PDTC missed it, or the DAQ stream lost it.  Sim clock: the same sample."""
+        self.pending = (lock.checked_ns, np.asarray(lock.checked_x), np.asarray(lock.checked_f),
+                        self.ticks.time_of_ns(lock.checked_ns))
+        self.samples_from_ac += 1
 
     def abandon(self, lock: InterlockState) -> None:
         """The AC tripped since the step in progress was commanded: that step is void."""
@@ -206,6 +308,7 @@ class PdtcNode(SafetyReporting, LabNode):
         self.d_prev = self.d_cmd
         self.d_cmd = self.integrator.predict(self.ag[self.step + 1])
         self.next_stamp = stamp
+        self.write_checkpoint()
 
     def issue(self) -> None:
         """Publish the command of step self.step + 1, following the sample just integrated or, after a
@@ -213,8 +316,7 @@ class PdtcNode(SafetyReporting, LabNode):
         stamp = self.next_stamp
         if stamp is None or self.interlocked and self.lock.trips != self.cmd_trips:  # after a hold
             if self.sim:
-                sec, nsec = divmod(self.lock.resume_ns, 1_000_000_000)
-                stamp = Time(sec=sec, nanosec=nsec)
+                stamp = self.ticks.time_of_ns(self.lock.resume_ns)
             else:
                 stamp = self.recent[-1][3]
         self.next_stamp = None
@@ -222,13 +324,16 @@ class PdtcNode(SafetyReporting, LabNode):
         self.issued = True
         if self.interlocked:
             self.cmd_trips = self.lock.trips
-        if self.sim:
-            self.read_ns = stamp_ns(self.ticks.stamp(self.ticks.tick_of(stamp) + self.schedule.ticks))
-        else:
-            self.read_ns = stamp_ns(stamp) + int((self.schedule.ticks - 0.5) * self.ticks.h * 1e9)
+        self.read_ns = self._end_of_step_ns(stamp_ns(stamp))
         self.publish_status(STATUS_RUNNING, f"step {self.step + 1}/{self.steps}")
         self.pending = None
         self.find_pending()
+
+    def _end_of_step_ns(self, follows_ns: int) -> int:
+        """Stamp (ns) from which a DAQ sample ends the step whose command follows the sample follows_ns."""
+        if self.sim:
+            return stamp_ns(self.ticks.stamp(self.ticks.tick_of_ns(follows_ns) + self.schedule.ticks))
+        return follows_ns + int((self.schedule.ticks - 0.5) * self.ticks.h * 1e9)
 
     # -- holding ----------------------------------------------------------------------------------
     def held(self) -> str | None:
@@ -281,7 +386,27 @@ class PdtcNode(SafetyReporting, LabNode):
         return True, f"resumed after step {self.step}/{self.steps} (was: {was})"
 
     # -- outputs ----------------------------------------------------------------------------------
-    def publish_command(self, stamp) -> None:
+    def send_kept(self, pub, msg, topic: str) -> None:
+        """Publish a step message and keep its bytes until every reader has acknowledged it: a PDTC
+        restarted after a crash sends again what the readers (the recorder) may not have had."""
+        data = serialize_message(msg)
+        self.send(pub, data, topic)
+        self.unacked.append((topic, data))
+
+    def drop_acknowledged(self) -> None:
+        if all(pub.wait_for_all_acked(timeout=NO_WAIT) for pub in (self.pub_state, self.pub_cmd)):
+            self.unacked.clear()
+        del self.unacked[:-KEPT]
+
+    def resend_unacknowledged(self, messages) -> None:
+        """Restarted: what the predecessor had not seen acknowledged (identical bytes: the AC ignores a
+        command it has, the recorder a message it holds); not counted again."""
+        pubs = {T_PSD_STATE: self.pub_state, T_COMMAND: self.pub_cmd}
+        for topic, data in messages:
+            pubs[topic].publish(bytes(data))
+
+    def command_msg(self, stamp) -> JointTrajectory:
+        """The command of step self.step + 1 (ramp d_prev -> d_cmd, then hold), following the DAQ sample ``stamp``."""
         traj = JointTrajectory()
         traj.header.stamp = stamp
         traj.header.frame_id = f"psd_step {self.step}"
@@ -290,7 +415,10 @@ class PdtcNode(SafetyReporting, LabNode):
         for t, d in ((0.0, self.d_prev), (self.schedule.ramp_ticks * h, self.d_cmd),
                      (self.schedule.ticks * h, self.d_cmd)):
             traj.points.append(JointTrajectoryPoint(positions=[float(v) for v in d], time_from_start=_duration(t)))
-        self.send(self.pub_cmd, traj, T_COMMAND)
+        return traj
+
+    def publish_command(self, stamp) -> None:
+        self.send_kept(self.pub_cmd, self.command_msg(stamp), T_COMMAND)
 
     def publish_state(self, state, x_m, f_m, t_daq: float) -> None:
         n = self.step
@@ -302,7 +430,7 @@ class PdtcNode(SafetyReporting, LabNode):
         data[L["f_meas"]], data[L["d_cmd"]], data[L["x_meas"]] = f_m, self.d_cmd, x_m
         msg = Float64MultiArray(data=data.tolist())
         msg.layout.dim = [MultiArrayDimension(label=",".join(STATE_FIELDS), size=len(data), stride=len(data))]
-        self.send(self.pub_state, msg, T_PSD_STATE)
+        self.send_kept(self.pub_state, msg, T_PSD_STATE)
 
     def publish_status(self, status: str, message: str) -> None:
         level = {STATUS_RUNNING: 0, STATUS_DONE: 0, STATUS_ABORTED: 2}.get(status, 1)
@@ -329,7 +457,8 @@ class PdtcNode(SafetyReporting, LabNode):
 
     def figures(self) -> dict:
         rep = super().figures()
-        rep.update({"steps completed": self.step, "steps": self.steps, "paused": self.held() or ""})
+        rep.update({"steps completed": self.step, "steps": self.steps, "paused": self.held() or "",
+                    "end samples from the AC's verdict": self.samples_from_ac})
         if self.heartbeats is not None:
             rep["longest heartbeat gap s"] = self.heartbeats.longest
         rep.update(self.rejects.figures())

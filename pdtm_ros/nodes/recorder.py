@@ -13,7 +13,9 @@ or SIGTERM) it takes every message still queued for it, then destroys its
 readers, so that it has acknowledged nothing it did not record.  A recorder
 stopped before the test started closes its bag as aborted too.  The bag also
 holds, on ``/pdtm/params_file``, the text of the params file(s) the recorder was
-started with (for a rig: the whole test).
+started with (for a rig: the whole test).  A PDTC restarted after a crash sends again the step
+messages its predecessor had not seen acknowledged; a byte-identical copy of a /pdtc/state or
+/pdtc/command message already recorded is not recorded twice (counted in the bag's custom data).
 """
 from __future__ import annotations
 
@@ -28,8 +30,12 @@ from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import String
 
 from ..bag import T_PARAMS_FILE, BagWriter, TopicInfo
-from .common import (LATCHED_QOS, T_CLOCK, T_DIAGNOSTICS, T_STATUS, DurabilityPolicy, HistoryPolicy, LabNode,
-                     PeerError, QoSProfile, ReliabilityPolicy, Stopped, msg_class, rig_topics, run_node)
+from .common import (LATCHED_QOS, T_CLOCK, T_COMMAND, T_DIAGNOSTICS, T_PSD_STATE, T_STATUS, DurabilityPolicy,
+                     HistoryPolicy, LabNode, PeerError, QoSProfile, ReliabilityPolicy, Stopped, msg_class,
+                     rig_topics, run_node)
+
+
+RESENDABLE = (T_PSD_STATE, T_COMMAND)  # a restarted PDTC re-sends these (nodes/pdtc.py): kept once
 
 
 class RecorderNode(LabNode):
@@ -50,6 +56,7 @@ class RecorderNode(LabNode):
         self.subs = []
         self.test_status = ("unknown", "no status from the pdtc")
         self.reported: dict[str, dict[str, int]] = {}
+        self.resent: dict[str, int] = {}  # identical re-sends not recorded twice
         self._store_params_files()
         for topic in wanted:
             msgtype, qos = available[topic]
@@ -91,6 +98,16 @@ class RecorderNode(LabNode):
                               if kv.key.startswith("published ")}
                     if counts:
                         self.reported[st.name] = counts
+        elif topic in RESENDABLE:
+            seen = set()
+
+            def cb(data):
+                data = bytes(data)
+                if data in seen:  # a restarted PDTC sent again what the recorder already holds
+                    self.resent[topic] = self.resent.get(topic, 0) + 1
+                    return
+                seen.add(data)
+                add(topic, data, now())
         elif self.sim:
             def cb(data):
                 add(topic, data, self.sim_now_ns)
@@ -158,6 +175,7 @@ class RecorderNode(LabNode):
             "pdtm.recorded_counts": json.dumps(recorded),
             "pdtm.published_counts": json.dumps(published),
             "pdtm.dropped": json.dumps(drops),
+            "pdtm.resent_not_recorded_twice": json.dumps(self.resent),
             "pdtm.clock_mode": self.cfg.shared["clock_mode"],
             "pdtm.ac_mode": self.cfg.shared["ac_mode"],
         })

@@ -2,15 +2,18 @@
 
 | name | type | what |
 |---|---|---|
-| ``/pdtm/interlock`` | diagnostic_msgs/DiagnosticArray, latched | the AC's interlock: on every change and at every step end |
+| ``/pdtm/interlock`` | diagnostic_msgs/DiagnosticArray, latched | the AC's interlock: on every change, every accepted command and every step end |
 | ``/pdtm/estop`` | std_msgs/String | an e-stop with its reason (momentary: the trip stays until a reset) |
 | ``/pdtm/heartbeat`` | std_msgs/String | every node's name every 0.1 s (:class:`~.common.LabNode`) |
 | ``/pdtm/reset`` | std_srvs/Trigger, AC | clear a trip once no cause remains |
 | ``/pdtm/pause``, ``/pdtm/resume`` | std_srvs/Trigger, PDTC | hold between PsD steps / go on |
 
 The interlock message also tells the PDTC which steps are complete: ``checked_ns`` is the stamp of the
-last DAQ sample the AC verified at the end of a step (within every limit), ``checked_trips`` the AC's
-trip count at that moment.  The PDTC integrates a step's end sample only when it is covered by such a
+last DAQ sample the AC verified at the end of a step (within every limit), ``checked_x``/``checked_f``
+that sample's displacements (m) and forces (N), ``checked_trips`` the AC's trip count at that moment,
+``command_ns`` the stamp the AC's newest accepted command follows (published on each).  A PDTC
+restarted after a crash learns from these whether its last command reached the AC and takes the
+verified sample it missed (``pdtm rig --resume``).  The PDTC integrates a step's end sample only when it is covered by such a
 verdict given in the same trip epoch as the step's command: never a measurement taken after a trip,
 whatever order the messages arrive in.
 """
@@ -29,7 +32,8 @@ from .common import STEP_QOS, T_HEARTBEAT
 
 S_RESET, S_PAUSE, S_RESUME = "/pdtm/reset", "/pdtm/pause", "/pdtm/resume"
 INTERLOCK_NAME = "actuator_controller/interlock"
-_INT_KEYS = ("trips", "checked_ns", "checked_trips", "resume_ns")
+_INT_KEYS = ("trips", "checked_ns", "checked_trips", "resume_ns", "command_ns")
+_VEC_KEYS = ("checked_x", "checked_f")
 
 
 @dataclass
@@ -41,6 +45,9 @@ class InterlockState:
     checked_ns: int = -1  # the last DAQ sample verified at a step end
     checked_trips: int = 0  # trips counted when it was verified
     resume_ns: int = -1  # after a reset: sim, the sample the next command starts at; real, the newest sample
+    command_ns: int = -1  # the stamp the newest command the AC accepted follows
+    checked_x: list = field(default_factory=list)  # the verified sample checked_ns: displacements, m
+    checked_f: list = field(default_factory=list)  # ... and forces, N
     detail: str = ""  # one line: the trip, or what the interlock is doing
     trip: dict = field(default_factory=dict)  # core Trip.report() of the latest trip
 
@@ -49,6 +56,7 @@ class InterlockState:
                               message="armed" if self.armed else f"tripped: {self.detail}", hardware_id="pdtm_ros")
         vals = {"state": "armed" if self.armed else "tripped", "detail": self.detail}
         vals.update({k: str(getattr(self, k)) for k in _INT_KEYS})
+        vals.update({k: ",".join(repr(float(v)) for v in getattr(self, k)) for k in _VEC_KEYS})
         vals.update({f"trip {k}": v for k, v in self.trip.items()})
         st.values = [KeyValue(key=k, value=v) for k, v in vals.items()]
         arr = DiagnosticArray(status=[st])
@@ -63,7 +71,8 @@ class InterlockState:
             vals = {kv.key: kv.value for kv in st.values}
             return cls(armed=vals.get("state") == "armed", detail=vals.get("detail", ""),
                        trip={k[5:]: v for k, v in vals.items() if k.startswith("trip ")},
-                       **{k: int(vals.get(k, -1)) for k in _INT_KEYS})
+                       **{k: int(vals.get(k, -1)) for k in _INT_KEYS},
+                       **{k: [float(v) for v in vals[k].split(",")] if vals.get(k) else [] for k in _VEC_KEYS})
         return None
 
 
@@ -73,9 +82,10 @@ class HeartbeatMonitor:
     the whole rig has been up and beating: the building starts tick 0 only when all are ready), but the
     recorder, which is off the loop and runs at a low priority."""
 
-    def __init__(self, node, peers, timeout: float):
+    def __init__(self, node, peers, timeout: float, unwatched=()):
         self.timeout = float(timeout)
         self.own = node.get_name()
+        self.unwatched = {self.own, "recorder", *unwatched}  # not watched when the peers are automatic
         self.auto = not peers
         self.peers = set(peers)
         self.seen: dict[str, float] = {}
@@ -91,7 +101,7 @@ class HeartbeatMonitor:
         if self.armed_at is None:
             self.armed_at = time.monotonic()
             if self.auto:
-                self.peers = set(self.seen) - {self.own, "recorder"}
+                self.peers = set(self.seen) - self.unwatched
 
     def forget(self, name: str) -> None:
         self.peers.discard(name)

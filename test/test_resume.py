@@ -1,0 +1,174 @@
+"""A crashed PDTC, restarted from its per-step checkpoint (`pdtm rig --resume`), loses and repeats no step.
+
+Core: the integrator's checkpoint restores it bit for bit (through JSON); the checkpoint file refuses
+another test.  Rig (real processes, sim clock): the PDTC is SIGKILLed mid-test, the lab holds, `pdtm rig
+--resume` starts it again; the bag has every step once and the result equals the reference run's.
+"""
+import json
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from conftest import CONFIG, pdtm, project_processes, start_rig, wait_for_tick0
+from pdtm_ros import checkpoint
+from pdtm_ros.bag import custom_data, deserialize, read_messages
+from pdtm_ros.config import load_config
+from pdtm_ros.core.integrators import make_integrator
+from pdtm_ros.history import history_from_bag
+from pdtm_ros.rig import CHECKPOINT_FILE, LOST_FILE
+
+
+@pytest.mark.parametrize("name", ["explicit_newmark", "alpha_os"])
+def test_integrator_checkpoint_restores_it_bit_for_bit(name):
+    m, k = np.array([2.0e5, 1.5e5]), np.array([[6.0e7, -2.5e7], [-2.5e7, 2.5e7]])
+    c = 0.02 * m[:, None] * np.eye(2) * 10.0
+    rng = np.random.default_rng(4)
+    ag, forces = rng.normal(0.0, 2.0, 60), rng.normal(0.0, 1.0e5, (60, 2))
+
+    def run(stop_at=None):
+        integ = make_integrator(name, np.diag(m), c, k, 0.01)
+        integ.start(np.zeros(2), ag[0])
+        out = []
+        for n in range(1, 60):
+            out.append(integ.predict(ag[n]))
+            if n == stop_at:  # what the PDTC writes after predicting the next command
+                ck = json.loads(json.dumps(integ.checkpoint()))
+                integ = make_integrator(name, np.diag(m), c, k, 0.01)
+                integ.restore(ck)
+            out.append(integ.correct(forces[n]).d.copy())
+        return np.array(out)
+
+    np.testing.assert_array_equal(run(stop_at=23), run())
+    other = make_integrator("alpha_os" if name == "explicit_newmark" else "explicit_newmark", np.diag(m), c, k, 0.01)
+    integ = make_integrator(name, np.diag(m), c, k, 0.01)
+    integ.start(np.zeros(2), 0.0)
+    with pytest.raises(ValueError, match="does not fit"):
+        other.restore(integ.checkpoint())
+
+
+def test_checkpoint_file_refuses_what_it_cannot_resume(tmp_path):
+    cfg = load_config(CONFIG)
+    fp = checkpoint.fingerprint_of(cfg.shared, cfg.sections["pdtc"])
+    path = tmp_path / "ck.json"
+    with pytest.raises(checkpoint.CheckpointError, match="no PDTC checkpoint"):
+        checkpoint.read(path, fp)
+    checkpoint.write(path, fp, step=3, value=0.1 + 0.2)
+    assert checkpoint.read(path, fp)["value"] == 0.1 + 0.2 and not (tmp_path / "ck.json.partial").exists()
+    other = dict(cfg.sections["pdtc"], **{"motion.scale": 2.0})
+    with pytest.raises(checkpoint.CheckpointError, match="another test"):
+        checkpoint.read(path, checkpoint.fingerprint_of(cfg.shared, other))
+    assert checkpoint.fingerprint_of(cfg.shared, dict(cfg.sections["pdtc"], checkpoint="/x", resume=True)) == fp
+    path.write_text("{half")
+    with pytest.raises(checkpoint.CheckpointError, match="unreadable"):
+        checkpoint.read(path, fp)
+
+
+def test_interlock_message_carries_the_verified_sample_exactly():
+    from pdtm_ros.nodes.common import TickClock
+    from pdtm_ros.nodes.safety import InterlockState
+
+    lock = InterlockState(checked_ns=123, command_ns=99, checked_x=[0.1 + 0.2, -1e-300], checked_f=[5.0e5 / 3, 0.0])
+    back = InterlockState.from_msg(lock.to_msg(TickClock(1024.0).stamp(0)))
+    assert back == lock
+    assert InterlockState.from_msg(InterlockState().to_msg(TickClock(1024.0).stamp(0))).checked_x == []
+
+
+def _checkpoint_step(out) -> int:
+    try:
+        return json.loads((out / CHECKPOINT_FILE).read_text())["step"]
+    except (OSError, ValueError):
+        return -1
+
+
+def _pid_of(out, node) -> int:
+    for line in project_processes(str(out)):
+        pid, cmd = line.split(":", 1)
+        if f"pdtm_ros.nodes.{node} " in cmd:
+            return int(pid)
+    raise AssertionError(f"no running {node} for {out}")
+
+
+def _steps_in_bag(bag) -> list[int]:
+    return sorted(int(deserialize(raw, "std_msgs/msg/Float64MultiArray").data[0])
+                  for _t, _s, raw in read_messages(bag, ["/pdtc/state"]))
+
+
+def test_killed_pdtc_resumes_from_its_checkpoint_exactly_sim_clock(tmp_path, ros_env):
+    out = tmp_path / "rig"
+    proc = start_rig(out, ros_env, "1.0", timeout=400)
+    try:
+        wait_for_tick0(out, proc)
+        res = pdtm("rig", "--resume", out, env=ros_env, timeout=60)
+        assert res.returncode == 2 and "its PDTC is running" in res.stderr, res.stderr
+        deadline = time.monotonic() + 120
+        while _checkpoint_step(out) < 30 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        os.kill(_pid_of(out, "pdtc"), signal.SIGKILL)
+        killed_after = _checkpoint_step(out)
+        deadline = time.monotonic() + 60
+        while not (out / LOST_FILE).exists() and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        assert (out / LOST_FILE).exists(), "the launcher did not notice the dead PDTC"
+        for node in ("building", "hydraulic_actuators", "actuator_controller", "recorder"):
+            _pid_of(out, node)  # the lab holds: every other node still runs
+        time.sleep(3.0)  # longer than the heartbeat watchdog (2 s): sim clock, the AC must not trip
+        res = pdtm("rig", "--resume", out, env=ros_env, timeout=300)
+        assert res.returncode == 0, res.stdout + res.stderr
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, stderr
+    assert "node 'pdtc' died" in stderr and f"pdtm rig --resume {out}" in stderr
+    result = json.loads((out / "result.json").read_text())
+    print("pdtc report:", result["node_reports"]["pdtc"])
+    assert result["status"] == "completed" and result["pdtc_restarts"] == 1
+    assert json.loads(result["dropped_messages"]) == {}
+    assert result["node_reports"]["actuator_controller"]["trips"] == "0"
+    meta = custom_data(out / "bag")
+    assert meta["pdtm.status"] == "completed"
+    print("re-sent by the restarted PDTC, already in the bag:", meta["pdtm.resent_not_recorded_twice"])
+    assert 30 <= killed_after < result["steps"]
+    assert _steps_in_bag(out / "bag") == list(range(result["steps"] + 1))  # none lost, none doubled
+    log = (out / "logs" / "pdtc.restart-1.log").read_text()
+    assert f"after step {killed_after}/" in log or f"after step {killed_after + 1}/" in log, log
+    # the result is the uninterrupted reference run's, bit for bit as the sim rig always is
+    ref = tmp_path / "reference"
+    pdtm("simulate", CONFIG, "--duration", "1.0", "--out", ref, "--quiet", check=True)
+    ref_hist = np.load(ref / "history.npz")
+    hist = history_from_bag(out / "bag", 2, 1024.0)
+    for key in ("d", "v", "a", "d_cmd", "x_meas", "f_meas", "x_true", "r_true"):
+        scale = max(np.abs(ref_hist[key]).max(), 1e-300)
+        assert np.abs(getattr(hist, key) - ref_hist[key]).max() <= 1e-9 * scale, key
+    assert project_processes(str(out)) == []
+    res = pdtm("rig", "--resume", out, env=ros_env, timeout=60)
+    assert res.returncode == 2 and "that rig has ended" in res.stderr
+
+
+def test_resume_refuses_without_a_running_rig(tmp_path, ros_env):
+    res = pdtm("rig", "--resume", tmp_path, env=ros_env, timeout=60)
+    assert res.returncode == 2 and "no `pdtm rig` is running" in res.stderr, res.stderr
+
+
+def test_pdtc_resume_refuses_the_ideal_ac_and_a_foreign_checkpoint(tmp_path, ros_env):
+    """The PDTC node itself, started with pdtc.resume: one clear line and exit 2."""
+    import subprocess
+    import sys
+
+    cfg = load_config(CONFIG)
+    ck = tmp_path / "ck.json"
+    checkpoint.write(ck, "not this test", step=1)
+    for ac, needle in (("ideal", "needs the realistic AC"), ("realistic", "another test")):
+        c = cfg.with_overrides(ac_mode=ac)
+        c.sections["pdtc"]["checkpoint"] = str(ck)
+        params = tmp_path / f"{ac}.yaml"
+        c.sections["pdtc"]["resume"] = True
+        params.write_text(c.to_params_yaml())
+        res = subprocess.run([sys.executable, "-m", "pdtm_ros.nodes.pdtc", "--ros-args", "--params-file",
+                              str(params)], env=ros_env, capture_output=True, text=True, timeout=120)
+        assert res.returncode == 2 and needle in res.stdout + res.stderr, res.stdout + res.stderr
