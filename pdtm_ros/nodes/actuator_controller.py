@@ -118,16 +118,15 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
 
     # -- inputs -----------------------------------------------------------------------------------
     def on_command(self, msg: JointTrajectory) -> None:
+        if self.is_resent(msg):
+            self.duplicate_commands += 1  # the same command again (a restarted PDTC's re-send): already taken
+            return
         got = self.cmd_gate.accept(msg)
         if got is None:
             return
         ns, d_prev, d_next = got
         if self.guard.trip is not None or ns < self.min_start:
             self.ignored_commands += 1  # a step abandoned at a trip, or sent before the last reset
-            return
-        seen = self._accepted.get(ns)
-        if seen is not None and np.array_equal(d_prev, seen[0]) and np.array_equal(d_next, seen[1]):
-            self.duplicate_commands += 1  # the same command again (a restarted PDTC's re-send): already taken
             return
         if self.sim:
             start = self.ticks.tick_of(msg.header.stamp)
@@ -149,6 +148,13 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.publish_interlock()  # a restarted PDTC learns from it that this command arrived
         if self.sim:
             self.drain()
+
+    def is_resent(self, msg: JointTrajectory) -> bool:
+        """A command with the stamp and the positions of one accepted before (checked before the gate,
+        which would refuse its old stamp)."""
+        seen = self._accepted.get(stamp_ns(msg.header.stamp))
+        return seen is not None and len(msg.points) >= 2 and list(msg.joint_names) == self.names and \
+            np.array_equal(msg.points[0].positions, seen[0]) and np.array_equal(msg.points[-1].positions, seen[1])
 
     def on_daq(self, data: bytes) -> None:
         got = self.daq_gate.accept(self.daq_wire.decode(data))

@@ -121,6 +121,7 @@ class PdtcNode(SafetyReporting, LabNode):
         self.samples_from_ac = 0  # step end samples taken from the AC's verdict, not from the DAQ
         self.unacked: list[tuple[str, bytes]] = []  # step messages some reader has not acknowledged yet
         self._lock_heard = 0.0  # monotonic s of the last interlock message
+        self.up = False  # start() is done: every peer matched
         if p["resume"]:
             self._take_up_checkpoint()
 
@@ -129,7 +130,6 @@ class PdtcNode(SafetyReporting, LabNode):
         """After a completed step: what a restarted PDTC needs (see the module doc)."""
         if self.checkpoint_path is None:
             return
-        self.drop_acknowledged()
         checkpoint.write(self.checkpoint_path, self.fingerprint, step=self.step, steps=self.steps,
                          integrator=self.integrator.checkpoint(), d_prev=self.d_prev.tolist(),
                          d_cmd=self.d_cmd.tolist(), follows_ns=stamp_ns(self.next_stamp), cmd_trips=self.cmd_trips,
@@ -159,8 +159,8 @@ class PdtcNode(SafetyReporting, LabNode):
     def _resume_when_known(self) -> None:
         """Resumed: once the AC's present interlock message is in, go on from the checkpoint."""
         ck, lock = self.resumed, self.lock
-        if ck is None or lock is None or time.monotonic() - self._lock_heard < BACKLOG_QUIET:
-            return
+        if ck is None or not self.up or lock is None or time.monotonic() - self._lock_heard < BACKLOG_QUIET:
+            return  # (not before start(): a re-sent message must find every reader matched)
         if not self.sim and not self.recent:
             return  # real clock: the next command follows the newest DAQ sample
         follows = int(ck["follows_ns"])
@@ -194,6 +194,7 @@ class PdtcNode(SafetyReporting, LabNode):
                                                 "interlock state")
         else:
             self.publish_status(STATUS_RUNNING, "waiting for the first DAQ sample")
+        self.up = True
 
     # -- inputs -----------------------------------------------------------------------------------
     def on_daq(self, data: bytes) -> None:
@@ -291,6 +292,7 @@ class PdtcNode(SafetyReporting, LabNode):
     def complete(self, sample) -> None:
         """Integrate the step's end sample (the first DAQ sample at the start); predict the next command."""
         _ns, x_m, f_m, stamp = sample
+        self.drop_acknowledged()  # (what went out a step ago is normally acknowledged by now)
         if not self.started:
             self.started = True
             self.t_wall0 = time.monotonic()
