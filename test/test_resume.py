@@ -96,40 +96,36 @@ def _steps_in_bag(bag) -> list[int]:
                   for _t, _s, raw in read_messages(bag, ["/pdtc/state"]))
 
 
-def test_killed_pdtc_resumes_from_its_checkpoint_exactly_sim_clock(tmp_path, ros_env):
-    out = tmp_path / "rig"
-    proc = start_rig(out, ros_env, "1.0", timeout=400)
-    try:
-        wait_for_tick0(out, proc)
-        res = pdtm("rig", "--resume", out, env=ros_env, timeout=60)
-        assert res.returncode == 2 and "its PDTC is running" in res.stderr, res.stderr
-        deadline = time.monotonic() + 120
-        while _checkpoint_step(out) < 30 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        os.kill(_pid_of(out, "pdtc"), signal.SIGKILL)
-        killed_after = _checkpoint_step(out)
-        deadline = time.monotonic() + 60
-        while not (out / LOST_FILE).exists() and time.monotonic() < deadline:
-            assert proc.poll() is None, proc.communicate()
-            time.sleep(0.1)
-        assert (out / LOST_FILE).exists(), "the launcher did not notice the dead PDTC"
-        for node in ("building", "hydraulic_actuators", "actuator_controller", "recorder"):
-            _pid_of(out, node)  # the lab holds: every other node still runs
-        time.sleep(3.0)  # longer than the heartbeat watchdog (2 s): sim clock, the AC must not trip
-        res = pdtm("rig", "--resume", out, env=ros_env, timeout=300)
-        assert res.returncode == 0, res.stdout + res.stderr
-        stdout, stderr = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+def _kill_pdtc_mid_test(out, proc, env, at_step=30) -> int:
+    """SIGKILL the rig's PDTC once it has checkpointed ``at_step``; wait until the launcher says the lab
+    holds for a resume. The step of the checkpoint it left."""
+    wait_for_tick0(out, proc)
+    res = pdtm("rig", "--resume", out, env=env, timeout=60)
+    assert res.returncode == 2 and "its PDTC is running" in res.stderr, res.stderr
+    deadline = time.monotonic() + 120
+    while _checkpoint_step(out) < at_step and time.monotonic() < deadline:
+        time.sleep(0.05)
+    os.kill(_pid_of(out, "pdtc"), signal.SIGKILL)
+    killed_after = _checkpoint_step(out)
+    deadline = time.monotonic() + 60
+    while not (out / LOST_FILE).exists() and time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.1)
+    assert (out / LOST_FILE).exists(), "the launcher did not notice the dead PDTC"
+    for node in ("building", "hydraulic_actuators", "actuator_controller", "recorder"):
+        _pid_of(out, node)  # the lab holds: every other node still runs
+    return killed_after
+
+
+def _resumed_result(out, proc, killed_after) -> dict:
+    """The launcher's end after the resume: completed, one restart, every step once, nothing dropped."""
+    stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 0, stderr
     assert "node 'pdtc' died" in stderr and f"pdtm rig --resume {out}" in stderr
     result = json.loads((out / "result.json").read_text())
     print("pdtc report:", result["node_reports"]["pdtc"])
     assert result["status"] == "completed" and result["pdtc_restarts"] == 1
     assert json.loads(result["dropped_messages"]) == {}
-    assert result["node_reports"]["actuator_controller"]["trips"] == "0"
     meta = custom_data(out / "bag")
     assert meta["pdtm.status"] == "completed"
     print("re-sent by the restarted PDTC, already in the bag:", meta["pdtm.resent_not_recorded_twice"])
@@ -137,6 +133,24 @@ def test_killed_pdtc_resumes_from_its_checkpoint_exactly_sim_clock(tmp_path, ros
     assert _steps_in_bag(out / "bag") == list(range(result["steps"] + 1))  # none lost, none doubled
     log = (out / "logs" / "pdtc.restart-1.log").read_text()
     assert f"after step {killed_after}/" in log or f"after step {killed_after + 1}/" in log, log
+    assert project_processes(str(out)) == []
+    return result
+
+
+def test_killed_pdtc_resumes_from_its_checkpoint_exactly_sim_clock(tmp_path, ros_env):
+    out = tmp_path / "rig"
+    proc = start_rig(out, ros_env, "1.0", timeout=400)
+    try:
+        killed_after = _kill_pdtc_mid_test(out, proc, ros_env)
+        time.sleep(3.0)  # longer than the heartbeat watchdog (2 s): sim clock, the AC must not trip
+        res = pdtm("rig", "--resume", out, env=ros_env, timeout=300)
+        assert res.returncode == 0, res.stdout + res.stderr
+        result = _resumed_result(out, proc, killed_after)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert result["node_reports"]["actuator_controller"]["trips"] == "0"
     # the result is the uninterrupted reference run's, bit for bit as the sim rig always is
     ref = tmp_path / "reference"
     pdtm("simulate", CONFIG, "--duration", "1.0", "--out", ref, "--quiet", check=True)
@@ -145,9 +159,47 @@ def test_killed_pdtc_resumes_from_its_checkpoint_exactly_sim_clock(tmp_path, ros
     for key in ("d", "v", "a", "d_cmd", "x_meas", "f_meas", "x_true", "r_true"):
         scale = max(np.abs(ref_hist[key]).max(), 1e-300)
         assert np.abs(getattr(hist, key) - ref_hist[key]).max() <= 1e-9 * scale, key
-    assert project_processes(str(out)) == []
     res = pdtm("rig", "--resume", out, env=ros_env, timeout=60)
     assert res.returncode == 2 and "that rig has ended" in res.stderr
+
+
+def test_killed_pdtc_resumes_after_a_reset_real_clock(tmp_path, ros_env):
+    """Real clock: the AC's watchdogs trip it into its hold while the PDTC is dead; the restarted PDTC
+    holds until the operator resets (and resumes, if a watchdog paused it), then ends the test with every
+    step once; the step in progress at the crash is integrated from the sample the AC verified."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    out = tmp_path / "rig"
+    proc = start_rig(out, ros_env, "1.0", clock="real", timeout=400)
+    resume = None
+    try:
+        killed_after = _kill_pdtc_mid_test(out, proc, ros_env)
+        resume = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", "--resume", str(out),
+                                   "--timeout", "240"], cwd=ROOT, env=ros_env, stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True)
+        operator = []  # what the operator had to do (the machine's stalls may trip the real-clock rig more)
+        deadline = time.monotonic() + 240
+        while resume.poll() is None and time.monotonic() < deadline:
+            text = pdtm("status", out, env=ros_env, timeout=60).stdout
+            if "TRIPPED" in text:
+                operator.append(pdtm("reset", out, env=ros_env, timeout=60).stdout.strip())
+            elif "pdtc: paused" in text:
+                operator.append(pdtm("resume", out, env=ros_env, timeout=60).stdout.strip())
+            time.sleep(1.0)
+        _out, err = resume.communicate(timeout=60)
+        assert resume.returncode == 0, err
+        result = _resumed_result(out, proc, killed_after)
+    finally:
+        for p in (proc, resume):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.communicate()
+    print("operator:", operator)
+    assert any("interlock reset" in line for line in operator)  # nothing resumed by itself
+    assert int(result["node_reports"]["pdtc"]["end samples from the AC's verdict"]) >= 1
 
 
 def test_resume_refuses_without_a_running_rig(tmp_path, ros_env):
