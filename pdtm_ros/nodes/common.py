@@ -105,6 +105,8 @@ def rig_topics(cfg: LabConfig) -> dict[str, tuple[str, QoSProfile]]:
         T_DIAGNOSTICS: ("diagnostic_msgs/msg/DiagnosticArray", STEP_QOS),
         T_DAQ: (js, servo),
         T_TRUE_STATE: (js, servo),
+        T_HEARTBEAT: ("std_msgs/msg/String", STEP_QOS),
+        T_ESTOP: ("std_msgs/msg/String", STEP_QOS),  # published only when someone presses it
     }
     if cfg.shared["ac_mode"] == "realistic":
         topics.update({T_CURRENT: (js, servo), T_FORCE: (js, servo), T_POSITION: (js, servo),

@@ -30,12 +30,13 @@ from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import String
 
 from ..bag import T_PARAMS_FILE, BagWriter, TopicInfo
-from .common import (LATCHED_QOS, T_CLOCK, T_COMMAND, T_DIAGNOSTICS, T_PSD_STATE, T_STATUS, DurabilityPolicy,
-                     HistoryPolicy, LabNode, PeerError, QoSProfile, ReliabilityPolicy, Stopped, msg_class,
-                     rig_topics, run_node)
+from .common import (LATCHED_QOS, T_CLOCK, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_PSD_STATE, T_STATUS,
+                     DurabilityPolicy, HistoryPolicy, LabNode, PeerError, QoSProfile, ReliabilityPolicy, Stopped,
+                     msg_class, rig_topics, run_node)
 
 
 RESENDABLE = (T_PSD_STATE, T_COMMAND)  # a restarted PDTC re-sends these (nodes/pdtc.py): kept once
+ON_DEMAND = (T_ESTOP,)  # recorded when published; no writer to wait for at the start
 
 
 class RecorderNode(LabNode):
@@ -128,7 +129,7 @@ class RecorderNode(LabNode):
 
     def start(self) -> None:
         try:
-            self.wait_for_peers([], [(s, 1) for s in self.subs], self.peer_timeout)
+            self.wait_for_peers([], [(s, 1) for s in self.subs if s.topic_name not in ON_DEMAND], self.peer_timeout)
         except (Stopped, PeerError) as exc:
             self.stop_reason = self.stop_reason or f"{exc}"
             self._close()
