@@ -4,17 +4,16 @@ import json
 import numpy as np
 import pytest
 
-from conftest import CONFIG, pdtm
+from conftest import CONFIG, pdtm, pdtm_all
 from pdtm_ros.analysis import load_run
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("analysis")
-    out = {}
-    for ac in ("ideal", "realistic"):
-        pdtm("simulate", CONFIG, "--duration", 4, "--ac", ac, "--out", base / f"sim-{ac}", "--quiet", check=True)
-        out[f"sim-{ac}"] = base / f"sim-{ac}"
+    out = {f"sim-{ac}": base / f"sim-{ac}" for ac in ("ideal", "realistic")}
+    pdtm_all(*[("simulate", CONFIG, "--duration", 4, "--ac", ac, "--out", base / f"sim-{ac}", "--quiet")
+               for ac in ("ideal", "realistic")], check=True)
     return base, out
 
 
@@ -43,9 +42,10 @@ def test_against_reference_runs_the_ideal_ac_test_of_the_run(runs):
     """--against-reference rebuilds the run's own test from its result.json, runs it with the ideal AC and
     gives the same Figure 2 and global errors as --against an ideal-AC `pdtm simulate` of that test."""
     base, out = runs
-    pdtm("analyze", out["sim-realistic"], "--against", out["sim-ideal"], "--out", base / "an-against", check=True)
     dest = base / "an-ref"
-    proc = pdtm("analyze", out["sim-realistic"], "--against-reference", "--out", dest, check=True)
+    run = out["sim-realistic"]
+    _against, proc = pdtm_all(("analyze", run, "--against", out["sim-ideal"], "--out", base / "an-against"),
+                              ("analyze", run, "--against-reference", "--out", dest), check=True)
     assert "ideal-AC reference" in proc.stdout and "RMS error" in proc.stdout
     ref = json.loads((dest / "reference-ideal" / "result.json").read_text())
     assert ref["ac"] == "ideal" and ref["steps"] == 399
@@ -84,12 +84,13 @@ def test_energy_split_elastic_vs_qhyst(runs, tmp_path):
     (almost) nothing, the Q-hyst building a large share of the input."""
     base, out = runs
     cfg = _elastic_config(tmp_path)
-    energies = {}
-    for ac in ("ideal", "realistic"):
-        pdtm("simulate", cfg, "--duration", 4, "--ac", ac, "--out", tmp_path / f"el-{ac}", "--quiet", check=True)
-        pdtm("analyze", tmp_path / f"el-{ac}", "--out", tmp_path / f"an-el-{ac}", check=True)
-        energies[f"elastic-{ac}"] = json.loads((tmp_path / f"an-el-{ac}" / "metrics.json").read_text())["energy"]
-    pdtm("analyze", out["sim-realistic"], "--out", base / "an-qhyst", check=True)
+    acs = ("ideal", "realistic")
+    pdtm_all(*[("simulate", cfg, "--duration", 4, "--ac", ac, "--out", tmp_path / f"el-{ac}", "--quiet") for ac in acs],
+             check=True)
+    pdtm_all(*[("analyze", tmp_path / f"el-{ac}", "--out", tmp_path / f"an-el-{ac}") for ac in acs],
+             ("analyze", out["sim-realistic"], "--out", base / "an-qhyst"), check=True)
+    energies = {f"elastic-{ac}": json.loads((tmp_path / f"an-el-{ac}" / "metrics.json").read_text())["energy"]
+                for ac in acs}
     energies["qhyst-realistic"] = json.loads((base / "an-qhyst" / "metrics.json").read_text())["energy"]
     for e in energies.values():
         assert e["restoring"] == pytest.approx(e["recoverable"] + e["hysteretic"], rel=1e-9, abs=1e-6)
@@ -104,27 +105,28 @@ def test_energy_split_elastic_vs_qhyst(runs, tmp_path):
     assert qh["stories"][0]["hysteretic"] > 0 and qh["stories"][0]["hysteretic"] > 10 * qh["stories"][0]["recoverable"]
 
 
-def test_figure2_from_two_real_bags(runs, ros_env):
-    base, out = runs
+@pytest.mark.batch_runs("rig-ideal", "rig-realistic")
+def test_figure2_from_two_real_bags(runs, batch_runs, reference):
+    """The session's two 0.3 s sim rigs (conftest's batch runs, shared with test_rig.py)."""
+    base, _out = runs
     for ac in ("ideal", "realistic"):
-        proc = pdtm("rig", CONFIG, "--duration", 0.3, "--ac", ac, "--out", base / f"rig-{ac}", "--quiet",
-                    env=ros_env, timeout=240)
+        proc, _rig = batch_runs[f"rig-{ac}"]
         assert proc.returncode == 0, proc.stderr
+    rig_ideal, rig_realistic = batch_runs["rig-ideal"][1], batch_runs["rig-realistic"][1]
     dest = base / "an-rig"
-    pdtm("analyze", base / "rig-realistic", "--against", base / "rig-ideal", "--out", dest, check=True)
+    # the bag carries its whole test (the recorder stores the params file): the ideal-AC reference run of it
+    # equals the ideal-AC rig (bit-identical, so the same global errors)
+    pdtm_all(("analyze", rig_realistic, "--against", rig_ideal, "--out", dest),
+             ("analyze", rig_realistic, "--against-reference", "--out", base / "an-rig-ref"), check=True)
     metrics = json.loads((dest / "metrics.json").read_text())
     assert (dest / "figure2.png").stat().st_size > 10_000
     assert metrics["steps"] == 29
-    # the bag carries its whole test (the recorder stores the params file): the ideal-AC reference run of it
-    # equals the ideal-AC rig (bit-identical, so the same global errors)
-    pdtm("analyze", base / "rig-realistic", "--against-reference", "--out", base / "an-rig-ref", check=True)
     ref = json.loads((base / "an-rig-ref" / "metrics.json").read_text())
     for g, r in zip(metrics["global_errors"], ref["global_errors"]):
         assert g["rms_error_pct"] == pytest.approx(r["rms_error_pct"], rel=1e-9)
         assert g["peak_error_pct"] == pytest.approx(r["peak_error_pct"], rel=1e-9)
     # the servo series rebuilt from the bag equal those the reference run keeps
-    pdtm("simulate", CONFIG, "--duration", 0.3, "--out", base / "ref", "--quiet", check=True)
-    rig, ref = load_run(base / "rig-realistic"), load_run(base / "ref")
+    rig, ref = load_run(rig_realistic), load_run(reference("0.3", "realistic")[2])
     n = len(ref.servo["t"])
     for key in ("d_cmd", "x_meas", "u"):
         np.testing.assert_array_equal(rig.servo[key][:n], ref.servo[key], err_msg=key)

@@ -12,12 +12,13 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, ROOT, pdtm, project_processes
+from conftest import CONFIG, ROOT, SHORT, batch_run, pdtm, project_processes
 from pdtm_ros import link as L
 from pdtm_ros.bag import custom_data
 from pdtm_ros.history import history_from_bag
@@ -25,7 +26,6 @@ from test_contract import _graph, _params, _stop_nodes, check_node_against_table
 
 pytestmark = pytest.mark.filterwarnings("ignore:module 'sre_:DeprecationWarning")
 
-SHORT = "0.3"  # s of El Centro: 29 PsD steps, 4640 servo ticks
 KEYS = ("d", "v", "a", "d_cmd", "x_meas", "f_meas", "x_true", "r_true", "t", "ag")
 
 
@@ -37,27 +37,47 @@ def _config(tmp_path, **bridge) -> str:
     return str(path)
 
 
+def _bridge_rig_args(out, link, cfg=CONFIG, clock="sim", duration=SHORT):
+    return ("rig", cfg, "--duration", duration, "--clock", clock, "--plant", "bridge", "--link", link, "--out", out,
+            "--quiet", "--timeout", 200)
+
+
 def _bridge_rig(tmp_path, env, link, cfg=CONFIG, clock="sim", duration=SHORT):
     out = tmp_path / f"rig-{link}-{clock}"
-    proc = pdtm("rig", cfg, "--duration", duration, "--clock", clock, "--plant", "bridge", "--link", link,
-                "--out", out, "--quiet", "--timeout", 200, env=env, timeout=240)
-    return proc, out
+    return pdtm(*_bridge_rig_args(out, link, cfg, clock, duration), env=env, timeout=240), out
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ref") / "ref"
-    pdtm("simulate", CONFIG, "--duration", SHORT, "--ac", "realistic", "--out", out, "--quiet", check=True)
-    return np.load(out / "history.npz"), json.loads((out / "result.json").read_text())
+# the module's sim-clock rigs, run with the session's other batch runs (conftest.batch_run)
+batch_run("bridge-tcp")(lambda d: _bridge_rig_args(d / "out", "tcp"))
+# UDP with every 40th datagram of each end dropped: the resends must keep the lockstep exact
+batch_run("bridge-udp")(lambda d: _bridge_rig_args(d / "out", "udp", _config(d, link="udp", drop_every=40)))
 
 
+def _faulty_config(d: Path) -> Path:
+    """The shipped test with sensor and actuator faults."""
+    plan = d / "faults.yaml"
+    plan.write_text(yaml.safe_dump({"seed": 3, "faults": [
+        {"kind": "sensor", "channel": "displacement", "floor": 1, "mode": "bias", "value": 2e-5},
+        {"kind": "sensor", "channel": "force", "floor": 2, "mode": "noise", "value": 500.0, "start": 0.02},
+        {"kind": "actuator", "floor": 1, "mode": "saturation", "value": 1e-4, "start": 0.05}]}))
+    doc = yaml.safe_load(CONFIG.read_text())
+    doc["/**"]["ros__parameters"]["fault_plan"] = str(plan)
+    cfg = d / "faulty.yaml"
+    cfg.write_text(yaml.safe_dump(doc))
+    return cfg
+
+
+for _plant in ("ros", "bridge"):
+    batch_run(f"faults-{_plant}")(lambda d, plant=_plant: ("rig", _faulty_config(d), "--duration", "0.1", "--plant",
+                                                           plant, "--out", d / "out", "--quiet", "--timeout", 200))
+
+
+@pytest.mark.batch_runs("bridge-tcp", "bridge-udp")
 @pytest.mark.parametrize("link", ["tcp", "udp"])
-def test_sim_rig_through_the_link_equals_the_reference(tmp_path, ros_env, reference, link):
-    # UDP with every 40th datagram of each end dropped: the resends must keep the lockstep exact
-    cfg = _config(tmp_path, link="udp", drop_every=40) if link == "udp" else CONFIG
-    proc, out = _bridge_rig(tmp_path, ros_env, link, cfg)
+def test_sim_rig_through_the_link_equals_the_reference(batch_runs, reference, link):
+    proc, out = batch_runs[f"bridge-{link}"]
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    ref, ref_result = reference
+    ref, ref_result, _ = reference(SHORT, "realistic")
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "completed" and result["bag_status"] == "completed"
     assert json.loads(result["dropped_messages"]) == {}
@@ -80,22 +100,12 @@ def test_sim_rig_through_the_link_equals_the_reference(tmp_path, ros_env, refere
     assert project_processes(str(out)) == []
 
 
-def test_device_applies_the_fault_plan_as_the_ros_plant_does(tmp_path, ros_env):
+@pytest.mark.batch_runs("faults-ros", "faults-bridge")
+def test_device_applies_the_fault_plan_as_the_ros_plant_does(batch_runs):
     """Sensor and actuator faults: through the bridge the same numbers as through the emulated plant's nodes."""
-    plan = tmp_path / "faults.yaml"
-    plan.write_text(yaml.safe_dump({"seed": 3, "faults": [
-        {"kind": "sensor", "channel": "displacement", "floor": 1, "mode": "bias", "value": 2e-5},
-        {"kind": "sensor", "channel": "force", "floor": 2, "mode": "noise", "value": 500.0, "start": 0.02},
-        {"kind": "actuator", "floor": 1, "mode": "saturation", "value": 1e-4, "start": 0.05}]}))
-    doc = yaml.safe_load(CONFIG.read_text())
-    doc["/**"]["ros__parameters"]["fault_plan"] = str(plan)
-    cfg = tmp_path / "faulty.yaml"
-    cfg.write_text(yaml.safe_dump(doc))
     runs = {}
     for plant in ("ros", "bridge"):
-        out = tmp_path / plant
-        proc = pdtm("rig", cfg, "--duration", "0.1", "--plant", plant, "--out", out, "--quiet", "--timeout", 200,
-                    env=ros_env, timeout=240)
+        proc, out = batch_runs[f"faults-{plant}"]
         assert proc.returncode == 0, proc.stdout + proc.stderr
         runs[plant] = (history_from_bag(out / "bag", 2, 1024.0), json.loads((out / "result.json").read_text()))
     (ros, ros_result), (bridge, bridge_result) = runs["ros"], runs["bridge"]

@@ -110,7 +110,9 @@ def test_rehearsal_on_the_rig_reports_faults_and_completion(tmp_path, ros_env):
         {"kind": "drop", "topic": "/daq/measurement", "rate": 0.05},
         {"kind": "sensor", "channel": "force", "floor": 1, "mode": "bias", "value": 2000.0, "start": 0.2}]}))
     out = tmp_path / "reh"
-    proc = pdtm("rehearse", "--faults", faults, "--duration", "0.2", "--out", out, "--quiet", env=ros_env, timeout=240)
+    # a tripped rehearsal holds until an operator acts: --timeout ends it, and the test fails saying why
+    proc = pdtm("rehearse", "--faults", faults, "--duration", "0.2", "--out", out, "--quiet", "--timeout", 150,
+                env=ros_env, timeout=240)
     assert proc.returncode == 0, proc.stderr + proc.stdout
     r = json.loads((out / "rehearsal.json").read_text())
     assert r["completed"] and r["steps_completed"] == r["steps"] == 19

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from conftest import CONFIG, ROOT, pdtm, project_processes
+from conftest import CONFIG, ROOT, SHORT, pdtm, project_processes
 from pdtm_ros.bag import bag_metadata, custom_data, read_messages
 from pdtm_ros.config import ConfigError
 from pdtm_ros.history import history_from_bag
@@ -32,7 +32,6 @@ from pdtm_ros.multihost import (create_host_pair, delete_hosts, enter_netns, net
                                 profile_summary, profile_xml)
 from pdtm_ros.rig import rig_nodes
 
-SHORT = "0.3"  # s of El Centro: 29 PsD steps, 4640 servo ticks
 ADDR = ("10.231.0.1", "10.231.0.2")
 
 
@@ -187,7 +186,7 @@ def _start_rig(tmp_path, env, hosts, name, duration=SHORT, clock="sim", host_shm
 
 
 @pytest.mark.parametrize("host_shm", [False, True], ids=["udp-only", "shm-within-each-host"])
-def test_two_host_sim_rig_equals_single_host(tmp_path, ros_env, two_hosts, host_shm):
+def test_two_host_sim_rig_equals_single_host(tmp_path, ros_env, two_hosts, reference, host_shm):
     """With --host-shm the nodes of one host share memory; Fast DDS must still not use it across the
     namespaces (its host id differs), so the data checks on the veth are the same."""
     # nothing can leave the namespaces: lo and the veth only, one link route, no default route
@@ -214,9 +213,7 @@ def test_two_host_sim_rig_equals_single_host(tmp_path, ros_env, two_hosts, host_
 
     # the result: equal, per step, to the single-host rig, which is bit-identical to `pdtm simulate`
     # (test_rig.py checks that); the reference run stands in for it here
-    ref_dir = tmp_path / "reference"
-    pdtm("simulate", CONFIG, "--duration", SHORT, "--out", ref_dir, "--quiet", check=True)
-    ref, ref_result = np.load(ref_dir / "history.npz"), json.loads((ref_dir / "result.json").read_text())
+    ref, ref_result, _ = reference(SHORT, "realistic")
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "completed" and result["bag_status"] == "completed"
     assert json.loads(result["dropped_messages"]) == {}

@@ -2,7 +2,10 @@
 
 Each rig here gets its own DDS domain and localhost-only discovery (the
 ``ros_env`` fixture).  Motions are short so that the module stays within a
-couple of minutes; node start-up (imports, DDS discovery) dominates.
+couple of minutes; node start-up (imports, DDS discovery) dominates, so
+the sim-clock runs that several tests check are run once per session
+(conftest's batch runs ``rig-ideal`` and ``rig-realistic``, shared with
+test_analysis.py).
 """
 import json
 import os
@@ -13,19 +16,9 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, pdtm, project_processes, start_rig, wait_for_tick0
+from conftest import CONFIG, SHORT, pdtm, project_processes, start_rig, wait_for_tick0
 from pdtm_ros.bag import bag_metadata, custom_data
 from pdtm_ros.history import history_from_bag
-from pdtm_ros.rig import free_domain
-
-SHORT = "0.3"  # s of El Centro: 29 PsD steps, 4640 servo ticks
-
-
-def _reference(tmp_path, ac, duration=SHORT):
-    out = tmp_path / f"ref-{ac}"
-    pdtm("simulate", CONFIG, "--duration", duration, "--ac", ac, "--out", out, "--quiet", check=True)
-    return np.load(out / "history.npz"), json.loads((out / "result.json").read_text())
-
 
 def _rig(tmp_path, env, ac, clock="sim", duration=SHORT, name=None, timeout=240):
     out = tmp_path / (name or f"rig-{ac}-{clock}")
@@ -34,11 +27,12 @@ def _rig(tmp_path, env, ac, clock="sim", duration=SHORT, name=None, timeout=240)
     return proc, out
 
 
+@pytest.mark.batch_runs("rig-ideal", "rig-realistic")
 @pytest.mark.parametrize("ac", ["ideal", "realistic"])
-def test_sim_rig_equals_reference(tmp_path, ros_env, ac):
-    proc, out = _rig(tmp_path, ros_env, ac)
+def test_sim_rig_equals_reference(batch_runs, reference, ac):
+    proc, out = batch_runs[f"rig-{ac}"]
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    ref, ref_result = _reference(tmp_path, ac)
+    ref, ref_result, _ = reference(SHORT, ac)
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "completed" and result["bag_status"] == "completed"
     assert json.loads(result["dropped_messages"]) == {}
@@ -62,14 +56,14 @@ def test_sim_rig_equals_reference(tmp_path, ros_env, ac):
         assert ticks + 1 <= counts["/daq/measurement"] <= ticks + 2
 
 
-def test_realistic_rig_tracks_with_error_ideal_without(tmp_path, ros_env):
+@pytest.mark.batch_runs("rig-ideal", "rig-realistic")
+def test_realistic_rig_tracks_with_error_ideal_without(batch_runs):
     """The ideal AC imposes the command exactly; the realistic one leaves a tracking error."""
-    proc, out = _rig(tmp_path, ros_env, "ideal", name="ideal")
+    proc, out = batch_runs["rig-ideal"]
     assert proc.returncode == 0, proc.stderr
     ideal = history_from_bag(out / "bag", 2, 1024.0)
     np.testing.assert_array_equal(ideal.x_true, ideal.d_cmd)
-    ros_env["ROS_DOMAIN_ID"] = str(free_domain())
-    proc, out = _rig(tmp_path, ros_env, "realistic", name="realistic")
+    proc, out = batch_runs["rig-realistic"]
     assert proc.returncode == 0, proc.stderr
     real = history_from_bag(out / "bag", 2, 1024.0)
     err = np.abs(real.x_true - real.d_cmd)[1:]

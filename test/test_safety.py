@@ -337,20 +337,30 @@ def _status(env, *where) -> str:
 
 
 def _wait_status(env, where, needle, timeout=120.0) -> str:
+    """The text of `pdtm status` once it shows ``needle``. The waiting is done in this process, by the
+    operator's own status query on a node that stays in the rig's domain (a look costs no process start
+    and no discovery; a dead node's topic costs 2 s, not the command's 10), then the command confirms."""
+    from pdtm_ros.operator import Operator, OperatorError, rig_domain
+
     deadline = time.monotonic() + timeout
-    while True:
-        text = _status(env, *where)
-        if needle in text:
-            return text
-        if time.monotonic() > deadline:
-            pytest.fail(f"{needle!r} never showed in pdtm status: {text}")
-        time.sleep(0.5)
-
-
-def _reference(tmp_path, duration):
-    out = tmp_path / "reference"
-    pdtm("simulate", CONFIG, "--duration", duration, "--out", out, "--quiet", check=True)
-    return np.load(out / "history.npz")
+    domain = where[1] if where[0] == "--domain" else rig_domain(str(where[0]), None)
+    op = Operator(domain, timeout=2.0)
+    seen = ""
+    try:
+        while True:
+            try:
+                seen = "\n".join(f"pdtm status: {line}" for line in op.status())
+            except OperatorError as exc:
+                seen = str(exc)
+            if needle in seen:
+                text = _status(env, *where)
+                if needle in text:
+                    return text
+            if time.monotonic() > deadline:
+                pytest.fail(f"{needle!r} never showed in pdtm status: {seen}")
+            time.sleep(0.2)
+    finally:
+        op.close()
 
 
 def _assert_equal_runs(hist, ref):
@@ -359,6 +369,38 @@ def _assert_equal_runs(hist, ref):
     for key in ("d", "v", "a", "d_cmd", "x_meas", "f_meas", "x_true", "r_true", "t", "ag"):
         scale = max(np.abs(ref[key]).max(), 1e-300)
         assert np.abs(getattr(hist, key) - ref[key]).max() <= 1e-9 * scale, key
+
+
+def _wait_published(env, node, topic, count, timeout=120.0) -> None:
+    """Block until ``node`` says on /diagnostics (every second) that it has published at least ``count``
+    messages on ``topic``; fail if it does not within ``timeout`` s."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+
+    from pdtm_ros.nodes.common import STEP_QOS, T_DIAGNOSTICS
+
+    seen: list[int] = []
+
+    def on_diag(msg):
+        for st in msg.status:
+            if st.name == node:
+                seen.extend(int(kv.value) for kv in st.values if kv.key == f"published {topic}")
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(env["ROS_DOMAIN_ID"]))
+    try:
+        probe = rclpy.create_node("safety_probe", context=ctx, start_parameter_services=False)
+        probe.create_subscription(DiagnosticArray, T_DIAGNOSTICS, on_diag, STEP_QOS)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(probe)
+        deadline = time.monotonic() + timeout
+        while not seen or seen[-1] < count:
+            if time.monotonic() > deadline:
+                pytest.fail(f"{node} never reported {count} messages published on {topic}: {seen[-5:]}")
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        ctx.try_shutdown()
 
 
 def _steps_in_bag(bag) -> list[int]:
@@ -385,8 +427,13 @@ def _currents(bag, rate=1024.0):
     return np.asarray(ticks)[order], np.asarray(u)[order]
 
 
-def test_pause_and_resume_end_exactly_as_an_uninterrupted_run(tmp_path, ros_env):
-    with _rig(tmp_path, ros_env, "paused", "1.0") as (proc, out):
+# the operator tests' motion: long enough (49 PsD steps, about 6 s of a sim rig here) for the operator
+# commands to act mid-test, short enough not to make the module slow
+OPERATOR_RUN = "0.5"
+
+
+def test_pause_and_resume_end_exactly_as_an_uninterrupted_run(tmp_path, ros_env, reference):
+    with _rig(tmp_path, ros_env, "paused", OPERATOR_RUN) as (proc, out):
         res = pdtm("pause", out, env=ros_env, timeout=60)
         assert res.returncode == 0, res.stderr
         paused_at = res.stdout
@@ -396,14 +443,14 @@ def test_pause_and_resume_end_exactly_as_an_uninterrupted_run(tmp_path, ros_env)
         assert "holding after step" in first and "operator pause" in first
         res = pdtm("resume", out, env=ros_env, timeout=60)
         assert res.returncode == 0 and "resumed after step" in res.stdout, res.stdout + res.stderr
-        _completed(proc, out)
+        steps = _completed(proc, out)["steps"]
     held = int(res.stdout.split("resumed after step ")[1].split("/")[0])
-    assert 0 < held < 99 and f"step {held}/99" in paused_at, (paused_at, res.stdout)  # paused mid-test
-    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), _reference(tmp_path, "1.0"))
+    assert 0 < held < steps and f"step {held}/{steps}" in paused_at, (paused_at, res.stdout)  # paused mid-test
+    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), reference(OPERATOR_RUN, "realistic")[0])
 
 
 def test_estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
-    with _rig(tmp_path, ros_env, "estop", "1.0") as (proc, out):
+    with _rig(tmp_path, ros_env, "estop", OPERATOR_RUN) as (proc, out):
         res = pdtm("estop", out, "--reason", "rehearsal", env=ros_env, timeout=60)
         assert res.returncode == 0 and "interlock tripped: e-stop: rehearsal" in res.stdout, res.stdout + res.stderr
         text = _wait_status(ros_env, [out], "pdtc: paused")
@@ -451,7 +498,8 @@ def test_a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
         text = _wait_status(ros_env, [out], "interlock: TRIPPED")
         assert "displacement limit on floor" in text
         _wait_status(ros_env, [out], "pdtc: paused")
-        time.sleep(5.0)  # the hold is over (224 ticks) and the recorder has caught up
+        # the hold is over: the AC has sent its last current (the recorder takes what is in flight when stopped)
+        _wait_published(ros_env, "actuator_controller", "/ac/valve_current", ref.trip.tick + RAMP + SETTLE)
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=120)
     assert proc.returncode != 0  # the test did not finish
@@ -466,7 +514,7 @@ def test_a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
 
 
 _INJECT = textwrap.dedent("""
-    import time
+    import pathlib, sys, time
     from pdtm_ros.nodes.common import LATCHED_QOS, servo_qos  # (and localhost-only DDS, as the rig's)
     import rclpy
     from builtin_interfaces.msg import Time
@@ -476,6 +524,13 @@ _INJECT = textwrap.dedent("""
     node = rclpy.create_node("bad_data_injector")
     daq = node.create_publisher(JointState, "/daq/measurement", servo_qos(True))
     cmd = node.create_publisher(JointTrajectory, "/pdtc/command", LATCHED_QOS)
+    log = pathlib.Path(sys.argv[1])  # the rig's building log: started with the rig, this waits for its tick 0
+    end = time.monotonic() + 150
+    while not (log.exists() and "tick 0" in log.read_text(errors="replace")):
+        if time.monotonic() > end:
+            sys.exit("the rig did not start its test in time")
+        time.sleep(0.05)
+    time.sleep(1.0)  # under way: the stamp-0 sample is then behind every node's last one
     end = time.monotonic() + 30
     while (daq.get_subscription_count() < 3 or cmd.get_subscription_count() < 2) and time.monotonic() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
@@ -507,13 +562,19 @@ _INJECT = textwrap.dedent("""
 """)
 
 
-def test_bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, ros_env):
-    with _rig(tmp_path, ros_env, "bad-data", "1.0") as (proc, out):
-        time.sleep(1.0)  # under way: the stamp-0 sample is then behind every node's last one
-        inj = subprocess.run([sys.executable, "-c", _INJECT], env=ros_env, cwd=ROOT, capture_output=True, text=True,
-                             timeout=90)
-        assert inj.returncode == 0 and "injected 3 2" in inj.stdout, inj.stdout + inj.stderr
-        result = _completed(proc, out)
+def test_bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, ros_env, reference):
+    # the injector starts with the rig (its own start-up then overlaps the rig's) and sends 1 s into the test
+    inj = subprocess.Popen([sys.executable, "-c", _INJECT, str(tmp_path / "bad-data" / "logs" / "building.log")],
+                           env=ros_env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        with _rig(tmp_path, ros_env, "bad-data", OPERATOR_RUN) as (proc, out):
+            stdout, stderr = inj.communicate(timeout=90)
+            assert inj.returncode == 0 and "injected 3 2" in stdout, stdout + stderr
+            result = _completed(proc, out)
+    finally:
+        if inj.poll() is None:
+            inj.kill()
+            inj.communicate()
     ac, pdtc = result["node_reports"]["actuator_controller"], result["node_reports"]["pdtc"]
     for report in (ac, pdtc):
         assert report["rejected /daq/measurement nan_inf"] == "2"
@@ -524,7 +585,7 @@ def test_bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, r
     assert ac["rejected /pdtc/command nan_inf"] == "1" and ac["rejected /pdtc/command length"] == "1"
     assert ac["trips"] == "0"
     # none of it reached a valve current or the integrator: the run is the reference's
-    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), _reference(tmp_path, "1.0"))
+    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), reference(OPERATOR_RUN, "realistic")[0])
 
 
 def _rig_nodes(tmp_path, env, name, clock, duration=3.0):

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import CONFIG, pdtm
+from conftest import CONFIG, batch_run, pdtm
 from pdtm_ros.config import load_config
 from pdtm_ros.study import _with, error_growth
 
@@ -40,19 +40,25 @@ def test_study_needs_two_runs(tmp_path):
         error_growth(load_config(CONFIG), runs=1)
 
 
-def test_rig_study_equals_the_reference_study(tmp_path, ros_env):
+# three rigs one after the other, a short motion (30 PsD steps): run with the session's other batch runs
+batch_run("study-rig", timeout=400, cost=3.0)(
+    lambda d: ("study", "error-growth", CONFIG, "--rig", "--runs", 2, "--seed", 5, "--duration", 0.3,
+               "--building", "qhyst", "--out", d / "rig-study"))
+
+
+@pytest.mark.batch_runs("study-rig")
+def test_rig_study_equals_the_reference_study(batch_runs):
     """--rig: the same Monte Carlo with every run (the noise-free one too) on the sim-clock rig gives the
     reference study's per-step variances (the sim rig reproduces the reference exactly)."""
-    out = tmp_path / "rig-study"
-    proc = pdtm("study", "error-growth", CONFIG, "--rig", "--runs", 2, "--seed", 5, "--duration", 0.5,
-                "--building", "qhyst", "--out", out, env=ros_env, timeout=400, check=True)
+    proc, out = batch_runs["study-rig"]
+    assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "var ~ n^p" in proc.stdout
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["on"] == "rig" and list(metrics["buildings"]) == ["qhyst"]
     assert not (out / "rig-runs").exists()  # each run's bag is removed once read
     var = np.load(out / "variance.npz")["qhyst_variance"]
     cfg = load_config(CONFIG)
-    cfg.sections["pdtc"]["motion.duration"] = 0.5
+    cfg.sections["pdtc"]["motion.duration"] = 0.3
     ref = error_growth(cfg, runs=2, seed=5, buildings=("qhyst",), workers=1)["buildings"]["qhyst"]["variance"]
-    assert var.shape == ref.shape == (50, 2) and np.all(ref[-1] > 0)
+    assert var.shape == ref.shape == (30, 2) and np.all(ref[-1] > 0)
     np.testing.assert_allclose(var, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
