@@ -337,30 +337,14 @@ def _status(env, *where) -> str:
 
 
 def _wait_status(env, where, needle, timeout=120.0) -> str:
-    """The text of `pdtm status` once it shows ``needle``. The waiting is done in this process, by the
-    operator's own status query on a node that stays in the rig's domain (a look costs no process start
-    and no discovery; a dead node's topic costs 2 s, not the command's 10), then the command confirms."""
-    from pdtm_ros.operator import Operator, OperatorError, rig_domain
-
     deadline = time.monotonic() + timeout
-    domain = where[1] if where[0] == "--domain" else rig_domain(str(where[0]), None)
-    op = Operator(domain, timeout=2.0)
-    seen = ""
-    try:
-        while True:
-            try:
-                seen = "\n".join(f"pdtm status: {line}" for line in op.status())
-            except OperatorError as exc:
-                seen = str(exc)
-            if needle in seen:
-                text = _status(env, *where)
-                if needle in text:
-                    return text
-            if time.monotonic() > deadline:
-                pytest.fail(f"{needle!r} never showed in pdtm status: {seen}")
-            time.sleep(0.2)
-    finally:
-        op.close()
+    while True:
+        text = _status(env, *where)
+        if needle in text:
+            return text
+        if time.monotonic() > deadline:
+            pytest.fail(f"{needle!r} never showed in pdtm status: {text}")
+        time.sleep(0.5)
 
 
 def _assert_equal_runs(hist, ref):
