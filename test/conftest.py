@@ -50,21 +50,16 @@ def pdtm(*args, env=None, timeout=300, check=False) -> subprocess.CompletedProce
     return proc
 
 
-def pdtm_all(*commands, envs=None, timeouts=None, check=False, jobs=None) -> list:
-    """Several `pdtm` commands (argument tuples) at the same time, at most ``jobs`` (BATCH_JOBS) at once: only
-    for runs whose results do not depend on the machine's load (sim clock, `pdtm simulate`, `pdtm analyze`).
-    Per command, in order: its CompletedProcess, or the TimeoutExpired it ended with."""
-    n = len(commands)
-    with ThreadPoolExecutor(max_workers=jobs or BATCH_JOBS) as pool:
-        futures = [pool.submit(pdtm, *args, env=env, timeout=t, check=check)
-                   for args, env, t in zip(commands, envs or [None] * n, timeouts or [300] * n)]
-        return [f.exception() if isinstance(f.exception(), subprocess.TimeoutExpired) else f.result()
-                for f in futures]
-
-
-# at most this many such runs at once (the machine has 2 cores; a rig's nodes mostly wait for each other)
+# batch jobs at once (below): the machine has 2 cores, and a rig's nodes mostly wait for each other
 BATCH_JOBS = int(os.environ.get("PDTM_TEST_JOBS", "3"))
 SHORT = "0.3"  # s of El Centro: 29 PsD steps, 4640 servo ticks
+
+
+def pdtm_all(*commands, check=False) -> list[subprocess.CompletedProcess]:
+    """Independent `pdtm` commands (argument tuples) that use no ROS, e.g. `simulate` and `analyze`, run at
+    the same time (BATCH_JOBS at once): their results, in order."""
+    with ThreadPoolExecutor(max_workers=BATCH_JOBS) as pool:
+        return list(pool.map(lambda args: pdtm(*args, check=check), commands))
 
 
 @pytest.fixture(scope="session")
@@ -88,57 +83,74 @@ def reference(tmp_path_factory):
 
 
 # --------------------------------------------------------------------------- batch runs
-# Node start-up (imports, DDS discovery) is most of a short rig's wall time, and a sim-clock run's result
-# does not depend on the machine's load. So the non-interactive sim-clock runs that tests read are
-# registered by name (batch_run), and the first test that needs one starts every run that the selected
-# tests name in their `batch_runs` marker, BATCH_JOBS at a time, each in a DDS domain of its own; each test
-# then checks the outputs it reads. Runs a test did not name are run when it asks for them. Nothing else
-# runs meanwhile (the fixture returns when all are done), so no real-clock test shares the cores with them.
+# Node start-up (imports, DDS discovery) is most of a short rig's wall time, a rig's nodes mostly wait for
+# each other, and a sim-clock run's result does not depend on the machine's load. So the sim-clock runs
+# that tests read (batch_run: a `pdtm` command) and the sim-clock rig tests that drive their own rig
+# (batch_scenario: the test's body, checks included) are registered by name, and the first test that needs
+# one starts all those the selected tests name in their `batch_runs` marker, BATCH_JOBS at a time, each in
+# a DDS domain of its own; each test then checks the outputs it reads, or re-raises its scenario's failure.
+# Nothing else runs meanwhile (the fixture returns when all are done): no real-clock test shares the cores
+# with them. What a test did not name is run when it asks for it.
 
-_BATCH: dict[str, tuple] = {}  # name -> (make, timeout s, cost)
+_BATCH: dict[str, tuple] = {}  # name -> (job(dir, env) -> outcome, cost)
+
+
+def batch_scenario(name: str, cost: float = 1.0):
+    """Register ``scenario(dir, env)`` (``env`` as ros_env's) as the batch job ``name``; ``cost`` (about how
+    many short rigs it takes) orders the batch, the longest first."""
+    def register(scenario):
+        _BATCH[name] = (scenario, cost)
+        return scenario
+    return register
 
 
 def batch_run(name: str, timeout: float = 240, cost: float = 1.0):
-    """Register ``make(dir)`` as the batch run ``name``: it writes what the run needs into ``dir`` and returns
-    the `pdtm` arguments (``--out`` inside ``dir``); ``cost`` (about how many short rigs) orders the batch."""
+    """Register ``make(dir)`` as the batch run ``name``: it writes what the `pdtm` command needs into ``dir``
+    and returns its arguments (``--out`` inside ``dir``); the job's outcome is (CompletedProcess, out)."""
     def register(make):
-        _BATCH[name] = (make, timeout, cost)
+        def job(d, env):
+            args = make(d)
+            return pdtm(*args, env=env, timeout=timeout), Path(args[args.index("--out") + 1])
+        batch_scenario(name, cost)(job)
         return make
     return register
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", "batch_runs(*names): the batch runs (conftest.batch_run) the test reads")
+    config.addinivalue_line("markers", "batch_runs(*names): the batch jobs (conftest.batch_run, batch_scenario) "
+                                       "the test reads")
 
 
 class BatchRuns:
-    """{name: (CompletedProcess, output dir)} of the batch runs, each run once."""
+    """The batch jobs' outcomes by name, each job run once; a job that raised raises again when asked for."""
 
-    def __init__(self, base: Path, jobs: int | None = None):
-        self.base, self.jobs, self.done = base, jobs, {}
+    def __init__(self, base: Path):
+        self.base, self.done = base, {}
 
     def run(self, names) -> None:
-        todo = sorted((n for n in set(names) if n not in self.done), key=lambda n: -_BATCH[n][2])  # longest first
-        argv = {}
-        for n in todo:
+        todo = sorted((n for n in set(names) if n not in self.done), key=lambda n: -_BATCH[n][1])
+        envs = {n: _domain_env() for n in todo}
+
+        def job(n):
             (self.base / n).mkdir()
-            argv[n] = _BATCH[n][0](self.base / n)
-        envs = [_domain_env() for _ in todo]
+            try:
+                return _BATCH[n][0](self.base / n, envs[n][0])
+            except BaseException as exc:  # noqa: BLE001 - pytest.fail too: the test that reads it re-raises it
+                return exc
+
         try:
-            procs = pdtm_all(*(argv[n] for n in todo), envs=[env for env, _d in envs],
-                             timeouts=[_BATCH[n][1] for n in todo], jobs=self.jobs)
+            with ThreadPoolExecutor(max_workers=BATCH_JOBS) as pool:
+                self.done.update(zip(todo, pool.map(job, todo)))
         finally:
-            for _env, domain in envs:
+            for _env, domain in envs.values():
                 release_domain(domain)
-        for n, proc in zip(todo, procs):
-            self.done[n] = (proc, Path(argv[n][argv[n].index("--out") + 1]))
 
     def __getitem__(self, name: str):
         self.run([name])
-        proc, out = self.done[name]
-        if isinstance(proc, subprocess.TimeoutExpired):
-            raise AssertionError(f"batch run {name} did not end in time: {proc}")
-        return proc, out
+        outcome = self.done[name]
+        if isinstance(outcome, BaseException):
+            raise outcome
+        return outcome
 
 
 @pytest.fixture(scope="session")

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, ROOT, SHORT, batch_run, pdtm, project_processes
+from conftest import CONFIG, ROOT, SHORT, batch_run, batch_scenario, pdtm, project_processes
 from pdtm_ros import link as L
 from pdtm_ros.bag import custom_data
 from pdtm_ros.history import history_from_bag
@@ -50,7 +50,8 @@ def _bridge_rig(tmp_path, env, link, cfg=CONFIG, clock="sim", duration=SHORT):
 # the module's sim-clock rigs, run with the session's other batch runs (conftest.batch_run)
 batch_run("bridge-tcp")(lambda d: _bridge_rig_args(d / "out", "tcp"))
 # UDP with every 40th datagram of each end dropped: the resends must keep the lockstep exact
-batch_run("bridge-udp")(lambda d: _bridge_rig_args(d / "out", "udp", _config(d, link="udp", drop_every=40)))
+batch_run("bridge-udp", cost=1.4)(lambda d: _bridge_rig_args(d / "out", "udp",
+                                                            _config(d, link="udp", drop_every=40)))
 
 
 def _faulty_config(d: Path) -> Path:
@@ -125,7 +126,8 @@ def test_real_clock_rig_through_tcp_completes(tmp_path, ros_env):
     assert project_processes(str(out)) == []
 
 
-def test_dead_device_stops_the_rig(tmp_path, ros_env):
+@batch_scenario("bridge-dead-device", cost=0.9)
+def _dead_device_stops_the_rig(tmp_path, ros_env):
     out = tmp_path / "dead"
     proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", str(CONFIG), "--duration", "3",
                              "--plant", "bridge", "--out", str(out), "--quiet"], cwd=ROOT, env=ros_env,
@@ -151,6 +153,11 @@ def test_dead_device_stops_the_rig(tmp_path, ros_env):
     assert result["status"] == "aborted" and "lab_device" in result["reason"]
     assert custom_data(out / "bag")["pdtm.status"] == "aborted"
     assert project_processes(str(out)) == []
+
+
+@pytest.mark.batch_runs("bridge-dead-device")
+def test_dead_device_stops_the_rig(batch_runs):
+    batch_runs["bridge-dead-device"]  # the scenario above, in the session's batch
 
 
 # --------------------------------------------------------------------------- malformed frames

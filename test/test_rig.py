@@ -5,7 +5,8 @@ Each rig here gets its own DDS domain and localhost-only discovery (the
 couple of minutes; node start-up (imports, DDS discovery) dominates, so
 the sim-clock runs that several tests check are run once per session
 (conftest's batch runs ``rig-ideal`` and ``rig-realistic``, shared with
-test_analysis.py).
+test_analysis.py), and the sim-clock tests that stop a rig midway are
+batch scenarios, run alongside the other batch jobs.
 """
 import json
 import os
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, SHORT, pdtm, project_processes, start_rig, wait_for_tick0
+from conftest import CONFIG, SHORT, batch_scenario, pdtm, project_processes, start_rig, wait_for_tick0
 from pdtm_ros.bag import bag_metadata, custom_data
 from pdtm_ros.history import history_from_bag
 
@@ -101,7 +102,8 @@ def _node_pid(out, node):
     raise AssertionError(f"no running {node} for {out}")
 
 
-def test_killed_node_stops_the_rig(tmp_path, ros_env):
+@batch_scenario("rig-killed-node", cost=1.0)
+def _killed_node_stops_the_rig(tmp_path, ros_env):
     proc, out = _start_rig(tmp_path, ros_env, "killed")
     try:
         _wait_for_steps(out, proc)
@@ -118,7 +120,13 @@ def test_killed_node_stops_the_rig(tmp_path, ros_env):
     assert project_processes(str(out)) == []
 
 
-def test_sigterm_stops_the_rig_and_marks_the_bag_aborted(tmp_path, ros_env):
+@pytest.mark.batch_runs("rig-killed-node")
+def test_killed_node_stops_the_rig(batch_runs):
+    batch_runs["rig-killed-node"]  # the scenario above, in the session's batch
+
+
+@batch_scenario("rig-sigterm", cost=0.8)
+def _sigterm_stops_the_rig_and_marks_the_bag_aborted(tmp_path, ros_env):
     proc, out = _start_rig(tmp_path, ros_env, "sigterm")
     try:
         _wait_for_steps(out, proc)
@@ -133,6 +141,11 @@ def test_sigterm_stops_the_rig_and_marks_the_bag_aborted(tmp_path, ros_env):
     assert meta["pdtm.status"] == "aborted"
     assert json.loads((out / "result.json").read_text())["status"] == "aborted"
     assert project_processes(str(out)) == []
+
+
+@pytest.mark.batch_runs("rig-sigterm")
+def test_sigterm_stops_the_rig_and_marks_the_bag_aborted(batch_runs):
+    batch_runs["rig-sigterm"]  # the scenario above, in the session's batch
 
 
 def _bad_config(tmp_path, mutate):

@@ -2,7 +2,9 @@
 
 Core tests drive the servo loop of the shipped test with a :class:`ServoGuard`; rig tests start real
 rclpy node processes (``pdtm rig``, or the launcher's RigRun where the launcher would stop the rig
-first) each in its own DDS domain (``ros_env``), and talk to them with the operator commands.
+first) each in its own DDS domain (``ros_env``), and talk to them with the operator commands. The
+sim-clock rig tests are batch scenarios (conftest.py): they run alongside the session's other batch
+jobs, and each test function re-raises its scenario's failure.
 
 Stated numbers: a limit trips on the first DAQ sample beyond it (0 ticks late); the hold target
 reaches the hold position ``trip_ramp_time`` (128 ticks) after the trip; 224 ticks after it (ramp +
@@ -23,7 +25,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, ROOT, pdtm, project_processes, start_rig, wait_for_tick0
+from conftest import CONFIG, ROOT, batch_scenario, pdtm, project_processes, start_rig, wait_for_tick0
 from pdtm_ros import assembly
 from pdtm_ros.bag import custom_data, deserialize, read_messages
 from pdtm_ros.config import ConfigError, load_config
@@ -347,6 +349,12 @@ def _wait_status(env, where, needle, timeout=120.0) -> str:
         time.sleep(0.5)
 
 
+def _reference(tmp_path, duration):
+    out = tmp_path / "reference"
+    pdtm("simulate", CONFIG, "--duration", duration, "--out", out, "--quiet", check=True)
+    return np.load(out / "history.npz")
+
+
 def _assert_equal_runs(hist, ref):
     """The test's result equals the reference run's (the sim rig is bit-identical; 1e-9 as test_rig)."""
     assert len(hist.d) == len(ref["d"])
@@ -416,7 +424,8 @@ def _currents(bag, rate=1024.0):
 OPERATOR_RUN = "0.5"
 
 
-def test_pause_and_resume_end_exactly_as_an_uninterrupted_run(tmp_path, ros_env, reference):
+@batch_scenario("safety-pause", cost=2.2)
+def _pause_and_resume_end_exactly_as_an_uninterrupted_run(tmp_path, ros_env):
     with _rig(tmp_path, ros_env, "paused", OPERATOR_RUN) as (proc, out):
         res = pdtm("pause", out, env=ros_env, timeout=60)
         assert res.returncode == 0, res.stderr
@@ -430,10 +439,16 @@ def test_pause_and_resume_end_exactly_as_an_uninterrupted_run(tmp_path, ros_env,
         steps = _completed(proc, out)["steps"]
     held = int(res.stdout.split("resumed after step ")[1].split("/")[0])
     assert 0 < held < steps and f"step {held}/{steps}" in paused_at, (paused_at, res.stdout)  # paused mid-test
-    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), reference(OPERATOR_RUN, "realistic")[0])
+    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), _reference(tmp_path, OPERATOR_RUN))
 
 
-def test_estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
+@pytest.mark.batch_runs("safety-pause")
+def test_pause_and_resume_end_exactly_as_an_uninterrupted_run(batch_runs):
+    batch_runs["safety-pause"]  # the scenario above, in the session's batch
+
+
+@batch_scenario("safety-estop", cost=2.0)
+def _estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
     with _rig(tmp_path, ros_env, "estop", OPERATOR_RUN) as (proc, out):
         res = pdtm("estop", out, "--reason", "rehearsal", env=ros_env, timeout=60)
         assert res.returncode == 0 and "interlock tripped: e-stop: rehearsal" in res.stdout, res.stdout + res.stderr
@@ -460,6 +475,11 @@ def test_estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
     assert du[k_trip - 1: k_trip + RAMP + SETTLE].max() <= 3 * normal  # no step change of current
 
 
+@pytest.mark.batch_runs("safety-estop")
+def test_estop_trips_the_rig_holds_and_a_reset_resumes_it(batch_runs):
+    batch_runs["safety-estop"]  # the scenario above, in the session's batch
+
+
 def _config_with(tmp_path, **limits):
     doc = _doc()
     doc["actuator_controller"]["ros__parameters"]["limits"].update(limits)
@@ -468,10 +488,8 @@ def _config_with(tmp_path, **limits):
     return path
 
 
-def test_a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
-    """A displacement limit the 0.3 s test crosses: the sim rig's AC trips on the same sample as the
-    reference with the same guard, holds with the same currents, bit for bit, and the PDTC pauses
-    with the steps completed before the trip."""
+@batch_scenario("safety-limit", cost=1.4)
+def _a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
     path = _config_with(tmp_path, displacement=[3.0e-5, 3.0e-5])
     cfg = load_config(path)
     cfg.sections["pdtc"]["motion.duration"] = 0.3
@@ -495,6 +513,14 @@ def test_a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
     np.testing.assert_array_equal(u, ref.servo["u"])
     assert _steps_in_bag(out / "bag") == list(range(len(ref.d)))
     assert project_processes(str(out)) == []
+
+
+@pytest.mark.batch_runs("safety-limit")
+def test_a_limit_trips_the_rig_as_it_trips_the_reference(batch_runs):
+    """A displacement limit the 0.3 s test crosses: the sim rig's AC trips on the same sample as the
+    reference with the same guard, holds with the same currents, bit for bit, and the PDTC pauses
+    with the steps completed before the trip."""
+    batch_runs["safety-limit"]  # the scenario above, in the session's batch
 
 
 _INJECT = textwrap.dedent("""
@@ -546,7 +572,8 @@ _INJECT = textwrap.dedent("""
 """)
 
 
-def test_bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, ros_env, reference):
+@batch_scenario("safety-bad-data", cost=1.4)
+def _bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, ros_env):
     # the injector starts with the rig (its own start-up then overlaps the rig's) and sends 1 s into the test
     inj = subprocess.Popen([sys.executable, "-c", _INJECT, str(tmp_path / "bad-data" / "logs" / "building.log")],
                            env=ros_env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -569,7 +596,12 @@ def test_bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, r
     assert ac["rejected /pdtc/command nan_inf"] == "1" and ac["rejected /pdtc/command length"] == "1"
     assert ac["trips"] == "0"
     # none of it reached a valve current or the integrator: the run is the reference's
-    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), reference(OPERATOR_RUN, "realistic")[0])
+    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), _reference(tmp_path, OPERATOR_RUN))
+
+
+@pytest.mark.batch_runs("safety-bad-data")
+def test_bad_data_on_the_wire_is_refused_counted_and_changes_nothing(batch_runs):
+    batch_runs["safety-bad-data"]  # the scenario above, in the session's batch
 
 
 def _rig_nodes(tmp_path, env, name, clock, duration=3.0):
@@ -617,9 +649,8 @@ def test_a_killed_building_trips_the_daq_watchdog_and_pauses_the_pdtc_real_clock
     assert project_processes(str(out)) == []
 
 
-def test_killed_nodes_trip_the_heartbeat_watchdogs_sim_clock(tmp_path, ros_env):
-    """Sim clock: no wall-clock DAQ or command watchdog (a slow machine is not a fault), but a dead peer
-    is: the AC trips on the building's silence; the PDTC then also holds on the AC's."""
+@batch_scenario("safety-killed-sim", cost=2.5)
+def _killed_nodes_trip_the_heartbeat_watchdogs_sim_clock(tmp_path, ros_env):
     run, out, where = _rig_nodes(tmp_path, ros_env, "killed-sim", "sim")
     try:
         wait_for_tick0(out, run.procs["building"].popen)
@@ -637,6 +668,13 @@ def test_killed_nodes_trip_the_heartbeat_watchdogs_sim_clock(tmp_path, ros_env):
     finally:
         run.stop_all()
     assert project_processes(str(out)) == []
+
+
+@pytest.mark.batch_runs("safety-killed-sim")
+def test_killed_nodes_trip_the_heartbeat_watchdogs_sim_clock(batch_runs):
+    """Sim clock: no wall-clock DAQ or command watchdog (a slow machine is not a fault), but a dead peer
+    is: the AC trips on the building's silence; the PDTC then also holds on the AC's."""
+    batch_runs["safety-killed-sim"]  # the scenario above, in the session's batch
 
 
 # --------------------------------------------------------------------------- the PDTC's step logic, in process

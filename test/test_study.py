@@ -41,7 +41,7 @@ def test_study_needs_two_runs(tmp_path):
 
 
 # three rigs one after the other, a short motion (30 PsD steps): run with the session's other batch runs
-batch_run("study-rig", timeout=400, cost=3.0)(
+batch_run("study-rig", timeout=400, cost=4.0)(
     lambda d: ("study", "error-growth", CONFIG, "--rig", "--runs", 2, "--seed", 5, "--duration", 0.3,
                "--building", "qhyst", "--out", d / "rig-study"))
 
