@@ -1,10 +1,13 @@
 """Shared fixtures: every test process that touches ROS stays on this machine, in its own DDS domain."""
+import json
 import os
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -18,14 +21,20 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.update(localhost_profile_env(dict(os.environ)))
 
 
-@pytest.fixture
-def ros_env(monkeypatch):
-    """Environment for a process that uses ROS: localhost discovery and a domain id nobody uses."""
+def _domain_env() -> tuple[dict, int]:
+    """Environment for a process that uses ROS, and the domain id (nobody else's) it reserves."""
     env = dict(os.environ)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     domain = free_domain()
     env["ROS_DOMAIN_ID"] = str(domain)
     env["PYTHONUNBUFFERED"] = "1"
+    return env, domain
+
+
+@pytest.fixture
+def ros_env(monkeypatch):
+    """Environment for a process that uses ROS: localhost discovery and a domain id nobody uses."""
+    env, domain = _domain_env()
     monkeypatch.setenv("ROS_DOMAIN_ID", env["ROS_DOMAIN_ID"])
     yield env
     release_domain(domain)
@@ -39,6 +48,121 @@ def pdtm(*args, env=None, timeout=300, check=False) -> subprocess.CompletedProce
         raise AssertionError(f"pdtm {' '.join(map(str, args))} failed ({proc.returncode}):\n"
                              f"{proc.stdout}\n{proc.stderr}")
     return proc
+
+
+# batch jobs at once (below): the machine has 2 cores, and a rig's nodes mostly wait for each other
+BATCH_JOBS = int(os.environ.get("PDTM_TEST_JOBS", "3"))
+SHORT = "0.3"  # s of El Centro: 29 PsD steps, 4640 servo ticks
+
+
+def pdtm_all(*commands, check=False) -> list[subprocess.CompletedProcess]:
+    """Independent `pdtm` commands (argument tuples) that use no ROS, e.g. `simulate` and `analyze`, run at
+    the same time (BATCH_JOBS at once): their results, in order."""
+    with ThreadPoolExecutor(max_workers=BATCH_JOBS) as pool:
+        return list(pool.map(lambda args: pdtm(*args, check=check), commands))
+
+
+@pytest.fixture(scope="session")
+def reference(tmp_path_factory):
+    """`pdtm simulate` of the shipped test, run once per (duration, ac) for the whole session:
+    ``reference(duration, ac)`` -> (history arrays, result.json, output dir); read-only for the tests."""
+    base = tmp_path_factory.mktemp("reference")
+    cache = {}
+
+    def get(duration=SHORT, ac="realistic"):
+        key = (str(duration), ac)
+        if key not in cache:
+            out = base / f"{ac}-{duration}"
+            pdtm("simulate", CONFIG, "--duration", duration, "--ac", ac, "--out", out, "--quiet", check=True)
+            with np.load(out / "history.npz") as z:
+                hist = {k: z[k] for k in z.files}
+            cache[key] = (hist, json.loads((out / "result.json").read_text()), out)
+        return cache[key]
+
+    return get
+
+
+# --------------------------------------------------------------------------- batch runs
+# Node start-up (imports, DDS discovery) is most of a short rig's wall time, a rig's nodes mostly wait for
+# each other, and a sim-clock run's result does not depend on the machine's load. So the sim-clock runs
+# that tests read (batch_run: a `pdtm` command) and the sim-clock rig tests that drive their own rig
+# (batch_scenario: the test's body, checks included) are registered by name, and the first test that needs
+# one starts all those the selected tests name in their `batch_runs` marker, BATCH_JOBS at a time, each in
+# a DDS domain of its own; each test then checks the outputs it reads, or re-raises its scenario's failure.
+# Nothing else runs meanwhile (the fixture returns when all are done): no real-clock test shares the cores
+# with them. What a test did not name is run when it asks for it.
+
+_BATCH: dict[str, tuple] = {}  # name -> (job(dir, env) -> outcome, cost)
+
+
+def batch_scenario(name: str, cost: float = 1.0):
+    """Register ``scenario(dir, env)`` (``env`` as ros_env's) as the batch job ``name``; ``cost`` (about how
+    many short rigs it takes) orders the batch, the longest first."""
+    def register(scenario):
+        _BATCH[name] = (scenario, cost)
+        return scenario
+    return register
+
+
+def batch_run(name: str, timeout: float = 240, cost: float = 1.0):
+    """Register ``make(dir)`` as the batch run ``name``: it writes what the `pdtm` command needs into ``dir``
+    and returns its arguments (``--out`` inside ``dir``); the job's outcome is (CompletedProcess, out)."""
+    def register(make):
+        def job(d, env):
+            args = make(d)
+            return pdtm(*args, env=env, timeout=timeout), Path(args[args.index("--out") + 1])
+        batch_scenario(name, cost)(job)
+        return make
+    return register
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "batch_runs(*names): the batch jobs (conftest.batch_run, batch_scenario) "
+                                       "the test reads")
+
+
+class BatchRuns:
+    """The batch jobs' outcomes by name, each job run once; a job that raised raises again when asked for."""
+
+    def __init__(self, base: Path):
+        self.base, self.done = base, {}
+
+    def run(self, names) -> None:
+        todo = sorted((n for n in set(names) if n not in self.done), key=lambda n: -_BATCH[n][1])
+        envs = {n: _domain_env() for n in todo}
+
+        def job(n):
+            (self.base / n).mkdir()
+            try:
+                return _BATCH[n][0](self.base / n, envs[n][0])
+            except BaseException as exc:  # noqa: BLE001 - pytest.fail too: the test that reads it re-raises it
+                return exc
+
+        try:
+            with ThreadPoolExecutor(max_workers=BATCH_JOBS) as pool:
+                self.done.update(zip(todo, pool.map(job, todo)))
+        finally:
+            for _env, domain in envs.values():
+                release_domain(domain)
+
+    def __getitem__(self, name: str):
+        self.run([name])
+        outcome = self.done[name]
+        if isinstance(outcome, BaseException):
+            raise outcome
+        return outcome
+
+
+@pytest.fixture(scope="session")
+def batch_runs(request, tmp_path_factory) -> BatchRuns:
+    runs = BatchRuns(tmp_path_factory.mktemp("batch"))
+    runs.run({n for item in request.session.items for m in item.iter_markers("batch_runs") for n in m.args})
+    return runs
+
+
+for _ac in ("ideal", "realistic"):  # the shipped test's SHORT sim rig (test_rig.py, test_analysis.py)
+    batch_run(f"rig-{_ac}")(lambda d, ac=_ac: ("rig", CONFIG, "--duration", SHORT, "--ac", ac, "--clock", "sim",
+                                                "--out", d / "out", "--quiet", "--timeout", 210))
 
 
 def start_rig(out, env, duration, config=CONFIG, clock="sim", timeout=None) -> subprocess.Popen:

@@ -2,7 +2,9 @@
 
 Core tests drive the servo loop of the shipped test with a :class:`ServoGuard`; rig tests start real
 rclpy node processes (``pdtm rig``, or the launcher's RigRun where the launcher would stop the rig
-first) each in its own DDS domain (``ros_env``), and talk to them with the operator commands.
+first) each in its own DDS domain (``ros_env``), and talk to them with the operator commands. The
+sim-clock rig tests are batch scenarios (conftest.py): they run alongside the session's other batch
+jobs, and each test function re-raises its scenario's failure.
 
 Stated numbers: a limit trips on the first DAQ sample beyond it (0 ticks late); the hold target
 reaches the hold position ``trip_ramp_time`` (128 ticks) after the trip; 224 ticks after it (ramp +
@@ -23,7 +25,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, ROOT, pdtm, project_processes, start_rig, wait_for_tick0
+from conftest import CONFIG, ROOT, batch_scenario, pdtm, project_processes, start_rig, wait_for_tick0
 from pdtm_ros import assembly
 from pdtm_ros.bag import custom_data, deserialize, read_messages
 from pdtm_ros.config import ConfigError, load_config
@@ -361,6 +363,38 @@ def _assert_equal_runs(hist, ref):
         assert np.abs(getattr(hist, key) - ref[key]).max() <= 1e-9 * scale, key
 
 
+def _wait_published(env, node, topic, count, timeout=120.0) -> None:
+    """Block until ``node`` says on /diagnostics (every second) that it has published at least ``count``
+    messages on ``topic``; fail if it does not within ``timeout`` s."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+
+    from pdtm_ros.nodes.common import STEP_QOS, T_DIAGNOSTICS
+
+    seen: list[int] = []
+
+    def on_diag(msg):
+        for st in msg.status:
+            if st.name == node:
+                seen.extend(int(kv.value) for kv in st.values if kv.key == f"published {topic}")
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(env["ROS_DOMAIN_ID"]))
+    try:
+        probe = rclpy.create_node("safety_probe", context=ctx, start_parameter_services=False)
+        probe.create_subscription(DiagnosticArray, T_DIAGNOSTICS, on_diag, STEP_QOS)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(probe)
+        deadline = time.monotonic() + timeout
+        while not seen or seen[-1] < count:
+            if time.monotonic() > deadline:
+                pytest.fail(f"{node} never reported {count} messages published on {topic}: {seen[-5:]}")
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        ctx.try_shutdown()
+
+
 def _steps_in_bag(bag) -> list[int]:
     return [int(deserialize(raw, "std_msgs/msg/Float64MultiArray").data[0])
             for _t, _s, raw in read_messages(bag, ["/pdtc/state"])]
@@ -385,8 +419,14 @@ def _currents(bag, rate=1024.0):
     return np.asarray(ticks)[order], np.asarray(u)[order]
 
 
-def test_pause_and_resume_end_exactly_as_an_uninterrupted_run(tmp_path, ros_env):
-    with _rig(tmp_path, ros_env, "paused", "1.0") as (proc, out):
+# the operator tests' motion: long enough (49 PsD steps, about 6 s of a sim rig here) for the operator
+# commands to act mid-test, short enough not to make the module slow
+OPERATOR_RUN = "0.5"
+
+
+@batch_scenario("safety-pause", cost=2.2)
+def _pause_and_resume_end_exactly_as_an_uninterrupted_run(tmp_path, ros_env):
+    with _rig(tmp_path, ros_env, "paused", OPERATOR_RUN) as (proc, out):
         res = pdtm("pause", out, env=ros_env, timeout=60)
         assert res.returncode == 0, res.stderr
         paused_at = res.stdout
@@ -396,14 +436,20 @@ def test_pause_and_resume_end_exactly_as_an_uninterrupted_run(tmp_path, ros_env)
         assert "holding after step" in first and "operator pause" in first
         res = pdtm("resume", out, env=ros_env, timeout=60)
         assert res.returncode == 0 and "resumed after step" in res.stdout, res.stdout + res.stderr
-        _completed(proc, out)
+        steps = _completed(proc, out)["steps"]
     held = int(res.stdout.split("resumed after step ")[1].split("/")[0])
-    assert 0 < held < 99 and f"step {held}/99" in paused_at, (paused_at, res.stdout)  # paused mid-test
-    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), _reference(tmp_path, "1.0"))
+    assert 0 < held < steps and f"step {held}/{steps}" in paused_at, (paused_at, res.stdout)  # paused mid-test
+    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), _reference(tmp_path, OPERATOR_RUN))
 
 
-def test_estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
-    with _rig(tmp_path, ros_env, "estop", "1.0") as (proc, out):
+@pytest.mark.batch_runs("safety-pause")
+def test_pause_and_resume_end_exactly_as_an_uninterrupted_run(batch_runs):
+    batch_runs["safety-pause"]  # the scenario above, in the session's batch
+
+
+@batch_scenario("safety-estop", cost=2.0)
+def _estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
+    with _rig(tmp_path, ros_env, "estop", OPERATOR_RUN) as (proc, out):
         res = pdtm("estop", out, "--reason", "rehearsal", env=ros_env, timeout=60)
         assert res.returncode == 0 and "interlock tripped: e-stop: rehearsal" in res.stdout, res.stdout + res.stderr
         text = _wait_status(ros_env, [out], "pdtc: paused")
@@ -429,6 +475,11 @@ def test_estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
     assert du[k_trip - 1: k_trip + RAMP + SETTLE].max() <= 3 * normal  # no step change of current
 
 
+@pytest.mark.batch_runs("safety-estop")
+def test_estop_trips_the_rig_holds_and_a_reset_resumes_it(batch_runs):
+    batch_runs["safety-estop"]  # the scenario above, in the session's batch
+
+
 def _config_with(tmp_path, **limits):
     doc = _doc()
     doc["actuator_controller"]["ros__parameters"]["limits"].update(limits)
@@ -437,10 +488,8 @@ def _config_with(tmp_path, **limits):
     return path
 
 
-def test_a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
-    """A displacement limit the 0.3 s test crosses: the sim rig's AC trips on the same sample as the
-    reference with the same guard, holds with the same currents, bit for bit, and the PDTC pauses
-    with the steps completed before the trip."""
+@batch_scenario("safety-limit", cost=1.4)
+def _a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
     path = _config_with(tmp_path, displacement=[3.0e-5, 3.0e-5])
     cfg = load_config(path)
     cfg.sections["pdtc"]["motion.duration"] = 0.3
@@ -451,7 +500,8 @@ def test_a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
         text = _wait_status(ros_env, [out], "interlock: TRIPPED")
         assert "displacement limit on floor" in text
         _wait_status(ros_env, [out], "pdtc: paused")
-        time.sleep(5.0)  # the hold is over (224 ticks) and the recorder has caught up
+        # the hold is over: the AC has sent its last current (the recorder takes what is in flight when stopped)
+        _wait_published(ros_env, "actuator_controller", "/ac/valve_current", ref.trip.tick + RAMP + SETTLE)
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=120)
     assert proc.returncode != 0  # the test did not finish
@@ -465,8 +515,16 @@ def test_a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
     assert project_processes(str(out)) == []
 
 
+@pytest.mark.batch_runs("safety-limit")
+def test_a_limit_trips_the_rig_as_it_trips_the_reference(batch_runs):
+    """A displacement limit the 0.3 s test crosses: the sim rig's AC trips on the same sample as the
+    reference with the same guard, holds with the same currents, bit for bit, and the PDTC pauses
+    with the steps completed before the trip."""
+    batch_runs["safety-limit"]  # the scenario above, in the session's batch
+
+
 _INJECT = textwrap.dedent("""
-    import time
+    import pathlib, sys, time
     from pdtm_ros.nodes.common import LATCHED_QOS, servo_qos  # (and localhost-only DDS, as the rig's)
     import rclpy
     from builtin_interfaces.msg import Time
@@ -476,6 +534,13 @@ _INJECT = textwrap.dedent("""
     node = rclpy.create_node("bad_data_injector")
     daq = node.create_publisher(JointState, "/daq/measurement", servo_qos(True))
     cmd = node.create_publisher(JointTrajectory, "/pdtc/command", LATCHED_QOS)
+    log = pathlib.Path(sys.argv[1])  # the rig's building log: started with the rig, this waits for its tick 0
+    end = time.monotonic() + 150
+    while not (log.exists() and "tick 0" in log.read_text(errors="replace")):
+        if time.monotonic() > end:
+            sys.exit("the rig did not start its test in time")
+        time.sleep(0.05)
+    time.sleep(1.0)  # under way: the stamp-0 sample is then behind every node's last one
     end = time.monotonic() + 30
     while (daq.get_subscription_count() < 3 or cmd.get_subscription_count() < 2) and time.monotonic() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
@@ -507,13 +572,20 @@ _INJECT = textwrap.dedent("""
 """)
 
 
-def test_bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, ros_env):
-    with _rig(tmp_path, ros_env, "bad-data", "1.0") as (proc, out):
-        time.sleep(1.0)  # under way: the stamp-0 sample is then behind every node's last one
-        inj = subprocess.run([sys.executable, "-c", _INJECT], env=ros_env, cwd=ROOT, capture_output=True, text=True,
-                             timeout=90)
-        assert inj.returncode == 0 and "injected 3 2" in inj.stdout, inj.stdout + inj.stderr
-        result = _completed(proc, out)
+@batch_scenario("safety-bad-data", cost=1.4)
+def _bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, ros_env):
+    # the injector starts with the rig (its own start-up then overlaps the rig's) and sends 1 s into the test
+    inj = subprocess.Popen([sys.executable, "-c", _INJECT, str(tmp_path / "bad-data" / "logs" / "building.log")],
+                           env=ros_env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        with _rig(tmp_path, ros_env, "bad-data", OPERATOR_RUN) as (proc, out):
+            stdout, stderr = inj.communicate(timeout=90)
+            assert inj.returncode == 0 and "injected 3 2" in stdout, stdout + stderr
+            result = _completed(proc, out)
+    finally:
+        if inj.poll() is None:
+            inj.kill()
+            inj.communicate()
     ac, pdtc = result["node_reports"]["actuator_controller"], result["node_reports"]["pdtc"]
     for report in (ac, pdtc):
         assert report["rejected /daq/measurement nan_inf"] == "2"
@@ -524,7 +596,12 @@ def test_bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, r
     assert ac["rejected /pdtc/command nan_inf"] == "1" and ac["rejected /pdtc/command length"] == "1"
     assert ac["trips"] == "0"
     # none of it reached a valve current or the integrator: the run is the reference's
-    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), _reference(tmp_path, "1.0"))
+    _assert_equal_runs(history_from_bag(out / "bag", 2, 1024.0), _reference(tmp_path, OPERATOR_RUN))
+
+
+@pytest.mark.batch_runs("safety-bad-data")
+def test_bad_data_on_the_wire_is_refused_counted_and_changes_nothing(batch_runs):
+    batch_runs["safety-bad-data"]  # the scenario above, in the session's batch
 
 
 def _rig_nodes(tmp_path, env, name, clock, duration=3.0):
@@ -572,9 +649,8 @@ def test_a_killed_building_trips_the_daq_watchdog_and_pauses_the_pdtc_real_clock
     assert project_processes(str(out)) == []
 
 
-def test_killed_nodes_trip_the_heartbeat_watchdogs_sim_clock(tmp_path, ros_env):
-    """Sim clock: no wall-clock DAQ or command watchdog (a slow machine is not a fault), but a dead peer
-    is: the AC trips on the building's silence; the PDTC then also holds on the AC's."""
+@batch_scenario("safety-killed-sim", cost=2.5)
+def _killed_nodes_trip_the_heartbeat_watchdogs_sim_clock(tmp_path, ros_env):
     run, out, where = _rig_nodes(tmp_path, ros_env, "killed-sim", "sim")
     try:
         wait_for_tick0(out, run.procs["building"].popen)
@@ -592,6 +668,13 @@ def test_killed_nodes_trip_the_heartbeat_watchdogs_sim_clock(tmp_path, ros_env):
     finally:
         run.stop_all()
     assert project_processes(str(out)) == []
+
+
+@pytest.mark.batch_runs("safety-killed-sim")
+def test_killed_nodes_trip_the_heartbeat_watchdogs_sim_clock(batch_runs):
+    """Sim clock: no wall-clock DAQ or command watchdog (a slow machine is not a fault), but a dead peer
+    is: the AC trips on the building's silence; the PDTC then also holds on the AC's."""
+    batch_runs["safety-killed-sim"]  # the scenario above, in the session's batch
 
 
 # --------------------------------------------------------------------------- the PDTC's step logic, in process
