@@ -139,9 +139,13 @@ class Operator:
         self.node.create_subscription(DiagnosticArray, T_INTERLOCK,
                                       lambda m: locks.append(InterlockState.from_msg(m)), LATCHED_QOS)
         self.node.create_subscription(DiagnosticArray, T_STATUS, on_status, LATCHED_QOS)
-        if not self.spin_until(lambda: pub.get_subscription_count() > 0, self.timeout):
-            raise OperatorError(f"nobody listens on {T_ESTOP} on ROS_DOMAIN_ID {self.domain} within "
-                                f"{self.timeout:g} s: is the rig running?")
+        def heard_by_a_controller() -> bool:  # (the recorder listens too; the e-stop is for the AC / PDTC)
+            return any(i.node_name in ("actuator_controller", "pdtc")
+                       for i in self.node.get_subscriptions_info_by_topic(T_ESTOP))
+
+        if not self.spin_until(heard_by_a_controller, self.timeout):
+            raise OperatorError(f"no controller (actuator_controller, pdtc) listens on {T_ESTOP} on ROS_DOMAIN_ID "
+                                f"{self.domain} within {self.timeout:g} s: is the rig running?")
         self.spin_until(lambda: False, 0.5)  # the latched history first
         before = locks[-1] if locks else None
         paused.clear()

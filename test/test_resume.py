@@ -134,6 +134,9 @@ def _resumed_result(out, proc, killed_after) -> dict:
     log = (out / "logs" / "pdtc.restart-1.log").read_text()
     assert f"after step {killed_after}/" in log or f"after step {killed_after + 1}/" in log, log
     assert project_processes(str(out)) == []
+    from pdtm_ros.analysis import load_run
+
+    assert load_run(out).servo is not None  # the bag reads back whole, commands and all (pdtm analyze)
     return result
 
 

@@ -42,7 +42,7 @@ import numpy as np
 import rclpy.duration
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -168,8 +168,7 @@ class PdtcNode(SafetyReporting, LabNode):
         if lock.command_ns >= follows:  # the predecessor's command reached the AC: the step is in progress
             self.published[T_COMMAND] = self.published.get(T_COMMAND, 0) + 1
             if lock.command_ns == follows:  # as it was sent (the recorder may not have had it)
-                self.resend_unacknowledged([(T_COMMAND, serialize_message(self.command_msg(
-                    self.ticks.time_of_ns(follows))))])
+                self.pub_cmd.publish(self.command_msg(self.ticks.time_of_ns(follows)))
             self.issued = True
             self.read_ns = self._end_of_step_ns(lock.command_ns)
             self.find_pending()
@@ -391,9 +390,8 @@ class PdtcNode(SafetyReporting, LabNode):
     def send_kept(self, pub, msg, topic: str) -> None:
         """Publish a step message and keep its bytes until every reader has acknowledged it: a PDTC
         restarted after a crash sends again what the readers (the recorder) may not have had."""
-        data = serialize_message(msg)
-        self.send(pub, data, topic)
-        self.unacked.append((topic, data))
+        self.send(pub, msg, topic)  # (as a message: rclpy's serialize_message pads a JointTrajectory differently)
+        self.unacked.append((topic, serialize_message(msg)))
 
     def drop_acknowledged(self) -> None:
         if all(pub.wait_for_all_acked(timeout=NO_WAIT) for pub in (self.pub_state, self.pub_cmd)):
@@ -403,9 +401,10 @@ class PdtcNode(SafetyReporting, LabNode):
     def resend_unacknowledged(self, messages) -> None:
         """Restarted: what the predecessor had not seen acknowledged (identical bytes: the AC ignores a
         command it has, the recorder a message it holds); not counted again."""
-        pubs = {T_PSD_STATE: self.pub_state, T_COMMAND: self.pub_cmd}
+        pubs = {T_PSD_STATE: (self.pub_state, Float64MultiArray), T_COMMAND: (self.pub_cmd, JointTrajectory)}
         for topic, data in messages:
-            pubs[topic].publish(bytes(data))
+            pub, cls = pubs[topic]
+            pub.publish(deserialize_message(bytes(data), cls))
 
     def command_msg(self, stamp) -> JointTrajectory:
         """The command of step self.step + 1 (ramp d_prev -> d_cmd, then hold), following the DAQ sample ``stamp``."""
