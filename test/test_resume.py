@@ -136,7 +136,7 @@ def _resumed_result(out, proc, killed_after) -> dict:
     assert project_processes(str(out)) == []
     from pdtm_ros.analysis import load_run
 
-    assert load_run(out).servo is not None  # the bag reads back whole, commands and all (pdtm analyze)
+    assert len(load_run(out).hist.d) == result["steps"] + 1  # the bag reads back whole, commands and all
     return result
 
 
