@@ -168,11 +168,12 @@ def cmd_rehearse(args) -> int:
     plan = load_plan(cfg, args.faults, args.clock, args.ac)
     cfg.shared["fault_plan"] = str(Path(args.faults).resolve())
     out = _out_dir(args, "rehearse")
-    code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout)
+    code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout,
+                           hold_timeout=args.hold_timeout)
     if not find_bag_in(out):
         print(f"pdtm rehearse: ABORTED before a bag was written: {result.get('reason')}", file=sys.stderr)
         return code or 1
-    r = report(out, plan, result)
+    r = report(out, plan, result, cfg)
     print(f"pdtm rehearse: {len(plan.faults)} faults; test {'completed' if r['completed'] else 'DID NOT COMPLETE'} "
           f"({r['steps_completed']}/{r['steps']} steps: {r['outcome']})")
     for e in r["interlocks"]:
@@ -442,6 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_config(sp)
     add_motion(sp)
     sp.add_argument("--faults", required=True, help="fault plan YAML (see pdtm_ros/core/faults.py)")
+    sp.add_argument("--hold-timeout", type=float, default=30.0, metavar="S",
+                    help="a rehearsal has no operator: end it (not completed) once the PDTC has held S s, e.g. on a "
+                         "trip (default 30)")
     sp.add_argument("--clock", choices=["sim", "real"], default="real",
                     help="real (default: faults on the signal paths need it) or sim (sensor/actuator faults only)")
     sp.add_argument("--timeout", type=float, help="stop the rehearsal after TIMEOUT s of wall time")

@@ -64,8 +64,10 @@ def _level(status) -> int:
     return status.level if isinstance(status.level, int) else status.level[0]
 
 
-def report(out: Path, plan: FaultPlan, result: dict) -> dict:
-    """rehearsal.json / .md / .png for a rig run in ``out`` under ``plan``."""
+def report(out: Path, plan: FaultPlan, result: dict, cfg: LabConfig) -> dict:
+    """rehearsal.json / .md / .png for a rig run of ``cfg`` in ``out`` under ``plan`` (completed or not)."""
+    from .assembly import make_motion
+
     bag = find_bag(out)
     if bag is None:
         raise BagError(f"{out}: no bag to report on")
@@ -82,7 +84,7 @@ def report(out: Path, plan: FaultPlan, result: dict) -> dict:
         "status_changes": statuses,
         "completed": final["status"] == "done" and result.get("status") == "completed",
         "steps_completed": final["step"],
-        "steps": result.get("steps"),
+        "steps": make_motion(cfg).npts - 1,  # (an aborted result does not say)
         "outcome": final["detail"] or final["status"],
         "fault_effects": effects,
         "bag": str(bag),
@@ -90,7 +92,7 @@ def report(out: Path, plan: FaultPlan, result: dict) -> dict:
     }
     (out / "rehearsal.json").write_text(json.dumps(rehearsal, indent=2, default=str))
     (out / "rehearsal.md").write_text(_markdown(rehearsal))
-    _plot(out / "rehearsal.png", bag, result, plan, events)
+    _plot(out / "rehearsal.png", bag, cfg, plan, events)
     return rehearsal
 
 
@@ -105,7 +107,7 @@ def _markdown(r: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _plot(path: Path, bag: Path, result: dict, plan: FaultPlan, events: list[dict]) -> None:
+def _plot(path: Path, bag: Path, cfg: LabConfig, plan: FaultPlan, events: list[dict]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -113,9 +115,11 @@ def _plot(path: Path, bag: Path, result: dict, plan: FaultPlan, events: list[dic
 
     from .history import history_from_bag
 
-    n = len(result.get("peak_displacement") or [1])
-    hist = history_from_bag(bag, n, float(result.get("servo_rate_hz", 1024.0)))
-    step_lab_s = (result.get("ramp_ticks", 0) + result.get("hold_ticks", 0)) / float(result.get("servo_rate_hz", 1024.0))
+    from .assembly import make_schedule
+
+    n, rate = cfg.n_floors, cfg.shared["servo_rate_hz"]  # (from the config: an aborted result has no figures)
+    hist = history_from_bag(bag, n, rate)
+    step_lab_s = make_schedule(cfg).ticks / rate
     t_lab = np.arange(len(hist.d)) * step_lab_s
     fig, axes = plt.subplots(n, 1, figsize=(10, 2.6 * n), sharex=True, squeeze=False)
     for i, ax in enumerate(axes[:, 0]):

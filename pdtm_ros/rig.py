@@ -278,6 +278,7 @@ class _Watcher:
         rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
         self.node = rclpy.create_node("pdtm_rig_watcher")
         self.status = "starting"
+        self.detail = ""
         self.step = 0
         self.steps = 0
         self.reports: dict[str, dict[str, str]] = {}
@@ -323,14 +324,15 @@ class _Watcher:
 def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             timeout: float | None = None, hosts: list[str] | None = None,
             host_shm: bool = False, plant: str = "ros", link: str | None = None,
-            pdtc_wait: float = 600.0) -> tuple[int, dict]:
+            pdtc_wait: float = 600.0, hold_timeout: float | None = None) -> tuple[int, dict]:
     """Run the rig to the end; returns (exit code, result dict). result.json is written in ``out``.
 
     ``hosts``: ``NODE=NETNS`` placements (``lab`` = every node but the PDTC), see :mod:`.multihost`;
     ``host_shm``: shared memory between the nodes of one host (UDP between hosts all the same).
     ``plant`` 'bridge': a lab device process behind the hardware link (``link`` tcp | udp) instead of
     the emulated building and hydraulic_actuators nodes.  ``pdtc_wait``: s to wait for pdtm rig --resume
-    after the PDTC died (see the module doc)."""
+    after the PDTC died (see the module doc).  ``hold_timeout``: end the rig when the PDTC has held (paused,
+    e.g. on a trip) this many s without going on — for runs with no operator (pdtm rehearse)."""
     from tqdm import tqdm
 
     if plant == "bridge" and ac != "realistic":
@@ -378,6 +380,7 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
         run.start()
         bar = tqdm(total=None, unit="step", desc=f"rig ({clock} clock, {ac} AC)", disable=quiet, mininterval=0.5)
         last = 0
+        held_since = None  # monotonic s since the PDTC holds (paused)
         while True:
             watcher.spin(0.1)
             for event in watcher.events:
@@ -413,6 +416,11 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
                 code = dead.popen.returncode
                 run.failure = (f"node '{dead.name}' died (exit code {code}) at step {watcher.step}; "
                                f"last lines of {dead.log_path}:\n{dead.tail()}")
+                break
+            held_since = (held_since or time.monotonic()) if watcher.status == "paused" else None
+            if hold_timeout is not None and held_since is not None and time.monotonic() - held_since > hold_timeout:
+                run.failure = (f"the PDTC held for {hold_timeout:.0f} s at step {watcher.step} and nobody let it go "
+                               f"on ({watcher.detail})")
                 break
             if timeout is not None and time.monotonic() - t0 > timeout:
                 run.failure = f"rig timed out after {timeout:.0f} s at step {watcher.step}"

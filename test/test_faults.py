@@ -1,5 +1,6 @@
 """Fault plans (core/faults.py): reading them, and what each fault does to a sample, a limit, a message."""
 import json
+import time
 
 import numpy as np
 import pytest
@@ -121,6 +122,30 @@ def test_rehearsal_on_the_rig_reports_faults_and_completion(tmp_path, ros_env):
     result = json.loads((out / "result.json").read_text())
     assert result["dropped_messages"] in ("{}", {}), result["dropped_messages"]
     assert (out / "rehearsal.png").stat().st_size > 10_000 and "COMPLETED" in (out / "rehearsal.md").read_text()
+
+
+def test_a_tripped_rehearsal_ends_after_its_hold_timeout_and_says_why(tmp_path, ros_env):
+    """No operator in a rehearsal: a displacement limit the test crosses trips the AC, the PDTC holds, and
+    after --hold-timeout the rehearsal ends, not completed, with the trip in its report (sim clock)."""
+    from conftest import CONFIG
+
+    doc = yaml.safe_load(CONFIG.read_text())
+    doc["actuator_controller"]["ros__parameters"]["limits"]["displacement"] = [3.0e-5, 3.0e-5]
+    config = tmp_path / "limits.yaml"
+    config.write_text(yaml.safe_dump(doc))
+    faults = tmp_path / "faults.yaml"
+    faults.write_text(yaml.safe_dump({"seed": 1, "faults": [
+        {"kind": "sensor", "channel": "force", "floor": 1, "mode": "bias", "value": 2000.0}]}))
+    out = tmp_path / "reh"
+    t0 = time.monotonic()
+    proc = pdtm("rehearse", config, "--faults", faults, "--clock", "sim", "--duration", "0.3", "--out", out,
+                "--quiet", "--hold-timeout", 3, "--timeout", 150, env=ros_env, timeout=240)
+    assert proc.returncode == 1, proc.stderr + proc.stdout
+    assert "DID NOT COMPLETE" in proc.stdout and "displacement limit" in proc.stdout, proc.stdout
+    r = json.loads((out / "rehearsal.json").read_text())
+    assert not r["completed"] and r["steps_completed"] < r["steps"]
+    assert json.loads((out / "result.json").read_text())["reason"].startswith("the PDTC held for 3 s")
+    assert r["bag_status"] == "aborted" and time.monotonic() - t0 < 140  # ended by the hold timeout
 
 
 def test_rehearsal_refuses_a_bad_plan_before_starting(tmp_path, ros_env):
