@@ -41,7 +41,7 @@ from .safety import (S_RESET, HeartbeatMonitor, InterlockState, SafetyReporting,
                      watchdog_timer)
 
 WATCH_PERIOD = 0.05  # s between watchdog checks
-ACCEPTED_KEPT = 1024  # accepted commands remembered, to know a re-sent one (pdtc.KEPT of them at most)
+ACCEPTED_KEPT = 1024  # accepted commands remembered, to know a re-sent one (pdtc.KEPT of them are re-sent at most)
 
 
 class ActuatorControllerNode(SafetyReporting, LabNode):

@@ -60,7 +60,7 @@ from .safety import (S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, Safety
 
 RECENT = 1024  # DAQ samples kept (the start after a trip before the first step may need a past one)
 BACKLOG_QUIET = 0.5  # s without an interlock message: a resumed PDTC holds the AC's present one
-KEPT = 512  # unacknowledged step messages kept for a restart at most (~25 s of a recorder's lag)
+KEPT = 128  # unacknowledged step messages kept for a restart at most (64 steps, ~6 s of a recorder's lag)
 NO_WAIT = rclpy.duration.Duration(seconds=0)
 
 
@@ -171,7 +171,10 @@ class PdtcNode(SafetyReporting, LabNode):
                 self.pub_cmd.publish(self.command_msg(self.ticks.time_of_ns(follows)))
             self.issued = True
             self.read_ns = self._end_of_step_ns(lock.command_ns)
-            self.find_pending()
+            if self.end_verified(lock) and lock.checked_x:
+                self.take_verified_sample(lock)  # (real clock: the DAQ's samples now are later ones)
+            else:
+                self.find_pending()
             how = f"step {self.step + 1} was in progress"
         else:
             # real clock: time went on, the command follows the newest sample
