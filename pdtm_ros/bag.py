@@ -17,6 +17,8 @@ import yaml
 from mcap.writer import CompressionType, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from .files import write_text_atomic
+
 _TYPESTORE = None
 
 # Written into the bag by the recorder itself (no DDS topic): the text of the params file it was
@@ -135,9 +137,7 @@ class BagWriter:
             "custom_data": {k: str(v) for k, v in custom_data.items()},
             "ros_distro": "jazzy",
         }}
-        tmp = self.path / "metadata.yaml.partial"
-        tmp.write_text(yaml.safe_dump(meta, sort_keys=False))
-        tmp.replace(self.path / "metadata.yaml")
+        write_text_atomic(self.path / "metadata.yaml", yaml.safe_dump(meta, sort_keys=False))
         self.closed = True
 
 

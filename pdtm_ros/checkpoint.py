@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
+
+from .files import write_text_atomic
 
 FORMAT = 1
 # the keys that make two configs the same PsD test for the PDTC (its section but where it writes)
@@ -34,10 +35,7 @@ def fingerprint_of(shared: dict, pdtc: dict) -> str:
 
 def write(path: Path, fingerprint: str, **state) -> None:
     """Replace ``path`` with this checkpoint (atomic rename; a reader never sees half a file)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps({"format": FORMAT, "test": fingerprint, **state}))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps({"format": FORMAT, "test": fingerprint, **state}))
 
 
 def read(path: Path, fingerprint: str | None = None) -> dict:

@@ -6,12 +6,12 @@ never leaves a file that looks complete.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from .config import LabConfig
+from .files import write_atomic, write_text_atomic
 from .core.psd_test import PsDTest, RunHistory
 
 
@@ -55,12 +55,6 @@ def summarise(test: PsDTest, hist: RunHistory, ac: str, wall_time: float, cfg: L
     return res
 
 
-def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    write(tmp)
-    os.replace(tmp, path)
-
-
 def write_outputs(out_dir: Path, result: dict, hist: RunHistory | None = None) -> None:
     """Write history.npz (if given) then result.json, each atomically; result.json last."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -68,5 +62,5 @@ def write_outputs(out_dir: Path, result: dict, hist: RunHistory | None = None) -
         def save_npz(tmp: Path):
             with open(tmp, "wb") as fh:
                 np.savez_compressed(fh, **hist.arrays())
-        _atomic_write(out_dir / "history.npz", save_npz)
-    _atomic_write(out_dir / "result.json", lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
+        write_atomic(out_dir / "history.npz", save_npz)
+    write_text_atomic(out_dir / "result.json", json.dumps(result, indent=2) + "\n")

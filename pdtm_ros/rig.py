@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import ConfigError, LabConfig
+from .files import write_text_atomic
 
 NODE_ORDER = ("recorder", "building", "hydraulic_actuators", "actuator_controller", "pdtc")
 # --plant bridge: the lab device (a plain process) and the hardware_bridge node replace the emulated plant
@@ -214,7 +215,7 @@ class RigRun:
         p = self.procs["pdtc"]
         self.pdtc_lost = time.monotonic()
         self.cpu_done += p.cpu_seconds() or 0.0
-        _write_atomic(self.out / LOST_FILE, f"{p.popen.returncode}\n")
+        write_text_atomic(self.out / LOST_FILE, f"{p.popen.returncode}\n")
         return (f"node 'pdtc' died (exit code {p.popen.returncode}) at step {step}; last lines of {p.log_path}:\n"
                 f"{p.tail(6)}\nthe lab holds; continue the test with: pdtm rig --resume {self.out}")
 
@@ -364,7 +365,7 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     if not quiet:
         print(f"pdtm rig: ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}; operator commands: pdtm pause|resume|estop|reset|status "
               f"{out}", file=sys.stderr)
-    _write_atomic(out / LAUNCHER_FILE, f"{os.getpid()}\n")
+    write_text_atomic(out / LAUNCHER_FILE, f"{os.getpid()}\n")
     stop_signal: list[str] = []
     resume_asked: list[int] = []
 
@@ -512,13 +513,7 @@ def _write_domain(out: Path, domain: str) -> None:
     from .operator import DOMAIN_FILE
 
     out.mkdir(parents=True, exist_ok=True)
-    _write_atomic(out / DOMAIN_FILE, f"{domain}\n")
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text_atomic(out / DOMAIN_FILE, f"{domain}\n")
 
 
 def _launcher_of(out: Path) -> int | None:
