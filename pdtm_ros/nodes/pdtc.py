@@ -394,10 +394,11 @@ class PdtcNode(SafetyReporting, LabNode):
         """Publish a step message and keep its bytes until every reader has acknowledged it: a PDTC
         restarted after a crash sends again what the readers (the recorder) may not have had."""
         self.send(pub, msg, topic)  # (as a message: rclpy's serialize_message pads a JointTrajectory differently)
-        self.unacked.append((topic, serialize_message(msg)))
+        if self.checkpoint_path is not None:  # (no checkpoint, no restart: nothing to keep)
+            self.unacked.append((topic, serialize_message(msg)))
 
     def drop_acknowledged(self) -> None:
-        if all(pub.wait_for_all_acked(timeout=NO_WAIT) for pub in (self.pub_state, self.pub_cmd)):
+        if self.unacked and all(pub.wait_for_all_acked(timeout=NO_WAIT) for pub in (self.pub_state, self.pub_cmd)):
             self.unacked.clear()
         del self.unacked[:-KEPT]
 
