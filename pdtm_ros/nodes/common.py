@@ -30,6 +30,8 @@ import rclpy.duration  # noqa: E402
 from builtin_interfaces.msg import Time  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # noqa: E402
 from rclpy._rclpy_pybind11 import RCLError  # noqa: E402
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy  # noqa: E402
+from rclpy.type_support import check_is_valid_msg_type  # noqa: E402
 from rclpy.experimental import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
@@ -77,6 +79,8 @@ T_INTERLOCK = "/pdtm/interlock"
 T_ESTOP = "/pdtm/estop"
 T_HEARTBEAT = "/pdtm/heartbeat"
 HEARTBEAT_PERIOD = 0.1  # s between a node's heartbeats (nodes/safety.py watches them)
+# one message per servo tick, each stamped with its tick's time (header.stamp, or /clock's own time)
+SERVO_TOPICS = (T_DAQ, T_TRUE_STATE, T_CURRENT, T_FORCE, T_POSITION, T_CLOCK)
 
 
 # The lab's signal paths, where a rehearsal can add latency, jitter or losses: PDTC -> AC, DAQ -> AC/PDTC,
@@ -94,7 +98,8 @@ def load_fault_plan(cfg: LabConfig, path: str, n_floors: int) -> FaultPlan:
 
 
 def rig_topics(cfg: LabConfig) -> dict[str, tuple[str, QoSProfile]]:
-    """Every topic a rig in this configuration carries: name -> (ROS type, QoS offered)."""
+    """Every topic a rig in this configuration carries: name -> (ROS type, QoS offered); the servo-rate
+    ones (SERVO_TOPICS) carry the servo QoS."""
     js = "sensor_msgs/msg/JointState"
     servo = servo_qos(cfg.shared["clock_mode"] == "sim")
     topics = {
@@ -127,6 +132,17 @@ def msg_class(msgtype: str):
 
 def floor_names(n: int) -> list[str]:
     return [f"floor_{i + 1}" for i in range(n)]
+
+
+def pdtc_reads_daq(cfg: LabConfig) -> bool:
+    """Whether the PDTC reads /daq/measurement: not in a sim-clock rig with the realistic AC, where it
+    integrates each step's end sample as the AC verified it (nodes/pdtc.py)."""
+    return not (cfg.shared["clock_mode"] == "sim" and cfg.shared["ac_mode"] == "realistic")
+
+
+def daq_readers(cfg: LabConfig) -> int:
+    """Readers of /daq/measurement in this rig: the AC (realistic), the PDTC (see pdtc_reads_daq), the recorder."""
+    return (cfg.shared["ac_mode"] == "realistic") + pdtc_reads_daq(cfg) + bool(cfg.shared["record"])
 
 
 def required_peers(cfg: LabConfig) -> set[str]:
@@ -375,6 +391,32 @@ class LabNode(Node):
         end = time.monotonic() + seconds
         while time.monotonic() < end and self.stop_reason is None:
             self.executor_.spin_once(timeout_sec=min(0.01, max(end - time.monotonic(), 0.0)))
+
+
+class PolledReader:
+    """A raw DDS reader that no executor wakes up: its messages wait in the reader's history until
+    :meth:`take_all`.  For a node that only stores what it reads (the recorder): an executor callback
+    costs two thread wake-ups per message (DDS receive thread, then the executor's), a batch taken every
+    few milliseconds one wake-up and ~3 µs per message.  Quacks like a subscription for
+    :meth:`LabNode.wait_for_peers` (``topic_name``); not in ``node.subscriptions``, so the executor never
+    sees it — :meth:`destroy` it explicitly."""
+
+    def __init__(self, node: Node, msg_type, topic: str, qos: QoSProfile):
+        check_is_valid_msg_type(msg_type)  # loads the type support
+        with node.handle:
+            self.handle = _rclpy.Subscription(node.handle, msg_type, topic, qos.get_c_qos_profile())
+        self.msg_type, self.topic_name = msg_type, topic
+
+    def take_all(self) -> list[tuple[bytes, dict]]:
+        """Every message waiting, oldest first: (CDR bytes, info with ``received_timestamp`` ns)."""
+        out = []
+        with self.handle:
+            while (got := self.handle.take_message(self.msg_type, True)) is not None:
+                out.append(got)
+        return out
+
+    def destroy(self) -> None:
+        self.handle.destroy_when_not_in_use()
 
 
 class PeerError(RuntimeError):

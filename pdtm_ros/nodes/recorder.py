@@ -1,10 +1,14 @@
 """`recorder` node: writes every rig topic to a rosbag2 directory with MCAP storage.
 
-CDR bytes are stored as received (raw subscriptions) with receive time
-stamps: the wall clock in real mode; in sim mode the newest /clock received,
-which is what ``use_sim_time`` gives a node, taken from the /clock messages
-the recorder records anyway (rclpy's time source would add a second /clock
-reader, one more delivery and callback per servo tick).  On
+CDR bytes are stored as received (raw subscriptions).  The servo-rate streams
+(one message per servo tick: DAQ, currents, forces, positions, true state,
+/clock) are read by :class:`PolledReader` s and taken in batches every
+POLL_PERIOD s instead of one executor callback each (the recorder is not in any
+loop: no need to wake it per message; this halves its CPU at the rig's rates).
+Time stamps of the bag: a servo message's own tick time in sim mode (its
+header stamp, /clock's time — what ``use_sim_time`` would read at its receipt in
+the lockstep), the DDS reception time in real mode; the other topics arrive by
+callback and get the newest sim time (sim) or the system clock (real).  On
 stop it closes the bag with, in its custom data, the test's status
 (completed / aborted and why), the count of messages recorded per topic and
 the count each publisher reported in its final /diagnostics; any difference
@@ -30,13 +34,15 @@ from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import String
 
 from ..bag import T_PARAMS_FILE, BagWriter, TopicInfo
-from .common import (LATCHED_QOS, T_CLOCK, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_PSD_STATE, T_STATUS,
-                     DurabilityPolicy, HistoryPolicy, LabNode, PeerError, QoSProfile, ReliabilityPolicy, Stopped,
-                     msg_class, rig_topics, run_node)
+from .common import (LATCHED_QOS, SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_PSD_STATE,
+                     T_STATUS, DurabilityPolicy, HistoryPolicy, LabNode, PeerError, PolledReader, QoSProfile,
+                     ReliabilityPolicy, Stopped, msg_class, rig_topics, run_node)
 
 
 RESENDABLE = (T_PSD_STATE, T_COMMAND)  # a restarted PDTC re-sends these (nodes/pdtc.py): kept once
 ON_DEMAND = (T_ESTOP,)  # recorded when published; no writer to wait for at the start
+POLL_PERIOD = 0.01  # s between batches taken from the servo-rate readers
+_STAMP = struct.Struct("<iI")  # CDR: encapsulation header, then builtin_interfaces/Time (header.stamp, /clock)
 
 
 class RecorderNode(LabNode):
@@ -53,8 +59,9 @@ class RecorderNode(LabNode):
             raise ConfigError(f"recorder.topics: {unknown} are not rig topics in this mode "
                               f"(known: {', '.join(sorted(available))})")
         self.bag = BagWriter(Path(p["output"]))
-        self.sim_now_ns = 0  # sim clock: the newest /clock (ns)
+        self.sim_now_ns = 0  # sim clock: the newest servo tick time recorded (ns)
         self.subs = []
+        self.polled: list[PolledReader] = []
         self.test_status = ("unknown", "no status from the pdtc")
         self.reported: dict[str, dict[str, int]] = {}
         self.resent: dict[str, int] = {}  # identical re-sends not recorded twice
@@ -66,24 +73,48 @@ class RecorderNode(LabNode):
             # a deep reader queue: the recorder must ride out a stall of its own without losing a message
             reader_qos = QoSProfile(history=qos.history, depth=max(qos.depth, 5000), reliability=qos.reliability,
                                     durability=qos.durability) if qos.history == HistoryPolicy.KEEP_LAST else qos
-            self.subs.append(self.create_subscription(msg_class(msgtype), topic, self._writer_for(topic),
-                                                      reader_qos, raw=True))
+            if topic in SERVO_TOPICS:
+                self.polled.append(PolledReader(self, msg_class(msgtype), topic, reader_qos))
+                self.subs.append(self.polled[-1])
+            else:
+                self.subs.append(self.create_subscription(msg_class(msgtype), topic, self._writer_for(topic),
+                                                          reader_qos, raw=True))
+        if self.polled:
+            self.create_timer(POLL_PERIOD, self.take_polled)
+
+    def take_polled(self) -> None:
+        """Record what waits in the servo-rate readers, in time order; sim: the newest tick time read
+        becomes the time stamp of the topics that arrive by callback."""
+        batch = []
+        for reader in self.polled:
+            topic = reader.topic_name
+            for data, info in reader.take_all():
+                if self.sim:
+                    sec, nanosec = _STAMP.unpack_from(data, 4)
+                    batch.append((sec * 1_000_000_000 + nanosec, topic, data))
+                else:
+                    batch.append((info["received_timestamp"], topic, data))
+        if not batch:
+            return
+        batch.sort(key=lambda item: item[0])
+        add = self.bag.add
+        for t, topic, data in batch:
+            add(topic, data, t)
+        if self.sim:
+            self.sim_now_ns = max(self.sim_now_ns, batch[-1][0])
 
     def receive_time_ns(self) -> int:
-        """Receive time stamp: the newest /clock (sim clock) or the system clock (real clock), ns."""
-        return self.sim_now_ns if self.sim else time.time_ns()
+        """Receive time stamp of a message that arrives by callback: the newest servo tick time recorded
+        (sim clock; the servo messages before it are recorded first) or the system clock (real clock), ns."""
+        if self.sim:
+            self.take_polled()
+            return self.sim_now_ns
+        return time.time_ns()
 
     def _writer_for(self, topic: str):
         add = self.bag.add
         now = self.receive_time_ns
-        if topic == T_CLOCK and self.sim:
-            stamp = struct.Struct("<iI")  # CDR: encapsulation header, builtin_interfaces/Time
-
-            def cb(data):
-                sec, nanosec = stamp.unpack_from(data, 4)
-                self.sim_now_ns = sec * 1_000_000_000 + nanosec
-                add(topic, data, self.sim_now_ns)
-        elif topic == T_STATUS:
+        if topic == T_STATUS:
             def cb(data):
                 add(topic, data, now())
                 st = deserialize_message(data, DiagnosticArray).status[0]
@@ -109,12 +140,9 @@ class RecorderNode(LabNode):
                     return
                 seen.add(data)
                 add(topic, data, now())
-        elif self.sim:
-            def cb(data):
-                add(topic, data, self.sim_now_ns)
         else:
             def cb(data):
-                add(topic, data, time.time_ns())
+                add(topic, data, now())
         return cb
 
     def _store_params_files(self) -> None:
@@ -142,6 +170,7 @@ class RecorderNode(LabNode):
         last, idle_since = -1, time.monotonic()
         while time.monotonic() < end:
             self.executor_.spin_once(timeout_sec=0.05)
+            self.take_polled()
             total = sum(i.count for i in self.bag.topics.values())
             if total != last:
                 last, idle_since = total, time.monotonic()
@@ -154,7 +183,10 @@ class RecorderNode(LabNode):
         except Exception as exc:  # noqa: BLE001 - the bag must be closed whatever a late callback did
             self.get_logger().error(f"while taking the last messages: {type(exc).__name__}: {exc}")
         for sub in self.subs:  # acknowledge nothing more than what is in the bag
-            self.destroy_subscription(sub)
+            if isinstance(sub, PolledReader):
+                sub.destroy()
+            else:
+                self.destroy_subscription(sub)
         self._close()
         super().shutdown()
 
