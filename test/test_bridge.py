@@ -286,7 +286,7 @@ def test_bridge_keeps_the_lab_side_of_the_contract(tmp_path, ros_env):
                                   stderr=subprocess.STDOUT)
         log.close()
         try:
-            graph = _graph(ros_env, {"hardware_bridge": "lab"})
+            graph = _graph(ros_env, {"hardware_bridge": "lab"}, "sim")
             deadline = time.monotonic() + 60  # and the link's handshake is done: it waits for the controllers
             while "2 floors" not in (tmp_path / "hardware_bridge.log").read_text() and time.monotonic() < deadline:
                 assert bridge.poll() is None, (tmp_path / "hardware_bridge.log").read_text()

@@ -48,9 +48,17 @@ def doc_table(marker: str) -> list[dict[str, str]]:
     return [dict(zip(head, r)) for r in rows]
 
 
-def roles(cell: str) -> set[str]:
-    """'sub, pub?' -> {'sub', 'pub?'}; '–' -> {}."""
-    return {r.strip() for r in cell.split(",") if r.strip() not in ("–", "-", "")}
+def roles(cell: str, clock: str) -> set[str]:
+    """'sub, pub?' -> {'sub', 'pub?'}; '–' -> {}; 'sub (real clock)' -> {'sub'} with the real clock only."""
+    out = set()
+    for r in (r.strip() for r in cell.split(",")):
+        m = re.fullmatch(r"(\S+) \((sim|real) clock\)", r)
+        if m:
+            if m.group(2) == clock:
+                out.add(m.group(1))
+        elif r not in ("–", "-", ""):
+            out.add(r)
+    return out
 
 
 def topic_rows() -> dict[str, dict[str, str]]:
@@ -172,7 +180,8 @@ ex = SingleThreadedExecutor()
 for n in (pdtc, ac, lab):
     ex.add_node(n)
 deadline = time.monotonic() + 30
-while daq.get_subscription_count() < 2 or ac.pub.get_subscription_count() < 1:
+readers = 1 + (pdtc.sub is not None)  # (a sim-clock PDTC takes its samples from the AC's verdict)
+while daq.get_subscription_count() < readers or ac.pub.get_subscription_count() < 1:
     ex.spin_once(timeout_sec=0.05)
     assert time.monotonic() < deadline, "the controllers never matched the lab's DAQ writer"
 daq.publish(joint_state(floor_names(2), TickClock(1024.0).stamp(0), position=[0.0, 0.0], effort=[0.0, 0.0]))
@@ -209,7 +218,7 @@ def test_controllers_run_on_the_contract_alone(tmp_path, ros_env):
 
 # --------------------------------------------------------------------------- topics, via the graph API
 
-def _graph(ros_env, columns: dict[str, str], timeout=60.0):
+def _graph(ros_env, columns: dict[str, str], clock: str, timeout=60.0):
     """{node: (publishers, subscribers, services, clients, {(topic, 'pub'|'sub'): (reliability, durability)})},
     publishers, subscribers and services as {name: (type, ...)}, clients as a set of names,
     once each node has the endpoints its column of the doc's table requires (a node creates them over its
@@ -244,7 +253,7 @@ def _graph(ros_env, columns: dict[str, str], timeout=60.0):
                         if info.node_name == n:
                             qos[(t, "sub")] = (info.qos_profile.reliability, info.qos_profile.durability)
                 snap[n] = (pubs, subs, srvs, clients, qos)
-            if snap == last and all(len(s[4]) == len(s[0]) + len(s[1]) and _has_required(s, columns[n])
+            if snap == last and all(len(s[4]) == len(s[0]) + len(s[1]) and _has_required(s, columns[n], clock)
                                     for n, s in snap.items()):
                 return snap
             last = snap
@@ -253,13 +262,13 @@ def _graph(ros_env, columns: dict[str, str], timeout=60.0):
         ctx.try_shutdown()
 
 
-def _required(column: str, kind: str) -> set[str]:
-    return {t for t, r in topic_rows().items() if kind in roles(r[column])}
+def _required(column: str, kind: str, clock: str) -> set[str]:
+    return {t for t, r in topic_rows().items() if kind in roles(r[column], clock)}
 
 
-def _has_required(entry, column: str) -> bool:
+def _has_required(entry, column: str, clock: str) -> bool:
     pubs, subs = entry[0], entry[1]
-    return _required(column, "pub") <= set(pubs) and _required(column, "sub") <= set(subs)
+    return _required(column, "pub", clock) <= set(pubs) and _required(column, "sub", clock) <= set(subs)
 
 
 def _start_nodes(names, params, env, tmp_path):
@@ -296,8 +305,8 @@ def check_node_against_table(node: str, column: str, graph_entry, clock: str, op
     rows, profiles = topic_rows(), qos_profiles()
     pubs, subs, _srvs, _clients, qos = graph_entry
     for kind, have in (("pub", pubs), ("sub", subs)):
-        want = _required(column, kind)
-        maybe = {t for t, r in rows.items() if f"{kind}?" in roles(r[column])} if optional_ok else set()
+        want = _required(column, kind, clock)
+        maybe = {t for t, r in rows.items() if f"{kind}?" in roles(r[column], clock)} if optional_ok else set()
         got = set(have) - ROS_OWN
         assert want <= got <= want | maybe, (f"{node} {kind}: the graph has {sorted(got)}, docs/hardware.md "
                                              f"lists {sorted(want)}" + (f" (+ optional {sorted(maybe)})" if maybe else ""))
@@ -311,7 +320,7 @@ def check_node_against_table(node: str, column: str, graph_entry, clock: str, op
 def test_controllers_topics_are_the_table(tmp_path, ros_env, clock):
     procs = _start_nodes(CONTROLLERS, _params(tmp_path, clock), ros_env, tmp_path)
     try:
-        graph = _graph(ros_env, {n: n for n in CONTROLLERS})
+        graph = _graph(ros_env, {n: n for n in CONTROLLERS}, clock)
         for n, p in procs.items():
             assert p.poll() is None, f"{n} exited ({p.returncode}):\n{(tmp_path / f'{n}.log').read_text()}"
     finally:

@@ -245,13 +245,15 @@ def test_two_host_sim_rig_equals_single_host(tmp_path, ros_env, two_hosts, refer
     assert {(s, d) for s, d, _ in sniffer.udp} <= {ADDR, ADDR[::-1]}, sniffer.udp.keys()
     allowed = {("ethertype", "0806")} | {("ip proto", 1, 3, *pair) for pair in (ADDR, ADDR[::-1])}
     assert set(sniffer.other) <= allowed, sniffer.other
-    # the PDTC read every DAQ sample over UDP: at least that many bytes went from the lab to the PDTC
-    # participant's user-data port (RTPS: 7400 + 250 domain + 11 + 2 id; the PDTC is participant 0 of
-    # its host), not counting discovery traffic (which goes to the even, metatraffic ports)
+    # the PDTC read every verdict of the AC over UDP (sim clock: each step's end sample, the PDTC reads no
+    # DAQ): at least that many bytes went from the lab to the PDTC participant's user-data port (RTPS:
+    # 7400 + 250 domain + 11 + 2 id; the PDTC is participant 0 of its host), not counting discovery
+    # traffic (which goes to the even, metatraffic ports)
     pdtc_data_port = 7400 + 250 * int(ros_env["ROS_DOMAIN_ID"]) + 11
-    daq = next(raw for _t, _ts, raw in read_messages(out / "bag", ["/daq/measurement"]))
-    assert sniffer.udp_bytes[(*ADDR[::-1], pdtc_data_port)] >= counts["/daq/measurement"] * len(daq)
-    assert sniffer.udp[(*ADDR[::-1], pdtc_data_port)] >= counts["/daq/measurement"] / 2  # a few per datagram at most
+    verdicts = [raw for _t, _ts, raw in read_messages(out / "bag", ["/pdtm/interlock"])]
+    assert len(verdicts) >= 2 * steps  # (a verdict per step end, a note per accepted command)
+    assert sniffer.udp_bytes[(*ADDR[::-1], pdtc_data_port)] >= sum(map(len, verdicts))
+    assert sniffer.udp[(*ADDR[::-1], pdtc_data_port)] >= len(verdicts) / 2  # a few per datagram at most
     # ... and its states to the lab's user-data ports (the recorder's among them)
     lab_data_ports = {pdtc_data_port + 2 * i for i in range(32)}
     state = next(raw for _t, _ts, raw in read_messages(out / "bag", ["/pdtc/state"]))

@@ -542,7 +542,8 @@ _INJECT = textwrap.dedent("""
         time.sleep(0.05)
     time.sleep(1.0)  # under way: the stamp-0 sample is then behind every node's last one
     end = time.monotonic() + 30
-    while (daq.get_subscription_count() < 3 or cmd.get_subscription_count() < 2) and time.monotonic() < end:
+    # the DAQ's readers: the AC and the recorder (a sim-clock PDTC reads the AC's verdicts, not the DAQ)
+    while (daq.get_subscription_count() < 2 or cmd.get_subscription_count() < 2) and time.monotonic() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
     far = Time(sec=10_000)  # a stamp no sample of the test reaches: only the content makes these bad
     def js(names, pos, eff, stamp=far):
@@ -580,19 +581,19 @@ def _bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, ros_e
     try:
         with _rig(tmp_path, ros_env, "bad-data", OPERATOR_RUN) as (proc, out):
             stdout, stderr = inj.communicate(timeout=90)
-            assert inj.returncode == 0 and "injected 3 2" in stdout, stdout + stderr
+            assert inj.returncode == 0 and "injected 2 2" in stdout, stdout + stderr
             result = _completed(proc, out)
     finally:
         if inj.poll() is None:
             inj.kill()
             inj.communicate()
     ac, pdtc = result["node_reports"]["actuator_controller"], result["node_reports"]["pdtc"]
-    for report in (ac, pdtc):
-        assert report["rejected /daq/measurement nan_inf"] == "2"
-        assert report["rejected /daq/measurement length"] == "1"
-        assert report["rejected /daq/measurement unknown_joint"] == "1"
-        assert report["rejected /daq/measurement missing_joint"] == "1"
-        assert report["rejected /daq/measurement stamp_backwards"] == "1"
+    assert ac["rejected /daq/measurement nan_inf"] == "2"
+    assert ac["rejected /daq/measurement length"] == "1"
+    assert ac["rejected /daq/measurement unknown_joint"] == "1"
+    assert ac["rejected /daq/measurement missing_joint"] == "1"
+    assert ac["rejected /daq/measurement stamp_backwards"] == "1"
+    assert not any(k.startswith("rejected /daq/measurement") for k in pdtc), pdtc  # it reads no DAQ in sim
     assert ac["rejected /pdtc/command nan_inf"] == "1" and ac["rejected /pdtc/command length"] == "1"
     assert ac["trips"] == "0"
     # none of it reached a valve current or the integrator: the run is the reference's

@@ -145,9 +145,9 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         while len(self._accepted) > ACCEPTED_KEPT:
             self._accepted.pop(next(iter(self._accepted)))
         self.lock.command_ns = ns
-        self.publish_interlock()  # a restarted PDTC learns from it that this command arrived
         if self.sim:
-            self.drain()
+            self.drain()  # first the lockstep's next current, then the news (a DiagnosticArray: ~0.4 ms)
+        self.publish_interlock()  # a restarted PDTC learns from it that this command arrived
 
     def is_resent(self, msg: JointTrajectory) -> bool:
         """A command with the stamp and the positions of one accepted before (checked before the gate,

@@ -24,8 +24,8 @@ from .. import assembly
 from ..core.building import SpecimenDynamics
 from ..core.faults import SensorFaults
 from .common import (LATCHED_QOS, STEP_QOS, T_CLOCK, T_COMMAND, T_DAQ, T_FORCE,
-                     T_POSITION, T_READY, T_TRUE_STATE, LabNode, RealTimeLoop, as_array, required_peers,
-                     run_node)
+                     T_POSITION, T_READY, T_TRUE_STATE, LabNode, RealTimeLoop, as_array, daq_readers,
+                     required_peers, run_node)
 from .wire import ClockWire, JointStateWire
 
 
@@ -83,7 +83,7 @@ class BuildingNode(LabNode):
         """Wait until every reader and peer is there, then sample tick 0 (and start the clock)."""
         peers = required_peers(self.cfg)
         rec = int(self.recording)
-        pubs = [(self.pub_daq, 1 + (0 if self.ideal else 1) + rec), (self.pub_true, rec)]
+        pubs = [(self.pub_daq, daq_readers(self.cfg)), (self.pub_true, rec)]
         if self.pub_pos is not None:
             pubs.append((self.pub_pos, 1 + rec))
         self.wait_for_peers(pubs, [(self.sub, 1)], timeout=self.peer_timeout)

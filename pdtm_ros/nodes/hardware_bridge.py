@@ -36,7 +36,7 @@ from ..config import ConfigError
 from ..link import (CLOCKS, REPORT_FIELDS, FrameError, LinkError, MsgType, connect, encode, expect_values,
                     percentiles)
 from .common import (LATCHED_QOS, T_CLOCK, T_CURRENT, T_DAQ, T_READY, T_TRUE_STATE, LabNode, PeerError,
-                     Stopped, floor_names, required_peers, run_node)
+                     Stopped, daq_readers, floor_names, required_peers, run_node)
 from .wire import ClockWire, JointStateWire
 
 
@@ -85,7 +85,7 @@ class HardwareBridgeNode(LabNode):
     def start(self) -> None:
         self.open_link()
         rec = int(self.recording)
-        self.wait_for_peers([(self.pub_daq, 2 + rec), (self.pub_true, rec)], [(self.sub, 1)],
+        self.wait_for_peers([(self.pub_daq, daq_readers(self.cfg)), (self.pub_true, rec)], [(self.sub, 1)],
                             timeout=self.peer_timeout)
         peers = required_peers(self.cfg) - {"hydraulic_actuators"}
         self.wait_until(lambda: peers <= self.ready_seen, self.peer_timeout,

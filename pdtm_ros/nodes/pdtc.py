@@ -32,6 +32,14 @@ twice, and in sim clock the test ends exactly as an uninterrupted one (the AC do
 PDTC there: the lockstep waits at the step boundary with no lab time passing).  Real clock: the AC's
 command watchdog has tripped it into its hold by then; the PDTC holds until ``pdtm reset``.  Needs the
 realistic AC (the ideal-AC rig has no AC to keep the missed sample).
+
+Where the end-of-step sample comes from: the DAQ stream (``/daq/measurement``, one sample per servo
+tick, of which the PDTC uses one per step) with the ideal AC and with the real clock.  In a sim-clock
+rig with the realistic AC the PDTC does not read that stream: the AC verifies the very sample that
+ends the step before the PDTC may integrate it, and its verdict on ``/pdtm/interlock`` carries that
+sample bit for bit (``checked_x``/``checked_f``: floats as shortest round-trip text), so the PDTC takes
+it from there, as a PsD computer takes its feedback from the controller in OpenFresco-style labs.
+That spares the rig one delivery and one callback per servo tick (159 of 160 were thrown away).
 """
 from __future__ import annotations
 
@@ -53,7 +61,7 @@ from ..history import STATE_FIELDS, state_layout, state_size
 from .boundary import JointStateGate, stamp_ns
 from .common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_PAUSED, STATUS_RUNNING, STEP_QOS,
                      T_COMMAND, T_DAQ, T_ESTOP, T_INTERLOCK, T_PARAMETERS, T_PSD_STATE, T_STATUS, LabNode,
-                     run_node, stamp_seconds)
+                     pdtc_reads_daq, run_node, stamp_seconds)
 from .wire import JointStateWire
 from .safety import (S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, SafetyReporting, trigger_service,
                      watchdog_timer)
@@ -86,8 +94,11 @@ class PdtcNode(SafetyReporting, LabNode):
         self.pub_state = self.create_publisher(Float64MultiArray, T_PSD_STATE, STEP_QOS)
         self.pub_status = self.create_publisher(DiagnosticArray, T_STATUS, LATCHED_QOS)
         self.pub_params = self.create_publisher(String, T_PARAMETERS, LATCHED_QOS)
-        # the DAQ at the servo rate, as CDR bytes (nodes/wire.py); one sample per step is used
-        self.sub = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos, raw=True)
+        # the DAQ at the servo rate, as CDR bytes (nodes/wire.py); one sample per step is used (sim clock
+        # with the AC: none, the AC's verdict carries the step's end sample; see the module doc)
+        self.reads_daq = pdtc_reads_daq(cfg)
+        self.sub = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos, raw=True) \
+            if self.reads_daq else None
         self.daq_wire = JointStateWire(self.names, ("position", "effort"))
         self.inject_faults_on(T_COMMAND)
         trigger_service(self, S_PAUSE, self.on_pause)
@@ -105,6 +116,7 @@ class PdtcNode(SafetyReporting, LabNode):
         self.d_cmd = np.zeros(self.n)
         self.started = False
         self.t_wall0 = None
+        self.t_wall_end = None
         self.recent: deque = deque(maxlen=RECENT)  # accepted DAQ samples (stamp ns, x, f, stamp)
         self.read_ns: int | None = 0  # the step's end sample is the first with a stamp >= this (None: not known)
         self.pending = None  # that sample, once in
@@ -190,7 +202,8 @@ class PdtcNode(SafetyReporting, LabNode):
     def start(self) -> None:
         rec = int(self.recording)
         self.pub_params.publish(String(data=self.cfg.to_params_yaml()))
-        self.wait_for_peers([(self.pub_cmd, 1 + rec), (self.pub_state, rec)], [(self.sub, 1)], self.peer_timeout)
+        self.wait_for_peers([(self.pub_cmd, 1 + rec), (self.pub_state, rec)],
+                            [(self.sub, 1)] if self.sub is not None else [], self.peer_timeout)
         if self.resumed is not None:
             self.publish_status(STATUS_RUNNING, f"restarted at step {self.step}/{self.steps}: waiting for the AC's "
                                                 "interlock state")
@@ -217,6 +230,8 @@ class PdtcNode(SafetyReporting, LabNode):
     def on_interlock(self, msg: DiagnosticArray) -> None:
         lock = InterlockState.from_msg(msg)
         if lock is not None:
+            if self.lock is None and not self.reads_daq and self.resumed is None:
+                self.heartbeats.arm()  # (armed at the first DAQ sample when the PDTC reads the DAQ)
             self.lock = lock
             self._lock_heard = time.monotonic()
             self.advance()
@@ -249,7 +264,8 @@ class PdtcNode(SafetyReporting, LabNode):
             if lock.armed and self.read_ns is None and not self.started:
                 self.read_ns = lock.resume_ns  # start from the sample the AC resumes at
                 self.find_pending()
-        if self.interlocked and self.pending is None and self.issued and self.end_verified(lock) and lock.checked_x:
+        if self.interlocked and self.pending is None and (self.issued or not self.started) \
+                and self.end_verified(lock) and lock.checked_x:
             self.take_verified_sample(lock)
         s = self.pending
         if s is not None and (self.issued or not self.started):
@@ -269,8 +285,9 @@ class PdtcNode(SafetyReporting, LabNode):
         return self.read_ns is not None and lock.checked_trips == self.cmd_trips and lock.checked_ns >= self.read_ns
 
     def take_verified_sample(self, lock: InterlockState) -> None:
-        """The step's end sample as the AC verified it (on /pdtm/interlock), when the DAQ's own copy is not
-        here: a restarted PDTC missed it, or the DAQ stream lost it.  Sim clock: the same sample."""
+        """The step's end sample (or the first) as the AC verified it (on /pdtm/interlock): always in a
+        sim-clock rig (the PDTC does not read the DAQ there), else when the DAQ's own copy is not here (a
+        restarted PDTC missed it, or the DAQ stream lost it).  Sim clock: the same sample, bit for bit."""
         self.pending = (lock.checked_ns, np.asarray(lock.checked_x), np.asarray(lock.checked_f),
                         self.ticks.time_of_ns(lock.checked_ns))
         self.samples_from_ac += 1
@@ -306,6 +323,7 @@ class PdtcNode(SafetyReporting, LabNode):
         self.read_ns = None  # nothing to read until the next command is out
         self.publish_state(state, x_m, f_m, stamp_seconds(stamp))
         if self.step >= self.steps:
+            self.t_wall_end = time.monotonic()  # (the test's wall time ends here, not after the shut-down)
             self.publish_status(STATUS_DONE, f"{self.steps} steps completed")
             self.stop("test done")
             return
@@ -468,7 +486,7 @@ class PdtcNode(SafetyReporting, LabNode):
             rep["longest heartbeat gap s"] = self.heartbeats.longest
         rep.update(self.rejects.figures())
         if self.t_wall0 is not None:
-            rep["wall time s"] = time.monotonic() - self.t_wall0
+            rep["wall time s"] = (self.t_wall_end or time.monotonic()) - self.t_wall0
         return rep
 
 
