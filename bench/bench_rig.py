@@ -6,7 +6,10 @@
 2. sim clock, realistic AC: servo ticks per second through the whole rig, rig wall time / reference
    wall time for the same test, CPU share of each node;
 3. real clock at 1024 Hz and 2048 Hz: late ticks of the AC and of the plant, the AC's closure latency
-   (DAQ sample -> current out) p50/p99 and loop period, CPU share of each node.
+   (DAQ sample -> current out) p50/p99 and loop period, CPU share of each node; with the emulated plant
+   nodes (building + hydraulic_actuators, a DDS round trip between them every tick) and with
+   ``--plant bridge`` (the plant in one ROS-free lab device process behind the hardware link, as a real
+   lab's would be).
 """
 from __future__ import annotations
 
@@ -56,11 +59,19 @@ def config_at(rate: float, tmp: Path) -> Path:
     return path
 
 
-def rig(cfg: Path, out: Path, clock: str, duration: float) -> dict:
-    proc = pdtm("rig", cfg, "--clock", clock, "--duration", duration, "--out", out, "--quiet")
+def rig(cfg: Path, out: Path, clock: str, duration: float, plant: str = "ros") -> dict:
+    proc = pdtm("rig", cfg, "--clock", clock, "--duration", duration, "--out", out, "--quiet", "--plant", plant)
     if proc.returncode:
         raise SystemExit(f"rig failed:\n{proc.stdout}\n{proc.stderr}")
     return json.loads((out / "result.json").read_text())
+
+
+def plant_late_fraction(result: dict, plant: str) -> float:
+    """Late ticks of the plant: the building node's loop, or the lab device's (reported by the bridge)."""
+    if plant == "ros":
+        return float(result["node_reports"]["building"]["late fraction"])
+    rep = result["node_reports"]["hardware_bridge"]
+    return int(rep["device late ticks"]) / max(int(rep["device servo ticks"]), 1)
 
 
 def cpu_line(result: dict) -> str:
@@ -97,12 +108,12 @@ def main() -> None:
     print(f"   dropped messages: {sim['dropped_messages']}; CPU share: {cpu_line(sim)}")
 
     print(f"\n3. real clock, realistic AC, {args.real_duration:g} s of El Centro")
-    print("   rate    AC late   plant late  closure p50  closure p99  AC period mean/p99   CPU share")
-    for rate in (1024.0, 2048.0):
-        res = rig(config_at(rate, tmp), tmp / f"real-{int(rate)}", "real", args.real_duration)
+    print("   plant   rate    AC late   plant late  closure p50  closure p99  AC period mean/p99   CPU share")
+    for plant, rate in (("ros", 1024.0), ("ros", 2048.0), ("bridge", 1024.0), ("bridge", 2048.0)):
+        res = rig(config_at(rate, tmp), tmp / f"real-{plant}-{int(rate)}", "real", args.real_duration, plant)
         ac = res["node_reports"]["actuator_controller"]
-        plant = res["node_reports"]["building"]
-        print(f"   {rate:5.0f}  {100 * float(ac['late fraction']):6.2f} %   {100 * float(plant['late fraction']):6.2f} %"
+        plant_late = plant_late_fraction(res, plant)
+        print(f"   {plant:6s} {rate:5.0f}  {100 * float(ac['late fraction']):6.2f} %   {100 * plant_late:6.2f} %"
               f"   {1e3 * float(ac['closure latency p50 s']):7.3f} ms  {1e3 * float(ac['closure latency p99 s']):7.2f} ms"
               f"   {1e3 * float(ac['loop period mean s']):.3f}/{1e3 * float(ac['loop period p99 s']):.2f} ms"
               f"   {cpu_line(res)}")

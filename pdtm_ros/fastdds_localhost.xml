@@ -3,7 +3,11 @@
      Discovery announcements go to 127.0.0.1 only (rmw_fastrtps adds that peer); this profile
      (1) widens the range of participant ports probed on it from Fast DDS's default 4 to 32,
          so that a rig of 6+ processes (5 nodes, the launcher, tools) discovers every pair, and
-     (2) binds UDP to the loopback interface only, so no DDS datagram ever leaves the machine.
+     (2) binds UDP to the loopback interface only, so no DDS datagram ever leaves the machine,
+     (3) has reliable writers send a heartbeat every 50 ms (Fast DDS's default: 3 s), so that their
+         readers acknowledge within 50 ms: a writer's wait for every reader's acknowledgement (a node's
+         shut-down, the PDTC's list of step messages kept for a restart) takes that long, not up to 3 s,
+         and a sample lost in a reader's full queue is repaired that soon (as in pdtm_ros/multihost.py).
      Shared memory carries the data between processes as usual. -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
@@ -31,5 +35,13 @@
         <useBuiltinTransports>false</useBuiltinTransports>
       </rtps>
     </participant>
+    <data_writer profile_name="pdtm_localhost_writer" is_default_profile="true">
+      <times>
+        <heartbeatPeriod>
+          <sec>0</sec>
+          <nanosec>50000000</nanosec>
+        </heartbeatPeriod>
+      </times>
+    </data_writer>
   </profiles>
 </dds>

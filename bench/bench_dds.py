@@ -1,0 +1,169 @@
+"""Benchmark of the DDS floor under the rig: prints figures (not a test).
+
+    .venv/bin/python bench/bench_dds.py [--round-trips N]
+
+A sim-clock rig's lockstep makes one round trip between two processes per servo tick (building ->
+hydraulic_actuators -> building), so the rate of round trips between two rclpy processes bounds its
+ticks per second before any work is done.  Measured as the rig's servo messages travel: a JointState of two floors as CDR bytes,
+reliable KEEP_ALL over Fast DDS shared memory, raw subscriptions under rclpy's EventsExecutor, each
+process answering what it receives at once; then again with a third process reading both topics (the
+recorder's place: its readers cost the writers) taking its messages as an executor callback each and as
+a batch every 10 ms (nodes/common.PolledReader).  CPU per round trip and context switches per round trip
+of each thread kind (python = the executor thread; dds.shm = Fast DDS's shared-memory receiver; dds.ev =
+its event thread) of the first process.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def context_switches() -> Counter:
+    """Voluntary context switches of this process's threads, by thread kind (digits dropped from the names)."""
+    out: Counter = Counter()
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            status = Path(f"/proc/self/task/{tid}/status").read_text()
+            name = re.sub(r"\d+", "#", Path(f"/proc/self/task/{tid}/comm").read_text().strip())
+        except OSError:
+            continue
+        out[name] += int(re.search(r"^voluntary_ctxt_switches:\s+(\d+)", status, re.M).group(1))
+    return out
+
+
+def peer(role: str, round_trips: int) -> None:
+    """One side of the ping-pong ('a' starts it and prints the figures) or the third reader ('c' / 'cpoll')."""
+    from pdtm_ros.nodes.dds import keep_dds_local
+
+    keep_dds_local()
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    from pdtm_ros.nodes.common import PolledReader
+    from pdtm_ros.nodes.wire import JointStateWire
+
+    rclpy.init()
+    node = rclpy.create_node(f"bench_dds_{role}")
+    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+    executor = EventsExecutor()
+    if role in ("c", "cpoll"):
+        got = [0]
+        if role == "c":
+            for topic in ("/bench/ping", "/bench/pong"):
+                node.create_subscription(JointState, topic, lambda _d: got.__setitem__(0, got[0] + 1), qos, raw=True)
+        readers = [PolledReader(node, JointState, t, qos) for t in ("/bench/ping", "/bench/pong")] \
+            if role == "cpoll" else []
+        executor.add_node(node)
+        print("READY", flush=True)
+        t0 = c0 = None
+        while got[0] < 2 * round_trips - 1 and (t0 is None or time.monotonic() - t0 < 60):
+            if readers:
+                time.sleep(0.01)
+                got[0] += sum(len(r.take_all()) for r in readers)
+            else:
+                executor.spin_once(timeout_sec=0.05)
+            if t0 is None and got[0]:
+                t0, c0 = time.monotonic(), time.process_time()
+        print("END " + json.dumps({"cpu_per_message_us": 1e6 * (time.process_time() - c0) / max(got[0], 1)}),
+              flush=True)
+        return
+    out_topic, in_topic = ("/bench/ping", "/bench/pong") if role == "a" else ("/bench/pong", "/bench/ping")
+    pub = node.create_publisher(JointState, out_topic, qos)
+    data = JointStateWire(["floor_1", "floor_2"], ("position", "effort")).encode(0, position=(0.0, 0.0), effort=(0.0, 0.0))
+    count = [0]
+
+    def answer(raw):
+        count[0] += 1
+        pub.publish(raw)
+
+    node.create_subscription(JointState, in_topic, answer, qos, raw=True)
+    node.create_timer(0.1, lambda: None)  # as in a rig node (heartbeat)
+    executor.add_node(node)
+    want = int(sys.argv[sys.argv.index("--readers") + 1]) if "--readers" in sys.argv else 1
+    while pub.get_subscription_count() < want or node.count_publishers(in_topic) < 1:
+        executor.spin_once(timeout_sec=0.01)
+    time.sleep(0.5)
+    cs0, t0, c0 = context_switches(), time.monotonic(), time.process_time()
+    if role == "a":
+        pub.publish(data)
+    while count[0] < round_trips and time.monotonic() - t0 < 120:
+        executor.spin_once(timeout_sec=0.05)
+    wall, cpu, cs = time.monotonic() - t0, time.process_time() - c0, context_switches()
+    if role == "a":
+        n = max(count[0], 1)
+        print("END " + json.dumps({"round_trips_per_s": n / wall, "cpu_per_round_trip_us": 1e6 * cpu / n,
+                                   "switches_per_round_trip": {k: (cs[k] - cs0[k]) / n for k in cs
+                                                               if cs[k] > cs0[k]}}), flush=True)
+    else:
+        time.sleep(1.0)  # let 'a' take its last answer
+
+
+def run(round_trips: int, third: str | None) -> dict:
+    from pdtm_ros.rig import free_domain, release_domain, ros_environment
+
+    env = ros_environment()
+    domain = int(env["ROS_DOMAIN_ID"]) if "ROS_DOMAIN_ID" in os.environ else free_domain()
+    env["ROS_DOMAIN_ID"] = str(domain)
+    me = [sys.executable, __file__, "--peer"]
+    procs, readers = [], "2" if third else "1"
+    try:
+        if third:
+            c = subprocess.Popen([*me, third, "--round-trips", str(round_trips)], env=env, stdout=subprocess.PIPE,
+                                 text=True)
+            procs.append(c)
+            assert c.stdout.readline().startswith("READY")
+        procs.append(subprocess.Popen([*me, "b", "--round-trips", str(round_trips), "--readers", readers], env=env,
+                                      stdout=subprocess.DEVNULL))
+        a = subprocess.Popen([*me, "a", "--round-trips", str(round_trips), "--readers", readers], env=env,
+                             stdout=subprocess.PIPE, text=True)
+        procs.append(a)
+        out = json.loads(next(ln for ln in a.stdout if ln.startswith("END "))[4:])
+        if third:
+            out["third_reader"] = json.loads(next(ln for ln in procs[0].stdout if ln.startswith("END "))[4:])
+        return out
+    finally:
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        if "ROS_DOMAIN_ID" not in os.environ:
+            release_domain(domain)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--round-trips", type=int, default=20000)
+    ap.add_argument("--peer", choices=("a", "b", "c", "cpoll"), help=argparse.SUPPRESS)
+    ap.add_argument("--readers", type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.peer:
+        peer(args.peer, args.round_trips)
+        return
+    print(f"pdtm_ros DDS floor ({time.strftime('%Y-%m-%d %H:%M')}), {args.round_trips} round trips each; a sim "
+          "rig makes one per servo tick on its critical path (building -> hydraulic_actuators -> building)")
+    for third, what in ((None, "two processes"), ("c", "+ a third reader, a callback per message"),
+                        ("cpoll", "+ a third reader taking batches every 10 ms")):
+        r = run(args.round_trips, third)
+        switches = ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["switches_per_round_trip"].items()) if v >= 0.01)
+        line = (f"  {what:45s}: {r['round_trips_per_s']:6.0f} round trips/s, CPU {r['cpu_per_round_trip_us']:.0f} "
+                f"µs per round trip; context switches per round trip: {switches}")
+        if third:
+            line += f"; third reader {r['third_reader']['cpu_per_message_us']:.0f} µs CPU per message"
+        print(line)
+
+
+if __name__ == "__main__":
+    main()
