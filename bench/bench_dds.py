@@ -41,7 +41,7 @@ def context_switches() -> Counter:
     return out
 
 
-def peer(role: str, round_trips: int) -> None:
+def peer(role: str, round_trips: int, readers_wanted: int = 1) -> None:
     """One side of the ping-pong ('a' starts it and prints the figures) or the third reader ('c' / 'cpoll')."""
     from pdtm_ros.nodes.dds import keep_dds_local
 
@@ -91,8 +91,7 @@ def peer(role: str, round_trips: int) -> None:
     node.create_subscription(JointState, in_topic, answer, qos, raw=True)
     node.create_timer(0.1, lambda: None)  # as in a rig node (heartbeat)
     executor.add_node(node)
-    want = int(sys.argv[sys.argv.index("--readers") + 1]) if "--readers" in sys.argv else 1
-    while pub.get_subscription_count() < want or node.count_publishers(in_topic) < 1:
+    while pub.get_subscription_count() < readers_wanted or node.count_publishers(in_topic) < 1:
         executor.spin_once(timeout_sec=0.01)
     time.sleep(0.5)
     cs0, t0, c0 = context_switches(), time.monotonic(), time.process_time()
@@ -111,11 +110,9 @@ def peer(role: str, round_trips: int) -> None:
 
 
 def run(round_trips: int, third: str | None) -> dict:
-    from pdtm_ros.rig import free_domain, release_domain, ros_environment
+    from pdtm_ros.rig import release_domain, ros_environment
 
-    env = ros_environment()
-    domain = int(env["ROS_DOMAIN_ID"]) if "ROS_DOMAIN_ID" in os.environ else free_domain()
-    env["ROS_DOMAIN_ID"] = str(domain)
+    env = ros_environment()  # (localhost DDS, a domain of its own unless ROS_DOMAIN_ID is set)
     me = [sys.executable, __file__, "--peer"]
     procs, readers = [], "2" if third else "1"
     try:
@@ -139,8 +136,7 @@ def run(round_trips: int, third: str | None) -> dict:
                 p.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 p.kill()
-        if "ROS_DOMAIN_ID" not in os.environ:
-            release_domain(domain)
+        release_domain(int(env["ROS_DOMAIN_ID"]))  # (nothing to give back for a domain the user chose)
 
 
 def main() -> None:
@@ -150,7 +146,7 @@ def main() -> None:
     ap.add_argument("--readers", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.peer:
-        peer(args.peer, args.round_trips)
+        peer(args.peer, args.round_trips, args.readers or 1)
         return
     print(f"pdtm_ros DDS floor ({time.strftime('%Y-%m-%d %H:%M')}), {args.round_trips} round trips each; a sim "
           "rig makes one per servo tick on its critical path (building -> hydraulic_actuators -> building)")

@@ -354,8 +354,8 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
         cfg.sections["pdtc"]["checkpoint"] = str((out / CHECKPOINT_FILE).resolve())
     device_socket = bridge_setup(cfg, link) if plant == "bridge" else None
     # Sim clock: the lockstep runs on the tick stamps of the messages, and the recorder stamps the bag with
-    # the /clock it records (see nodes/recorder.py); no node needs rclpy's own /clock reader, which would
-    # cost one more delivery and callback per servo tick.
+    # them (see nodes/recorder.py); no node needs rclpy's own /clock reader, which would cost one more
+    # delivery and callback per servo tick.
     run = RigRun(cfg, out, ac, clock, env, plant=plant, device_socket=device_socket)
     if hosts:
         from .multihost import plan_hosts

@@ -357,7 +357,8 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         rep = super().figures()
         g = self.guard
         rep.update({"interlock": "tripped" if g.trip is not None else "armed", "trips": g.trips,
-                    "commands ignored": self.ignored_commands, "duplicate commands": self.duplicate_commands, "longest DAQ gap s": self.daq_gap,
+                    "commands ignored": self.ignored_commands, "duplicate commands": self.duplicate_commands,
+                    "longest DAQ gap s": self.daq_gap,
                     "longest heartbeat gap s": self.heartbeats.longest})
         if g.trip is not None:
             rep.update({"trip cause": g.trip.cause, "trip tick": g.trip.tick, "trip detail": g.trip.detail})

@@ -4,7 +4,8 @@ CDR bytes are stored as received (raw subscriptions).  The servo-rate streams
 (one message per servo tick: DAQ, currents, forces, positions, true state,
 /clock) are read by :class:`PolledReader` s and taken in batches every
 POLL_PERIOD s instead of one executor callback each (the recorder is not in any
-loop: no need to wake it per message; this halves its CPU at the rig's rates).
+loop: no need to wake it per message; in the sim rig this took its CPU from a
+quarter of a core to a sixth).
 Time stamps of the bag: a servo message's own tick time in sim mode (its
 header stamp, /clock's time — what ``use_sim_time`` would read at its receipt in
 the lockstep), the DDS reception time in real mode; the other topics arrive by
@@ -24,7 +25,6 @@ messages its predecessor had not seen acknowledged; a byte-identical copy of a /
 from __future__ import annotations
 
 import json
-import struct
 import sys
 import time
 from pathlib import Path
@@ -33,7 +33,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import String
 
-from ..bag import T_PARAMS_FILE, BagWriter, TopicInfo
+from ..bag import T_PARAMS_FILE, BagWriter, TopicInfo, stamp_ns
 from .common import (LATCHED_QOS, SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_PSD_STATE,
                      T_STATUS, DurabilityPolicy, HistoryPolicy, LabNode, PeerError, PolledReader, QoSProfile,
                      ReliabilityPolicy, Stopped, msg_class, rig_topics, run_node)
@@ -42,7 +42,6 @@ from .common import (LATCHED_QOS, SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTO
 RESENDABLE = (T_PSD_STATE, T_COMMAND)  # a restarted PDTC re-sends these (nodes/pdtc.py): kept once
 ON_DEMAND = (T_ESTOP,)  # recorded when published; no writer to wait for at the start
 POLL_PERIOD = 0.01  # s between batches taken from the servo-rate readers
-_STAMP = struct.Struct("<iI")  # CDR: encapsulation header, then builtin_interfaces/Time (header.stamp, /clock)
 
 
 class RecorderNode(LabNode):
@@ -89,11 +88,8 @@ class RecorderNode(LabNode):
         for reader in self.polled:
             topic = reader.topic_name
             for data, info in reader.take_all():
-                if self.sim:
-                    sec, nanosec = _STAMP.unpack_from(data, 4)
-                    batch.append((sec * 1_000_000_000 + nanosec, topic, data))
-                else:
-                    batch.append((info["received_timestamp"], topic, data))
+                # sim: the tick's time, header.stamp (or /clock's time: the same place in the CDR bytes)
+                batch.append((stamp_ns(data) if self.sim else info["received_timestamp"], topic, data))
         if not batch:
             return
         batch.sort(key=lambda item: item[0])
