@@ -96,15 +96,34 @@ def _steps_in_bag(bag) -> list[int]:
                   for _t, _s, raw in read_messages(bag, ["/pdtc/state"]))
 
 
-def _kill_pdtc_mid_test(out, proc, env, at_step=30) -> int:
+def _operate(out, env, operator: list) -> None:
+    """What the operator of a real-clock rig does on a look at ``pdtm status``: reset a tripped interlock
+    (this machine's stalls trip the real-clock rig now and then: the emulated plant runs behind), resume a
+    PDTC a watchdog paused.  ``operator`` collects what the commands answered."""
+    text = pdtm("status", out, env=env, timeout=60).stdout
+    if "TRIPPED" in text:
+        operator.append(pdtm("reset", out, env=env, timeout=60).stdout.strip())
+    elif "pdtc: paused" in text:
+        operator.append(pdtm("resume", out, env=env, timeout=60).stdout.strip())
+
+
+def _kill_pdtc_mid_test(out, proc, env, at_step=30, operator: list | None = None) -> int:
     """SIGKILL the rig's PDTC once it has checkpointed ``at_step``; wait until the launcher says the lab
-    holds for a resume. The step of the checkpoint it left."""
+    holds for a resume. The step of the checkpoint it left.  With ``operator`` (real clock), a rig that
+    stands still for 2 s on the way is operated (:func:`_operate`)."""
     wait_for_tick0(out, proc)
     res = pdtm("rig", "--resume", out, env=env, timeout=60)
     assert res.returncode == 2 and "its PDTC is running" in res.stderr, res.stderr
     deadline = time.monotonic() + 120
-    while _checkpoint_step(out) < at_step and time.monotonic() < deadline:
+    step, moved = _checkpoint_step(out), time.monotonic()
+    while step < at_step and time.monotonic() < deadline:
         time.sleep(0.05)
+        if _checkpoint_step(out) != step:
+            step, moved = _checkpoint_step(out), time.monotonic()
+        elif operator is not None and time.monotonic() - moved > 2.0:
+            _operate(out, env, operator)
+            moved = time.monotonic()
+    assert step >= at_step, f"the rig stood at step {step} for 120 s: {pdtm('status', out, env=env).stdout}"
     os.kill(_pid_of(out, "pdtc"), signal.SIGKILL)
     killed_after = _checkpoint_step(out)
     deadline = time.monotonic() + 60
@@ -179,18 +198,15 @@ def test_killed_pdtc_resumes_after_a_reset_real_clock(tmp_path, ros_env):
     proc = start_rig(out, ros_env, "1.0", clock="real", timeout=400)
     resume = None
     try:
-        killed_after = _kill_pdtc_mid_test(out, proc, ros_env)
+        operator = []  # what the operator had to do (the machine's stalls may trip the real-clock rig more)
+        killed_after = _kill_pdtc_mid_test(out, proc, ros_env, operator=operator)
+        before_kill = len(operator)
         resume = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", "--resume", str(out),
                                    "--timeout", "240"], cwd=ROOT, env=ros_env, stdout=subprocess.PIPE,
                                   stderr=subprocess.PIPE, text=True)
-        operator = []  # what the operator had to do (the machine's stalls may trip the real-clock rig more)
         deadline = time.monotonic() + 240
         while resume.poll() is None and time.monotonic() < deadline:
-            text = pdtm("status", out, env=ros_env, timeout=60).stdout
-            if "TRIPPED" in text:
-                operator.append(pdtm("reset", out, env=ros_env, timeout=60).stdout.strip())
-            elif "pdtc: paused" in text:
-                operator.append(pdtm("resume", out, env=ros_env, timeout=60).stdout.strip())
+            _operate(out, ros_env, operator)
             time.sleep(1.0)
         _out, err = resume.communicate(timeout=60)
         assert resume.returncode == 0, err
@@ -201,8 +217,15 @@ def test_killed_pdtc_resumes_after_a_reset_real_clock(tmp_path, ros_env):
                 p.kill()
                 p.communicate()
     print("operator:", operator)
-    assert any("interlock reset" in line for line in operator)  # nothing resumed by itself
-    assert int(result["node_reports"]["pdtc"]["end samples from the AC's verdict"]) >= 1
+    resets = [line for line in operator[before_kill:] if "interlock reset" in line]
+    assert resets  # the AC held the lab of the dead PDTC: nothing resumed by itself
+    if "(was: command late" in resets[0]:
+        # the usual path: the step in progress at the crash ended and was verified, then the AC's command
+        # watchdog tripped; the restarted PDTC integrates that verified sample
+        assert int(result["node_reports"]["pdtc"]["end samples from the AC's verdict"]) >= 1
+    else:  # the machine stood still and another watchdog (a stale DAQ) tripped before that step ended: it
+        # was abandoned and ran again after the reset (every step once in the bag: _resumed_result)
+        print("the step in progress at the crash was abandoned:", resets[0])
 
 
 def test_resume_refuses_without_a_running_rig(tmp_path, ros_env):

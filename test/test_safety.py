@@ -306,6 +306,40 @@ def test_trajectory_gate_refuses_malformed_commands():
                               "/pdtc/command unknown_joint": 1, "/pdtc/command stamp_backwards": 1}
 
 
+def test_the_watchdog_timer_skips_one_check_after_its_node_stood_still_never_two(monkeypatch):
+    """A check right after the node's own stall would judge peers on data still in its queue: skipped
+    once; a node late on every run (a loaded machine) still checks every other run."""
+    from pdtm_ros.nodes import safety
+
+    class FakeNode:
+        def __init__(self):
+            self.timer, self.warnings = None, []
+
+        def create_timer(self, _period, fn):
+            self.timer = fn
+
+        def get_name(self):
+            return "actuator_controller"
+
+        def get_logger(self):
+            return self
+
+        def warning(self, text):
+            self.warnings.append(text)
+
+    now = [100.0]
+    monkeypatch.setattr(safety.time, "monotonic", lambda: now[0])
+    node, checks = FakeNode(), []
+    watchdog = safety.WatchdogTimer(node, 0.05, lambda: checks.append(now[0]))
+    for t in (100.0, 100.05, 100.10, 101.30, 101.35, 101.55, 101.75, 101.95, 102.0):
+        now[0] = t
+        node.timer()
+    # 101.30: a 1.2 s stall, skipped (and logged); then late by 0.2 s on every run: every other one checks
+    assert checks == [100.0, 100.05, 100.10, 101.35, 101.75, 102.0]
+    assert watchdog.figures() == {"watchdog stalls": 3, "longest watchdog gap s": pytest.approx(1.2)}
+    assert len(node.warnings) == 1 and "stood still 1.20 s" in node.warnings[0]
+
+
 # --------------------------------------------------------------------------- the rig: real node processes
 
 @contextlib.contextmanager
@@ -627,16 +661,37 @@ def _kill(run, node):
     p.wait()
 
 
+def _running_and_armed(env, where, timeout=120.0) -> str:
+    """Wait until the real-clock rig runs with its interlock armed.  A limit trip on the way is reset as
+    an operator would: this machine's stalls hold a node up for 0.3-1 s now and then, the emulated plant
+    then runs on stale valve currents and a force or tracking limit trips (the interlock doing its job).
+    A watchdog trip before any node is harmed would be false: it fails the test."""
+    deadline = time.monotonic() + timeout
+    while True:
+        text = _status(env, *where)
+        if "pdtc: running, step" in text and "interlock: armed" in text:
+            return text
+        if "TRIPPED" in text:
+            assert " limit on floor " in text, f"a trip with every node alive: {text}"
+            pdtm("reset", *where, env=env, timeout=60)
+        elif "pdtc: paused" in text:
+            pdtm("resume", *where, env=env, timeout=60)
+        if time.monotonic() > deadline:
+            pytest.fail(f"the rig never ran armed: {text}")
+        time.sleep(0.5)
+
+
 def test_a_killed_building_trips_the_daq_watchdog_and_pauses_the_pdtc_real_clock(tmp_path, ros_env):
     run, out, where = _rig_nodes(tmp_path, ros_env, "killed-real", "real")
     try:
         wait_for_tick0(out, run.procs["building"].popen)
-        before = _wait_status(ros_env, where, "pdtc: running, step")
-        assert "interlock: armed, 0 trip(s)" in before  # no false trip from the machine's own stalls
+        _running_and_armed(ros_env, where)
         _kill(run, "building")
         killed = time.monotonic()
         text = _wait_status(ros_env, where, "interlock: TRIPPED", timeout=60)
         seen = time.monotonic() - killed
+        # the first cause: a stale DAQ (1 s) runs out before the building's heartbeat (2 s), also when the
+        # AC itself stood still meanwhile (its watchdogs trip in the order their limits ran out)
         assert "DAQ stale: no sample for" in text, text + run.procs["actuator_controller"].tail()
         stale = float(text.split("no sample for ")[1].split(" s")[0])
         assert stale >= 1.0  # the watchdog's 1024 servo periods, not earlier

@@ -37,8 +37,7 @@ from .boundary import JointStateGate, TrajectoryGate, stamp_ns
 from .common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, STEP_QOS, T_COMMAND,
                      T_CURRENT, T_DAQ, T_ESTOP, T_INTERLOCK, T_STATUS, LabNode, RealTimeLoop, run_node)
 from .wire import JointStateWire
-from .safety import (S_RESET, HeartbeatMonitor, InterlockState, SafetyReporting, trigger_service,
-                     watchdog_timer)
+from .safety import S_RESET, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer, trigger_service
 
 WATCH_PERIOD = 0.05  # s between watchdog checks
 ACCEPTED_KEPT = 1024  # accepted commands remembered, to know a re-sent one (pdtc.KEPT of them are re-sent at most)
@@ -85,7 +84,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.heartbeats = HeartbeatMonitor(self, p["watchdog.peers"], self.cfg.shared["heartbeat_timeout"],
                                            unwatched=("pdtc",) if self.sim else ())
         trigger_service(self, S_RESET, self.on_reset)
-        watchdog_timer(self, WATCH_PERIOD, self.watch)
+        self.watchdog = WatchdogTimer(self, WATCH_PERIOD, self.watch)
         self.lock = InterlockState()
         self._reported_trips = 0
         self.commands: deque = deque()  # (start tick or time, d_prev, d_next)
@@ -291,23 +290,35 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.send(self.pub_interlock, self.lock.to_msg(self.now_stamp()), T_INTERLOCK)
 
     def watch(self) -> None:
-        """Watchdogs (every WATCH_PERIOD s): silent peers; real clock, a stale DAQ and a late command."""
+        """Watchdogs (every WATCH_PERIOD s): silent peers; real clock, a stale DAQ and a late command.
+        Several overdue at one check (the AC itself was held up meanwhile): they trip in the order their
+        limits ran out, so the trip names the first cause (a dead building: its DAQ, 1 s, before its
+        heartbeat, 2 s)."""
+        overdue = []  # (s past its limit, what to do)
         silent = self.heartbeats.silent()
         if silent:
-            self.trip("watchdog", self.heartbeats.describe(silent))
+            past = max(age for _p, age in silent) - self.heartbeats.timeout
+            overdue.append((past, lambda: self.trip("watchdog", self.heartbeats.describe(silent))))
+        if not self.sim and self.latest_t is not None and self.guard.feedback:
+            age = time.monotonic() - self.latest_t
+            if age > self.daq_timeout:
+                overdue.append((age - self.daq_timeout, lambda: self.lose_feedback(age)))
+        for _past, act in sorted(overdue, key=lambda o: -o[0]):
+            act()
         if self.sim or self.latest_t is None:
             return
-        age = time.monotonic() - self.latest_t
-        if age > self.daq_timeout and self.guard.feedback:
-            self.guard.lose_feedback(f"DAQ stale: no sample for {age:.3f} s (limit watchdog.daq_periods = "
-                                     f"{self.daq_periods} servo periods, {self.daq_timeout:.3f} s)", self.tick_now())
-            self.check_trip()
         if self.guard.trip is None and self.active is not None and not self.commands \
                 and self.pdtc_status == STATUS_RUNNING:
             late = self.latest[0] * 1e-9 - (self.active[0] + self.schedule.ticks * self.ticks.h)
             if late > self.command_timeout:
                 self.trip("watchdog", f"command late: no command for the next step {late:.3f} s after the last "
                                       f"step ended (limit watchdog.command_timeout = {self.command_timeout:g} s)")
+
+    def lose_feedback(self, age: float) -> None:
+        """The DAQ is stale (real clock): trip, and ramp the valve currents to zero (core ServoGuard)."""
+        self.guard.lose_feedback(f"DAQ stale: no sample for {age:.3f} s (limit watchdog.daq_periods = "
+                                 f"{self.daq_periods} servo periods, {self.daq_timeout:.3f} s)", self.tick_now())
+        self.check_trip()
 
     def reset_blockers(self) -> list[str]:
         out = []
@@ -359,7 +370,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         rep.update({"interlock": "tripped" if g.trip is not None else "armed", "trips": g.trips,
                     "commands ignored": self.ignored_commands, "duplicate commands": self.duplicate_commands,
                     "longest DAQ gap s": self.daq_gap,
-                    "longest heartbeat gap s": self.heartbeats.longest})
+                    "longest heartbeat gap s": self.heartbeats.longest, **self.watchdog.figures()})
         if g.trip is not None:
             rep.update({"trip cause": g.trip.cause, "trip tick": g.trip.tick, "trip detail": g.trip.detail})
         rep.update(self.rejects.figures())

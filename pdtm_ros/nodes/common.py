@@ -79,6 +79,7 @@ T_INTERLOCK = "/pdtm/interlock"
 T_ESTOP = "/pdtm/estop"
 T_HEARTBEAT = "/pdtm/heartbeat"
 HEARTBEAT_PERIOD = 0.1  # s between a node's heartbeats (nodes/safety.py watches them)
+SLOW_PUBLISH = 0.25  # s: a publish call that took longer is logged (LabNode.send)
 # one message per servo tick, each stamped with its tick's time (header.stamp, or /clock's own time)
 SERVO_TOPICS = (T_DAQ, T_TRUE_STATE, T_CURRENT, T_FORCE, T_POSITION, T_CLOCK)
 
@@ -215,10 +216,11 @@ class LabNode(Node):
         self.servo_qos = servo_qos(self.sim)
         self.published: dict[str, int] = {}
         self.blocked_publishes = 0  # sim clock: publishes that waited for a slow reader (see send)
+        self.longest_publish = (0.0, "")  # (s, topic) of the longest publish call (not back-pressure retries)
         self._diag_pub = self.create_publisher(DiagnosticArray, T_DIAGNOSTICS, STEP_QOS)
         self._ready_pub = self.create_publisher(String, T_READY, LATCHED_QOS)
         beat, beat_pub = String(data=name), self.create_publisher(String, T_HEARTBEAT, STEP_QOS)
-        self._beat = lambda: beat_pub.publish(beat)
+        self._beat = lambda: self._timed_publish(beat_pub, beat, T_HEARTBEAT)
         self.create_timer(HEARTBEAT_PERIOD, self._beat)  # the watchdogs' sign of life
         self.stop_reason: str | None = None
         self.failed = False
@@ -313,10 +315,21 @@ class LabNode(Node):
                 heapq.heappush(self._delayed, (time.monotonic() + delay, next(self._seq), pub, msg, topic))
                 return
         try:
-            pub.publish(msg)
+            self._timed_publish(pub, msg, topic)
         except RCLError:
             self._publish_when_readers_catch_up(pub, msg, topic)
         self.published[topic] = self.published.get(topic, 0) + 1
+
+    def _timed_publish(self, pub, msg, topic: str) -> None:
+        """``pub.publish(msg)``, keeping the longest a call took (DDS held the node up); one longer than
+        SLOW_PUBLISH s goes on the log."""
+        t = time.monotonic()
+        pub.publish(msg)
+        took = time.monotonic() - t
+        if took > self.longest_publish[0]:
+            self.longest_publish = (took, topic)
+            if took > SLOW_PUBLISH:
+                self.get_logger().warning(f"publishing on {topic} took {took:.2f} s (DDS held {self.get_name()} up)")
 
     def release_delayed(self) -> float:
         """Publish the messages a latency / jitter fault held back whose time has come; s to the next one."""
@@ -357,6 +370,7 @@ class LabNode(Node):
         figures = {f"published {k}": v for k, v in self.published.items()}
         if self.blocked_publishes:
             figures["publishes blocked by a slow reader (100 ms each)"] = self.blocked_publishes
+        figures["longest publish s"], figures["longest publish topic"] = self.longest_publish
         for topic, n in self.fault_drops.items():
             figures[f"fault-dropped {topic}"] = n
         return figures

@@ -63,8 +63,8 @@ from .common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_PAUSED, ST
                      T_COMMAND, T_DAQ, T_ESTOP, T_INTERLOCK, T_PARAMETERS, T_PSD_STATE, T_STATUS, LabNode,
                      pdtc_reads_daq, run_node, stamp_seconds)
 from .wire import JointStateWire
-from .safety import (S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, SafetyReporting, trigger_service,
-                     watchdog_timer)
+from .safety import (S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer,
+                     trigger_service)
 
 RECENT = 1024  # DAQ samples kept (the start after a trip before the first step may need a past one)
 BACKLOG_QUIET = 0.5  # s without an interlock message: a resumed PDTC holds the AC's present one
@@ -103,11 +103,11 @@ class PdtcNode(SafetyReporting, LabNode):
         self.inject_faults_on(T_COMMAND)
         trigger_service(self, S_PAUSE, self.on_pause)
         trigger_service(self, S_RESUME, self.on_resume)
-        self.heartbeats = None
+        self.heartbeats = self.watchdog = None
         if self.interlocked:
             self.create_subscription(DiagnosticArray, T_INTERLOCK, self.on_interlock, LATCHED_QOS)
             self.heartbeats = HeartbeatMonitor(self, ["actuator_controller"], cfg.shared["heartbeat_timeout"])
-            watchdog_timer(self, 0.1, self.watch)
+            self.watchdog = WatchdogTimer(self, 0.1, self.watch)
         else:  # no AC, no interlock: an e-stop pauses the PDTC itself
             self.create_subscription(String, T_ESTOP, self.on_estop, STEP_QOS)
         self.layout = state_layout(self.n)
@@ -484,6 +484,7 @@ class PdtcNode(SafetyReporting, LabNode):
                     "end samples from the AC's verdict": self.samples_from_ac})
         if self.heartbeats is not None:
             rep["longest heartbeat gap s"] = self.heartbeats.longest
+            rep.update(self.watchdog.figures())
         rep.update(self.rejects.figures())
         if self.t_wall0 is not None:
             rep["wall time s"] = (self.t_wall_end or time.monotonic()) - self.t_wall0

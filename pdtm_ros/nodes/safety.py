@@ -119,20 +119,41 @@ class HeartbeatMonitor:
         return ", ".join(f"no heartbeat from {p} for {age:.2f} s (limit {self.timeout:g} s)" for p, age in silent)
 
 
-def watchdog_timer(node, period: float, check: Callable[[], None]):
-    """A timer that runs ``check`` every ``period`` s, skipping once after the node itself was held up
-    (more than three periods since the last run), so that what arrived meanwhile is handled first and
-    the node's own stall never reads as a silent peer."""
-    last = [None]
+class WatchdogTimer:
+    """Runs ``check`` every ``period`` s.  After the node itself was held up (more than three periods
+    since the last run) one run is skipped, so that what arrived meanwhile is handled first and the
+    node's own stall never reads as a silent peer; never two in a row, so that a node that is late all
+    the time (a loaded machine) still checks every other run.  The node's stalls are counted and one
+    longer than ``STALL_NOTE`` s goes on its log: a trip soon after one was judged on late data."""
 
-    def run():
+    STALL_NOTE = 0.5  # s
+
+    def __init__(self, node, period: float, check: Callable[[], None]):
+        self.node, self.period, self.check = node, float(period), check
+        self.last: float | None = None
+        self.skipped = False
+        self.stalls = 0  # runs more than three periods after the one before
+        self.longest = 0.0  # the longest time between two runs, s
+        node.create_timer(self.period, self._run)
+
+    def _run(self) -> None:
         now = time.monotonic()
-        late = last[0] is not None and now - last[0] > 3 * period
-        last[0] = now
-        if not late:
-            check()
+        gap = 0.0 if self.last is None else now - self.last
+        self.last = now
+        self.longest = max(self.longest, gap)
+        if gap > 3 * self.period and not self.skipped:
+            self.stalls += 1
+            self.skipped = True
+            if gap > self.STALL_NOTE:
+                self.node.get_logger().warning(
+                    f"{self.node.get_name()} stood still {gap:.2f} s (its watchdogs check every {self.period:g} s; "
+                    "a busy or stalled machine): they judge once what arrived meanwhile is handled")
+            return
+        self.skipped = False
+        self.check()
 
-    return node.create_timer(period, run)
+    def figures(self) -> dict:
+        return {"watchdog stalls": self.stalls, "longest watchdog gap s": self.longest}
 
 
 def trigger_service(node, name: str, handler: Callable[[], tuple[bool, str]]):
