@@ -37,6 +37,8 @@ from .config import ConfigError, LabConfig, load_config
 from .link import (CLOCKS, REPORT_FIELDS, FrameError, Link, LinkError, MsgType, accept, expect_values,
                    listener)
 
+STOP_LINGER = 0.5  # s of quiet from the bridge after which a UDP device that has sent its REPORT exits
+
 
 class DevicePlant:
     """Actuators + specimen + instruments of the lab, advanced tick by tick (SI units), with the fault
@@ -152,8 +154,18 @@ class Device:
                      f"this device runs {self.rate:g} Hz, {self.clock} clock, {self.n} floors")
 
     def stop(self) -> int:
+        """STOP: send the REPORT.  Over UDP it may be lost (or dropped on purpose, ``drop_every``): the
+        bridge sends STOP again until it has the REPORT, so the device answers each further STOP with it
+        and leaves once the bridge has been quiet for ``STOP_LINGER`` s."""
         self.link.send(MsgType.REPORT, values=self.report())
+        report = self.link.last_sent
         self.log("lab_device: STOP: " + ", ".join(f"{k} {v:g}" for k, v in zip(REPORT_FIELDS, self.report())))
+        while not self.link.stream and not self.stopping:
+            frame = self.next_frame(STOP_LINGER)
+            if frame is None:
+                break
+            if frame.type == MsgType.STOP:
+                self.link.send_bytes(report)
         return 0
 
     # -- sim clock: one DAQ sample per CURRENT ---------------------------------------------------

@@ -232,6 +232,23 @@ def test_device_drops_a_malformed_datagram_and_goes_on(tmp_path):
         in log, log
 
 
+def test_a_udp_device_answers_a_repeated_stop_with_its_report(tmp_path):
+    """Over UDP the REPORT may be lost (a CI run lost it to drop_every): the bridge sends STOP again, and
+    the device, lingering after its STOP, answers that with the same REPORT, then exits once quiet."""
+    with _device(tmp_path, "udp") as (proc, port), socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        s.settimeout(60)
+        peer = ("127.0.0.1", port)
+        s.sendto(L.encode(L.MsgType.HELLO, values=(1024.0, 0, 0)), peer)
+        assert L.decode(s.recv(65536)).type == L.MsgType.WELCOME
+        s.sendto(L.encode(L.MsgType.STOP), peer)
+        first = s.recv(65536)  # taken as lost
+        s.sendto(L.encode(L.MsgType.STOP), peer)
+        again = s.recv(65536)
+        code = proc.wait(timeout=30)
+    assert code == 0 and again == first and L.decode(again).type == L.MsgType.REPORT
+
+
 @pytest.mark.parametrize("answer, needle", [
     (b"XXXX" + L.encode(L.MsgType.WELCOME, values=(1024.0, 0, 2, 1))[4:], "bad magic b'XXXX'"),
     (L.encode(L.MsgType.WELCOME, values=(1024.0, 0, 2)), "WELCOME frame (tick 0) with 3 values, expected 4"),

@@ -336,7 +336,7 @@ def test_the_watchdog_timer_skips_one_check_after_its_node_stood_still_never_two
         node.timer()
     # 101.30: a 1.2 s stall, skipped (and logged); then late by 0.2 s on every run: every other one checks
     assert checks == [100.0, 100.05, 100.10, 101.35, 101.75, 102.0]
-    assert watchdog.figures() == {"watchdog stalls": 3, "longest watchdog gap s": pytest.approx(1.2)}
+    assert watchdog.figures() == {"watchdog stalls": 4, "longest watchdog gap s": pytest.approx(1.2)}
     assert len(node.warnings) == 1 and "stood still 1.20 s" in node.warnings[0]
 
 

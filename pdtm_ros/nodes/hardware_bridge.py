@@ -276,7 +276,14 @@ class HardwareBridgeNode(LabNode):
                 stop = encode(MsgType.STOP)
                 if self.reader is not None and self.reader.is_alive():
                     self.link.send_bytes(stop)
-                    self._report_in.wait(2.0)
+                    if self.link.stream:
+                        self._report_in.wait(2.0)
+                    else:  # a UDP STOP or REPORT may be lost: STOP again every 0.2 s until the REPORT is in
+                        deadline = time.monotonic() + 2.0
+                        while not self._report_in.wait(0.2) and time.monotonic() < deadline:
+                            self.link.send_bytes(stop)
+                    if not self._report_in.is_set():
+                        self.get_logger().warning("no final report from the device within 2 s")
                 else:
                     self.take_report(self.request(stop, lambda f: f.type == MsgType.REPORT, 2.0, "REPORT",
                                                   resend_every=0.2, stoppable=False))

@@ -141,8 +141,9 @@ class WatchdogTimer:
         gap = 0.0 if self.last is None else now - self.last
         self.last = now
         self.longest = max(self.longest, gap)
-        if gap > 3 * self.period and not self.skipped:
-            self.stalls += 1
+        late = gap > 3 * self.period
+        self.stalls += int(late)
+        if late and not self.skipped:
             self.skipped = True
             if gap > self.STALL_NOTE:
                 self.node.get_logger().warning(
