@@ -690,16 +690,50 @@ def test_a_killed_building_trips_the_daq_watchdog_and_pauses_the_pdtc_real_clock
         killed = time.monotonic()
         text = _wait_status(ros_env, where, "interlock: TRIPPED", timeout=60)
         seen = time.monotonic() - killed
-        # the first cause: a stale DAQ (1 s) runs out before the building's heartbeat (2 s), also when the
-        # AC itself stood still meanwhile (its watchdogs trip in the order their limits ran out)
-        assert "DAQ stale: no sample for" in text, text + run.procs["actuator_controller"].tail()
-        stale = float(text.split("no sample for ")[1].split(" s")[0])
-        assert stale >= 1.0  # the watchdog's 1024 servo periods, not earlier
-        text = _wait_status(ros_env, where, "pdtc: paused")
-        assert "interlock tripped: DAQ stale" in text
+        ac = run.procs["actuator_controller"]
+        if " limit on floor " in text:
+            # the emulated plant ran away just before the kill (a stall of this machine, as above): that
+            # limit took the trip; the AC still notices the silent DAQ and ramps the valve currents down
+            deadline = time.monotonic() + 30
+            while "while tripped: the valve currents ramp to zero" not in ac.tail(40) and time.monotonic() < deadline:
+                time.sleep(0.5)
+            assert "while tripped: the valve currents ramp to zero" in ac.tail(40), text + ac.tail(40)
+            stale = float("nan")  # the DAQ watchdog did not take the trip
+        else:
+            # the first cause: a stale DAQ (1 s) runs out before the building's heartbeat (2 s), also when
+            # the AC itself stood still meanwhile (its watchdogs trip in the order their limits ran out)
+            assert "DAQ stale: no sample for" in text, text + ac.tail()
+            stale = float(text.split("no sample for ")[1].split(" s")[0])
+            assert stale >= 1.0  # the watchdog's 1024 servo periods, not earlier
+            text = _wait_status(ros_env, where, "pdtc: paused")
+            assert "interlock tripped: DAQ stale" in text
         res = pdtm("reset", *where, env=ros_env, timeout=60)
         assert res.returncode == 1 and "reset refused" in res.stderr and "DAQ stale: no sample for" in res.stderr
         print(f"building killed: interlock trip seen by pdtm status {seen:.1f} s later (DAQ silent {stale:.3f} s)")
+    finally:
+        run.stop_all()
+    assert project_processes(str(out)) == []
+
+
+def test_a_daq_lost_while_tripped_ramps_the_currents_down_and_says_so_real_clock(tmp_path, ros_env):
+    """An e-stop holds the lab; then the building dies: the trip keeps its first cause (the e-stop), and the
+    AC, noticing the silent DAQ, logs it and ramps the valve currents to zero; a reset is refused for it."""
+    run, out, where = _rig_nodes(tmp_path, ros_env, "estop-then-killed", "real")
+    try:
+        wait_for_tick0(out, run.procs["building"].popen)
+        _running_and_armed(ros_env, where)
+        res = pdtm("estop", *where, "--reason", "rehearsal", env=ros_env, timeout=60)
+        assert res.returncode == 0, res.stdout + res.stderr
+        _kill(run, "building")
+        ac = run.procs["actuator_controller"]
+        deadline = time.monotonic() + 30
+        while "while tripped: the valve currents ramp to zero" not in ac.tail(40) and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert "DAQ stale: no sample for" in ac.tail(40) and "while tripped" in ac.tail(40), ac.tail(40)
+        text = _status(ros_env, *where)
+        assert "e-stop: rehearsal" in text, text  # the first cause stays
+        res = pdtm("reset", *where, env=ros_env, timeout=60)
+        assert res.returncode == 1 and "DAQ stale: no sample for" in res.stderr, res.stdout + res.stderr
     finally:
         run.stop_all()
     assert project_processes(str(out)) == []

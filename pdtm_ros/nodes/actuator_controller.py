@@ -316,8 +316,10 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
 
     def lose_feedback(self, age: float) -> None:
         """The DAQ is stale (real clock): trip, and ramp the valve currents to zero (core ServoGuard)."""
-        self.guard.lose_feedback(f"DAQ stale: no sample for {age:.3f} s (limit watchdog.daq_periods = "
-                                 f"{self.daq_periods} servo periods, {self.daq_timeout:.3f} s)", self.tick_now())
+        detail = (f"DAQ stale: no sample for {age:.3f} s (limit watchdog.daq_periods = {self.daq_periods} servo "
+                  f"periods, {self.daq_timeout:.3f} s)")
+        if not self.guard.lose_feedback(detail, self.tick_now()):  # tripped already: the first cause stays
+            self.get_logger().error(f"{detail} while tripped: the valve currents ramp to zero")
         self.check_trip()
 
     def reset_blockers(self) -> list[str]:
