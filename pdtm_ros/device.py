@@ -157,9 +157,10 @@ class Device:
         """STOP: send the REPORT.  Over UDP it may be lost (or dropped on purpose, ``drop_every``): the
         bridge sends STOP again until it has the REPORT, so the device answers each further STOP with it
         and leaves once the bridge has been quiet for ``STOP_LINGER`` s."""
-        self.link.send(MsgType.REPORT, values=self.report())
+        values = self.report()
+        self.link.send(MsgType.REPORT, values=values)
         report = self.link.last_sent
-        self.log("lab_device: STOP: " + ", ".join(f"{k} {v:g}" for k, v in zip(REPORT_FIELDS, self.report())))
+        self.log("lab_device: STOP: " + ", ".join(f"{k} {v:g}" for k, v in zip(REPORT_FIELDS, values)))
         while not self.link.stream and not self.stopping:
             frame = self.next_frame(STOP_LINGER)
             if frame is None:

@@ -187,6 +187,23 @@ def wait_for_tick0(out, proc, timeout=150.0) -> None:
     pytest.fail("rig did not start its test in time")
 
 
+def operate(env, *where, only_limits=False, check=False) -> tuple[str, str | None]:
+    """What the operator of a real-clock rig does on one look at ``pdtm status``: reset a tripped interlock
+    (this machine's stalls hold a node up for 0.3-1 s now and then; the emulated plant then runs on stale
+    valve currents and a force or tracking limit trips), resume a PDTC a watchdog paused.  ``only_limits``:
+    a trip other than a limit's fails the test; ``check``: so does a `pdtm status` that fails (it does
+    while no PDTC is there).  (the status, what the command answered or None)"""
+    res = pdtm("status", *where, env=env, timeout=60)
+    assert not check or res.returncode == 0, res.stderr
+    text = res.stdout
+    if "TRIPPED" in text:
+        assert not only_limits or " limit on floor " in text, f"a trip with every node alive: {text}"
+        return text, pdtm("reset", *where, env=env, timeout=60).stdout.strip()
+    if "pdtc: paused" in text:
+        return text, pdtm("resume", *where, env=env, timeout=60).stdout.strip()
+    return text, None
+
+
 def project_processes(marker: str) -> list[str]:
     """Command lines of running processes that mention ``marker`` (e.g. a test's output dir)."""
     out = []

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import CONFIG, pdtm, project_processes, start_rig, wait_for_tick0
+from conftest import CONFIG, operate, pdtm, project_processes, start_rig, wait_for_tick0
 from pdtm_ros import checkpoint
 from pdtm_ros.bag import custom_data, deserialize, read_messages
 from pdtm_ros.config import load_config
@@ -97,14 +97,10 @@ def _steps_in_bag(bag) -> list[int]:
 
 
 def _operate(out, env, operator: list) -> None:
-    """What the operator of a real-clock rig does on a look at ``pdtm status``: reset a tripped interlock
-    (this machine's stalls trip the real-clock rig now and then: the emulated plant runs behind), resume a
-    PDTC a watchdog paused.  ``operator`` collects what the commands answered."""
-    text = pdtm("status", out, env=env, timeout=60).stdout
-    if "TRIPPED" in text:
-        operator.append(pdtm("reset", out, env=env, timeout=60).stdout.strip())
-    elif "pdtc: paused" in text:
-        operator.append(pdtm("resume", out, env=env, timeout=60).stdout.strip())
+    """One look of the operator (conftest.operate); ``operator`` collects what the commands answered."""
+    _text, answer = operate(env, out)
+    if answer is not None:
+        operator.append(answer)
 
 
 def _kill_pdtc_mid_test(out, proc, env, at_step=30, operator: list | None = None) -> int:

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, ROOT, batch_scenario, pdtm, project_processes, start_rig, wait_for_tick0
+from conftest import CONFIG, ROOT, batch_scenario, operate, pdtm, project_processes, start_rig, wait_for_tick0
 from pdtm_ros import assembly
 from pdtm_ros.bag import custom_data, deserialize, read_messages
 from pdtm_ros.config import ConfigError, load_config
@@ -662,20 +662,14 @@ def _kill(run, node):
 
 
 def _running_and_armed(env, where, timeout=120.0) -> str:
-    """Wait until the real-clock rig runs with its interlock armed.  A limit trip on the way is reset as
-    an operator would: this machine's stalls hold a node up for 0.3-1 s now and then, the emulated plant
-    then runs on stale valve currents and a force or tracking limit trips (the interlock doing its job).
-    A watchdog trip before any node is harmed would be false: it fails the test."""
+    """Wait until the real-clock rig runs with its interlock armed; a limit trip on the way is reset as an
+    operator would (conftest.operate: the interlock doing its job on a plant this machine's stalls let run
+    away).  A watchdog trip before any node is harmed would be false: it fails the test."""
     deadline = time.monotonic() + timeout
     while True:
-        text = _status(env, *where)
+        text, _answer = operate(env, *where, only_limits=True, check=True)
         if "pdtc: running, step" in text and "interlock: armed" in text:
             return text
-        if "TRIPPED" in text:
-            assert " limit on floor " in text, f"a trip with every node alive: {text}"
-            pdtm("reset", *where, env=env, timeout=60)
-        elif "pdtc: paused" in text:
-            pdtm("resume", *where, env=env, timeout=60)
         if time.monotonic() > deadline:
             pytest.fail(f"the rig never ran armed: {text}")
         time.sleep(0.5)

@@ -299,13 +299,14 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         if silent:
             past = max(age for _p, age in silent) - self.heartbeats.timeout
             overdue.append((past, lambda: self.trip("watchdog", self.heartbeats.describe(silent))))
-        if not self.sim and self.latest_t is not None and self.guard.feedback:
+        real = not self.sim and self.latest_t is not None  # (real clock, with a DAQ sample heard)
+        if real and self.guard.feedback:
             age = time.monotonic() - self.latest_t
             if age > self.daq_timeout:
                 overdue.append((age - self.daq_timeout, lambda: self.lose_feedback(age)))
         for _past, act in sorted(overdue, key=lambda o: -o[0]):
             act()
-        if self.sim or self.latest_t is None:
+        if not real:
             return
         if self.guard.trip is None and self.active is not None and not self.commands \
                 and self.pdtc_status == STATUS_RUNNING:
