@@ -24,7 +24,7 @@ setup(
     license="Apache-2.0",
     python_requires=">=3.10",
     entry_points={
-        "console_scripts": ["pdtm = pdtm_ros.cli:main", "lab_device = pdtm_ros.device:main"]
+        "console_scripts": ["pdtm = pdtm_ros.cli:main", "lab_device = pdtm_ros.hil.device:main"]
         + [f"{node} = pdtm_ros.nodes.{node}:main" for node in NODES],
     },
 )

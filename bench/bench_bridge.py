@@ -25,8 +25,8 @@ ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
 sys.path.insert(0, str(ROOT))
 
-from pdtm_ros import link as L  # noqa: E402
-from pdtm_ros.history import history_from_bag  # noqa: E402
+from pdtm_ros.hil import link as L  # noqa: E402
+from pdtm_ros.io.history import history_from_bag  # noqa: E402
 
 from bench_rig import pdtm  # noqa: E402  (the same `pdtm` runner as the rig benchmark; bench/ is on sys.path)
 
@@ -34,7 +34,7 @@ from bench_rig import pdtm  # noqa: E402  (the same `pdtm` runner as the rig ben
 def link_alone(kind: str, ticks: int) -> dict:
     """Lockstep through a device process with zero currents, as the bridge drives it but without ROS."""
     sock = L.listener(kind)
-    dev = subprocess.Popen([sys.executable, "-m", "pdtm_ros.device", "--params-file", str(CONFIG), "--link", kind,
+    dev = subprocess.Popen([sys.executable, "-m", "pdtm_ros.hil.device", "--params-file", str(CONFIG), "--link", kind,
                             "--listen-fd", str(sock.fileno())], pass_fds=(sock.fileno(),), cwd=ROOT,
                            stdout=subprocess.DEVNULL)
     port = sock.getsockname()[1]

@@ -110,7 +110,7 @@ def peer(role: str, round_trips: int, readers_wanted: int = 1) -> None:
 
 
 def run(round_trips: int, third: str | None) -> dict:
-    from pdtm_ros.rig import release_domain, ros_environment
+    from pdtm_ros.launch.rig import release_domain, ros_environment
 
     env = ros_environment()  # (localhost DDS, a domain of its own unless ROS_DOMAIN_ID is set)
     me = [sys.executable, __file__, "--peer"]

@@ -34,9 +34,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
 
-from pdtm_ros.bag import read_messages, stamp_ns  # noqa: E402
-from pdtm_ros.history import history_from_bag  # noqa: E402
-from pdtm_ros.multihost import create_host_pair, delete_hosts  # noqa: E402
+from pdtm_ros.io.bag import read_messages, stamp_ns  # noqa: E402
+from pdtm_ros.io.history import history_from_bag  # noqa: E402
+from pdtm_ros.launch.multihost import create_host_pair, delete_hosts  # noqa: E402
 
 KEYS = ("d", "v", "a", "d_cmd", "x_meas", "f_meas")
 

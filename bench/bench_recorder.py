@@ -15,7 +15,7 @@ node does, so the recorder's own accounting (metadata.yaml: recorded, published,
 prints.  The recorder's CPU share is its CPU time from the first message until it has taken the last
 one, divided by the streaming time (1.0 = one whole core).  The first rate, 1024 Hz, is the rig's full
 rate (the sim-clock rig runs ~1200 ticks/s and records /clock too).  DDS stays on this machine in a
-domain of its own (``pdtm_ros.rig.ros_environment``).
+domain of its own (``pdtm_ros.launch.rig.ros_environment``).
 """
 from __future__ import annotations
 
@@ -110,8 +110,8 @@ def settle(pid: int, idle: float = 0.3, limit: float = 30.0) -> float:
 
 def one_rate(rate: float, seconds: float, publishers: int, nice: int, env: dict, tmp: Path) -> dict:
     """Record the five streams at ``rate`` Hz each with a fresh recorder; the recorder's own counts."""
-    from pdtm_ros.bag import custom_data
-    from pdtm_ros.config import load_config
+    from pdtm_ros.io.bag import custom_data
+    from pdtm_ros.params.config import load_config
 
     cfg = load_config(CONFIG).with_overrides(clock_mode="real")
     bag = tmp / f"bag-{int(rate)}"
@@ -173,7 +173,7 @@ def main() -> None:
     if args.publisher:
         publisher(args.rate, args.seconds, args.topics, args.name)
         return
-    from pdtm_ros.rig import ros_environment
+    from pdtm_ros.launch.rig import ros_environment
 
     env = ros_environment()
     tmp = Path(tempfile.mkdtemp(prefix="pdtm-bench-recorder-"))

@@ -36,8 +36,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from pdtm_ros import assembly  # noqa: E402
-from pdtm_ros.config import load_config  # noqa: E402
+from pdtm_ros.params import assembly  # noqa: E402
+from pdtm_ros.params.config import load_config  # noqa: E402
 from pdtm_ros.core.psd_test import run  # noqa: E402
 
 TICKS_TARGET = 50_000.0

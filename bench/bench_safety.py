@@ -33,8 +33,8 @@ def main() -> None:
 
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-    from pdtm_ros import assembly
-    from pdtm_ros.config import load_config
+    from pdtm_ros.params import assembly
+    from pdtm_ros.params.config import load_config
     from pdtm_ros.core.psd_test import run_realistic
     from pdtm_ros.nodes.boundary import JointStateGate, Rejects, TrajectoryGate
     from pdtm_ros.nodes.common import TickClock

@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from .config import ConfigError, LabConfig, load_config
+from pdtm_ros.params.config import ConfigError, LabConfig, load_config
 
 DEFAULT_CONFIG = "config/two_story_qhyst.yaml"
 
@@ -61,8 +61,8 @@ def _load(args) -> LabConfig:
 
 def cmd_check(args) -> int:
     """Print the inner-loop design analysis; non-zero exit when (5) fails or the loop is unstable."""
-    from . import assembly
-    from .report import design_table
+    from pdtm_ros.params import assembly
+    from pdtm_ros.analysis.report import design_table
 
     cfg = _load(args)
     design = assembly.loop_design(cfg)
@@ -80,9 +80,9 @@ def cmd_simulate(args) -> int:
     """Single-process reference run of the whole PsD test."""
     from tqdm import tqdm
 
-    from . import assembly
-    from .core.psd_test import run
-    from .results import summarise, write_outputs
+    from pdtm_ros.params import assembly
+    from pdtm_ros.core.psd_test import run
+    from pdtm_ros.io.results import summarise, write_outputs
 
     cfg = _config_with_motion(args)
     test = assembly.make_test(cfg, args.ac)
@@ -107,7 +107,7 @@ def cmd_simulate(args) -> int:
 
 def _config_with_motion(args) -> LabConfig:
     """The config with the CLI's ground-motion overrides written into pdtc.motion.* (validated)."""
-    from . import assembly
+    from pdtm_ros.params import assembly
 
     cfg = _load(args)
     over = _motion_override(args)
@@ -115,7 +115,7 @@ def _config_with_motion(args) -> LabConfig:
         pd = cfg.sections["pdtc"]
         for key, val in over.items():
             pd[f"motion.{key}"] = val
-        from .config import validate
+        from pdtm_ros.params.config import validate
 
         cfg = validate(cfg.path, dict(cfg.shared), {k: dict(v) for k, v in cfg.sections.items()})
     assembly.make_motion(cfg)  # unreadable motion files fail here, before anything starts
@@ -124,7 +124,7 @@ def _config_with_motion(args) -> LabConfig:
 
 def _check_startable(cfg: LabConfig, ac: str) -> None:
     """Refuse a test whose T_e is unstable or (realistic AC) whose gains break (5) or the loop."""
-    from . import assembly
+    from pdtm_ros.params import assembly
 
     assembly.make_integrator_from(cfg)
     if ac == "realistic":
@@ -133,7 +133,7 @@ def _check_startable(cfg: LabConfig, ac: str) -> None:
 
 def cmd_rig(args) -> int:
     """Distributed rig: one OS process per lab node."""
-    from .rig import request_resume, run_rig
+    from pdtm_ros.launch.rig import request_resume, run_rig
 
     if args.resume:
         return request_resume(Path(args.resume), quiet=args.quiet, timeout=args.timeout)
@@ -160,8 +160,8 @@ def cmd_rig(args) -> int:
 
 def cmd_rehearse(args) -> int:
     """A test on the rig under a fault plan: which interlocks fired, when, and did the test complete."""
-    from .rehearsal import load_plan, report
-    from .rig import run_rig
+    from pdtm_ros.analysis.rehearsal import load_plan, report
+    from pdtm_ros.launch.rig import run_rig
 
     cfg = _config_with_motion(args)
     _check_startable(cfg, args.ac)
@@ -185,7 +185,7 @@ def cmd_rehearse(args) -> int:
 
 
 def find_bag_in(out: Path) -> bool:
-    from .bag import find_bag
+    from pdtm_ros.io.bag import find_bag
 
     bag = find_bag(out)
     return bag is not None and (bag / "metadata.yaml").is_file()
@@ -193,7 +193,7 @@ def find_bag_in(out: Path) -> bool:
 
 def cmd_dds_profile(args) -> int:
     """Fast DDS profile of one host of a multi-host rig (unicast to static peers, no multicast)."""
-    from .multihost import profile_xml
+    from pdtm_ros.launch.multihost import profile_xml
 
     text = profile_xml(args.address, args.peer, shm=args.shm)
     if args.out:
@@ -211,11 +211,11 @@ def cmd_demo(args) -> int:
     number for number against the single-process reference run of the same test."""
     import numpy as np
 
-    from . import assembly
-    from .core.psd_test import run
-    from .history import history_from_bag
-    from .results import summarise, write_outputs
-    from .rig import run_rig
+    from pdtm_ros.params import assembly
+    from pdtm_ros.core.psd_test import run
+    from pdtm_ros.io.history import history_from_bag
+    from pdtm_ros.io.results import summarise, write_outputs
+    from pdtm_ros.launch.rig import run_rig
 
     cfg = _load(args)
     _check_startable(cfg, "realistic")
@@ -240,7 +240,7 @@ def cmd_demo(args) -> int:
           f"peak floor displacement {_peak_mm(result)}")
     print(f"pdtm demo: rig vs reference, largest relative difference of d, v, a, x_meas, f_meas: {diff:.1e}")
     print("pdtm demo: 3/3 the paper's Figure 2: the rig's bag against the ideal-AC test ...")
-    from .analysis import analyze, load_run, reference_run
+    from pdtm_ros.analysis.analyze import analyze, load_run, reference_run
 
     analysis = analyze(load_run(out / "rig"), out / "analysis", reference_run(cfg, out / "ideal", "ideal"))
     for g in analysis["global_errors"]:
@@ -256,7 +256,7 @@ def cmd_study(args) -> int:
     """Monte Carlo error-growth study on the reference run (or, --rig, on the sim-clock rig)."""
     from tqdm import tqdm
 
-    from .study import StudyError, error_growth, write_study
+    from pdtm_ros.analysis.study import StudyError, error_growth, write_study
 
     cfg = _config_with_motion(args)
     _check_startable(cfg, args.ac)
@@ -287,8 +287,8 @@ def cmd_study(args) -> int:
 
 def cmd_analyze(args) -> int:
     """Figures and tracking metrics of a run; Figure 2 with --against or --against-reference."""
-    from .analysis import against_reference, analyze, load_run
-    from .bag import BagError
+    from pdtm_ros.analysis.analyze import against_reference, analyze, load_run
+    from pdtm_ros.io.bag import BagError
 
     out = Path(args.out) if args.out else Path(args.run) / "analysis"
     try:
@@ -313,7 +313,7 @@ def cmd_analyze(args) -> int:
 
 def cmd_bag_repair(args) -> int:
     """Rebuild a bag whose recorder was killed."""
-    from .bag import BagError, repair
+    from pdtm_ros.io.bag import BagError, repair
 
     try:
         summary = repair(Path(args.bag))
@@ -329,8 +329,8 @@ def cmd_replay(args) -> int:
     """Republish a bag with its recorded timing."""
     from tqdm import tqdm
 
-    from .bag import BagError, find_bag
-    from .replay import replay
+    from pdtm_ros.io.bag import BagError, find_bag
+    from pdtm_ros.io.replay import replay
 
     bag = find_bag(Path(args.bag)) or Path(args.bag)
     bar = tqdm(unit="msg", desc=f"replay x{args.rate:g}", disable=args.quiet, mininterval=0.5)
@@ -346,8 +346,8 @@ def cmd_replay(args) -> int:
 
 def cmd_operator(args) -> int:
     """pdtm pause | resume | reset | estop | status: one request to a running rig."""
-    from .nodes.safety import S_PAUSE, S_RESET, S_RESUME
-    from .operator import Operator, OperatorError, rig_domain
+    from pdtm_ros.nodes.safety import S_PAUSE, S_RESET, S_RESUME
+    from pdtm_ros.launch.operator import Operator, OperatorError, rig_domain
 
     op = Operator(rig_domain(args.run, args.domain), args.timeout)
     try:

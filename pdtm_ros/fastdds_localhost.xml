@@ -7,7 +7,7 @@
      (3) has reliable writers send a heartbeat every 50 ms (Fast DDS's default: 3 s), so that their
          readers acknowledge within 50 ms: a writer's wait for every reader's acknowledgement (a node's
          shut-down, the PDTC's list of step messages kept for a restart) takes that long, not up to 3 s,
-         and a sample lost in a reader's full queue is repaired that soon (as in pdtm_ros/multihost.py).
+         and a sample lost in a reader's full queue is repaired that soon (as in pdtm_ros/launch/multihost.py).
      Shared memory carries the data between processes as usual. -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>

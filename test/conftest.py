@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
 
 from pdtm_ros.nodes.dds import localhost_profile_env
-from pdtm_ros.rig import free_domain, release_domain
+from pdtm_ros.launch.rig import free_domain, release_domain
 
 # Nothing started by the tests may multicast off the machine.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from conftest import CONFIG, pdtm, pdtm_all
-from pdtm_ros.analysis import load_run
+from pdtm_ros.analysis.analyze import load_run
 
 
 @pytest.fixture(scope="module")

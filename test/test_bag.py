@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from conftest import CONFIG, ROOT, pdtm, project_processes
-from pdtm_ros.bag import (BagError, BagWriter, TopicInfo, bag_metadata, custom_data, deserialize, read_messages,
+from pdtm_ros.io.bag import (BagError, BagWriter, TopicInfo, bag_metadata, custom_data, deserialize, read_messages,
                           repair, typestore)
-from pdtm_ros.config import load_config
-from pdtm_ros.history import history_from_bag
+from pdtm_ros.params.config import load_config
+from pdtm_ros.io.history import history_from_bag
 
 
 def _joint_state_cdr(i: int) -> bytes:

@@ -19,9 +19,9 @@ import pytest
 import yaml
 
 from conftest import CONFIG, ROOT, SHORT, batch_run, batch_scenario, pdtm, project_processes
-from pdtm_ros import link as L
-from pdtm_ros.bag import custom_data
-from pdtm_ros.history import history_from_bag
+from pdtm_ros.hil import link as L
+from pdtm_ros.io.bag import custom_data
+from pdtm_ros.io.history import history_from_bag
 from test_contract import _graph, _params, _stop_nodes, check_node_against_table, doc_table
 
 pytestmark = pytest.mark.filterwarnings("ignore:module 'sre_:DeprecationWarning")
@@ -140,7 +140,7 @@ def _dead_device_stops_the_rig(tmp_path, ros_env):
             assert time.monotonic() < deadline, "the bridge never started its test"
             time.sleep(0.2)
         time.sleep(1.0)
-        device = [int(line.split(":", 1)[0]) for line in project_processes(str(out)) if "pdtm_ros.device" in line]
+        device = [int(line.split(":", 1)[0]) for line in project_processes(str(out)) if "pdtm_ros.hil.device" in line]
         assert len(device) == 1
         os.kill(device[0], signal.SIGKILL)
         _stdout, stderr = proc.communicate(timeout=60)
@@ -190,7 +190,7 @@ def _device(tmp_path, kind):
     params = tmp_path / "device.yaml"
     params.write_text(open(_config(tmp_path, link=kind)).read())
     log = open(tmp_path / f"device-{kind}.log", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.device", "--params-file", str(params), "--listen-fd",
+    proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.hil.device", "--params-file", str(params), "--listen-fd",
                              str(sock.fileno())], pass_fds=(sock.fileno(),), cwd=ROOT, stdout=log,
                             stderr=subprocess.STDOUT)
     log.close()
@@ -257,7 +257,7 @@ def test_bridge_rejects_a_malformed_frame_from_the_device(tmp_path, ros_env, ans
     """A broken device (this test) answers the bridge's HELLO with a bad frame: the bridge exits, saying why."""
     server = L.listener("tcp")
     params = tmp_path / "bridge-params.yaml"
-    from pdtm_ros.config import load_config
+    from pdtm_ros.params.config import load_config
 
     cfg = load_config(_config(tmp_path, link="tcp", port=server.getsockname()[1])).with_overrides(record=False)
     params.write_text(cfg.to_params_yaml())
@@ -290,7 +290,7 @@ def test_link_types_table_is_the_code():
 
 def test_bridge_keeps_the_lab_side_of_the_contract(tmp_path, ros_env):
     """The bridge, linked to a device and waiting for the controllers, has the lab's topics of the table."""
-    from pdtm_ros.config import load_config
+    from pdtm_ros.params.config import load_config
 
     cfg = load_config(str(_params(tmp_path, "sim")))
     with _device(tmp_path, "tcp") as (dev, port):

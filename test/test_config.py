@@ -1,4 +1,4 @@
-"""Tests for pdtm_ros.config: the shipped params file loads, every rule fails loudly and clearly.
+"""Tests for pdtm_ros.params.config: the shipped params file loads, every rule fails loudly and clearly.
 
 Bad configs are made by loading the shipped YAML, mutating it and dumping it to
 ``tmp_path``; every failure must be a :class:`ConfigError` whose message is one
@@ -19,9 +19,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run from a source tree without install
     sys.path.insert(0, str(ROOT))
 
-from pdtm_ros import assembly  # noqa: E402
-from pdtm_ros.config import NODES, SCHEMA, SHARED, ConfigError, load_config  # noqa: E402
-from pdtm_ros.config import LabConfig as Config  # noqa: E402
+from pdtm_ros.params import assembly  # noqa: E402
+from pdtm_ros.params.config import NODES, SCHEMA, SHARED, ConfigError, load_config  # noqa: E402
+from pdtm_ros.params.config import LabConfig as Config  # noqa: E402
 from pdtm_ros.core.integrators import explicit_newmark_limit  # noqa: E402
 
 SHIPPED = ROOT / "config" / "two_story_qhyst.yaml"

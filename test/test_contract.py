@@ -150,7 +150,7 @@ def import_closure(name: str) -> set[str]:
 @pytest.mark.parametrize("node", CONTROLLERS)
 def test_controllers_import_nothing_of_the_plant(node):
     closure = import_closure(f"pdtm_ros.nodes.{node}")
-    assert "pdtm_ros.assembly" in closure and "pdtm_ros.core.controller" in closure  # the scan follows imports
+    assert "pdtm_ros.params.assembly" in closure and "pdtm_ros.core.controller" in closure  # the scan follows imports
     assert not closure & PLANT, f"{node} imports the emulated plant: {sorted(closure & PLANT)}"
 
 
@@ -194,7 +194,7 @@ print(json.dumps({"modules": sorted(m for m in sys.modules if m.startswith("pdtm
 
 
 def _params(tmp_path, clock: str) -> Path:
-    from pdtm_ros.config import load_config
+    from pdtm_ros.params.config import load_config
 
     cfg = load_config(CONFIG).with_overrides(clock_mode=clock, ac_mode="realistic", record=False,
                                              peer_timeout=60.0)
@@ -351,7 +351,7 @@ def test_services_table_names_the_controllers():
 
 def test_every_rig_topic_of_the_controllers_is_in_the_table():
     """The table covers what the code's topic map gives the controllers and the lab."""
-    from pdtm_ros.config import load_config
+    from pdtm_ros.params.config import load_config
     from pdtm_ros.nodes.common import rig_topics
 
     cfg = load_config(CONFIG).with_overrides(clock_mode="sim", ac_mode="realistic")
@@ -384,7 +384,7 @@ def test_qos_table_is_the_code():
 
 
 def test_parameter_table_is_the_schema():
-    from pdtm_ros.config import SCHEMA, SHARED
+    from pdtm_ros.params.config import SCHEMA, SHARED
 
     doc = {(r["section"], r["key"]) for r in doc_table("contract:parameters")}
     code = {(sec, key) for sec in (SHARED, *CONTROLLERS) for key in SCHEMA[sec]}

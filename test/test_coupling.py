@@ -10,8 +10,8 @@ exchange (servo) rate rises.
 import numpy as np
 from scipy.linalg import expm
 
-from pdtm_ros import assembly
-from pdtm_ros.config import load_config
+from pdtm_ros.params import assembly
+from pdtm_ros.params.config import load_config
 from pdtm_ros.core.building import SpecimenDynamics
 from pdtm_ros.core.instruments import ChannelSpec, Instruments
 from pdtm_ros.core.psd_test import ServoLoop

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from pdtm_ros import assembly
-from pdtm_ros.config import load_config
+from pdtm_ros.params import assembly
+from pdtm_ros.params.config import load_config
 from pdtm_ros.core.actuator import ActuatorParams, HydraulicActuators
 from pdtm_ros.core.building import ShearBuilding, SpecimenDynamics
 from pdtm_ros.core.controller import ActuatorController

@@ -30,8 +30,8 @@ except Exception as exc:  # pragma: no cover - depends on the machine
                 "apt-get install libblas3 liblapack3 (or put openseespy's bundled lib/ on LD_LIBRARY_PATH)",
                 allow_module_level=True)
 
-from pdtm_ros import assembly
-from pdtm_ros.config import load_config
+from pdtm_ros.params import assembly
+from pdtm_ros.params.config import load_config
 from pdtm_ros.core.building import ShearBuilding, natural_frequencies
 from pdtm_ros.core.ground_motion import GroundMotion, GroundMotionError, el_centro
 from pdtm_ros.core.hysteresis import StorySpring

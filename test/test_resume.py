@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 
 from conftest import CONFIG, operate, pdtm, project_processes, start_rig, wait_for_tick0
-from pdtm_ros import checkpoint
-from pdtm_ros.bag import custom_data, deserialize, read_messages
-from pdtm_ros.config import load_config
+from pdtm_ros.io import checkpoint
+from pdtm_ros.io.bag import custom_data, deserialize, read_messages
+from pdtm_ros.params.config import load_config
 from pdtm_ros.core.integrators import make_integrator
-from pdtm_ros.history import history_from_bag
-from pdtm_ros.rig import CHECKPOINT_FILE, LOST_FILE
+from pdtm_ros.io.history import history_from_bag
+from pdtm_ros.launch.rig import CHECKPOINT_FILE, LOST_FILE
 
 
 @pytest.mark.parametrize("name", ["explicit_newmark", "alpha_os"])
@@ -149,7 +149,7 @@ def _resumed_result(out, proc, killed_after) -> dict:
     log = (out / "logs" / "pdtc.restart-1.log").read_text()
     assert f"after step {killed_after}/" in log or f"after step {killed_after + 1}/" in log, log
     assert project_processes(str(out)) == []
-    from pdtm_ros.analysis import load_run
+    from pdtm_ros.analysis.analyze import load_run
 
     assert len(load_run(out).hist.d) == result["steps"] + 1  # the bag reads back whole, commands and all
     return result

@@ -18,8 +18,8 @@ import pytest
 import yaml
 
 from conftest import CONFIG, SHORT, batch_scenario, pdtm, project_processes, start_rig, wait_for_tick0
-from pdtm_ros.bag import bag_metadata, custom_data
-from pdtm_ros.history import history_from_bag
+from pdtm_ros.io.bag import bag_metadata, custom_data
+from pdtm_ros.io.history import history_from_bag
 
 def _rig(tmp_path, env, ac, clock="sim", duration=SHORT, name=None, timeout=240):
     out = tmp_path / (name or f"rig-{ac}-{clock}")

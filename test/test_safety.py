@@ -26,12 +26,12 @@ import pytest
 import yaml
 
 from conftest import CONFIG, ROOT, batch_scenario, operate, pdtm, project_processes, start_rig, wait_for_tick0
-from pdtm_ros import assembly
-from pdtm_ros.bag import custom_data, deserialize, read_messages
-from pdtm_ros.config import ConfigError, load_config
+from pdtm_ros.params import assembly
+from pdtm_ros.io.bag import custom_data, deserialize, read_messages
+from pdtm_ros.params.config import ConfigError, load_config
 from pdtm_ros.core.interlocks import LIMITS
 from pdtm_ros.core.psd_test import run_realistic
-from pdtm_ros.history import history_from_bag
+from pdtm_ros.io.history import history_from_bag
 
 RAMP, SETTLE = 128, 96  # trip_ramp_time 0.125 s and hold_time 0.09375 s at 1024 Hz
 
@@ -642,7 +642,7 @@ def test_bad_data_on_the_wire_is_refused_counted_and_changes_nothing(batch_runs)
 def _rig_nodes(tmp_path, env, name, clock, duration=3.0):
     """The rig's node processes as `pdtm rig` starts them, without the launcher (which would stop the
     rig at once when a node dies): the tests below watch what the others do about a dead one."""
-    from pdtm_ros.rig import RigRun
+    from pdtm_ros.launch.rig import RigRun
 
     cfg = load_config(CONFIG)
     cfg.sections["pdtc"]["motion.duration"] = duration

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from conftest import CONFIG, batch_run, pdtm
-from pdtm_ros.config import load_config
-from pdtm_ros.study import _with, error_growth
+from pdtm_ros.params.config import load_config
+from pdtm_ros.analysis.study import _with, error_growth
 
 
 def test_study_writes_metrics_plot_and_variances(tmp_path):

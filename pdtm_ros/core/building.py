@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .hysteresis import StorySpring, initial_state, spring_trial
-from .structure import natural_frequencies, rayleigh_damping, shear_stiffness
+from pdtm_ros.core.hysteresis import StorySpring, initial_state, spring_trial
+from pdtm_ros.core.structure import natural_frequencies, rayleigh_damping, shear_stiffness
 
 
 @njit(cache=True)

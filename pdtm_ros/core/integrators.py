@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .structure import natural_frequencies, rayleigh_damping
+from pdtm_ros.core.structure import natural_frequencies, rayleigh_damping
 
 
 class UnstableTimeStepError(ValueError):

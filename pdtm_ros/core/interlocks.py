@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from .controller import ActuatorController, ac_current
-from .steps import StepSchedule
+from pdtm_ros.core.controller import ActuatorController, ac_current
+from pdtm_ros.core.steps import StepSchedule
 
 LIMITS = ("displacement", "force", "tracking_error", "current")
 _UNITS = {"displacement": "m", "force": "N", "tracking_error": "m", "current": "A"}

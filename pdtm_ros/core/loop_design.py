@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .actuator import ActuatorParams, zoh_matrices
+from pdtm_ros.core.actuator import ActuatorParams, zoh_matrices
 
 
 @dataclass

@@ -31,13 +31,13 @@ from typing import Callable
 
 import numpy as np
 
-from .actuator import HydraulicActuators
-from .building import ShearBuilding, SpecimenDynamics
-from .controller import ActuatorController
-from .ground_motion import GroundMotion
-from .instruments import Instruments
-from .integrators import PsDIntegrator
-from .steps import RAMP_SHAPES, RunHistory, StepSchedule  # noqa: F401 (part of this module's API)
+from pdtm_ros.core.actuator import HydraulicActuators
+from pdtm_ros.core.building import ShearBuilding, SpecimenDynamics
+from pdtm_ros.core.controller import ActuatorController
+from pdtm_ros.core.ground_motion import GroundMotion
+from pdtm_ros.core.instruments import Instruments
+from pdtm_ros.core.integrators import PsDIntegrator
+from pdtm_ros.core.steps import RAMP_SHAPES, RunHistory, StepSchedule  # noqa: F401 (part of this module's API)
 
 
 class ServoLoop:
@@ -73,7 +73,7 @@ class ServoLoop:
 
 @dataclass
 class PsDTest:
-    """Everything a test needs; built from a config by :mod:`pdtm_ros.assembly`."""
+    """Everything a test needs; built from a config by :mod:`pdtm_ros.params.assembly`."""
 
     building: ShearBuilding
     integrator: PsDIntegrator

@@ -1,7 +1,7 @@
 """Linear structural matrices of a shear building: stiffness, Rayleigh damping, natural frequencies.
 
 What the specimen (:mod:`.building`) and the PDTC's numerical model
-(:mod:`.integrators`, :func:`pdtm_ros.assembly.pdtc_matrices`) both need;
+(:mod:`.integrators`, :func:`pdtm_ros.params.assembly.pdtc_matrices`) both need;
 ROS-free and free of any plant model.  Units: kg, N/m, N s/m, rad/s.
 """
 from __future__ import annotations

@@ -31,13 +31,13 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
-from .. import assembly
-from ..config import ConfigError
-from .boundary import JointStateGate, TrajectoryGate, stamp_ns
-from .common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, STEP_QOS, T_COMMAND,
+from pdtm_ros.params import assembly
+from pdtm_ros.params.config import ConfigError
+from pdtm_ros.nodes.boundary import JointStateGate, TrajectoryGate, stamp_ns
+from pdtm_ros.nodes.common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, STEP_QOS, T_COMMAND,
                      T_CURRENT, T_DAQ, T_ESTOP, T_INTERLOCK, T_STATUS, LabNode, RealTimeLoop, run_node)
-from .wire import JointStateWire
-from .safety import S_RESET, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer, trigger_service
+from pdtm_ros.nodes.wire import JointStateWire
+from pdtm_ros.nodes.safety import S_RESET, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer, trigger_service
 
 WATCH_PERIOD = 0.05  # s between watchdog checks
 ACCEPTED_KEPT = 1024  # accepted commands remembered, to know a re-sent one (pdtc.KEPT of them are re-sent at most)

@@ -20,13 +20,13 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
-from .. import assembly
-from ..core.building import SpecimenDynamics
-from ..core.faults import SensorFaults
-from .common import (LATCHED_QOS, STEP_QOS, T_CLOCK, T_COMMAND, T_DAQ, T_FORCE,
+from pdtm_ros.params import assembly
+from pdtm_ros.core.building import SpecimenDynamics
+from pdtm_ros.core.faults import SensorFaults
+from pdtm_ros.nodes.common import (LATCHED_QOS, STEP_QOS, T_CLOCK, T_COMMAND, T_DAQ, T_FORCE,
                      T_POSITION, T_READY, T_TRUE_STATE, LabNode, RealTimeLoop, as_array, daq_readers,
                      required_peers, run_node)
-from .wire import ClockWire, JointStateWire
+from pdtm_ros.nodes.wire import ClockWire, JointStateWire
 
 
 class BuildingNode(LabNode):

@@ -20,7 +20,7 @@ import time
 import traceback
 from typing import Callable
 
-from .dds import keep_dds_local  # noqa: E402
+from pdtm_ros.nodes.dds import keep_dds_local  # noqa: E402
 
 keep_dds_local()
 
@@ -38,8 +38,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
-from ..config import ConfigError, LabConfig, node_config  # noqa: E402
-from ..core.faults import FaultPlan, FaultPlanError, TopicFaults  # noqa: E402
+from pdtm_ros.params.config import ConfigError, LabConfig, node_config  # noqa: E402
+from pdtm_ros.core.faults import FaultPlan, FaultPlanError, TopicFaults  # noqa: E402
 
 # QoS, chosen per kind of stream (see the README topic map)
 def servo_qos(sim: bool) -> QoSProfile:

@@ -3,7 +3,7 @@
 It stands where the emulated ``building`` and ``hydraulic_actuators`` nodes
 stand (docs/hardware.md): it subscribes the AC's valve currents
 (``/ac/valve_current``, effort in A), forwards each one to a lab device over
-the framed binary protocol of :mod:`pdtm_ros.link` (TCP or UDP, 127.0.0.1 by
+the framed binary protocol of :mod:`pdtm_ros.hil.link` (TCP or UDP, 127.0.0.1 by
 default), and publishes what the device samples: ``/daq/measurement``
 (position m, effort N), ``/building/true_state`` if the device sends the true
 state (analysis only), and ``/clock`` in sim mode, where it is the rig's
@@ -32,12 +32,12 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from ..config import ConfigError
-from ..link import (CLOCKS, REPORT_FIELDS, FrameError, LinkError, MsgType, connect, encode, expect_values,
+from pdtm_ros.params.config import ConfigError
+from pdtm_ros.hil.link import (CLOCKS, REPORT_FIELDS, FrameError, LinkError, MsgType, connect, encode, expect_values,
                     percentiles)
-from .common import (LATCHED_QOS, T_CLOCK, T_CURRENT, T_DAQ, T_READY, T_TRUE_STATE, LabNode, PeerError,
+from pdtm_ros.nodes.common import (LATCHED_QOS, T_CLOCK, T_CURRENT, T_DAQ, T_READY, T_TRUE_STATE, LabNode, PeerError,
                      Stopped, daq_readers, floor_names, required_peers, run_node)
-from .wire import ClockWire, JointStateWire
+from pdtm_ros.nodes.wire import ClockWire, JointStateWire
 
 
 def refuse_daq_faults(plan) -> None:

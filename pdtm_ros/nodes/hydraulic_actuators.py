@@ -18,10 +18,10 @@ from collections import deque
 import numpy as np
 from sensor_msgs.msg import JointState
 
-from .. import assembly
-from ..core.faults import ActuatorFaults
-from .common import T_CURRENT, T_FORCE, T_POSITION, LabNode, run_node
-from .wire import JointStateWire, Sample
+from pdtm_ros.params import assembly
+from pdtm_ros.core.faults import ActuatorFaults
+from pdtm_ros.nodes.common import T_CURRENT, T_FORCE, T_POSITION, LabNode, run_node
+from pdtm_ros.nodes.wire import JointStateWire, Sample
 
 
 class HydraulicActuatorsNode(LabNode):

@@ -21,7 +21,7 @@ finish and withholds the next command until ``/pdtm/resume``; a silent AC (heart
 In sim clock mode no lab time passes while it holds, so a paused test ends exactly as an uninterrupted
 one.  Malformed DAQ samples are refused at the boundary (:mod:`.boundary`).
 
-Checkpoint and restart (``pdtc.checkpoint``, ``pdtc.resume``; :mod:`pdtm_ros.checkpoint`): after each
+Checkpoint and restart (``pdtc.checkpoint``, ``pdtc.resume``; :mod:`pdtm_ros.io.checkpoint`): after each
 completed step (its state published, the next command predicted) the PDTC rewrites its checkpoint.  A
 PDTC started with ``resume`` takes it up, waits until it holds the AC's present interlock message (the
 latched backlog delivered: 0.5 s without a new one) and learns from it whether its predecessor's last
@@ -55,15 +55,17 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from .. import assembly, checkpoint
-from ..config import ConfigError
-from ..history import STATE_FIELDS, state_layout, state_size
-from .boundary import JointStateGate, stamp_ns
-from .common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_PAUSED, STATUS_RUNNING, STEP_QOS,
+from pdtm_ros.params import assembly
+
+from pdtm_ros.io import checkpoint
+from pdtm_ros.params.config import ConfigError
+from pdtm_ros.io.history import STATE_FIELDS, state_layout, state_size
+from pdtm_ros.nodes.boundary import JointStateGate, stamp_ns
+from pdtm_ros.nodes.common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_PAUSED, STATUS_RUNNING, STEP_QOS,
                      T_COMMAND, T_DAQ, T_ESTOP, T_INTERLOCK, T_PARAMETERS, T_PSD_STATE, T_STATUS, LabNode,
                      pdtc_reads_daq, run_node, stamp_seconds)
-from .wire import JointStateWire
-from .safety import (S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer,
+from pdtm_ros.nodes.wire import JointStateWire
+from pdtm_ros.nodes.safety import (S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer,
                      trigger_service)
 
 RECENT = 1024  # DAQ samples kept (the start after a trip before the first step may need a past one)

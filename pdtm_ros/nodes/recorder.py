@@ -33,8 +33,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import String
 
-from ..bag import T_PARAMS_FILE, BagWriter, TopicInfo, stamp_ns
-from .common import (LATCHED_QOS, SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_PSD_STATE,
+from pdtm_ros.io.bag import T_PARAMS_FILE, BagWriter, TopicInfo, stamp_ns
+from pdtm_ros.nodes.common import (LATCHED_QOS, SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_PSD_STATE,
                      T_STATUS, DurabilityPolicy, HistoryPolicy, LabNode, PeerError, PolledReader, QoSProfile,
                      ReliabilityPolicy, Stopped, msg_class, rig_topics, run_node)
 
@@ -54,7 +54,7 @@ class RecorderNode(LabNode):
         wanted = p["topics"] or list(available)
         unknown = [t for t in wanted if t not in available]
         if unknown:
-            from ..config import ConfigError
+            from pdtm_ros.params.config import ConfigError
             raise ConfigError(f"recorder.topics: {unknown} are not rig topics in this mode "
                               f"(known: {', '.join(sorted(available))})")
         self.bag = BagWriter(Path(p["output"]))

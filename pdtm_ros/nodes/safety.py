@@ -27,8 +27,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from .boundary import Rejects
-from .common import STEP_QOS, T_HEARTBEAT
+from pdtm_ros.nodes.boundary import Rejects
+from pdtm_ros.nodes.common import STEP_QOS, T_HEARTBEAT
 
 S_RESET, S_PAUSE, S_RESUME = "/pdtm/reset", "/pdtm/pause", "/pdtm/resume"
 INTERLOCK_NAME = "actuator_controller/interlock"

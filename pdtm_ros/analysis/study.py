@@ -5,7 +5,7 @@ reference run: each run's PDTC displacement history is compared with the
 noise-free test's, step by step; the variance across runs of that error is
 fitted with ``var ~ n^p`` (the paper: roughly linear growth, p ≈ 1).  Runs
 are spread over the machine's cores.  With ``rig_dir`` every run (the
-noise-free one too) is a sim-clock rig instead (:func:`pdtm_ros.rig.run_rig`,
+noise-free one too) is a sim-clock rig instead (:func:`pdtm_ros.launch.rig.run_rig`,
 one process per node), one after the other; the sim rig reproduces the
 reference bit for bit, so both studies give the same variances.
 """
@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import LabConfig
-from .core.metrics import power_law_fit
+from pdtm_ros.params.config import LabConfig
+from pdtm_ros.core.metrics import power_law_fit
 
 
 def _with(cfg: LabConfig, hysteresis: str | None = None, seed: int | None = None, noise: bool = True) -> LabConfig:
@@ -45,8 +45,8 @@ class StudyError(RuntimeError):
 
 def _displacements(job: tuple[LabConfig, str, str]) -> np.ndarray:
     """PDTC displacement history (steps+1, floors) of one reference run."""
-    from . import assembly
-    from .core.psd_test import run
+    from pdtm_ros.params import assembly
+    from pdtm_ros.core.psd_test import run
 
     cfg, ac, _label = job
     hist, _ = run(assembly.make_test(cfg, ac), ac, keep_servo=False)
@@ -56,8 +56,8 @@ def _displacements(job: tuple[LabConfig, str, str]) -> np.ndarray:
 def _rig_displacements(rig_dir: Path, job: tuple[LabConfig, str, str]) -> np.ndarray:
     """PDTC displacement history of one sim-clock rig run, read from its bag; the run's directory is
     removed once read (kept, with its logs, if the run failed)."""
-    from .history import history_from_bag
-    from .rig import run_rig
+    from pdtm_ros.io.history import history_from_bag
+    from pdtm_ros.launch.rig import run_rig
 
     cfg, ac, label = job
     out = rig_dir / label

@@ -2,10 +2,10 @@
 
 A plain Python process, no ROS: the hydraulic actuators, the specimen and its
 instruments (:mod:`pdtm_ros.core`, the same calls as the reference run's
-servo tick, steps 1, 3, 4, 5) behind a socket that speaks :mod:`pdtm_ros.link`
+servo tick, steps 1, 3, 4, 5) behind a socket that speaks :mod:`pdtm_ros.hil.link`
 to the ``hardware_bridge`` node::
 
-    python -m pdtm_ros.device --params-file FILE [--link tcp|udp] [--port P]
+    python -m pdtm_ros.hil.device --params-file FILE [--link tcp|udp] [--port P]
 
 (``pdtm rig --plant bridge`` starts it on a socket it binds itself.)  It
 serves one bridge session and exits: 0 after the bridge's STOP (or SIGINT /
@@ -32,9 +32,9 @@ import time
 
 import numpy as np
 
-from . import assembly
-from .config import ConfigError, LabConfig, load_config
-from .link import (CLOCKS, REPORT_FIELDS, FrameError, Link, LinkError, MsgType, accept, expect_values,
+from pdtm_ros.params import assembly
+from pdtm_ros.params.config import ConfigError, LabConfig, load_config
+from pdtm_ros.hil.link import (CLOCKS, REPORT_FIELDS, FrameError, Link, LinkError, MsgType, accept, expect_values,
                    listener)
 
 STOP_LINGER = 0.5  # s of quiet from the bridge after which a UDP device that has sent its REPORT exits
@@ -45,9 +45,9 @@ class DevicePlant:
     plan's sensor and actuator faults (``/**.fault_plan``) applied as the emulated plant's nodes do."""
 
     def __init__(self, cfg: LabConfig):
-        from .core.building import SpecimenDynamics
-        from .core.faults import ActuatorFaults, FaultPlan, FaultPlanError, SensorFaults
-        from .core.psd_test import ServoLoop
+        from pdtm_ros.core.building import SpecimenDynamics
+        from pdtm_ros.core.faults import ActuatorFaults, FaultPlan, FaultPlanError, SensorFaults
+        from pdtm_ros.core.psd_test import ServoLoop
 
         self.h = h = 1.0 / cfg.shared["servo_rate_hz"]
         self.loop = ServoLoop(SpecimenDynamics(assembly.make_building(cfg), h), assembly.make_actuators(cfg),

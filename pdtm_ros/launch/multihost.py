@@ -31,7 +31,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .config import ConfigError
+from pdtm_ros.params.config import ConfigError
 
 FASTDDS_NS = "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"
 PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import LabConfig
-from .files import write_atomic, write_text_atomic
-from .core.psd_test import PsDTest, RunHistory
+from pdtm_ros.params.config import LabConfig
+from pdtm_ros.io.files import write_atomic, write_text_atomic
+from pdtm_ros.core.psd_test import PsDTest, RunHistory
 
 
 def summarise(test: PsDTest, hist: RunHistory, ac: str, wall_time: float, cfg: LabConfig) -> dict:

@@ -17,7 +17,7 @@ import yaml
 from mcap.writer import CompressionType, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from .files import write_text_atomic
+from pdtm_ros.io.files import write_text_atomic
 
 _TYPESTORE = None
 

@@ -13,14 +13,14 @@ from pathlib import Path
 
 import yaml
 
-from .bag import bag_metadata, read_messages
+from pdtm_ros.io.bag import bag_metadata, read_messages
 
 
 def replay(bag: Path, rate: float = 1.0, topics: list[str] | None = None, loop: bool = False,
            clock: bool = False, delay: float = 1.0, progress=None) -> tuple[int, float]:
     """Play the bag once (or until interrupted with ``loop``) after ``delay`` s for discovery;
     returns the number of messages sent and the seconds the playing took."""
-    from .nodes.dds import keep_dds_local
+    from pdtm_ros.nodes.dds import keep_dds_local
 
     keep_dds_local()
     import rclpy
@@ -29,7 +29,7 @@ def replay(bag: Path, rate: float = 1.0, topics: list[str] | None = None, loop: 
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
 
-    from .nodes.common import msg_class
+    from pdtm_ros.nodes.common import msg_class
 
     if rate <= 0:
         raise ValueError(f"--rate {rate}: must be > 0")

@@ -13,12 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .assembly import make_schedule, make_test, pdtc_matrices
-from .bag import T_PARAMS_FILE, BagError, deserialize, find_bag, read_messages
-from .config import LabConfig, load_config, parse_params
-from .core import metrics as M
-from .core.psd_test import RunHistory
-from .history import history_from_bag
+from pdtm_ros.params.assembly import make_schedule, make_test, pdtc_matrices
+from pdtm_ros.io.bag import T_PARAMS_FILE, BagError, deserialize, find_bag, read_messages
+from pdtm_ros.params.config import LabConfig, load_config, parse_params
+from pdtm_ros.core import metrics as M
+from pdtm_ros.core.psd_test import RunHistory
+from pdtm_ros.io.history import history_from_bag
 
 T_PARAMETERS = "/pdtm/test_parameters"  # the PDTC's parameters (shared keys and its own section)
 
@@ -100,8 +100,8 @@ def _load_bag(bag: Path, name: str) -> Run:
 def reference_run(cfg: LabConfig, out: Path, ac: str = "ideal") -> Run:
     """Run the single-process reference of the test ``cfg`` (``pdtm simulate``), write its result.json and
     history.npz to ``out`` and load it as a Run."""
-    from .core.psd_test import run
-    from .results import summarise, write_outputs
+    from pdtm_ros.core.psd_test import run
+    from pdtm_ros.io.results import summarise, write_outputs
 
     test = make_test(cfg, ac)
     hist, wall = run(test, ac)

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .bag import BagError, bag_metadata, custom_data, deserialize, find_bag, read_messages
-from .config import LabConfig
-from .core.faults import FaultPlan
+from pdtm_ros.io.bag import BagError, bag_metadata, custom_data, deserialize, find_bag, read_messages
+from pdtm_ros.params.config import LabConfig
+from pdtm_ros.core.faults import FaultPlan
 
 T_INTERLOCK = "/pdtm/interlock"  # latched trips, when the controllers publish them
 ERROR = 2
@@ -24,7 +24,7 @@ ERROR = 2
 
 def load_plan(cfg: LabConfig, path: str, clock: str, ac: str) -> FaultPlan:
     """The fault plan, checked against this rig (its signal paths, floors, clock) before anything starts."""
-    from .nodes.common import load_fault_plan
+    from pdtm_ros.nodes.common import load_fault_plan
 
     return load_fault_plan(cfg.with_overrides(clock_mode=clock, ac_mode=ac), path, cfg.n_floors)
 
@@ -66,7 +66,7 @@ def _level(status) -> int:
 
 def report(out: Path, plan: FaultPlan, result: dict, cfg: LabConfig) -> dict:
     """rehearsal.json / .md / .png for a rig run of ``cfg`` in ``out`` under ``plan`` (completed or not)."""
-    from .assembly import make_motion
+    from pdtm_ros.params.assembly import make_motion
 
     bag = find_bag(out)
     if bag is None:
@@ -113,9 +113,9 @@ def _plot(path: Path, bag: Path, cfg: LabConfig, plan: FaultPlan, events: list[d
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .history import history_from_bag
+    from pdtm_ros.io.history import history_from_bag
 
-    from .assembly import make_schedule
+    from pdtm_ros.params.assembly import make_schedule
 
     n, rate = cfg.n_floors, cfg.shared["servo_rate_hz"]  # (from the config: an aborted result has no figures)
     hist = history_from_bag(bag, n, rate)

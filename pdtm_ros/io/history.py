@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .bag import BagError, deserialize, read_messages, stamp_ns
-from .core.steps import RunHistory
+from pdtm_ros.io.bag import BagError, deserialize, read_messages, stamp_ns
+from pdtm_ros.core.steps import RunHistory
 
 STATE_FIELDS = ("step", "t", "ag", "t_daq", "d", "v", "a", "f_meas", "d_cmd", "x_meas")
 _SCALARS = ("step", "t", "ag", "t_daq")

@@ -1,4 +1,4 @@
-"""Build core objects from a validated :class:`~pdtm_ros.config.LabConfig`.
+"""Build core objects from a validated :class:`~pdtm_ros.params.config.LabConfig`.
 
 The reference run and every rig node call these same factories, so both
 stand on identical numbers.
@@ -16,20 +16,20 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .config import ConfigError, LabConfig
-from .core.controller import ActuatorController
-from .core.ground_motion import GroundMotion, GroundMotionError, load_from_config
-from .core.integrators import UnstableTimeStepError, make_integrator, numerical_damping
-from .core.interlocks import LIMITS, Limits, ServoGuard
-from .core.steps import StepSchedule
-from .core.structure import shear_stiffness
+from pdtm_ros.params.config import ConfigError, LabConfig
+from pdtm_ros.core.controller import ActuatorController
+from pdtm_ros.core.ground_motion import GroundMotion, GroundMotionError, load_from_config
+from pdtm_ros.core.integrators import UnstableTimeStepError, make_integrator, numerical_damping
+from pdtm_ros.core.interlocks import LIMITS, Limits, ServoGuard
+from pdtm_ros.core.steps import StepSchedule
+from pdtm_ros.core.structure import shear_stiffness
 
 if TYPE_CHECKING:  # the plant's types, for annotations only
-    from .core.actuator import ActuatorParams, HydraulicActuators
-    from .core.building import ShearBuilding
-    from .core.instruments import Instruments
-    from .core.loop_design import LoopDesign
-    from .core.psd_test import PsDTest
+    from pdtm_ros.core.actuator import ActuatorParams, HydraulicActuators
+    from pdtm_ros.core.building import ShearBuilding
+    from pdtm_ros.core.instruments import Instruments
+    from pdtm_ros.core.loop_design import LoopDesign
+    from pdtm_ros.core.psd_test import PsDTest
 
 
 def _vec(section: dict, key: str) -> np.ndarray:
@@ -38,8 +38,8 @@ def _vec(section: dict, key: str) -> np.ndarray:
 
 def make_building(cfg: LabConfig) -> ShearBuilding:
     """The physical specimen (building section)."""
-    from .core.building import ShearBuilding
-    from .core.hysteresis import StorySpring
+    from pdtm_ros.core.building import ShearBuilding
+    from pdtm_ros.core.hysteresis import StorySpring
 
     b = cfg.sections["building"]
     springs = [StorySpring(kind, k0, fy, alpha) for kind, k0, fy, alpha in
@@ -48,7 +48,7 @@ def make_building(cfg: LabConfig) -> ShearBuilding:
 
 
 def actuator_params(cfg: LabConfig) -> ActuatorParams:
-    from .core.actuator import ActuatorParams
+    from pdtm_ros.core.actuator import ActuatorParams
 
     a = cfg.sections["hydraulic_actuators"]
     return ActuatorParams(_vec(a, "kh"), _vec(a, "kq"), _vec(a, "u_max"), _vec(a, "valve_tau"),
@@ -56,7 +56,7 @@ def actuator_params(cfg: LabConfig) -> ActuatorParams:
 
 
 def make_actuators(cfg: LabConfig) -> HydraulicActuators:
-    from .core.actuator import HydraulicActuators
+    from pdtm_ros.core.actuator import HydraulicActuators
 
     return HydraulicActuators(actuator_params(cfg), 1.0 / cfg.shared["servo_rate_hz"])
 
@@ -76,7 +76,7 @@ def make_guard(cfg: LabConfig, controller: ActuatorController | None = None) -> 
 
 
 def make_instruments(cfg: LabConfig) -> Instruments:
-    from .core.instruments import ChannelSpec, Instruments
+    from pdtm_ros.core.instruments import ChannelSpec, Instruments
 
     b = cfg.sections["building"]
 
@@ -133,7 +133,7 @@ def make_motion(cfg: LabConfig, override: dict | None = None) -> GroundMotion:
 
 def loop_design(cfg: LabConfig) -> LoopDesign:
     """Design analysis of the inner loop with the specimen's initial stiffness."""
-    from .core.loop_design import analyse_loop
+    from pdtm_ros.core.loop_design import analyse_loop
 
     b = make_building(cfg)
     ac = cfg.sections["actuator_controller"]
@@ -168,7 +168,7 @@ def make_schedule(cfg: LabConfig) -> StepSchedule:
 
 def make_test(cfg: LabConfig, ac: str, motion: GroundMotion | None = None) -> PsDTest:
     """Assemble a PsD test; ``ac`` is 'ideal' or 'realistic'."""
-    from .core.psd_test import PsDTest
+    from pdtm_ros.core.psd_test import PsDTest
 
     motion = motion or make_motion(cfg)
     test = PsDTest(make_building(cfg), make_integrator_from(cfg), motion, make_instruments(cfg),

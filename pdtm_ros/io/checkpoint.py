@@ -14,7 +14,7 @@ import hashlib
 import json
 from pathlib import Path
 
-from .files import write_text_atomic
+from pdtm_ros.io.files import write_text_atomic
 
 FORMAT = 1
 # the keys that make two configs the same PsD test for the PDTC (its section but where it writes)

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import LabConfig
-from .core.loop_design import LoopDesign
+from pdtm_ros.params.config import LabConfig
+from pdtm_ros.core.loop_design import LoopDesign
 
 
 def design_table(cfg: LabConfig, d: LoopDesign) -> str:

@@ -8,7 +8,7 @@ Ctrl-C, SIGTERM or any node dying stops the rest (the recorder last, so the
 bag is finalised as aborted), names the node with its last log lines, and
 exits non-zero.  Every child gets PR_SET_PDEATHSIG, so none outlives the
 launcher even if it is killed.  ``hosts`` places nodes on network namespaces (multi-host rig,
-:mod:`pdtm_ros.multihost`): each such node runs under ``ip netns exec`` with its host's DDS profile.
+:mod:`pdtm_ros.launch.multihost`): each such node runs under ``ip netns exec`` with its host's DDS profile.
 
 A PDTC that crashes (realistic AC, after its first checkpoint) does not end the rig: the lab holds
 (sim clock: the lockstep waits at the step boundary; real clock: the AC's watchdogs trip it into its
@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError, LabConfig
-from .files import write_text_atomic
+from pdtm_ros.params.config import ConfigError, LabConfig
+from pdtm_ros.io.files import write_text_atomic
 
 NODE_ORDER = ("recorder", "building", "hydraulic_actuators", "actuator_controller", "pdtc")
 # --plant bridge: the lab device (a plain process) and the hardware_bridge node replace the emulated plant
@@ -97,7 +97,7 @@ def release_domain(domain: int) -> None:
 
 def ros_environment(base: dict | None = None) -> dict:
     """Environment for rig processes: DDS on localhost and a fresh domain unless the user chose."""
-    from .nodes.dds import localhost_profile_env
+    from pdtm_ros.nodes.dds import localhost_profile_env
 
     env = dict(os.environ if base is None else base)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -199,7 +199,7 @@ class RigRun:
         fds = ()
         if name == "lab_device":  # not a ROS node: it serves the socket bound for it
             fds = (self.device_socket.fileno(),)
-            cmd = [sys.executable, "-m", "pdtm_ros.device", "--params-file", str(self.params_file()),
+            cmd = [sys.executable, "-m", "pdtm_ros.hil.device", "--params-file", str(self.params_file()),
                    "--listen-fd", str(fds[0])]
         popen = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                  env=env, preexec_fn=_child_setup(name), pass_fds=fds)
@@ -273,7 +273,7 @@ class _Watcher:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.experimental import EventsExecutor
 
-        from .nodes.common import LATCHED_QOS, STEP_QOS, T_DIAGNOSTICS, T_INTERLOCK, T_STATUS
+        from pdtm_ros.nodes.common import LATCHED_QOS, STEP_QOS, T_DIAGNOSTICS, T_INTERLOCK, T_STATUS
 
         self.rclpy = rclpy
         rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
@@ -358,7 +358,7 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     # delivery and callback per servo tick.
     run = RigRun(cfg, out, ac, clock, env, plant=plant, device_socket=device_socket)
     if hosts:
-        from .multihost import plan_hosts
+        from pdtm_ros.launch.multihost import plan_hosts
 
         run.hosts = plan_hosts(hosts, rig_nodes(ac, plant), out / "dds", shm=host_shm)
     _write_domain(out, env["ROS_DOMAIN_ID"])  # only once the rig is sure to start: a refused rig writes nothing
@@ -466,7 +466,7 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
 
 def _finish(out: Path, result: dict) -> None:
     """result.json, then the launcher's pid file goes (pdtm rig --resume waits for that order)."""
-    from .results import write_outputs
+    from pdtm_ros.io.results import write_outputs
 
     write_outputs(out, result)
     (out / LAUNCHER_FILE).unlink(missing_ok=True)
@@ -477,7 +477,7 @@ def _make_watcher(run: RigRun):
     host = run.host_of("recorder")
     if host is None:
         return _Watcher(run.env)
-    from .multihost import NetnsWatcher
+    from pdtm_ros.launch.multihost import NetnsWatcher
 
     return NetnsWatcher(lambda: _Watcher(host.env(run.env)), host.netns)
 
@@ -486,10 +486,10 @@ def bridge_setup(cfg: LabConfig, link: str | None) -> socket.socket:
     """--plant bridge: bind the lab device's socket on 127.0.0.1 (handed to the device process, so the
     port is known before either end starts), point the bridge at it, and record only the topics that
     exist without the emulated plant."""
-    from .core.faults import FaultPlan, FaultPlanError
-    from .link import listener
-    from .nodes.common import rig_topics
-    from .nodes.hardware_bridge import refuse_daq_faults
+    from pdtm_ros.core.faults import FaultPlan, FaultPlanError
+    from pdtm_ros.hil.link import listener
+    from pdtm_ros.nodes.common import rig_topics
+    from pdtm_ros.nodes.hardware_bridge import refuse_daq_faults
 
     if cfg.shared["fault_plan"]:
         try:
@@ -510,7 +510,7 @@ def bridge_setup(cfg: LabConfig, link: str | None) -> socket.socket:
 
 def _write_domain(out: Path, domain: str) -> None:
     """OUT/ros_domain_id: the rig's DDS domain, for the operator commands (pdtm pause OUT, ...)."""
-    from .operator import DOMAIN_FILE
+    from pdtm_ros.launch.operator import DOMAIN_FILE
 
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / DOMAIN_FILE, f"{domain}\n")
@@ -530,7 +530,7 @@ def request_resume(out: Path, quiet: bool = False, timeout: float | None = None)
     """`pdtm rig --resume OUT`: have the running rig of OUT start its PDTC again from the checkpoint,
     then follow the test to its end; exit code 0 if it completed.  ConfigError when there is nothing
     to resume."""
-    from .checkpoint import CheckpointError, read
+    from pdtm_ros.io.checkpoint import CheckpointError, read
 
     out = Path(out)
     pid = _launcher_of(out)
@@ -564,7 +564,7 @@ def request_resume(out: Path, quiet: bool = False, timeout: float | None = None)
 
 
 def custom_reason(bag: Path) -> str:
-    from .bag import custom_data
+    from pdtm_ros.io.bag import custom_data
 
     return custom_data(bag).get("pdtm.reason", "no reason recorded")
 
@@ -576,10 +576,10 @@ def _late_ticks(reports: dict) -> int | None:
 
 def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, reports: dict) -> dict:
     """result.json of a rig run: the fields of `pdtm simulate`, from the bag, plus timing figures."""
-    from . import assembly
-    from .bag import custom_data
-    from .history import history_from_bag
-    from .results import summarise
+    from pdtm_ros.params import assembly
+    from pdtm_ros.io.bag import custom_data
+    from pdtm_ros.io.history import history_from_bag
+    from pdtm_ros.io.results import summarise
 
     test = assembly.make_test(cfg, ac)
     hist = history_from_bag(bag, cfg.n_floors, test.servo_rate_hz)

@@ -10,7 +10,7 @@ import os
 import time
 from pathlib import Path
 
-from .config import ConfigError
+from pdtm_ros.params.config import ConfigError
 
 DOMAIN_FILE = "ros_domain_id"
 
@@ -41,7 +41,7 @@ class Operator:
     """One rclpy node in the rig's domain for the operator's requests."""
 
     def __init__(self, domain: str, timeout: float = 10.0):
-        from .nodes.dds import keep_dds_local
+        from pdtm_ros.nodes.dds import keep_dds_local
 
         os.environ["ROS_DOMAIN_ID"] = domain
         keep_dds_local()
@@ -86,7 +86,7 @@ class Operator:
         first message is in, so collect for ``settle`` s more; empty if no writer turns up in time."""
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from .nodes.common import LATCHED_QOS
+        from pdtm_ros.nodes.common import LATCHED_QOS
 
         got: list = []
         sub = self.node.create_subscription(DiagnosticArray, topic, got.append, LATCHED_QOS)
@@ -99,8 +99,8 @@ class Operator:
 
     def status(self) -> list[str]:
         """Lines: the PDTC's test status and the AC's interlock, as the rig has them now."""
-        from .nodes.common import T_INTERLOCK, T_STATUS
-        from .nodes.safety import InterlockState
+        from pdtm_ros.nodes.common import T_INTERLOCK, T_STATUS
+        from pdtm_ros.nodes.safety import InterlockState
 
         lines = []
         status = self.latched(T_STATUS)
@@ -123,8 +123,8 @@ class Operator:
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import String
 
-        from .nodes.common import LATCHED_QOS, STEP_QOS, T_ESTOP, T_INTERLOCK, T_STATUS
-        from .nodes.safety import InterlockState
+        from pdtm_ros.nodes.common import LATCHED_QOS, STEP_QOS, T_ESTOP, T_INTERLOCK, T_STATUS
+        from pdtm_ros.nodes.safety import InterlockState
 
         locks: list = []  # the interlock's states in order (the latched history first)
         paused: list[str] = []

@@ -1,0 +1,1 @@
+"""What is made of runs: figures and metrics, the check table, studies, fault rehearsals."""

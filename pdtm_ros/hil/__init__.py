@@ -1,0 +1,1 @@
+"""Hardware in the loop: the framed link to a lab device and the ROS-free emulated lab device behind it."""
