@@ -15,7 +15,7 @@
     heartbeat_timeout: 2.0     # s without a peer's heartbeat (every node beats at 10 Hz) before the AC trips / the PDTC pauses
 pdtc:
   ros__parameters:
-    integrator: explicit_newmark   # explicit_newmark | alpha_os
+    integrator: explicit_newmark   # explicit_newmark | alpha_os | alpha_os_tp (OpenSees AlphaOS / AlphaOS_TP)
     alpha: 0.6666666666666666      # alpha-OS only, in [2/3, 1]
     mass: [30000.0, 30000.0]       # numerical floor masses, kg
     story_stiffness: [24.0e+6, 18.0e+6]  # PDTC's estimate of the initial story stiffnesses, N/m

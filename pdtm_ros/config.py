@@ -55,7 +55,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "heartbeat_timeout": (_F, "pos", 2.0),
     },
     "pdtc": {
-        "integrator": (_S, ("explicit_newmark", "alpha_os"), "explicit_newmark"),
+        "integrator": (_S, ("explicit_newmark", "alpha_os", "alpha_os_tp"), "explicit_newmark"),
         "alpha": (_F, "pos", 2.0 / 3.0),
         "mass": (_V, "pos", None),
         "story_stiffness": (_V, "pos", None),

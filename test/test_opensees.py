@@ -36,7 +36,7 @@ from pdtm_ros.core.building import ShearBuilding, natural_frequencies
 from pdtm_ros.core.ground_motion import GroundMotion, GroundMotionError, el_centro
 from pdtm_ros.core.hysteresis import StorySpring
 from pdtm_ros.core.instruments import ChannelSpec, Instruments
-from pdtm_ros.core.integrators import ExplicitNewmark
+from pdtm_ros.core.integrators import make_integrator
 from pdtm_ros.core.psd_test import PsDTest, StepSchedule, run_ideal
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "two_story_qhyst.yaml"
@@ -76,19 +76,23 @@ def ideal_instruments(n):
     return Instruments(spec(), spec(), 0)
 
 
-def pdtm_run(cfg, accel, dt, kind="bilinear"):
-    """Ideal-AC PsD test of the config's building with ``kind`` stories; floor displacements (m) per step."""
+def pdtm_run(cfg, accel, dt, kind="bilinear", integrator="explicit_newmark", alpha=1.0):
+    """Ideal-AC PsD test of the config's building with ``kind`` stories and the PDTC's ``integrator``
+    (alpha for alpha-OS); floor displacements (m) per step."""
     props, masses = story_props(cfg)
     building = ShearBuilding(masses, [StorySpring(kind, k, fy, a) for k, fy, a in props], 0.0)
     m, c, k = assembly.pdtc_matrices(cfg)
-    test = PsDTest(building, ExplicitNewmark(m, c, k, dt), GroundMotion("gm", dt, accel, "test"),
+    test = PsDTest(building, make_integrator(integrator, m, c, k, dt, alpha=alpha),
+                   GroundMotion("gm", dt, accel, "test"),
                    ideal_instruments(len(masses)), StepSchedule(1, 0), 1.0 / dt)
     hist = run_ideal(test)
     return hist
 
 
-def opensees_run(cfg, accel, dt, material="Steel01", beta_k="init"):
-    """Same building in OpenSees, explicit Newmark; floor displacements (m) and story forces (N) per step."""
+def opensees_run(cfg, accel, dt, material="Steel01", beta_k="init", integrator=("NewmarkExplicit", 0.5),
+                 algorithm=("Linear",)):
+    """Same building in OpenSees (by default explicit Newmark); floor displacements (m) and velocities (m/s)
+    per step."""
     props, masses = story_props(cfg)
     m, c, k = assembly.pdtc_matrices(cfg)
     zeta = cfg.sections["pdtc"]["damping_ratio"]
@@ -117,8 +121,8 @@ def opensees_run(cfg, accel, dt, material="Steel01", beta_k="init"):
     ops.constraints("Plain")
     ops.numberer("Plain")
     ops.system("FullGeneral")
-    ops.algorithm("Linear")
-    ops.integrator("NewmarkExplicit", 0.5)
+    ops.algorithm(*algorithm)
+    ops.integrator(*integrator)
     ops.analysis("Transient")
     n = len(masses)
     steps = len(accel) - 1
@@ -226,3 +230,34 @@ def test_qhyst_matches_opensees_hysteretic_on_symmetric_cycles(cfg, story):
         spring.commit()
     ops.wipe()
     assert np.max(np.abs(f_ops - f_ours)) < 1e-3 * fy, np.max(np.abs(f_ops - f_ours)) / fy
+
+
+# --------------------------------------------------------------------------- #
+# alpha-OS vs OpenSees AlphaOS / AlphaOS_TP with `algorithm Linear -initial`
+# --------------------------------------------------------------------------- #
+
+ALPHA_OS = {"alpha_os": "AlphaOS", "alpha_os_tp": "AlphaOS_TP"}
+
+
+@pytest.mark.parametrize("alpha", (1.0, 2.0 / 3.0))
+@pytest.mark.parametrize("name", sorted(ALPHA_OS))
+def test_alpha_os_matches_opensees_step_by_step(cfg, motion, padded, name, alpha):
+    """Each alpha-OS variant is its OpenSees namesake with the OS correction on the initial stiffness
+    (a lab cannot measure the tangent), step for step within 1e-6 relative, on the yielding bilinear
+    building with Rayleigh damping and the ideal AC (no noise)."""
+    hist = pdtm_run(cfg, padded, motion.dt, integrator=name, alpha=alpha)
+    u, v = opensees_run(cfg, padded, motion.dt, integrator=(ALPHA_OS[name], alpha), algorithm=("Linear", "-initial"))
+    assert np.max(np.abs(hist.d - u)) < 1e-6 * np.abs(u).max(), np.max(np.abs(hist.d - u)) / np.abs(u).max()
+    assert np.max(np.abs(hist.v - v)) < 1e-6 * np.abs(v).max()
+
+
+def test_alpha_os_variants_differ_on_a_yielding_building(cfg, motion, padded):
+    """Sanity of the two checks above: at alpha = 2/3 the variants differ visibly once the stories yield
+    (each matches only its own namesake), and with the current tangent OpenSees differs from both."""
+    a = 2.0 / 3.0
+    d_os = pdtm_run(cfg, padded, motion.dt, integrator="alpha_os", alpha=a).d
+    d_tp = pdtm_run(cfg, padded, motion.dt, integrator="alpha_os_tp", alpha=a).d
+    scale = np.abs(d_tp).max()
+    assert np.max(np.abs(d_os - d_tp)) > 1e-3 * scale
+    u_tangent, _v = opensees_run(cfg, padded, motion.dt, integrator=("AlphaOS_TP", a), algorithm=("Linear",))
+    assert np.max(np.abs(d_tp - u_tangent)) > 1e-3 * scale

@@ -8,10 +8,20 @@ m/s^2, N, kg; T_e in s.
 * :class:`ExplicitNewmark` — gamma = 1/2, beta = 0 (central difference), the
   scheme of the paper's Ref. 9; stable for ``T_e * omega_max <= 2`` without
   damping, ``T_e <= 2 (sqrt(zeta^2 + 1) - zeta) / omega`` with it.
-* :class:`AlphaOS` — the alpha operator-splitting scheme (Nakashima;
-  Combescure & Pegon 1997), alpha in [2/3, 1], beta = (2 - alpha)^2 / 4,
-  gamma = 3/2 - alpha, with the initial stiffness K as the implicit part;
-  unconditionally stable for linear and softening specimens.
+* the alpha operator-splitting schemes, alpha in [2/3, 1], beta = (2 - alpha)^2 / 4,
+  gamma = 3/2 - alpha, the initial stiffness K as the implicit part (a lab cannot
+  measure the tangent: OpenSees's ``algorithm Linear -initial``); both unconditionally
+  stable for linear and softening specimens, both the same scheme for a linear specimen
+  and at alpha = 1 (then: Newmark's average acceleration with the OS correction).
+  They differ in *where* the restoring force of the (1 - alpha) weight is measured:
+
+  - :class:`AlphaOSTP` (``alpha_os_tp``, OpenSees ``AlphaOS_TP``): the trapezoidal
+    weighting of the restoring forces at the ends of the step, as in Nakashima,
+    Kaminosono & Ishida (1990) and Combescure & Pegon (1997): the test imposes the
+    predictor and the (1 - alpha) term re-uses the force measured in the previous step;
+  - :class:`AlphaOS` (``alpha_os``, OpenSees ``AlphaOS``, Schellenberg's implementation
+    for OpenFresco): the test imposes the displacement interpolated at t_n + alpha T_e
+    between the two predictors and the whole restoring force is measured there.
 """
 from __future__ import annotations
 
@@ -147,7 +157,7 @@ class ExplicitNewmark(PsDIntegrator):
             raise UnstableTimeStepError(
                 f"T_e = {self.dt:g} s is above the explicit Newmark stability limit {limit:.6g} s "
                 f"(T_e * omega_max = {self.dt * wmax:.3f} > 2 for omega_max = {wmax:.4g} rad/s with damping): "
-                "reduce /**.time_step or use pdtc.integrator 'alpha_os'")
+                "reduce /**.time_step or use pdtc.integrator 'alpha_os' or 'alpha_os_tp'")
         self._lhs_inv = np.linalg.inv(self.M + 0.5 * self.dt * self.C)
 
     def predict(self, ag_next: float) -> np.ndarray:
@@ -165,10 +175,24 @@ class ExplicitNewmark(PsDIntegrator):
         return self.state
 
 
-class AlphaOS(PsDIntegrator):
-    """alpha-OS with the initial stiffness K; the command is the predictor d~_{n+1}."""
+class _AlphaOSBase(PsDIntegrator):
+    """What both alpha-OS variants share: the predictors, the Jacobian and the corrector.
 
-    name = "alpha_os"
+    Step n -> n+1 (tilde = predictor, K = the PDTC's initial stiffness, P = -M iota z''):
+
+    1. ``d~_{n+1} = d_n + T v_n + (1/2 - beta) T^2 a_n``,  ``v~_{n+1} = v_n + (1 - gamma) T a_n``;
+    2. the test imposes the command (the variant's) and measures the restoring force r;
+    3. residual R (the variant's), ``DF = M / (beta T^2) + alpha gamma / (beta T) C + alpha K``,
+       ``Delta = -DF^-1 R``;
+    4. ``d_{n+1} = d~_{n+1} + Delta``, ``v_{n+1} = v~_{n+1} + gamma Delta / (beta T)``,
+       ``a_{n+1} = Delta / (beta T^2)`` (the acceleration's predictor is 0: ``M a_{n+1}`` is
+       the ``M Delta / (beta T^2)`` part of ``DF Delta``).
+
+    Equivalently, with the OS estimate ``r(d) ~ r~ + K (d - d~)`` of the force at the corrected
+    displacement, the HHT equation of motion
+    ``M a_{n+1} + (1-alpha) (C v_n + r_n) + alpha (C v_{n+1} + r_{n+1}) = (1-alpha) P_n + alpha P_{n+1}``.
+    """
+
     _STEP_STATE = PsDIntegrator._STEP_STATE + ("_d_pred", "_v_pred")
 
     def __init__(self, m, c, k, dt, iota=None, alpha: float = 2.0 / 3.0):
@@ -181,20 +205,20 @@ class AlphaOS(PsDIntegrator):
         T, b, g = self.dt, self.beta, self.gamma
         self._df_inv = np.linalg.inv(self.M / (b * T * T) + alpha * g / (b * T) * self.C + alpha * self.K)
 
-    def predict(self, ag_next: float) -> np.ndarray:
+    def _predictors(self, ag_next: float) -> None:
         s, T, b, g = self.state, self.dt, self.beta, self.gamma
         self._ag_next = ag_next
         self._d_pred = s.d + T * s.v + (0.5 - b) * T * T * s.a
         self._v_pred = s.v + (1.0 - g) * T * s.a
-        return self._d_pred.copy()
+
+    def _residual(self, r_meas: np.ndarray, p_next: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
 
     def correct(self, r_meas: np.ndarray) -> PsDState:
-        s, T, b, g, al = self.state, self.dt, self.beta, self.gamma, self.alpha
+        s, T, b, g = self.state, self.dt, self.beta, self.gamma
         r_meas = np.asarray(r_meas, float)
         p_next = self.load(self._ag_next)
-        resid = (al * (self.C @ self._v_pred + r_meas - p_next)
-                 + (1.0 - al) * (self.C @ s.v + self._r_prev + self.K @ (s.d - self._d_pred_prev) - self._p_prev))
-        inc = -self._df_inv @ resid
+        inc = -self._df_inv @ self._residual(r_meas, p_next)
         d_next = self._d_pred + inc
         v_next = self._v_pred + g * inc / (b * T)
         a_next = inc / (b * T * T)
@@ -203,12 +227,67 @@ class AlphaOS(PsDIntegrator):
         return self.state
 
 
-INTEGRATORS = {"explicit_newmark": ExplicitNewmark, "alpha_os": AlphaOS}
+class AlphaOSTP(_AlphaOSBase):
+    """alpha-OS with the trapezoidal weighting of the restoring forces: OpenSees ``AlphaOS_TP``.
+
+    Command: the predictor ``d~_{n+1}``; the test measures ``r~_{n+1} = r(d~_{n+1})``.  Residual
+
+    ``R = alpha (C v~_{n+1} + r~_{n+1} - P_{n+1})
+    + (1 - alpha) (C v_n + r~_n + K (d_n - d~_n) - P_n)``:
+
+    the (1 - alpha) term takes the force ``r~_n`` measured in the *previous* step, at the previous
+    predictor d~_n, corrected to d_n with K (OpenSees stores it as ``Put`` when it commits step n,
+    ``alphaKU = 1 - alpha`` on ``Ki (Ut - Upt)`` with ``-initial``).  One measurement per step, the
+    step-end forces weighted (1 - alpha, alpha): the form of Nakashima, Kaminosono & Ishida (1990)
+    and Combescure & Pegon (1997).
+    """
+
+    name = "alpha_os_tp"
+
+    def predict(self, ag_next: float) -> np.ndarray:
+        self._predictors(ag_next)
+        return self._d_pred.copy()
+
+    def _residual(self, r_meas, p_next):
+        s, al = self.state, self.alpha
+        return (al * (self.C @ self._v_pred + r_meas - p_next)
+                + (1.0 - al) * (self.C @ s.v + self._r_prev + self.K @ (s.d - self._d_pred_prev) - self._p_prev))
+
+
+class AlphaOS(_AlphaOSBase):
+    """alpha-OS with the restoring force measured at t_n + alpha T_e: OpenSees ``AlphaOS``.
+
+    Command: ``d~_{n+alpha} = (1 - alpha) d~_n + alpha d~_{n+1}`` (between the previous and the new
+    predictor; OpenSees's ``Ualpha``); the test measures ``r~_{n+alpha} = r(d~_{n+alpha})``.  Residual
+
+    ``R = C ((1 - alpha) v_n + alpha v~_{n+1}) + r~_{n+alpha} + (1 - alpha) K (d_n - d~_n)
+    - ((1 - alpha) P_n + alpha P_{n+1})``
+
+    (the load at t_n + alpha T_e of the piecewise-linear record).  For a linear specimen
+    ``r~_{n+alpha} + (1-alpha) K (d_n - d~_n) = K ((1-alpha) d_n + alpha d~_{n+1})``, as in
+    :class:`AlphaOSTP`; for a yielding one the force is measured at one interpolated state instead
+    of being interpolated between two measured ones.
+    """
+
+    name = "alpha_os"
+
+    def predict(self, ag_next: float) -> np.ndarray:
+        self._predictors(ag_next)
+        al = self.alpha
+        return (1.0 - al) * self._d_pred_prev + al * self._d_pred
+
+    def _residual(self, r_meas, p_next):
+        s, al = self.state, self.alpha
+        return (self.C @ ((1.0 - al) * s.v + al * self._v_pred) + r_meas
+                + (1.0 - al) * self.K @ (s.d - self._d_pred_prev) - ((1.0 - al) * self._p_prev + al * p_next))
+
+
+INTEGRATORS = {"explicit_newmark": ExplicitNewmark, "alpha_os": AlphaOS, "alpha_os_tp": AlphaOSTP}
 
 
 def make_integrator(name: str, m, c, k, dt, alpha: float = 2.0 / 3.0) -> PsDIntegrator:
     if name not in INTEGRATORS:
         raise ValueError(f"pdtc.integrator {name!r}: use one of {sorted(INTEGRATORS)}")
-    if name == "alpha_os":
-        return AlphaOS(m, c, k, dt, alpha=alpha)
+    if name in ("alpha_os", "alpha_os_tp"):
+        return INTEGRATORS[name](m, c, k, dt, alpha=alpha)
     return ExplicitNewmark(m, c, k, dt)
