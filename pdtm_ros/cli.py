@@ -281,8 +281,22 @@ def cmd_study(args) -> int:
         fits = ", ".join(f"floor {f['floor']}: " + (f"p = {f['p']:.2f} (R² {f['r2']:.3f})" if f["p"] is not None
                                                      else f["note"]) for f in res["fit"])
         print(f"pdtm study: {kind} building, var ~ n^p: {fits}")
+        print(f"pdtm study: {kind} building, envelope p [95 % CI]: {_growth_line(res['growth'])}")
     print(f"pdtm study: wrote {out / 'metrics.json'}, {out / 'error_growth.png'}, {out / 'variance.npz'}")
     return 0
+
+
+def _growth_line(growth: dict) -> str:
+    """The study protocol's p with its CI per window and floor, on one line."""
+    def one(f):
+        if f["p"] is None:
+            return f"floor {f['floor']}: -"
+        lo, hi = f["p_ci"]
+        ci = f" [{lo:.2f}, {hi:.2f}]" if lo is not None else ""
+        return f"floor {f['floor']}: {f['p']:.2f}{ci}"
+
+    return "; ".join(f"{w} (n >= {growth[w][0]['n0']}) " + ", ".join(one(f) for f in growth[w])
+                     for w in ("late", "whole"))
 
 
 def cmd_analyze(args) -> int:

@@ -3,7 +3,10 @@
 A Monte Carlo over the instruments' noise seed on the single-process
 reference run: each run's PDTC displacement history is compared with the
 noise-free test's, step by step; the variance across runs of that error is
-fitted with ``var ~ n^p`` (the paper: roughly linear growth, p ≈ 1).  Runs
+fitted with ``var ~ n^p`` (the paper: roughly linear growth, p ≈ 1): its
+envelope over the late window (from the first natural period on) and over the
+whole test, with a bootstrap 95 % CI on p (the protocol:
+:mod:`pdtm_ros.core.error_growth`).  Runs
 are spread over the machine's cores.  With ``rig_dir`` every run (the
 noise-free one too) is a sim-clock rig instead (:func:`pdtm_ros.rig.run_rig`,
 one process per node), one after the other; the sim rig reproduces the
@@ -23,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import LabConfig
+from .core.error_growth import WINDOWS, envelope, growth_report, period_steps
 from .core.metrics import power_law_fit
 
 
@@ -71,11 +75,12 @@ def _rig_displacements(rig_dir: Path, job: tuple[LabConfig, str, str]) -> np.nda
 
 def error_growth(cfg: LabConfig, runs: int, seed: int = 0, ac: str = "realistic",
                  buildings: tuple[str, ...] = ("qhyst", "elastic"), workers: int | None = None,
-                 progress=None, rig_dir: Path | None = None) -> dict:
+                 progress=None, rig_dir: Path | None = None, bootstrap: int = 999) -> dict:
     """Variance of the displacement error vs step for each building kind; fits var ~ n^p per floor.
 
     ``progress(1)`` is called after every run, the noise-free one included ((runs + 1) per building).
-    ``rig_dir``: run everything on the sim-clock rig, sequentially, in that directory."""
+    ``rig_dir``: run everything on the sim-clock rig, sequentially, in that directory.
+    ``bootstrap``: resamples of the bootstrap CI on p (:func:`summarise`)."""
     if runs < 2:
         raise ValueError("the error-growth study needs at least 2 runs (--runs)")
     workers = workers or min(2, os.cpu_count() or 1)
@@ -96,17 +101,29 @@ def error_growth(cfg: LabConfig, runs: int, seed: int = 0, ac: str = "realistic"
                 errors.append(d - base)
                 if progress:
                     progress(1)
-            err = np.array(errors)  # runs x steps+1 x floors
-            var = err.var(axis=0, ddof=1)
-            steps = np.arange(var.shape[0])
-            fits = [_fit(steps[1:], var[1:, i]) for i in range(var.shape[1])]
-            out["buildings"][kind] = {
-                "variance": var, "steps": steps,
-                "fit": [{"floor": i + 1, **f} for i, f in enumerate(fits)],
-                "peak_noise_free_displacement": np.abs(base).max(axis=0).tolist(),
-                "final_error_std": np.sqrt(var[-1]).tolist(),
-            }
+            out["buildings"][kind] = summarise(np.array(errors), base, cfg, bootstrap, seed)
     return out
+
+
+def summarise(err: np.ndarray, base: np.ndarray, cfg: LabConfig, bootstrap: int = 999, seed: int = 0) -> dict:
+    """One building's results from its errors (runs x steps+1 x floors) against the noise-free history
+    ``base``: the variance per step, the legacy fit of the raw variance over every step (``fit``) and the
+    study protocol's (``growth``, :func:`pdtm_ros.core.error_growth.growth_report`: the envelope fitted
+    over the late and whole windows, p with its bootstrap 95 % CI over ``bootstrap`` resamples)."""
+    from .assembly import pdtc_matrices
+
+    var = err.var(axis=0, ddof=1)
+    steps = np.arange(var.shape[0])
+    fits = [_fit(steps[1:], var[1:, i]) for i in range(var.shape[1])]
+    m, _c, k = pdtc_matrices(cfg)
+    period = period_steps(m, k, cfg.shared["time_step"])
+    return {
+        "variance": var, "steps": steps,
+        "fit": [{"floor": i + 1, **f} for i, f in enumerate(fits)],
+        "growth": growth_report(err, period, bootstrap, seed),
+        "peak_noise_free_displacement": np.abs(base).max(axis=0).tolist(),
+        "final_error_std": np.sqrt(var[-1]).tolist(),
+    }
 
 
 def _fit(n: np.ndarray, var: np.ndarray) -> dict:
@@ -131,13 +148,20 @@ def write_study(study: dict, out_dir: Path, dt: float) -> dict:
     for ax, (kind, res) in zip(axes[0], study["buildings"].items()):
         metrics["buildings"][kind] = {k: v for k, v in res.items() if k not in ("variance", "steps")}
         arrays[f"{kind}_variance"] = res["variance"]
-        n = res["steps"]
-        for i, fit in enumerate(res["fit"]):
-            if fit["p"] is None:
+        n, var, growth = res["steps"], res["variance"], res["growth"]
+        for i in range(var.shape[1]):
+            line, = ax.loglog(n[1:], var[1:, i], lw=0.8, alpha=0.7, label=f"floor {i + 1}: variance")
+            late = growth["late"][i]
+            if late["p"] is None:
                 continue
-            ax.loglog(n[1:], res["variance"][1:, i], lw=1, label=f"floor {i + 1}: p = {fit['p']:.2f}, "
-                      f"R² = {fit['r2']:.3f}")
-            ax.loglog(n[1:], fit["c"] * n[1:] ** fit["p"], "k--", lw=0.8)
+            pts_n, pts_v = envelope(var[:, i], growth["period_steps"], late["n0"])
+            ax.loglog(pts_n[:, 0], pts_v[:, 0], "o", ms=3, color=line.get_color())
+            ci = late["p_ci"]
+            ci_txt = f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci[0] is not None else ""
+            whole = growth["whole"][i]
+            ax.loglog(n[late["n0"]:], late["c"] * n[late["n0"]:] ** late["p"], "k--", lw=0.8,
+                      label=f"floor {i + 1} envelope, n ≥ {late['n0']}: p = {late['p']:.2f}{ci_txt}, "
+                            f"R² = {late['r2']:.3f}; whole test p = {whole['p']:.2f}")
         ax.set_xlabel("PsD step n")
         ax.set_ylabel("variance of displacement error (m²)")
         ax.set_title(f"{kind} building, {study['runs']} runs, {study['ac']} AC ({study['on']})")

@@ -1,5 +1,6 @@
 """The error-growth Monte Carlo (pdtm study error-growth)."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -62,3 +63,101 @@ def test_rig_study_equals_the_reference_study(batch_runs):
     ref = error_growth(cfg, runs=2, seed=5, buildings=("qhyst",), workers=1)["buildings"]["qhyst"]["variance"]
     assert var.shape == ref.shape == (30, 2) and np.all(ref[-1] > 0)
     np.testing.assert_allclose(var, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+
+
+# --------------------------------------------------------------------------- #
+# the study protocol (pdtm_ros.core.error_growth) against known cases
+# --------------------------------------------------------------------------- #
+
+from scipy.stats import chi2  # noqa: E402
+
+from pdtm_ros import assembly  # noqa: E402
+from pdtm_ros.core import error_growth as eg  # noqa: E402
+
+PAPER = Path(CONFIG).parent / "paper_two_story.yaml"
+
+
+@pytest.mark.parametrize("p", (0.0, 0.5, 1.0, 1.5, 3.0))
+def test_envelope_fit_recovers_the_exponent_of_an_oscillating_curve(p):
+    """var = n^p (1 + 0.8 sin^2(pi n / 19)): the oscillation (period 19 steps, the blocks 38) is left out,
+    the trend's exponent is found."""
+    n = np.arange(2001)
+    var = (np.maximum(n, 1) ** p * (1.0 + 0.8 * np.sin(np.pi * n / 19.0) ** 2))[:, None]
+    for window in eg.WINDOWS:
+        fit, = eg.fit_growth(var, 38, window)
+        assert fit["p"] == pytest.approx(p, abs=0.05), (window, fit)
+        assert fit["r2"] > 0.999 or p == 0.0
+    assert eg.fit_growth(var, 38, "late")[0]["n0"] == 38
+
+
+def test_bootstrap_ci_of_a_random_walk_and_of_white_noise():
+    """Errors that are a random walk have var = n sigma^2 (p = 1); white errors do not grow (p = 0): each
+    CI holds its p, and neither holds the other's."""
+    rng = np.random.default_rng(3)
+    white = rng.normal(size=(120, 381, 2))
+    walk = np.cumsum(white, axis=1)
+    for err, p in ((walk, 1.0), (white, 0.0)):
+        low, high = eg.bootstrap_exponents(err, 38, resamples=200, seed=1)
+        assert np.all(low < p) and np.all(p < high), (p, low, high)
+        assert np.all(high - low < 0.5)
+
+
+def _linear_cfg(path, damping=None, duration=3.0):
+    """The config's elastic building, ideal instruments but the load cells' white noise (no quantisation)."""
+    cfg = _with(load_config(path), "elastic")
+    p, b = cfg.sections["pdtc"], cfg.sections["building"]
+    if damping is not None:
+        p["damping_ratio"] = damping
+    p["motion.duration"] = duration
+    b["force.bits"] = b["displacement.bits"] = 0
+    return cfg
+
+
+def test_closed_form_slope_is_the_linear_models_growth():
+    """Undamped explicit Newmark, elastic building, white load-cell noise: the exact variance (covariance
+    propagated through the integrator's own step) grows by the closed-form slope per step."""
+    cfg = _linear_cfg(PAPER)
+    m, _c, k = assembly.pdtc_matrices(cfg)
+    dt = cfg.shared["time_step"]
+    noise = np.diag(np.square(cfg.sections["building"]["force.sigma"]))
+    steps, period = 4000, eg.period_steps(m, k, dt)
+    var = eg.linear_error_variance(assembly.make_integrator_from(cfg), k, noise, steps)
+    slope = eg.undamped_variance_slope(m, k, dt, noise)
+    late, mid = var[-period:].mean(axis=0), var[steps // 2 - period // 2: steps // 2 + period // 2].mean(axis=0)
+    np.testing.assert_allclose((late - mid) / (steps - period / 2 - steps // 2 + 0.5), slope, rtol=5e-3)
+    assert all(f["p"] == pytest.approx(1.0, abs=0.01) for f in eg.fit_growth(var, period, "late"))
+    # the start-up transient: a force error integrated twice, var ~ n^3 over the first steps
+    assert eg.power_law_fit(np.arange(1, 6), var[1:6, 0])["p"] > 2.5
+
+
+def test_undamped_ideal_study_matches_the_closed_form():
+    """The paper's PDTC (no numerical damping), elastic building, ideal AC: the Monte Carlo variance is
+    the linear model's within its sampling error ((runs - 1) var_MC / var is chi-square with runs - 1
+    degrees of freedom: Gaussian errors), and the late window's CI on p holds 1."""
+    runs = 60
+    cfg = _linear_cfg(PAPER)
+    study = error_growth(cfg, runs=runs, ac="ideal", buildings=("elastic",), workers=2, bootstrap=300)
+    res = study["buildings"]["elastic"]
+    var = res["variance"]
+    m, _c, k = assembly.pdtc_matrices(cfg)
+    noise = np.diag(np.square(cfg.sections["building"]["force.sigma"]))
+    exact = eg.linear_error_variance(assembly.make_integrator_from(cfg), k, noise, len(var) - 1)
+    lo, hi = chi2.ppf([0.0005, 0.9995], runs - 1) / (runs - 1)
+    period = res["growth"]["period_steps"]
+    for n in (period, len(var) // 2, len(var) - 1):
+        ratio = var[n] / exact[n]
+        assert np.all((lo < ratio) & (ratio < hi)), (n, ratio, lo, hi)
+    for f in res["growth"]["late"]:
+        assert f["p_ci"][0] < 1.0 < f["p_ci"][1], f
+    slope = eg.undamped_variance_slope(m, k, cfg.shared["time_step"], noise)
+    assert np.all(np.abs(exact[-1] / (slope * (len(var) - 1)) - 1.0) < 0.1)
+
+
+def test_numerical_damping_makes_the_variance_saturate():
+    """The shipped 5 % Rayleigh damping, elastic building, ideal AC: the error system is asymptotically
+    stable, its variance tends to a constant, and over the late window of a 10 s test p's CI lies below 0.5."""
+    cfg = _linear_cfg(CONFIG, duration=10.0)
+    assert cfg.sections["pdtc"]["damping_ratio"] == 0.05
+    study = error_growth(cfg, runs=30, ac="ideal", buildings=("elastic",), workers=2, bootstrap=300)
+    for f in study["buildings"]["elastic"]["growth"]["late"]:
+        assert f["p_ci"][1] < 0.5, f
