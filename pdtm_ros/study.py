@@ -107,7 +107,7 @@ def error_growth(cfg: LabConfig, runs: int, seed: int = 0, ac: str = "realistic"
 
 def summarise(err: np.ndarray, base: np.ndarray, cfg: LabConfig, bootstrap: int = 999, seed: int = 0) -> dict:
     """One building's results from its errors (runs x steps+1 x floors) against the noise-free history
-    ``base``: the variance per step, the legacy fit of the raw variance over every step (``fit``) and the
+    ``base``: the errors themselves, the variance per step, the legacy fit of the raw variance over every step (``fit``) and the
     study protocol's (``growth``, :func:`pdtm_ros.core.error_growth.growth_report`: the envelope fitted
     over the late and whole windows, p with its bootstrap 95 % CI over ``bootstrap`` resamples)."""
     from .assembly import pdtc_matrices
@@ -118,7 +118,7 @@ def summarise(err: np.ndarray, base: np.ndarray, cfg: LabConfig, bootstrap: int 
     m, _c, k = pdtc_matrices(cfg)
     period = period_steps(m, k, cfg.shared["time_step"])
     return {
-        "variance": var, "steps": steps,
+        "variance": var, "steps": steps, "errors": err,
         "fit": [{"floor": i + 1, **f} for i, f in enumerate(fits)],
         "growth": growth_report(err, period, bootstrap, seed),
         "peak_noise_free_displacement": np.abs(base).max(axis=0).tolist(),
@@ -146,7 +146,7 @@ def write_study(study: dict, out_dir: Path, dt: float) -> dict:
     arrays = {}
     fig, axes = plt.subplots(1, len(study["buildings"]), figsize=(6 * len(study["buildings"]), 4.5), squeeze=False)
     for ax, (kind, res) in zip(axes[0], study["buildings"].items()):
-        metrics["buildings"][kind] = {k: v for k, v in res.items() if k not in ("variance", "steps")}
+        metrics["buildings"][kind] = {k: v for k, v in res.items() if k not in ("variance", "steps", "errors")}
         arrays[f"{kind}_variance"] = res["variance"]
         n, var, growth = res["steps"], res["variance"], res["growth"]
         for i in range(var.shape[1]):

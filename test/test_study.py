@@ -151,6 +151,10 @@ def test_undamped_ideal_study_matches_the_closed_form():
         assert f["p_ci"][0] < 1.0 < f["p_ci"][1], f
     slope = eg.undamped_variance_slope(m, k, cfg.shared["time_step"], noise)
     assert np.all(np.abs(exact[-1] / (slope * (len(var) - 1)) - 1.0) < 0.1)
+    # the force noise recovered from the errors is the load cells' own: white, 200 N, independent
+    cov, lag1 = eg.effective_force_noise(res["errors"], m, k, np.zeros_like(k), cfg.shared["time_step"])
+    np.testing.assert_allclose(np.sqrt(np.diag(cov)), cfg.sections["building"]["force.sigma"], rtol=0.02)
+    assert abs(cov[0, 1]) < 0.02 * cov[0, 0] and abs(lag1) < 0.02
 
 
 def test_numerical_damping_makes_the_variance_saturate():
@@ -161,3 +165,21 @@ def test_numerical_damping_makes_the_variance_saturate():
     study = error_growth(cfg, runs=30, ac="ideal", buildings=("elastic",), workers=2, bootstrap=300)
     for f in study["buildings"]["elastic"]["growth"]["late"]:
         assert f["p_ci"][1] < 0.5, f
+
+
+def test_equivalent_stiffness_and_damping_of_a_known_loop():
+    """A loop that answers the command c with (K + dK) c + C (c_n - c_n-1) / T_e: the regression finds dK
+    and C, and C = Rayleigh 5 % gives 5 % on both modes."""
+    cfg = load_config(CONFIG)
+    m, c_ray, k = assembly.pdtc_matrices(cfg)
+    np.testing.assert_allclose(eg.modal_damping_ratios(m, k, c_ray), [0.05, 0.05], rtol=1e-9)
+    dt = 0.01
+    rng = np.random.default_rng(2)
+    cmd = np.cumsum(rng.normal(0.0, 1e-4, (2001, 2)), axis=0)
+    dk = -0.1 * k
+    force = cmd @ (k + dk).T
+    force[1:] += np.diff(cmd, axis=0) / dt @ (0.01 * c_ray).T
+    got_dk, got_c, resid = eg.equivalent_stiffness_damping(cmd, force, k, dt)
+    np.testing.assert_allclose(got_dk, dk, atol=1e-6 * np.abs(k).max())
+    np.testing.assert_allclose(eg.modal_damping_ratios(m, k, got_c), [5e-4, 5e-4], rtol=1e-6)
+    assert resid < 1e-9

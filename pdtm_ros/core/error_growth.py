@@ -247,3 +247,23 @@ def modal_damping_ratios(m, k, c) -> np.ndarray:
     lam, phi = eigh(np.asarray(k, float), np.asarray(m, float))
     cs = 0.5 * (np.asarray(c, float) + np.asarray(c, float).T)
     return np.einsum("ij,ik,kj->j", phi, cs, phi) / (2.0 * np.sqrt(lam))
+
+
+def effective_force_noise(err: np.ndarray, m, k_eff, c_rate, dt: float) -> tuple[np.ndarray, float]:
+    """The force errors a loop feeds an *undamped explicit-Newmark* PDTC, recovered from its displacement
+    errors (runs x steps+1 x floors): there the command is d_n and ``M a_n + r_n = P_n``, so the force
+    error is ``-M (e_{n+1} - 2 e_n + e_{n-1}) / T_e^2``; what the linear loop model
+    ``r = K_eff c + C_rate (c_n - c_{n-1}) / T_e`` does not explain of it is the noise
+    ``eta_n``.  Returns (covariance of eta over runs and steps n >= 1, N²; its mean lag-1
+    autocorrelation over floors: 0 for white noise)."""
+    e = np.asarray(err, float)
+    mass = np.asarray(m, float)
+    acc = (e[:, 2:] - 2.0 * e[:, 1:-1] + e[:, :-2]) / (dt * dt)
+    dr = -acc @ mass.T
+    c_n = e[:, 1:-1]
+    rate = (e[:, 1:-1] - e[:, :-2]) / dt
+    eta = dr - c_n @ np.asarray(k_eff, float).T - rate @ np.asarray(c_rate, float).T
+    flat = eta.reshape(-1, eta.shape[-1])
+    cov = np.cov(flat, rowvar=False)
+    lag1 = np.mean([np.corrcoef(eta[:, 1:, i].ravel(), eta[:, :-1, i].ravel())[0, 1] for i in range(eta.shape[-1])])
+    return cov, float(lag1)
