@@ -42,6 +42,15 @@ def _read(true, noise, sigma, bias, rng_, lsb, out):
         out[i] = y
 
 
+@njit(cache=True)
+def read_channels(x_true, f_true, noise, sig_d, bias_d, rng_d, lsb_d, sig_f, bias_f, rng_f, lsb_f, x_out, f_out):
+    """One DAQ sample of both channel kinds: displacement (m) with ``noise[:n]``, force (N) with
+    ``noise[n:]`` (one row of standard normals)."""
+    n = x_true.shape[0]
+    _read(x_true, noise[:n], sig_d, bias_d, rng_d, lsb_d, x_out)
+    _read(f_true, noise[n:], sig_f, bias_f, rng_f, lsb_f, f_out)
+
+
 class Instruments:
     """n displacement transducers and n load cells (one of each per floor)."""
 
@@ -64,15 +73,29 @@ class Instruments:
             return np.zeros_like(spec.range)
         return 2.0 * spec.range / (2 ** spec.bits)
 
+    def read_args(self) -> tuple:
+        """The channels' constants and output arrays, in :func:`read_channels`' order after ``noise``."""
+        d, f = self.disp, self.force
+        return (d.sigma, d.bias, d.range, self._lsb_d, f.sigma, f.bias, f.range, self._lsb_f, self.x, self.f)
+
+    def noise_rows(self, m: int) -> np.ndarray:
+        """The noise rows (m, 2n) of the next m readings, not yet consumed (:meth:`consume`).  Blocks
+        are drawn in the same order and sizes whether rows are taken one by one or m at a time."""
+        if self._next + m > len(self._noise):
+            more = -(-(self._next + m - len(self._noise)) // _BLOCK)
+            fresh = [self.rng.standard_normal((_BLOCK, 2 * self.n)) for _ in range(more)]
+            self._noise = np.concatenate([self._noise[self._next:], *fresh])
+            self._next = 0
+        return self._noise[self._next:self._next + m]
+
+    def consume(self, m: int) -> None:
+        """m readings were taken with the rows :meth:`noise_rows` gave."""
+        self._next += m
+        self.readings += m
+
     def read(self, x_true: np.ndarray, f_true: np.ndarray):
         """One DAQ sample: (x measured (m), f measured (N)); arrays are reused, copy to keep."""
-        if self._next >= len(self._noise):
-            self._noise = self.rng.standard_normal((_BLOCK, 2 * self.n))
-            self._next = 0
-        row = self._noise[self._next]
-        self._next += 1
-        self.readings += 1
-        n = self.n
-        _read(x_true, row[:n], self.disp.sigma, self.disp.bias, self.disp.range, self._lsb_d, self.x)
-        _read(f_true, row[n:], self.force.sigma, self.force.bias, self.force.range, self._lsb_f, self.f)
+        row = self.noise_rows(1)[0]
+        self.consume(1)
+        read_channels(x_true, f_true, row, *self.read_args())
         return self.x, self.f

@@ -133,12 +133,36 @@ class ServoGuard:
             self.target = d
             if code == 0:
                 return self.u
-            name, floor, value, limit = describe_violation(code, x, f, d, self.u, self.lim)
-            self._trip(Trip(name, f"{name} limit on floor {floor}: {_SYMBOL[name]} = {value:.6g} "
-                                  f"{_UNITS[name]} > {limit:.6g} {_UNITS[name]} at tick {self.tick}",
-                            self.tick, floor, value, limit,
-                            {"x": np.array(x), "f": np.array(f), "d": np.array(d), "u": self.u.copy()}))
+            self.trip_on_limit(code, x, f, d)
         return self._hold(x, f)
+
+    def trip_on_limit(self, code: int, x, f, d) -> None:
+        """Trip on the limit :func:`checked_current` reported (``code``) for sample (x m, f N), command
+        d (m) and the output ``self.u`` (A) of tick ``self.tick``; the hold answers that sample."""
+        self.target = d
+        name, floor, value, limit = describe_violation(code, x, f, d, self.u, self.lim)
+        self._trip(Trip(name, f"{name} limit on floor {floor}: {_SYMBOL[name]} = {value:.6g} "
+                              f"{_UNITS[name]} > {limit:.6g} {_UNITS[name]} at tick {self.tick}",
+                        self.tick, floor, value, limit,
+                        {"x": np.array(x), "f": np.array(f), "d": np.array(d), "u": self.u.copy()}))
+
+    # -- ticks run outside (the fused reference loop, core.fused_servo) ---------------------------
+    def armed_ticks(self, ticks: int, target) -> None:
+        """``ticks`` more samples were answered by :func:`checked_current` with no limit exceeded, the
+        last one with command ``target`` (m)."""
+        self.tick += ticks
+        self.target = target
+
+    def hold_ramp(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tripped, with feedback: the hold law's target ramp still to run, (from m, to m, fractions of
+        the remaining ticks) -- eq. (1) on it is the hold (:meth:`_hold`)."""
+        return self._hold_from, self.hold_position, self.ramp.fractions[self._hold_j:]
+
+    def held(self, ticks: int, target) -> None:
+        """``ticks`` ticks of the hold law were run outside, the last one with target ``target`` (m)."""
+        self._hold_j += ticks
+        self.tick += ticks
+        self.target = target
 
     def _hold(self, x, f) -> np.ndarray:
         j = self._hold_j

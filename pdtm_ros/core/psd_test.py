@@ -64,10 +64,11 @@ class ServoLoop:
         self.specimen.correct(self.actuators.force)
 
     def advance(self, x_meas, f_meas, d_cmd) -> np.ndarray:
-        """Steps 2–5 of the tick; returns the currents (A) the AC computed from this sample."""
-        u_now = self.u_valve
-        self.u_valve = self.controller.current(x_meas, f_meas, d_cmd).copy()
-        self.plant_step(u_now)
+        """Steps 2–5 of the tick; returns the currents (A) the AC computed from this sample (the loop's
+        array ``u_valve``, updated in place: copy to keep)."""
+        u = self.controller.current(x_meas, f_meas, d_cmd)
+        self.plant_step(self.u_valve)
+        self.u_valve[:] = u
         return self.u_valve
 
 
@@ -127,16 +128,20 @@ def run_ideal(test: PsDTest, progress: Callable[[int], None] | None = None) -> R
 
 def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
                   keep_servo: bool = True, guard=None) -> RunHistory:
-    """Realistic AC: every step runs the servo loop for ramp + hold ticks (see module doc).
+    """Realistic AC: every step runs the servo loop for ramp + hold ticks (see module doc), the ticks of
+    a step in one compiled call (:mod:`.fused_servo`).
 
     ``guard`` (a :class:`pdtm_ros.core.interlocks.ServoGuard`) takes the place of the bare eq. (1), as
     in the AC node: every tick is checked against the limits and the sample that ends each step is
     verified before the PDTC integrates it.  On a trip the hold law runs, as the sim rig's AC runs it,
     until the hold position is reached and held for the step's hold ticks; the run then ends with the
     steps completed before the trip (``hist.trip`` says why)."""
+    from .fused_servo import SERVO_KEYS, FusedServo
+
     loop = test.servo_loop()
     if guard is not None:
         loop.controller = guard
+    fused = FusedServo(loop, None if guard is None else guard.lim)
     integ, sched = test.integrator, test.schedule
     n = test.building.n
     ag = test.motion.accel
@@ -144,8 +149,7 @@ def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
     total = test.steps * sched.ticks
     if guard is not None:  # room for the hold after a trip in the last step
         total += guard.ramp.ramp_ticks + sched.hold_ticks
-    servo = {k: np.zeros((total, n)) for k in ("d_cmd", "x_meas", "f_meas", "u", "x_true", "f_true")} \
-        if keep_servo else None
+    servo = np.zeros((len(SERVO_KEYS), total if keep_servo else 0, n))
     x_m, f_m = loop.sample()
     state = integ.start(f_m, ag[0])
     _store(hist, 0, state, np.zeros(n), x_m, f_m, loop.specimen.x, loop.specimen.restoring)
@@ -155,25 +159,18 @@ def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
     if guard is not None:
         guard.verify(x_m, f_m, d_prev, 0)
     for step in range(test.steps):
-        if guard is not None and guard.trip is not None:
-            break
         d_next = integ.predict(ag[step + 1])
-        for j in range(sched.ticks):
-            d = sched.command(d_prev, d_next, j)
-            if servo is not None:
-                servo["d_cmd"][k], servo["x_meas"][k], servo["f_meas"][k] = d, x_m, f_m
-                servo["x_true"][k], servo["f_true"][k] = loop.specimen.x, loop.actuators.force
-            u = loop.advance(x_m, f_m, d)
-            if servo is not None:
-                servo["u"][k] = u
-                if guard is not None:
-                    servo["d_cmd"][k] = guard.target
-            x_m, f_m = loop.sample()
-            k += 1
-            if guard is not None and guard.trip is not None:
+        ran, code = fused.run(sched.ticks, d_prev, d_next, sched.fractions, guard is not None, servo, k)
+        k += ran
+        x_m, f_m = fused.sample
+        if guard is not None:
+            if code:  # a limit exceeded at tick k: the hold answers that sample
+                guard.tick = k
+                guard.trip_on_limit(code, x_m, f_m, fused.d.copy())
                 break
-        if guard is not None and (guard.trip is not None or not guard.verify(x_m, f_m, d_next, k)):
-            break
+            guard.armed_ticks(ran, d_next)
+            if not guard.verify(x_m, f_m, d_next, k):
+                break
         state = integ.correct(f_m)
         _store(hist, step + 1, state, d_next, x_m, f_m, loop.specimen.x, loop.specimen.restoring)
         d_prev = d_next
@@ -181,27 +178,23 @@ def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
         if progress:
             progress(step + 1)
     if guard is not None and guard.trip is not None:
-        k = _hold(loop, guard, sched.hold_ticks, servo, k, x_m, f_m)
+        k = _hold(fused, guard, sched.hold_ticks, servo, k)
         hist = _truncated(hist, done)
         hist.trip = guard.trip
-    if servo is not None:
-        hist.servo = {key: v[:k] for key, v in servo.items()}
+    if keep_servo:
+        hist.servo = {key: servo[i, :k] for i, key in enumerate(SERVO_KEYS)}
         hist.servo["t"] = np.arange(k) / test.servo_rate_hz
     return hist
 
 
-def _hold(loop: ServoLoop, guard, settle_ticks: int, servo, k: int, x_m, f_m) -> int:
-    """After a trip: the servo ticks of the hold law until it is done (see ServoGuard.hold_done)."""
-    while not guard.hold_done(settle_ticks):
-        if servo is not None:
-            servo["x_meas"][k], servo["f_meas"][k] = x_m, f_m
-            servo["x_true"][k], servo["f_true"][k] = loop.specimen.x, loop.actuators.force
-        u = loop.advance(x_m, f_m, guard.target)
-        if servo is not None:
-            servo["u"][k], servo["d_cmd"][k] = u, guard.target
-        x_m, f_m = loop.sample()
-        k += 1
-    return k
+def _hold(fused, guard, settle_ticks: int, servo, k: int) -> int:
+    """After a trip: the servo ticks of the hold law (eq. (1) on the hold target's ramp) until it is
+    done (see ServoGuard.hold_done); returns the next tick."""
+    hold_from, hold_to, frac = guard.hold_ramp()
+    ticks = len(frac) + settle_ticks
+    ran, _ = fused.run(ticks, hold_from, hold_to, frac, False, servo, k)
+    guard.held(ran, hold_to)
+    return k + ran
 
 
 def _truncated(hist: RunHistory, done: int) -> RunHistory:

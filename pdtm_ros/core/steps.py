@@ -10,9 +10,17 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 
 RAMP_SHAPES = ("cosine", "linear")
+
+
+@njit(cache=True)
+def ramp_point(d_prev, d_next, fraction, out):
+    """A point of the ramp: ``out = d_prev + (d_next - d_prev) * fraction`` (m), element by element."""
+    for i in range(out.shape[0]):
+        out[i] = d_prev[i] + (d_next[i] - d_prev[i]) * fraction
 
 
 @dataclass(frozen=True)
@@ -44,7 +52,14 @@ class StepSchedule:
         """Command (m) at tick j (0-based) of a step from d_prev to d_next."""
         if j + 1 >= self.ramp_ticks:
             return d_next
-        return d_prev + (d_next - d_prev) * self._fractions[j]
+        out = np.empty(len(d_next))
+        ramp_point(np.asarray(d_prev, dtype=float), np.asarray(d_next, dtype=float), self._fractions[j], out)
+        return out
+
+    @property
+    def fractions(self) -> np.ndarray:
+        """The ramp's fraction of the way at tick j = 0 .. ramp_ticks - 1 (the last one is 1)."""
+        return self._fractions
 
 
 @dataclass
