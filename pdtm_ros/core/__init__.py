@@ -3,3 +3,7 @@
 Nothing in this package imports rclpy: it is the single source of the physics
 used by the single-process reference run and by every rig node.
 """
+
+from . import jit_cache
+
+jit_cache.install()

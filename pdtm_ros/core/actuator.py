@@ -27,7 +27,7 @@ from numba import njit
 from scipy.linalg import expm
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def actuator_step(valve, force, u, dx, x, h, phi, gam, u_max, f_max, stroke):
     """Advance valve state (A) and forces (N) over a tick of h s with current u (A) held
     and the piston moving by dx (m) at constant speed to its new position x (m).

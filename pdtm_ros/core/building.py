@@ -21,7 +21,7 @@ from .hysteresis import StorySpring, initial_state, spring_trial
 from .structure import natural_frequencies, rayleigh_damping, shear_stiffness
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def restoring_force(kinds, params, committed, trial, x, out):
     """Trial floor restoring forces F(x) (N) into ``out``; returns nothing.
 
@@ -37,29 +37,30 @@ def restoring_force(kinds, params, committed, trial, x, out):
         below = x[i]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def commit_states(committed, trial):
-    committed[:, :] = trial
+    for i in range(trial.shape[0]):
+        for q in range(trial.shape[1]):
+            committed[i, q] = trial[i, q]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def specimen_predict(h, x, v, a):
     """Explicit Newmark (gamma=1/2, beta=0) displacement predictor: x_{k+1} = x + h v + h^2/2 a (in place)."""
     for i in range(x.shape[0]):
         x[i] += h * v[i] + 0.5 * h * h * a[i]
 
 
-@njit(cache=True)
-def specimen_correct(h, x, v, a, f_act, minv_eff, c, kinds, params, committed, trial, rforce):
+@njit(cache=True, inline="always")
+def specimen_correct(h, x, v, a, f_act, minv_eff, c, kinds, params, committed, trial, rforce, rhs):
     """Finish the tick at x_{k+1}: F(x_{k+1}) (committed), then a_{k+1} and v_{k+1} from
     ``M a + C v + F(x) = f_act`` with the actuator forces f_act (N) at x_{k+1}.
 
-    ``minv_eff`` = inverse of (M + h/2 C).  a, v, rforce are updated in place.
+    ``minv_eff`` = inverse of (M + h/2 C).  a, v, rforce are updated in place; ``rhs`` (n) is scratch.
     """
     n = x.shape[0]
     restoring_force(kinds, params, committed, trial, x, rforce)
     commit_states(committed, trial)
-    rhs = np.empty(n)
     for i in range(n):
         s = 0.0
         for j in range(n):
@@ -136,6 +137,7 @@ class SpecimenDynamics:
         self.a = np.zeros(b.n)
         self.x_prev = np.zeros(b.n)
         self.restoring = np.zeros(b.n)
+        self.scratch = np.zeros(b.n)  # specimen_correct's right-hand side
         self._minv = np.linalg.inv(b.M + 0.5 * self.h * b.C)
 
     def predict(self) -> np.ndarray:
@@ -148,4 +150,4 @@ class SpecimenDynamics:
         """Take the actuator forces f_act (N) at x_{k+1}; updates v, a, restoring."""
         b = self.building
         specimen_correct(self.h, self.x, self.v, self.a, f_act, self._minv, b.C,
-                         b.kinds, b.params, b.committed, b.trial, self.restoring)
+                         b.kinds, b.params, b.committed, b.trial, self.restoring, self.scratch)

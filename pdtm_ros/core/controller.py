@@ -10,7 +10,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def ac_current(gd, gf, x_meas, f_meas, d, out):
     """Eq. (1): valve currents (A) from measured displacement (m), force (N) and command d (m)."""
     for i in range(out.shape[0]):

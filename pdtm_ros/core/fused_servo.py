@@ -37,7 +37,7 @@ SERVO_KEYS = ("d_cmd", "x_meas", "f_meas", "u", "x_true", "f_true")
 @njit(cache=True)
 def servo_ticks(ticks, d_from, d_to, frac, check,
                 gd, gf, lim, u_ac, u_valve,
-                h, x, v, a, x_prev, dx, minv, c, kinds, params, committed, trial, rforce,
+                h, x, v, a, x_prev, dx, minv, c, kinds, params, committed, trial, rforce, rhs,
                 valve, force, phi, gam, u_max, f_max, stroke,
                 noise, sig_d, bias_d, rng_d, lsb_d, sig_f, bias_f, rng_f, lsb_f, x_m, f_m,
                 servo, k, d, counts):
@@ -89,7 +89,7 @@ def servo_ticks(ticks, d_from, d_to, frac, check,
         flags = actuator_step(valve, force, u_valve, dx, x, h, phi, gam, u_max, f_max, stroke)
         counts[0] += flags & 1
         counts[1] += flags >> 1
-        specimen_correct(h, x, v, a, force, minv, c, kinds, params, committed, trial, rforce)
+        specimen_correct(h, x, v, a, force, minv, c, kinds, params, committed, trial, rforce, rhs)
         for i in range(n):
             u_valve[i] = u_ac[i]
         # 1. the DAQ sample that ends this tick (the next tick's sample)
@@ -116,7 +116,7 @@ class FusedServo:
         self._dx = np.zeros(n)
         self._args_ac = (loop.controller.gd, loop.controller.gf, self.lim, self.u, loop.u_valve)
         self._args_plant = (sp.h, sp.x, sp.v, sp.a, sp.x_prev, self._dx, sp._minv, b.C, b.kinds, b.params,
-                            b.committed, b.trial, sp.restoring,
+                            b.committed, b.trial, sp.restoring, sp.scratch,
                             act.valve, act.force, act.phi, act.gam, act.p.u_max, act.p.f_max, act.p.stroke)
         self._args_daq = ins.read_args()
 

@@ -47,7 +47,7 @@ def initial_state(kind: int, k0: float, fy: float) -> np.ndarray:
     return s
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _primary(u, k0, fy, alpha):
     """Bilinear primary (skeleton) curve: force and slope at drift u."""
     dy = fy / k0
@@ -57,7 +57,7 @@ def _primary(u, k0, fy, alpha):
     return sgn * (fy + alpha * k0 * (abs(u) - dy)), alpha * k0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _qhyst(p, s, u):
     """Walk the Q-hyst branches from the state row ``s`` (modified in place) to drift u.
 
@@ -153,7 +153,7 @@ def _qhyst(p, s, u):
     return s[S_F], k0  # unreachable in practice: 64 branch changes in one increment
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _start_unloading(s, k0, dy, prev_mode):
     dm = max(s[S_UMAXP], -s[S_UMAXN], dy)
     s[S_KU] = k0 * (dy / dm) ** 0.5
@@ -162,7 +162,7 @@ def _start_unloading(s, k0, dy, prev_mode):
     s[S_MODE] = M_UNLOAD
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _qhyst_slope(p, s):
     mode = s[S_MODE]
     if mode == M_ELASTIC:
@@ -176,7 +176,7 @@ def _qhyst_slope(p, s):
     return ft / (ut - s[S_U0])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _bilinear(p, s, u):
     """Bilinear with kinematic hardening (OpenSees Steel01 without isotropic hardening)."""
     k0, fy, alpha = p[0], p[1], p[2]
@@ -192,10 +192,11 @@ def _bilinear(p, s, u):
     return f, k
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def spring_trial(kind, p, committed, trial, u):
     """Trial force (N) and tangent (N/m) at drift u (m); writes the trial state row."""
-    trial[:] = committed
+    for q in range(trial.shape[0]):  # trial = committed (an explicit loop: a numba slice copy costs ~25 ns)
+        trial[q] = committed[q]
     if kind == ELASTIC:
         trial[S_U], trial[S_F] = u, p[0] * u
         return p[0] * u, p[0]

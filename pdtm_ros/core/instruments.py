@@ -29,7 +29,7 @@ class ChannelSpec:
     bits: int  # A/D resolution over 2*range; 0 = no quantisation
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _read(true, noise, sigma, bias, rng_, lsb, out):
     for i in range(true.shape[0]):
         y = true[i] + bias[i] + sigma[i] * noise[i]
@@ -42,7 +42,7 @@ def _read(true, noise, sigma, bias, rng_, lsb, out):
         out[i] = y
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def read_channels(x_true, f_true, noise, sig_d, bias_d, rng_d, lsb_d, sig_f, bias_f, rng_f, lsb_f, x_out, f_out):
     """One DAQ sample of both channel kinds: displacement (m) with ``noise[:n]``, force (N) with
     ``noise[n:]`` (one row of standard normals)."""

@@ -33,7 +33,7 @@ _UNITS = {"displacement": "m", "force": "N", "tracking_error": "m", "current": "
 _SYMBOL = {"displacement": "|x|", "force": "|f|", "tracking_error": "|d - x|", "current": "|u|"}
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def first_violation(x, f, d, u, lim):
     """0 if every limit holds, else ``1 + q n + i`` for the first limit q (row of ``lim``: 0 |x| m,
     1 |f| N, 2 |d - x| m, 3 |u| A) exceeded on floor i.  NaN is never within a limit."""
@@ -50,7 +50,7 @@ def first_violation(x, f, d, u, lim):
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def checked_current(gd, gf, x, f, d, u, lim):
     """Eq. (1) into ``u`` (A), then :func:`first_violation`: one compiled call per servo tick."""
     ac_current(gd, gf, x, f, d, u)

@@ -16,7 +16,7 @@ from numba import njit
 RAMP_SHAPES = ("cosine", "linear")
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def ramp_point(d_prev, d_next, fraction, out):
     """A point of the ramp: ``out = d_prev + (d_next - d_prev) * fraction`` (m), element by element."""
     for i in range(out.shape[0]):
