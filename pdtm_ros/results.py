@@ -61,6 +61,6 @@ def write_outputs(out_dir: Path, result: dict, hist: RunHistory | None = None) -
     if hist is not None:
         def save_npz(tmp: Path):
             with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, **hist.arrays())
+                np.savez(fh, **hist.arrays())  # uncompressed: noisy floats shrink ~40 %, at ~2 s of CPU
         write_atomic(out_dir / "history.npz", save_npz)
     write_text_atomic(out_dir / "result.json", json.dumps(result, indent=2) + "\n")

@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from scipy.linalg import expm
 
 
 @njit(cache=True, inline="always")
@@ -64,16 +63,31 @@ def actuator_step(valve, force, u, dx, x, h, phi, gam, u_max, f_max, stroke):
 def zoh_matrices(kh: float, kq: float, tau: float, c_leak: float, h: float):
     """Exact zero-order-hold discretisation (phi, gamma) of one actuator over h seconds.
 
-    State [i (A), f (N)], input [u (A), x' (m/s)].
+    State [i (A), f (N)], input [u (A), x' (m/s)]: ``A = [[-1/tau, 0], [Kh Kq, -Kh c_leak]]``,
+    ``B = [[1/tau, 0], [0, -Kh]]``, ``phi = e^{A h}``, ``gamma = int_0^h e^{A s} ds B``.  A is lower
+    triangular, so both have closed forms in its eigenvalues ``p = -1/tau`` and ``q = -Kh c_leak``
+    (``expm1`` keeps them exact for small exponents); only when p and q nearly coincide (the closed
+    form's divided differences lose digits) is the matrix exponential taken numerically (scipy).
     """
-    if tau > 0.0:
-        a = np.array([[-1.0 / tau, 0.0], [kh * kq, -kh * c_leak]])
-        b = np.array([[1.0 / tau, 0.0], [0.0, -kh]])
-        aug = np.zeros((4, 4))
-        aug[:2, :2], aug[:2, 2:] = a * h, b * h
-        e = expm(aug)
-        return e[:2, :2], e[:2, 2:]
     lam = kh * c_leak
+    q = -lam
+    if tau > 0.0:
+        p = -1.0 / tau
+        if abs(p - q) <= 1e-3 * max(abs(p), abs(q)):
+            from scipy.linalg import expm
+
+            a = np.array([[p, 0.0], [kh * kq, q]])
+            b = np.array([[1.0 / tau, 0.0], [0.0, -kh]])
+            aug = np.zeros((4, 4))
+            aug[:2, :2], aug[:2, 2:] = a * h, b * h
+            e = expm(aug)
+            return e[:2, :2], e[:2, 2:]
+        ep, eq = np.exp(p * h), np.exp(q * h)
+        ip = np.expm1(p * h) / p  # int_0^h e^{p s} ds
+        iq = np.expm1(q * h) / q if q != 0.0 else h
+        phi = np.array([[ep, 0.0], [kh * kq * (ep - eq) / (p - q), eq]])
+        gam = np.array([[ip / tau, 0.0], [kh * kq * (ip - iq) / (p - q) / tau, -kh * iq]])
+        return phi, gam
     decay = np.exp(-lam * h)
     integral = h if lam == 0.0 else (1.0 - decay) / lam
     phi = np.array([[0.0, 0.0], [0.0, decay]])

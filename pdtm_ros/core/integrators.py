@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .structure import natural_frequencies, rayleigh_damping
+from .structure import modes, natural_frequencies, rayleigh_damping
 
 
 class UnstableTimeStepError(ValueError):
@@ -33,9 +33,7 @@ def numerical_damping(m: np.ndarray, k: np.ndarray, zeta: float, kind: str = "ra
     if kind == "rayleigh":
         return rayleigh_damping(m, k, zeta)
     if kind == "modal":
-        from scipy.linalg import eigh
-
-        lam, phi = eigh(k, m)
+        lam, phi = modes(m, k)
         w = np.sqrt(lam)
         mphi = m @ phi
         return mphi @ np.diag(2.0 * zeta * w) @ mphi.T
@@ -46,9 +44,7 @@ def explicit_newmark_limit(m, k, c) -> float:
     """Largest stable T_e (s) of explicit Newmark for (M, C, K) (most critical mode)."""
     w = natural_frequencies(m, k)
     limits = []
-    from scipy.linalg import eigh
-
-    _, phi = eigh(k, m)
+    _, phi = modes(m, k)
     for j, wj in enumerate(w):
         if wj <= 0:
             continue

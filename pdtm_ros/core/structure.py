@@ -22,11 +22,22 @@ def rayleigh_damping(m: np.ndarray, k: np.ndarray, zeta: float) -> np.ndarray:
     return a0 * m + a1 * k
 
 
+def modes(m: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues omega^2 ((rad/s)^2, ascending) and mass-normalised mode shapes (columns,
+    ``phi.T M phi = I``) of ``K phi = omega^2 M phi``, M symmetric positive definite.
+
+    numpy only (Cholesky M = L L^T, then the symmetric ``L^-1 K L^-T``), so that a test's assembly
+    does not load scipy."""
+    m = np.asarray(m, dtype=float)
+    li = np.linalg.inv(np.linalg.cholesky(m))
+    a = li @ np.asarray(k, dtype=float) @ li.T
+    lam, vec = np.linalg.eigh(0.5 * (a + a.T))
+    return lam, li.T @ vec
+
+
 def natural_frequencies(m: np.ndarray, k: np.ndarray) -> np.ndarray:
     """Circular natural frequencies (rad/s), ascending, of M x'' + K x = 0."""
-    from scipy.linalg import eigh
-
-    lam = eigh(k, m, eigvals_only=True)
+    lam, _ = modes(m, k)
     return np.sqrt(np.clip(lam, 0.0, None))
 
 
