@@ -252,8 +252,21 @@ def cmd_demo(args) -> int:
     return 0 if diff <= 1e-9 else 1
 
 
+def _task_store(args, out: Path, manifest: dict):
+    """The partial results of a study or sweep in OUT/tasks (``--resume OUT``: continue them)."""
+    from .runner import TaskStore
+
+    return TaskStore(out / "tasks", manifest, resume=bool(args.resume))
+
+
+def _study_out(args, kind: str) -> Path:
+    if args.resume:
+        return Path(args.resume)
+    return Path(args.out) if args.out else Path("bags") / f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
 def cmd_study(args) -> int:
-    """Monte Carlo error-growth study on the reference run (or, --rig, on the sim-clock rig)."""
+    """Monte Carlo error-growth study on the reference run (or, --rig, on the sim-clock rig), as Dask tasks."""
     from tqdm import tqdm
 
     from .study import StudyError, error_growth, write_study
@@ -263,14 +276,17 @@ def cmd_study(args) -> int:
     if args.runs < 2:
         raise ConfigError(f"--runs {args.runs}: the study needs at least 2 runs")
     kinds = ("qhyst", "elastic") if args.building == "both" else (args.building,)
-    out = Path(args.out) if args.out else Path("bags") / f"error-growth-{time.strftime('%Y%m%d-%H%M%S')}"
+    out = _study_out(args, "error-growth")
+    store = _task_store(args, out, {"study": "error-growth", "params": cfg.to_params_yaml(), "runs": args.runs,
+                                    "seed": args.seed, "ac": args.ac, "buildings": list(kinds), "rig": args.rig})
+    store.open()
     bar = tqdm(total=(args.runs + 1) * len(kinds), unit="run", desc="error growth" + (" (rig)" if args.rig else ""),
                disable=args.quiet)
     try:
-        study = error_growth(cfg, args.runs, args.seed, args.ac, kinds, progress=bar.update,
-                             rig_dir=out / "rig-runs" if args.rig else None)
+        study = error_growth(cfg, args.runs, args.seed, args.ac, kinds, workers=args.workers, progress=bar.update,
+                             rig_dir=out / "rig-runs" if args.rig else None, scheduler=args.scheduler, store=store)
     except StudyError as exc:
-        print(f"pdtm study: ABORTED: {exc}", file=sys.stderr)
+        print(f"pdtm study: ABORTED: {exc}; the runs done are kept: continue with --resume {out}", file=sys.stderr)
         return 1
     finally:
         bar.close()
@@ -281,7 +297,8 @@ def cmd_study(args) -> int:
         fits = ", ".join(f"floor {f['floor']}: " + (f"p = {f['p']:.2f} (R² {f['r2']:.3f})" if f["p"] is not None
                                                      else f["note"]) for f in res["fit"])
         print(f"pdtm study: {kind} building, var ~ n^p: {fits}")
-    print(f"pdtm study: wrote {out / 'metrics.json'}, {out / 'error_growth.png'}, {out / 'variance.npz'}")
+    print(f"pdtm study: wrote {out / 'metrics.json'}, {out / 'error_growth.png'}, {out / 'variance.npz'} "
+          f"(each run's result in {out / 'tasks'})")
     return 0
 
 
@@ -386,6 +403,15 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--out", help="output directory (default bags/<kind>-<ac>-<time>)")
         sp.add_argument("--quiet", action="store_true", help="no progress bar")
 
+    def add_dask(sp):
+        sp.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                        help="run the tests on this existing Dask cluster (default: a local cluster of this machine)")
+        sp.add_argument("--workers", type=int, metavar="N",
+                        help="worker processes of the local cluster (default: one per core)")
+        sp.add_argument("--resume", metavar="OUT",
+                        help="continue the stopped run whose output directory is OUT (same options): only the "
+                             "tests not yet done are run")
+
     sp = sub.add_parser("demo", help="main job: the default test on the rig, checked against the reference run")
     add_config(sp)
     sp.add_argument("--out", help="output directory (default bags/demo-<time>)")
@@ -437,6 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--rig", action="store_true",
                     help="run every test on the sim-clock rig (one process per node, as `pdtm rig`), one after "
                          "the other, instead of the single-process reference: slow, keep --duration short")
+    add_dask(sp)
     sp.set_defaults(func=cmd_study)
 
     sp = sub.add_parser("rehearse", help="a test on the rig under a fault plan: interlocks fired, completion")

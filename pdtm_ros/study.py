@@ -3,21 +3,22 @@
 A Monte Carlo over the instruments' noise seed on the single-process
 reference run: each run's PDTC displacement history is compared with the
 noise-free test's, step by step; the variance across runs of that error is
-fitted with ``var ~ n^p`` (the paper: roughly linear growth, p ≈ 1).  Runs
-are spread over the machine's cores.  With ``rig_dir`` every run (the
-noise-free one too) is a sim-clock rig instead (:func:`pdtm_ros.rig.run_rig`,
-one process per node), one after the other; the sim rig reproduces the
-reference bit for bit, so both studies give the same variances.
+fitted with ``var ~ n^p`` (the paper: roughly linear growth, p ≈ 1).  Every
+run is a Dask task (:mod:`pdtm_ros.runner`: a LocalCluster of this machine's
+cores, or an existing cluster), seeded by its own config and merged in run
+order, so the result does not depend on the number of workers.  With
+``rig_dir`` every run (the noise-free one too) is a sim-clock rig instead
+(`pdtm rig`, one process per node), one at a time on a one-worker cluster;
+the sim rig reproduces the reference bit for bit, so both studies give the
+same variances.
 """
 from __future__ import annotations
 
 import copy
 import json
-import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor
-from contextlib import ExitStack
-from functools import partial
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -43,69 +44,110 @@ class StudyError(RuntimeError):
     """A run of the study did not complete."""
 
 
-def _displacements(job: tuple[LabConfig, str, str]) -> np.ndarray:
-    """PDTC displacement history (steps+1, floors) of one reference run."""
+def _displacements(cfg: LabConfig, ac: str) -> np.ndarray:
+    """PDTC displacement history (steps+1, floors) of one reference run (a Dask task)."""
     from . import assembly
     from .core.psd_test import run
 
-    cfg, ac, _label = job
     hist, _ = run(assembly.make_test(cfg, ac), ac, keep_servo=False)
     return hist.d
 
 
-def _rig_displacements(rig_dir: Path, job: tuple[LabConfig, str, str]) -> np.ndarray:
-    """PDTC displacement history of one sim-clock rig run, read from its bag; the run's directory is
-    removed once read (kept, with its logs, if the run failed)."""
+def _rig_displacements(cfg: LabConfig, ac: str, out: Path) -> np.ndarray:
+    """PDTC displacement history of one sim-clock rig run (`pdtm rig` in its own process: the launcher
+    needs a main thread), read from its bag; the run's directory is removed once read (kept, with its
+    logs, if the run failed)."""
     from .history import history_from_bag
-    from .rig import run_rig
 
-    cfg, ac, label = job
-    out = rig_dir / label
-    code, result = run_rig(cfg, out, ac, "sim", quiet=True)
-    if code:
-        raise StudyError(f"rig run {label} aborted: {result.get('reason')}; its logs are in {out / 'logs'}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    params = out.with_name(out.name + ".yaml")
+    params.write_text(_portable(cfg).to_params_yaml())
+    proc = subprocess.run([sys.executable, "-m", "pdtm_ros.cli", "rig", str(params), "--out", str(out), "--ac", ac,
+                           "--clock", "sim", "--quiet"], capture_output=True, text=True)
+    if proc.returncode:
+        last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise StudyError(f"rig run {out.name} aborted: {last}; its logs are in {out / 'logs'}")
     d = history_from_bag(out / "bag", cfg.n_floors, cfg.shared["servo_rate_hz"]).d
     shutil.rmtree(out)
+    params.unlink()
     return d
+
+
+def _portable(cfg: LabConfig) -> LabConfig:
+    """The config with a motion file given relative to its params file made absolute (to be written
+    elsewhere)."""
+    src = cfg.sections["pdtc"]["motion.source"]
+    if src in ("el_centro", "kanai_tajimi") or Path(src).is_absolute():
+        return cfg
+    new = copy.deepcopy(cfg)
+    new.sections["pdtc"]["motion.source"] = str((Path(cfg.path).parent / src).resolve())
+    return new
+
+
+def warm_up(cfg: LabConfig, ac: str) -> None:
+    """Load the compiled kernels in this process (a two-step test): the local cluster's workers are
+    forked from it and start with them loaded."""
+    short = copy.deepcopy(cfg)
+    short.sections["pdtc"]["motion.duration"] = 2 * cfg.shared["time_step"]
+    _displacements(short, ac)
+
+
+def study_tasks(cfg: LabConfig, runs: int, seed: int, ac: str, buildings: tuple[str, ...],
+                rig_dir: Path | None = None) -> list:
+    """The study's runs as :class:`pdtm_ros.runner.Task` s: per building the noise-free test, then one run
+    per noise seed ``seed + r``."""
+    from .runner import Task
+
+    tasks = []
+    for kind in buildings:
+        jobs = [(_with(cfg, kind, noise=False), f"{kind}-noise-free")]
+        jobs += [(_with(cfg, kind, seed=seed + r), f"{kind}-seed-{seed + r}") for r in range(runs)]
+        for job_cfg, label in jobs:
+            if rig_dir is None:
+                tasks.append(Task(label, _displacements, (job_cfg, ac)))
+            else:
+                tasks.append(Task(label, _rig_displacements, (job_cfg, ac, Path(rig_dir) / label)))
+    return tasks
 
 
 def error_growth(cfg: LabConfig, runs: int, seed: int = 0, ac: str = "realistic",
                  buildings: tuple[str, ...] = ("qhyst", "elastic"), workers: int | None = None,
-                 progress=None, rig_dir: Path | None = None) -> dict:
+                 progress=None, rig_dir: Path | None = None, scheduler: str | None = None,
+                 store=None) -> dict:
     """Variance of the displacement error vs step for each building kind; fits var ~ n^p per floor.
 
-    ``progress(1)`` is called after every run, the noise-free one included ((runs + 1) per building).
-    ``rig_dir``: run everything on the sim-clock rig, sequentially, in that directory."""
+    ``progress(k)`` is called as runs complete, (runs + 1) per building (the noise-free one included).
+    The runs are Dask tasks (:mod:`pdtm_ros.runner`) on ``scheduler`` or on a LocalCluster of
+    ``workers`` processes (default: one per core; with ``rig_dir``: 1); ``store`` (a
+    :class:`pdtm_ros.runner.TaskStore`) keeps each run's result as it comes and skips those it has.
+    ``rig_dir``: run everything on the sim-clock rig, in that directory."""
+    from .runner import cluster, run_tasks
+
     if runs < 2:
         raise ValueError("the error-growth study needs at least 2 runs (--runs)")
-    workers = workers or min(2, os.cpu_count() or 1)
     out: dict = {"runs": runs, "seed": seed, "ac": ac, "on": "rig" if rig_dir else "reference",
                  "buildings": {}}
-    with ExitStack() as stack:
-        if rig_dir is None:
-            mapper = partial(stack.enter_context(ProcessPoolExecutor(max_workers=workers)).map, _displacements)
-        else:
-            mapper = partial(map, partial(_rig_displacements, Path(rig_dir)))
-        for kind in buildings:
-            base, = mapper([(_with(cfg, kind, noise=False), ac, f"{kind}-noise-free")])
-            if progress:
-                progress(1)
-            jobs = [(_with(cfg, kind, seed=seed + r), ac, f"{kind}-seed-{seed + r}") for r in range(runs)]
-            errors = []
-            for d in mapper(jobs):
-                errors.append(d - base)
-                if progress:
-                    progress(1)
-            err = np.array(errors)  # runs x steps+1 x floors
-            var = err.var(axis=0, ddof=1)
-            steps = np.arange(var.shape[0])
-            fits = [_fit(steps[1:], var[1:, i]) for i in range(var.shape[1])]
-            out["buildings"][kind] = {
-                "variance": var, "steps": steps,
-                "fit": [{"floor": i + 1, **f} for i, f in enumerate(fits)],
-                "peak_noise_free_displacement": np.abs(base).max(axis=0).tolist(),
-                "final_error_std": np.sqrt(var[-1]).tolist(),
-            }
+    tasks = study_tasks(cfg, runs, seed, ac, buildings, rig_dir)
+    if rig_dir is not None and not scheduler:
+        workers = 1  # one rig (five node processes) at a time
+    if rig_dir is None:
+        warm_up(cfg, ac)
+    with cluster(scheduler, workers) as client:
+        results = dict(zip((t.key for t in tasks), run_tasks(tasks, client, store, progress)))
+    for kind in buildings:
+        base = results[f"{kind}-noise-free"]
+        errors = [results[f"{kind}-seed-{seed + r}"] - base for r in range(runs)]
+        err = np.array(errors)  # runs x steps+1 x floors
+        var = err.var(axis=0, ddof=1)
+        steps = np.arange(var.shape[0])
+        fits = [_fit(steps[1:], var[1:, i]) for i in range(var.shape[1])]
+        out["buildings"][kind] = {
+            "variance": var, "steps": steps,
+            "fit": [{"floor": i + 1, **f} for i, f in enumerate(fits)],
+            "peak_noise_free_displacement": np.abs(base).max(axis=0).tolist(),
+            "final_error_std": np.sqrt(var[-1]).tolist(),
+        }
     return out
 
 
