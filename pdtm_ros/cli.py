@@ -279,7 +279,6 @@ def cmd_study(args) -> int:
     out = _study_out(args, "error-growth")
     store = _task_store(args, out, {"study": "error-growth", "params": cfg.to_params_yaml(), "runs": args.runs,
                                     "seed": args.seed, "ac": args.ac, "buildings": list(kinds), "rig": args.rig})
-    store.open()
     bar = tqdm(total=(args.runs + 1) * len(kinds), unit="run", desc="error growth" + (" (rig)" if args.rig else ""),
                disable=args.quiet)
     try:
@@ -299,6 +298,42 @@ def cmd_study(args) -> int:
         print(f"pdtm study: {kind} building, var ~ n^p: {fits}")
     print(f"pdtm study: wrote {out / 'metrics.json'}, {out / 'error_growth.png'}, {out / 'variance.npz'} "
           f"(each run's result in {out / 'tasks'})")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    """The reference test over a grid of parameters, every point a Dask task: sweep.csv / .json / .png."""
+    from tqdm import tqdm
+
+    from .sweep import METRICS, parse_params, run_sweep, write_sweep
+
+    params = parse_params(args.param or [])
+    cfg = _config_with_motion(args)
+    out = _study_out(args, "sweep")
+    meta = {"config": str(cfg.path), "ac": args.ac, "floors": cfg.n_floors, "params_file": cfg.to_params_yaml()}
+    store = _task_store(args, out, {"sweep": [[p.key, list(p.values)] for p in params], "ac": args.ac,
+                                    "params": meta["params_file"]})
+    if args.metric not in METRICS:
+        raise ConfigError(f"--metric {args.metric}: use one of {', '.join(METRICS)}")
+    bar = None
+
+    def on_points(points, tasks):
+        nonlocal bar
+        refused = [p for p in points if p["status"] != "ok"]
+        print(f"pdtm sweep: {len(points)} points, {len(refused)} refused, {len(tasks)} to run")
+        for p in refused:
+            print(f"pdtm sweep:   refused {p['values']}: {p['reason']}")
+        bar = tqdm(total=len(tasks), unit="point", desc="sweep", disable=args.quiet)
+
+    try:
+        points = run_sweep(cfg, params, args.ac, args.scheduler, args.workers, store,
+                           progress=lambda k: bar.update(k), on_points=on_points)
+    finally:
+        if bar is not None:
+            bar.close()
+    files = write_sweep(points, params, args.metric, out, meta)
+    print(f"pdtm sweep: wrote {', '.join(str(f) for f in files)}" + ("" if len(params) <= 2 else
+                                                                        " (no plot for more than two parameters)"))
     return 0
 
 
@@ -465,6 +500,20 @@ def build_parser() -> argparse.ArgumentParser:
                          "the other, instead of the single-process reference: slow, keep --duration short")
     add_dask(sp)
     sp.set_defaults(func=cmd_study)
+
+    sp = sub.add_parser("sweep", help="the reference test over a grid of parameters (Dask tasks): errors, "
+                                      "tracking, lab time, (5), (6), spectral radius per point")
+    add_config(sp)
+    add_motion(sp)
+    sp.add_argument("--param", action="append", metavar="KEY=START:STOP:COUNT",
+                    help="a swept parameter, e.g. actuator_controller.gd=10:60:11 or /**.hold_time=0.05:0.15:5 "
+                         "(COUNT values, ends included; a per-floor key gets the value on every floor); repeat "
+                         "for a grid")
+    sp.add_argument("--metric", default="rms_error_pct",
+                    help="what the plot shows: rms_error_pct (default), peak_error_pct, tracking_error_peak, "
+                         "lab_time_s, margin5, ratio6, spectral_radius")
+    add_dask(sp)
+    sp.set_defaults(func=cmd_sweep)
 
     sp = sub.add_parser("rehearse", help="a test on the rig under a fault plan: interlocks fired, completion")
     add_config(sp)

@@ -140,6 +140,8 @@ def run_tasks(tasks: list[Task], client, store: TaskStore | None = None,
     keys = [t.key for t in tasks]
     if len(set(keys)) != len(keys):
         raise ValueError("task keys must be unique")
+    if store is not None:
+        store.open()
     done = store.load(keys) if store is not None else {}
     if progress and done:
         progress(len(done))
