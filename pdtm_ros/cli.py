@@ -252,8 +252,21 @@ def cmd_demo(args) -> int:
     return 0 if diff <= 1e-9 else 1
 
 
+def _task_store(args, out: Path, manifest: dict):
+    """The partial results of a study or sweep in OUT/tasks (``--resume OUT``: continue them)."""
+    from pdtm_ros.analysis.runner import TaskStore
+
+    return TaskStore(out / "tasks", manifest, resume=bool(args.resume))
+
+
+def _study_out(args, kind: str) -> Path:
+    if args.resume:
+        return Path(args.resume)
+    return Path(args.out) if args.out else Path("bags") / f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
 def cmd_study(args) -> int:
-    """Monte Carlo error-growth study on the reference run (or, --rig, on the sim-clock rig)."""
+    """Monte Carlo error-growth study on the reference run (or, --rig, on the sim-clock rig), as Dask tasks."""
     from tqdm import tqdm
 
     from pdtm_ros.analysis.study import StudyError, error_growth, write_study
@@ -263,14 +276,16 @@ def cmd_study(args) -> int:
     if args.runs < 2:
         raise ConfigError(f"--runs {args.runs}: the study needs at least 2 runs")
     kinds = ("qhyst", "elastic") if args.building == "both" else (args.building,)
-    out = Path(args.out) if args.out else Path("bags") / f"error-growth-{time.strftime('%Y%m%d-%H%M%S')}"
+    out = _study_out(args, "error-growth")
+    store = _task_store(args, out, {"study": "error-growth", "params": cfg.to_params_yaml(), "runs": args.runs,
+                                    "seed": args.seed, "ac": args.ac, "buildings": list(kinds), "rig": args.rig})
     bar = tqdm(total=(args.runs + 1) * len(kinds), unit="run", desc="error growth" + (" (rig)" if args.rig else ""),
                disable=args.quiet)
     try:
-        study = error_growth(cfg, args.runs, args.seed, args.ac, kinds, progress=bar.update,
-                             rig_dir=out / "rig-runs" if args.rig else None)
+        study = error_growth(cfg, args.runs, args.seed, args.ac, kinds, workers=args.workers, progress=bar.update,
+                             rig_dir=out / "rig-runs" if args.rig else None, scheduler=args.scheduler, store=store)
     except StudyError as exc:
-        print(f"pdtm study: ABORTED: {exc}", file=sys.stderr)
+        print(f"pdtm study: ABORTED: {exc}; the runs done are kept: continue with --resume {out}", file=sys.stderr)
         return 1
     finally:
         bar.close()
@@ -282,7 +297,44 @@ def cmd_study(args) -> int:
                                                      else f["note"]) for f in res["fit"])
         print(f"pdtm study: {kind} building, var ~ n^p: {fits}")
         print(f"pdtm study: {kind} building, envelope p [95 % CI]: {_growth_line(res['growth'])}")
-    print(f"pdtm study: wrote {out / 'metrics.json'}, {out / 'error_growth.png'}, {out / 'variance.npz'}")
+    print(f"pdtm study: wrote {out / 'metrics.json'}, {out / 'error_growth.png'}, {out / 'variance.npz'} "
+          f"(each run's result in {out / 'tasks'})")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    """The reference test over a grid of parameters, every point a Dask task: sweep.csv / .json / .png."""
+    from tqdm import tqdm
+
+    from pdtm_ros.analysis.sweep import METRICS, parse_params, run_sweep, write_sweep
+
+    params = parse_params(args.param or [])
+    cfg = _config_with_motion(args)
+    out = _study_out(args, "sweep")
+    meta = {"config": str(cfg.path), "ac": args.ac, "floors": cfg.n_floors, "params_file": cfg.to_params_yaml()}
+    store = _task_store(args, out, {"sweep": [[p.key, list(p.values)] for p in params], "ac": args.ac,
+                                    "params": meta["params_file"]})
+    if args.metric not in METRICS:
+        raise ConfigError(f"--metric {args.metric}: use one of {', '.join(METRICS)}")
+    bar = None
+
+    def on_points(points, tasks):
+        nonlocal bar
+        refused = [p for p in points if p["status"] != "ok"]
+        print(f"pdtm sweep: {len(points)} points, {len(refused)} refused, {len(tasks)} to run")
+        for p in refused:
+            print(f"pdtm sweep:   refused {p['values']}: {p['reason']}")
+        bar = tqdm(total=len(tasks), unit="point", desc="sweep", disable=args.quiet)
+
+    try:
+        points = run_sweep(cfg, params, args.ac, args.scheduler, args.workers, store,
+                           progress=lambda k: bar.update(k), on_points=on_points)
+    finally:
+        if bar is not None:
+            bar.close()
+    files = write_sweep(points, params, args.metric, out, meta)
+    print(f"pdtm sweep: wrote {', '.join(str(f) for f in files)}" + ("" if len(params) <= 2 else
+                                                                        " (no plot for more than two parameters)"))
     return 0
 
 
@@ -400,6 +452,15 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--out", help="output directory (default bags/<kind>-<ac>-<time>)")
         sp.add_argument("--quiet", action="store_true", help="no progress bar")
 
+    def add_dask(sp):
+        sp.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                        help="run the tests on this existing Dask cluster (default: a local cluster of this machine)")
+        sp.add_argument("--workers", type=int, metavar="N",
+                        help="worker processes of the local cluster (default: one per core)")
+        sp.add_argument("--resume", metavar="OUT",
+                        help="continue the stopped run whose output directory is OUT (same options): only the "
+                             "tests not yet done are run")
+
     sp = sub.add_parser("demo", help="main job: the default test on the rig, checked against the reference run")
     add_config(sp)
     sp.add_argument("--out", help="output directory (default bags/demo-<time>)")
@@ -451,7 +512,22 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--rig", action="store_true",
                     help="run every test on the sim-clock rig (one process per node, as `pdtm rig`), one after "
                          "the other, instead of the single-process reference: slow, keep --duration short")
+    add_dask(sp)
     sp.set_defaults(func=cmd_study)
+
+    sp = sub.add_parser("sweep", help="the reference test over a grid of parameters (Dask tasks): errors, "
+                                      "tracking, lab time, (5), (6), spectral radius per point")
+    add_config(sp)
+    add_motion(sp)
+    sp.add_argument("--param", action="append", metavar="KEY=START:STOP:COUNT",
+                    help="a swept parameter, e.g. actuator_controller.gd=10:60:11 or /**.hold_time=0.05:0.15:5 "
+                         "(COUNT values, ends included; a per-floor key gets the value on every floor); repeat "
+                         "for a grid")
+    sp.add_argument("--metric", default="rms_error_pct",
+                    help="what the plot shows: rms_error_pct (default), peak_error_pct, tracking_error_peak, "
+                         "lab_time_s, margin5, ratio6, spectral_radius")
+    add_dask(sp)
+    sp.set_defaults(func=cmd_sweep)
 
     sp = sub.add_parser("rehearse", help="a test on the rig under a fault plan: interlocks fired, completion")
     add_config(sp)
