@@ -158,6 +158,46 @@ def cmd_rig(args) -> int:
     return 0
 
 
+def cmd_site(args) -> int:
+    """The lab as an experimental site for OpenSees's genericClient: the rig with the site_server node
+    in the PDTC's place (nodes/site_server.py, hil/generic_client_site.py)."""
+    import socket
+
+    from pdtm_ros.launch.rig import run_rig
+
+    cfg = _config_with_motion(args)
+    _check_startable(cfg, args.ac)  # T_e and, realistic AC, condition (5) and the loop gate the start
+    out = _out_dir(args, "site")
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError(f"--out {out}: exists and is not empty; choose a new directory (runs never overwrite)")
+    if not 0 <= args.port <= 65535:
+        raise ConfigError(f"--port {args.port}: a TCP port is 0 (any free one) to 65535")
+    listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        listener.bind(("127.0.0.1", args.port))
+    except OSError as exc:
+        listener.close()
+        raise ConfigError(f"--port {args.port}: cannot listen on 127.0.0.1:{args.port} ({exc.strerror}); "
+                          "choose another port, or 0 for any free one") from None
+    listener.listen(1)
+    port = listener.getsockname()[1]
+    try:
+        code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout, site=listener,
+                               on_ready=lambda: print(f"pdtm site: listening on 127.0.0.1:{port}", flush=True))
+    finally:
+        listener.close()
+    if code:
+        refused = str(result.get("reason", "")).startswith("refused the client")
+        print(f"pdtm site: ABORTED: {result['reason']}", file=sys.stderr)
+        print(f"pdtm site: bag (aborted) in {out / 'bag'}; logs in {out / 'logs'}", file=sys.stderr)
+        return 2 if refused else code
+    _warn_drops(result)
+    print(f"pdtm site: {result['steps']} steps, {args.clock} clock, {args.ac} AC, peak floor displacement "
+          f"{_peak_mm(result)}, {result['wall_time_s']:.1f} s wall; the client: {result['site']['client_end']}")
+    print(f"pdtm site: bag in {out / 'bag'}, result in {out / 'result.json'}")
+    return 0
+
+
 def cmd_rehearse(args) -> int:
     """A test on the rig under a fault plan: which interlocks fired, when, and did the test complete."""
     from pdtm_ros.analysis.rehearsal import load_plan, report
@@ -472,6 +512,17 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--pdtc-wait", type=float, default=600.0, metavar="S",
                     help="after the PDTC died, how long the rig holds waiting for --resume (default 600 s)")
     sp.set_defaults(func=cmd_rig)
+
+    sp = sub.add_parser("site", help="the lab as an OpenSees genericClient site: the rig with a TCP server "
+                                     "in the PDTC's place")
+    add_config(sp)
+    add_motion(sp)
+    sp.add_argument("--port", type=int, default=0, help="TCP port on 127.0.0.1 (0, the default: any free one; "
+                                                         "printed once the site is ready)")
+    sp.add_argument("--clock", choices=["sim", "real"], default="sim",
+                    help="sim: deterministic lockstep; real: wall clock at the servo rate")
+    sp.add_argument("--timeout", type=float, help="abort after TIMEOUT s of wall time")
+    sp.set_defaults(func=cmd_site)
 
     sp = sub.add_parser("dds-profile", help="Fast DDS profile of one host of a multi-host rig (no multicast)")
     sp.add_argument("--address", required=True, help="this host's IPv4 address (UDP is bound to it only)")

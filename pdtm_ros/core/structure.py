@@ -13,13 +13,18 @@ def rayleigh_damping(m: np.ndarray, k: np.ndarray, zeta: float) -> np.ndarray:
     """Rayleigh damping matrix C = a0 M + a1 K with ratio zeta on the first and last modes."""
     if zeta == 0.0:
         return np.zeros_like(k)
+    a0, a1 = rayleigh_coefficients(m, k, zeta)
+    return a0 * m + a1 * k
+
+
+def rayleigh_coefficients(m: np.ndarray, k: np.ndarray, zeta: float) -> tuple[float, float]:
+    """a0 (1/s), a1 (s) of C = a0 M + a1 K with ratio zeta on the first and last modes (one mode: a1 = 0)
+    — e.g. for an OpenSees ``rayleigh a0 0 0 a1`` (a1 on the initial stiffness) of the same test."""
     w = natural_frequencies(m, k)
     wi, wj = w[0], w[-1]
     if len(w) == 1:
-        return 2.0 * zeta * wi * m
-    a0 = 2.0 * zeta * wi * wj / (wi + wj)
-    a1 = 2.0 * zeta / (wi + wj)
-    return a0 * m + a1 * k
+        return 2.0 * zeta * wi, 0.0
+    return 2.0 * zeta * wi * wj / (wi + wj), 2.0 * zeta / (wi + wj)
 
 
 def natural_frequencies(m: np.ndarray, k: np.ndarray) -> np.ndarray:

@@ -36,6 +36,7 @@ import numpy as np
 
 from pdtm_ros.params.config import ConfigError, LabConfig
 from pdtm_ros.io.files import write_text_atomic
+from pdtm_ros.hil.generic_client_site import SITE_READY
 
 NODE_ORDER = ("recorder", "building", "hydraulic_actuators", "actuator_controller", "pdtc")
 # --plant bridge: the lab device (a plain process) and the hardware_bridge node replace the emulated plant
@@ -46,11 +47,12 @@ LAUNCHER_FILE = "launcher.pid"  # OUT/...: the running launcher, for pdtm rig --
 LOST_FILE = "pdtc_lost"  # OUT/...: present while the launcher waits for a restarted PDTC
 
 
-def rig_nodes(ac: str, plant: str = "ros") -> list[str]:
-    """Nodes of a rig, in start order (the recorder first, the PDTC last)."""
+def rig_nodes(ac: str, plant: str = "ros", controller: str = "pdtc") -> list[str]:
+    """Nodes of a rig, in start order (the recorder first, the PDTC last); ``controller`` 'site_server':
+    the OpenSees site (pdtm site) in the PDTC's place."""
     if ac == "ideal":
-        return ["recorder", "building", "pdtc"]
-    return [BRIDGE_PLANT.get(n, n) if plant == "bridge" else n for n in NODE_ORDER]
+        return ["recorder", "building", controller]
+    return [controller if n == "pdtc" else BRIDGE_PLANT.get(n, n) if plant == "bridge" else n for n in NODE_ORDER]
 
 
 def domain_in_use(domain: int) -> bool:
@@ -170,6 +172,8 @@ class RigRun:
     pdtc_lost: float | None = None  # monotonic s since the PDTC died (waiting for pdtm rig --resume)
     pdtc_restarts: int = 0
     cpu_done: float = 0.0  # CPU s of node processes that have been replaced
+    controller: str = "pdtc"  # the node in the PDTC's place: pdtc, or site_server (pdtm site)
+    site_socket: socket.socket | None = None  # pdtm site: the bound listening socket the site_server serves
 
     @property
     def bag_path(self) -> Path:
@@ -184,10 +188,11 @@ class RigRun:
     def start(self) -> None:
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.params_file().write_text(self.cfg.to_params_yaml())
-        for name in rig_nodes(self.ac, self.plant):
+        for name in rig_nodes(self.ac, self.plant, self.controller):
             self._spawn(name, self.out / "logs" / f"{name}.log")
-        if self.device_socket is not None:
-            self.device_socket.close()  # the device holds it now
+        for sock in (self.device_socket, self.site_socket):
+            if sock is not None:
+                sock.close()  # the device / the site_server holds it now
 
     def _spawn(self, name: str, log: Path, ros_args: tuple = ()) -> None:
         fh = open(log, "wb")
@@ -201,6 +206,9 @@ class RigRun:
             fds = (self.device_socket.fileno(),)
             cmd = [sys.executable, "-m", "pdtm_ros.hil.device", "--params-file", str(self.params_file()),
                    "--listen-fd", str(fds[0])]
+        if name == "site_server":  # serves the socket pdtm site bound (nodes/site_server.py)
+            fds = (self.site_socket.fileno(),)
+            env = {**env, "PDTM_SITE_FD": str(fds[0])}
         popen = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                  env=env, preexec_fn=_child_setup(name), pass_fds=fds)
         fh.close()
@@ -235,7 +243,7 @@ class RigRun:
             code = p.popen.poll()
             if code is None:
                 continue
-            if p.name == "pdtc" and (code == 0 or self.pdtc_lost is not None):
+            if p.name == self.controller and (code == 0 or self.pdtc_lost is not None):
                 continue
             return p
         return None
@@ -285,6 +293,7 @@ class _Watcher:
         self.reports: dict[str, dict[str, str]] = {}
         self.events: list[str] = []  # trips, resets, pauses: told to the operator as they happen
         self._interlock = "armed"
+        self.site_ready = False  # pdtm site: the site_server said it can take the client's first step
         self.node.create_subscription(DiagnosticArray, T_STATUS, self._on_status, LATCHED_QOS)
         self.node.create_subscription(DiagnosticArray, T_DIAGNOSTICS, self._on_diag, STEP_QOS)
         self.node.create_subscription(DiagnosticArray, T_INTERLOCK, self._on_interlock, LATCHED_QOS)
@@ -299,6 +308,7 @@ class _Watcher:
         self.status = st.message
         self.step, self.steps = int(vals.get("step", 0)), int(vals.get("steps", 0))
         self.detail = vals.get("detail", "")
+        self.site_ready = self.site_ready or self.detail == SITE_READY
 
     def _on_interlock(self, msg) -> None:
         st = msg.status[0]
@@ -325,7 +335,8 @@ class _Watcher:
 def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             timeout: float | None = None, hosts: list[str] | None = None,
             host_shm: bool = False, plant: str = "ros", link: str | None = None,
-            pdtc_wait: float = 600.0, hold_timeout: float | None = None) -> tuple[int, dict]:
+            pdtc_wait: float = 600.0, hold_timeout: float | None = None, site: socket.socket | None = None,
+            on_ready=None) -> tuple[int, dict]:
     """Run the rig to the end; returns (exit code, result dict). result.json is written in ``out``.
 
     ``hosts``: ``NODE=NETNS`` placements (``lab`` = every node but the PDTC), see :mod:`.multihost`;
@@ -333,7 +344,9 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     ``plant`` 'bridge': a lab device process behind the hardware link (``link`` tcp | udp) instead of
     the emulated building and hydraulic_actuators nodes.  ``pdtc_wait``: s to wait for pdtm rig --resume
     after the PDTC died (see the module doc).  ``hold_timeout``: end the rig when the PDTC has held (paused,
-    e.g. on a trip) this many s without going on — for runs with no operator (pdtm rehearse)."""
+    e.g. on a trip) this many s without going on — for runs with no operator (pdtm rehearse).  ``site``: a
+    bound listening socket: the site_server node (OpenSees's genericClient site, pdtm site) serves it in the
+    PDTC's place; ``on_ready()`` is called once the site can take the client's first step."""
     from tqdm import tqdm
 
     if plant == "bridge" and ac != "realistic":
@@ -350,13 +363,14 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     env = ros_environment()
     cfg = cfg.with_overrides(clock_mode=clock, ac_mode=ac, record=True)
     cfg.sections["recorder"]["output"] = str((out / "bag").resolve())
-    if ac == "realistic":
+    if ac == "realistic" and site is None:  # (the site's client holds the test's state: no checkpoint)
         cfg.sections["pdtc"]["checkpoint"] = str((out / CHECKPOINT_FILE).resolve())
     device_socket = bridge_setup(cfg, link) if plant == "bridge" else None
     # Sim clock: the lockstep runs on the tick stamps of the messages, and the recorder stamps the bag with
     # them (see nodes/recorder.py); no node needs rclpy's own /clock reader, which would cost one more
     # delivery and callback per servo tick.
-    run = RigRun(cfg, out, ac, clock, env, plant=plant, device_socket=device_socket)
+    run = RigRun(cfg, out, ac, clock, env, plant=plant, device_socket=device_socket,
+                 controller="pdtc" if site is None else "site_server", site_socket=site)
     if hosts:
         from pdtm_ros.launch.multihost import plan_hosts
 
@@ -398,7 +412,10 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             if stop_signal:
                 run.interrupted = f"launcher received {stop_signal[0]}"
                 break
-            if run.procs["pdtc"].popen.poll() == 0:
+            if on_ready is not None and watcher.site_ready:
+                on_ready()
+                on_ready = None
+            if run.procs[run.controller].popen.poll() == 0:
                 break  # the PDTC exits by itself, with code 0, only when its last step is done
             dead = run.dead_node()
             if dead is not None and dead.name == "pdtc" and run.resumable():
@@ -413,6 +430,10 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
                                    f"{pdtc_wait:.0f} s (pdtm rig --resume {out})")
                     break
             resume_asked.clear()
+            if dead is not None and dead.name == "site_server" and watcher.status == "aborted":
+                watcher.spin(0.2)
+                run.failure = watcher.detail  # the site refused its client: the one-line reason
+                break
             if dead is not None:
                 code = dead.popen.returncode
                 run.failure = (f"node '{dead.name}' died (exit code {code}) at step {watcher.step}; "
@@ -452,7 +473,7 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             result["hosts"] = placement
         _finish(out, result)
         return 1, result
-    result = rig_result(cfg, run.bag_path, ac, clock, wall, reports)
+    result = rig_result(cfg, run.bag_path, ac, clock, wall, reports, site=site is not None)
     result["cpu_share"] = run.cpu
     if run.pdtc_restarts:
         result["pdtc_restarts"] = run.pdtc_restarts
@@ -574,8 +595,10 @@ def _late_ticks(reports: dict) -> int | None:
     return sum(vals) if vals else None
 
 
-def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, reports: dict) -> dict:
-    """result.json of a rig run: the fields of `pdtm simulate`, from the bag, plus timing figures."""
+def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, reports: dict,
+               site: bool = False) -> dict:
+    """result.json of a rig run: the fields of `pdtm simulate`, from the bag, plus timing figures; ``site``:
+    a pdtm site run (the client decided how many steps ran; ``site``: how the client ended, its messages)."""
     from pdtm_ros.params import assembly
     from pdtm_ros.io.bag import custom_data
     from pdtm_ros.io.history import history_from_bag
@@ -588,6 +611,8 @@ def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, repo
         test.actuators.saturated_ticks = int(rep.get("valve saturated ticks", 0))
         test.actuators.stroke_exceeded = int(rep.get("stroke exceeded ticks", 0))
     result = summarise(test, hist, ac, wall, cfg)
+    if site:
+        _site_fields(result, test, len(hist.d) - 1, reports.get("pdtc", {}))
     meta = custom_data(bag)
     result.update({
         "clock": clock,
@@ -597,7 +622,7 @@ def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, repo
         "node_reports": reports,
     })
     if ac == "realistic":
-        ticks = test.steps * test.schedule.ticks
+        ticks = result["steps"] * test.schedule.ticks
         result["ticks_per_s"] = ticks / wall if wall > 0 else None
         ac_rep = reports.get("actuator_controller", {})
         for key in ("late ticks", "late fraction", "closure latency p50 s", "closure latency p99 s",
@@ -615,3 +640,17 @@ def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, repo
     if np.isnan(result["peak_displacement"]).any():
         result["status"] = "aborted"
     return result
+
+
+def _site_fields(result: dict, test, steps: int, report: dict) -> None:
+    """A pdtm site run's result: the steps the client ran, how it ended, its messages by kind."""
+    result["steps"] = steps
+    result["integrator"] = "opensees_generic_client"
+    if "servo_ticks" in result:
+        ticks = steps * test.schedule.ticks
+        result.update(servo_ticks=ticks, lab_time_s=ticks / test.servo_rate_hz)
+    result["site"] = {"client_end": report.get("client end", ""),
+                      "messages": {k[len("client "):]: int(v) for k, v in report.items()
+                                   if k.startswith("client ") and k != "client end"},
+                      **{k.replace(" ", "_"): float(report[k]) for k in
+                         ("step round trip p50 s", "step round trip p99 s") if k in report}}

@@ -276,7 +276,7 @@ class PdtcNode(SafetyReporting, LabNode):
                 self.complete(s)
                 if self.stop_reason is not None:
                     return
-        if self.started and not self.issued and self.held() is None:
+        if self.started and not self.issued and self.held() is None and self.next_ready():
             self.issue()
         self.publish_hold_status()
 
@@ -324,15 +324,28 @@ class PdtcNode(SafetyReporting, LabNode):
         self.issued = False
         self.read_ns = None  # nothing to read until the next command is out
         self.publish_state(state, x_m, f_m, stamp_seconds(stamp))
-        if self.step >= self.steps:
+        if self.test_done():
             self.t_wall_end = time.monotonic()  # (the test's wall time ends here, not after the shut-down)
             self.publish_status(STATUS_DONE, f"{self.steps} steps completed")
             self.stop("test done")
             return
+        self.prepare_next(stamp)
+
+    def test_done(self) -> bool:
+        """Every step of the test is complete (the site server: its client has ended the test)."""
+        return self.step >= self.steps
+
+    def prepare_next(self, stamp) -> None:
+        """After a completed step: predict the next command, which follows the sample ``stamp`` just
+        integrated, and checkpoint (the site server: its client sends the next displacement)."""
         self.d_prev = self.d_cmd
         self.d_cmd = self.integrator.predict(self.ag[self.step + 1])
         self.next_stamp = stamp
         self.write_checkpoint()
+
+    def next_ready(self) -> bool:
+        """The next step's command is known (the site server: once its client has sent it)."""
+        return True
 
     def issue(self) -> None:
         """Publish the command of step self.step + 1, following the sample just integrated or, after a
@@ -378,7 +391,7 @@ class PdtcNode(SafetyReporting, LabNode):
             self.publish_status(STATUS_PAUSED, detail)
 
     def on_pause(self) -> tuple[bool, str]:
-        if self.step >= self.steps or self.stop_reason is not None:
+        if self.test_done() or self.stop_reason is not None:
             return False, "pause refused: the test is over"
         first = "operator" not in self.paused
         self.paused["operator"] = "operator pause"
@@ -469,7 +482,7 @@ class PdtcNode(SafetyReporting, LabNode):
             self._status_sent = None
 
     def shutdown(self) -> None:
-        if self.step < self.steps:
+        if not self.test_done():
             self.failed = True  # exit non-zero: the test did not finish
             self.publish_status(STATUS_ABORTED, f"stopped at step {self.step}/{self.steps}: {self.stop_reason}")
         super().shutdown()  # lets the readers (the niced recorder) take the last state and status first
