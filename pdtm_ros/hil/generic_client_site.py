@@ -136,12 +136,12 @@ class GenericClientProtocol:
         n = self.n
         code = int(vals[0]) if np.isfinite(vals[0]) else -1
         if code != vals[0] or code not in CODE_NAMES:
-            raise Refused(f"message code {vals[0]!r} is not one this site serves "
+            raise Refused(f"message code {float(vals[0])!r} is not one this site serves "
                           f"({', '.join(f'{c} {name}' for c, name in CODE_NAMES.items())})")
         used = vals[1:2 + 3 * n]
         if not np.isfinite(used).all():
             bad = int(np.flatnonzero(~np.isfinite(used))[0]) + 1
-            raise Refused(f"{CODE_NAMES[code]} (code {code}): slot {bad} is {vals[bad]!r}: NaN/inf refused")
+            raise Refused(f"{CODE_NAMES[code]} (code {code}): slot {bad} is {float(vals[bad])!r}: NaN/inf refused")
         req = Request(code, vals[1:1 + n].copy(), vals[1 + n:1 + 2 * n].copy(), vals[1 + 2 * n:1 + 3 * n].copy(),
                       float(vals[1 + 3 * n]))
         self.counts[req.name] = self.counts.get(req.name, 0) + 1
