@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -64,12 +65,16 @@ def hybrid_test(port: int, config: str, duration: float | None = None, integrato
         ops.setNodeAccel(i + 1, 1, float(acc0[i]), "-commit")
     ops.analysis("Transient")  # the integrator takes the initial acceleration up
     d = np.zeros((motion.npts, n))
+    step_s = np.zeros(motion.npts - 1)  # wall time of each analysis step: one PsD step in the lab, s
     for s in range(1, motion.npts):
+        t = time.perf_counter()
         if ops.analyze(1, dt) != 0:
             raise RuntimeError(f"OpenSees failed at step {s}")
+        step_s[s - 1] = time.perf_counter() - t
         d[s] = [ops.nodeDisp(i + 1, 1) for i in range(n)]
     ops.wipe()  # the element's destructor sends code 99: the site ends the test
-    return {"steps": motion.npts - 1, "peak_displacement": np.abs(d).max(axis=0).tolist(), "d": d.tolist()}
+    return {"steps": motion.npts - 1, "peak_displacement": np.abs(d).max(axis=0).tolist(), "d": d.tolist(),
+            "step_wall_s": step_s.tolist()}
 
 
 def main(argv=None) -> int:

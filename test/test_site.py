@@ -210,7 +210,7 @@ def site_run(d: Path, env: dict, ac: str, client, duration: str = SHORT, config=
         so, se = site.communicate()
         raise AssertionError(f"pdtm site did not print its line: {line!r}\n{so}\n{se}")
     try:
-        got = client(int(m.group(1)), d)
+        got = client(int(m.group(1)), d, env)
         so, se = site.communicate(timeout=240)
     finally:
         if site.poll() is None:
@@ -221,7 +221,7 @@ def site_run(d: Path, env: dict, ac: str, client, duration: str = SHORT, config=
 
 
 def opensees_client(integrator="newmark", duration=SHORT, alpha=1.0, kill_after=None):
-    def run(port, d):
+    def run(port, d, _env):
         args = [sys.executable, str(EXAMPLE), "--port", str(port), "--duration", duration, "--integrator", integrator,
                 "--alpha", repr(alpha), "--out", str(d / "client.json")]
         proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -238,7 +238,7 @@ def opensees_client(integrator="newmark", duration=SHORT, alpha=1.0, kill_after=
 
 def raw_client(*parts: bytes):
     """A client that sends ``parts`` and then waits for the site to close the connection."""
-    def run(port, _d):
+    def run(port, _d, _env):
         with socket.create_connection(("127.0.0.1", port)) as s:
             for part in parts:
                 s.sendall(part)
@@ -256,6 +256,46 @@ def _msg(code, d=(0.0, 0.0), t=0.0, size=8):
     return out.tobytes()
 
 
+def _status(env, out) -> str:
+    return pdtm("status", out, env=env, timeout=60).stdout
+
+
+def _wait_for(env, out, pred, what, timeout=120.0) -> str:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        text = _status(env, out)
+        if pred(text):
+            return text
+        time.sleep(0.5)
+    raise AssertionError(f"never {what}: {text}")
+
+
+OPERATOR_RUN = "1.0"  # s of El Centro: 100 PsD steps, long enough to pause mid-test
+
+
+def paused_client(port, d, env):
+    """The OpenSees client; meanwhile the operator pauses the site mid-test and lets it go on."""
+    out = d / "out"
+    proc = subprocess.Popen([sys.executable, str(EXAMPLE), "--port", str(port), "--duration", OPERATOR_RUN,
+                             "--out", str(d / "client.json")], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        _wait_for(env, out, lambda t: re.search(r"step ([5-9]|\d\d)/", t), "at step 5")
+        pause = pdtm("pause", out, env=env, timeout=60)
+        held = _wait_for(env, out, lambda t: "pdtc: paused" in t, "paused")
+        time.sleep(2.0)
+        again = _status(env, out)
+        resume = pdtm("resume", out, env=env, timeout=60)
+        log, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, log
+    return {"pause": pause.stdout + pause.stderr, "held": held, "again": again, "resume": resume.stdout + resume.stderr,
+            "client": json.loads((d / "client.json").read_text())}
+
+
+batch_scenario("site-paused", cost=3.0)(lambda d, env: site_run(d, env, "realistic", paused_client, OPERATOR_RUN))
 ALPHA = 2.0 / 3.0
 for _name, _ac, _client in (
         ("site-ideal", "ideal", opensees_client()),
@@ -390,3 +430,22 @@ def test_site_refuses_bad_arguments_and_writes_nothing(tmp_path):
     res = pdtm("site", bad, "--ac", "realistic", "--out", tmp_path / "y", timeout=60)
     assert res.returncode == 2 and "(5)" in res.stderr, res.stderr
     assert not (tmp_path / "y").exists()
+
+
+@needs_opensees
+@pytest.mark.batch_runs("site-paused")
+def test_pause_and_resume_of_the_site_end_exactly_as_an_uninterrupted_test(batch_runs, reference):
+    run = batch_runs["site-paused"]
+    assert run["code"] == 0, run["stderr"]
+    op = run["client"]
+    assert "operator pause" in op["held"] and "holding after step" in op["held"], op
+    held = int(op["held"].split("holding after step ")[1].split("/")[0])
+    assert 5 <= held < 100 and f"holding after step {held}/" in op["again"]  # no step taken while held
+    assert f"resumed after step {held}/" in op["resume"], op["resume"]
+    hist, ref, _out = reference(OPERATOR_RUN, "realistic")
+    np.testing.assert_allclose(op["client"]["peak_displacement"], ref["peak_displacement"], rtol=1e-5)
+    from pdtm_ros.io.history import history_from_bag
+
+    site_hist = history_from_bag(run["out"] / "bag", 2, ref["servo_rate_hz"])
+    assert np.abs(site_hist.f_meas - hist["f_meas"]).max() <= 1e-9 * np.abs(hist["f_meas"]).max()
+    assert run["result"]["status"] == "completed" and run["result"]["steps"] == 100
