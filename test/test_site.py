@@ -440,7 +440,7 @@ def test_pause_and_resume_of_the_site_end_exactly_as_an_uninterrupted_test(batch
     op = run["client"]
     assert "operator pause" in op["held"] and "holding after step" in op["held"], op
     held = int(op["held"].split("holding after step ")[1].split("/")[0])
-    assert 5 <= held < 100 and f"holding after step {held}/" in op["again"]  # no step taken while held
+    assert 5 <= held < 99 and f"holding after step {held}/" in op["again"]  # no step taken while held
     assert f"resumed after step {held}/" in op["resume"], op["resume"]
     hist, ref, _out = reference(OPERATOR_RUN, "realistic")
     np.testing.assert_allclose(op["client"]["peak_displacement"], ref["peak_displacement"], rtol=1e-5)
@@ -448,4 +448,4 @@ def test_pause_and_resume_of_the_site_end_exactly_as_an_uninterrupted_test(batch
 
     site_hist = history_from_bag(run["out"] / "bag", 2, ref["servo_rate_hz"])
     assert np.abs(site_hist.f_meas - hist["f_meas"]).max() <= 1e-9 * np.abs(hist["f_meas"]).max()
-    assert run["result"]["status"] == "completed" and run["result"]["steps"] == 100
+    assert run["result"]["status"] == "completed" and run["result"]["steps"] == ref["steps"]
