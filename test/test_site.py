@@ -295,6 +295,33 @@ def paused_client(port, d, env):
             "client": json.loads((d / "client.json").read_text())}
 
 
+def estopped_client(port, d, env):
+    """The OpenSees client; meanwhile the operator presses the e-stop mid-test, then resets the interlock."""
+    out = d / "out"
+    proc = subprocess.Popen([sys.executable, str(EXAMPLE), "--port", str(port), "--duration", OPERATOR_RUN,
+                             "--out", str(d / "client.json")], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        _wait_for(env, out, lambda t: re.search(r"step ([5-9]|\d\d)/", t), "at step 5")
+        estop = pdtm("estop", out, "--reason", "site rehearsal", env=env, timeout=60)
+        held = _wait_for(env, out, lambda t: "pdtc: paused" in t, "paused")
+        resume = pdtm("resume", out, env=env, timeout=60)
+        for _ in range(10):  # the hold ramp lasts 128 ticks: a reset before its end is refused
+            reset = pdtm("reset", out, env=env, timeout=60)
+            if reset.returncode == 0 or "hold ramp in progress" not in reset.stderr:
+                break
+            time.sleep(1.0)
+        log, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, log
+    return {"estop": estop.stdout + estop.stderr, "held": held, "resume": (resume.returncode, resume.stderr),
+            "reset": (reset.returncode, reset.stdout + reset.stderr),
+            "client": json.loads((d / "client.json").read_text())}
+
+
+batch_scenario("site-estop", cost=3.0)(lambda d, env: site_run(d, env, "realistic", estopped_client, OPERATOR_RUN))
 batch_scenario("site-paused", cost=3.0)(lambda d, env: site_run(d, env, "realistic", paused_client, OPERATOR_RUN))
 ALPHA = 2.0 / 3.0
 for _name, _ac, _client in (
@@ -449,3 +476,26 @@ def test_pause_and_resume_of_the_site_end_exactly_as_an_uninterrupted_test(batch
     site_hist = history_from_bag(run["out"] / "bag", 2, ref["servo_rate_hz"])
     assert np.abs(site_hist.f_meas - hist["f_meas"]).max() <= 1e-9 * np.abs(hist["f_meas"]).max()
     assert run["result"]["status"] == "completed" and run["result"]["steps"] == ref["steps"]
+
+
+@needs_opensees
+@pytest.mark.batch_runs("site-estop")
+def test_an_estop_trips_the_site_holds_and_a_reset_lets_it_go_on(batch_runs, reference):
+    run = batch_runs["site-estop"]
+    assert run["code"] == 0, run["stderr"]
+    op = run["client"]
+    assert "interlock tripped: e-stop: site rehearsal" in op["estop"], op["estop"]
+    assert "interlock: TRIPPED, 1 trip(s): e-stop: site rehearsal" in op["held"], op["held"]
+    assert op["resume"][0] == 1 and "pdtm reset first" in op["resume"][1]  # nothing goes on without a reset
+    assert op["reset"][0] == 0 and "interlock reset" in op["reset"][1], op["reset"]
+    res = run["result"]
+    _hist, ref, _out = reference(OPERATOR_RUN, "realistic")
+    assert res["status"] == "completed" and res["steps"] == ref["steps"]  # the abandoned step ran again, once
+    assert res["node_reports"]["actuator_controller"]["trips"] == "1"
+    from pdtm_ros.io.bag import deserialize, read_messages
+
+    steps = [int(deserialize(raw, "std_msgs/msg/Float64MultiArray").data[0])
+             for _t, _s, raw in read_messages(run["out"] / "bag", ["/pdtc/state"])]
+    assert sorted(steps) == list(range(ref["steps"] + 1))
+    # a trip changes the test (the specimen went part of a step and back), a little
+    np.testing.assert_allclose(op["client"]["peak_displacement"], ref["peak_displacement"], rtol=0.05)
