@@ -40,7 +40,7 @@ def load() -> str:
 def site(out: Path, ac: str, duration: float) -> tuple[dict, dict]:
     """pdtm site and the OpenSees client against it: (site result.json, client output)."""
     proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "site", str(CONFIG), "--ac", ac, "--clock", "sim",
-                             "--port", "0", "--duration", str(duration), "--out", str(out), "--quiet", "--timeout", "600"],
+                             "--port", "0", "--duration", str(duration), "--out", str(out), "--quiet", "--timeout", "300"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     m = LINE.fullmatch(proc.stdout.readline())
     if m is None:
@@ -66,7 +66,7 @@ def main() -> None:
     for rep in range(2):
         out = tmp / f"rig-{rep}"
         proc = pdtm("rig", CONFIG, "--clock", "sim", "--ac", "realistic", "--duration", args.duration, "--out", out,
-                    "--quiet", "--timeout", 600)
+                    "--quiet", "--timeout", 300)
         if proc.returncode:
             raise SystemExit(f"rig failed:\n{proc.stdout}\n{proc.stderr}")
         res = json.loads((out / "result.json").read_text())

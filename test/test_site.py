@@ -273,56 +273,52 @@ def _wait_for(env, out, pred, what, timeout=120.0) -> str:
 OPERATOR_RUN = "1.0"  # s of El Centro: 100 PsD steps, long enough to pause mid-test
 
 
-def paused_client(port, d, env):
-    """The OpenSees client; meanwhile the operator pauses the site mid-test and lets it go on."""
-    out = d / "out"
-    proc = subprocess.Popen([sys.executable, str(EXAMPLE), "--port", str(port), "--duration", OPERATOR_RUN,
-                             "--out", str(d / "client.json")], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    try:
-        _wait_for(env, out, lambda t: re.search(r"step ([5-9]|\d\d)/", t), "at step 5")
-        pause = pdtm("pause", out, env=env, timeout=60)
-        held = _wait_for(env, out, lambda t: "pdtc: paused" in t, "paused")
-        time.sleep(2.0)
-        again = _status(env, out)
-        resume = pdtm("resume", out, env=env, timeout=60)
-        log, _ = proc.communicate(timeout=240)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, log
-    return {"pause": pause.stdout + pause.stderr, "held": held, "again": again, "resume": resume.stdout + resume.stderr,
-            "client": json.loads((d / "client.json").read_text())}
+def operated_client(operator):
+    """The OpenSees client; meanwhile, once the site is at step 5, ``operator(env, out)`` acts (its answers
+    and the client's output are the outcome)."""
+    def run(port, d, env):
+        out = d / "out"
+        proc = subprocess.Popen([sys.executable, str(EXAMPLE), "--port", str(port), "--duration", OPERATOR_RUN,
+                                 "--out", str(d / "client.json")], cwd=ROOT, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+        try:
+            _wait_for(env, out, lambda t: re.search(r"step ([5-9]|\d\d)/", t), "at step 5")
+            got = operator(env, out)
+            log, _ = proc.communicate(timeout=240)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode == 0, log
+        return {**got, "client": json.loads((d / "client.json").read_text())}
+    return run
 
 
-def estopped_client(port, d, env):
-    """The OpenSees client; meanwhile the operator presses the e-stop mid-test, then resets the interlock."""
-    out = d / "out"
-    proc = subprocess.Popen([sys.executable, str(EXAMPLE), "--port", str(port), "--duration", OPERATOR_RUN,
-                             "--out", str(d / "client.json")], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    try:
-        _wait_for(env, out, lambda t: re.search(r"step ([5-9]|\d\d)/", t), "at step 5")
-        estop = pdtm("estop", out, "--reason", "site rehearsal", env=env, timeout=60)
-        held = _wait_for(env, out, lambda t: "pdtc: paused" in t, "paused")
-        resume = pdtm("resume", out, env=env, timeout=60)
-        for _ in range(10):  # the hold ramp lasts 128 ticks: a reset before its end is refused
-            reset = pdtm("reset", out, env=env, timeout=60)
-            if reset.returncode == 0 or "hold ramp in progress" not in reset.stderr:
-                break
-            time.sleep(1.0)
-        log, _ = proc.communicate(timeout=240)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, log
+def pause_and_resume(env, out) -> dict:
+    pause = pdtm("pause", out, env=env, timeout=60)
+    held = _wait_for(env, out, lambda t: "pdtc: paused" in t, "paused")
+    time.sleep(2.0)
+    again = _status(env, out)
+    resume = pdtm("resume", out, env=env, timeout=60)
+    return {"pause": pause.stdout + pause.stderr, "held": held, "again": again, "resume": resume.stdout + resume.stderr}
+
+
+def estop_and_reset(env, out) -> dict:
+    estop = pdtm("estop", out, "--reason", "site rehearsal", env=env, timeout=60)
+    held = _wait_for(env, out, lambda t: "pdtc: paused" in t, "paused")
+    resume = pdtm("resume", out, env=env, timeout=60)
+    for _ in range(10):  # the hold ramp lasts 128 ticks: a reset before its end is refused
+        reset = pdtm("reset", out, env=env, timeout=60)
+        if reset.returncode == 0 or "hold ramp in progress" not in reset.stderr:
+            break
+        time.sleep(1.0)
     return {"estop": estop.stdout + estop.stderr, "held": held, "resume": (resume.returncode, resume.stderr),
-            "reset": (reset.returncode, reset.stdout + reset.stderr),
-            "client": json.loads((d / "client.json").read_text())}
+            "reset": (reset.returncode, reset.stdout + reset.stderr)}
 
 
-batch_scenario("site-estop", cost=3.0)(lambda d, env: site_run(d, env, "realistic", estopped_client, OPERATOR_RUN))
-batch_scenario("site-paused", cost=3.0)(lambda d, env: site_run(d, env, "realistic", paused_client, OPERATOR_RUN))
+batch_scenario("site-estop", cost=3.0)(
+    lambda d, env: site_run(d, env, "realistic", operated_client(estop_and_reset), OPERATOR_RUN))
+batch_scenario("site-paused", cost=3.0)(
+    lambda d, env: site_run(d, env, "realistic", operated_client(pause_and_resume), OPERATOR_RUN))
 ALPHA = 2.0 / 3.0
 for _name, _ac, _client in (
         ("site-ideal", "ideal", opensees_client()),
