@@ -347,9 +347,11 @@ def cmd_replay(args) -> int:
 def cmd_operator(args) -> int:
     """pdtm pause | resume | reset | estop | status: one request to a running rig."""
     from pdtm_ros.nodes.safety import S_PAUSE, S_RESET, S_RESUME
-    from pdtm_ros.launch.operator import Operator, OperatorError, rig_domain
+    from pdtm_ros.launch.operator import Operator, OperatorError, operator_token, rig_domain
 
-    op = Operator(rig_domain(args.run, args.domain), args.timeout)
+    domain = rig_domain(args.run, args.domain)
+    token = operator_token(args.run) if args.command in ("pause", "resume", "reset") else None
+    op = Operator(domain, args.timeout)
     try:
         if args.command == "status":
             print("\n".join(f"pdtm status: {line}" for line in op.status()))
@@ -357,7 +359,7 @@ def cmd_operator(args) -> int:
         if args.command == "estop":
             print(f"pdtm estop: {op.estop(args.reason)}")
             return 0
-        ok, message = op.call({"pause": S_PAUSE, "resume": S_RESUME, "reset": S_RESET}[args.command])
+        ok, message = op.call({"pause": S_PAUSE, "resume": S_RESUME, "reset": S_RESET}[args.command], token)
     except OperatorError as exc:
         print(f"pdtm {args.command}: error: {exc}", file=sys.stderr)
         return 1

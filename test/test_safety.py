@@ -652,7 +652,7 @@ def _rig_nodes(tmp_path, env, name, clock, duration=3.0):
     cfg.sections["recorder"]["use_sim_time"] = clock == "sim"
     run = RigRun(cfg, out, "realistic", clock, env)
     run.start()
-    return run, out, ["--domain", env["ROS_DOMAIN_ID"]]
+    return run, out, [str(out), "--domain", env["ROS_DOMAIN_ID"]]  # (out: the operator token RigRun wrote)
 
 
 def _kill(run, node):

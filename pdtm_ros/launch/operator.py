@@ -2,17 +2,56 @@
 
 Each is a small rclpy client in the rig's DDS domain (read from ``OUT/ros_domain_id``, which
 ``pdtm rig`` writes, or given with ``--domain`` / ``ROS_DOMAIN_ID``), with the rig's conventions:
-localhost discovery and the loopback-only Fast DDS profile unless the user set them.
+localhost discovery and the loopback-only Fast DDS profile unless the user set them.  Pause, resume and
+reset carry the rig's operator token (``OUT/operator_token``, see :mod:`pdtm_ros.nodes.safety`); an e-stop
+and a status need none.
 """
 from __future__ import annotations
 
 import os
+import secrets
 import time
 from pathlib import Path
 
 from pdtm_ros.params.config import ConfigError
 
 DOMAIN_FILE = "ros_domain_id"
+
+
+def write_token(out: Path) -> Path:
+    """A fresh random operator token for the rig writing to ``out``: ``out/operator_token``, mode 0600,
+    written under a temporary name (created 0600) and renamed."""
+    from pdtm_ros.nodes.safety import TOKEN_FILE
+
+    path = Path(out) / TOKEN_FILE
+    tmp = path.with_name(path.name + ".partial")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(secrets.token_urlsafe(32) + "\n")
+    os.replace(tmp, path)
+    return path.resolve()
+
+
+def operator_token(run: str | None) -> str:
+    """The operator token of the rig RUN (``RUN/operator_token``), else the file ``PDTM_OPERATOR_TOKEN_FILE``
+    names (as the rig's own processes have it)."""
+    from pdtm_ros.nodes.safety import TOKEN_ENV, TOKEN_FILE
+
+    if run:
+        path = Path(run) / TOKEN_FILE
+    elif os.environ.get(TOKEN_ENV):
+        path = Path(os.environ[TOKEN_ENV])
+    else:
+        raise ConfigError(f"pause, resume and reset need the rig's operator token: give the rig's output directory "
+                          f"RUN (pdtm rig writes RUN/{TOKEN_FILE}) or set {TOKEN_ENV} to that file")
+    try:
+        token = path.read_text().strip()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the operator token ({exc.strerror}); the rig writes it at start "
+                          "and only its user may read it") from None
+    if not token:
+        raise ConfigError(f"{path}: empty; it should hold the rig's operator token")
+    return token
 
 
 class OperatorError(RuntimeError):
@@ -67,15 +106,15 @@ class Operator:
             self.executor.spin_once(timeout_sec=0.05)
         return True
 
-    def call(self, service: str) -> tuple[bool, str]:
-        """Call a std_srvs/Trigger service of the rig: (success, message)."""
-        from std_srvs.srv import Trigger
+    def call(self, service: str, token: str) -> tuple[bool, str]:
+        """Call an operator service of the rig with the operator token: (success, message)."""
+        from pdtm_ros.nodes.safety import OperatorRequest
 
-        client = self.node.create_client(Trigger, service)
+        client = self.node.create_client(OperatorRequest, service)
         if not self.spin_until(client.service_is_ready, self.timeout):
             raise OperatorError(f"nothing answers {service} on ROS_DOMAIN_ID {self.domain} within {self.timeout:g} s: "
                                 "is the rig running (and, for reset, with the realistic AC)?")
-        future = client.call_async(Trigger.Request())
+        future = client.call_async(OperatorRequest.Request(load_namespace=token))
         if not self.spin_until(future.done, self.timeout):
             raise OperatorError(f"{service} did not answer within {self.timeout:g} s")
         res = future.result()

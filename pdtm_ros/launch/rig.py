@@ -182,7 +182,11 @@ class RigRun:
         return next((h for h in self.hosts.values() if node in h.nodes), None)
 
     def start(self) -> None:
+        from pdtm_ros.launch.operator import write_token
+        from pdtm_ros.nodes.safety import TOKEN_ENV
+
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
+        self.env = {**self.env, TOKEN_ENV: str(write_token(self.out))}  # the nodes' operator authorization
         self.params_file().write_text(self.cfg.to_params_yaml())
         for name in rig_nodes(self.ac, self.plant):
             self._spawn(name, self.out / "logs" / f"{name}.log")

@@ -17,7 +17,7 @@ against the per-actuator limits, the sample ending each step is verified before 
 integrate it (``/pdtm/interlock`` says so), and a limit, an e-stop (``/pdtm/estop``) or a watchdog
 trips the AC into its safe hold and pauses the PDTC.  Watchdogs: heartbeats of the peers (both
 clocks); real clock only, a stale DAQ and a late command.  Sim clock: the hold runs for its ramp and
-the step's hold ticks, then the lockstep waits.  ``/pdtm/reset`` (std_srvs/Trigger) clears a trip
+the step's hold ticks, then the lockstep waits.  ``/pdtm/reset`` (with the operator token, nodes/safety.py) clears a trip
 once no cause remains.  Malformed messages are refused at the boundary (:mod:`.boundary`).
 """
 from __future__ import annotations
@@ -37,7 +37,7 @@ from pdtm_ros.nodes.boundary import JointStateGate, TrajectoryGate, stamp_ns
 from pdtm_ros.nodes.common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, STEP_QOS, T_COMMAND,
                      T_CURRENT, T_DAQ, T_ESTOP, T_INTERLOCK, T_STATUS, LabNode, RealTimeLoop, run_node)
 from pdtm_ros.nodes.wire import JointStateWire
-from pdtm_ros.nodes.safety import S_RESET, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer, trigger_service
+from pdtm_ros.nodes.safety import S_RESET, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer
 
 WATCH_PERIOD = 0.05  # s between watchdog checks
 ACCEPTED_KEPT = 1024  # accepted commands remembered, to know a re-sent one (pdtc.KEPT of them are re-sent at most)
@@ -83,7 +83,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         # passes; the AC waits there (no trip, no hold ticks) for it or a restarted one (pdtm rig --resume)
         self.heartbeats = HeartbeatMonitor(self, p["watchdog.peers"], self.cfg.shared["heartbeat_timeout"],
                                            unwatched=("pdtc",) if self.sim else ())
-        trigger_service(self, S_RESET, self.on_reset)
+        self.operator_services({S_RESET: self.on_reset})
         self.watchdog = WatchdogTimer(self, WATCH_PERIOD, self.watch)
         self.lock = InterlockState()
         self._reported_trips = 0

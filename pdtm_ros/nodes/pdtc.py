@@ -16,7 +16,7 @@ Safety (README "Safety"): with the realistic AC, a step is complete only when th
 (``/pdtm/interlock``) has verified the DAQ sample that ends it, in the same trip epoch as the step's
 command: a step in progress at a trip is abandoned, never integrated from a measurement taken after
 the trip, and issued again from the last completed step once the interlock is reset.  The PDTC holds
-only *between* steps: an operator pause (``/pdtm/pause``, std_srvs/Trigger) lets the step in progress
+only *between* steps: an operator pause (``/pdtm/pause``, with the operator token) lets the step in progress
 finish and withholds the next command until ``/pdtm/resume``; a silent AC (heartbeat) pauses it too.
 In sim clock mode no lab time passes while it holds, so a paused test ends exactly as an uninterrupted
 one.  Malformed DAQ samples are refused at the boundary (:mod:`.boundary`).
@@ -65,8 +65,7 @@ from pdtm_ros.nodes.common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STA
                      T_COMMAND, T_DAQ, T_ESTOP, T_INTERLOCK, T_PARAMETERS, T_PSD_STATE, T_STATUS, LabNode,
                      pdtc_reads_daq, run_node, stamp_seconds)
 from pdtm_ros.nodes.wire import JointStateWire
-from pdtm_ros.nodes.safety import (S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer,
-                     trigger_service)
+from pdtm_ros.nodes.safety import S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer
 
 RECENT = 1024  # DAQ samples kept (the start after a trip before the first step may need a past one)
 BACKLOG_QUIET = 0.5  # s without an interlock message: a resumed PDTC holds the AC's present one
@@ -103,8 +102,7 @@ class PdtcNode(SafetyReporting, LabNode):
             if self.reads_daq else None
         self.daq_wire = JointStateWire(self.names, ("position", "effort"))
         self.inject_faults_on(T_COMMAND)
-        trigger_service(self, S_PAUSE, self.on_pause)
-        trigger_service(self, S_RESUME, self.on_resume)
+        self.operator_services({S_PAUSE: self.on_pause, S_RESUME: self.on_resume})
         self.heartbeats = self.watchdog = None
         if self.interlocked:
             self.create_subscription(DiagnosticArray, T_INTERLOCK, self.on_interlock, LATCHED_QOS)

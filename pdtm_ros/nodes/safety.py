@@ -5,8 +5,16 @@
 | ``/pdtm/interlock`` | diagnostic_msgs/DiagnosticArray, latched | the AC's interlock: on every change, every accepted command and every step end |
 | ``/pdtm/estop`` | std_msgs/String | an e-stop with its reason (momentary: the trip stays until a reset) |
 | ``/pdtm/heartbeat`` | std_msgs/String | every node's name every 0.1 s (:class:`~.common.LabNode`) |
-| ``/pdtm/reset`` | std_srvs/Trigger, AC | clear a trip once no cause remains |
-| ``/pdtm/pause``, ``/pdtm/resume`` | std_srvs/Trigger, PDTC | hold between PsD steps / go on |
+| ``/pdtm/reset`` | diagnostic_msgs/AddDiagnostics, AC | clear a trip once no cause remains (operator token) |
+| ``/pdtm/pause``, ``/pdtm/resume`` | diagnostic_msgs/AddDiagnostics, PDTC | hold between PsD steps / go on (operator token) |
+
+Operator authorization: the three services carry the rig's operator token (a random per-run secret the
+launcher writes to ``RUN/operator_token``, mode 0600, and names to every node in ``PDTM_OPERATOR_TOKEN_FILE``)
+in the request's one string field; ``diagnostic_msgs/srv/AddDiagnostics`` is the carrier because it is the
+standard service with exactly that shape (``string load_namespace`` → ``bool success``, ``string message``)
+and ROS wheels cannot build a custom one.  A request without the token is answered ``success = false``,
+"not authorized: ...", counted (``operator requests refused`` in the node's ``/diagnostics``) and logged.
+An e-stop (a topic) needs no token: anyone may stop a test.
 
 The interlock message also tells the PDTC which steps are complete: ``checked_ns`` is the stamp of the
 last DAQ sample the AC verified at the end of a step (within every limit), ``checked_x``/``checked_f``
@@ -19,18 +27,23 @@ whatever order the messages arrive in.
 """
 from __future__ import annotations
 
+import hmac
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.srv import AddDiagnostics
 from std_msgs.msg import String
-from std_srvs.srv import Trigger
 
 from pdtm_ros.nodes.boundary import Rejects
 from pdtm_ros.nodes.common import STEP_QOS, T_HEARTBEAT
 
 S_RESET, S_PAUSE, S_RESUME = "/pdtm/reset", "/pdtm/pause", "/pdtm/resume"
+OperatorRequest = AddDiagnostics  # the operator services' type: request ``load_namespace`` = the operator token
+TOKEN_ENV = "PDTM_OPERATOR_TOKEN_FILE"  # names the rig's operator token file to every node
+TOKEN_FILE = "operator_token"  # in the rig's output directory
 INTERLOCK_NAME = "actuator_controller/interlock"
 _INT_KEYS = ("trips", "checked_ns", "checked_trips", "resume_ns", "command_ns")
 _VEC_KEYS = ("checked_x", "checked_f")
@@ -157,13 +170,53 @@ class WatchdogTimer:
         return {"watchdog stalls": self.stalls, "longest watchdog gap s": self.longest}
 
 
-def trigger_service(node, name: str, handler: Callable[[], tuple[bool, str]]):
-    """A std_srvs/Trigger service whose answer is ``handler() -> (success, message)``."""
-    def serve(_request, response):
-        response.success, response.message = handler()
+class OperatorAuthority:
+    """Who may pause, resume and reset: a request carrying the rig's operator token (the file named by
+    ``PDTM_OPERATOR_TOKEN_FILE``, read once at start).  A node started without it authorizes nobody."""
+
+    def __init__(self, node):
+        self.node = node
+        self.refused = 0  # requests answered "not authorized"
+        path = os.environ.get(TOKEN_ENV, "")
+        self.token: bytes | None = None
+        self.missing = ""
+        if not path:
+            self.missing = (f"this node was started without {TOKEN_ENV} (pdtm rig sets it): set it to the rig's "
+                            "operator token file and restart the node")
+        else:
+            try:
+                self.token = open(path, "rb").read().strip() or None
+            except OSError as exc:
+                self.missing = f"this node could not read its operator token file {path} ({exc.strerror})"
+            if self.token is None and not self.missing:
+                self.missing = f"the operator token file {path} is empty"
+
+    def refusal(self, token: str) -> str | None:
+        """None if ``token`` is the rig's, else why not (no token value ever goes into the answer)."""
+        if self.token is None:
+            return self.missing
+        if not token:
+            return "the request carries no operator token (pdtm reads it from RUN/operator_token)"
+        if not hmac.compare_digest(token.encode(), self.token):
+            return "the request's operator token is not this rig's"
+        return None
+
+
+def operator_service(node, name: str, handler: Callable[[], tuple[bool, str]], authority: OperatorAuthority):
+    """An operator service (:data:`OperatorRequest`) whose answer is ``handler() -> (success, message)`` for a
+    request with the operator token; any other is refused "not authorized: ...", counted and logged."""
+    def serve(request, response):
+        why = authority.refusal(request.load_namespace)
+        if why is None:
+            response.success, response.message = handler()
+            return response
+        authority.refused += 1
+        response.success, response.message = False, f"{name} not authorized: {why}"
+        node.get_logger().warning(f"refused {name} (#{authority.refused}): not authorized: {why}")
+        node.diagnostics(1, f"refused {name}: not authorized", {**node.figures(), "detail": why})
         return response
 
-    return node.create_service(Trigger, name, serve)
+    return node.create_service(OperatorRequest, name, serve)
 
 
 class SafetyReporting:
@@ -176,6 +229,12 @@ class SafetyReporting:
         self.rejects = Rejects(self._first_reject)
         return self.rejects
 
+    def operator_services(self, handlers: dict[str, Callable[[], tuple[bool, str]]]) -> None:
+        """The operator services this node offers ({service name: handler}), behind the operator token."""
+        self.authority = OperatorAuthority(self)
+        for name, handler in handlers.items():
+            operator_service(self, name, handler, self.authority)
+
     def _first_reject(self, topic: str, reason: str, detail: str) -> None:
         self.get_logger().warning(f"rejected a message on {topic} ({reason}): {detail}; further ones are counted")
         self.diagnostics(1, f"rejected {topic}: {reason}", {"detail": detail, **self.rejects.figures()})
@@ -185,6 +244,9 @@ class SafetyReporting:
         return None
 
     def diagnostics(self, level: int, message: str, values: dict) -> None:
+        authority = getattr(self, "authority", None)
+        if authority is not None:
+            values = {**values, "operator requests refused": authority.refused}
         if message == "running":
             held = self.trouble()
             if held:
