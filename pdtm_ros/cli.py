@@ -142,7 +142,9 @@ def cmd_rig(args) -> int:
     out = _out_dir(args, "rig")
     code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout,
                            hosts=args.host, host_shm=args.host_shm, plant=args.plant, link=args.link,
-                           pdtc_wait=args.pdtc_wait)
+                           pdtc_wait=args.pdtc_wait,
+                           console=None if args.console is None else (args.bind, args.console),
+                           foxglove=args.foxglove)
     if code:
         print(f"pdtm rig: ABORTED: {result['reason']}", file=sys.stderr)
         print(f"pdtm rig: bag (aborted) in {out / 'bag'}; logs in {out / 'logs'}", file=sys.stderr)
@@ -346,27 +348,34 @@ def cmd_replay(args) -> int:
 
 def cmd_operator(args) -> int:
     """pdtm pause | resume | reset | estop | status: one request to a running rig."""
-    from pdtm_ros.nodes.safety import S_PAUSE, S_RESET, S_RESUME
     from pdtm_ros.launch.operator import Operator, OperatorError, operator_token, rig_domain
 
     domain = rig_domain(args.run, args.domain)
     token = operator_token(args.run) if args.command in ("pause", "resume", "reset") else None
     op = Operator(domain, args.timeout)
     try:
-        if args.command == "status":
-            print("\n".join(f"pdtm status: {line}" for line in op.status()))
-            return 0
-        if args.command == "estop":
-            print(f"pdtm estop: {op.estop(args.reason)}")
-            return 0
-        ok, message = op.call({"pause": S_PAUSE, "resume": S_RESUME, "reset": S_RESET}[args.command], token)
+        ok, message = op.act(args.command, token, getattr(args, "reason", ""))
     except OperatorError as exc:
         print(f"pdtm {args.command}: error: {exc}", file=sys.stderr)
         return 1
     finally:
         op.close()
+    if args.command == "status":
+        message = "\n".join(f"pdtm status: {line}" for line in message.splitlines())
+        print(message)
+        return 0
     print(f"pdtm {args.command}: {message}", file=sys.stdout if ok else sys.stderr)
     return 0 if ok else 1
+
+
+def cmd_console(args) -> int:
+    """pdtm console RUN: serve the page until Ctrl-C."""
+    from pdtm_ros.console.server import serve
+
+    if args.bind not in ("127.0.0.1", "localhost", "::1"):
+        print(f"pdtm console: serving on {args.bind}: other machines can reach it (control needs the token)",
+              file=sys.stderr)
+    return serve(Path(args.run), args.bind, args.port)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -473,7 +482,21 @@ def build_parser() -> argparse.ArgumentParser:
                          "(same test, same bag) and follow the test to its end")
     sp.add_argument("--pdtc-wait", type=float, default=600.0, metavar="S",
                     help="after the PDTC died, how long the rig holds waiting for --resume (default 600 s)")
+    sp.add_argument("--console", nargs="?", type=int, const=0, metavar="PORT",
+                    help="serve the browser console of the rig (pdtm console) on PORT (default: a free one); "
+                         "its URL with the operator token is printed")
+    sp.add_argument("--bind", default="127.0.0.1", metavar="ADDR",
+                    help="--console: the address to serve on (default 127.0.0.1; another exposes the console)")
+    sp.add_argument("--foxglove", nargs="?", type=int, const=8765, metavar="PORT",
+                    help="stream the rig's topics to Foxglove (foxglove-sdk WebSocket server on 127.0.0.1:PORT, "
+                         "default 8765; layout config/foxglove/pdtm.json)")
     sp.set_defaults(func=cmd_rig)
+
+    sp = sub.add_parser("console", help="the operator console in a browser: a running rig live (with Pause, "
+                                        "Resume, E-stop, Reset), or a finished run / bag with a time slider")
+    from pdtm_ros.console.paths import add_arguments as add_console_arguments
+    add_console_arguments(sp)
+    sp.set_defaults(func=cmd_console)
 
     sp = sub.add_parser("dds-profile", help="Fast DDS profile of one host of a multi-host rig (no multicast)")
     sp.add_argument("--address", required=True, help="this host's IPv4 address (UDP is bound to it only)")

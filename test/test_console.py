@@ -110,3 +110,215 @@ def test_operator_requests_without_the_token_are_refused_counted_and_change_noth
     for path in out.rglob("*"):
         if path.is_file() and path.name != "operator_token":
             assert token.encode() not in path.read_bytes(), path
+
+
+# -- the browser console ------------------------------------------------------------------------------
+import os  # noqa: E402
+import shutil  # noqa: E402
+import urllib.error  # noqa: E402
+import urllib.request  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+ARTIFACTS = Path(os.environ.get("PDTM_TEST_ARTIFACTS", ROOT / "bags" / "test-artifacts"))
+CONSOLE_RUN = "1.0"  # s of El Centro: 99 PsD steps, time to look, pause and resume from the page
+_finished: dict = {}  # the live test's run, for the record test
+
+
+def _have_chromium() -> bool:
+    return bool(shutil.which("chromium") and shutil.which("chromedriver"))
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """A real headless Chromium (Debian's chromium + chromium-driver) driven by selenium; installed here
+    (as scripts/bootstrap does) when missing and this is root with apt-get, else the test is skipped."""
+    if not _have_chromium() and os.geteuid() == 0 and shutil.which("apt-get"):
+        subprocess.run("apt-get update -qq && apt-get install -y -qq chromium chromium-driver", shell=True,
+                       capture_output=True, timeout=900)
+    if not _have_chromium():
+        pytest.skip("Debian's chromium and chromium-driver are not installed and could not be installed here "
+                    "(apt-get install chromium chromium-driver, as root)")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = shutil.which("chromium")
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu", "--window-size=1400,1900",
+                "--no-proxy-server"):
+        opts.add_argument(arg)
+    driver = webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=opts)
+    driver.set_page_load_timeout(60)
+    yield driver
+    driver.quit()
+
+
+def _wait(what, check, timeout=90.0, every=0.25):
+    deadline = time.monotonic() + timeout
+    while True:
+        got = check()
+        if got:
+            return got
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(every)
+
+
+def _js(driver, expr):
+    return driver.execute_script(f"return {expr};")
+
+
+def _post(url, token=None, origin=None):
+    """POST to the console as a script would: (status, answer)."""
+    req = urllib.request.Request(url, data=b"{}", method="POST", headers={"Content-Type": "application/json"})
+    if token:
+        req.add_header("Authorization", f"Bearer {token}")
+    if origin:
+        req.add_header("Origin", origin)
+    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+    try:
+        with opener.open(req, timeout=60) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as exc:
+        return exc.code, json.loads(exc.read())
+
+
+def _ws_refused(base, origin) -> int:
+    """The HTTP status a WebSocket handshake from ``origin`` gets (101 = accepted)."""
+    import asyncio
+
+    import aiohttp
+
+    async def go():
+        async with aiohttp.ClientSession(trust_env=False) as s:
+            try:
+                async with s.ws_connect(base + "ws", headers={"Origin": origin}):
+                    return 101
+            except aiohttp.WSServerHandshakeError as exc:
+                return exc.status
+    return asyncio.run(go())
+
+
+def _shot(driver, name) -> Path:
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    path = ARTIFACTS / name
+    driver.save_screenshot(str(path))
+    return path
+
+
+def test_live_console_shows_the_rig_and_pauses_and_resumes_it(tmp_path, ros_env, browser):
+    out = tmp_path / "console"
+    proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", "--duration", CONSOLE_RUN, "--clock", "sim",
+                             "--out", str(out), "--quiet", "--timeout", "500", "--console"], cwd=ROOT, env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = _wait("the console's URL", lambda: (out / "console.url").is_file() and (out / "console.url").read_text().strip(),
+                    timeout=150)
+        assert stat.S_IMODE((out / "console.url").stat().st_mode) == 0o600
+        base, token = url.split("?token=")
+        origin = base.rstrip("/")
+        wait_for_tick0(out, proc)
+        # without the token: 403 and no effect; from another origin: refused, token or not
+        status, answer = _post(base + "api/pause")
+        assert status == 403 and "not authorized" in answer["message"], answer
+        status, answer = _post(base + "api/estop")
+        assert status == 403, answer
+        status, answer = _post(base + "api/pause", token=token, origin="http://evil.example")
+        assert status == 403 and "cross-origin request refused" in answer["message"], answer
+        assert _ws_refused(base, "http://evil.example") == 403
+        assert _ws_refused(base, origin) == 101
+        text = _status(ros_env, out)
+        assert "pdtc: running" in text and "interlock: armed, 0 trip(s)" in text, text
+        # the page, opened with the token once: control, live figures
+        browser.get(url)
+        _wait("the live page", lambda: _js(browser, "window.pdtmConsole && window.pdtmConsole.mode") == "live")
+        assert browser.current_url == base  # the token left the address bar for a cookie
+        assert _js(browser, "window.pdtmConsole.control") is True
+        assert browser.find_element("id", "btn-pause").is_enabled()
+        step0 = int(_wait("a step number", lambda: browser.find_element("id", "step").text.strip().isdigit()
+                          and browser.find_element("id", "step").text))
+        points0 = _js(browser, "window.pdtmConsole.t.length")
+        drawn0 = _js(browser, "window.pdtmConsole.charts.floor[0].data[0].length")
+        _wait("the step counter to move", lambda: int(browser.find_element("id", "step").text) > step0 + 3)
+        assert _js(browser, "window.pdtmConsole.t.length") > points0
+        assert _js(browser, "window.pdtmConsole.charts.floor[0].data[0].length") > 0
+        assert _js(browser, "window.pdtmConsole.charts.hyst.data[1][0].length") > 0  # the hysteresis loop has points
+        assert _js(browser, "window.pdtmConsole.charts.current.data[1].filter(v => v !== null).length") > 0
+        assert drawn0 >= 0 and len(browser.find_elements("css selector", "#charts canvas")) >= 5
+        assert "ARMED" in browser.find_element("id", "interlock-state").text
+        nodes = browser.find_element("id", "nodes").text
+        assert all(n in nodes for n in ("actuator_controller", "building", "pdtc", "hydraulic_actuators")), nodes
+        assert "operator requests refused" in browser.find_element("id", "counts").text
+        frames0 = _js(browser, "window.pdtmConsole.frames")
+        time.sleep(2.0)
+        rate = (_js(browser, "window.pdtmConsole.frames") - frames0) / 2.0
+        assert 10 <= rate <= 70, rate  # ~30 frames/s (a loaded machine delays some)
+        # Pause: the PDTC holds (pdtm status says so), the page shows it
+        browser.find_element("id", "btn-pause").click()
+        msg = _wait("the pause answer", lambda: (t := browser.find_element("id", "msg").text).startswith("pause: ") and t)
+        assert "REFUSED" not in msg and ("paused after step" in msg or "pausing" in msg), msg
+        text = _wait("the PDTC paused", lambda: "pdtc: paused" in (t := _status(ros_env, out)) and t)
+        _wait("the page to show the pause", lambda: browser.find_element("id", "pdtc-status").text == "paused")
+        held = int(browser.find_element("id", "step").text)
+        time.sleep(1.5)
+        assert int(browser.find_element("id", "step").text) == held  # no step while paused
+        shot = _shot(browser, "console_live_paused.png")
+        # a refusal shows its reason: reset with nothing to reset answers, resume goes on
+        browser.find_element("id", "btn-resume").click()
+        msg = _wait("the resume answer", lambda: (t := browser.find_element("id", "msg").text).startswith("resume: ") and t)
+        assert "resumed after step" in msg, msg
+        _wait("the test to finish on the page", lambda: browser.find_element("id", "pdtc-status").text == "done", timeout=400)
+        _stdout, stderr = proc.communicate(timeout=120)
+        assert proc.returncode == 0, stderr
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    result = json.loads((out / "result.json").read_text())
+    assert result["status"] == "completed" and result["bag_status"] == "completed", result
+    assert result["node_reports"]["pdtc"]["operator requests refused"] == "0"  # the browser's requests had the token
+    assert shot.stat().st_size > 20_000
+    _finished["out"] = out
+    print(f"screenshot: {shot}; frames/s in the browser {rate:.0f}")
+
+
+def test_console_of_a_bag_shows_the_record_with_a_time_slider(tmp_path, ros_env, browser):
+    out = _finished.get("out")
+    if out is None:  # (the live test did not run first)
+        out = tmp_path / "rig"
+        res = pdtm("rig", "--duration", "0.3", "--clock", "sim", "--out", out, "--quiet", env=ros_env, timeout=300)
+        assert res.returncode == 0, res.stderr
+    proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "console", str(out / "bag")], cwd=ROOT, env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("pdtm console: http://127.0.0.1:"), line + proc.stderr.read()
+        base = line.split()[2]
+        status, answer = _post(base + "api/pause", token="anything")
+        assert status == 403, answer
+        browser.get(base)
+        _wait("the record", lambda: _js(browser, "window.pdtmConsole && window.pdtmConsole.record !== null"))
+        rec = _js(browser, "window.pdtmConsole.record")
+        steps = json.loads((out / "result.json").read_text())["steps"]
+        assert rec["steps"] == steps and rec["time"] == "lab"
+        assert _js(browser, "window.pdtmConsole.t.length") == len(rec["servo"]["t"]) > 1000
+        assert not browser.find_element("id", "btn-pause").is_enabled()
+        # the slider at the end: the whole test done; half way: about half the steps, the charts end there
+        assert browser.find_element("id", "pdtc-status").text == "done"
+        assert int(browser.find_element("id", "step").text) == steps
+        half = rec["duration"] / 2
+        browser.execute_script(f"const s = document.getElementById('slider'); s.value = {half}; "
+                               "s.dispatchEvent(new Event('input'));")
+        step = int(browser.find_element("id", "step").text)
+        assert abs(step - steps / 2) <= 3, (step, steps)
+        last_t = _js(browser, "window.pdtmConsole.charts.floor[0].data[0].slice(-1)[0]")
+        assert half - 0.05 <= last_t <= half, (last_t, half)
+        assert "ARMED" in browser.find_element("id", "interlock-state").text
+        shot = _shot(browser, "console_record.png")
+        assert shot.stat().st_size > 20_000
+    finally:
+        proc.send_signal(2)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()

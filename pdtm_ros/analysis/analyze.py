@@ -29,7 +29,7 @@ class Run:
     hist: RunHistory
     dt: float  # T_e, s
     servo_rate_hz: float | None
-    servo: dict[str, np.ndarray] | None  # t, d_cmd, x_meas, u (per tick x floor)
+    servo: dict[str, np.ndarray] | None  # t, d_cmd, x_meas, u (per tick x floor); a rig bag's f_meas too
     # the run's parameters: the whole test's where the run carries them (a rig bag's /pdtm/params_file,
     # a simulate result.json's params), else at least the PDTC's (M, C, K for the energy balance)
     cfg: LabConfig | None = None
@@ -126,16 +126,30 @@ def _servo_series(commands, daq, currents, rate, cfg) -> dict[str, np.ndarray]:
         return int(round((stamp.sec * 1_000_000_000 + stamp.nanosec) * rate / 1e9))
 
     u = {tick(m.header.stamp): np.asarray(m.effort) for m in currents}
-    x = {tick(m.header.stamp): np.asarray(m.position) for m in daq}
-    ks = np.array(sorted(k for k in u if k in x))
-    d = np.empty((len(ks), len(x[ks[0]])))
-    starts = sorted((tick(c.header.stamp), np.asarray(c.points[0].positions), np.asarray(c.points[-1].positions))
-                    for c in commands)
+    daq = {tick(m.header.stamp): m for m in daq}
+    ks = np.array(sorted(k for k in u if k in daq))
+    starts = sorted(command_start(c, tick) for c in commands)
+    return {"t": ks / rate, "d_cmd": commands_at(starts, ks, sched, len(u[ks[0]])),
+            "x_meas": np.array([daq[k].position for k in ks]), "f_meas": np.array([daq[k].effort for k in ks]),
+            "u": np.array([u[k] for k in ks])}
+
+
+def command_start(cmd, tick) -> tuple[int, np.ndarray, np.ndarray]:
+    """(servo tick the step's ramp starts from, d_n, d_{n+1}) of a /pdtc/command JointTrajectory;
+    ``tick(stamp)`` maps its stamp (the DAQ sample it follows) to a tick."""
+    return tick(cmd.header.stamp), np.asarray(cmd.points[0].positions), np.asarray(cmd.points[-1].positions)
+
+
+def commands_at(starts: list, ks: np.ndarray, sched, n: int) -> np.ndarray:
+    """The command (m) of each servo tick in ``ks`` (len(ks) x n; NaN before the first command), rebuilt
+    from the sorted :func:`command_start` tuples with the core's StepSchedule."""
+    d = np.full((len(ks), n), np.nan)
     idx = np.searchsorted([c[0] for c in starts], ks, side="right") - 1
     for row, (k, i) in enumerate(zip(ks, idx)):
-        start, d_prev, d_next = starts[i]
-        d[row] = sched.command(d_prev, d_next, min(k - start, sched.ticks - 1))
-    return {"t": ks / rate, "d_cmd": d, "x_meas": np.array([x[k] for k in ks]), "u": np.array([u[k] for k in ks])}
+        if i >= 0:
+            start, d_prev, d_next = starts[i]
+            d[row] = sched.command(d_prev, d_next, min(k - start, sched.ticks - 1))
+    return d
 
 
 def tracking_metrics(run: Run) -> list[dict]:

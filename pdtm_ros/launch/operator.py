@@ -89,14 +89,29 @@ class Operator:
 
         self.rclpy = rclpy
         self.domain, self.timeout = domain, timeout
-        rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
-        self.node = rclpy.create_node(f"pdtm_operator_{os.getpid()}")
+        self.owns_rclpy = not rclpy.ok()  # (in a process that already runs rclpy, e.g. the console: its own node)
+        if self.owns_rclpy:
+            rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(f"pdtm_operator_{os.getpid()}_{id(self) & 0xffff:x}")
         self.executor = EventsExecutor()
         self.executor.add_node(self.node)
 
     def close(self) -> None:
         self.node.destroy_node()
-        self.rclpy.shutdown()
+        if self.owns_rclpy:
+            self.rclpy.shutdown()
+
+    def act(self, command: str, token: str | None = None, reason: str = "") -> tuple[bool, str]:
+        """One operator command, as `pdtm COMMAND` does it (and the console's buttons): ``status``, ``estop``
+        (``reason``), or ``pause`` / ``resume`` / ``reset`` with the operator ``token``.  (success, message);
+        OperatorError when the rig does not answer."""
+        from pdtm_ros.nodes.safety import S_PAUSE, S_RESET, S_RESUME
+
+        if command == "status":
+            return True, "\n".join(self.status())
+        if command == "estop":
+            return True, self.estop(reason)
+        return self.call({"pause": S_PAUSE, "resume": S_RESUME, "reset": S_RESET}[command], token or "")
 
     def spin_until(self, done, seconds: float) -> bool:
         end = time.monotonic() + seconds

@@ -111,7 +111,7 @@ def ros_environment(base: dict | None = None) -> dict:
 
 # Nodes off the servo loop's critical path run at a lower CPU priority, as a lab's logging PC would:
 # on a small machine they must not steal the core the building -> AC -> actuators chain needs.
-NICE = {"recorder": 10}
+NICE = {"recorder": 10, "console": 10, "foxglove": 10}
 
 
 def _child_setup(name: str):
@@ -329,7 +329,8 @@ class _Watcher:
 def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             timeout: float | None = None, hosts: list[str] | None = None,
             host_shm: bool = False, plant: str = "ros", link: str | None = None,
-            pdtc_wait: float = 600.0, hold_timeout: float | None = None) -> tuple[int, dict]:
+            pdtc_wait: float = 600.0, hold_timeout: float | None = None,
+            console: tuple[str, int] | None = None, foxglove: int | None = None) -> tuple[int, dict]:
     """Run the rig to the end; returns (exit code, result dict). result.json is written in ``out``.
 
     ``hosts``: ``NODE=NETNS`` placements (``lab`` = every node but the PDTC), see :mod:`.multihost`;
@@ -337,7 +338,10 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     ``plant`` 'bridge': a lab device process behind the hardware link (``link`` tcp | udp) instead of
     the emulated building and hydraulic_actuators nodes.  ``pdtc_wait``: s to wait for pdtm rig --resume
     after the PDTC died (see the module doc).  ``hold_timeout``: end the rig when the PDTC has held (paused,
-    e.g. on a trip) this many s without going on — for runs with no operator (pdtm rehearse)."""
+    e.g. on a trip) this many s without going on — for runs with no operator (pdtm rehearse).  ``console``:
+    (bind address, port) of a `pdtm console` of the rig, started with it (its URL with the operator token is
+    printed); ``foxglove``: the port of a Foxglove WebSocket bridge of the rig's topics (127.0.0.1).  Both run
+    off the loop (nice 10) and end with the rig; neither one's death stops the test."""
     from tqdm import tqdm
 
     if plant == "bridge" and ac != "realistic":
@@ -383,11 +387,14 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     try:
         watcher = _make_watcher(run)  # first, so that it has discovered the nodes before a short test ends
         run.start()
+        sidecars = _start_sidecars(run, console, foxglove)
         bar = tqdm(total=None, unit="step", desc=f"rig ({clock} clock, {ac} AC)", disable=quiet, mininterval=0.5)
         last = 0
         held_since = None  # monotonic s since the PDTC holds (paused)
         while True:
             watcher.spin(0.1)
+            for note in _sidecar_news(run, sidecars):
+                bar.write(f"pdtm rig: {note}", file=sys.stderr)
             for event in watcher.events:
                 bar.write(f"pdtm rig: {event} (operator commands: pdtm status|reset|resume {out})", file=sys.stderr)
             watcher.events.clear()
@@ -437,6 +444,7 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
         if "pdtc" in run.cpu:
             run.cpu["pdtc"] += run.cpu_done / test_wall
         run.stop_all()
+        _stop_sidecars(locals().get("sidecars") or {})
         (out / LOST_FILE).unlink(missing_ok=True)
         if watcher is not None:
             watcher.spin(0.3)
@@ -466,6 +474,60 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
         result["reason"] = f"the bag says {result.get('bag_status')!r}: {custom_reason(run.bag_path)}"
     _finish(out, result)
     return (0 if result["status"] == "completed" else 1), result
+
+
+def _start_sidecars(run: RigRun, console: tuple[str, int] | None, foxglove: int | None) -> dict:
+    """The rig's console and Foxglove bridge processes (name -> [Popen, what was told]); logs in OUT/logs."""
+    procs = {}
+    todo = []
+    if console is not None:
+        todo.append(("console", ["pdtm_ros.console", str(run.out), "--bind", console[0], "--port", str(console[1]),
+                                 "--no-token-on-stdout"]))
+    if foxglove is not None:
+        todo.append(("foxglove", ["pdtm_ros.foxglove", str(run.out), "--port", str(foxglove)]))
+    for name, args in todo:
+        with open(run.out / "logs" / f"{name}.log", "wb") as fh:
+            procs[name] = [subprocess.Popen([sys.executable, "-m", *args], stdout=fh, stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL, env=run.env, preexec_fn=_child_setup(name)),
+                           False]
+    return procs
+
+
+def _sidecar_news(run: RigRun, procs: dict) -> list[str]:
+    """What to tell about the sidecars: the console's URL once it serves, a sidecar that died."""
+    from pdtm_ros.console.paths import URL_FILE
+
+    news = []
+    for name, entry in procs.items():
+        popen, told = entry
+        if told == "dead":
+            continue
+        if popen.poll() is not None:
+            entry[1] = "dead"
+            tail = (run.out / "logs" / f"{name}.log").read_text(errors="replace").splitlines()[-5:]
+            news.append(f"the {name} ended (exit code {popen.returncode}); the test goes on. "
+                        f"{run.out / 'logs' / (name + '.log')}:\n" + "\n".join(tail))
+        elif not told:
+            if name == "console" and (run.out / URL_FILE).is_file():
+                news.append(f"console: {(run.out / URL_FILE).read_text().strip()} (the token is kept in a cookie; "
+                            "without it: a read-only view)")
+                entry[1] = True
+            elif name == "foxglove" and "serving" in (run.out / "logs" / "foxglove.log").read_text(errors="replace"):
+                news.append((run.out / "logs" / "foxglove.log").read_text(errors="replace").strip().splitlines()[-1])
+                entry[1] = True
+    return news
+
+
+def _stop_sidecars(procs: dict) -> None:
+    for popen, _told in procs.values():
+        if popen.poll() is None:
+            popen.send_signal(signal.SIGINT)
+    for popen, _told in procs.values():
+        try:
+            popen.wait(8.0)
+        except subprocess.TimeoutExpired:
+            popen.kill()
+            popen.wait()
 
 
 def _finish(out: Path, result: dict) -> None:

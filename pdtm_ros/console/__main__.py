@@ -1,0 +1,5 @@
+import sys
+
+from pdtm_ros.console.server import main
+
+sys.exit(main())

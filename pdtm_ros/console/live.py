@@ -1,0 +1,266 @@
+"""The console's ROS node: what a running rig shows, sampled for a browser.
+
+It is off the servo loop: its servo-stream readers are best effort (a slow console never holds a sim-clock
+lockstep back nor costs a real-clock writer a resend: it loses samples instead, and counts them) and are
+not woken per message — it takes their batches :data:`FRAME_RATE` times a second, as the recorder does
+(:class:`~pdtm_ros.nodes.common.PolledReader`), decodes every :attr:`LiveRig.decimate`-th servo tick only,
+and hands one frame per batch to the web server.  It publishes nothing, beats no heartbeat (no controller
+watches it) and takes no part in the ready handshake.  The command of each tick is rebuilt from
+``/pdtc/command`` with the core's StepSchedule, as ``pdtm analyze`` does (exact with the sim clock; with the
+real clock the AC starts a command at the first sample after it arrives, so the shown ramp may lead by a
+few ticks).
+"""
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+FRAME_RATE = 30.0  # frames/s to the browser
+SHOWN_RATE = 256.0  # servo ticks/s of lab time kept for the charts (1024 Hz: every 4th tick)
+BEST_EFFORT_DEPTH = 4096  # samples a reader holds between two batches (4 s at 1 kHz)
+
+
+def console_config(run: Path):
+    """The test's parameters of the rig writing to ``run`` (its params.yaml)."""
+    from pdtm_ros.params.config import ConfigError, parse_params
+
+    path = Path(run) / "params.yaml"
+    if not path.is_file():
+        raise ConfigError(f"{run}: no params.yaml there; give the output directory of a `pdtm rig`")
+    return parse_params(path.read_text(), str(path))
+
+
+class LiveRig:
+    """The console node of the rig in ``run`` and its frames (``on_frame(dict)`` called in its thread)."""
+
+    def __init__(self, run: Path, domain: str, on_frame):
+        from pdtm_ros.params.assembly import make_schedule
+
+        self.run, self.domain, self.on_frame = Path(run), domain, on_frame
+        self.cfg = console_config(run)
+        self.n = self.cfg.n_floors
+        self.rate = float(self.cfg.shared["servo_rate_hz"])
+        self.sim = self.cfg.shared["clock_mode"] == "sim"
+        self.realistic = self.cfg.shared["ac_mode"] == "realistic"
+        self.sched = make_schedule(self.cfg)
+        self.decimate = max(1, int(round(self.rate / SHOWN_RATE)))
+        self.stop_event = threading.Event()
+        self.thread: threading.Thread | None = None
+        self.ready = threading.Event()
+        self.error: str | None = None
+        # state (the ROS thread writes, a frame copies)
+        self.starts: list = []  # (start tick, d_n, d_{n+1}) of every command, sorted
+        self.x: dict[int, tuple] = {}  # tick -> (x, f) of DAQ samples kept, waiting for the current
+        self.u: dict[int, np.ndarray] = {}
+        self.newest_tick = -1
+        self.first_tick: int | None = None
+        self.status = {"status": "starting", "step": 0, "steps": 0, "detail": ""}
+        self.progress: deque = deque(maxlen=200)  # (monotonic s, step)
+        self.interlock: dict = {}
+        self.heartbeats: dict[str, float] = {}
+        self.reports: dict[str, dict] = {}
+        self.skipped = 0  # servo samples the best-effort readers lost (gaps in the tick sequence)
+        self._last_tick: dict[str, int] = {}
+        self.frames = 0
+
+    # -- the thread ---------------------------------------------------------------------------------
+    def start(self) -> None:
+        self.thread = threading.Thread(target=self._run, name="console-ros", daemon=True)
+        self.thread.start()
+        if not self.ready.wait(30.0) or self.error:
+            raise RuntimeError(self.error or "the console's ROS node did not start within 30 s")
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        if self.thread is not None:
+            self.thread.join(10.0)
+
+    def _run(self) -> None:
+        try:
+            self._setup()
+        except Exception as exc:  # reported by start()
+            self.error = f"the console's ROS node failed to start: {exc}"
+            self.ready.set()
+            return
+        self.ready.set()
+        period = 1.0 / FRAME_RATE
+        next_frame = time.monotonic()
+        try:
+            while not self.stop_event.is_set():
+                self.executor.spin_once(timeout_sec=max(0.0, min(0.01, next_frame - time.monotonic())))
+                now = time.monotonic()
+                if now >= next_frame:
+                    next_frame = max(next_frame + period, now - period)
+                    self.take_batch()
+                    self.on_frame(self.frame())
+        finally:
+            for r in self.polled:
+                r.destroy()
+            self.node.destroy_node()
+            self.rclpy.shutdown()
+
+    def _setup(self) -> None:
+        from pdtm_ros.nodes.dds import keep_dds_local
+
+        os.environ["ROS_DOMAIN_ID"] = self.domain
+        keep_dds_local()
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.experimental import EventsExecutor
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import String
+        from trajectory_msgs.msg import JointTrajectory
+
+        from pdtm_ros.nodes.common import (LATCHED_QOS, STEP_QOS, T_COMMAND, T_CURRENT, T_DAQ, T_DIAGNOSTICS,
+                                           T_HEARTBEAT, T_INTERLOCK, T_STATUS, PolledReader, floor_names)
+        from pdtm_ros.nodes.wire import JointStateWire
+
+        self.rclpy = rclpy
+        rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("console", start_parameter_services=False)
+        names = floor_names(self.n)
+        self.daq_wire = JointStateWire(names, ("position", "effort"))
+        self.cur_wire = JointStateWire(names, ("effort",))
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=BEST_EFFORT_DEPTH,
+                         reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+        self.polled = [PolledReader(self.node, JointState, T_DAQ, qos)]
+        if self.realistic:
+            self.polled.append(PolledReader(self.node, JointState, T_CURRENT, qos))
+        n = self.node
+        n.create_subscription(JointTrajectory, T_COMMAND, self._on_command, LATCHED_QOS)
+        n.create_subscription(DiagnosticArray, T_STATUS, self._on_status, LATCHED_QOS)
+        n.create_subscription(DiagnosticArray, T_INTERLOCK, self._on_interlock, LATCHED_QOS)
+        n.create_subscription(DiagnosticArray, T_DIAGNOSTICS, self._on_diag, STEP_QOS)
+        n.create_subscription(String, T_HEARTBEAT, self._on_beat, STEP_QOS)
+        self.executor = EventsExecutor()
+        self.executor.add_node(n)
+
+    # -- callbacks -------------------------------------------------------------------------------
+    def tick_of(self, ns: int) -> int:
+        return int(round(ns * self.rate / 1e9))
+
+    def _on_command(self, msg) -> None:
+        from pdtm_ros.analysis.analyze import command_start
+
+        start = command_start(msg, lambda st: self.tick_of(st.sec * 1_000_000_000 + st.nanosec))
+        if not any(s[0] == start[0] for s in self.starts):  # (a restarted PDTC re-sends its last command)
+            self.starts.append(start)
+            self.starts.sort(key=lambda s: s[0])
+
+    def _on_status(self, msg) -> None:
+        st = msg.status[0]
+        vals = {kv.key: kv.value for kv in st.values}
+        step = int(vals.get("step", 0))
+        self.status = {"status": st.message, "step": step, "steps": int(vals.get("steps", 0)),
+                       "detail": vals.get("detail", "")}
+        self.progress.append((time.monotonic(), step))
+
+    def _on_interlock(self, msg) -> None:
+        from pdtm_ros.nodes.safety import InterlockState
+
+        lock = InterlockState.from_msg(msg)
+        if lock is not None:
+            self.interlock = {"state": "armed" if lock.armed else "tripped", "trips": lock.trips,
+                              "detail": lock.detail, "trip": lock.trip}
+
+    def _on_diag(self, msg) -> None:
+        for st in msg.status:
+            vals = {kv.key: kv.value for kv in st.values}
+            self.reports[st.name] = {"level": st.level[0] if isinstance(st.level, bytes) else int(st.level),
+                                     "message": st.message, "values": vals, "at": time.monotonic()}
+
+    def _on_beat(self, msg) -> None:
+        self.heartbeats[msg.data] = time.monotonic()
+
+    # -- batches and frames ------------------------------------------------------------------------
+    def take_batch(self) -> None:
+        """Take what waits in the servo readers; keep every ``decimate``-th tick (decoded only those)."""
+        from pdtm_ros.io.bag import stamp_ns
+
+        for reader in self.polled:
+            daq = reader.topic_name == self.polled[0].topic_name
+            last = self._last_tick.get(reader.topic_name)
+            for data, _info in reader.take_all():
+                k = self.tick_of(stamp_ns(data))
+                if self.first_tick is None:
+                    self.first_tick = 0 if self.sim else k  # real clock: lab time from the first sample seen
+                if last is not None and k > last + 1:
+                    self.skipped += k - last - 1
+                last = k if last is None else max(last, k)
+                if k % self.decimate:
+                    continue
+                if daq:
+                    s = self.daq_wire.decode(data)
+                    self.x[k] = (s.position, s.effort)
+                    self.newest_tick = max(self.newest_tick, k)
+                else:
+                    self.u[k] = self.cur_wire.decode(data).effort
+            if last is not None:
+                self._last_tick[reader.topic_name] = last
+
+    def _series(self) -> dict:
+        """The decimated ticks complete since the last frame: t, d, x, f, u (per floor lists)."""
+        from pdtm_ros.analysis.analyze import commands_at
+
+        if self.realistic:
+            ks = sorted(k for k in self.x if k in self.u)
+        else:
+            ks = sorted(self.x)
+        if not ks:
+            return {}
+        # a DAQ sample whose current never came (lost) is dropped once newer ones are complete
+        for k in [k for k in self.x if k < ks[-1] and k not in self.u] if self.realistic else []:
+            del self.x[k]
+        for k in [k for k in self.u if k < ks[-1] and k not in self.x]:
+            del self.u[k]
+        ks_arr = np.array(ks)
+        d = commands_at(self.starts, ks_arr, self.sched, self.n) if self.starts else np.full((len(ks), self.n), np.nan)
+        x = np.array([self.x.pop(k)[0:2] for k in ks])  # (len, 2, n)
+        u = np.array([self.u.pop(k) for k in ks]) if self.realistic else np.full((len(ks), self.n), np.nan)
+        return {"t": ((ks_arr - self.first_tick) / self.rate).tolist(), "d": _columns(d), "x": _columns(x[:, 0]),
+                "f": _columns(x[:, 1]), "u": _columns(u)}
+
+    def eta(self) -> float | None:
+        """s of wall time to the end of the test at the pace of the last ~10 s of steps."""
+        st = self.status
+        if st["status"] != "running" or not st["steps"] or len(self.progress) < 2:
+            return None
+        now = time.monotonic()
+        recent = [(t, s) for t, s in self.progress if now - t < 10.0]
+        if len(recent) < 2 or recent[-1][1] <= recent[0][1]:
+            return None
+        pace = (recent[-1][1] - recent[0][1]) / (recent[-1][0] - recent[0][0])
+        return (st["steps"] - st["step"]) / pace
+
+    def frame(self) -> dict:
+        self.frames += 1
+        now = time.monotonic()
+        nodes = {}
+        for name in sorted(set(self.heartbeats) | set(self.reports)):
+            rep = self.reports.get(name, {})
+            vals = rep.get("values", {})
+            beat = self.heartbeats.get(name)
+            nodes[name] = {"heartbeat_age_s": None if beat is None else round(now - beat, 2),
+                           "level": rep.get("level"), "message": rep.get("message", ""),
+                           "watchdog": {k: vals[k] for k in vals if "watchdog" in k or "longest" in k and "gap" in k}}
+        counts = {f"{name}: {k}": v for name, rep in sorted(self.reports.items())
+                  for k, v in rep.get("values", {}).items()
+                  if k.startswith(("rejected", "fault-dropped", "dropped", "publishes blocked", "operator requests"))}
+        counts["console: servo samples it skipped (best effort)"] = self.skipped
+        lab_time = None if self.newest_tick < 0 else (self.newest_tick - self.first_tick) / self.rate
+        eta = self.eta()
+        return {"type": "frame", "servo": self._series(), **self.status, "lab_time": lab_time,
+                "eta_s": None if eta is None or not math.isfinite(eta) else round(eta, 1),
+                "interlock": self.interlock, "nodes": nodes, "counts": counts}
+
+
+def _columns(a: np.ndarray) -> list[list]:
+    """Per floor lists of a (ticks x floors) array, NaN as None (JSON)."""
+    return [[None if not math.isfinite(v) else float(v) for v in a[:, i]] for i in range(a.shape[1])]

@@ -1,0 +1,10 @@
+"""What the console, the launcher and the pdtm command share (no aiohttp import)."""
+URL_FILE = "console.url"  # RUN/console.url (0600): the console's URL with the operator token
+
+
+def add_arguments(p) -> None:
+    """`pdtm console`'s arguments."""
+    p.add_argument("run", help="a running or finished `pdtm rig` output directory, a bag, or a `pdtm simulate` output")
+    p.add_argument("--bind", default="127.0.0.1", metavar="ADDR",
+                   help="address to serve on (default 127.0.0.1: this machine only; another exposes the console)")
+    p.add_argument("--port", type=int, default=0, help="TCP port (default: any free one, printed)")
