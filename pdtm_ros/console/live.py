@@ -249,7 +249,7 @@ class LiveRig:
             beat = self.heartbeats.get(name)
             nodes[name] = {"heartbeat_age_s": None if beat is None else round(now - beat, 2),
                            "level": rep.get("level"), "message": rep.get("message", ""),
-                           "watchdog": {k: vals[k] for k in vals if "watchdog" in k or "longest" in k and "gap" in k}}
+                           "watchdog": {k: _short(vals[k]) for k in vals if "watchdog" in k or "longest" in k and "gap" in k}}
         counts = {f"{name}: {k}": v for name, rep in sorted(self.reports.items())
                   for k, v in rep.get("values", {}).items()
                   if k.startswith(("rejected", "fault-dropped", "dropped", "publishes blocked", "operator requests"))}
@@ -259,6 +259,14 @@ class LiveRig:
         return {"type": "frame", "servo": self._series(), **self.status, "lab_time": lab_time,
                 "eta_s": None if eta is None or not math.isfinite(eta) else round(eta, 1),
                 "interlock": self.interlock, "nodes": nodes, "counts": counts}
+
+
+def _short(value: str) -> str:
+    """A diagnostics figure for the page: floats to 3 significant digits."""
+    try:
+        return f"{float(value):.3g}" if "." in value or "e" in value else value
+    except ValueError:
+        return value
 
 
 def _columns(a: np.ndarray) -> list[list]:
