@@ -801,30 +801,30 @@ def _samples(node, ks):
 def test_pdtc_integrates_only_verified_steps_of_the_same_trip_epoch(pdtc_node):
     node = pdtc_node
     _samples(node, [0])
-    assert not node.started  # no verdict yet: nothing integrated
+    assert not node.stepper.started  # no verdict yet: nothing integrated
     node.on_interlock(_lock_msg(checked_ns=_ns(0)))
-    assert node.started and node.issued and node.read_ns == _ns(160)  # step 1 commanded at tick 0
+    assert node.stepper.started and node.stepper.issued and node.stepper.read_ns == _ns(160)  # step 1 commanded at tick 0
     # step 1's end sample verified, then a trip, then the sample: the step is complete (the AC holds at its end)
     _samples(node, range(1, 160))
     node.on_interlock(_lock_msg(checked_ns=_ns(160)))
     node.on_interlock(_lock_msg(armed=False, trips=1, checked_ns=_ns(160), checked_trips=0, detail="e-stop: x"))
     _samples(node, [160])
-    assert node.step == 1 and not node.issued and "interlock tripped" in node.held()
+    assert node.step == 1 and not node.stepper.issued and "interlock tripped" in node.stepper.held()
     # reset: step 2 starts at the tick the AC resumes at (after its hold), not at the sample integrated
     node.on_interlock(_lock_msg(trips=1, checked_ns=_ns(160), checked_trips=0, resume_ns=_ns(384)))
-    assert node.issued and node.read_ns == _ns(384 + 160) and node.cmd_trips == 1
+    assert node.stepper.issued and node.stepper.read_ns == _ns(384 + 160) and node.stepper.cmd_trips == 1
     # a trip during step 2, its end sample taken in the hold: never integrated, step 2 abandoned
     _samples(node, range(385, 545))
     node.on_interlock(_lock_msg(armed=False, trips=2, checked_ns=_ns(384), checked_trips=1, detail="limit"))
     node.on_interlock(_lock_msg(armed=False, trips=2, checked_ns=_ns(544), checked_trips=2, detail="limit"))
-    assert node.step == 1 and not node.issued and node.pending is None
+    assert node.step == 1 and not node.stepper.issued and node.stepper.pending is None
     # the reset and a verdict may come in any order: step 2 runs again, once, from the resume point
     node.on_interlock(_lock_msg(trips=2, checked_ns=_ns(544), checked_trips=2, resume_ns=_ns(800)))
-    assert node.issued and node.read_ns == _ns(960) and node.step == 1
+    assert node.stepper.issued and node.stepper.read_ns == _ns(960) and node.step == 1
     _samples(node, range(800, 961))
     assert node.step == 1  # the end sample is in, its verdict not yet
     node.on_interlock(_lock_msg(trips=2, checked_ns=_ns(960), checked_trips=2, resume_ns=_ns(800)))
-    assert node.step == 2 and node.read_ns == _ns(1120)  # and step 3 follows sample 960 at once
+    assert node.step == 2 and node.stepper.read_ns == _ns(1120)  # and step 3 follows sample 960 at once
 
 
 def test_pdtc_pause_holds_between_steps_and_resumes_where_it_stopped(pdtc_node):
@@ -835,12 +835,12 @@ def test_pdtc_pause_holds_between_steps_and_resumes_where_it_stopped(pdtc_node):
     assert ok and "step 1/" in message and "in progress" in message
     _samples(node, range(1, 161))
     node.on_interlock(_lock_msg(checked_ns=_ns(160)))
-    assert node.step == 1 and not node.issued and node.held() == "operator pause"  # the step finished, then held
+    assert node.step == 1 and not node.stepper.issued and node.stepper.held() == "operator pause"  # the step finished, then held
     _samples(node, range(161, 170))  # samples keep coming (ideal/real); none is read while held
-    assert node.pending is None
+    assert node.stepper.pending is None
     ok, message = node.on_resume()
     assert ok and "resumed after step 1/" in message
-    assert node.issued and node.read_ns == _ns(320)  # sim: the next command follows sample 160, as without a pause
+    assert node.stepper.issued and node.stepper.read_ns == _ns(320)  # sim: the next command follows sample 160, as without a pause
     node.on_interlock(_lock_msg(armed=False, trips=1, checked_ns=_ns(160), detail="e-stop: y"))
     ok, message = node.on_resume()
     assert not ok and "pdtm reset first" in message

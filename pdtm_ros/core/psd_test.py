@@ -37,6 +37,7 @@ from pdtm_ros.core.controller import ActuatorController
 from pdtm_ros.core.ground_motion import GroundMotion
 from pdtm_ros.core.instruments import Instruments
 from pdtm_ros.core.integrators import PsDIntegrator
+from pdtm_ros.core.step_protocol import AcSequencer, Integrated, Issue, PdtcStepper
 from pdtm_ros.core.steps import RAMP_SHAPES, RunHistory, StepSchedule  # noqa: F401 (part of this module's API)
 
 
@@ -105,23 +106,27 @@ def _store(hist: RunHistory, i: int, state, d_cmd, x_meas, f_meas, x_true, r_tru
 
 
 def run_ideal(test: PsDTest, progress: Callable[[int], None] | None = None) -> RunHistory:
-    """Ideal AC: each command is imposed exactly; the force is read by the load cells from F(d)."""
+    """Ideal AC: each command is imposed exactly; the force is read by the load cells from F(d).
+
+    The PDTC's side is the rig's :class:`~pdtm_ros.core.step_protocol.PdtcStepper` (stamps: one per step)."""
     b, integ, ins = test.building, test.integrator, test.instruments
     ag = test.motion.accel
     hist = _new_history(test.steps, b.n, ag, integ.dt)
-    zero = np.zeros(b.n)
-    r = b.impose(zero)
-    x_m, f_m = ins.read(zero, r)
-    state = integ.start(f_m.copy(), ag[0])
-    _store(hist, 0, state, zero, x_m, f_m, zero, r)
-    for n in range(test.steps):
-        d_cmd = integ.predict(ag[n + 1])
-        r = b.impose(d_cmd)
-        x_m, f_m = ins.read(d_cmd, r)
-        state = integ.correct(f_m.copy())
-        _store(hist, n + 1, state, d_cmd, x_m, f_m, d_cmd, r)
-        if progress:
-            progress(n + 1)
+    stepper = PdtcStepper(integ, ag, b.n, lambda k: k + 1, interlocked=False)
+    d = np.zeros(b.n)
+    r = b.impose(d)
+    k = 0
+    while not stepper.done:
+        x_m, f_m = ins.read(d, r)
+        for act in stepper.on_sample(k, x_m.copy(), f_m.copy()):
+            if isinstance(act, Integrated):
+                _store(hist, act.step, act.state, act.d_cmd, act.x, act.f, act.d_cmd, r)
+                if progress and not act.first:
+                    progress(act.step)
+            elif isinstance(act, Issue):
+                d = act.d_next
+                r = b.impose(d)
+        k += 1
     return hist
 
 
@@ -129,14 +134,19 @@ def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
                   keep_servo: bool = True, guard=None) -> RunHistory:
     """Realistic AC: every step runs the servo loop for ramp + hold ticks (see module doc).
 
-    ``guard`` (a :class:`pdtm_ros.core.interlocks.ServoGuard`) takes the place of the bare eq. (1), as
-    in the AC node: every tick is checked against the limits and the sample that ends each step is
-    verified before the PDTC integrates it.  On a trip the hold law runs, as the sim rig's AC runs it,
-    until the hold position is reached and held for the step's hold ticks; the run then ends with the
-    steps completed before the trip (``hist.trip`` says why)."""
+    The step-level protocol is the rig's: a :class:`~pdtm_ros.core.step_protocol.PdtcStepper` issues each
+    command and integrates each end-of-step sample (stamps: servo ticks); the servo ticks of a step are one
+    block between them.  ``guard`` (a :class:`pdtm_ros.core.interlocks.ServoGuard`) takes the place of the
+    bare eq. (1), as in the AC node, with the AC's :class:`~pdtm_ros.core.step_protocol.AcSequencer`: every
+    tick is checked against the limits and the sample that ends each step is verified before the PDTC
+    integrates it (the PDTC takes it from the verdict, as in the sim rig).  On a trip the hold law runs, as
+    the sim rig's AC runs it, until the hold position is reached and held for the step's hold ticks; the run
+    then ends with the steps completed before the trip (``hist.trip`` says why)."""
     loop = test.servo_loop()
+    seq = None
     if guard is not None:
         loop.controller = guard
+        seq = AcSequencer(guard, test.schedule)
     integ, sched = test.integrator, test.schedule
     n = test.building.n
     ag = test.motion.accel
@@ -146,18 +156,35 @@ def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
         total += guard.ramp.ramp_ticks + sched.hold_ticks
     servo = {k: np.zeros((total, n)) for k in ("d_cmd", "x_meas", "f_meas", "u", "x_true", "f_true")} \
         if keep_servo else None
+    stepper = PdtcStepper(integ, ag, n, lambda tick: tick + sched.ticks, interlocked=seq is not None)
     x_m, f_m = loop.sample()
-    state = integ.start(f_m, ag[0])
-    _store(hist, 0, state, np.zeros(n), x_m, f_m, loop.specimen.x, loop.specimen.restoring)
-    d_prev = np.zeros(n)
     k = 0
     done = 0
-    if guard is not None:
-        guard.verify(x_m, f_m, d_prev, 0)
-    for step in range(test.steps):
-        if guard is not None and guard.trip is not None:
+    while True:
+        # the step boundary at tick k: the AC's verdict on the sample that ends the step (or starts the test)
+        if seq is None:
+            actions = stepper.on_sample(k, x_m, f_m)
+        else:
+            if guard.trip is None:
+                seq.verify_boundary(k, k, x_m, f_m)
+            seq.new_trip()
+            actions = stepper.on_verdict(seq.lock)
+        issue = None
+        for act in actions:
+            if isinstance(act, Integrated):
+                _store(hist, act.step, act.state, act.d_cmd, act.x, act.f, loop.specimen.x, loop.specimen.restoring)
+                done = act.step
+                if progress and not act.first:
+                    progress(act.step)
+            elif isinstance(act, Issue):
+                issue = act
+        if issue is None:  # done, or tripped (the PDTC holds)
             break
-        d_next = integ.predict(ag[step + 1])
+        d_prev, d_next = issue.d_prev, issue.d_next
+        if seq is not None:
+            seq.accept(issue.follows, k, d_prev, d_next)
+            seq.target(k)  # the step's command is the active one
+        # the servo ticks of one PsD step (ramp + hold)
         for j in range(sched.ticks):
             d = sched.command(d_prev, d_next, j)
             if servo is not None:
@@ -172,14 +199,6 @@ def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
             k += 1
             if guard is not None and guard.trip is not None:
                 break
-        if guard is not None and (guard.trip is not None or not guard.verify(x_m, f_m, d_next, k)):
-            break
-        state = integ.correct(f_m)
-        _store(hist, step + 1, state, d_next, x_m, f_m, loop.specimen.x, loop.specimen.restoring)
-        d_prev = d_next
-        done = step + 1
-        if progress:
-            progress(step + 1)
     if guard is not None and guard.trip is not None:
         k = _hold(loop, guard, sched.hold_ticks, servo, k, x_m, f_m)
         hist = _truncated(hist, done)

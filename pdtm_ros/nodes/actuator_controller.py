@@ -33,6 +33,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from pdtm_ros.params import assembly
 from pdtm_ros.params.config import ConfigError
+from pdtm_ros.core.step_protocol import AcSequencer
 from pdtm_ros.nodes.boundary import JointStateGate, TrajectoryGate, stamp_ns
 from pdtm_ros.nodes.common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, STEP_QOS, T_COMMAND,
                      T_CURRENT, T_DAQ, T_ESTOP, T_INTERLOCK, T_STATUS, LabNode, RealTimeLoop, run_node)
@@ -62,7 +63,10 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         spare.verify(z, z, z, 0)
         spare.current(z, z, z)
         self.schedule = assembly.make_schedule(self.cfg)
-        self.settle_ticks = self.schedule.hold_ticks  # sim: the hold is held this long, then the lockstep waits
+        # the step protocol (core): the active command, the verdicts, trips and the reset; sim: the hold is
+        # held for the step's hold ticks, then the lockstep waits
+        self.seq = AcSequencer(self.guard, self.schedule, self.sim, self.ticks.h, lock=InterlockState())
+        self.lock = self.seq.lock
         self.daq_periods = p["watchdog.daq_periods"]
         self.daq_timeout = self.daq_periods * self.ticks.h
         self.command_timeout = p["watchdog.command_timeout"]
@@ -85,14 +89,8 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
                                            unwatched=("pdtc",) if self.sim else ())
         trigger_service(self, S_RESET, self.on_reset)
         self.watchdog = WatchdogTimer(self, WATCH_PERIOD, self.watch)
-        self.lock = InterlockState()
-        self._reported_trips = 0
-        self.commands: deque = deque()  # (start tick or time, d_prev, d_next)
-        self.active = None
-        self.verified = False  # the sample that ends the active step (or starts the test) has been verified
         self.samples: deque = deque()  # sim: DAQ samples waiting for their command
         self.next_tick = 0  # sim: the next DAQ tick to answer
-        self.min_start = -1  # ns: commands stamped earlier are from before the last reset (dropped)
         self.latest = None  # newest DAQ sample (stamp ns, x, f)
         self.latest_stamp = None  # its stamp, ns
         self.latest_t = None  # its arrival, monotonic s
@@ -124,26 +122,25 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         if got is None:
             return
         ns, d_prev, d_next = got
-        if self.guard.trip is not None or ns < self.min_start:
-            self.ignored_commands += 1  # a step abandoned at a trip, or sent before the last reset
-            return
         if self.sim:
             start = self.ticks.tick_of(msg.header.stamp)
-            if start < self.next_tick:
-                self.trip("watchdog", f"stale command: it starts at tick {start}, the AC is at tick {self.next_tick}")
-                return
+            stale = start < self.next_tick and f"stale command: it starts at tick {start}, the AC is at tick " \
+                                               f"{self.next_tick}"
         else:
             start = ns * 1e-9
             age = (self.latest[0] - ns) * 1e-9 if self.latest is not None else 0.0
-            if age > self.command_timeout:
-                self.trip("watchdog", f"stale command: {age:.3f} s old on arrival "
-                                      f"(limit watchdog.command_timeout = {self.command_timeout:g} s)")
-                return
-        self.commands.append((start, d_prev, d_next))
+            stale = age > self.command_timeout and f"stale command: {age:.3f} s old on arrival (limit " \
+                                                   f"watchdog.command_timeout = {self.command_timeout:g} s)"
+        verdict = self.seq.accept(ns, start, d_prev, d_next, bool(stale))
+        if verdict == "ignored":
+            self.ignored_commands += 1  # a step abandoned at a trip, or sent before the last reset
+            return
+        if verdict == "stale":
+            self.trip("watchdog", stale)
+            return
         self._accepted[ns] = (d_prev, d_next)
         while len(self._accepted) > ACCEPTED_KEPT:
             self._accepted.pop(next(iter(self._accepted)))
-        self.lock.command_ns = ns
         if self.sim:
             self.drain()  # first the lockstep's next current, then the news (a DiagnosticArray: ~0.4 ms)
         self.publish_interlock()  # a restarted PDTC learns from it that this command arrived
@@ -178,55 +175,26 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
             self.heartbeats.forget("pdtc")  # the PDTC leaves when its test is over
 
     # -- the servo law ----------------------------------------------------------------------------
-    def _command_for(self, when) -> np.ndarray | None:
-        """Command at tick (sim) or time (real) ``when``; None if the step's command is not there yet."""
-        while self.commands and self.commands[0][0] <= when:
-            self.active = self.commands.popleft()
-            self.verified = False
-        if self.active is None:
-            return None
-        start, d_prev, d_next = self.active
-        j = when - start if self.sim else int(round((when - start) / self.ticks.h))
-        if j >= self.schedule.ticks:
-            return None
-        return self.schedule.command(d_prev, d_next, j)
-
     def drain(self) -> None:
         """Sim: answer queued DAQ samples in order while their step's command is known (or the hold
-        runs); at a step boundary verify the sample that ends the step, then wait for the command."""
-        g = self.guard
+        runs); at a step boundary the sample that ends the step is verified, then the AC waits for the command."""
         while self.samples:
             k, (ns, x, f), stamp = self.samples[0]
-            if g.trip is None:
-                d = self._command_for(k)
-                if d is None:
-                    if self.verify_boundary(ns, k, x, f):
-                        return
-                    continue  # it tripped on this sample: the hold answers it
-            elif g.hold_done(self.settle_ticks):
-                return  # held: the lockstep waits for a reset
-            else:
-                d = None
-            self.samples.popleft()
-            u = g.current(x, f, d, k)
+            u, verdict = self.seq.answer(ns, k, x, f)
             self.check_trip()
+            if u is None:
+                if verdict:
+                    self.publish_interlock()
+                return
+            self.samples.popleft()
             self.send(self.pub, self.current_wire.encode(stamp, effort=u), T_CURRENT)
             self.next_tick = k + 1
 
-    def verify_boundary(self, ns: int, k: int, x, f) -> bool:
-        """Once per step boundary: the sample (x, f) that ends the active step, against the step's command
-        (at the start: the hold position); a verdict on /pdtm/interlock, or a trip (False)."""
-        if self.verified:
-            return True
-        self.verified = True
-        d = self.active[2] if self.active is not None else self.guard.hold_position
-        if self.guard.verify(x, f, d, k):
-            self.lock.checked_ns, self.lock.checked_trips = ns, self.guard.trips
-            self.lock.checked_x, self.lock.checked_f = [float(v) for v in x], [float(v) for v in f]
+    def verify_boundary(self, ns: int, k: int, x, f) -> None:
+        """Real clock, once per step boundary: the verdict on the sample that ends the active step."""
+        if self.seq.verify_boundary(ns, k, x, f):
             self.publish_interlock()
-            return True
         self.check_trip()
-        return False
 
     def real_tick(self, k: int) -> None:
         latest = self.latest
@@ -235,12 +203,12 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         ns, x, f = latest
         g = self.guard
         if g.trip is None:
-            d = self._command_for(ns * 1e-9)
+            d = self.seq.target(ns * 1e-9)
             if d is None:
-                if self.active is None:  # before the first command: verify the first sample, no output yet
+                if self.seq.active is None:  # before the first command: verify the first sample, no output yet
                     self.verify_boundary(ns, k, x, f)
                     return
-                d = self.active[2]  # hold the last target until the next command arrives
+                d = self.seq.active[2]  # hold the last target until the next command arrives
                 self.waiting_ticks += 1
                 self.verify_boundary(ns, k, x, f)
         else:
@@ -260,7 +228,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
     # -- trips, watchdogs, reset ------------------------------------------------------------------
     def trip(self, cause: str, detail: str) -> None:
         """Trip from outside the servo law (e-stop, watchdog); the first cause is kept."""
-        self.guard.trip_now(cause, detail, self.tick_now())
+        self.seq.trip(cause, detail, self.tick_now())
         self.check_trip()
         if self.sim:
             self.drain()
@@ -273,14 +241,9 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
 
     def check_trip(self) -> None:
         """Report a new trip: /pdtm/interlock (latched), /diagnostics (ERROR), the log."""
-        g = self.guard
-        if g.trips == self._reported_trips:
+        trip = self.seq.new_trip()
+        if trip is None:
             return
-        self._reported_trips = g.trips
-        self.commands.clear()
-        trip = g.trip
-        self.lock.armed, self.lock.trips, self.lock.resume_ns = False, g.trips, -1
-        self.lock.detail, self.lock.trip = trip.detail, trip.report()
         self.publish_interlock()
         self.get_logger().error(f"INTERLOCK TRIPPED: {trip.detail}; holding (pdtm reset clears it once the cause "
                                 "is gone)")
@@ -308,9 +271,10 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
             act()
         if not real:
             return
-        if self.guard.trip is None and self.active is not None and not self.commands \
+        seq = self.seq
+        if self.guard.trip is None and seq.active is not None and not seq.commands \
                 and self.pdtc_status == STATUS_RUNNING:
-            late = self.latest[0] * 1e-9 - (self.active[0] + self.schedule.ticks * self.ticks.h)
+            late = self.latest[0] * 1e-9 - (seq.active[0] + self.schedule.ticks * self.ticks.h)
             if late > self.command_timeout:
                 self.trip("watchdog", f"command late: no command for the next step {late:.3f} s after the last "
                                       f"step ended (limit watchdog.command_timeout = {self.command_timeout:g} s)")
@@ -343,19 +307,11 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         blockers = self.reset_blockers()
         if blockers:
             return False, f"reset refused: {'; '.join(blockers)}"
-        was = g.trip.detail
-        g.reset()
-        self.commands.clear()
-        hp = g.hold_position
         if self.sim:
-            self.active = None
-            resume_ns = stamp_ns(self.ticks.stamp(self.next_tick))
-        else:
+            was = self.seq.reset(stamp_ns(self.ticks.stamp(self.next_tick)))
+        else:  # hold the hold position until a command
             resume_ns = self.latest[0]
-            self.active = (resume_ns * 1e-9 - self.schedule.ticks * self.ticks.h, hp, hp)  # hold until a command
-        self.min_start = resume_ns
-        self.verified = False
-        self.lock.armed, self.lock.resume_ns, self.lock.detail = True, resume_ns, f"reset after: {was}"
+            was = self.seq.reset(resume_ns, resume_ns * 1e-9 - self.schedule.ticks * self.ticks.h)
         self.publish_interlock()
         self.get_logger().info(f"interlock reset (was: {was})")
         self.diagnostics(0, f"interlock reset (was: {was})", self.figures())

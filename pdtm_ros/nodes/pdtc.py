@@ -44,7 +44,6 @@ That spares the rig one delivery and one callback per servo tick (159 of 160 wer
 from __future__ import annotations
 
 import time
-from collections import deque
 
 import numpy as np
 import rclpy.duration
@@ -59,6 +58,7 @@ from pdtm_ros.params import assembly
 
 from pdtm_ros.io import checkpoint
 from pdtm_ros.params.config import ConfigError
+from pdtm_ros.core.step_protocol import Abandoned, Done, Hold, Integrated, Issue, PdtcStepper
 from pdtm_ros.io.history import STATE_FIELDS, state_layout, state_size
 from pdtm_ros.nodes.boundary import JointStateGate, stamp_ns
 from pdtm_ros.nodes.common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_PAUSED, STATUS_RUNNING, STEP_QOS,
@@ -68,7 +68,6 @@ from pdtm_ros.nodes.wire import JointStateWire
 from pdtm_ros.nodes.safety import (S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer,
                      trigger_service)
 
-RECENT = 1024  # DAQ samples kept (the start after a trip before the first step may need a past one)
 BACKLOG_QUIET = 0.5  # s without an interlock message: a resumed PDTC holds the AC's present one
 KEPT = 128  # unacknowledged step messages kept for a restart at most (64 steps, ~6 s of a recorder's lag)
 NO_WAIT = rclpy.duration.Duration(seconds=0)
@@ -80,17 +79,19 @@ def _duration(seconds: float) -> Duration:
 
 
 class PdtcNode(SafetyReporting, LabNode):
+    """Messages in and out of the ROS-free :class:`~pdtm_ros.core.step_protocol.PdtcStepper`."""
+
     section = "pdtc"
 
     def __init__(self):
         super().__init__("pdtc")
         cfg = self.cfg
-        self.integrator = assembly.make_integrator_from(cfg)
-        self.motion = assembly.make_motion(cfg)
-        self.ag = self.motion.accel
-        self.steps = self.motion.npts - 1
         self.schedule = assembly.make_schedule(cfg)
+        self.motion = assembly.make_motion(cfg)
         self.interlocked = cfg.shared["ac_mode"] == "realistic"  # the AC verifies each step's end sample
+        self.stepper = PdtcStepper(assembly.make_integrator_from(cfg), self.motion.accel, self.n,
+                                   self._end_of_step_ns, self.interlocked, self.sim)
+        self.steps = self.stepper.steps
         self.gate = JointStateGate(T_DAQ, self.names, self.init_rejects())
         self.pub_cmd = self.create_publisher(JointTrajectory, T_COMMAND, LATCHED_QOS)
         self.pub_state = self.create_publisher(Float64MultiArray, T_PSD_STATE, STEP_QOS)
@@ -113,41 +114,29 @@ class PdtcNode(SafetyReporting, LabNode):
         else:  # no AC, no interlock: an e-stop pauses the PDTC itself
             self.create_subscription(String, T_ESTOP, self.on_estop, STEP_QOS)
         self.layout = state_layout(self.n)
-        self.step = 0  # steps completed
-        self.d_prev = np.zeros(self.n)
-        self.d_cmd = np.zeros(self.n)
-        self.started = False
         self.t_wall0 = None
         self.t_wall_end = None
-        self.recent: deque = deque(maxlen=RECENT)  # accepted DAQ samples (stamp ns, x, f, stamp)
-        self.read_ns: int | None = 0  # the step's end sample is the first with a stamp >= this (None: not known)
-        self.pending = None  # that sample, once in
-        self.issued = False  # the command of step self.step + 1 is out: the step is in progress
-        self.next_stamp = None  # the stamp the next command follows (the sample just integrated)
-        self.lock: InterlockState | None = None  # the AC's interlock as last heard
-        self.cmd_trips = 0  # the AC's trip count when the step in progress was commanded
-        self.paused: dict[str, str] = {}  # why the PDTC holds: operator, watchdog, estop (ideal AC)
         self._status_sent = None
         p = self.params()
         self.fingerprint = checkpoint.fingerprint_of(cfg.shared, p)
         self.checkpoint_path = p["checkpoint"] or None
-        self.resumed: dict | None = None  # the checkpoint taken up, until the AC's interlock told how to go on
-        self.samples_from_ac = 0  # step end samples taken from the AC's verdict, not from the DAQ
         self.unacked: list[tuple[str, bytes]] = []  # step messages some reader has not acknowledged yet
         self._lock_heard = 0.0  # monotonic s of the last interlock message
         self.up = False  # start() is done: every peer matched
         if p["resume"]:
             self._take_up_checkpoint()
 
+    @property
+    def step(self) -> int:
+        return self.stepper.step
+
     # -- checkpoint and restart -------------------------------------------------------------------
-    def write_checkpoint(self) -> None:
+    def write_checkpoint(self, ck: dict) -> None:
         """After a completed step: what a restarted PDTC needs (see the module doc)."""
         if self.checkpoint_path is None:
             return
-        checkpoint.write(self.checkpoint_path, self.fingerprint, step=self.step, steps=self.steps,
-                         integrator=self.integrator.checkpoint(), d_prev=self.d_prev.tolist(),
-                         d_cmd=self.d_cmd.tolist(), follows_ns=stamp_ns(self.next_stamp), cmd_trips=self.cmd_trips,
-                         published=self.published, unacked=[(t, d.hex()) for t, d in self.unacked])
+        checkpoint.write(self.checkpoint_path, self.fingerprint, **ck, published=self.published,
+                         unacked=[(t, d.hex()) for t, d in self.unacked])
 
     def _take_up_checkpoint(self) -> None:
         if self.checkpoint_path is None:
@@ -162,51 +151,39 @@ class PdtcNode(SafetyReporting, LabNode):
         if ck["steps"] != self.steps or not 0 <= ck["step"] < self.steps:
             raise ConfigError(f"pdtc.resume: {self.checkpoint_path} is at step {ck['step']}/{ck['steps']}, this "
                               f"test has {self.steps} steps: nothing to resume")
-        self.integrator.restore(ck["integrator"])
-        self.step, self.cmd_trips = int(ck["step"]), int(ck["cmd_trips"])
-        self.d_prev, self.d_cmd = np.asarray(ck["d_prev"], float), np.asarray(ck["d_cmd"], float)
+        self.stepper.restore(ck)
         self.published = {k: int(v) for k, v in ck["published"].items()}
-        self.started, self.read_ns = True, None
-        self.resumed = ck
         self.create_timer(0.1, self._resume_when_known)
 
     def _resume_when_known(self) -> None:
         """Resumed: once the AC's present interlock message is in, go on from the checkpoint."""
-        ck, lock = self.resumed, self.lock
+        st = self.stepper
+        ck, lock = st.resumed, st.lock
         if ck is None or not self.up or lock is None or time.monotonic() - self._lock_heard < BACKLOG_QUIET:
             return  # (not before start(): a re-sent message must find every reader matched)
-        if not self.sim and not self.recent:
+        if not self.sim and not st.recent:
             return  # real clock: the next command follows the newest DAQ sample
-        follows = int(ck["follows_ns"])
         self.resend_unacknowledged((t, bytes.fromhex(d)) for t, d in ck["unacked"])
-        if lock.command_ns >= follows:  # the predecessor's command reached the AC: the step is in progress
+        in_progress, again = st.take_up(lock)
+        if in_progress:  # the predecessor's command reached the AC: the step is in progress
             self.published[T_COMMAND] = self.published.get(T_COMMAND, 0) + 1
-            if lock.command_ns == follows:  # as it was sent (the recorder may not have had it)
-                self.pub_cmd.publish(self.command_msg(self.ticks.time_of_ns(follows)))
-            self.issued = True
-            self.read_ns = self._end_of_step_ns(lock.command_ns)
-            if self.end_verified(lock) and lock.checked_x:
-                self.take_verified_sample(lock)  # (real clock: the DAQ's samples now are later ones)
-            else:
-                self.find_pending()
+            if again is not None:  # as it was sent (the recorder may not have had it)
+                self.pub_cmd.publish(self.command_msg(again))
             how = f"step {self.step + 1} was in progress"
         else:
-            # real clock: time went on, the command follows the newest sample
-            self.next_stamp = self.ticks.time_of_ns(follows) if self.sim else None
             how = f"step {self.step + 1} was not commanded yet"
-        self.resumed = None
         self.t_wall0 = time.monotonic()
         self.heartbeats.arm()
         self.get_logger().info(f"resumed from {self.checkpoint_path} after step {self.step}/{self.steps} ({how})")
         self.publish_status(STATUS_RUNNING, f"resumed after step {self.step}/{self.steps}: {how}")
-        self.advance()
+        self.act(st.advance())
 
     def start(self) -> None:
         rec = int(self.recording)
         self.pub_params.publish(String(data=self.cfg.to_params_yaml()))
         self.wait_for_peers([(self.pub_cmd, 1 + rec), (self.pub_state, rec)],
                             [(self.sub, 1)] if self.sub is not None else [], self.peer_timeout)
-        if self.resumed is not None:
+        if self.stepper.resumed is not None:
             self.publish_status(STATUS_RUNNING, f"restarted at step {self.step}/{self.steps}: waiting for the AC's "
                                                 "interlock state")
         else:
@@ -217,141 +194,66 @@ class PdtcNode(SafetyReporting, LabNode):
     def on_daq(self, data: bytes) -> None:
         if self.stop_reason is not None:
             return
-        msg = self.daq_wire.decode(data)
-        got = self.gate.accept(msg)
+        got = self.gate.accept(self.daq_wire.decode(data))
         if got is None:
             return
-        if not self.recent and self.heartbeats is not None:
+        if not self.stepper.recent and self.heartbeats is not None:
             self.heartbeats.arm()
-        sample = (*got, self.ticks.time_of_ns(got[0]))
-        self.recent.append(sample)
-        if self.pending is None and self.read_ns is not None and got[0] >= self.read_ns:
-            self.pending = sample
-            self.advance()
+        self.act(self.stepper.on_sample(*got))
 
     def on_interlock(self, msg: DiagnosticArray) -> None:
         lock = InterlockState.from_msg(msg)
         if lock is not None:
-            if self.lock is None and not self.reads_daq and self.resumed is None:
+            if self.stepper.lock is None and not self.reads_daq and self.stepper.resumed is None:
                 self.heartbeats.arm()  # (armed at the first DAQ sample when the PDTC reads the DAQ)
-            self.lock = lock
             self._lock_heard = time.monotonic()
-            self.advance()
+            self.act(self.stepper.on_verdict(lock))
 
     def on_estop(self, msg: String) -> None:
-        self.paused["estop"] = f"e-stop: {msg.data or 'no reason given'}"
-        self.get_logger().error(f"{self.paused['estop']}: holding after step {self.step}")
-        self.advance()
+        why = f"e-stop: {msg.data or 'no reason given'}"
+        self.get_logger().error(f"{why}: holding after step {self.step}")
+        self.act(self.stepper.pause("estop", why))
 
     def watch(self) -> None:
         silent = self.heartbeats.silent()
-        if silent and "watchdog" not in self.paused:
-            self.paused["watchdog"] = self.heartbeats.describe(silent)
-            self.get_logger().error(f"{self.paused['watchdog']}: the PDTC holds (pdtm resume once it is back)")
-            self.diagnostics(2, f"paused: {self.paused['watchdog']}", self.figures())
-            self.advance()
+        if silent and "watchdog" not in self.stepper.paused:
+            why = self.heartbeats.describe(silent)
+            actions = self.stepper.pause("watchdog", why)
+            self.get_logger().error(f"{why}: the PDTC holds (pdtm resume once it is back)")
+            self.diagnostics(2, f"paused: {why}", self.figures())
+            self.act(actions)
 
-    # -- the PsD step loop -------------------------------------------------------------------------
-    def advance(self) -> None:
-        """Complete the step in progress if its end sample is in (and verified), then issue the next
-        command unless the PDTC holds."""
-        if self.stop_reason is not None or self.resumed is not None:
+    # -- the stepper's actions ----------------------------------------------------------------------
+    def act(self, actions) -> None:
+        """Carry out what the stepper decided: publish, checkpoint, log."""
+        if self.stop_reason is not None:
             return
-        lock = self.lock
-        if self.interlocked:
-            if lock is None:
+        for a in actions:
+            if isinstance(a, Integrated):
+                self.drop_acknowledged()  # (what went out a step ago is normally acknowledged by now)
+                if a.first:
+                    self.t_wall0 = time.monotonic()
+                self.publish_state(a)
+                if a.checkpoint is not None:
+                    self.write_checkpoint(a.checkpoint)
+            elif isinstance(a, Done):
+                self.t_wall_end = time.monotonic()  # (the test's wall time ends here, not after the shut-down)
+                self.publish_status(STATUS_DONE, f"{self.steps} steps completed")
+                self.stop("test done")
                 return
-            if lock.trips != self.cmd_trips and not self.end_verified(lock):
-                self.abandon(lock)
-            if lock.armed and self.read_ns is None and not self.started:
-                self.read_ns = lock.resume_ns  # start from the sample the AC resumes at
-                self.find_pending()
-        if self.interlocked and self.pending is None and (self.issued or not self.started) \
-                and self.end_verified(lock) and lock.checked_x:
-            self.take_verified_sample(lock)
-        s = self.pending
-        if s is not None and (self.issued or not self.started):
-            if not self.interlocked or (lock.checked_ns >= s[0] and lock.checked_trips == self.cmd_trips):
-                self.pending = None
-                self.complete(s)
-                if self.stop_reason is not None:
-                    return
-        if self.started and not self.issued and self.held() is None:
-            self.issue()
-        self.publish_hold_status()
-
-    def end_verified(self, lock: InterlockState) -> bool:
-        """The AC verified the end of the step in progress (or the start) before any trip since its
-        command: that step is complete, even if the AC tripped afterwards (its hold goes to this step's
-        command), and is integrated once its DAQ sample is in."""
-        return self.read_ns is not None and lock.checked_trips == self.cmd_trips and lock.checked_ns >= self.read_ns
-
-    def take_verified_sample(self, lock: InterlockState) -> None:
-        """The step's end sample (or the first) as the AC verified it (on /pdtm/interlock): always in a
-        sim-clock rig (the PDTC does not read the DAQ there), else when the DAQ's own copy is not here (a
-        restarted PDTC missed it, or the DAQ stream lost it).  Sim clock: the same sample, bit for bit."""
-        self.pending = (lock.checked_ns, np.asarray(lock.checked_x), np.asarray(lock.checked_f),
-                        self.ticks.time_of_ns(lock.checked_ns))
-        self.samples_from_ac += 1
-
-    def abandon(self, lock: InterlockState) -> None:
-        """The AC tripped since the step in progress was commanded: that step is void."""
-        if self.issued or not self.started:
-            what = f"step {self.step + 1}" if self.started else "the start"
-            self.get_logger().warning(f"interlock tripped during {what}: abandoned; it runs again from step "
-                                      f"{self.step} once the interlock is reset")
-        self.cmd_trips = lock.trips
-        self.issued = False
-        self.pending = None
-        self.read_ns = None
-        self.next_stamp = None
-
-    def find_pending(self) -> None:
-        if self.recent and self.recent[-1][0] >= self.read_ns:
-            self.pending = next(s for s in self.recent if s[0] >= self.read_ns)
-
-    def complete(self, sample) -> None:
-        """Integrate the step's end sample (the first DAQ sample at the start); predict the next command."""
-        _ns, x_m, f_m, stamp = sample
-        self.drop_acknowledged()  # (what went out a step ago is normally acknowledged by now)
-        if not self.started:
-            self.started = True
-            self.t_wall0 = time.monotonic()
-            state = self.integrator.start(f_m, self.ag[0])
-        else:
-            state = self.integrator.correct(f_m)
-            self.step += 1
-        self.issued = False
-        self.read_ns = None  # nothing to read until the next command is out
-        self.publish_state(state, x_m, f_m, stamp_seconds(stamp))
-        if self.step >= self.steps:
-            self.t_wall_end = time.monotonic()  # (the test's wall time ends here, not after the shut-down)
-            self.publish_status(STATUS_DONE, f"{self.steps} steps completed")
-            self.stop("test done")
-            return
-        self.d_prev = self.d_cmd
-        self.d_cmd = self.integrator.predict(self.ag[self.step + 1])
-        self.next_stamp = stamp
-        self.write_checkpoint()
-
-    def issue(self) -> None:
-        """Publish the command of step self.step + 1, following the sample just integrated or, after a
-        trip or (real clock) a pause, the sample the AC resumes at (sim) / the newest sample (real)."""
-        stamp = self.next_stamp
-        if stamp is None or self.interlocked and self.lock.trips != self.cmd_trips:  # after a hold
-            if self.sim:
-                stamp = self.ticks.time_of_ns(self.lock.resume_ns)
-            else:
-                stamp = self.recent[-1][3]
-        self.next_stamp = None
-        self.publish_command(stamp)
-        self.issued = True
-        if self.interlocked:
-            self.cmd_trips = self.lock.trips
-        self.read_ns = self._end_of_step_ns(stamp_ns(stamp))
-        self.publish_status(STATUS_RUNNING, f"step {self.step + 1}/{self.steps}")
-        self.pending = None
-        self.find_pending()
+            elif isinstance(a, Issue):
+                follows = self.ticks.time_of_ns(a.follows)
+                self.send_kept(self.pub_cmd, self.command_msg(a, follows), T_COMMAND)
+                self.publish_status(STATUS_RUNNING, f"step {a.step}/{self.steps}")
+            elif isinstance(a, Abandoned):
+                self.get_logger().warning(f"interlock tripped during {a.what}: abandoned; it runs again from step "
+                                          f"{a.step} once the interlock is reset")
+            elif isinstance(a, Hold):
+                detail = f"holding after step {a.step}/{self.steps}" + \
+                    (f", step {a.step + 1} in progress" if a.in_progress else "") + f": {a.why}"
+                if detail != self._status_sent:
+                    self._status_sent = detail
+                    self.publish_status(STATUS_PAUSED, detail)
 
     def _end_of_step_ns(self, follows_ns: int) -> int:
         """Stamp (ns) from which a DAQ sample ends the step whose command follows the sample follows_ns."""
@@ -359,54 +261,34 @@ class PdtcNode(SafetyReporting, LabNode):
             return stamp_ns(self.ticks.stamp(self.ticks.tick_of_ns(follows_ns) + self.schedule.ticks))
         return follows_ns + int((self.schedule.ticks - 0.5) * self.ticks.h * 1e9)
 
-    # -- holding ----------------------------------------------------------------------------------
-    def held(self) -> str | None:
-        """Why the PDTC holds between steps (None: it goes on)."""
-        why = list(self.paused.values())
-        if self.interlocked and self.lock is not None and not self.lock.armed:
-            why.append(f"interlock tripped: {self.lock.detail}")
-        return "; ".join(why) if why else None
-
-    def publish_hold_status(self) -> None:
-        why = self.held()
-        if why is None:
-            return
-        detail = f"holding after step {self.step}/{self.steps}" + \
-            (f", step {self.step + 1} in progress" if self.issued else "") + f": {why}"
-        if detail != self._status_sent:
-            self._status_sent = detail
-            self.publish_status(STATUS_PAUSED, detail)
-
+    # -- operator ---------------------------------------------------------------------------------
     def on_pause(self) -> tuple[bool, str]:
         if self.step >= self.steps or self.stop_reason is not None:
             return False, "pause refused: the test is over"
-        first = "operator" not in self.paused
-        self.paused["operator"] = "operator pause"
-        self.advance()
+        first = "operator" not in self.stepper.paused
+        self.act(self.stepper.pause("operator", "operator pause"))
         if first:
             self.get_logger().info(f"operator pause at step {self.step}/{self.steps}")
-        if self.issued:
+        if self.stepper.issued:
             return True, f"pausing: step {self.step + 1}/{self.steps} is in progress, the PDTC holds after it"
         return True, f"paused after step {self.step}/{self.steps}"
 
     def on_resume(self) -> tuple[bool, str]:
         if self.stop_reason is not None:
             return False, "resume refused: the test is over"
+        lock = self.stepper.lock
         if self.interlocked:
-            if self.lock is not None and not self.lock.armed:
-                return False, f"resume refused: the interlock is tripped ({self.lock.detail}); pdtm reset first"
+            if lock is not None and not lock.armed:
+                return False, f"resume refused: the interlock is tripped ({lock.detail}); pdtm reset first"
             silent = self.heartbeats.silent()
             if silent:
                 return False, f"resume refused: {self.heartbeats.describe(silent)}"
-        if not self.paused:
+        if not self.stepper.paused:
             return True, f"not paused (step {self.step}/{self.steps})"
-        was = "; ".join(self.paused.values())
-        self.paused.clear()
         self._status_sent = None
-        if not self.sim and not self.issued:
-            self.next_stamp = None  # time went on: the next command follows the newest sample
+        was, actions = self.stepper.resume()
         self.get_logger().info(f"resumed after step {self.step}/{self.steps} (was: {was})")
-        self.advance()
+        self.act(actions)
         return True, f"resumed after step {self.step}/{self.steps} (was: {was})"
 
     # -- outputs ----------------------------------------------------------------------------------
@@ -430,29 +312,26 @@ class PdtcNode(SafetyReporting, LabNode):
             pub, cls = pubs[topic]
             pub.publish(deserialize_message(bytes(data), cls))
 
-    def command_msg(self, stamp) -> JointTrajectory:
-        """The command of step self.step + 1 (ramp d_prev -> d_cmd, then hold), following the DAQ sample ``stamp``."""
+    def command_msg(self, issue: Issue, stamp=None) -> JointTrajectory:
+        """The command ``issue`` (ramp d_prev -> d_next, then hold), following the DAQ sample ``stamp``."""
         traj = JointTrajectory()
-        traj.header.stamp = stamp
-        traj.header.frame_id = f"psd_step {self.step}"
+        traj.header.stamp = self.ticks.time_of_ns(issue.follows) if stamp is None else stamp
+        traj.header.frame_id = f"psd_step {issue.step - 1}"
         traj.joint_names = self.names
         h = self.ticks.h
-        for t, d in ((0.0, self.d_prev), (self.schedule.ramp_ticks * h, self.d_cmd),
-                     (self.schedule.ticks * h, self.d_cmd)):
+        for t, d in ((0.0, issue.d_prev), (self.schedule.ramp_ticks * h, issue.d_next),
+                     (self.schedule.ticks * h, issue.d_next)):
             traj.points.append(JointTrajectoryPoint(positions=[float(v) for v in d], time_from_start=_duration(t)))
         return traj
 
-    def publish_command(self, stamp) -> None:
-        self.send_kept(self.pub_cmd, self.command_msg(stamp), T_COMMAND)
-
-    def publish_state(self, state, x_m, f_m, t_daq: float) -> None:
-        n = self.step
+    def publish_state(self, a: Integrated) -> None:
+        n = a.step
         data = np.empty(state_size(self.n))
         L = self.layout
-        data[L["step"]], data[L["t"]], data[L["ag"]] = n, n * self.integrator.dt, self.ag[n]
-        data[L["t_daq"]] = t_daq
-        data[L["d"]], data[L["v"]], data[L["a"]] = state.d, state.v, state.a
-        data[L["f_meas"]], data[L["d_cmd"]], data[L["x_meas"]] = f_m, self.d_cmd, x_m
+        data[L["step"]], data[L["t"]], data[L["ag"]] = n, n * self.stepper.integrator.dt, self.stepper.ag[n]
+        data[L["t_daq"]] = stamp_seconds(self.ticks.time_of_ns(a.stamp))
+        data[L["d"]], data[L["v"]], data[L["a"]] = a.state.d, a.state.v, a.state.a
+        data[L["f_meas"]], data[L["d_cmd"]], data[L["x_meas"]] = a.f, a.d_cmd, a.x
         msg = Float64MultiArray(data=data.tolist())
         msg.layout.dim = [MultiArrayDimension(label=",".join(STATE_FIELDS), size=len(data), stride=len(data))]
         self.send_kept(self.pub_state, msg, T_PSD_STATE)
@@ -475,15 +354,15 @@ class PdtcNode(SafetyReporting, LabNode):
         super().shutdown()  # lets the readers (the niced recorder) take the last state and status first
 
     def trouble(self) -> tuple[int, str] | None:
-        why = self.held()
+        why = self.stepper.held()
         if why is None:
             return None
-        return (1 if set(self.paused) == {"operator"} else 2), f"paused: {why}"
+        return (1 if set(self.stepper.paused) == {"operator"} else 2), f"paused: {why}"
 
     def figures(self) -> dict:
         rep = super().figures()
-        rep.update({"steps completed": self.step, "steps": self.steps, "paused": self.held() or "",
-                    "end samples from the AC's verdict": self.samples_from_ac})
+        rep.update({"steps completed": self.step, "steps": self.steps, "paused": self.stepper.held() or "",
+                    "end samples from the AC's verdict": self.stepper.samples_from_ac})
         if self.heartbeats is not None:
             rep["longest heartbeat gap s"] = self.heartbeats.longest
             rep.update(self.watchdog.figures())

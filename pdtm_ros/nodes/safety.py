@@ -20,13 +20,13 @@ whatever order the messages arrive in.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 from typing import Callable
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
+from pdtm_ros.core.step_protocol import Interlock
 from pdtm_ros.nodes.boundary import Rejects
 from pdtm_ros.nodes.common import STEP_QOS, T_HEARTBEAT
 
@@ -36,20 +36,9 @@ _INT_KEYS = ("trips", "checked_ns", "checked_trips", "resume_ns", "command_ns")
 _VEC_KEYS = ("checked_x", "checked_f")
 
 
-@dataclass
-class InterlockState:
-    """What /pdtm/interlock carries (stamps in ns of the DAQ samples' time stamps)."""
-
-    armed: bool = True
-    trips: int = 0  # trips since the AC started
-    checked_ns: int = -1  # the last DAQ sample verified at a step end
-    checked_trips: int = 0  # trips counted when it was verified
-    resume_ns: int = -1  # after a reset: sim, the sample the next command starts at; real, the newest sample
-    command_ns: int = -1  # the stamp the newest command the AC accepted follows
-    checked_x: list = field(default_factory=list)  # the verified sample checked_ns: displacements, m
-    checked_f: list = field(default_factory=list)  # ... and forces, N
-    detail: str = ""  # one line: the trip, or what the interlock is doing
-    trip: dict = field(default_factory=dict)  # core Trip.report() of the latest trip
+class InterlockState(Interlock):
+    """What /pdtm/interlock carries (the fields: :class:`pdtm_ros.core.step_protocol.Interlock`; stamps in ns
+    of the DAQ samples' time stamps), to and from its DiagnosticArray."""
 
     def to_msg(self, stamp) -> DiagnosticArray:
         st = DiagnosticStatus(level=bytes([0 if self.armed else 2]), name=INTERLOCK_NAME,
