@@ -28,7 +28,7 @@ CONTROLLERS = ("pdtc", "actuator_controller")
 # the emulated plant: what a lab replaces
 PLANT = {"pdtm_ros.nodes.building", "pdtm_ros.nodes.hydraulic_actuators", "pdtm_ros.core.building",
          "pdtm_ros.core.actuator", "pdtm_ros.core.hysteresis", "pdtm_ros.core.instruments",
-         "pdtm_ros.core.psd_test", "pdtm_ros.core.loop_design"}
+         "pdtm_ros.core.psd_test", "pdtm_ros.core.loop_design", "pdtm_ros.core.plant"}
 ROS_OWN = {"/rosout", "/parameter_events"}  # every ROS 2 node's
 PARAM_SERVICES = {"describe_parameters", "get_parameter_types", "get_parameters", "get_type_description",
                   "list_parameters", "set_parameters", "set_parameters_atomically"}

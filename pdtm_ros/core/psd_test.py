@@ -37,14 +37,17 @@ from pdtm_ros.core.controller import ActuatorController
 from pdtm_ros.core.ground_motion import GroundMotion
 from pdtm_ros.core.instruments import Instruments
 from pdtm_ros.core.integrators import PsDIntegrator
+from pdtm_ros.core.plant import EmulatedPlant
 from pdtm_ros.core.steps import RAMP_SHAPES, RunHistory, StepSchedule  # noqa: F401 (part of this module's API)
 
 
 class ServoLoop:
-    """Specimen, actuators, AC and DAQ advanced together tick by tick (the realistic AC)."""
+    """Specimen, actuators, AC and DAQ advanced together tick by tick (the realistic AC); the plant is
+    one :class:`pdtm_ros.core.plant.EmulatedPlant`."""
 
     def __init__(self, specimen: SpecimenDynamics, actuators: HydraulicActuators,
                  controller: ActuatorController, instruments: Instruments):
+        self.plant = EmulatedPlant.build(specimen, actuators, instruments)
         self.specimen = specimen
         self.actuators = actuators
         self.controller = controller
@@ -53,15 +56,13 @@ class ServoLoop:
 
     def sample(self):
         """Step 1 of the tick: DAQ reading (x m, f N) of the current state (copies)."""
-        x, f = self.instruments.read(self.specimen.x, self.actuators.force)
+        x, f = self.plant.sample()
         return x.copy(), f.copy()
 
     def plant_step(self, u_valve) -> None:
         """Steps 3–5 of the tick with the valve currents u_valve (A) held: x_{k+1}, f_{k+1}, and the
         specimen's step (what a lab device does between two DAQ samples)."""
-        dx = self.specimen.predict()
-        self.actuators.step(u_valve, dx, self.specimen.x)
-        self.specimen.correct(self.actuators.force)
+        self.plant.step(u_valve)
 
     def advance(self, x_meas, f_meas, d_cmd) -> np.ndarray:
         """Steps 2–5 of the tick; returns the currents (A) the AC computed from this sample."""

@@ -41,28 +41,31 @@ STOP_LINGER = 0.5  # s of quiet from the bridge after which a UDP device that ha
 
 
 class DevicePlant:
-    """Actuators + specimen + instruments of the lab, advanced tick by tick (SI units), with the fault
-    plan's sensor and actuator faults (``/**.fault_plan``) applied as the emulated plant's nodes do."""
+    """The lab's emulated plant (:class:`pdtm_ros.core.plant.EmulatedPlant`: actuators + specimen +
+    instruments, SI units) with the fault plan's sensor and actuator faults (``/**.fault_plan``) applied as
+    the emulated plant's nodes do, and the DAQ payload the link carries."""
 
     def __init__(self, cfg: LabConfig):
         from pdtm_ros.core.building import SpecimenDynamics
-        from pdtm_ros.core.faults import ActuatorFaults, FaultPlan, FaultPlanError, SensorFaults
-        from pdtm_ros.core.psd_test import ServoLoop
+        from pdtm_ros.core.faults import FaultPlan, FaultPlanError
+        from pdtm_ros.core.plant import EmulatedPlant
 
-        self.h = h = 1.0 / cfg.shared["servo_rate_hz"]
-        self.loop = ServoLoop(SpecimenDynamics(assembly.make_building(cfg), h), assembly.make_actuators(cfg),
-                              None, assembly.make_instruments(cfg))
-        self.n = self.loop.specimen.x.shape[0]
+        h = 1.0 / cfg.shared["servo_rate_hz"]
+        self.n = cfg.n_floors
         plan = FaultPlan([])
         if cfg.shared["fault_plan"]:
             try:
                 plan = FaultPlan.load(cfg.shared["fault_plan"], self.n, real_clock=cfg.shared["clock_mode"] == "real")
             except FaultPlanError as exc:
                 raise ConfigError(str(exc)) from None
-        self.sensor_faults = SensorFaults(plan, h)
-        self.actuator_faults = ActuatorFaults(plan, self.loop.actuators.p)
+        self.plant = EmulatedPlant.build(SpecimenDynamics(assembly.make_building(cfg), h),
+                                         assembly.make_actuators(cfg), assembly.make_instruments(cfg), plan)
+        self.actuators = self.plant.actuators.model
         self.payload = np.empty(5 * self.n)
-        self.ticks = 0
+
+    @property
+    def ticks(self) -> int:
+        return self.plant.ticks
 
     def warm_up(self) -> None:
         """Run the compiled kernels once on throw-away copies, so tick 0 does not pay for loading them."""
@@ -73,10 +76,8 @@ class DevicePlant:
     def sample(self) -> np.ndarray:
         """Step 1 of the tick: the DAQ sample (x_meas m, f_meas N) and the true state (x m, v m/s, F(x) N),
         as one DAQ payload (reused: send it before the next call)."""
-        sp, n = self.loop.specimen, self.n
-        x_m, f_m = self.loop.instruments.read(sp.x, self.loop.actuators.force)
-        if self.sensor_faults:
-            self.sensor_faults.apply(self.ticks * self.h, x_m, f_m)
+        n, sp = self.n, self.plant.specimen.dynamics
+        x_m, f_m = self.plant.sample()
         out = self.payload
         out[:n], out[n:2 * n] = x_m, f_m
         out[2 * n:3 * n], out[3 * n:4 * n], out[4 * n:] = sp.x, sp.v, sp.restoring
@@ -84,10 +85,7 @@ class DevicePlant:
 
     def step(self, u: np.ndarray) -> None:
         """Steps 3-5: one servo tick with the valve currents u (A) held."""
-        if self.actuator_faults:
-            self.actuator_faults.apply(self.ticks * self.h)
-        self.loop.plant_step(u)
-        self.ticks += 1
+        self.plant.step(u)
 
 
 class Device:
@@ -106,7 +104,7 @@ class Device:
         self.stopping = False  # set by SIGINT / SIGTERM
 
     def report(self) -> list[float]:
-        acts = self.plant.loop.actuators
+        acts = self.plant.actuators
         return [self.plant.ticks, acts.saturated_ticks, acts.stroke_exceeded, self.late, self.waits, self.rejected,
                 self.resent, self.link.dropped]
 

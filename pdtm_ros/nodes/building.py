@@ -22,7 +22,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from pdtm_ros.params import assembly
 from pdtm_ros.core.building import SpecimenDynamics
-from pdtm_ros.core.faults import SensorFaults
+from pdtm_ros.core.plant import PlantSpecimen
 from pdtm_ros.nodes.common import (LATCHED_QOS, STEP_QOS, T_CLOCK, T_COMMAND, T_DAQ, T_FORCE,
                      T_POSITION, T_READY, T_TRUE_STATE, LabNode, RealTimeLoop, as_array, daq_readers,
                      required_peers, run_node)
@@ -38,7 +38,9 @@ class BuildingNode(LabNode):
         self.ideal = cfg.shared["ac_mode"] == "ideal"
         self.building = assembly.make_building(cfg)
         self.instruments = assembly.make_instruments(cfg)
-        self.specimen = SpecimenDynamics(self.building, self.ticks.h)
+        # the specimen half of the emulated plant (core/plant.py); the actuators' half is their node's
+        self.plant = PlantSpecimen(SpecimenDynamics(self.building, self.ticks.h), self.instruments, self.fault_plan)
+        self.specimen = self.plant.dynamics
         self.force = np.zeros(self.n)  # actuator forces acting now, N
         self.force_fresh = False
         self.late_force = 0
@@ -52,7 +54,6 @@ class BuildingNode(LabNode):
         self.position_wire = JointStateWire(self.names, ("position",))
         self.force_wire = JointStateWire(self.names, ("position", "effort"))
         self.clock_wire = ClockWire()
-        self.sensor_faults = SensorFaults(self.fault_plan, self.ticks.h)
         self.inject_faults_on(T_DAQ)
         self.ready_seen: set[str] = set()
         self.create_subscription(String, T_READY, lambda m: self.ready_seen.add(m.data), LATCHED_QOS)
@@ -109,7 +110,7 @@ class BuildingNode(LabNode):
         stamp = self.stamp_of(self.k)
         daq = self.daq_message(stamp, sp.x, self.force)
         true_state = self.true_wire.encode(stamp, sp.x, sp.v, sp.restoring)
-        sp.predict()
+        self.plant.predict()
         self.send(self.pub_pos, self.position_wire.encode(self.stamp_of(self.k + 1), position=sp.x), T_POSITION)
         self.send(self.pub_daq, daq, T_DAQ)
         self.publish_truth(true_state, stamp)
@@ -120,9 +121,7 @@ class BuildingNode(LabNode):
 
     def daq_message(self, stamp_ns: int, x_true, f_true) -> bytes:
         """DAQ reading of the transducers (x_true, m) and load cells (f_true, N), as CDR bytes."""
-        x_m, f_m = self.instruments.read(x_true, f_true)
-        if self.sensor_faults:
-            self.sensor_faults.apply(self.k * self.ticks.h, x_m, f_m)
+        x_m, f_m = self.plant.read(x_true, f_true, self.k)
         return self.daq_wire.encode(stamp_ns, position=x_m, effort=f_m)
 
     def publish_truth(self, true_state: bytes, stamp_ns: int) -> None:
@@ -148,7 +147,7 @@ class BuildingNode(LabNode):
         if k != self.k + 1:
             self.abort(f"actuator forces for tick {k} arrived while tick {self.k + 1} was due")
             return
-        self.specimen.correct(self.force)
+        self.plant.settle(self.force)
         self.k = k
         self.publish_tick()
 
@@ -160,7 +159,7 @@ class BuildingNode(LabNode):
                 self.late_force += 1
                 return False
             self.force_fresh = False
-            self.specimen.correct(self.force)
+            self.plant.settle(self.force)
         self.k = k
         self.publish_tick()
         return True

@@ -19,7 +19,7 @@ import numpy as np
 from sensor_msgs.msg import JointState
 
 from pdtm_ros.params import assembly
-from pdtm_ros.core.faults import ActuatorFaults
+from pdtm_ros.core.plant import PlantActuators
 from pdtm_ros.nodes.common import T_CURRENT, T_FORCE, T_POSITION, LabNode, run_node
 from pdtm_ros.nodes.wire import JointStateWire, Sample
 
@@ -29,7 +29,9 @@ class HydraulicActuatorsNode(LabNode):
 
     def __init__(self):
         super().__init__("hydraulic_actuators")
-        self.actuators = assembly.make_actuators(self.cfg)
+        # the actuators' half of the emulated plant (core/plant.py); the specimen's half is the building node's
+        self.plant = PlantActuators(assembly.make_actuators(self.cfg), self.fault_plan)
+        self.actuators = self.plant.model
         self.pub = self.create_publisher(JointState, T_FORCE, self.servo_qos)
         # servo messages as CDR bytes (nodes/wire.py)
         self.sub_u = self.create_subscription(JointState, T_CURRENT, self.on_current, self.servo_qos, raw=True)
@@ -37,10 +39,8 @@ class HydraulicActuatorsNode(LabNode):
         self.current_wire = JointStateWire(self.names, ("effort",))
         self.position_wire = JointStateWire(self.names, ("position",))
         self.force_wire = JointStateWire(self.names, ("position", "effort"))
-        self.faults = ActuatorFaults(self.fault_plan, self.actuators.p)
         self.currents: deque = deque()
         self.positions: deque = deque()
-        self.x_prev = np.zeros(self.n)
         self.u = np.zeros(self.n)
         self.k = 0
         spare = assembly.make_actuators(self.cfg)  # load the compiled kernel before tick 0
@@ -84,11 +84,8 @@ class HydraulicActuatorsNode(LabNode):
 
     def step(self, u: np.ndarray, pos: Sample) -> None:
         x = pos.position
-        if self.faults:
-            self.faults.apply(self.k * self.ticks.h)
-        self.actuators.step(u, x - self.x_prev, x)
-        self.x_prev = x
-        self.send(self.pub, self.force_wire.encode(pos.stamp_ns, position=x, effort=self.actuators.force), T_FORCE)
+        force = self.plant.actuate(u, x)
+        self.send(self.pub, self.force_wire.encode(pos.stamp_ns, position=x, effort=force), T_FORCE)
         self.k += 1
 
     def figures(self) -> dict:

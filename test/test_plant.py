@@ -1,0 +1,98 @@
+"""The plant seam (core/plant.py): one emulated plant, driven whole or as the two halves two nodes drive.
+
+ROS-free: the halves exchange x_{k+1} and f_{k+1} as float64 arrays that went through bytes (what the
+building and hydraulic_actuators nodes send each other), and must give the whole plant's numbers to the bit;
+the reference run's ServoLoop and the lab device go through the same object.
+"""
+import ast
+import copy
+from pathlib import Path
+
+import numpy as np
+
+from pdtm_ros.core.building import SpecimenDynamics
+from pdtm_ros.core.plant import EmulatedPlant, PlantActuators, PlantSpecimen
+from pdtm_ros.params import assembly
+from pdtm_ros.params.config import load_config
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
+
+
+def _parts(cfg):
+    h = 1.0 / cfg.shared["servo_rate_hz"]
+    return (SpecimenDynamics(assembly.make_building(cfg), h), assembly.make_actuators(cfg),
+            assembly.make_instruments(cfg))
+
+
+def _wire(a: np.ndarray) -> np.ndarray:
+    """What a message does to an array: float64 bytes and back."""
+    return np.frombuffer(np.asarray(a, dtype=np.float64).tobytes(), dtype=np.float64).copy()
+
+
+def _currents(k: int) -> np.ndarray:
+    return np.array([0.02, -0.015]) * np.sin(2 * np.pi * 3.0 * k / 1024.0) + np.array([0.004, 0.002])
+
+
+def test_halves_exchanging_messages_equal_the_whole_plant_to_the_bit():
+    cfg = load_config(CONFIG)
+    whole = EmulatedPlant.build(*_parts(cfg))
+    dyn, act, ins = _parts(cfg)
+    specimen, actuators = PlantSpecimen(dyn, ins), PlantActuators(act)
+    force = np.zeros(2)  # the building node's copy of the actuator forces
+    for k in range(3000):  # ~3 s of lab time: the Q-hyst stories yield
+        xw, fw = (a.copy() for a in whole.sample())
+        xs, fs = specimen.sample(force)
+        np.testing.assert_array_equal(xw, xs)
+        np.testing.assert_array_equal(fw, fs)
+        u = _currents(k)
+        whole.step(u)
+        x_next = _wire(specimen.predict())
+        force = _wire(actuators.actuate(_wire(u), x_next))
+        specimen.settle(force)
+    np.testing.assert_array_equal(whole.specimen.dynamics.x, specimen.dynamics.x)
+    np.testing.assert_array_equal(whole.specimen.dynamics.v, specimen.dynamics.v)
+    np.testing.assert_array_equal(whole.actuators.force, actuators.force)
+    assert whole.ticks == specimen.k == actuators.k == 3000
+    assert np.abs(whole.specimen.dynamics.x).max() > 1e-3  # the test moved the specimen
+
+
+def test_servo_loop_and_lab_device_drive_the_same_plant():
+    """ServoLoop.sample/plant_step and the lab device's DevicePlant are the plant's sample/step."""
+    from pdtm_ros.core.psd_test import ServoLoop
+    from pdtm_ros.hil.device import DevicePlant
+
+    cfg = load_config(CONFIG)
+    loop = ServoLoop(*_parts(cfg)[:2], None, _parts(cfg)[2])
+    device = DevicePlant(cfg)
+    plant = EmulatedPlant.build(*_parts(cfg))
+    n = 2
+    for k in range(500):
+        x, f = plant.sample()
+        xl, fl = loop.sample()
+        payload = device.sample()
+        np.testing.assert_array_equal(x, xl)
+        np.testing.assert_array_equal(f, payload[n:2 * n])
+        np.testing.assert_array_equal(x, payload[:n])
+        for p in (plant.step, loop.plant_step, device.step):
+            p(_currents(k))
+    assert device.ticks == 500
+    np.testing.assert_array_equal(device.plant.specimen.dynamics.v, plant.specimen.dynamics.v)
+
+
+def test_plant_is_ros_free():
+    tree = ast.parse((ROOT / "pdtm_ros" / "core" / "plant.py").read_text())
+    mods = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    mods |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    assert all(m == "numpy" or m == "__future__" or m.startswith("pdtm_ros.core.") for m in mods), mods
+
+
+def test_warm_up_copy_leaves_the_plant_alone():
+    """The device's warm-up runs the kernels on a deep copy (tick 0 must not pay for loading them)."""
+    from pdtm_ros.hil.device import DevicePlant
+
+    device = DevicePlant(load_config(CONFIG))
+    before = copy.deepcopy(device.plant.specimen.dynamics.x)
+    device.warm_up()
+    assert device.ticks == 0
+    np.testing.assert_array_equal(device.plant.specimen.dynamics.x, before)
