@@ -19,8 +19,7 @@ from pdtm_ros.params.config import LabConfig, load_config, parse_params
 from pdtm_ros.core import metrics as M
 from pdtm_ros.core.psd_test import RunHistory
 from pdtm_ros.io.history import history_from_bag
-
-T_PARAMETERS = "/pdtm/test_parameters"  # the PDTC's parameters (shared keys and its own section)
+from pdtm_ros.interfaces import T_COMMAND, T_CURRENT, T_DAQ, T_PARAMETERS  # T_PARAMETERS: the PDTC's parameters
 
 
 @dataclass
@@ -72,15 +71,15 @@ def _load_simulate(path: Path) -> Run:
 def _load_bag(bag: Path, name: str) -> Run:
     params = params_file = None
     commands, daq, currents = [], [], []
-    topics = [T_PARAMETERS, T_PARAMS_FILE, "/pdtc/command", "/daq/measurement", "/ac/valve_current"]
+    topics = [T_PARAMETERS, T_PARAMS_FILE, T_COMMAND, T_DAQ, T_CURRENT]
     for topic, _t, raw in read_messages(bag, topics):
         if topic == T_PARAMETERS:
             params = deserialize(raw, "std_msgs/msg/String").data
         elif topic == T_PARAMS_FILE:
             params_file = deserialize(raw, "std_msgs/msg/String").data
-        elif topic == "/pdtc/command":
+        elif topic == T_COMMAND:
             commands.append(deserialize(raw, "trajectory_msgs/msg/JointTrajectory"))
-        elif topic == "/daq/measurement":
+        elif topic == T_DAQ:
             daq.append(deserialize(raw, "sensor_msgs/msg/JointState"))
         else:
             currents.append(deserialize(raw, "sensor_msgs/msg/JointState"))

@@ -17,15 +17,13 @@ import numpy as np
 from pdtm_ros.io.bag import BagError, bag_metadata, custom_data, deserialize, find_bag, read_messages
 from pdtm_ros.params.config import LabConfig
 from pdtm_ros.core.faults import FaultPlan
+from pdtm_ros.interfaces import T_COMMAND, T_DIAGNOSTICS, T_INTERLOCK, T_STATUS, load_fault_plan
 
-T_INTERLOCK = "/pdtm/interlock"  # latched trips, when the controllers publish them
 ERROR = 2
 
 
 def load_plan(cfg: LabConfig, path: str, clock: str, ac: str) -> FaultPlan:
     """The fault plan, checked against this rig (its signal paths, floors, clock) before anything starts."""
-    from pdtm_ros.nodes.common import load_fault_plan
-
     return load_fault_plan(cfg.with_overrides(clock_mode=clock, ac_mode=ac), path, cfg.n_floors)
 
 
@@ -34,18 +32,18 @@ def events_from_bag(bag: Path) -> tuple[list[dict], list[dict]]:
     command."""
     meta = bag_metadata(bag)
     present = {t["topic_metadata"]["name"]: t["topic_metadata"]["type"] for t in meta["topics_with_message_count"]}
-    wanted = [t for t in ("/pdtc/command", "/pdtc/status", "/diagnostics", T_INTERLOCK) if t in present]
+    wanted = [t for t in (T_COMMAND, T_STATUS, T_DIAGNOSTICS, T_INTERLOCK) if t in present]
     t0 = None
     events, statuses, seen = [], [], set()
     for topic, t, raw in read_messages(bag, wanted):
-        if topic == "/pdtc/command":
+        if topic == T_COMMAND:
             t0 = t if t0 is None else t0
             continue
         msg = deserialize(raw, present[topic])
         when = (t - t0) * 1e-9 if t0 is not None else 0.0
         for st in msg.status:
             values = {kv.key: kv.value for kv in st.values}
-            if topic == "/pdtc/status":
+            if topic == T_STATUS:
                 if not statuses or statuses[-1]["status"] != st.message:
                     statuses.append({"t_s": when, "status": st.message, "step": int(values.get("step", 0)),
                                      "detail": values.get("detail", "")})

@@ -14,29 +14,14 @@ import numpy as np
 from pdtm_ros.io.bag import BagError, deserialize, read_messages, stamp_ns
 from pdtm_ros.core.steps import RunHistory
 
-STATE_FIELDS = ("step", "t", "ag", "t_daq", "d", "v", "a", "f_meas", "d_cmd", "x_meas")
-_SCALARS = ("step", "t", "ag", "t_daq")
-
-
-def state_layout(n: int) -> dict[str, slice]:
-    """Where each field of /pdtc/state sits in its data array (n floors)."""
-    out, i = {}, 0
-    for name in STATE_FIELDS:
-        size = 1 if name in _SCALARS else n
-        out[name] = slice(i, i + size)
-        i += size
-    return out
-
-
-def state_size(n: int) -> int:
-    return len(_SCALARS) + (len(STATE_FIELDS) - len(_SCALARS)) * n
+from pdtm_ros.interfaces import STATE_FIELDS, T_PSD_STATE, T_TRUE_STATE, state_layout, state_size  # noqa: F401
 
 
 def history_from_bag(bag: Path, n: int, servo_rate_hz: float) -> RunHistory:
     """RunHistory of a rig run from its bag (per-step arrays only)."""
     rows, true_raw = [], []
-    for topic, _t, raw in read_messages(bag, ["/pdtc/state", "/building/true_state"]):
-        if topic == "/pdtc/state":
+    for topic, _t, raw in read_messages(bag, [T_PSD_STATE, T_TRUE_STATE]):
+        if topic == T_PSD_STATE:
             rows.append(np.asarray(deserialize(raw, "std_msgs/msg/Float64MultiArray").data))
         else:
             true_raw.append(raw)

@@ -29,7 +29,7 @@ def replay(bag: Path, rate: float = 1.0, topics: list[str] | None = None, loop: 
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
 
-    from pdtm_ros.nodes.common import msg_class
+    from pdtm_ros.nodes.publishing import msg_class
 
     if rate <= 0:
         raise ValueError(f"--rate {rate}: must be > 0")

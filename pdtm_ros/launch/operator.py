@@ -86,7 +86,7 @@ class Operator:
         first message is in, so collect for ``settle`` s more; empty if no writer turns up in time."""
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from pdtm_ros.nodes.common import LATCHED_QOS
+        from pdtm_ros.nodes.qos import LATCHED_QOS
 
         got: list = []
         sub = self.node.create_subscription(DiagnosticArray, topic, got.append, LATCHED_QOS)
@@ -99,7 +99,7 @@ class Operator:
 
     def status(self) -> list[str]:
         """Lines: the PDTC's test status and the AC's interlock, as the rig has them now."""
-        from pdtm_ros.nodes.common import T_INTERLOCK, T_STATUS
+        from pdtm_ros.interfaces import T_INTERLOCK, T_STATUS
         from pdtm_ros.nodes.safety import InterlockState
 
         lines = []
@@ -123,7 +123,8 @@ class Operator:
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import String
 
-        from pdtm_ros.nodes.common import LATCHED_QOS, STEP_QOS, T_ESTOP, T_INTERLOCK, T_STATUS
+        from pdtm_ros.interfaces import T_ESTOP, T_INTERLOCK, T_STATUS
+        from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
         from pdtm_ros.nodes.safety import InterlockState
 
         locks: list = []  # the interlock's states in order (the latched history first)

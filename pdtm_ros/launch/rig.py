@@ -34,13 +34,13 @@ from pathlib import Path
 
 import numpy as np
 
+from pdtm_ros.interfaces import PLANT_TOPICS
 from pdtm_ros.params.config import ConfigError, LabConfig
 from pdtm_ros.io.files import write_text_atomic
 
 NODE_ORDER = ("recorder", "building", "hydraulic_actuators", "actuator_controller", "pdtc")
 # --plant bridge: the lab device (a plain process) and the hardware_bridge node replace the emulated plant
 BRIDGE_PLANT = {"building": "lab_device", "hydraulic_actuators": "hardware_bridge"}
-PLANT_TOPICS = ("/actuators/force", "/building/position")  # between the emulated plant's two nodes only
 CHECKPOINT_FILE = "pdtc_checkpoint.json"  # OUT/...: the PDTC's per-step checkpoint (realistic AC)
 LAUNCHER_FILE = "launcher.pid"  # OUT/...: the running launcher, for pdtm rig --resume
 LOST_FILE = "pdtc_lost"  # OUT/...: present while the launcher waits for a restarted PDTC
@@ -273,7 +273,8 @@ class _Watcher:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.experimental import EventsExecutor
 
-        from pdtm_ros.nodes.common import LATCHED_QOS, STEP_QOS, T_DIAGNOSTICS, T_INTERLOCK, T_STATUS
+        from pdtm_ros.interfaces import T_DIAGNOSTICS, T_INTERLOCK, T_STATUS
+        from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
 
         self.rclpy = rclpy
         rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
@@ -322,6 +323,105 @@ class _Watcher:
         self.rclpy.shutdown()
 
 
+@dataclass
+class Outcome:
+    """How a rig run ended: ``kind`` 'done' (the PDTC finished its last step), 'failed' or 'interrupted'."""
+
+    kind: str
+    reason: str | None = None
+
+
+class RigSupervisor:
+    """Watches a started rig (a :class:`RigRun` and the launcher's :class:`_Watcher`): each :meth:`poll` spins
+    the watcher for 0.1 s, tells the operator what happened and returns None while the test goes on, or
+    the :class:`Outcome` that ends it.  A dead PDTC that can resume (see the module doc) is not an end: the
+    supervisor waits ``pdtc_wait`` s for ``pdtm rig --resume`` (``resume_asked``, set by SIGUSR1)."""
+
+    def __init__(self, run: "RigRun", watcher, stop_signal: list, resume_asked: list, quiet: bool = False,
+                 timeout: float | None = None, pdtc_wait: float = 600.0, hold_timeout: float | None = None,
+                 t0: float | None = None):
+        from tqdm import tqdm
+
+        self.run, self.watcher = run, watcher
+        self.stop_signal, self.resume_asked = stop_signal, resume_asked
+        self.timeout, self.pdtc_wait, self.hold_timeout = timeout, pdtc_wait, hold_timeout
+        self.bar = tqdm(total=None, unit="step", desc=f"rig ({run.clock} clock, {run.ac} AC)", disable=quiet,
+                        mininterval=0.5)
+        self.t0 = time.monotonic() if t0 is None else t0  # (monotonic s) the timeout counts from here
+        self.last = 0
+        self.held_since: float | None = None  # monotonic s since the PDTC holds (paused)
+
+    def say(self, text: str) -> None:
+        self.bar.write(f"pdtm rig: {text}", file=sys.stderr)
+
+    def poll(self) -> Outcome | None:
+        self.watcher.spin(0.1)
+        self._progress()
+        for check in (self._interrupted, self._pdtc_done, self._dead_or_lost, self._held_too_long, self._timed_out):
+            outcome = check()
+            if outcome is not None:
+                return outcome
+        return None
+
+    def close(self) -> None:
+        self.bar.close()
+
+    def _progress(self) -> None:
+        w = self.watcher
+        for event in w.events:
+            self.say(f"{event} (operator commands: pdtm status|reset|resume {self.run.out})")
+        w.events.clear()
+        if w.steps and self.bar.total is None:
+            self.bar.total = w.steps
+        if w.step != self.last:
+            self.bar.update(w.step - self.last)
+            self.last = w.step
+            late = _late_ticks(w.reports)
+            if late is not None:
+                self.bar.set_postfix(late_ticks=late)
+
+    def _interrupted(self) -> Outcome | None:
+        return Outcome("interrupted", f"launcher received {self.stop_signal[0]}") if self.stop_signal else None
+
+    def _pdtc_done(self) -> Outcome | None:
+        # the PDTC exits by itself, with code 0, only when its last step is done
+        return Outcome("done") if self.run.procs["pdtc"].popen.poll() == 0 else None
+
+    def _dead_or_lost(self) -> Outcome | None:
+        run, step = self.run, self.watcher.step
+        dead = run.dead_node()
+        if dead is not None and dead.name == "pdtc" and run.resumable():
+            self.say(f"{run.lose_pdtc(step)} (within {self.pdtc_wait:.0f} s)")
+            dead = None
+        outcome = None
+        if run.pdtc_lost is not None:
+            if self.resume_asked:
+                self.say(f"restarting the PDTC from {run.out / CHECKPOINT_FILE}")
+                run.restart_pdtc()
+            elif time.monotonic() - run.pdtc_lost > self.pdtc_wait:
+                outcome = Outcome("failed", f"node 'pdtc' died at step {step} and was not resumed within "
+                                            f"{self.pdtc_wait:.0f} s (pdtm rig --resume {run.out})")
+        self.resume_asked.clear()
+        if outcome is None and dead is not None:
+            outcome = Outcome("failed", f"node '{dead.name}' died (exit code {dead.popen.returncode}) at step "
+                                        f"{step}; last lines of {dead.log_path}:\n{dead.tail()}")
+        return outcome
+
+    def _held_too_long(self) -> Outcome | None:
+        w = self.watcher
+        self.held_since = (self.held_since or time.monotonic()) if w.status == "paused" else None
+        if self.hold_timeout is not None and self.held_since is not None and \
+                time.monotonic() - self.held_since > self.hold_timeout:
+            return Outcome("failed", f"the PDTC held for {self.hold_timeout:.0f} s at step {w.step} and nobody let "
+                                     f"it go on ({w.detail})")
+        return None
+
+    def _timed_out(self) -> Outcome | None:
+        if self.timeout is not None and time.monotonic() - self.t0 > self.timeout:
+            return Outcome("failed", f"rig timed out after {self.timeout:.0f} s at step {self.watcher.step}")
+        return None
+
+
 def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             timeout: float | None = None, hosts: list[str] | None = None,
             host_shm: bool = False, plant: str = "ros", link: str | None = None,
@@ -334,8 +434,6 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     the emulated building and hydraulic_actuators nodes.  ``pdtc_wait``: s to wait for pdtm rig --resume
     after the PDTC died (see the module doc).  ``hold_timeout``: end the rig when the PDTC has held (paused,
     e.g. on a trip) this many s without going on — for runs with no operator (pdtm rehearse)."""
-    from tqdm import tqdm
-
     if plant == "bridge" and ac != "realistic":
         raise ConfigError("--plant bridge: needs --ac realistic (the lab device runs the servo-rate plant)")
     if plant != "bridge" and link is not None:
@@ -379,54 +477,16 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     try:
         watcher = _make_watcher(run)  # first, so that it has discovered the nodes before a short test ends
         run.start()
-        bar = tqdm(total=None, unit="step", desc=f"rig ({clock} clock, {ac} AC)", disable=quiet, mininterval=0.5)
-        last = 0
-        held_since = None  # monotonic s since the PDTC holds (paused)
-        while True:
-            watcher.spin(0.1)
-            for event in watcher.events:
-                bar.write(f"pdtm rig: {event} (operator commands: pdtm status|reset|resume {out})", file=sys.stderr)
-            watcher.events.clear()
-            if watcher.steps and bar.total is None:
-                bar.total = watcher.steps
-            if watcher.step != last:
-                bar.update(watcher.step - last)
-                last = watcher.step
-                late = _late_ticks(watcher.reports)
-                if late is not None:
-                    bar.set_postfix(late_ticks=late)
-            if stop_signal:
-                run.interrupted = f"launcher received {stop_signal[0]}"
-                break
-            if run.procs["pdtc"].popen.poll() == 0:
-                break  # the PDTC exits by itself, with code 0, only when its last step is done
-            dead = run.dead_node()
-            if dead is not None and dead.name == "pdtc" and run.resumable():
-                bar.write(f"pdtm rig: {run.lose_pdtc(watcher.step)} (within {pdtc_wait:.0f} s)", file=sys.stderr)
-                dead = None
-            if run.pdtc_lost is not None:
-                if resume_asked:
-                    bar.write(f"pdtm rig: restarting the PDTC from {out / CHECKPOINT_FILE}", file=sys.stderr)
-                    run.restart_pdtc()
-                elif time.monotonic() - run.pdtc_lost > pdtc_wait:
-                    run.failure = (f"node 'pdtc' died at step {watcher.step} and was not resumed within "
-                                   f"{pdtc_wait:.0f} s (pdtm rig --resume {out})")
-                    break
-            resume_asked.clear()
-            if dead is not None:
-                code = dead.popen.returncode
-                run.failure = (f"node '{dead.name}' died (exit code {code}) at step {watcher.step}; "
-                               f"last lines of {dead.log_path}:\n{dead.tail()}")
-                break
-            held_since = (held_since or time.monotonic()) if watcher.status == "paused" else None
-            if hold_timeout is not None and held_since is not None and time.monotonic() - held_since > hold_timeout:
-                run.failure = (f"the PDTC held for {hold_timeout:.0f} s at step {watcher.step} and nobody let it go "
-                               f"on ({watcher.detail})")
-                break
-            if timeout is not None and time.monotonic() - t0 > timeout:
-                run.failure = f"rig timed out after {timeout:.0f} s at step {watcher.step}"
-                break
-        bar.close()
+        sup = RigSupervisor(run, watcher, stop_signal, resume_asked, quiet=quiet, timeout=timeout,
+                            pdtc_wait=pdtc_wait, hold_timeout=hold_timeout, t0=t0)
+        outcome = None
+        while outcome is None:
+            outcome = sup.poll()
+        sup.close()
+        if outcome.kind == "interrupted":
+            run.interrupted = outcome.reason
+        elif outcome.kind == "failed":
+            run.failure = outcome.reason
     finally:
         test_wall = time.monotonic() - t0
         run.cpu = {n: c / test_wall for n, p in run.procs.items() if (c := p.cpu_seconds()) is not None}
@@ -488,7 +548,7 @@ def bridge_setup(cfg: LabConfig, link: str | None) -> socket.socket:
     exist without the emulated plant."""
     from pdtm_ros.core.faults import FaultPlan, FaultPlanError
     from pdtm_ros.hil.link import listener
-    from pdtm_ros.nodes.common import rig_topics
+    from pdtm_ros.interfaces import rig_topic_specs
     from pdtm_ros.nodes.hardware_bridge import refuse_daq_faults
 
     if cfg.shared["fault_plan"]:
@@ -504,7 +564,7 @@ def bridge_setup(cfg: LabConfig, link: str | None) -> socket.socket:
     sock = listener(hb["link"], "127.0.0.1", 0)
     hb.update(host="127.0.0.1", port=sock.getsockname()[1], floors=cfg.n_floors)
     rec = cfg.sections["recorder"]
-    rec["topics"] = [t for t in (rec["topics"] or list(rig_topics(cfg))) if t not in PLANT_TOPICS]
+    rec["topics"] = [t for t in (rec["topics"] or list(rig_topic_specs(cfg))) if t not in PLANT_TOPICS]
     return sock
 
 

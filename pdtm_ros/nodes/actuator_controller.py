@@ -34,8 +34,12 @@ from trajectory_msgs.msg import JointTrajectory
 from pdtm_ros.params import assembly
 from pdtm_ros.params.config import ConfigError
 from pdtm_ros.nodes.boundary import JointStateGate, TrajectoryGate, stamp_ns
-from pdtm_ros.nodes.common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, STEP_QOS, T_COMMAND,
-                     T_CURRENT, T_DAQ, T_ESTOP, T_INTERLOCK, T_STATUS, LabNode, RealTimeLoop, run_node)
+from pdtm_ros.interfaces import (STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, T_COMMAND, T_CURRENT, T_DAQ, T_ESTOP,
+                                 T_INTERLOCK, T_STATUS)
+from pdtm_ros.nodes.lab_node import LabNode
+from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
+from pdtm_ros.nodes.runner import run_node
+from pdtm_ros.nodes.timing import RealTimeLoop
 from pdtm_ros.nodes.wire import JointStateWire
 from pdtm_ros.nodes.safety import S_RESET, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer, trigger_service
 

@@ -23,9 +23,12 @@ from trajectory_msgs.msg import JointTrajectory
 from pdtm_ros.params import assembly
 from pdtm_ros.core.building import SpecimenDynamics
 from pdtm_ros.core.plant import PlantSpecimen
-from pdtm_ros.nodes.common import (LATCHED_QOS, STEP_QOS, T_CLOCK, T_COMMAND, T_DAQ, T_FORCE,
-                     T_POSITION, T_READY, T_TRUE_STATE, LabNode, RealTimeLoop, as_array, daq_readers,
-                     required_peers, run_node)
+from pdtm_ros.interfaces import (T_CLOCK, T_COMMAND, T_DAQ, T_FORCE, T_POSITION, T_READY, T_TRUE_STATE, daq_readers,
+                                 required_peers)
+from pdtm_ros.nodes.lab_node import LabNode, as_array
+from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
+from pdtm_ros.nodes.runner import run_node
+from pdtm_ros.nodes.timing import RealTimeLoop
 from pdtm_ros.nodes.wire import ClockWire, JointStateWire
 
 

@@ -35,8 +35,12 @@ from std_msgs.msg import String
 from pdtm_ros.params.config import ConfigError
 from pdtm_ros.hil.link import (CLOCKS, REPORT_FIELDS, FrameError, LinkError, MsgType, connect, encode, expect_values,
                     percentiles)
-from pdtm_ros.nodes.common import (LATCHED_QOS, T_CLOCK, T_CURRENT, T_DAQ, T_READY, T_TRUE_STATE, LabNode, PeerError,
-                     Stopped, daq_readers, floor_names, required_peers, run_node)
+from pdtm_ros.interfaces import (T_CLOCK, T_CURRENT, T_DAQ, T_READY, T_TRUE_STATE, daq_readers, floor_names,
+                                 required_peers)
+from pdtm_ros.nodes.lab_node import LabNode, Stopped
+from pdtm_ros.nodes.publishing import PeerError
+from pdtm_ros.nodes.qos import LATCHED_QOS
+from pdtm_ros.nodes.runner import run_node
 from pdtm_ros.nodes.wire import ClockWire, JointStateWire
 
 

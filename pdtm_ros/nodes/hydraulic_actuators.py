@@ -20,7 +20,9 @@ from sensor_msgs.msg import JointState
 
 from pdtm_ros.params import assembly
 from pdtm_ros.core.plant import PlantActuators
-from pdtm_ros.nodes.common import T_CURRENT, T_FORCE, T_POSITION, LabNode, run_node
+from pdtm_ros.interfaces import T_CURRENT, T_FORCE, T_POSITION
+from pdtm_ros.nodes.lab_node import LabNode
+from pdtm_ros.nodes.runner import run_node
 from pdtm_ros.nodes.wire import JointStateWire, Sample
 
 

@@ -59,11 +59,14 @@ from pdtm_ros.params import assembly
 
 from pdtm_ros.io import checkpoint
 from pdtm_ros.params.config import ConfigError
-from pdtm_ros.io.history import STATE_FIELDS, state_layout, state_size
 from pdtm_ros.nodes.boundary import JointStateGate, stamp_ns
-from pdtm_ros.nodes.common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_PAUSED, STATUS_RUNNING, STEP_QOS,
-                     T_COMMAND, T_DAQ, T_ESTOP, T_INTERLOCK, T_PARAMETERS, T_PSD_STATE, T_STATUS, LabNode,
-                     pdtc_reads_daq, run_node, stamp_seconds)
+from pdtm_ros.interfaces import (STATE_FIELDS, STATUS_ABORTED, STATUS_DONE, STATUS_PAUSED, STATUS_RUNNING, T_COMMAND,
+                                 T_DAQ, T_ESTOP, T_INTERLOCK, T_PARAMETERS, T_PSD_STATE, T_STATUS, pdtc_reads_daq,
+                                 state_layout, state_size)
+from pdtm_ros.nodes.lab_node import LabNode
+from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
+from pdtm_ros.nodes.runner import run_node
+from pdtm_ros.nodes.timing import stamp_seconds
 from pdtm_ros.nodes.wire import JointStateWire
 from pdtm_ros.nodes.safety import (S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer,
                      trigger_service)

@@ -34,9 +34,13 @@ from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import String
 
 from pdtm_ros.io.bag import T_PARAMS_FILE, BagWriter, TopicInfo, stamp_ns
-from pdtm_ros.nodes.common import (LATCHED_QOS, SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_PSD_STATE,
-                     T_STATUS, DurabilityPolicy, HistoryPolicy, LabNode, PeerError, PolledReader, QoSProfile,
-                     ReliabilityPolicy, Stopped, msg_class, rig_topics, run_node)
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from pdtm_ros.interfaces import SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_PSD_STATE, T_STATUS
+from pdtm_ros.nodes.lab_node import LabNode, Stopped
+from pdtm_ros.nodes.publishing import PeerError, PolledReader, msg_class
+from pdtm_ros.nodes.qos import LATCHED_QOS, rig_topics
+from pdtm_ros.nodes.runner import run_node
 
 
 RESENDABLE = (T_PSD_STATE, T_COMMAND)  # a restarted PDTC re-sends these (nodes/pdtc.py): kept once

@@ -28,9 +28,8 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from pdtm_ros.nodes.boundary import Rejects
-from pdtm_ros.nodes.common import STEP_QOS, T_HEARTBEAT
-
-S_RESET, S_PAUSE, S_RESUME = "/pdtm/reset", "/pdtm/pause", "/pdtm/resume"
+from pdtm_ros.interfaces import S_PAUSE, S_RESET, S_RESUME, T_HEARTBEAT  # noqa: F401 (S_*: this module's API)
+from pdtm_ros.nodes.qos import STEP_QOS
 INTERLOCK_NAME = "actuator_controller/interlock"
 _INT_KEYS = ("trips", "checked_ns", "checked_trips", "resume_ns", "command_ns")
 _VEC_KEYS = ("checked_x", "checked_f")

@@ -1,0 +1,154 @@
+"""The rig's interfaces, free of rclpy: topic and service names, QoS kinds, message layouts, state fields.
+
+What the launcher, the operator commands and the analysis need to know about the lab's ROS graph without
+loading rclpy (the README's topic map and docs/hardware.md; ``test/test_contract.py`` checks them against
+the nodes).  The rclpy side — :class:`rclpy.qos.QoSProfile` objects from the :class:`QosSpec` here — is
+:mod:`pdtm_ros.nodes.qos`.
+
+Time: a servo tick k has the time stamp ``k / servo_rate_hz`` s (sim clock) or the wall-clock time of its
+DAQ sample (real clock).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+# Topic names (the README's topic map)
+T_CLOCK = "/clock"
+T_COMMAND = "/pdtc/command"
+T_PSD_STATE = "/pdtc/state"
+T_STATUS = "/pdtc/status"
+T_PARAMETERS = "/pdtm/test_parameters"
+T_DAQ = "/daq/measurement"
+T_CURRENT = "/ac/valve_current"
+T_FORCE = "/actuators/force"
+T_POSITION = "/building/position"
+T_TRUE_STATE = "/building/true_state"
+T_DIAGNOSTICS = "/diagnostics"
+T_READY = "/pdtm/ready"
+T_INTERLOCK = "/pdtm/interlock"
+T_ESTOP = "/pdtm/estop"
+T_HEARTBEAT = "/pdtm/heartbeat"
+# Services (std_srvs/Trigger): the AC's reset, the PDTC's pause and resume
+S_RESET, S_PAUSE, S_RESUME = "/pdtm/reset", "/pdtm/pause", "/pdtm/resume"
+
+HEARTBEAT_PERIOD = 0.1  # s between a node's heartbeats (nodes/safety.py watches them)
+# one message per servo tick, each stamped with its tick's time (header.stamp, or /clock's own time)
+SERVO_TOPICS = (T_DAQ, T_TRUE_STATE, T_CURRENT, T_FORCE, T_POSITION, T_CLOCK)
+# between the emulated plant's two nodes only (a lab device replaces both: --plant bridge)
+PLANT_TOPICS = (T_FORCE, T_POSITION)
+# The lab's signal paths, where a rehearsal can add latency, jitter or losses: PDTC -> AC, DAQ -> AC/PDTC,
+# AC -> servo valves.  (Position and force between the emulated building and actuators are physics.)
+FAULTABLE_TOPICS = (T_COMMAND, T_DAQ, T_CURRENT)
+
+# /pdtc/status messages
+STATUS_RUNNING, STATUS_DONE, STATUS_ABORTED, STATUS_PAUSED = "running", "done", "aborted", "paused"
+
+# /pdtc/state (std_msgs/Float64MultiArray), per PsD step:
+# [step, t, ag, t_daq, d(n), v(n), a(n), f_meas(n), d_cmd(n), x_meas(n)]
+STATE_FIELDS = ("step", "t", "ag", "t_daq", "d", "v", "a", "f_meas", "d_cmd", "x_meas")
+_STATE_SCALARS = ("step", "t", "ag", "t_daq")
+
+
+def state_layout(n: int) -> dict[str, slice]:
+    """Where each field of /pdtc/state sits in its data array (n floors)."""
+    out, i = {}, 0
+    for name in STATE_FIELDS:
+        size = 1 if name in _STATE_SCALARS else n
+        out[name] = slice(i, i + size)
+        i += size
+    return out
+
+
+def state_size(n: int) -> int:
+    return len(_STATE_SCALARS) + (len(STATE_FIELDS) - len(_STATE_SCALARS)) * n
+
+
+def floor_names(n: int) -> list[str]:
+    """Joint names of the servo messages: one joint per floor."""
+    return [f"floor_{i + 1}" for i in range(n)]
+
+
+@dataclass(frozen=True)
+class QosSpec:
+    """A QoS kind of the topic map (docs/hardware.md's QoS table): history, depth, reliability, durability."""
+
+    name: str
+    history: str  # "keep_last" | "keep_all"
+    depth: int  # KEEP_LAST only
+    reliability: str = "reliable"
+    durability: str = "volatile"
+
+
+# Servo-rate streams. Sim clock: reliable KEEP_ALL, so a reader that falls behind (the recorder on a busy
+# machine) holds the lockstep back instead of losing samples. Real clock: reliable KEEP_LAST 5000 (about 5 s
+# at 1 kHz): a stalled reader can never stall the servo loop, and the nice-10 recorder rides out stalls of a
+# busy machine (1000, one second, lost samples at load average 12).
+SERVO_SIM = QosSpec("servo (sim clock)", "keep_all", 0)
+SERVO_REAL = QosSpec("servo (real clock)", "keep_last", 5000)
+STEP = QosSpec("step", "keep_last", 1000)
+# Latched (transient local) streams: the per-step command and status, the test parameters, readiness.
+# Depth 1000, not 1: a writer of depth 1 replaces a sample that a reader has not yet acknowledged (the
+# recorder lost commands that way), and a reader of depth 1 keeps only the last of several writers'.
+LATCHED = QosSpec("latched", "keep_last", 1000, durability="transient_local")
+
+
+def servo_spec(sim: bool) -> QosSpec:
+    return SERVO_SIM if sim else SERVO_REAL
+
+
+def rig_topic_specs(cfg) -> dict[str, tuple[str, QosSpec]]:
+    """Every topic a rig in this configuration (a :class:`pdtm_ros.params.config.LabConfig`) carries:
+    name -> (ROS type, QoS kind offered); the servo-rate ones (SERVO_TOPICS) carry the servo QoS."""
+    js = "sensor_msgs/msg/JointState"
+    servo = servo_spec(cfg.shared["clock_mode"] == "sim")
+    topics = {
+        T_COMMAND: ("trajectory_msgs/msg/JointTrajectory", LATCHED),
+        T_PSD_STATE: ("std_msgs/msg/Float64MultiArray", STEP),
+        T_STATUS: ("diagnostic_msgs/msg/DiagnosticArray", LATCHED),
+        T_PARAMETERS: ("std_msgs/msg/String", LATCHED),
+        T_DIAGNOSTICS: ("diagnostic_msgs/msg/DiagnosticArray", STEP),
+        T_DAQ: (js, servo),
+        T_TRUE_STATE: (js, servo),
+        T_HEARTBEAT: ("std_msgs/msg/String", STEP),
+        T_ESTOP: ("std_msgs/msg/String", STEP),  # published only when someone presses it
+    }
+    if cfg.shared["ac_mode"] == "realistic":
+        topics.update({T_CURRENT: (js, servo), T_FORCE: (js, servo), T_POSITION: (js, servo),
+                       T_INTERLOCK: ("diagnostic_msgs/msg/DiagnosticArray", LATCHED)})
+    if cfg.shared["clock_mode"] == "sim":
+        topics[T_CLOCK] = ("rosgraph_msgs/msg/Clock", servo)
+    return topics
+
+
+def load_fault_plan(cfg, path: str, n_floors: int):
+    """The fault plan at ``path``, checked against this rig (its signal paths, ``n_floors``, clock mode);
+    a bad plan is a :class:`pdtm_ros.params.config.ConfigError`."""
+    from pdtm_ros.core.faults import FaultPlan, FaultPlanError
+    from pdtm_ros.params.config import ConfigError
+
+    wires = [t for t in FAULTABLE_TOPICS if t in rig_topic_specs(cfg)]
+    try:
+        return FaultPlan.load(path, n_floors, topics=wires, real_clock=cfg.shared["clock_mode"] == "real")
+    except FaultPlanError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+def pdtc_reads_daq(cfg) -> bool:
+    """Whether the PDTC reads /daq/measurement: not in a sim-clock rig with the realistic AC, where it
+    integrates each step's end sample as the AC verified it (nodes/pdtc.py)."""
+    return not (cfg.shared["clock_mode"] == "sim" and cfg.shared["ac_mode"] == "realistic")
+
+
+def daq_readers(cfg) -> int:
+    """Readers of /daq/measurement in this rig: the AC (realistic), the PDTC (see pdtc_reads_daq), the recorder."""
+    return (cfg.shared["ac_mode"] == "realistic") + pdtc_reads_daq(cfg) + bool(cfg.shared["record"])
+
+
+def required_peers(cfg) -> set[str]:
+    """Nodes the clock master waits for before tick 0 (each announces itself on /pdtm/ready)."""
+    peers = {"pdtc"}
+    if cfg.shared["ac_mode"] == "realistic":
+        peers |= {"actuator_controller", "hydraulic_actuators"}
+    if cfg.shared["record"]:
+        peers.add("recorder")
+    return peers
