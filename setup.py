@@ -4,7 +4,8 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = "pdtm_ros"
-NODES = ["pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder", "hardware_bridge"]
+NODES = ["pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder", "hardware_bridge",
+         "lab_container"]
 
 setup(
     name=PACKAGE,

@@ -1,20 +1,23 @@
-"""Benchmark of the distributed rig: prints figures and ratios (not a test).
+"""Benchmark of the distributed rig: prints figures and ratios against baselines measured in the same run
+(not a test).
 
-    .venv/bin/python bench/bench_rig.py [--duration S] [--real-duration S]
+    .venv/bin/python bench/bench_rig.py [--duration S] [--real-duration S] [--more]
 
-1. the machine's own timing noise: a bare 1024 Hz deadline loop in one process (late-tick fraction);
-2. sim clock, realistic AC: servo ticks per second through the whole rig, rig wall time / reference
-   wall time for the same test, CPU share of each node;
-3. real clock at 1024 Hz and 2048 Hz: late ticks of the AC and of the plant, the AC's closure latency
-   (DAQ sample -> current out) p50/p99 and loop period, CPU share of each node; with the emulated plant
-   nodes (building + hydraulic_actuators, a DDS round trip between them every tick) and with
-   ``--plant bridge`` (the plant in one ROS-free lab device process behind the hardware link, as a real
-   lab's would be).
+1. the machine's own timing noise: bare deadline loops at 1024 and 2048 Hz in one process (late-tick
+   fraction, lag p99), and the load average (the machine is shared);
+2. sim clock, realistic AC: servo ticks per second in the test phase with the plant composed (the default,
+   target >= 4096) against ``--compose none`` (and ``all``), rig/reference wall time, CPU share per process;
+3. real clock, composed plant, recorder on, at 1024 and 2048 Hz: late ticks of the AC and of the plant
+   against the bare loop's at the same rate (target: within 0.5 percentage points), the AC's closure
+   latency (DAQ sample -> current out) p50/p99 against one servo period (target p99 < 1 period), the
+   plant's lab time / wall time (target >= 0.999) and lag; ``--more`` adds ``--compose none`` and
+   ``--plant bridge`` at both rates.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -59,8 +62,13 @@ def config_at(rate: float, tmp: Path) -> Path:
     return path
 
 
-def rig(cfg: Path, out: Path, clock: str, duration: float, plant: str = "ros") -> dict:
-    proc = pdtm("rig", cfg, "--clock", clock, "--duration", duration, "--out", out, "--quiet", "--plant", plant)
+def load() -> str:
+    return "load average " + " ".join(f"{x:.1f}" for x in os.getloadavg())
+
+
+def rig(cfg: Path, out: Path, clock: str, duration: float, plant: str = "ros", compose: str = "plant") -> dict:
+    proc = pdtm("rig", cfg, "--clock", clock, "--duration", duration, "--out", out, "--quiet", "--plant", plant,
+                "--compose", compose)
     if proc.returncode:
         raise SystemExit(f"rig failed:\n{proc.stdout}\n{proc.stderr}")
     return json.loads((out / "result.json").read_text())
@@ -80,45 +88,63 @@ def cpu_line(result: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=3.0, help="s of El Centro for the sim rig (default 3)")
+    ap.add_argument("--duration", type=float, default=3.0, help="s of El Centro for the sim rigs (default 3)")
     ap.add_argument("--real-duration", type=float, default=2.0, help="s of El Centro for the real-clock rigs")
+    ap.add_argument("--more", action="store_true", help="real clock also with --compose none and --plant bridge")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="pdtm-bench-"))
-    print(f"pdtm_ros rig benchmark ({time.strftime('%Y-%m-%d %H:%M')}), outputs in {tmp}")
+    print(f"pdtm_ros rig benchmark ({time.strftime('%Y-%m-%d %H:%M')}), outputs in {tmp}; {load()}")
 
-    base = bare_loop()
-    print(f"\n1. machine noise: bare 1024 Hz deadline loop, 10 s: late {100 * base['late_fraction']:.2f} %, "
-          f"lag p99 {base['p99_ms']:.2f} ms, max {base['max_ms']:.1f} ms")
+    base = {rate: bare_loop(5.0, rate) for rate in (1024.0, 2048.0)}
+    print("\n1. machine noise: bare deadline loop, 5 s each")
+    for rate, b in base.items():
+        print(f"   {rate:5.0f} Hz: late {100 * b['late_fraction']:.2f} %, lag p99 {b['p99_ms']:.2f} ms, "
+              f"max {b['max_ms']:.1f} ms")
+    print(f"   {load()}")
 
     ref = tmp / "reference"
     proc = pdtm("simulate", CONFIG, "--duration", args.duration, "--out", ref, "--quiet")
     if proc.returncode:
         raise SystemExit(proc.stderr)
     ref_result = json.loads((ref / "result.json").read_text())
-    sim = rig(CONFIG, tmp / "sim", "sim", args.duration)
-    test_wall = float(sim["node_reports"]["pdtc"]["wall time s"])
-    ticks = sim["servo_ticks"]
-    print(f"\n2. sim clock, realistic AC, {args.duration:g} s of El Centro ({sim['steps']} steps, {ticks} ticks)")
-    print(f"   servo ticks/s through the rig: {ticks / test_wall:.0f} (test phase {test_wall:.1f} s; "
-          f"{ticks / sim['wall_time_s']:.0f} including start-up and shut-down, {sim['wall_time_s']:.1f} s)")
-    print(f"   target 2048 ticks/s: {'met' if ticks / test_wall >= 2048 else 'NOT met'}")
-    print(f"   reference run of the same test: {ref_result['wall_time_s']:.2f} s -> rig/reference wall time "
-          f"{test_wall / ref_result['wall_time_s']:.0f}x (test phase), "
-          f"{sim['wall_time_s'] / ref_result['wall_time_s']:.0f}x (whole run)")
-    print(f"   dropped messages: {sim['dropped_messages']}; CPU share: {cpu_line(sim)}")
+    print(f"\n2. sim clock, realistic AC, recorder on, {args.duration:g} s of El Centro; reference run "
+          f"{ref_result['wall_time_s']:.2f} s")
+    rate_of = {}
+    for compose in ("plant", "none", "all"):
+        sim = rig(CONFIG, tmp / f"sim-{compose}", "sim", args.duration, compose=compose)
+        test_wall = float(sim["node_reports"]["pdtc"]["wall time s"])
+        ticks = sim["servo_ticks"]
+        rate_of[compose] = ticks / test_wall
+        print(f"   --compose {compose:5s}: {ticks / test_wall:5.0f} servo ticks/s in the test phase ({test_wall:.1f} s; "
+              f"{ticks / sim['wall_time_s']:.0f} with start-up and shut-down), rig/reference "
+              f"{test_wall / ref_result['wall_time_s']:.0f}x, drops {sim['dropped_messages']}, {load()}")
+        print(f"      CPU share: {cpu_line(sim)}")
+    print(f"   composed plant / one process per node: {rate_of['plant'] / rate_of['none']:.2f}x; "
+          f"target 4096 ticks/s with the plant composed: {'met' if rate_of['plant'] >= 4096 else 'NOT met'}")
 
-    print(f"\n3. real clock, realistic AC, {args.real_duration:g} s of El Centro")
-    print("   plant   rate    AC late   plant late  closure p50  closure p99  AC period mean/p99   CPU share")
-    for plant, rate in (("ros", 1024.0), ("ros", 2048.0), ("bridge", 1024.0), ("bridge", 2048.0)):
-        res = rig(config_at(rate, tmp), tmp / f"real-{plant}-{int(rate)}", "real", args.real_duration, plant)
+    print(f"\n3. real clock, realistic AC, recorder on, {args.real_duration:g} s of El Centro")
+    print("   plant/compose   rate   AC late  plant late  (bare)  closure p50/p99 (period)   lab/wall  lag      load")
+    runs = [("ros", "plant", 1024.0), ("ros", "plant", 2048.0)]
+    if args.more:
+        runs += [("ros", "none", 1024.0), ("ros", "none", 2048.0), ("bridge", "plant", 1024.0), ("bridge", "plant", 2048.0)]
+    for plant, compose, rate in runs:
+        res = rig(config_at(rate, tmp), tmp / f"real-{plant}-{compose}-{int(rate)}", "real", args.real_duration,
+                  plant, compose)
         ac = res["node_reports"]["actuator_controller"]
         plant_late = plant_late_fraction(res, plant)
-        print(f"   {plant:6s} {rate:5.0f}  {100 * float(ac['late fraction']):6.2f} %   {100 * plant_late:6.2f} %"
-              f"   {1e3 * float(ac['closure latency p50 s']):7.3f} ms  {1e3 * float(ac['closure latency p99 s']):7.2f} ms"
-              f"   {1e3 * float(ac['loop period mean s']):.3f}/{1e3 * float(ac['loop period p99 s']):.2f} ms"
-              f"   {cpu_line(res)}")
-    print(f"   (one servo period: 0.977 ms at 1024 Hz, 0.488 ms at 2048 Hz; machine noise above: "
-          f"{100 * base['late_fraction']:.2f} % late for a bare loop)")
+        bare = base[rate]["late_fraction"]
+        b = res["node_reports"].get("building", {})
+        ratio = f"{float(b['lab/wall ratio']):.4f}" if "lab/wall ratio" in b else "  -   "
+        lag = f"{1e3 * float(b['lab time lag s']):.1f} ms" if "lab time lag s" in b else "-"
+        print(f"   {plant + '/' + compose:14s} {rate:5.0f}  {100 * float(ac['late fraction']):6.2f} %  "
+              f"{100 * plant_late:6.2f} %  ({100 * bare:.2f} %)  {1e3 * float(ac['closure latency p50 s']):.2f}/"
+              f"{1e3 * float(ac['closure latency p99 s']):.2f} ms ({1e3 / rate:.3f})   {ratio}  {lag}  {load()}")
+        print(f"      AC period mean/p99 {1e3 * float(ac['loop period mean s']):.3f}/"
+              f"{1e3 * float(ac['loop period p99 s']):.2f} ms; CPU share: {cpu_line(res)}")
+        late_ok = float(ac["late fraction"]) - bare <= 0.005 and plant_late - bare <= 0.005
+        closure_ok = float(ac["closure latency p99 s"]) < 1.0 / rate
+        print(f"      targets: late within 0.5 pp of the bare loop {'met' if late_ok else 'NOT met'}; "
+              f"closure p99 < one period {'met' if closure_ok else 'NOT met'}")
 
 
 if __name__ == "__main__":

@@ -142,7 +142,7 @@ def cmd_rig(args) -> int:
     out = _out_dir(args, "rig")
     code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout,
                            hosts=args.host, host_shm=args.host_shm, plant=args.plant, link=args.link,
-                           pdtc_wait=args.pdtc_wait)
+                           pdtc_wait=args.pdtc_wait, compose=args.compose)
     if code:
         print(f"pdtm rig: ABORTED: {result['reason']}", file=sys.stderr)
         print(f"pdtm rig: bag (aborted) in {out / 'bag'}; logs in {out / 'logs'}", file=sys.stderr)
@@ -466,6 +466,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="ros: the emulated building and hydraulic_actuators nodes; bridge: a lab device process "
                          "behind the hardware link (docs/hardware.md)")
     sp.add_argument("--link", choices=["tcp", "udp"], help="--plant bridge: the link (default hardware_bridge.link)")
+    sp.add_argument("--compose", choices=["plant", "none", "all"], default="plant",
+                    help="which lab nodes share an OS process (a lab_container, one executor): plant (default) "
+                         "building + hydraulic_actuators; none: one process per node; all: every node but the "
+                         "recorder (see the README's compose modes)")
     sp.add_argument("--resume", metavar="RUN",
                     help="the PDTC of the running rig with output RUN died: start it again from its checkpoint "
                          "(same test, same bag) and follow the test to its end")

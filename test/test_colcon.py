@@ -28,7 +28,8 @@ from conftest import ROOT
 pytestmark = pytest.mark.filterwarnings("ignore:module 'sre_:DeprecationWarning")
 
 PACKAGE = "pdtm_ros"
-NODES = ["pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder", "hardware_bridge"]
+NODES = ["pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder", "hardware_bridge",
+         "lab_container"]
 EXECUTABLES = NODES + ["pdtm", "lab_device"]
 CONFIG_NAME = "two_story_qhyst.yaml"
 BUILD_INPUTS = ["package.xml", "setup.py", "setup.cfg", "resource", PACKAGE, "config"]
@@ -234,3 +235,43 @@ def test_actuator_controller_refuses_condition_5(prefix, node_env, tmp_path):
         assert "floor 1" in log, log
     finally:
         _kill(proc)
+
+
+def test_lab_container_hosts_the_plant_from_the_install(prefix, node_env, tmp_path):
+    """`ros2 run pdtm_ros lab_container --nodes building,hydraulic_actuators --ros-args --params-file ...`:
+    one process, two nodes, each with its own name and parameters; SIGINT stops both, exit code 0."""
+    params = prefix / "share" / PACKAGE / "config" / CONFIG_NAME
+    doc = yaml.safe_load(params.read_text())
+    exe = prefix / "lib" / PACKAGE / "lab_container"
+    out = tmp_path / "lab_container.log"
+    t0 = time.monotonic()
+    with open(out, "wb") as fh:
+        proc = subprocess.Popen([sys.executable, str(exe), "--nodes", "building,hydraulic_actuators", "--ros-args",
+                                 "--params-file", str(params)], stdout=fh, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, env=node_env, cwd=tmp_path, start_new_session=True)
+    try:
+        domain = int(node_env["ROS_DOMAIN_ID"])
+        alive = lambda: proc.poll() is None  # noqa: E731
+        # (its nodes are built one after the other before the executor spins: twice a node's start-up)
+        got_b = _get_parameters(domain, "building", ["mass", "story_stiffness"], t0 + 2 * STARTUP_DEADLINE_S, alive)
+        got_h = _get_parameters(domain, "hydraulic_actuators", ["kh", "kq"], t0 + 2 * STARTUP_DEADLINE_S, alive)
+        log = out.read_text(errors="replace")
+        assert proc.poll() is None, f"lab_container exited with {proc.returncode}:\n{log}"
+        b, h = doc["building"]["ros__parameters"], doc["hydraulic_actuators"]["ros__parameters"]
+        assert got_b is not None and [list(v) for v in got_b] == [b["mass"], b["story_stiffness"]], (got_b, log)
+        assert got_h is not None and [list(v) for v in got_h] == [h["kh"], h["kq"]], (got_h, log)
+        assert not _bad_output(log), log
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=SIGINT_EXIT_S)
+        log = out.read_text(errors="replace")
+        assert code == 0, f"exit code {code} after SIGINT:\n{log}"
+        assert "[building]" in log and "[hydraulic_actuators]" in log, log
+        assert not _bad_output(log), log
+    finally:
+        _kill(proc)
+
+
+def test_lab_container_refuses_an_unknown_node(prefix, node_env):
+    proc = subprocess.run([sys.executable, str(prefix / "lib" / PACKAGE / "lab_container"), "--nodes", "building,oven",
+                           "--ros-args"], env=node_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "lab_container: error: --nodes" in proc.stderr and "oven" in proc.stderr, proc.stderr

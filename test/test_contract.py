@@ -218,11 +218,12 @@ def test_controllers_run_on_the_contract_alone(tmp_path, ros_env):
 
 # --------------------------------------------------------------------------- topics, via the graph API
 
-def _graph(ros_env, columns: dict[str, str], clock: str, timeout=60.0):
+def _graph(ros_env, columns: dict[str, str | None], clock: str, timeout=60.0, full_qos=False):
     """{node: (publishers, subscribers, services, clients, {(topic, 'pub'|'sub'): (reliability, durability)})},
     publishers, subscribers and services as {name: (type, ...)}, clients as a set of names,
     once each node has the endpoints its column of the doc's table requires (a node creates them over its
-    start-up, which takes seconds) and they stay the same for a second."""
+    start-up, which takes seconds) and they stay the same for a second.  A column None: no required endpoints
+    (nodes outside the doc's table); ``full_qos``: each endpoint's QoS also with its history and depth."""
     names = list(columns)
     import rclpy
 
@@ -247,19 +248,25 @@ def _graph(ros_env, columns: dict[str, str], clock: str, timeout=60.0):
                 for t in pubs:
                     for info in probe.get_publishers_info_by_topic(t):
                         if info.node_name == n:
-                            qos[(t, "pub")] = (info.qos_profile.reliability, info.qos_profile.durability)
+                            qos[(t, "pub")] = _qos_of(info.qos_profile, full_qos)
                 for t in subs:
                     for info in probe.get_subscriptions_info_by_topic(t):
                         if info.node_name == n:
-                            qos[(t, "sub")] = (info.qos_profile.reliability, info.qos_profile.durability)
+                            qos[(t, "sub")] = _qos_of(info.qos_profile, full_qos)
                 snap[n] = (pubs, subs, srvs, clients, qos)
-            if snap == last and all(len(s[4]) == len(s[0]) + len(s[1]) and _has_required(s, columns[n], clock)
+            if snap == last and all(len(s[4]) == len(s[0]) + len(s[1]) and
+                                    (columns[n] is None or _has_required(s, columns[n], clock))
                                     for n, s in snap.items()):
                 return snap
             last = snap
         raise AssertionError(f"the graph of {names} did not settle within {timeout:.0f} s: {last}")
     finally:
         ctx.try_shutdown()
+
+
+def _qos_of(profile, full: bool) -> tuple:
+    base = (profile.reliability, profile.durability)
+    return base + (profile.history, profile.depth) if full else base
 
 
 def _required(column: str, kind: str, clock: str) -> set[str]:
@@ -389,3 +396,54 @@ def test_parameter_table_is_the_schema():
     doc = {(r["section"], r["key"]) for r in doc_table("contract:parameters")}
     code = {(sec, key) for sec in (SHARED, *CONTROLLERS) for key in SCHEMA[sec]}
     assert doc == code, f"only in the doc: {sorted(doc - code)}; only in the schema: {sorted(code - doc)}"
+
+
+# --------------------------------------------------------------------------- the graph in every compose mode
+
+RIG_NODES = ("recorder", "building", "hydraulic_actuators", "actuator_controller", "pdtc")
+
+
+def _settled_graph(env, clock: str, cfg, expected=None, timeout=120.0):
+    """The rig nodes' graph once it is complete: the recorder reads every rig topic (a node's endpoints
+    appear over seconds on a busy machine, so a graph stable for a second may still be partial), and, given
+    ``expected``, until it equals it (or ``timeout`` s: the last one, for the assertion to show)."""
+    from pdtm_ros.nodes.qos import rig_topics
+
+    deadline = time.monotonic() + timeout
+    while True:
+        graph = _graph(env, {n: None for n in RIG_NODES}, clock, full_qos=True, timeout=timeout)
+        complete = set(rig_topics(cfg)) <= set(graph["recorder"][1])
+        if complete and (expected is None or graph == expected) or time.monotonic() > deadline:
+            return graph
+        time.sleep(1.0)
+
+
+@pytest.mark.parametrize("clock", ["sim", "real"])
+def test_rig_graph_is_the_same_in_every_compose_mode(tmp_path, clock):
+    """`pdtm rig --compose plant|none|all` puts nodes into fewer processes; what the graph shows of each node
+    (name, topics with types, each endpoint's reliability, durability, history and depth, services, clients)
+    must not change."""
+    from conftest import _domain_env
+    from pdtm_ros.launch.rig import COMPOSE_MODES, RigRun, release_domain
+    from pdtm_ros.params.config import load_config
+
+    graphs = {}
+    for mode in COMPOSE_MODES:
+        env, domain = _domain_env()
+        cfg = load_config(CONFIG).with_overrides(clock_mode=clock, ac_mode="realistic", record=True)
+        cfg.sections["pdtc"]["motion.duration"] = 10.0  # the test must outlast the look at the graph
+        out = tmp_path / mode
+        cfg.sections["recorder"]["output"] = str(out / "bag")
+        run = RigRun(cfg, out, "realistic", clock, env, compose=mode)
+        try:
+            run.start()
+            assert len(run.procs) == {"none": 5, "plant": 4, "all": 2}[mode], run.procs
+            graphs[mode] = _settled_graph(env, clock, cfg, graphs.get("plant"))
+            for p in run.procs.values():
+                assert p.alive(), f"{p.describe()} exited ({p.popen.returncode}):\n{p.tail()}"
+        finally:
+            run.stop_all()
+            release_domain(domain)
+    for mode in COMPOSE_MODES[1:]:
+        for n in RIG_NODES:
+            assert graphs[mode][n] == graphs["plant"][n], f"{n}: --compose {mode} differs from --compose plant"

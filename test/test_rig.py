@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, SHORT, batch_scenario, pdtm, project_processes, start_rig, wait_for_tick0
+from conftest import CONFIG, SHORT, batch_run, batch_scenario, pdtm, project_processes, start_rig, wait_for_tick0
 from pdtm_ros.io.bag import bag_metadata, custom_data
 from pdtm_ros.io.history import history_from_bag
 
@@ -28,10 +28,24 @@ def _rig(tmp_path, env, ac, clock="sim", duration=SHORT, name=None, timeout=240)
     return proc, out
 
 
-@pytest.mark.batch_runs("rig-ideal", "rig-realistic")
+COMPOSE_MODES = ("plant", "none", "all")  # plant (the default) is conftest's rig-ideal / rig-realistic
+for _ac in ("ideal", "realistic"):
+    for _mode in COMPOSE_MODES[1:]:
+        batch_run(f"rig-{_ac}-{_mode}")(lambda d, ac=_ac, mode=_mode: (
+            "rig", CONFIG, "--duration", SHORT, "--ac", ac, "--clock", "sim", "--compose", mode,
+            "--out", d / "out", "--quiet", "--timeout", 210))
+
+
+def _rig_run_name(ac: str, mode: str) -> str:
+    return f"rig-{ac}" if mode == "plant" else f"rig-{ac}-{mode}"
+
+
+@pytest.mark.batch_runs(*(_rig_run_name(ac, m) for ac in ("ideal", "realistic") for m in COMPOSE_MODES))
+@pytest.mark.parametrize("mode", COMPOSE_MODES)
 @pytest.mark.parametrize("ac", ["ideal", "realistic"])
-def test_sim_rig_equals_reference(batch_runs, reference, ac):
-    proc, out = batch_runs[f"rig-{ac}"]
+def test_sim_rig_equals_reference(batch_runs, reference, ac, mode):
+    """Every compose mode (which nodes share a process) gives the reference run's numbers."""
+    proc, out = batch_runs[_rig_run_name(ac, mode)]
     assert proc.returncode == 0, proc.stdout + proc.stderr
     ref, ref_result, _ = reference(SHORT, ac)
     result = json.loads((out / "result.json").read_text())
@@ -83,6 +97,26 @@ def test_real_clock_rig_completes_at_servo_rate(tmp_path, ros_env):
     assert np.isfinite(result["peak_displacement"]).all()
 
 
+def test_real_clock_rig_at_2048_hz_completes(tmp_path, ros_env):
+    """The lab's higher servo rate, the plant composed (the default): a short motion completes; timing only
+    within a loose band (this machine is shared and noisy; bench/bench_rig.py measures it)."""
+    doc = yaml.safe_load(CONFIG.read_text())
+    doc["/**"]["ros__parameters"]["servo_rate_hz"] = 2048.0
+    cfg = tmp_path / "config-2048.yaml"
+    cfg.write_text(yaml.safe_dump(doc))
+    out = tmp_path / "rig-2048"
+    proc = pdtm("rig", cfg, "--duration", "0.2", "--ac", "realistic", "--clock", "real", "--out", out, "--quiet",
+                "--timeout", 210, env=ros_env, timeout=240)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    result = json.loads((out / "result.json").read_text())
+    assert result["status"] == "completed" and result["servo_rate_hz"] == 2048.0
+    assert result["processes"]["plant"] == ["building", "hydraulic_actuators"]
+    ac = result["node_reports"]["actuator_controller"]
+    assert 0.7 / 2048 < float(ac["loop period mean s"]) < 1.3 / 2048, ac
+    assert 0.7 < result["plant_lab_wall_ratio"] <= 1.0, result["plant_lab_wall_ratio"]
+    assert result["test_phase_s"] > 0 and np.isfinite(result["peak_displacement"]).all()
+
+
 def _start_rig(tmp_path, env, name, duration="3"):
     out = tmp_path / name
     return start_rig(out, env, duration), out
@@ -95,9 +129,11 @@ def _wait_for_steps(out, proc, timeout=120.0):
 
 
 def _node_pid(out, node):
+    """pid of the process that runs ``node``: its own, or the lab_container that hosts it."""
     for line in project_processes(str(out)):
         pid, cmd = line.split(":", 1)
-        if f"pdtm_ros.nodes.{node} " in cmd:
+        hosted = cmd.split("--nodes ", 1)[1].split()[0].split(",") if "lab_container --nodes " in cmd else []
+        if f"pdtm_ros.nodes.{node} " in cmd or node in hosted:
             return int(pid)
     raise AssertionError(f"no running {node} for {out}")
 
@@ -118,11 +154,23 @@ def _killed_node_stops_the_rig(tmp_path, ros_env):
     assert result["status"] == "aborted" and "hydraulic_actuators" in result["reason"]
     assert custom_data(out / "bag")["pdtm.status"] == "aborted"
     assert project_processes(str(out)) == []
+    return stderr, result
 
 
 @pytest.mark.batch_runs("rig-killed-node")
 def test_killed_node_stops_the_rig(batch_runs):
     batch_runs["rig-killed-node"]  # the scenario above, in the session's batch
+
+
+@pytest.mark.batch_runs("rig-killed-node")
+def test_killed_container_stops_the_rig_and_names_its_nodes(batch_runs):
+    """The default rig composes the plant: killing hydraulic_actuators (above) killed its container, with
+    the building in it; the launcher names the process, every node it hosted, and shows its last log lines."""
+    stderr, result = batch_runs["rig-killed-node"]
+    said = "process 'plant' (nodes building, hydraulic_actuators) died (exit code -9)"
+    assert said in stderr and said in result["reason"], stderr
+    assert "last lines of" in result["reason"] and "plant.log" in result["reason"]
+    assert "[building]" in result["reason"] or "[hydraulic_actuators]" in result["reason"], result["reason"]
 
 
 @batch_scenario("rig-sigterm", cost=0.8)

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from pdtm_ros.interfaces import PLANT_TOPICS
+from pdtm_ros.nodes.realtime import RT_ENV, realtime_options
 from pdtm_ros.params.config import ConfigError, LabConfig
 from pdtm_ros.io.files import write_text_atomic
 
@@ -46,11 +47,40 @@ LAUNCHER_FILE = "launcher.pid"  # OUT/...: the running launcher, for pdtm rig --
 LOST_FILE = "pdtc_lost"  # OUT/...: present while the launcher waits for a restarted PDTC
 
 
+COMPOSE_MODES = ("plant", "none", "all")
+# process name of the container of each compose mode, and the nodes it would host
+CONTAINERS = {"plant": ("plant", ("building", "hydraulic_actuators")),
+              "all": ("lab", ("pdtc", "actuator_controller", "hydraulic_actuators", "building", "hardware_bridge"))}
+
+
 def rig_nodes(ac: str, plant: str = "ros") -> list[str]:
     """Nodes of a rig, in start order (the recorder first, the PDTC last)."""
     if ac == "ideal":
         return ["recorder", "building", "pdtc"]
     return [BRIDGE_PLANT.get(n, n) if plant == "bridge" else n for n in NODE_ORDER]
+
+
+def rig_processes(ac: str, plant: str = "ros", compose: str = "none") -> list[tuple[str, tuple[str, ...]]]:
+    """(process name, the nodes it hosts) of a rig, in start order.  ``compose`` 'none': one process per
+    node; 'plant': building + hydraulic_actuators in one ``lab_container`` process named ``plant`` (the
+    specimen and the actuators bolted to it; nothing to compose with --plant bridge or the ideal AC, which
+    has no actuators node); 'all': every node but the recorder (and the lab device, not a ROS node) in one
+    process named ``lab``."""
+    if compose not in COMPOSE_MODES:
+        raise ConfigError(f"--compose {compose!r}: choose one of {', '.join(COMPOSE_MODES)}")
+    nodes = rig_nodes(ac, plant)
+    hosted = [n for n in nodes if compose != "none" and n in CONTAINERS[compose][1]]
+    if len(hosted) < 2:
+        return [(n, (n,)) for n in nodes]
+    name = CONTAINERS[compose][0]
+    out, placed = [], False
+    for n in nodes:
+        if n not in hosted:
+            out.append((n, (n,)))
+        elif not placed:
+            out.append((name, tuple(hosted)))
+            placed = True
+    return out
 
 
 def domain_in_use(domain: int) -> bool:
@@ -131,6 +161,16 @@ class NodeProcess:
     name: str
     popen: subprocess.Popen
     log_path: Path
+    nodes: tuple[str, ...] = ()  # the ROS nodes it hosts (a lab_container: several)
+
+    def __post_init__(self):
+        self.nodes = self.nodes or (self.name,)
+
+    def describe(self) -> str:
+        """'node 'x'' or, for a container, 'process 'plant' (nodes building, hydraulic_actuators)'."""
+        if self.nodes == (self.name,):
+            return f"node '{self.name}'"
+        return f"process '{self.name}' (nodes {', '.join(self.nodes)})"
 
     def alive(self) -> bool:
         return self.popen.poll() is None
@@ -163,6 +203,7 @@ class RigRun:
     procs: dict[str, NodeProcess] = field(default_factory=dict)
     hosts: dict = field(default_factory=dict)  # netns -> multihost.Host; empty: every node here
     plant: str = "ros"
+    compose: str = "none"  # see rig_processes
     device_socket: socket.socket | None = None  # --plant bridge: the lab device's bound socket
     failure: str | None = None
     interrupted: str | None = None
@@ -181,19 +222,38 @@ class RigRun:
     def host_of(self, node: str):
         return next((h for h in self.hosts.values() if node in h.nodes), None)
 
+    def processes(self) -> list[tuple[str, tuple[str, ...]]]:
+        """(process name, nodes) in start order; a container's nodes must share a host (ConfigError)."""
+        procs = rig_processes(self.ac, self.plant, self.compose)
+        for name, nodes in procs:
+            where = {getattr(self.host_of(n), "netns", None) for n in nodes}
+            if len(where) > 1:
+                raise ConfigError(f"--compose {self.compose}: the nodes of process '{name}' ({', '.join(nodes)}) "
+                                  "are placed on different --host namespaces; one process runs on one host: "
+                                  "place them together or use --compose none")
+        return procs
+
+    def process_of(self, node: str) -> NodeProcess:
+        return next(p for p in self.procs.values() if node in p.nodes)
+
     def start(self) -> None:
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.params_file().write_text(self.cfg.to_params_yaml())
-        for name in rig_nodes(self.ac, self.plant):
-            self._spawn(name, self.out / "logs" / f"{name}.log")
+        for name, nodes in self.processes():
+            self._spawn(name, self.out / "logs" / f"{name}.log", nodes=nodes)
         if self.device_socket is not None:
             self.device_socket.close()  # the device holds it now
 
-    def _spawn(self, name: str, log: Path, ros_args: tuple = ()) -> None:
+    def _spawn(self, name: str, log: Path, ros_args: tuple = (), nodes: tuple[str, ...] = ()) -> None:
         fh = open(log, "wb")
-        cmd = [sys.executable, "-m", f"pdtm_ros.nodes.{name}", "--ros-args",
-               "--params-file", str(self.params_file()), *ros_args]
-        env, host = self.env, self.host_of(name)
+        nodes = nodes or (name,)
+        module = [f"pdtm_ros.nodes.{name}"] if nodes == (name,) else \
+            ["pdtm_ros.nodes.lab_container", "--nodes", ",".join(nodes)]
+        cmd = [sys.executable, "-m", *module, "--ros-args", "--params-file", str(self.params_file()), *ros_args]
+        for node in nodes:  # a container's log holds its nodes' lines: logs/<node>.log points at it
+            if node != name:
+                (log.parent / f"{node}.log").symlink_to(log.name)
+        env, host = self.env, self.host_of(nodes[0])
         if host is not None:
             cmd, env = host.command(cmd), host.env(self.env)
         fds = ()
@@ -204,11 +264,12 @@ class RigRun:
         popen = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                  env=env, preexec_fn=_child_setup(name), pass_fds=fds)
         fh.close()
-        self.procs[name] = NodeProcess(name, popen, log)
+        self.procs[name] = NodeProcess(name, popen, log, nodes)
 
     def resumable(self) -> bool:
-        """A dead PDTC can be started again from its checkpoint (realistic AC, one step done)."""
-        return self.ac == "realistic" and (self.out / CHECKPOINT_FILE).is_file()
+        """A dead PDTC can be started again from its checkpoint (realistic AC, one step done, the PDTC a
+        process of its own: a container that hosted it took the lab's nodes with it)."""
+        return self.ac == "realistic" and "pdtc" in self.procs and (self.out / CHECKPOINT_FILE).is_file()
 
     def lose_pdtc(self, step: int) -> str:
         """The PDTC died: keep the lab holding and wait for pdtm rig --resume; the message to show."""
@@ -230,26 +291,28 @@ class RigRun:
         (self.out / LOST_FILE).unlink(missing_ok=True)
 
     def dead_node(self) -> NodeProcess | None:
-        """A node that exited although the test is not over (the PDTC may end with code 0 when done)."""
+        """A node process that exited although the test is not over (the PDTC's may end with code 0 when done)."""
         for p in self.procs.values():
             code = p.popen.poll()
             if code is None:
                 continue
-            if p.name == "pdtc" and (code == 0 or self.pdtc_lost is not None):
+            if "pdtc" in p.nodes and (code == 0 or (p.name == "pdtc" and self.pdtc_lost is not None)):
                 continue
             return p
         return None
 
-    def stop_all(self, grace: float = 8.0) -> None:
+    def stop_all(self, grace: float = 8.0, recorder_grace: float = 20.0) -> None:
         """SIGINT every node (the lab device after the bridge has said STOP to it, the recorder last),
-        escalate to SIGTERM then SIGKILL; reap them all."""
+        escalate to SIGTERM then SIGKILL; reap them all.  The recorder gets ``recorder_grace`` s: on a busy
+        machine it takes what is still queued for it (up to 6 s), waits for its readers' acks (3 s) and
+        compresses the bag's last chunks before it closes the bag."""
         last = ("lab_device", "recorder")
         for group in ([n for n in reversed(list(self.procs)) if n not in last], ["lab_device"], ["recorder"]):
             procs = [self.procs[n] for n in group if n in self.procs]
             for p in procs:
                 if p.alive():
                     p.popen.send_signal(signal.SIGINT)
-            deadline = time.monotonic() + grace
+            deadline = time.monotonic() + (recorder_grace if group == ["recorder"] else grace)
             for sig in (signal.SIGTERM, signal.SIGKILL):
                 while time.monotonic() < deadline and any(p.alive() for p in procs):
                     time.sleep(0.05)
@@ -286,6 +349,10 @@ class _Watcher:
         self.reports: dict[str, dict[str, str]] = {}
         self.events: list[str] = []  # trips, resets, pauses: told to the operator as they happen
         self._interlock = "armed"
+        # the test phase (start-up and shut-down apart): (monotonic s, step) of the PDTC's first status after a
+        # completed step, and monotonic s of its 'done'
+        self.first_step: tuple[float, int] | None = None
+        self.done_at: float | None = None
         self.node.create_subscription(DiagnosticArray, T_STATUS, self._on_status, LATCHED_QOS)
         self.node.create_subscription(DiagnosticArray, T_DIAGNOSTICS, self._on_diag, STEP_QOS)
         self.node.create_subscription(DiagnosticArray, T_INTERLOCK, self._on_interlock, LATCHED_QOS)
@@ -299,6 +366,10 @@ class _Watcher:
             self.events.append(f"PDTC {st.message}: {vals.get('detail', '')}")
         self.status = st.message
         self.step, self.steps = int(vals.get("step", 0)), int(vals.get("steps", 0))
+        if self.first_step is None and self.step >= 1:
+            self.first_step = (time.monotonic(), self.step)
+        if st.message == "done" and self.done_at is None:
+            self.done_at = time.monotonic()
         self.detail = vals.get("detail", "")
 
     def _on_interlock(self, msg) -> None:
@@ -385,7 +456,7 @@ class RigSupervisor:
 
     def _pdtc_done(self) -> Outcome | None:
         # the PDTC exits by itself, with code 0, only when its last step is done
-        return Outcome("done") if self.run.procs["pdtc"].popen.poll() == 0 else None
+        return Outcome("done") if self.run.process_of("pdtc").popen.poll() == 0 else None
 
     def _dead_or_lost(self) -> Outcome | None:
         run, step = self.run, self.watcher.step
@@ -403,7 +474,7 @@ class RigSupervisor:
                                             f"{self.pdtc_wait:.0f} s (pdtm rig --resume {run.out})")
         self.resume_asked.clear()
         if outcome is None and dead is not None:
-            outcome = Outcome("failed", f"node '{dead.name}' died (exit code {dead.popen.returncode}) at step "
+            outcome = Outcome("failed", f"{dead.describe()} died (exit code {dead.popen.returncode}) at step "
                                         f"{step}; last lines of {dead.log_path}:\n{dead.tail()}")
         return outcome
 
@@ -425,7 +496,8 @@ class RigSupervisor:
 def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             timeout: float | None = None, hosts: list[str] | None = None,
             host_shm: bool = False, plant: str = "ros", link: str | None = None,
-            pdtc_wait: float = 600.0, hold_timeout: float | None = None) -> tuple[int, dict]:
+            pdtc_wait: float = 600.0, hold_timeout: float | None = None,
+            compose: str = "plant") -> tuple[int, dict]:
     """Run the rig to the end; returns (exit code, result dict). result.json is written in ``out``.
 
     ``hosts``: ``NODE=NETNS`` placements (``lab`` = every node but the PDTC), see :mod:`.multihost`;
@@ -433,7 +505,17 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     ``plant`` 'bridge': a lab device process behind the hardware link (``link`` tcp | udp) instead of
     the emulated building and hydraulic_actuators nodes.  ``pdtc_wait``: s to wait for pdtm rig --resume
     after the PDTC died (see the module doc).  ``hold_timeout``: end the rig when the PDTC has held (paused,
-    e.g. on a trip) this many s without going on — for runs with no operator (pdtm rehearse)."""
+    e.g. on a trip) this many s without going on — for runs with no operator (pdtm rehearse).  ``compose``:
+    which nodes share a process (:func:`rig_processes`)."""
+    rig_processes(ac, plant, compose)  # a bad mode says so before anything starts
+    if os.environ.get(RT_ENV):
+        try:
+            realtime_options(os.environ[RT_ENV])
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+    if compose == "all" and plant == "bridge":
+        raise ConfigError("--compose all with --plant bridge: not supported; use --compose plant or none (with "
+                          "the bridge there is no emulated plant to compose: the lab device is its own process)")
     if plant == "bridge" and ac != "realistic":
         raise ConfigError("--plant bridge: needs --ac realistic (the lab device runs the servo-rate plant)")
     if plant != "bridge" and link is not None:
@@ -454,11 +536,12 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     # Sim clock: the lockstep runs on the tick stamps of the messages, and the recorder stamps the bag with
     # them (see nodes/recorder.py); no node needs rclpy's own /clock reader, which would cost one more
     # delivery and callback per servo tick.
-    run = RigRun(cfg, out, ac, clock, env, plant=plant, device_socket=device_socket)
+    run = RigRun(cfg, out, ac, clock, env, plant=plant, compose=compose, device_socket=device_socket)
     if hosts:
         from pdtm_ros.launch.multihost import plan_hosts
 
         run.hosts = plan_hosts(hosts, rig_nodes(ac, plant), out / "dds", shm=host_shm)
+    run.processes()  # refuses a container split across hosts before anything starts
     _write_domain(out, env["ROS_DOMAIN_ID"])  # only once the rig is sure to start: a refused rig writes nothing
     if not quiet:
         print(f"pdtm rig: ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}; operator commands: pdtm pause|resume|estop|reset|status "
@@ -494,9 +577,12 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             run.cpu["pdtc"] += run.cpu_done / test_wall
         run.stop_all()
         (out / LOST_FILE).unlink(missing_ok=True)
+        phase = None
         if watcher is not None:
             watcher.spin(0.3)
             reports = dict(watcher.reports)
+            if watcher.first_step is not None and watcher.done_at is not None:
+                phase = (watcher.done_at - watcher.first_step[0], watcher.first_step[1])
             watcher.close()
         else:
             reports = {}
@@ -512,7 +598,9 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             result["hosts"] = placement
         _finish(out, result)
         return 1, result
-    result = rig_result(cfg, run.bag_path, ac, clock, wall, reports)
+    result = rig_result(cfg, run.bag_path, ac, clock, wall, reports, phase)
+    result["compose"] = compose
+    result["processes"] = {name: list(p.nodes) for name, p in run.procs.items()}
     result["cpu_share"] = run.cpu
     if run.pdtc_restarts:
         result["pdtc_restarts"] = run.pdtc_restarts
@@ -634,8 +722,11 @@ def _late_ticks(reports: dict) -> int | None:
     return sum(vals) if vals else None
 
 
-def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, reports: dict) -> dict:
-    """result.json of a rig run: the fields of `pdtm simulate`, from the bag, plus timing figures."""
+def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, reports: dict,
+               phase: tuple[float, int] | None = None) -> dict:
+    """result.json of a rig run: the fields of `pdtm simulate`, from the bag, plus timing figures.
+    ``phase``: (wall s, first step) of the test phase as the launcher saw it, from the PDTC's first status
+    after a completed step to its 'done' (start-up and shut-down apart)."""
     from pdtm_ros.params import assembly
     from pdtm_ros.io.bag import custom_data
     from pdtm_ros.io.history import history_from_bag
@@ -659,6 +750,13 @@ def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, repo
     if ac == "realistic":
         ticks = test.steps * test.schedule.ticks
         result["ticks_per_s"] = ticks / wall if wall > 0 else None
+        if phase is not None and phase[0] > 0:
+            result["test_phase_s"] = phase[0]
+            result["test_phase_ticks_per_s"] = (test.steps - phase[1]) * test.schedule.ticks / phase[0]
+        plant = reports.get("building", {})
+        for key in ("late fraction", "tick lateness p99 s", "lab time lag s", "lab/wall ratio"):
+            if key in plant:
+                result[f"plant_{key.replace(' ', '_').replace('/', '_')}"] = float(plant[key])
         ac_rep = reports.get("actuator_controller", {})
         for key in ("late ticks", "late fraction", "closure latency p50 s", "closure latency p99 s",
                     "loop period mean s", "loop period p99 s"):

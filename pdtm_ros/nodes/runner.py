@@ -6,6 +6,7 @@ called here before ``rclpy.init``, not as a side effect of an import).
 from __future__ import annotations
 
 import gc
+import os
 import signal
 import sys
 import time
@@ -18,6 +19,7 @@ from rclpy.experimental import EventsExecutor
 from pdtm_ros.nodes.dds import keep_dds_local
 from pdtm_ros.nodes.lab_node import LabNode, Stopped
 from pdtm_ros.nodes.publishing import PeerError
+from pdtm_ros.nodes.realtime import RT_ENV, apply_realtime, realtime_options
 from pdtm_ros.params.config import ConfigError
 
 
@@ -28,51 +30,48 @@ def run_node(factory: Callable[[], LabNode], args=None) -> int:
     exit with code 2, missing peers with 3, an error inside a callback with 1
     (the reason on the log and on /diagnostics).
     """
+    return run_nodes([factory], args)
+
+
+def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
+    """:func:`run_node` for several nodes in this one process, on one executor (``lab_container``): each keeps
+    its name, parameters, topics and QoS; they are started in the order given (the clock master last: it
+    starts tick 0 once the others have announced themselves ready) and spun together.  A node that stops
+    by itself (done, or failed) stops its siblings, as a crash of the process would; the exit code is 1
+    if any node failed."""
     keep_dds_local()
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=rclpy.SignalHandlerOptions.NO)
-    node: LabNode | None = None
+    nodes: list[LabNode] = []
     signals: list[str] = []
 
     def on_signal(signum, _frame):
         signals.append(signal.Signals(signum).name)
-        if node is not None:
+        for node in nodes:
             node.stop(f"signal {signals[-1]}")
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     code = 0
+    factory = factories[0]
     try:
-        node = factory()
-        if signals:
-            raise Stopped(f"signal {signals[0]}")
+        for factory in factories:
+            nodes.append(factory())
+            if signals:
+                raise Stopped(f"signal {signals[0]}")
         executor = EventsExecutor()
-        executor.add_node(node)
-        node.executor_ = executor
-        node.start()
-        node.t_start = time.monotonic()
-        gc.freeze()  # what start-up built (rclpy, numba, the models) is never scanned again by the collector
-        node.announce_ready()
-        next_report = time.monotonic() + 1.0
-        while node.stop_reason is None:
-            loop = node.loop
-            if time.monotonic() >= next_report:
-                node.diagnostics(0, "running", node.figures())
-                next_report += 1.0
-            try:
-                wait = node.release_delayed() if node._delayed else 0.05
-                if loop is not None and loop.running:
-                    executor.spin_once(timeout_sec=min(max(loop.time_to_next(), 0.0), wait, 0.05))
-                    loop.poll()
-                else:
-                    executor.spin_once(timeout_sec=min(max(wait, 0.0), 0.05))
-            except Exception as exc:  # an error in a callback ends the node, loudly and with a reason
-                node.get_logger().error("".join(traceback.format_exception(exc)))
-                node.abort(f"{type(exc).__name__}: {exc}")
-        node.shutdown()
-        node.get_logger().info(f"stopped: {node.stop_reason}")
-        code = 1 if node.failed else 0
+        for node in nodes:
+            executor.add_node(node)
+            node.executor_ = executor
+        for node in nodes:
+            node.start()
+            node.t_start = time.monotonic()
+            gc.freeze()  # what start-up built (rclpy, numba, the models) is never scanned again by the collector
+            node.announce_ready()
+        _realtime(nodes)
+        _spin(nodes, executor)
+        code = 1 if any(node.failed for node in nodes) else 0
     except Stopped as exc:
-        if node is not None:
+        for node in nodes:
             node.get_logger().info(f"stopped before the test started: {exc}")
     except ConfigError as exc:
         print(f"{getattr(factory, '__name__', 'node')}: error: {exc}", file=sys.stderr)
@@ -81,8 +80,60 @@ def run_node(factory: Callable[[], LabNode], args=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         code = 3
     finally:
-        if node is not None:
+        for node in nodes:
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
     return code
+
+
+def _realtime(nodes: list[LabNode]) -> None:
+    """Opt-in (``PDTM_RT``, see :func:`pdtm_ros.nodes.timing.realtime_options`): SCHED_FIFO, mlockall, CPU
+    affinity for a process whose nodes run a real-clock servo loop (the AC, the plant); never the recorder's."""
+    spec = os.environ.get(RT_ENV, "")
+    if not spec or not any(node.loop is not None for node in nodes):
+        return
+    log = nodes[0].get_logger()
+    try:
+        done = apply_realtime(realtime_options(spec), log.warning)
+    except ValueError as exc:
+        log.warning(str(exc))
+        return
+    if done:
+        log.info(f"{RT_ENV}: {', '.join(done)}")
+
+
+def _spin(nodes: list[LabNode], executor) -> None:
+    """Spin until every node has stopped: diagnostics every second, delayed (fault-injected) messages, the
+    real-clock loops at their deadlines; each node that stops gives its final report (shutdown)."""
+    live = list(nodes)
+    next_report = time.monotonic() + 1.0
+    while True:
+        stopped = [node for node in live if node.stop_reason is not None]
+        for node in stopped:
+            node.shutdown()
+            node.get_logger().info(f"stopped: {node.stop_reason}")
+            executor.remove_node(node)
+            live.remove(node)
+        for node in stopped:
+            for sibling in live:  # a container stops with any of its nodes, as a crash would take them all
+                sibling.stop(f"{node.get_name()}, in the same process, stopped: {node.stop_reason}")
+        if not live:
+            return
+        if time.monotonic() >= next_report:
+            for node in live:
+                node.diagnostics(0, "running", node.figures())
+            next_report += 1.0
+        try:
+            wait = min(node.release_delayed() if node._delayed else 0.05 for node in live)
+            loops = [node.loop for node in live if node.loop is not None and node.loop.running]
+            if loops:
+                executor.spin_once(timeout_sec=min(max(min(lp.time_to_next() for lp in loops), 0.0), wait, 0.05))
+                for lp in loops:
+                    lp.poll()
+            else:
+                executor.spin_once(timeout_sec=min(max(wait, 0.0), 0.05))
+        except Exception as exc:  # an error in a callback ends the node (its whole process), loudly, with a reason
+            live[0].get_logger().error("".join(traceback.format_exception(exc)))
+            for node in live:
+                node.abort(f"{type(exc).__name__}: {exc}")

@@ -76,8 +76,14 @@ class RealTimeLoop:
             now = time.monotonic()
 
     def report(self) -> dict:
+        """Ticks run, late ticks, tick lateness, and how far lab time (k h) is behind the wall clock now:
+        ``lab time lag s`` (wall s since t0 minus lab s; one period when on time) and ``lab/wall ratio``."""
         lag = np.asarray(self.lateness) if self.lateness else np.zeros(1)
+        wall = time.monotonic() - self.t0 if self.t0 is not None else 0.0
         return {"servo ticks": self.k, "late ticks": self.late,
                 "late fraction": self.late / max(self.k, 1),
                 "tick lateness p50 s": float(np.percentile(lag, 50)),
-                "tick lateness p99 s": float(np.percentile(lag, 99))}
+                "tick lateness p99 s": float(np.percentile(lag, 99)),
+                "lab time lag s": wall - self.k * self.h,
+                "lab/wall ratio": self.k * self.h / wall if wall > 0 else 0.0}
+
