@@ -21,7 +21,7 @@ DOMAIN_FILE = "ros_domain_id"
 def write_token(out: Path) -> Path:
     """A fresh random operator token for the rig writing to ``out``: ``out/operator_token``, mode 0600,
     written under a temporary name (created 0600) and renamed."""
-    from pdtm_ros.nodes.safety import TOKEN_FILE
+    from pdtm_ros.interfaces import TOKEN_FILE
 
     path = Path(out) / TOKEN_FILE
     tmp = path.with_name(path.name + ".partial")
@@ -35,7 +35,7 @@ def write_token(out: Path) -> Path:
 def operator_token(run: str | None) -> str:
     """The operator token of the rig RUN (``RUN/operator_token``), else the file ``PDTM_OPERATOR_TOKEN_FILE``
     names (as the rig's own processes have it)."""
-    from pdtm_ros.nodes.safety import TOKEN_ENV, TOKEN_FILE
+    from pdtm_ros.interfaces import TOKEN_ENV, TOKEN_FILE
 
     if run:
         path = Path(run) / TOKEN_FILE
@@ -105,7 +105,7 @@ class Operator:
         """One operator command, as `pdtm COMMAND` does it (and the console's buttons): ``status``, ``estop``
         (``reason``), or ``pause`` / ``resume`` / ``reset`` with the operator ``token``.  (success, message);
         OperatorError when the rig does not answer."""
-        from pdtm_ros.nodes.safety import S_PAUSE, S_RESET, S_RESUME
+        from pdtm_ros.interfaces import S_PAUSE, S_RESET, S_RESUME
 
         if command == "status":
             return True, "\n".join(self.status())
@@ -140,7 +140,7 @@ class Operator:
         first message is in, so collect for ``settle`` s more; empty if no writer turns up in time."""
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from pdtm_ros.nodes.common import LATCHED_QOS
+        from pdtm_ros.nodes.qos import LATCHED_QOS
 
         got: list = []
         sub = self.node.create_subscription(DiagnosticArray, topic, got.append, LATCHED_QOS)
@@ -153,7 +153,7 @@ class Operator:
 
     def status(self) -> list[str]:
         """Lines: the PDTC's test status and the AC's interlock, as the rig has them now."""
-        from pdtm_ros.nodes.common import T_INTERLOCK, T_STATUS
+        from pdtm_ros.interfaces import T_INTERLOCK, T_STATUS
         from pdtm_ros.nodes.safety import InterlockState
 
         lines = []
@@ -177,7 +177,8 @@ class Operator:
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import String
 
-        from pdtm_ros.nodes.common import LATCHED_QOS, STEP_QOS, T_ESTOP, T_INTERLOCK, T_STATUS
+        from pdtm_ros.interfaces import T_ESTOP, T_INTERLOCK, T_STATUS
+        from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
         from pdtm_ros.nodes.safety import InterlockState
 
         locks: list = []  # the interlock's states in order (the latched history first)

@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pdtm_ros.interfaces import PLANT_TOPICS
+from pdtm_ros.nodes.realtime import RT_ENV, realtime_options
 from pdtm_ros.params.config import ConfigError, LabConfig
 from pdtm_ros.io.files import write_text_atomic
 from pdtm_ros.hil.generic_client_site import SITE_READY
@@ -41,10 +43,15 @@ from pdtm_ros.hil.generic_client_site import SITE_READY
 NODE_ORDER = ("recorder", "building", "hydraulic_actuators", "actuator_controller", "pdtc")
 # --plant bridge: the lab device (a plain process) and the hardware_bridge node replace the emulated plant
 BRIDGE_PLANT = {"building": "lab_device", "hydraulic_actuators": "hardware_bridge"}
-PLANT_TOPICS = ("/actuators/force", "/building/position")  # between the emulated plant's two nodes only
 CHECKPOINT_FILE = "pdtc_checkpoint.json"  # OUT/...: the PDTC's per-step checkpoint (realistic AC)
 LAUNCHER_FILE = "launcher.pid"  # OUT/...: the running launcher, for pdtm rig --resume
 LOST_FILE = "pdtc_lost"  # OUT/...: present while the launcher waits for a restarted PDTC
+
+
+COMPOSE_MODES = ("plant", "none", "all")
+# process name of the container of each compose mode, and the nodes it would host
+CONTAINERS = {"plant": ("plant", ("building", "hydraulic_actuators")),
+              "all": ("lab", ("pdtc", "actuator_controller", "hydraulic_actuators", "building", "hardware_bridge"))}
 
 
 def rig_nodes(ac: str, plant: str = "ros", controller: str = "pdtc") -> list[str]:
@@ -53,6 +60,30 @@ def rig_nodes(ac: str, plant: str = "ros", controller: str = "pdtc") -> list[str
     if ac == "ideal":
         return ["recorder", "building", controller]
     return [controller if n == "pdtc" else BRIDGE_PLANT.get(n, n) if plant == "bridge" else n for n in NODE_ORDER]
+
+
+def rig_processes(ac: str, plant: str = "ros", compose: str = "none",
+                  controller: str = "pdtc") -> list[tuple[str, tuple[str, ...]]]:
+    """(process name, the nodes it hosts) of a rig, in start order.  ``compose`` 'none': one process per
+    node; 'plant': building + hydraulic_actuators in one ``lab_container`` process named ``plant`` (the
+    specimen and the actuators bolted to it; nothing to compose with --plant bridge or the ideal AC, which
+    has no actuators node); 'all': every node but the recorder (and the lab device, not a ROS node) in one
+    process named ``lab``."""
+    if compose not in COMPOSE_MODES:
+        raise ConfigError(f"--compose {compose!r}: choose one of {', '.join(COMPOSE_MODES)}")
+    nodes = rig_nodes(ac, plant, controller)
+    hosted = [n for n in nodes if compose != "none" and n in CONTAINERS[compose][1]]
+    if len(hosted) < 2:
+        return [(n, (n,)) for n in nodes]
+    name = CONTAINERS[compose][0]
+    out, placed = [], False
+    for n in nodes:
+        if n not in hosted:
+            out.append((n, (n,)))
+        elif not placed:
+            out.append((name, tuple(hosted)))
+            placed = True
+    return out
 
 
 def domain_in_use(domain: int) -> bool:
@@ -133,6 +164,16 @@ class NodeProcess:
     name: str
     popen: subprocess.Popen
     log_path: Path
+    nodes: tuple[str, ...] = ()  # the ROS nodes it hosts (a lab_container: several)
+
+    def __post_init__(self):
+        self.nodes = self.nodes or (self.name,)
+
+    def describe(self) -> str:
+        """'node 'x'' or, for a container, 'process 'plant' (nodes building, hydraulic_actuators)'."""
+        if self.nodes == (self.name,):
+            return f"node '{self.name}'"
+        return f"process '{self.name}' (nodes {', '.join(self.nodes)})"
 
     def alive(self) -> bool:
         return self.popen.poll() is None
@@ -165,6 +206,7 @@ class RigRun:
     procs: dict[str, NodeProcess] = field(default_factory=dict)
     hosts: dict = field(default_factory=dict)  # netns -> multihost.Host; empty: every node here
     plant: str = "ros"
+    compose: str = "none"  # see rig_processes
     device_socket: socket.socket | None = None  # --plant bridge: the lab device's bound socket
     failure: str | None = None
     interrupted: str | None = None
@@ -185,24 +227,43 @@ class RigRun:
     def host_of(self, node: str):
         return next((h for h in self.hosts.values() if node in h.nodes), None)
 
+    def processes(self) -> list[tuple[str, tuple[str, ...]]]:
+        """(process name, nodes) in start order; a container's nodes must share a host (ConfigError)."""
+        procs = rig_processes(self.ac, self.plant, self.compose, self.controller)
+        for name, nodes in procs:
+            where = {getattr(self.host_of(n), "netns", None) for n in nodes}
+            if len(where) > 1:
+                raise ConfigError(f"--compose {self.compose}: the nodes of process '{name}' ({', '.join(nodes)}) "
+                                  "are placed on different --host namespaces; one process runs on one host: "
+                                  "place them together or use --compose none")
+        return procs
+
+    def process_of(self, node: str) -> NodeProcess:
+        return next(p for p in self.procs.values() if node in p.nodes)
+
     def start(self) -> None:
         from pdtm_ros.launch.operator import write_token
-        from pdtm_ros.nodes.safety import TOKEN_ENV
+        from pdtm_ros.interfaces import TOKEN_ENV
 
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.env = {**self.env, TOKEN_ENV: str(write_token(self.out))}  # the nodes' operator authorization
         self.params_file().write_text(self.cfg.to_params_yaml())
-        for name in rig_nodes(self.ac, self.plant, self.controller):
-            self._spawn(name, self.out / "logs" / f"{name}.log")
+        for name, nodes in self.processes():
+            self._spawn(name, self.out / "logs" / f"{name}.log", nodes=nodes)
         for sock in (self.device_socket, self.site_socket):
             if sock is not None:
                 sock.close()  # the device / the site_server holds it now
 
-    def _spawn(self, name: str, log: Path, ros_args: tuple = ()) -> None:
+    def _spawn(self, name: str, log: Path, ros_args: tuple = (), nodes: tuple[str, ...] = ()) -> None:
         fh = open(log, "wb")
-        cmd = [sys.executable, "-m", f"pdtm_ros.nodes.{name}", "--ros-args",
-               "--params-file", str(self.params_file()), *ros_args]
-        env, host = self.env, self.host_of(name)
+        nodes = nodes or (name,)
+        module = [f"pdtm_ros.nodes.{name}"] if nodes == (name,) else \
+            ["pdtm_ros.nodes.lab_container", "--nodes", ",".join(nodes)]
+        cmd = [sys.executable, "-m", *module, "--ros-args", "--params-file", str(self.params_file()), *ros_args]
+        for node in nodes:  # a container's log holds its nodes' lines: logs/<node>.log points at it
+            if node != name:
+                (log.parent / f"{node}.log").symlink_to(log.name)
+        env, host = self.env, self.host_of(nodes[0])
         if host is not None:
             cmd, env = host.command(cmd), host.env(self.env)
         fds = ()
@@ -216,11 +277,12 @@ class RigRun:
         popen = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                  env=env, preexec_fn=_child_setup(name), pass_fds=fds)
         fh.close()
-        self.procs[name] = NodeProcess(name, popen, log)
+        self.procs[name] = NodeProcess(name, popen, log, nodes)
 
     def resumable(self) -> bool:
-        """A dead PDTC can be started again from its checkpoint (realistic AC, one step done)."""
-        return self.ac == "realistic" and (self.out / CHECKPOINT_FILE).is_file()
+        """A dead PDTC can be started again from its checkpoint (realistic AC, one step done, the PDTC a
+        process of its own: a container that hosted it took the lab's nodes with it)."""
+        return self.ac == "realistic" and "pdtc" in self.procs and (self.out / CHECKPOINT_FILE).is_file()
 
     def lose_pdtc(self, step: int) -> str:
         """The PDTC died: keep the lab holding and wait for pdtm rig --resume; the message to show."""
@@ -242,26 +304,28 @@ class RigRun:
         (self.out / LOST_FILE).unlink(missing_ok=True)
 
     def dead_node(self) -> NodeProcess | None:
-        """A node that exited although the test is not over (the PDTC may end with code 0 when done)."""
+        """A node process that exited although the test is not over (the PDTC's may end with code 0 when done)."""
         for p in self.procs.values():
             code = p.popen.poll()
             if code is None:
                 continue
-            if p.name == self.controller and (code == 0 or self.pdtc_lost is not None):
+            if self.controller in p.nodes and (code == 0 or (p.name == self.controller and self.pdtc_lost is not None)):
                 continue
             return p
         return None
 
-    def stop_all(self, grace: float = 8.0) -> None:
+    def stop_all(self, grace: float = 8.0, recorder_grace: float = 20.0) -> None:
         """SIGINT every node (the lab device after the bridge has said STOP to it, the recorder last),
-        escalate to SIGTERM then SIGKILL; reap them all."""
+        escalate to SIGTERM then SIGKILL; reap them all.  The recorder gets ``recorder_grace`` s: on a busy
+        machine it takes what is still queued for it (up to 6 s), waits for its readers' acks (3 s) and
+        compresses the bag's last chunks before it closes the bag."""
         last = ("lab_device", "recorder")
         for group in ([n for n in reversed(list(self.procs)) if n not in last], ["lab_device"], ["recorder"]):
             procs = [self.procs[n] for n in group if n in self.procs]
             for p in procs:
                 if p.alive():
                     p.popen.send_signal(signal.SIGINT)
-            deadline = time.monotonic() + grace
+            deadline = time.monotonic() + (recorder_grace if group == ["recorder"] else grace)
             for sig in (signal.SIGTERM, signal.SIGKILL):
                 while time.monotonic() < deadline and any(p.alive() for p in procs):
                     time.sleep(0.05)
@@ -285,7 +349,8 @@ class _Watcher:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.experimental import EventsExecutor
 
-        from pdtm_ros.nodes.common import LATCHED_QOS, STEP_QOS, T_DIAGNOSTICS, T_INTERLOCK, T_STATUS
+        from pdtm_ros.interfaces import T_DIAGNOSTICS, T_INTERLOCK, T_STATUS
+        from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
 
         self.rclpy = rclpy
         rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
@@ -298,6 +363,10 @@ class _Watcher:
         self.events: list[str] = []  # trips, resets, pauses: told to the operator as they happen
         self._interlock = "armed"
         self.site_ready = False  # pdtm site: the site_server said it can take the client's first step
+        # the test phase (start-up and shut-down apart): (monotonic s, step) of the PDTC's first status after a
+        # completed step, and monotonic s of its 'done'
+        self.first_step: tuple[float, int] | None = None
+        self.done_at: float | None = None
         self.node.create_subscription(DiagnosticArray, T_STATUS, self._on_status, LATCHED_QOS)
         self.node.create_subscription(DiagnosticArray, T_DIAGNOSTICS, self._on_diag, STEP_QOS)
         self.node.create_subscription(DiagnosticArray, T_INTERLOCK, self._on_interlock, LATCHED_QOS)
@@ -311,6 +380,10 @@ class _Watcher:
             self.events.append(f"PDTC {st.message}: {vals.get('detail', '')}")
         self.status = st.message
         self.step, self.steps = int(vals.get("step", 0)), int(vals.get("steps", 0))
+        if self.first_step is None and self.step >= 1:
+            self.first_step = (time.monotonic(), self.step)
+        if st.message == "done" and self.done_at is None:
+            self.done_at = time.monotonic()
         self.detail = vals.get("detail", "")
         self.site_ready = self.site_ready or self.detail == SITE_READY
 
@@ -336,12 +409,122 @@ class _Watcher:
         self.rclpy.shutdown()
 
 
+@dataclass
+class Outcome:
+    """How a rig run ended: ``kind`` 'done' (the PDTC finished its last step), 'failed' or 'interrupted'."""
+
+    kind: str
+    reason: str | None = None
+
+
+class RigSupervisor:
+    """Watches a started rig (a :class:`RigRun` and the launcher's :class:`_Watcher`): each :meth:`poll` spins
+    the watcher for 0.1 s, tells the operator what happened and returns None while the test goes on, or
+    the :class:`Outcome` that ends it.  A dead PDTC that can resume (see the module doc) is not an end: the
+    supervisor waits ``pdtc_wait`` s for ``pdtm rig --resume`` (``resume_asked``, set by SIGUSR1)."""
+
+    def __init__(self, run: "RigRun", watcher, stop_signal: list, resume_asked: list, quiet: bool = False,
+                 timeout: float | None = None, pdtc_wait: float = 600.0, hold_timeout: float | None = None,
+                 t0: float | None = None, news=None, on_ready=None):
+        from tqdm import tqdm
+
+        self.run, self.watcher = run, watcher
+        self.stop_signal, self.resume_asked = stop_signal, resume_asked
+        self.timeout, self.pdtc_wait, self.hold_timeout = timeout, pdtc_wait, hold_timeout
+        self.bar = tqdm(total=None, unit="step", desc=f"rig ({run.clock} clock, {run.ac} AC)", disable=quiet,
+                        mininterval=0.5)
+        self.t0 = time.monotonic() if t0 is None else t0  # (monotonic s) the timeout counts from here
+        self.last = 0
+        self.held_since: float | None = None  # monotonic s since the PDTC holds (paused)
+        self.news = news  # () -> lines to tell (the console's and Foxglove bridge's)
+        self.on_ready = on_ready  # pdtm site: called once the site can take its client's first step
+
+    def say(self, text: str) -> None:
+        self.bar.write(f"pdtm rig: {text}", file=sys.stderr)
+
+    def poll(self) -> Outcome | None:
+        self.watcher.spin(0.1)
+        self._progress()
+        if self.on_ready is not None and self.watcher.site_ready:
+            self.on_ready()
+            self.on_ready = None
+        for check in (self._interrupted, self._pdtc_done, self._dead_or_lost, self._held_too_long, self._timed_out):
+            outcome = check()
+            if outcome is not None:
+                return outcome
+        return None
+
+    def close(self) -> None:
+        self.bar.close()
+
+    def _progress(self) -> None:
+        w = self.watcher
+        for note in self.news() if self.news else ():
+            self.say(note)
+        for event in w.events:
+            self.say(f"{event} (operator commands: pdtm status|reset|resume {self.run.out})")
+        w.events.clear()
+        if w.steps and self.bar.total is None:
+            self.bar.total = w.steps
+        if w.step != self.last:
+            self.bar.update(w.step - self.last)
+            self.last = w.step
+            late = _late_ticks(w.reports)
+            if late is not None:
+                self.bar.set_postfix(late_ticks=late)
+
+    def _interrupted(self) -> Outcome | None:
+        return Outcome("interrupted", f"launcher received {self.stop_signal[0]}") if self.stop_signal else None
+
+    def _pdtc_done(self) -> Outcome | None:
+        # the PDTC exits by itself, with code 0, only when its last step is done
+        return Outcome("done") if self.run.process_of(self.run.controller).popen.poll() == 0 else None
+
+    def _dead_or_lost(self) -> Outcome | None:
+        run, step = self.run, self.watcher.step
+        dead = run.dead_node()
+        if dead is not None and dead.name == "pdtc" and run.resumable():
+            self.say(f"{run.lose_pdtc(step)} (within {self.pdtc_wait:.0f} s)")
+            dead = None
+        outcome = None
+        if run.pdtc_lost is not None:
+            if self.resume_asked:
+                self.say(f"restarting the PDTC from {run.out / CHECKPOINT_FILE}")
+                run.restart_pdtc()
+            elif time.monotonic() - run.pdtc_lost > self.pdtc_wait:
+                outcome = Outcome("failed", f"node 'pdtc' died at step {step} and was not resumed within "
+                                            f"{self.pdtc_wait:.0f} s (pdtm rig --resume {run.out})")
+        self.resume_asked.clear()
+        if outcome is None and dead is not None and run.controller == "site_server" \
+                and "site_server" in dead.nodes and self.watcher.status == "aborted":
+            self.watcher.spin(0.2)
+            outcome = Outcome("failed", self.watcher.detail)  # the site refused its client: the one-line reason
+        if outcome is None and dead is not None:
+            outcome = Outcome("failed", f"{dead.describe()} died (exit code {dead.popen.returncode}) at step "
+                                        f"{step}; last lines of {dead.log_path}:\n{dead.tail()}")
+        return outcome
+
+    def _held_too_long(self) -> Outcome | None:
+        w = self.watcher
+        self.held_since = (self.held_since or time.monotonic()) if w.status == "paused" else None
+        if self.hold_timeout is not None and self.held_since is not None and \
+                time.monotonic() - self.held_since > self.hold_timeout:
+            return Outcome("failed", f"the PDTC held for {self.hold_timeout:.0f} s at step {w.step} and nobody let "
+                                     f"it go on ({w.detail})")
+        return None
+
+    def _timed_out(self) -> Outcome | None:
+        if self.timeout is not None and time.monotonic() - self.t0 > self.timeout:
+            return Outcome("failed", f"rig timed out after {self.timeout:.0f} s at step {self.watcher.step}")
+        return None
+
+
 def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             timeout: float | None = None, hosts: list[str] | None = None,
             host_shm: bool = False, plant: str = "ros", link: str | None = None,
             pdtc_wait: float = 600.0, hold_timeout: float | None = None, site: socket.socket | None = None,
-            on_ready=None, console: tuple[str, int] | None = None,
-            foxglove: int | None = None) -> tuple[int, dict]:
+            on_ready=None, console: tuple[str, int] | None = None, foxglove: int | None = None,
+            compose: str = "plant") -> tuple[int, dict]:
     """Run the rig to the end; returns (exit code, result dict). result.json is written in ``out``.
 
     ``hosts``: ``NODE=NETNS`` placements (``lab`` = every node but the PDTC), see :mod:`.multihost`;
@@ -354,9 +537,21 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     PDTC's place; ``on_ready()`` is called once the site can take the client's first step.  ``console``:
     (bind address, port) of a `pdtm console` of the rig, started with it (its URL with the operator token is
     printed); ``foxglove``: the port of a Foxglove WebSocket bridge of the rig's topics (127.0.0.1).  Both run
-    off the loop (nice 10) and end with the rig; neither one's death stops the test."""
-    from tqdm import tqdm
-
+    off the loop (nice 10) and end with the rig; neither one's death stops the test.  ``compose``: which
+    nodes share a process (:func:`rig_processes`)."""
+    controller = "pdtc" if site is None else "site_server"
+    rig_processes(ac, plant, compose, controller)  # a bad mode says so before anything starts
+    if os.environ.get(RT_ENV):
+        try:
+            realtime_options(os.environ[RT_ENV])
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+    if compose == "all" and plant == "bridge":
+        raise ConfigError("--compose all with --plant bridge: not supported; use --compose plant or none (with "
+                          "the bridge there is no emulated plant to compose: the lab device is its own process)")
+    if compose == "all" and site is not None:
+        raise ConfigError("pdtm site --compose all: not supported (the site_server serves its client's socket "
+                          "in a process of its own); use --compose plant or none")
     if plant == "bridge" and ac != "realistic":
         raise ConfigError("--plant bridge: needs --ac realistic (the lab device runs the servo-rate plant)")
     if plant != "bridge" and link is not None:
@@ -377,12 +572,13 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     # Sim clock: the lockstep runs on the tick stamps of the messages, and the recorder stamps the bag with
     # them (see nodes/recorder.py); no node needs rclpy's own /clock reader, which would cost one more
     # delivery and callback per servo tick.
-    run = RigRun(cfg, out, ac, clock, env, plant=plant, device_socket=device_socket,
-                 controller="pdtc" if site is None else "site_server", site_socket=site)
+    run = RigRun(cfg, out, ac, clock, env, plant=plant, compose=compose, device_socket=device_socket,
+                 controller=controller, site_socket=site)
     if hosts:
         from pdtm_ros.launch.multihost import plan_hosts
 
         run.hosts = plan_hosts(hosts, rig_nodes(ac, plant), out / "dds", shm=host_shm)
+    run.processes()  # refuses a container split across hosts before anything starts
     _write_domain(out, env["ROS_DOMAIN_ID"])  # only once the rig is sure to start: a refused rig writes nothing
     if not quiet:
         print(f"pdtm rig: ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}; operator commands: pdtm pause|resume|estop|reset|status "
@@ -402,63 +598,17 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
         watcher = _make_watcher(run)  # first, so that it has discovered the nodes before a short test ends
         run.start()
         sidecars = _start_sidecars(run, console, foxglove)
-        bar = tqdm(total=None, unit="step", desc=f"rig ({clock} clock, {ac} AC)", disable=quiet, mininterval=0.5)
-        last = 0
-        held_since = None  # monotonic s since the PDTC holds (paused)
-        while True:
-            watcher.spin(0.1)
-            for note in _sidecar_news(run, sidecars):
-                bar.write(f"pdtm rig: {note}", file=sys.stderr)
-            for event in watcher.events:
-                bar.write(f"pdtm rig: {event} (operator commands: pdtm status|reset|resume {out})", file=sys.stderr)
-            watcher.events.clear()
-            if watcher.steps and bar.total is None:
-                bar.total = watcher.steps
-            if watcher.step != last:
-                bar.update(watcher.step - last)
-                last = watcher.step
-                late = _late_ticks(watcher.reports)
-                if late is not None:
-                    bar.set_postfix(late_ticks=late)
-            if stop_signal:
-                run.interrupted = f"launcher received {stop_signal[0]}"
-                break
-            if on_ready is not None and watcher.site_ready:
-                on_ready()
-                on_ready = None
-            if run.procs[run.controller].popen.poll() == 0:
-                break  # the PDTC exits by itself, with code 0, only when its last step is done
-            dead = run.dead_node()
-            if dead is not None and dead.name == "pdtc" and run.resumable():
-                bar.write(f"pdtm rig: {run.lose_pdtc(watcher.step)} (within {pdtc_wait:.0f} s)", file=sys.stderr)
-                dead = None
-            if run.pdtc_lost is not None:
-                if resume_asked:
-                    bar.write(f"pdtm rig: restarting the PDTC from {out / CHECKPOINT_FILE}", file=sys.stderr)
-                    run.restart_pdtc()
-                elif time.monotonic() - run.pdtc_lost > pdtc_wait:
-                    run.failure = (f"node 'pdtc' died at step {watcher.step} and was not resumed within "
-                                   f"{pdtc_wait:.0f} s (pdtm rig --resume {out})")
-                    break
-            resume_asked.clear()
-            if dead is not None and dead.name == "site_server" and watcher.status == "aborted":
-                watcher.spin(0.2)
-                run.failure = watcher.detail  # the site refused its client: the one-line reason
-                break
-            if dead is not None:
-                code = dead.popen.returncode
-                run.failure = (f"node '{dead.name}' died (exit code {code}) at step {watcher.step}; "
-                               f"last lines of {dead.log_path}:\n{dead.tail()}")
-                break
-            held_since = (held_since or time.monotonic()) if watcher.status == "paused" else None
-            if hold_timeout is not None and held_since is not None and time.monotonic() - held_since > hold_timeout:
-                run.failure = (f"the PDTC held for {hold_timeout:.0f} s at step {watcher.step} and nobody let it go "
-                               f"on ({watcher.detail})")
-                break
-            if timeout is not None and time.monotonic() - t0 > timeout:
-                run.failure = f"rig timed out after {timeout:.0f} s at step {watcher.step}"
-                break
-        bar.close()
+        sup = RigSupervisor(run, watcher, stop_signal, resume_asked, quiet=quiet, timeout=timeout,
+                            pdtc_wait=pdtc_wait, hold_timeout=hold_timeout, t0=t0,
+                            news=lambda: _sidecar_news(run, sidecars), on_ready=on_ready)
+        outcome = None
+        while outcome is None:
+            outcome = sup.poll()
+        sup.close()
+        if outcome.kind == "interrupted":
+            run.interrupted = outcome.reason
+        elif outcome.kind == "failed":
+            run.failure = outcome.reason
     finally:
         test_wall = time.monotonic() - t0
         run.cpu = {n: c / test_wall for n, p in run.procs.items() if (c := p.cpu_seconds()) is not None}
@@ -467,9 +617,12 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
         run.stop_all()
         _stop_sidecars(locals().get("sidecars") or {})
         (out / LOST_FILE).unlink(missing_ok=True)
+        phase = None
         if watcher is not None:
             watcher.spin(0.3)
             reports = dict(watcher.reports)
+            if watcher.first_step is not None and watcher.done_at is not None:
+                phase = (watcher.done_at - watcher.first_step[0], watcher.first_step[1])
             watcher.close()
         else:
             reports = {}
@@ -485,7 +638,9 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             result["hosts"] = placement
         _finish(out, result)
         return 1, result
-    result = rig_result(cfg, run.bag_path, ac, clock, wall, reports, site=site is not None)
+    result = rig_result(cfg, run.bag_path, ac, clock, wall, reports, phase, site=site is not None)
+    result["compose"] = compose
+    result["processes"] = {name: list(p.nodes) for name, p in run.procs.items()}
     result["cpu_share"] = run.cpu
     if run.pdtc_restarts:
         result["pdtc_restarts"] = run.pdtc_restarts
@@ -575,7 +730,7 @@ def bridge_setup(cfg: LabConfig, link: str | None) -> socket.socket:
     exist without the emulated plant."""
     from pdtm_ros.core.faults import FaultPlan, FaultPlanError
     from pdtm_ros.hil.link import listener
-    from pdtm_ros.nodes.common import rig_topics
+    from pdtm_ros.interfaces import rig_topic_specs
     from pdtm_ros.nodes.hardware_bridge import refuse_daq_faults
 
     if cfg.shared["fault_plan"]:
@@ -591,7 +746,7 @@ def bridge_setup(cfg: LabConfig, link: str | None) -> socket.socket:
     sock = listener(hb["link"], "127.0.0.1", 0)
     hb.update(host="127.0.0.1", port=sock.getsockname()[1], floors=cfg.n_floors)
     rec = cfg.sections["recorder"]
-    rec["topics"] = [t for t in (rec["topics"] or list(rig_topics(cfg))) if t not in PLANT_TOPICS]
+    rec["topics"] = [t for t in (rec["topics"] or list(rig_topic_specs(cfg))) if t not in PLANT_TOPICS]
     return sock
 
 
@@ -662,9 +817,11 @@ def _late_ticks(reports: dict) -> int | None:
 
 
 def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, reports: dict,
-               site: bool = False) -> dict:
-    """result.json of a rig run: the fields of `pdtm simulate`, from the bag, plus timing figures; ``site``:
-    a pdtm site run (the client decided how many steps ran; ``site``: how the client ended, its messages)."""
+               phase: tuple[float, int] | None = None, site: bool = False) -> dict:
+    """result.json of a rig run: the fields of `pdtm simulate`, from the bag, plus timing figures.
+    ``phase``: (wall s, first step) of the test phase as the launcher saw it, from the PDTC's first status
+    after a completed step to its 'done' (start-up and shut-down apart).  ``site``: a pdtm site run (the
+    client decided how many steps ran; ``site``: how the client ended, its messages)."""
     from pdtm_ros.params import assembly
     from pdtm_ros.io.bag import custom_data
     from pdtm_ros.io.history import history_from_bag
@@ -690,6 +847,13 @@ def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, repo
     if ac == "realistic":
         ticks = result["steps"] * test.schedule.ticks
         result["ticks_per_s"] = ticks / wall if wall > 0 else None
+        if phase is not None and phase[0] > 0:
+            result["test_phase_s"] = phase[0]
+            result["test_phase_ticks_per_s"] = (test.steps - phase[1]) * test.schedule.ticks / phase[0]
+        plant = reports.get("building", {})
+        for key in ("late fraction", "tick lateness p99 s", "lab time lag s", "lab/wall ratio"):
+            if key in plant:
+                result[f"plant_{key.replace(' ', '_').replace('/', '_')}"] = float(plant[key])
         ac_rep = reports.get("actuator_controller", {})
         for key in ("late ticks", "late fraction", "closure latency p50 s", "closure latency p99 s",
                     "loop period mean s", "loop period p99 s"):

@@ -38,12 +38,11 @@ from std_msgs.msg import String
 
 from pdtm_ros.core.step_protocol import Interlock
 from pdtm_ros.nodes.boundary import Rejects
-from pdtm_ros.nodes.common import STEP_QOS, T_HEARTBEAT
+from pdtm_ros.interfaces import (S_PAUSE, S_RESET, S_RESUME, T_HEARTBEAT, TOKEN_ENV,  # noqa: F401 (this module's API)
+                                 TOKEN_FILE)
+from pdtm_ros.nodes.qos import STEP_QOS
 
-S_RESET, S_PAUSE, S_RESUME = "/pdtm/reset", "/pdtm/pause", "/pdtm/resume"
 OperatorRequest = AddDiagnostics  # the operator services' type: request ``load_namespace`` = the operator token
-TOKEN_ENV = "PDTM_OPERATOR_TOKEN_FILE"  # names the rig's operator token file to every node
-TOKEN_FILE = "operator_token"  # in the rig's output directory
 INTERLOCK_NAME = "actuator_controller/interlock"
 _INT_KEYS = ("trips", "checked_ns", "checked_trips", "resume_ns", "command_ns")
 _VEC_KEYS = ("checked_x", "checked_f")
