@@ -28,7 +28,7 @@ from conftest import ROOT
 pytestmark = pytest.mark.filterwarnings("ignore:module 'sre_:DeprecationWarning")
 
 PACKAGE = "pdtm_ros"
-NODES = ["pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder", "hardware_bridge"]
+NODES = ["pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder", "hardware_bridge", "site_server"]
 EXECUTABLES = NODES + ["pdtm", "lab_device"]
 CONFIG_NAME = "two_story_qhyst.yaml"
 BUILD_INPUTS = ["package.xml", "setup.py", "setup.cfg", "resource", PACKAGE, "config"]
