@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import CONFIG, ROOT, SHORT, batch_scenario, pdtm
+from conftest import CONFIG, ROOT, SHORT, batch_scenario, operate, pdtm
 from pdtm_ros.hil.generic_client_site import (ID_BYTES, ClientIntegrator, GenericClientProtocol, Refused,
                                               SiteConnection, expected_id, min_data_size)
 from pdtm_ros.io.bag import custom_data
@@ -197,10 +197,10 @@ needs_opensees = pytest.mark.skipif(OPENSEES is not None, reason=str(OPENSEES))
 LINE = re.compile(r"pdtm site: listening on 127\.0\.0\.1:(\d+)\n")
 
 
-def site_run(d: Path, env: dict, ac: str, client, duration: str = SHORT, config=CONFIG) -> dict:
+def site_run(d: Path, env: dict, ac: str, client, duration: str = SHORT, config=CONFIG, clock="sim") -> dict:
     """`pdtm site` in the background; once it prints its line, ``client(port, d)``; then the site's end."""
     out = d / "out"
-    site = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "site", str(config), "--ac", ac, "--clock", "sim",
+    site = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "site", str(config), "--ac", ac, "--clock", clock,
                              "--port", "0", "--duration", duration, "--out", str(out), "--quiet", "--timeout", "200"],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = site.stdout.readline()
@@ -498,3 +498,28 @@ def test_an_estop_trips_the_site_holds_and_a_reset_lets_it_go_on(batch_runs, ref
     peaks = np.asarray(op["client"]["peak_displacement"])
     assert np.all(np.isfinite(peaks)) and np.all(peaks < 0.2)
     print("site e-stop: OpenSees peaks", peaks, "reference", ref["peak_displacement"])
+
+
+@needs_opensees
+def test_real_clock_site_completes(tmp_path, ros_env):
+    """Real clock: the next command follows the newest DAQ sample when the client's displacement arrives
+    (time goes on while OpenSees computes).  This machine's stalls can trip a real-clock rig's watchdogs
+    now and then: the operator resets them (conftest.operate), as in test_rig's real-clock test."""
+    def client(port, d, env):
+        proc = subprocess.Popen([sys.executable, str(EXAMPLE), "--port", str(port), "--duration", SHORT,
+                                 "--out", str(d / "client.json")], cwd=ROOT, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+        end = time.monotonic() + 240
+        while proc.poll() is None and time.monotonic() < end:
+            time.sleep(2.0)
+            if proc.poll() is None:
+                operate(env, d / "out", only_limits=False)
+        log, _ = proc.communicate(timeout=10)
+        assert proc.returncode == 0, log
+        return json.loads((d / "client.json").read_text())
+
+    run = site_run(tmp_path, ros_env, "realistic", client, clock="real")
+    assert run["code"] == 0, run["stderr"]
+    res = run["result"]
+    assert res["status"] == "completed" and res["clock"] == "real" and res["steps"] == 29
+    assert res["site"]["client_end"] == "the client sent code 99 (die) after step 29"

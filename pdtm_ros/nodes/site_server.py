@@ -118,7 +118,9 @@ class SiteServerNode(PdtcNode):
         return self.ended is not None
 
     def prepare_next(self, stamp) -> None:
-        self.next_stamp = stamp
+        # sim clock: the next command follows the sample just integrated (no lab time passes while the client
+        # computes); real clock: time goes on meanwhile, it follows the newest sample when it is issued
+        self.next_stamp = stamp if self.sim else None
         self.force = np.array(self.integrator.r, dtype=float)
         self.want_step = False
         if not self._ready_told:
