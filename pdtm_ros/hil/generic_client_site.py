@@ -7,7 +7,7 @@ protocol, sans ROS: the node ``nodes/site_server.py`` turns each new trial displ
 step of the lab (ramp + hold through the AC) and answers with the load-cell force at the end of the
 hold.
 
-The wire (what the client does, as read in OpenSees's sources and checked against openseespy 3.x):
+The wire (what the client does, as read in OpenSees's sources and checked against openseespy 3.7.1.2):
 
 * the client connects over TCP and sends an ID of 11 int32 (native byte order):
   ``[n, n, n, 0, 1, 0, 0, 0, n, 0, dataSize]`` — sizes of the trial displacement, velocity,
