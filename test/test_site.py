@@ -455,12 +455,17 @@ def test_site_refuses_bad_arguments_and_writes_nothing(tmp_path):
     assert not (tmp_path / "y").exists()
 
 
+def _operated(batch_runs, name):
+    """An operated scenario's run (the site completed) and what the operator saw."""
+    run = batch_runs[name]
+    assert run["code"] == 0, run["stderr"]
+    return run, run["client"]
+
+
 @needs_opensees
 @pytest.mark.batch_runs("site-paused")
 def test_pause_and_resume_of_the_site_end_exactly_as_an_uninterrupted_test(batch_runs, reference):
-    run = batch_runs["site-paused"]
-    assert run["code"] == 0, run["stderr"]
-    op = run["client"]
+    run, op = _operated(batch_runs, "site-paused")
     assert "operator pause" in op["held"] and "holding after step" in op["held"], op
     held = int(op["held"].split("holding after step ")[1].split("/")[0])
     assert 5 <= held < 99 and f"holding after step {held}/" in op["again"]  # no step taken while held
@@ -477,9 +482,7 @@ def test_pause_and_resume_of_the_site_end_exactly_as_an_uninterrupted_test(batch
 @needs_opensees
 @pytest.mark.batch_runs("site-estop")
 def test_an_estop_trips_the_site_holds_and_a_reset_lets_it_go_on(batch_runs, reference):
-    run = batch_runs["site-estop"]
-    assert run["code"] == 0, run["stderr"]
-    op = run["client"]
+    run, op = _operated(batch_runs, "site-estop")
     assert "interlock tripped: e-stop: site rehearsal" in op["estop"], op["estop"]
     assert "interlock: TRIPPED, 1 trip(s): e-stop: site rehearsal" in op["held"], op["held"]
     assert op["resume"][0] == 1 and "pdtm reset first" in op["resume"][1]  # nothing goes on without a reset
