@@ -1,13 +1,17 @@
 #!/usr/bin/env python
 """Benchmark of the single-process reference run (`pdtm simulate`) on the shipped default test.
 
-Prints, for the whole configured test (El Centro, the configured duration):
+Prints, for the whole configured test (El Centro, the configured duration), with the load average
+(the machine is shared: wall times depend on it; CPU time of this process is printed beside them):
 
-* ideal and realistic AC: wall time, PsD steps/s, servo ticks/s (realistic; target >= 50k/s),
+* ideal and realistic AC: wall and CPU time, PsD steps/s, servo ticks/s (realistic: the fused kernel,
+  one compiled call per PsD step, core/fused_servo.py; target >= 1 000 000/s with the servo history);
+* the whole `pdtm simulate` process, warm (target <= 1.5 s), and which heavy packages its start-up
+  imports (``python -X importtime``: none of scipy.linalg, matplotlib, rclpy, dask is wanted);
   peak memory (tracemalloc peak of a separate traced run, and the process's ru_maxrss);
 * the default test's total lab time (servo ticks / servo rate);
-* what dominates the realistic hot path: each per-tick piece timed in isolation over many
-  calls (perf_counter), against the measured time per tick, plus a cProfile view;
+* what the per-tick path costs (the rig nodes' calls, one jitted call per piece): each piece timed in
+  isolation over many calls (perf_counter), against the fused run's time per tick, plus a cProfile view;
 * for the noise-free realistic run (transducer and load-cell sigma = 0), the share of the
   load-cell reading at the end of the hold that is not restoring force,
   ``max|f_meas - r_true| / max|r_true|`` per floor, for several (ramp, hold) schedules.
@@ -22,6 +26,7 @@ import copy
 import cProfile
 import gc
 import io
+import os
 import platform
 import pstats
 import resource
@@ -40,7 +45,8 @@ from pdtm_ros import assembly  # noqa: E402
 from pdtm_ros.config import load_config  # noqa: E402
 from pdtm_ros.core.psd_test import run  # noqa: E402
 
-TICKS_TARGET = 50_000.0
+TICKS_TARGET = 1_000_000.0
+SIMULATE_TARGET_S = 1.5
 SCHEDULES = [(64, 32), (64, 64), (64, 96), (96, 96)]
 
 
@@ -54,10 +60,54 @@ def build(cfg, ac, motion):
 
 
 def timed_run(cfg, ac, motion, keep_servo=True):
+    test, hist, wall, _cpu = timed_run_cpu(cfg, ac, motion, keep_servo)
+    return test, hist, wall
+
+
+def timed_run_cpu(cfg, ac, motion, keep_servo=True):
+    """(test, history, wall s, CPU s of this process) of one run."""
     test = build(cfg, ac, motion)
     gc.collect()
+    c0 = time.process_time()
     hist, wall = run(test, ac, keep_servo=keep_servo)
-    return test, hist, wall
+    return test, hist, wall, time.process_time() - c0
+
+
+def load() -> str:
+    return "load average " + ", ".join(f"{x:.1f}" for x in os.getloadavg())
+
+
+def simulate_process(cfg_path: str, repeats: int = 3) -> list[str]:
+    """Wall and CPU (user + sys) time of whole `pdtm simulate` processes (warm numba cache), and the heavy
+    packages its start-up imports."""
+    import subprocess
+    import tempfile
+
+    out = []
+    cmd = [sys.executable, "-m", "pdtm_ros.cli", "simulate", cfg_path, "--quiet"]
+    with tempfile.TemporaryDirectory() as tmp:
+        subprocess.run(cmd + ["--out", tmp], check=True, capture_output=True)  # warm the cache
+        walls, cpus = [], []
+        for _ in range(repeats):
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            subprocess.run(cmd + ["--out", tmp], check=True, capture_output=True)
+            walls.append(time.perf_counter() - t0)
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpus.append(r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime)
+        imp = subprocess.run([sys.executable, "-X", "importtime"] + cmd[1:] + ["--out", tmp], check=True,
+                             capture_output=True, text=True).stderr
+    heavy = sorted({ln.split("|")[-1].strip() for ln in imp.splitlines() if "|" in ln
+                    and ln.split("|")[-1].strip().split(".")[0] in ("scipy", "matplotlib", "rclpy", "dask",
+                                                                    "distributed")
+                    and ln.split("|")[-1].strip().count(".") <= 1})
+    best = min(walls)
+    out.append(f"  wall s {', '.join(f'{w:.2f}' for w in walls)} (best {best:.2f}; target <= {SIMULATE_TARGET_S:g}: "
+               f"{'ok' if best <= SIMULATE_TARGET_S else 'NOT MET'}); CPU (user+sys) s "
+               f"{', '.join(f'{c:.2f}' for c in cpus)}; {load()}")
+    out.append(f"  heavy packages imported: {', '.join(heavy) if heavy else 'none'}"
+               + ("  (the bare `scipy` package is imported by numba itself)" if heavy == ["scipy"] else ""))
+    return out
 
 
 def traced_peak_mb(cfg, ac, motion, keep_servo=True) -> float:
@@ -242,7 +292,8 @@ def hot_path_breakdown(cfg, motion, wall_per_tick_ns: float, n: int = 100_000) -
                "(numba dispatch/unboxing);")
     out.append("  a tick makes 6 jitted calls (2x _read, ac_current, specimen_predict, actuator_step, "
                "specimen_correct) with n = 2 floors,")
-    out.append("  so dispatch and Python call/attribute overhead, not arithmetic, dominate the tick")
+    out.append("  so dispatch and Python call/attribute overhead, not arithmetic, dominate a per-tick loop: the")
+    out.append("  reference runs the ticks of a PsD step in one compiled call instead (core/fused_servo.py)")
     return out
 
 
@@ -296,22 +347,26 @@ def main(argv=None) -> int:
           f"for {motion.duration:g} s of earthquake (time scale {ticks / rate / motion.duration:.1f}x)")
 
     # ---- whole-test timings
-    print("\nwhole configured test (best of 2 runs; fresh objects each run)")
-    print(f"  {'mode':<34} {'wall s':>8} {'steps/s':>10} {'ticks/s':>10} {'vs 50k':>7}")
+    print(f"\nwhole configured test (best of 3 runs; fresh objects each run; {load()})")
+    print(f"  {'mode':<34} {'wall s':>8} {'CPU s':>7} {'steps/s':>10} {'ticks/s':>10} {'CPU ticks/s':>11} {'vs 1M':>7}")
     results = {}
     for label, ac, keep in (("ideal AC", "ideal", True), ("realistic AC (keep_servo, as CLI)", "realistic", True),
                             ("realistic AC (keep_servo=False)", "realistic", False)):
         best = None
-        for _ in range(2):
-            test, hist, wall = timed_run(cfg, ac, motion, keep)
+        for _ in range(3):
+            test, hist, wall, cpu = timed_run_cpu(cfg, ac, motion, keep)
             if best is None or wall < best[2]:
-                best = (test, hist, wall)
-        test, hist, wall = best
-        results[label] = best
+                best = (test, hist, wall, cpu)
+        test, hist, wall, cpu = best
+        results[label] = best[:3]
         tps = ticks / wall if ac == "realistic" else float("nan")
         flag = ("ok" if tps >= TICKS_TARGET else "BELOW") if ac == "realistic" else ""
-        print(f"  {label:<34} {wall:>8.3f} {test.steps / wall:>10.0f} "
-              f"{(f'{tps:.0f}' if ac == 'realistic' else '-'):>10} {flag:>7}")
+        print(f"  {label:<34} {wall:>8.3f} {cpu:>7.3f} {test.steps / wall:>10.0f} "
+              f"{(f'{tps:.0f}' if ac == 'realistic' else '-'):>10} "
+              f"{(f'{ticks / cpu:.0f}' if ac == 'realistic' and cpu > 0 else '-'):>11} {flag:>7}")
+    print(f"\nwhole `pdtm simulate` process of the default test, warm numba cache (3 runs)")
+    for line in simulate_process(cfg_path):
+        print(line)
     real_wall = results["realistic AC (keep_servo, as CLI)"][2]
     print(f"  realistic run is {ticks / rate / real_wall:.0f}x faster than the lab "
           f"({ticks / rate:.1f} s lab time in {real_wall:.2f} s)")
@@ -332,8 +387,8 @@ def main(argv=None) -> int:
 
     # ---- hot path
     wall_tick_ns = real_wall / ticks * 1e9
-    print(f"\nrealistic hot path (keep_servo=True, as CLI): {wall_tick_ns:.0f} ns per servo tick in the full run; "
-          "pieces timed in "
+    print(f"\nthe per-tick path of the rig nodes (one jitted call per piece) against the fused run's "
+          f"{wall_tick_ns:.0f} ns per servo tick (keep_servo=True, as CLI); pieces timed in "
           "isolation (perf_counter, 100k calls, best of 5, minus an empty-call loop)")
     for line in hot_path_breakdown(cfg, motion, wall_tick_ns):
         print(line)
@@ -361,7 +416,7 @@ def main(argv=None) -> int:
         devs = ", ".join(f"{100 * x:+.1f}%" for x in dev)
         print(f"  {f'{ramp}+{hold}':<16} {test.steps * (ramp + hold) / rate:>10.1f} {wall:>7.2f} {cols} "
               f"{devs:>22}  {note}")
-    print(f"\nprocess ru_maxrss at exit: {maxrss_mb():.0f} MB")
+    print(f"\nprocess ru_maxrss at exit: {maxrss_mb():.0f} MB; {load()}")
     return 0
 
 
