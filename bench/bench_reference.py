@@ -106,7 +106,8 @@ def simulate_process(cfg_path: str, repeats: int = 3) -> list[str]:
                f"{'ok' if best <= SIMULATE_TARGET_S else 'NOT MET'}); CPU (user+sys) s "
                f"{', '.join(f'{c:.2f}' for c in cpus)}; {load()}")
     out.append(f"  heavy packages imported: {', '.join(heavy) if heavy else 'none'}"
-               + ("  (the bare `scipy` package is imported by numba itself)" if heavy == ["scipy"] else ""))
+               + ("  (scipy: numba's own BLAS probe when its compiler target starts, test_startup.py; no pdtm_ros "
+               "module imports it)" if heavy and all(h.startswith("scipy") for h in heavy) else ""))
     return out
 
 
