@@ -15,7 +15,8 @@ the whole test).  Then, for the elastic building and the paper's PDTC, the linea
   them against the Monte Carlo variance (and the same model without the added damping).
 
 Usage: ``.venv/bin/python bench/bench_error_growth.py [--runs-ideal 100] [--runs-realistic 50]
-[--out DIR] [--duration S]``.  Not a test: the realistic runs take ~3 s each on a quiet machine (2
+[--ac ideal|realistic|both] [--configs paper|default|both] [--building elastic|qhyst|both] [--out DIR]
+[--duration S]``.  Not a test: the realistic runs take ~3 s each on a quiet machine (2
 workers), 10-25 min in all on this shared VM.  Writes each study's metrics.json / error_growth.png under
 DIR (default bags/bench-error-growth).
 """
@@ -54,10 +55,58 @@ def fmt(growth: dict) -> str:
     return "; ".join(out)
 
 
+def pstr(fit: dict) -> str:
+    return "-" if fit["p"] is None else f"{fit['p']:.3f}"
+
+
 def ratio_line(pred: np.ndarray, mc: np.ndarray, n0: int) -> str:
     r = pred[n0:] / mc[n0:]
     q = np.percentile(r, [10, 50, 90], axis=0)
     return " / ".join(f"median {q[1, i]:.2f} (10-90 % {q[0, i]:.2f}-{q[2, i]:.2f})" for i in range(r.shape[1]))
+
+
+def model_checks(ac: str, cfg, study) -> None:
+    """The linear model against the Monte Carlo of the elastic building with the paper's (undamped) PDTC."""
+    res = study["buildings"]["elastic"]
+    mc, err, n0 = res["variance"], res["errors"], res["growth"]["period_steps"]
+    m, _c, k = assembly.pdtc_matrices(cfg)
+    dt = cfg.shared["time_step"]
+    integ = assembly.make_integrator_from(cfg)
+    steps = len(mc) - 1
+    sigma_f = np.diag(np.square(cfg.sections["building"]["force.sigma"]))
+    if ac == "ideal":
+        exact = eg.linear_error_variance(integ, k, sigma_f, steps)
+        slope = eg.undamped_variance_slope(m, k, dt, sigma_f)
+        print(f"\nideal AC, elastic, undamped PDTC: exact linear model / Monte Carlo, n >= {n0}: "
+              f"{ratio_line(exact, mc, n0)}")
+        print(f"  closed-form slope {slope} m²/step; exact var at the end / (slope n): "
+              f"{exact[-1] / (slope * steps)}; model p: "
+              + ", ".join(pstr(f) for f in eg.fit_growth(exact, n0, 'late')), flush=True)
+        return
+    base_cfg = _with(cfg, "elastic", noise=False)
+    hist, _wall = run(assembly.make_test(base_cfg, "realistic"), "realistic", keep_servo=False)
+    dk, c_rate, resid = eg.equivalent_stiffness_damping(hist.d_cmd, hist.f_meas, k, dt)
+    zeta = eg.modal_damping_ratios(m, k + dk, c_rate)
+    _dk_x, c_x, _r = eg.equivalent_stiffness_damping(hist.d_cmd, hist.x_true @ k.T, k, dt)
+    w_eff = np.sqrt(np.linalg.eigvals(np.linalg.solve(m, k + dk)).real)
+    w_0 = np.sqrt(np.linalg.eigvals(np.linalg.solve(m, k)).real)
+    print(f"\nrealistic AC, elastic, undamped PDTC, noise-free run: f_end_of_hold - K c = dK c + C (c_n - c_n-1)/T_e "
+          f"(residual {100 * resid:.3f} % of rms f)")
+    print(f"  dK = {dk.round(-3).tolist()} N/m: frequencies {np.sort(w_0).round(3)} -> {np.sort(w_eff).round(3)} rad/s")
+    print(f"  C = {c_rate.round(1).tolist()} N s/m: equivalent damping ratio per mode {zeta.round(5)} "
+          f"(from K x_true alone: {eg.modal_damping_ratios(m, k, c_x).round(6)}: the damping is in the "
+          f"load cell's reading of the specimen's own damping and inertia at the end of the hold)")
+    cov, lag1 = eg.effective_force_noise(err, m, k + dk, c_rate, dt)
+    print(f"  force noise fed to the PDTC: std {np.sqrt(np.diag(cov)).round(1)} N (load cells alone "
+          f"{np.sqrt(np.diag(sigma_f))}), correlation {cov[0, 1] / np.sqrt(cov[0, 0] * cov[1, 1]):.2f}, "
+          f"lag-1 autocorrelation {lag1:.2f}")
+    pred = eg.linear_error_variance(integ, k + dk, cov, steps, c_rate=c_rate)
+    pred0 = eg.linear_error_variance(integ, k + dk, cov, steps)
+    print(f"  linear model with that damping / Monte Carlo, n >= {n0}: {ratio_line(pred, mc, n0)}")
+    print(f"  the same model without it / Monte Carlo:              {ratio_line(pred0, mc, n0)}")
+    for name, v in (("with", pred), ("without", pred0)):
+        print(f"  model {name} the damping: p " + "; ".join(
+            f"{w} " + "/".join(pstr(f) for f in eg.fit_growth(v, n0, w)) for w in eg.WINDOWS), flush=True)
 
 
 def main() -> int:
@@ -67,65 +116,26 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=None, help="s of motion (default: the config's, 20 s)")
     ap.add_argument("--out", type=Path, default=ROOT / "bags" / "bench-error-growth")
     ap.add_argument("--ac", choices=["ideal", "realistic", "both"], default="both")
+    ap.add_argument("--configs", choices=["paper", "default", "both"], default="both")
+    ap.add_argument("--building", choices=["elastic", "qhyst", "both"], default="both")
     args = ap.parse_args()
     acs = ("ideal", "realistic") if args.ac == "both" else (args.ac,)
-    studies = {}
+    configs = list(CONFIGS.items()) if args.configs == "both" else [list(CONFIGS.items())[args.configs == "default"]]
+    kinds = ("elastic", "qhyst") if args.building == "both" else (args.building,)
     for ac in acs:
         runs = args.runs_ideal if ac == "ideal" else args.runs_realistic
-        for label, path in CONFIGS.items():
+        for label, path in configs:
             cfg = load_config(path)
             if args.duration:
                 cfg.sections["pdtc"]["motion.duration"] = args.duration
             t0 = time.perf_counter()
-            study = error_growth(cfg, runs, seed=0, ac=ac, buildings=("elastic", "qhyst"))
+            study = error_growth(cfg, runs, seed=0, ac=ac, buildings=kinds)
             wall = time.perf_counter() - t0
-            studies[(ac, label)] = (cfg, study)
             write_study(study, args.out / f"{ac}-{path.stem}", cfg.shared["time_step"])
             for kind, res in study["buildings"].items():
                 print(f"{ac:9s} {label:24s} {kind:7s} {runs} runs ({wall:.0f} s): {fmt(res['growth'])}", flush=True)
-    key = next(iter(CONFIGS))
-    for ac in acs:
-        cfg, study = studies[(ac, key)]
-        res = study["buildings"]["elastic"]
-        mc, err, n0 = res["variance"], res["errors"], res["growth"]["period_steps"]
-        m, _c, k = assembly.pdtc_matrices(cfg)
-        dt = cfg.shared["time_step"]
-        integ = assembly.make_integrator_from(cfg)
-        steps = len(mc) - 1
-        sigma_f = np.diag(np.square(cfg.sections["building"]["force.sigma"]))
-        if ac == "ideal":
-            exact = eg.linear_error_variance(integ, k, sigma_f, steps)
-            slope = eg.undamped_variance_slope(m, k, dt, sigma_f)
-            print(f"\nideal AC, elastic, undamped PDTC: exact linear model / Monte Carlo, n >= {n0}: "
-                  f"{ratio_line(exact, mc, n0)}")
-            print(f"  closed-form slope {slope} m²/step; exact var at the end / (slope n): "
-                  f"{exact[-1] / (slope * steps)}; model p: "
-                  + ", ".join(f"{f['p']:.3f}" for f in eg.fit_growth(exact, n0, 'late')))
-            continue
-        base_cfg = _with(cfg, "elastic", noise=False)
-        hist, _wall = run(assembly.make_test(base_cfg, "realistic"), "realistic", keep_servo=False)
-        dk, c_rate, resid = eg.equivalent_stiffness_damping(hist.d_cmd, hist.f_meas, k, dt)
-        zeta = eg.modal_damping_ratios(m, k + dk, c_rate)
-        _dk_x, c_x, _r = eg.equivalent_stiffness_damping(hist.d_cmd, hist.x_true @ k.T, k, dt)
-        w_eff = np.sqrt(np.linalg.eigvals(np.linalg.solve(m, k + dk)).real)
-        w_0 = np.sqrt(np.linalg.eigvals(np.linalg.solve(m, k)).real)
-        print(f"\nrealistic AC, elastic, undamped PDTC, noise-free run: f_end_of_hold - K c = dK c + C (c_n - c_n-1)/T_e "
-              f"(residual {100 * resid:.3f} % of rms f)")
-        print(f"  dK = {dk.round(-3).tolist()} N/m: frequencies {np.sort(w_0).round(3)} -> {np.sort(w_eff).round(3)} rad/s")
-        print(f"  C = {c_rate.round(1).tolist()} N s/m: equivalent damping ratio per mode {zeta.round(5)} "
-              f"(from K x_true alone: {eg.modal_damping_ratios(m, k, c_x).round(6)}: the damping is in the "
-              f"load cell's reading of the specimen's own damping and inertia at the end of the hold)")
-        cov, lag1 = eg.effective_force_noise(err, m, k + dk, c_rate, dt)
-        print(f"  force noise fed to the PDTC: std {np.sqrt(np.diag(cov)).round(1)} N (load cells alone "
-              f"{np.sqrt(np.diag(sigma_f))}), correlation {cov[0, 1] / np.sqrt(cov[0, 0] * cov[1, 1]):.2f}, "
-              f"lag-1 autocorrelation {lag1:.2f}")
-        pred = eg.linear_error_variance(integ, k + dk, cov, steps, c_rate=c_rate)
-        pred0 = eg.linear_error_variance(integ, k + dk, cov, steps)
-        print(f"  linear model with that damping / Monte Carlo, n >= {n0}: {ratio_line(pred, mc, n0)}")
-        print(f"  the same model without it / Monte Carlo:              {ratio_line(pred0, mc, n0)}")
-        for name, v in (("with", pred), ("without", pred0)):
-            print(f"  model {name} the damping: p " + "; ".join(
-                f"{w} " + "/".join(f"{f['p']:.2f}" for f in eg.fit_growth(v, n0, w)) for w in eg.WINDOWS))
+            if path.stem == "paper_two_story" and "elastic" in kinds:
+                model_checks(ac, cfg, study)
     return 0
 
 
