@@ -322,3 +322,99 @@ def test_console_of_a_bag_shows_the_record_with_a_time_slider(tmp_path, ros_env,
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+# -- Foxglove ------------------------------------------------------------------------------------
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _foxglove_session(port: int, want: list[str], count: int = 5, timeout: float = 60.0):
+    """A Foxglove WebSocket client (protocol foxglove.websocket.v1): the channels the server advertised,
+    and up to ``count`` messages of each topic in ``want`` (subscribed to), as (topic, log time ns, payload)."""
+    import asyncio
+    import struct
+
+    import aiohttp
+
+    async def go():
+        channels, got = {}, []
+        async with aiohttp.ClientSession(trust_env=False) as s:
+            async with s.ws_connect(f"ws://127.0.0.1:{port}", protocols=("foxglove.websocket.v1",)) as ws:
+                assert ws.protocol == "foxglove.websocket.v1"
+                subscribed = {}
+                deadline = time.monotonic() + timeout
+                while time.monotonic() < deadline:
+                    try:
+                        msg = await ws.receive(timeout=max(0.1, deadline - time.monotonic()))
+                    except asyncio.TimeoutError:
+                        break
+                    if msg.type == aiohttp.WSMsgType.TEXT:
+                        op = json.loads(msg.data)
+                        if op["op"] == "advertise":
+                            for ch in op["channels"]:
+                                channels[ch["topic"]] = ch
+                            subs = [{"id": i + 1, "channelId": channels[t]["id"]}
+                                    for i, t in enumerate(want) if t in channels and t not in subscribed]
+                            for sub in subs:
+                                subscribed[want[sub["id"] - 1]] = sub["id"]
+                            if subs:
+                                await ws.send_str(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    elif msg.type == aiohttp.WSMsgType.BINARY and msg.data[0] == 0x01:
+                        sub_id, log_time = struct.unpack_from("<IQ", msg.data, 1)
+                        topic = want[sub_id - 1]
+                        got.append((topic, log_time, bytes(msg.data[13:])))
+                        if all(sum(1 for g in got if g[0] == t) >= count for t in want):
+                            break
+                    elif msg.type in (aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.ERROR):
+                        break
+        return channels, got
+    return asyncio.run(go())
+
+
+def test_foxglove_bridge_advertises_the_rig_topics_with_schemas_and_streams_them(tmp_path, ros_env):
+    from pdtm_ros.io.bag import deserialize
+    from pdtm_ros.nodes.common import rig_topics
+
+    port = _free_port()
+    out = tmp_path / "foxglove"
+    proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", "--duration", CONSOLE_RUN, "--clock", "sim",
+                             "--out", str(out), "--quiet", "--timeout", "400", "--foxglove", str(port)], cwd=ROOT,
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        log = out / "logs" / "foxglove.log"
+        _wait("the bridge", lambda: log.is_file() and "serving" in log.read_text(), timeout=150)
+        want = ["/daq/measurement", "/ac/valve_current", "/pdtc/status", "/pdtm/interlock"]
+        channels, got = _foxglove_session(port, want, count=3)
+        _stdout, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 0, stderr
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    from pdtm_ros.console.live import console_config
+    topics = rig_topics(console_config(out))
+    assert set(channels) == set(topics), sorted(channels)
+    for topic, (msgtype, _qos) in topics.items():
+        ch = channels[topic]
+        assert ch["encoding"] == "cdr" and ch["schemaName"] == msgtype and ch["schemaEncoding"] == "ros2msg", ch
+        assert ch["schema"].strip(), ch  # the message definition text
+    assert "sensor_msgs/JointState" in channels["/daq/measurement"]["schemaName"].replace("/msg/", "/")
+    assert "float64[] position" in channels["/daq/measurement"]["schema"]
+    by_topic = {t: [g for g in got if g[0] == t] for t in want}
+    for topic in ("/pdtc/status", "/pdtm/interlock"):  # latched: what they hold arrives at once
+        assert by_topic[topic], topic
+        msg = deserialize(by_topic[topic][-1][2], "diagnostic_msgs/msg/DiagnosticArray")
+        assert msg.status[0].name in ("pdtc", "actuator_controller/interlock"), msg.status[0].name
+    for topic in ("/daq/measurement", "/ac/valve_current"):  # the servo streams (every 4th tick), in tick order
+        assert len(by_topic[topic]) >= 3, (topic, len(by_topic[topic]))
+        msgs = [deserialize(g[2], "sensor_msgs/msg/JointState") for g in by_topic[topic]]
+        assert all(list(m.name) == ["floor_1", "floor_2"] for m in msgs)
+        ticks = [round((m.header.stamp.sec * 1e9 + m.header.stamp.nanosec) * 1024 / 1e9) for m in msgs]
+        assert all(k % 4 == 0 for k in ticks) and ticks == sorted(ticks), ticks
+        assert [g[1] for g in by_topic[topic]] == [round(k * 1e9 / 1024) for k in ticks]  # log time = tick time
+    assert json.loads((out / "result.json").read_text())["status"] == "completed"

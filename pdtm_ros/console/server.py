@@ -239,7 +239,13 @@ def serve(path: Path, bind: str = "127.0.0.1", port: int = 0, token_on_stdout: b
         runner = web.AppRunner(console.app(), access_log=None, shutdown_timeout=1.0)
         await runner.setup()
         site = web.TCPSite(runner, bind, port)
-        await site.start()
+        try:
+            await site.start()
+        except OSError as exc:
+            from pdtm_ros.params.config import ConfigError
+            await runner.cleanup()
+            raise ConfigError(f"--bind {bind} --port {port}: cannot serve there ({exc.strerror}); choose another "
+                              "port (or leave --port out: any free one)") from None
         real_port = site._server.sockets[0].getsockname()[1]
         console.any_host = bind in ("0.0.0.0", "::", "")
         console.hosts = {f"{h}:{real_port}" for h in ("127.0.0.1", "localhost", bind)}

@@ -33,6 +33,13 @@ def typestore():
     return _TYPESTORE
 
 
+def ros2msg_schema(msgtype: str) -> bytes:
+    """The ``ros2msg`` schema text of a ROS type (the type and every type it uses), as MCAP and Foxglove
+    want it."""
+    msgdef, _ = typestore().generate_msgdef(msgtype, ros_version=2)
+    return msgdef.encode()
+
+
 def _qos_yaml(reliable: bool, transient_local: bool, depth: int) -> str:
     """offered_qos_profiles in the form rosbag2 (Jazzy) stores in metadata and MCAP channels."""
     prof = {
@@ -85,10 +92,9 @@ class BagWriter:
         self.closed = False
 
     def add_topic(self, info: TopicInfo) -> None:
-        ts = typestore()
         if info.msgtype not in self._schemas:
-            msgdef, _ = ts.generate_msgdef(info.msgtype, ros_version=2)
-            self._schemas[info.msgtype] = self._writer.register_schema(info.msgtype, "ros2msg", msgdef.encode())
+            self._schemas[info.msgtype] = self._writer.register_schema(info.msgtype, "ros2msg",
+                                                                       ros2msg_schema(info.msgtype))
         info.channel_id = self._writer.register_channel(
             info.name, "cdr", self._schemas[info.msgtype],
             {"offered_qos_profiles": info.offered_qos()})

@@ -484,7 +484,7 @@ def _start_sidecars(run: RigRun, console: tuple[str, int] | None, foxglove: int 
         todo.append(("console", ["pdtm_ros.console", str(run.out), "--bind", console[0], "--port", str(console[1]),
                                  "--no-token-on-stdout"]))
     if foxglove is not None:
-        todo.append(("foxglove", ["pdtm_ros.foxglove", str(run.out), "--port", str(foxglove)]))
+        todo.append(("foxglove", ["pdtm_ros.console.foxglove", str(run.out), "--port", str(foxglove)]))
     for name, args in todo:
         with open(run.out / "logs" / f"{name}.log", "wb") as fh:
             procs[name] = [subprocess.Popen([sys.executable, "-m", *args], stdout=fh, stderr=subprocess.STDOUT,
