@@ -35,9 +35,9 @@ def browser():
     return webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=opts)
 
 
-def one_run(out: Path, duration: float, console: bool, driver) -> dict:
+def one_run(out: Path, duration: float, console: bool, driver, timeout: float) -> dict:
     cmd = [sys.executable, "-m", "pdtm_ros.cli", "rig", "--duration", str(duration), "--clock", "sim",
-           "--out", str(out), "--quiet"] + (["--console"] if console else [])
+           "--out", str(out), "--quiet", "--timeout", str(timeout)] + (["--console"] if console else [])
     load0 = os.getloadavg()[0]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     frames = None
@@ -67,6 +67,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=1.5, help="s of El Centro per run (default 1.5)")
     ap.add_argument("--pairs", type=int, default=2, help="pairs of runs (plain, with the console)")
+    ap.add_argument("--timeout", type=float, default=600.0,
+                    help="s before a rig is given up (a watchdog may hold a rig on a saturated machine)")
     args = ap.parse_args()
     driver = browser()
     rows = []
@@ -74,16 +76,16 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             for i in range(args.pairs):
                 for console in (False, True):
-                    r = one_run(Path(tmp) / f"run-{i}-{int(console)}", args.duration, console, driver)
+                    r = one_run(Path(tmp) / f"run-{i}-{int(console)}", args.duration, console, driver, args.timeout)
                     rows.append((console, r))
                     print(f"{'console + browser' if console else 'plain':18s} {r['status']:9s} "
-                          f"{r['ticks_per_s']:7.0f} servo ticks/s"
+                          f"{r['ticks_per_s'] or float('nan'):7.0f} servo ticks/s"
                           + (f", page {r['frames_per_s']:.1f} frames/s" if r["frames_per_s"] else "")
                           + f", load average {r['load'][0]:.1f} -> {r['load'][1]:.1f}", flush=True)
     finally:
         driver.quit()
-    plain = [r["ticks_per_s"] for c, r in rows if not c]
-    with_console = [r["ticks_per_s"] for c, r in rows if c]
+    plain = [r["ticks_per_s"] or float("nan") for c, r in rows if not c]
+    with_console = [r["ticks_per_s"] or float("nan") for c, r in rows if c]
     ratios = [b / a for a, b in zip(plain, with_console)]
     print(f"mean ticks/s: plain {sum(plain) / len(plain):.0f}, with the console and a browser "
           f"{sum(with_console) / len(with_console):.0f}; pair ratios {', '.join(f'{x:.3f}' for x in ratios)}")

@@ -420,3 +420,20 @@ def test_foxglove_bridge_advertises_the_rig_topics_with_schemas_and_streams_them
         assert all(k % 4 == 0 for k in ticks) and ticks == sorted(ticks), ticks
         assert [g[1] for g in by_topic[topic]] == [round(k * 1e9 / 1024) for k in ticks]  # log time = tick time
     assert not (out / "logs" / "foxglove.log").read_text().count("Traceback")
+
+
+def test_foxglove_layout_shows_rig_topics():
+    """config/foxglove/pdtm.json: valid JSON whose panels name only topics the rig carries."""
+    import re
+
+    from pdtm_ros.nodes.common import rig_topics
+    from pdtm_ros.params.config import load_config
+
+    layout = json.loads((ROOT / "config" / "foxglove" / "pdtm.json").read_text())
+    topics = rig_topics(load_config(ROOT / "config" / "two_story_qhyst.yaml").with_overrides(
+        clock_mode="sim", ac_mode="realistic", record=True))
+    named = set(re.findall(r'"(/[a-z_/]+)[.\[]', json.dumps(layout))) | {
+        c["topicToRender"] for c in layout["configById"].values() if "topicToRender" in c}
+    assert named and named <= set(topics), sorted(named - set(topics))
+    panels = set(re.findall(r'"([A-Za-z]+![a-z0-9]+)"', json.dumps(layout["layout"])))
+    assert panels == set(layout["configById"]), panels ^ set(layout["configById"])
