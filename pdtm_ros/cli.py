@@ -346,7 +346,7 @@ def cmd_replay(args) -> int:
 
 def cmd_operator(args) -> int:
     """pdtm pause | resume | reset | estop | status: one request to a running rig."""
-    from pdtm_ros.nodes.safety import S_PAUSE, S_RESET, S_RESUME
+    from pdtm_ros.interfaces import S_PAUSE, S_RESET, S_RESUME
     from pdtm_ros.launch.operator import Operator, OperatorError, rig_domain
 
     op = Operator(rig_domain(args.run, args.domain), args.timeout)

@@ -29,8 +29,9 @@ from scipy.linalg import expm
 
 @njit(cache=True)
 def actuator_step(valve, force, u, dx, x, h, phi, gam, u_max, f_max, stroke):
-    """Advance valve state (A) and forces (N) over a tick of h s with current u (A) held
-    and the piston moving by dx (m) at constant speed to its new position x (m).
+    """Eq. (3) over one servo tick (its matrices phi, gam: :func:`zoh_matrices`): advance valve state (A)
+    and forces (N) over a tick of h s with current u (A) held and the piston moving by dx (m) at
+    constant speed to its new position x (m).
 
     Returns 1 if any valve current saturated this tick, 2 if any piston is past
     its stroke (x in m), 3 for both, 0 otherwise.
@@ -62,9 +63,14 @@ def actuator_step(valve, force, u, dx, x, h, phi, gam, u_max, f_max, stroke):
 
 
 def zoh_matrices(kh: float, kq: float, tau: float, c_leak: float, h: float):
-    """Exact zero-order-hold discretisation (phi, gamma) of one actuator over h seconds.
+    """Eq. (3) of the paper, the hydraulic actuator, with the valve lag and leakage of this module::
 
-    State [i (A), f (N)], input [u (A), x' (m/s)].
+        f' = -Kh x' + Kh Kq i - Kh c_leak f       (3, with i = u and c_leak = 0 in the paper)
+        tau i' = -i + u                           (valve spool; tau = 0: i = u)
+
+    discretised exactly with a zero-order hold over h s (u and x' constant over the tick):
+    ``[i, f]_{k+1} = phi [i, f]_k + gamma [u, x']``, as :func:`actuator_step` applies it.  f N, x' m/s,
+    u and i A, Kh N/m, Kq (m/s)/A, c_leak (m/s)/N, tau s.
     """
     if tau > 0.0:
         a = np.array([[-1.0 / tau, 0.0], [kh * kq, -kh * c_leak]])

@@ -130,6 +130,12 @@ class PsDIntegrator:
         raise NotImplementedError
 
     def correct(self, r_meas: np.ndarray) -> PsDState:  # pragma: no cover - abstract
+        """Eq. (2) of the paper, the PsD equation, at t_{n+1} with the *measured* restoring force::
+
+            M x'' + C x' + F(x) = f = -M iota z''                        (2)
+
+        (the paper's has no C: C is the PDTC's numerical damping) solved for the new state with
+        ``F(x_{n+1})`` = ``r_meas`` (N): M kg, C N s/m, x m, x' m/s, x'' and z'' (ground) m/s^2."""
         raise NotImplementedError
 
 

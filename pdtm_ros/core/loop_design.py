@@ -4,8 +4,9 @@ It linearises the inner loop, eq. (4), with the building's initial
 stiffness K, and adds what :mod:`.actuator` models (valve lag, leakage) and
 the specimen's physical damping:
 
-* condition (5) ``Kh Gf > Gd > 0`` (stability for a wide class of restoring forces),
-* condition (6) ``Gf K << Gd``, reported as the ratio ``||Gd^-1 Gf K||_2``,
+* condition (5) ``Kh Gf > Gd > 0`` (stability for a wide class of restoring forces):
+  :func:`pdtm_ros.core.controller.condition5`,
+* condition (6) ``Gf K << Gd``, reported as the ratio ``||Gd^-1 Gf K||_2``: :func:`condition6_ratio`,
 * continuous closed-loop eigenvalues, and the spectral radius of the servo-rate
   loop exactly as the emulator samples it (AC at the servo rate with one
   period of computation delay, position/force exchange between actuators
@@ -20,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pdtm_ros.core.actuator import ActuatorParams, zoh_matrices
+from pdtm_ros.core.controller import condition5
 
 
 @dataclass
@@ -47,6 +49,19 @@ class LoopDesign:
     @property
     def ok(self) -> bool:
         return bool(np.all(self.condition5)) and self.continuous_stable and self.sampled_stable
+
+
+def condition6_ratio(gd, gf, k) -> float:
+    """Condition (6) of the paper, accuracy: the steady-state tracking error is small if::
+
+        G^f K << G^d                                                      (6)
+
+    reported as ``||(G^d)^-1 G^f K||_2`` (dimensionless, << 1 wanted; inf if some G^d <= 0): gd (A/m) and
+    gf (A/N) vectors, K (N/m) the specimen's initial stiffness matrix."""
+    gd, gf = np.asarray(gd, dtype=float), np.asarray(gf, dtype=float)
+    if not np.all(gd > 0):
+        return np.inf
+    return float(np.linalg.norm(np.linalg.solve(np.diag(gd), np.diag(gf) @ k), 2))
 
 
 def _continuous_loop(m, c, k, a: ActuatorParams, gd, gf):
@@ -129,13 +144,10 @@ def analyse_loop(m, c, k, a: ActuatorParams, gd, gf, h, horizon: float = 2.0) ->
     """Design figures of the inner loop for specimen (M, C, initial K), actuators and gains."""
     gd = np.asarray(gd, dtype=float)
     gf = np.asarray(gf, dtype=float)
-    kh = np.asarray(a.kh, dtype=float)
-    cond5 = (kh * gf > gd) & (gd > 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        margin5 = np.where(gd > 0, kh * gf / gd, 0.0)
-    gd_m, gf_m = np.diag(gd), np.diag(gf)
+    cond5, margin5 = condition5(a.kh, gd, gf)
+    gd_m = np.diag(gd)
     gf_eff = np.diag(gf + np.asarray(a.c_leak) / np.asarray(a.kq))
-    ratio6 = float(np.linalg.norm(np.linalg.solve(gd_m, gf_m @ k), 2)) if np.all(gd > 0) else np.inf
+    ratio6 = condition6_ratio(gd, gf, k)
     A, _ = _continuous_loop(m, c, k, a, gd, gf)
     eig = np.linalg.eigvals(A)
     Ad, Bd = sampled_loop(m, c, k, a, gd, gf, h)

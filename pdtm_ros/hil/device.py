@@ -24,7 +24,6 @@ current, so it never runs open-loop through a stall of the controllers.
 from __future__ import annotations
 
 import argparse
-import copy
 import signal
 import socket
 import sys
@@ -46,19 +45,14 @@ class DevicePlant:
 
     def __init__(self, cfg: LabConfig):
         from pdtm_ros.core.building import SpecimenDynamics
-        from pdtm_ros.core.faults import ActuatorFaults, FaultPlan, FaultPlanError, SensorFaults
+        from pdtm_ros.core.faults import ActuatorFaults, SensorFaults
         from pdtm_ros.core.psd_test import ServoLoop
 
         self.h = h = 1.0 / cfg.shared["servo_rate_hz"]
         self.loop = ServoLoop(SpecimenDynamics(assembly.make_building(cfg), h), assembly.make_actuators(cfg),
                               None, assembly.make_instruments(cfg))
         self.n = self.loop.specimen.x.shape[0]
-        plan = FaultPlan([])
-        if cfg.shared["fault_plan"]:
-            try:
-                plan = FaultPlan.load(cfg.shared["fault_plan"], self.n, real_clock=cfg.shared["clock_mode"] == "real")
-            except FaultPlanError as exc:
-                raise ConfigError(str(exc)) from None
+        plan = assembly.make_fault_plan(cfg, self.n)
         self.sensor_faults = SensorFaults(plan, h)
         self.actuator_faults = ActuatorFaults(plan, self.loop.actuators.p)
         self.payload = np.empty(5 * self.n)
@@ -66,9 +60,9 @@ class DevicePlant:
 
     def warm_up(self) -> None:
         """Run the compiled kernels once on throw-away copies, so tick 0 does not pay for loading them."""
-        spare = copy.deepcopy(self)
-        spare.sample()
-        spare.step(np.zeros(self.n))
+        from pdtm_ros.core.warm_up import warm_up
+
+        warm_up(self.n, self.h, self.loop.specimen, self.loop.actuators, self.loop.instruments)
 
     def sample(self) -> np.ndarray:
         """Step 1 of the tick: the DAQ sample (x_meas m, f_meas N) and the true state (x m, v m/s, F(x) N),

@@ -13,23 +13,8 @@ import numpy as np
 
 from pdtm_ros.io.bag import BagError, deserialize, read_messages, stamp_ns
 from pdtm_ros.core.steps import RunHistory
+from pdtm_ros.interfaces import state_layout, state_size
 
-STATE_FIELDS = ("step", "t", "ag", "t_daq", "d", "v", "a", "f_meas", "d_cmd", "x_meas")
-_SCALARS = ("step", "t", "ag", "t_daq")
-
-
-def state_layout(n: int) -> dict[str, slice]:
-    """Where each field of /pdtc/state sits in its data array (n floors)."""
-    out, i = {}, 0
-    for name in STATE_FIELDS:
-        size = 1 if name in _SCALARS else n
-        out[name] = slice(i, i + size)
-        i += size
-    return out
-
-
-def state_size(n: int) -> int:
-    return len(_SCALARS) + (len(STATE_FIELDS) - len(_SCALARS)) * n
 
 
 def history_from_bag(bag: Path, n: int, servo_rate_hz: float) -> RunHistory:

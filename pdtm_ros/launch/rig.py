@@ -486,17 +486,11 @@ def bridge_setup(cfg: LabConfig, link: str | None) -> socket.socket:
     """--plant bridge: bind the lab device's socket on 127.0.0.1 (handed to the device process, so the
     port is known before either end starts), point the bridge at it, and record only the topics that
     exist without the emulated plant."""
-    from pdtm_ros.core.faults import FaultPlan, FaultPlanError
     from pdtm_ros.hil.link import listener
     from pdtm_ros.nodes.common import rig_topics
-    from pdtm_ros.nodes.hardware_bridge import refuse_daq_faults
+    from pdtm_ros.params import assembly
 
-    if cfg.shared["fault_plan"]:
-        try:
-            refuse_daq_faults(FaultPlan.load(cfg.shared["fault_plan"], cfg.n_floors,
-                                             real_clock=cfg.shared["clock_mode"] == "real"))
-        except FaultPlanError as exc:
-            raise ConfigError(str(exc)) from None
+    assembly.refuse_daq_faults(assembly.make_fault_plan(cfg, cfg.n_floors))
     hb = cfg.sections["hardware_bridge"]
     hb["link"] = link or hb["link"]
     if hb["drop_every"] and hb["link"] != "udp":

@@ -33,12 +33,15 @@ from trajectory_msgs.msg import JointTrajectory
 
 from pdtm_ros.params import assembly
 from pdtm_ros.params.config import ConfigError
+from pdtm_ros.core.controller import condition5_violation
 from pdtm_ros.core.step_protocol import AcSequencer
+from pdtm_ros.core.warm_up import warm_up
+from pdtm_ros.interfaces import S_RESET
 from pdtm_ros.nodes.boundary import JointStateGate, TrajectoryGate, stamp_ns
 from pdtm_ros.nodes.common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, STEP_QOS, T_COMMAND,
                      T_CURRENT, T_DAQ, T_ESTOP, T_INTERLOCK, T_STATUS, LabNode, RealTimeLoop, run_node)
 from pdtm_ros.nodes.wire import JointStateWire
-from pdtm_ros.nodes.safety import S_RESET, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer, trigger_service
+from pdtm_ros.nodes.safety import HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer, trigger_service
 
 WATCH_PERIOD = 0.05  # s between watchdog checks
 ACCEPTED_KEPT = 1024  # accepted commands remembered, to know a re-sent one (pdtc.KEPT of them are re-sent at most)
@@ -50,18 +53,12 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
     def __init__(self):
         super().__init__("actuator_controller")
         p = self.params()
-        gd, gf, kh = (np.asarray(p[k], dtype=float) for k in ("gd", "gf", "kh"))
-        bad = np.flatnonzero(~((kh * gf > gd) & (gd > 0)))
-        if len(bad):
-            i = int(bad[0])
-            raise ConfigError(f"actuator_controller.gd/gf: condition (5) Kh*Gf > Gd > 0 fails on floor {i + 1} "
-                              f"(Kh*Gf = {kh[i] * gf[i]:.4g} A/m, Gd = {gd[i]:.4g} A/m): raise gf or lower gd; "
-                              "the AC refuses to start")
+        wrong = condition5_violation(*(np.asarray(p[k], dtype=float) for k in ("kh", "gd", "gf")))
+        if wrong:
+            raise ConfigError(f"actuator_controller.gd/gf: {wrong}; the AC refuses to start")
         self.controller = assembly.make_controller(self.cfg)
         self.guard = assembly.make_guard(self.cfg, self.controller)
-        spare, z = assembly.make_guard(self.cfg), np.zeros(self.n)  # load the compiled kernels now
-        spare.verify(z, z, z, 0)
-        spare.current(z, z, z)
+        warm_up(self.n, self.ticks.h, self.guard)  # load the compiled kernels now
         self.schedule = assembly.make_schedule(self.cfg)
         # the step protocol (core): the active command, the verdicts, trips and the reset; sim: the hold is
         # held for the step's hold ticks, then the lockstep waits

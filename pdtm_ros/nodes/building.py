@@ -12,20 +12,19 @@ With ``ac_mode: ideal`` it imposes each PsD command exactly.
 """
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
 from pdtm_ros.params import assembly
 from pdtm_ros.core.building import SpecimenDynamics
 from pdtm_ros.core.faults import SensorFaults
-from pdtm_ros.nodes.common import (LATCHED_QOS, STEP_QOS, T_CLOCK, T_COMMAND, T_DAQ, T_FORCE,
-                     T_POSITION, T_READY, T_TRUE_STATE, LabNode, RealTimeLoop, as_array, daq_readers,
+from pdtm_ros.core.warm_up import warm_up
+from pdtm_ros.nodes.common import (STEP_QOS, T_CLOCK, T_COMMAND, T_DAQ, T_FORCE,
+                     T_POSITION, T_TRUE_STATE, LabNode, RealTimeLoop, as_array, daq_readers,
                      required_peers, run_node)
+from pdtm_ros.nodes.ready import ReadyPeers
 from pdtm_ros.nodes.wire import ClockWire, JointStateWire
 
 
@@ -54,8 +53,7 @@ class BuildingNode(LabNode):
         self.clock_wire = ClockWire()
         self.sensor_faults = SensorFaults(self.fault_plan, self.ticks.h)
         self.inject_faults_on(T_DAQ)
-        self.ready_seen: set[str] = set()
-        self.create_subscription(String, T_READY, lambda m: self.ready_seen.add(m.data), LATCHED_QOS)
+        self.ready = ReadyPeers(self)
         if self.ideal:
             self.pub_pos = None
             self.sub = self.create_subscription(JointTrajectory, T_COMMAND, self.on_command, STEP_QOS)
@@ -68,16 +66,7 @@ class BuildingNode(LabNode):
             tick_fn = self.real_tick
         if not self.sim:
             self.loop = RealTimeLoop(self, self.ticks.h, tick_fn)
-        self.warm_up()
-
-    def warm_up(self) -> None:
-        """Run the compiled kernels once on throw-away copies, so tick 0 does not pay for loading them."""
-        spare = copy.deepcopy(self.building)
-        spec = SpecimenDynamics(spare, self.ticks.h)
-        spec.predict()
-        spec.correct(np.zeros(self.n))
-        spare.impose(np.zeros(self.n))
-        assembly.make_instruments(self.cfg).read(np.zeros(self.n), np.zeros(self.n))
+        warm_up(self.n, self.ticks.h, self.building, self.instruments)  # tick 0 does not pay for loading them
 
     def start(self) -> None:
         """Wait until every reader and peer is there, then sample tick 0 (and start the clock)."""
@@ -87,8 +76,7 @@ class BuildingNode(LabNode):
         if self.pub_pos is not None:
             pubs.append((self.pub_pos, 1 + rec))
         self.wait_for_peers(pubs, [(self.sub, 1)], timeout=self.peer_timeout)
-        self.wait_until(lambda: peers <= self.ready_seen, self.peer_timeout,
-                        lambda: f"nodes not ready: {', '.join(sorted(peers - self.ready_seen))}")
+        self.ready.wait(peers, self.peer_timeout)
         self.get_logger().info(f"peers ready ({', '.join(sorted(peers))}): tick 0")
         if self.ideal:
             self.restoring = self.building.impose(self.imposed)

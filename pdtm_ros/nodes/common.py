@@ -39,7 +39,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
 from pdtm_ros.params.config import ConfigError, LabConfig, node_config  # noqa: E402
-from pdtm_ros.core.faults import FaultPlan, FaultPlanError, TopicFaults  # noqa: E402
+from pdtm_ros.core.faults import FaultPlan, TopicFaults  # noqa: E402
 
 # QoS, chosen per kind of stream (see the README topic map)
 def servo_qos(sim: bool) -> QoSProfile:
@@ -68,7 +68,7 @@ T_COMMAND = "/pdtc/command"
 T_PSD_STATE = "/pdtc/state"
 T_STATUS = "/pdtc/status"
 T_PARAMETERS = "/pdtm/test_parameters"
-T_DAQ = "/daq/measurement"
+from pdtm_ros.interfaces import T_DAQ  # noqa: E402 (issue 11 moves every name there)
 T_CURRENT = "/ac/valve_current"
 T_FORCE = "/actuators/force"
 T_POSITION = "/building/position"
@@ -91,11 +91,9 @@ FAULTABLE_TOPICS = (T_COMMAND, T_DAQ, T_CURRENT)
 
 def load_fault_plan(cfg: LabConfig, path: str, n_floors: int) -> FaultPlan:
     """The fault plan at ``path``, checked against this rig (its signal paths, ``n_floors``, clock mode)."""
-    wires = [t for t in FAULTABLE_TOPICS if t in rig_topics(cfg)]
-    try:
-        return FaultPlan.load(path, n_floors, topics=wires, real_clock=cfg.shared["clock_mode"] == "real")
-    except FaultPlanError as exc:
-        raise ConfigError(str(exc)) from exc
+    from pdtm_ros.params.assembly import make_fault_plan
+
+    return make_fault_plan(cfg, n_floors, [t for t in FAULTABLE_TOPICS if t in rig_topics(cfg)], path)
 
 
 def rig_topics(cfg: LabConfig) -> dict[str, tuple[str, QoSProfile]]:
@@ -235,10 +233,9 @@ class LabNode(Node):
         self.t_start = time.monotonic()
 
     def _load_fault_plan(self) -> FaultPlan:
-        path = self.cfg.shared["fault_plan"]
-        if not path or self.n == 0:  # the recorder injects nothing
+        if self.n == 0:  # the recorder injects nothing
             return FaultPlan([])
-        return load_fault_plan(self.cfg, path, self.n)  # (the bridge learns n from its parameters)
+        return load_fault_plan(self.cfg, self.cfg.shared["fault_plan"], self.n)  # (the bridge learns n from its parameters)
 
     def inject_faults_on(self, *topics: str) -> None:
         """Apply the fault plan's latency / jitter / drop faults to what this node publishes on ``topics``."""

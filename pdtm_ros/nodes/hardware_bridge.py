@@ -30,21 +30,15 @@ from collections import deque
 import numpy as np
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import String
 
+from pdtm_ros.params import assembly
 from pdtm_ros.params.config import ConfigError
 from pdtm_ros.hil.link import (CLOCKS, REPORT_FIELDS, FrameError, LinkError, MsgType, connect, encode, expect_values,
                     percentiles)
-from pdtm_ros.nodes.common import (LATCHED_QOS, T_CLOCK, T_CURRENT, T_DAQ, T_READY, T_TRUE_STATE, LabNode, PeerError,
+from pdtm_ros.nodes.common import (T_CLOCK, T_CURRENT, T_DAQ, T_TRUE_STATE, LabNode, PeerError,
                      Stopped, daq_readers, floor_names, required_peers, run_node)
+from pdtm_ros.nodes.ready import ReadyPeers
 from pdtm_ros.nodes.wire import ClockWire, JointStateWire
-
-
-def refuse_daq_faults(plan) -> None:
-    """ConfigError if a fault plan has a topic fault on the DAQ (the bridge publishes it from the link)."""
-    if any(f.topic == T_DAQ for f in plan.faults):
-        raise ConfigError(f"{plan.source}: a topic fault on {T_DAQ} is not applied through the hardware bridge; "
-                          "use hardware_bridge.drop_every on a UDP link, or --plant ros")
 
 
 class HardwareBridgeNode(LabNode):
@@ -64,8 +58,7 @@ class HardwareBridgeNode(LabNode):
         self.pub_true = self.create_publisher(JointState, T_TRUE_STATE, self.servo_qos)
         self.pub_clock = self.create_publisher(Clock, T_CLOCK, self.servo_qos) if self.sim else None
         self.sub = self.create_subscription(JointState, T_CURRENT, self.on_current, self.servo_qos, raw=True)
-        self.ready_seen: set[str] = set()
-        self.create_subscription(String, T_READY, lambda m: self.ready_seen.add(m.data), LATCHED_QOS)
+        self.ready = ReadyPeers(self)
         self.link = None
         self.truth = False
         self.next_current = -1  # sim: the tick of the next current due from the AC
@@ -88,8 +81,7 @@ class HardwareBridgeNode(LabNode):
         self.wait_for_peers([(self.pub_daq, daq_readers(self.cfg)), (self.pub_true, rec)], [(self.sub, 1)],
                             timeout=self.peer_timeout)
         peers = required_peers(self.cfg) - {"hydraulic_actuators"}
-        self.wait_until(lambda: peers <= self.ready_seen, self.peer_timeout,
-                        lambda: f"nodes not ready: {', '.join(sorted(peers - self.ready_seen))}")
+        self.ready.wait(peers, self.peer_timeout)
         self.get_logger().info(f"peers ready ({', '.join(sorted(peers))}): tick 0 over {self.kind}://"
                                f"{self.host}:{self.port}")
         start = encode(MsgType.START)
@@ -134,7 +126,7 @@ class HardwareBridgeNode(LabNode):
         self.current_wire = JointStateWire(self.names, ("effort",))
         self.clock_wire = ClockWire()
         self.fault_plan = self._load_fault_plan()  # now that the floor count is known
-        refuse_daq_faults(self.fault_plan)
+        assembly.refuse_daq_faults(self.fault_plan)
         self.get_logger().info(f"{where}: {self.n} floors, {rate:g} Hz, {CLOCKS[int(clock)]} clock"
                                + (", sends the true state" if self.truth else ""))
 

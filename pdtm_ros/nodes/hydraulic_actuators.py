@@ -20,6 +20,7 @@ from sensor_msgs.msg import JointState
 
 from pdtm_ros.params import assembly
 from pdtm_ros.core.faults import ActuatorFaults
+from pdtm_ros.core.warm_up import warm_up
 from pdtm_ros.nodes.common import T_CURRENT, T_FORCE, T_POSITION, LabNode, run_node
 from pdtm_ros.nodes.wire import JointStateWire, Sample
 
@@ -43,8 +44,7 @@ class HydraulicActuatorsNode(LabNode):
         self.x_prev = np.zeros(self.n)
         self.u = np.zeros(self.n)
         self.k = 0
-        spare = assembly.make_actuators(self.cfg)  # load the compiled kernel before tick 0
-        spare.step(np.zeros(self.n), np.zeros(self.n), np.zeros(self.n))
+        warm_up(self.n, self.ticks.h, self.actuators)  # load the compiled kernel before tick 0
 
     def start(self) -> None:
         rec = int(self.recording)

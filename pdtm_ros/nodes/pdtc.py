@@ -59,13 +59,13 @@ from pdtm_ros.params import assembly
 from pdtm_ros.io import checkpoint
 from pdtm_ros.params.config import ConfigError
 from pdtm_ros.core.step_protocol import Abandoned, Done, Hold, Integrated, Issue, PdtcStepper
-from pdtm_ros.io.history import STATE_FIELDS, state_layout, state_size
+from pdtm_ros.interfaces import S_PAUSE, S_RESUME, STATE_FIELDS, state_layout, state_size
 from pdtm_ros.nodes.boundary import JointStateGate, stamp_ns
 from pdtm_ros.nodes.common import (LATCHED_QOS, STATUS_ABORTED, STATUS_DONE, STATUS_PAUSED, STATUS_RUNNING, STEP_QOS,
                      T_COMMAND, T_DAQ, T_ESTOP, T_INTERLOCK, T_PARAMETERS, T_PSD_STATE, T_STATUS, LabNode,
                      pdtc_reads_daq, run_node, stamp_seconds)
 from pdtm_ros.nodes.wire import JointStateWire
-from pdtm_ros.nodes.safety import (S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer,
+from pdtm_ros.nodes.safety import (HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer,
                      trigger_service)
 
 BACKLOG_QUIET = 0.5  # s without an interlock message: a resumed PDTC holds the AC's present one

@@ -30,7 +30,6 @@ from pdtm_ros.core.step_protocol import Interlock
 from pdtm_ros.nodes.boundary import Rejects
 from pdtm_ros.nodes.common import STEP_QOS, T_HEARTBEAT
 
-S_RESET, S_PAUSE, S_RESUME = "/pdtm/reset", "/pdtm/pause", "/pdtm/resume"
 INTERLOCK_NAME = "actuator_controller/interlock"
 _INT_KEYS = ("trips", "checked_ns", "checked_trips", "resume_ns", "command_ns")
 _VEC_KEYS = ("checked_x", "checked_f")

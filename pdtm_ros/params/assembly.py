@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pdtm_ros.params.config import ConfigError, LabConfig
-from pdtm_ros.core.controller import ActuatorController
+from pdtm_ros.core.controller import ActuatorController, condition5_violation
 from pdtm_ros.core.ground_motion import GroundMotion, GroundMotionError, load_from_config
 from pdtm_ros.core.integrators import UnstableTimeStepError, make_integrator, numerical_damping
 from pdtm_ros.core.interlocks import LIMITS, Limits, ServoGuard
@@ -26,6 +26,7 @@ from pdtm_ros.core.structure import shear_stiffness
 
 if TYPE_CHECKING:  # the plant's types, for annotations only
     from pdtm_ros.core.actuator import ActuatorParams, HydraulicActuators
+    from pdtm_ros.core.faults import FaultPlan
     from pdtm_ros.core.building import ShearBuilding
     from pdtm_ros.core.instruments import Instruments
     from pdtm_ros.core.loop_design import LoopDesign
@@ -144,19 +145,39 @@ def loop_design(cfg: LabConfig) -> LoopDesign:
 def check_loop(cfg: LabConfig, design: LoopDesign | None = None) -> LoopDesign:
     """Refuse (ConfigError) gains that violate condition (5) or a loop that is unstable."""
     design = design or loop_design(cfg)
-    bad = np.flatnonzero(~design.condition5)
-    if len(bad):
-        i = int(bad[0])
-        ac, ha = cfg.sections["actuator_controller"], cfg.sections["hydraulic_actuators"]
-        raise ConfigError(
-            f"{cfg.path}: actuator_controller.gd/gf: condition (5) Kh*Gf > Gd > 0 fails on floor {i + 1} "
-            f"(Kh*Gf = {ha['kh'][i] * ac['gf'][i]:.4g} A/m, Gd = {ac['gd'][i]:.4g} A/m): "
-            "raise gf or lower gd")
+    ac = cfg.sections["actuator_controller"]
+    wrong = condition5_violation(actuator_params(cfg).kh, _vec(ac, "gd"), _vec(ac, "gf"))
+    if wrong:
+        raise ConfigError(f"{cfg.path}: actuator_controller.gd/gf: {wrong}")
     if not design.sampled_stable:
         raise ConfigError(
             f"{cfg.path}: actuator_controller: the servo loop is unstable at {cfg.shared['servo_rate_hz']:g} Hz "
             f"(spectral radius {design.sampled_spectral_radius:.4f} >= 1): lower the gains or raise servo_rate_hz")
     return design
+
+
+def make_fault_plan(cfg: LabConfig, n_floors: int, topics=None, path: str | None = None) -> FaultPlan:
+    """The test's fault plan (``path``, default ``/**.fault_plan``; empty: no faults) for ``n_floors``, checked
+    against the clock mode and, given ``topics``, the signal paths its faults may name; ConfigError saying
+    what is wrong."""
+    from pdtm_ros.core.faults import FaultPlan, FaultPlanError
+
+    path = cfg.shared["fault_plan"] if path is None else path
+    if not path:
+        return FaultPlan([])
+    try:
+        return FaultPlan.load(path, n_floors, topics=topics, real_clock=cfg.shared["clock_mode"] == "real")
+    except FaultPlanError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def refuse_daq_faults(plan: FaultPlan) -> None:
+    """ConfigError if a fault plan has a topic fault on the DAQ (a hardware bridge publishes it from the link)."""
+    from pdtm_ros.interfaces import T_DAQ
+
+    if any(f.topic == T_DAQ for f in plan.faults):
+        raise ConfigError(f"{plan.source}: a topic fault on {T_DAQ} is not applied through the hardware bridge; "
+                          "use hardware_bridge.drop_every on a UDP link, or --plant ros")
 
 
 def make_schedule(cfg: LabConfig) -> StepSchedule:
