@@ -28,10 +28,11 @@ T_READY = "/pdtm/ready"
 T_INTERLOCK = "/pdtm/interlock"
 T_ESTOP = "/pdtm/estop"
 T_HEARTBEAT = "/pdtm/heartbeat"
-# Services (std_srvs/Trigger): the AC's reset, the PDTC's pause and resume
+# Services (diagnostic_msgs/AddDiagnostics carrying the operator token): the AC's reset, the PDTC's pause and resume
 S_RESET, S_PAUSE, S_RESUME = "/pdtm/reset", "/pdtm/pause", "/pdtm/resume"
 TOKEN_ENV = "PDTM_OPERATOR_TOKEN_FILE"  # names the rig's operator token file (RUN/operator_token) to every node
 TOKEN_FILE = "operator_token"  # in the rig's output directory: the operator token, mode 0600
+CONSOLE_URL_FILE = "console.url"  # RUN/console.url (0600): the browser console's URL with the operator token
 
 HEARTBEAT_PERIOD = 0.1  # s between a node's heartbeats (nodes/safety.py watches them)
 # one message per servo tick, each stamped with its tick's time (header.stamp, or /clock's own time)
@@ -122,17 +123,9 @@ def rig_topic_specs(cfg) -> dict[str, tuple[str, QosSpec]]:
     return topics
 
 
-def load_fault_plan(cfg, path: str, n_floors: int):
-    """The fault plan at ``path``, checked against this rig (its signal paths, ``n_floors``, clock mode);
-    a bad plan is a :class:`pdtm_ros.params.config.ConfigError`."""
-    from pdtm_ros.core.faults import FaultPlan, FaultPlanError
-    from pdtm_ros.params.config import ConfigError
-
-    wires = [t for t in FAULTABLE_TOPICS if t in rig_topic_specs(cfg)]
-    try:
-        return FaultPlan.load(path, n_floors, topics=wires, real_clock=cfg.shared["clock_mode"] == "real")
-    except FaultPlanError as exc:
-        raise ConfigError(str(exc)) from exc
+def faultable_topics(cfg) -> list[str]:
+    """The signal paths (FAULTABLE_TOPICS) a rig in this configuration carries: what its fault plan may name."""
+    return [t for t in FAULTABLE_TOPICS if t in rig_topic_specs(cfg)]
 
 
 def pdtc_reads_daq(cfg) -> bool:

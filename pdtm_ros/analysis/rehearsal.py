@@ -17,14 +17,16 @@ import numpy as np
 from pdtm_ros.io.bag import BagError, bag_metadata, custom_data, deserialize, find_bag, read_messages
 from pdtm_ros.params.config import LabConfig
 from pdtm_ros.core.faults import FaultPlan
-from pdtm_ros.interfaces import T_COMMAND, T_DIAGNOSTICS, T_INTERLOCK, T_STATUS, load_fault_plan
+from pdtm_ros.interfaces import T_COMMAND, T_DIAGNOSTICS, T_INTERLOCK, T_STATUS, faultable_topics
+from pdtm_ros.params.assembly import make_fault_plan
 
 ERROR = 2
 
 
 def load_plan(cfg: LabConfig, path: str, clock: str, ac: str) -> FaultPlan:
     """The fault plan, checked against this rig (its signal paths, floors, clock) before anything starts."""
-    return load_fault_plan(cfg.with_overrides(clock_mode=clock, ac_mode=ac), path, cfg.n_floors)
+    rig = cfg.with_overrides(clock_mode=clock, ac_mode=ac)
+    return make_fault_plan(rig, cfg.n_floors, faultable_topics(rig), path)
 
 
 def events_from_bag(bag: Path) -> tuple[list[dict], list[dict]]:

@@ -1,5 +1,5 @@
 """What the console, the launcher and the pdtm command share (no aiohttp import)."""
-URL_FILE = "console.url"  # RUN/console.url (0600): the console's URL with the operator token
+from pdtm_ros.interfaces import CONSOLE_URL_FILE as URL_FILE  # noqa: F401 (RUN/console.url, 0600)
 
 
 def add_arguments(p) -> None:

@@ -13,6 +13,7 @@ import numpy as np
 
 from pdtm_ros.io.bag import BagError, deserialize, read_messages, stamp_ns
 from pdtm_ros.core.steps import RunHistory
+from pdtm_ros.interfaces import state_layout, state_size
 
 from pdtm_ros.interfaces import STATE_FIELDS, T_PSD_STATE, T_TRUE_STATE, state_layout, state_size  # noqa: F401
 

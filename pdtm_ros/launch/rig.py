@@ -671,7 +671,7 @@ def _start_sidecars(run: RigRun, console: tuple[str, int] | None, foxglove: int 
 
 def _sidecar_news(run: RigRun, procs: dict) -> list[str]:
     """What to tell about the sidecars: the console's URL once it serves, a sidecar that died."""
-    from pdtm_ros.console.paths import URL_FILE
+    from pdtm_ros.interfaces import CONSOLE_URL_FILE as URL_FILE
 
     news = []
     for name, entry in procs.items():
@@ -728,17 +728,11 @@ def bridge_setup(cfg: LabConfig, link: str | None) -> socket.socket:
     """--plant bridge: bind the lab device's socket on 127.0.0.1 (handed to the device process, so the
     port is known before either end starts), point the bridge at it, and record only the topics that
     exist without the emulated plant."""
-    from pdtm_ros.core.faults import FaultPlan, FaultPlanError
     from pdtm_ros.hil.link import listener
     from pdtm_ros.interfaces import rig_topic_specs
-    from pdtm_ros.nodes.hardware_bridge import refuse_daq_faults
+    from pdtm_ros.params import assembly
 
-    if cfg.shared["fault_plan"]:
-        try:
-            refuse_daq_faults(FaultPlan.load(cfg.shared["fault_plan"], cfg.n_floors,
-                                             real_clock=cfg.shared["clock_mode"] == "real"))
-        except FaultPlanError as exc:
-            raise ConfigError(str(exc)) from None
+    assembly.refuse_daq_faults(assembly.make_fault_plan(cfg, cfg.n_floors))
     hb = cfg.sections["hardware_bridge"]
     hb["link"] = link or hb["link"]
     if hb["drop_every"] and hb["link"] != "udp":

@@ -16,7 +16,7 @@ from pdtm_ros.interfaces import (FAULTABLE_TOPICS, HEARTBEAT_PERIOD, SERVO_TOPIC
                                  STATUS_DONE, STATUS_PAUSED, STATUS_RUNNING, T_CLOCK, T_COMMAND, T_CURRENT,
                                  T_DAQ, T_DIAGNOSTICS, T_ESTOP, T_FORCE, T_HEARTBEAT, T_INTERLOCK, T_PARAMETERS,
                                  T_POSITION, T_PSD_STATE, T_READY, T_STATUS, T_TRUE_STATE, daq_readers,
-                                 floor_names, load_fault_plan, pdtc_reads_daq, required_peers)
+                                 floor_names, pdtc_reads_daq, required_peers)
 from pdtm_ros.nodes.lab_node import LabNode, Stopped, as_array  # noqa: F401
 from pdtm_ros.nodes.publishing import (SLOW_PUBLISH, JointState, PeerError, PolledReader, joint_state,  # noqa: F401
                                        msg_class)

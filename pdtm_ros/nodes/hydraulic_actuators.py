@@ -23,6 +23,7 @@ from pdtm_ros.core.plant import PlantActuators
 from pdtm_ros.interfaces import T_CURRENT, T_FORCE, T_POSITION
 from pdtm_ros.nodes.lab_node import LabNode
 from pdtm_ros.nodes.runner import run_node
+from pdtm_ros.core.warm_up import warm_up
 from pdtm_ros.nodes.wire import JointStateWire, Sample
 
 
@@ -45,8 +46,7 @@ class HydraulicActuatorsNode(LabNode):
         self.positions: deque = deque()
         self.u = np.zeros(self.n)
         self.k = 0
-        spare = assembly.make_actuators(self.cfg)  # load the compiled kernel before tick 0
-        spare.step(np.zeros(self.n), np.zeros(self.n), np.zeros(self.n))
+        warm_up(self.n, self.ticks.h, self.actuators)  # load the compiled kernel before tick 0
 
     def start(self) -> None:
         rec = int(self.recording)

@@ -17,8 +17,8 @@ from rclpy.node import Node
 from std_msgs.msg import String
 
 from pdtm_ros.core.faults import FaultPlan
-from pdtm_ros.interfaces import (HEARTBEAT_PERIOD, T_DIAGNOSTICS, T_HEARTBEAT, T_READY, floor_names,
-                                 load_fault_plan)
+from pdtm_ros.params.assembly import make_fault_plan
+from pdtm_ros.interfaces import (HEARTBEAT_PERIOD, T_DIAGNOSTICS, T_HEARTBEAT, T_READY, floor_names, faultable_topics)
 from pdtm_ros.nodes.publishing import PeerError, Publishing
 from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS, servo_qos
 from pdtm_ros.nodes.timing import RealTimeLoop, TickClock
@@ -63,7 +63,8 @@ class LabNode(Publishing, Node):
         path = self.cfg.shared["fault_plan"]
         if not path or self.n == 0:  # the recorder injects nothing
             return FaultPlan([])
-        return load_fault_plan(self.cfg, path, self.n)  # (the bridge learns n from its parameters)
+        # (the bridge learns n from its parameters)
+        return make_fault_plan(self.cfg, self.n, faultable_topics(self.cfg), path)
 
     def lab_time(self) -> float:
         """s since this node started its test (real clock: the lab time fault windows refer to)."""
