@@ -8,7 +8,7 @@ ticks per second before any work is done.  Measured as the rig's servo messages 
 reliable KEEP_ALL over Fast DDS shared memory, raw subscriptions under rclpy's EventsExecutor, each
 process answering what it receives at once; then again with a third process reading both topics (the
 recorder's place: its readers cost the writers) taking its messages as an executor callback each and as
-a batch every 10 ms (nodes/common.PolledReader).  CPU per round trip and context switches per round trip
+a batch every 10 ms (nodes/publishing.PolledReader).  CPU per round trip and context switches per round trip
 of each thread kind (python = the executor thread; dds.shm = Fast DDS's shared-memory receiver; dds.ev =
 its event thread) of the first process.
 """
@@ -51,7 +51,7 @@ def peer(role: str, round_trips: int, readers_wanted: int = 1) -> None:
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    from pdtm_ros.nodes.common import PolledReader
+    from pdtm_ros.nodes.publishing import PolledReader
     from pdtm_ros.nodes.wire import JointStateWire
 
     rclpy.init()

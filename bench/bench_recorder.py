@@ -51,8 +51,11 @@ def publisher(rate: float, seconds: float, topics: list[str], name: str) -> None
     from rclpy.duration import Duration
     from std_msgs.msg import String
 
-    from pdtm_ros.nodes.common import (LATCHED_QOS, STEP_QOS, T_DIAGNOSTICS, T_READY, JointState, joint_state,
-                                       servo_qos)
+    from pdtm_ros.interfaces import T_DIAGNOSTICS, T_READY
+
+    from pdtm_ros.nodes.publishing import JointState, joint_state
+
+    from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS, servo_qos
 
     rclpy.init(args=[])
     node = rclpy.create_node(name)

@@ -37,7 +37,7 @@ def main() -> None:
     from pdtm_ros.params.config import load_config
     from pdtm_ros.core.psd_test import run_realistic
     from pdtm_ros.nodes.boundary import JointStateGate, Rejects, TrajectoryGate
-    from pdtm_ros.nodes.common import TickClock
+    from pdtm_ros.nodes.timing import TickClock
     from pdtm_ros.nodes.safety import InterlockState
     from pdtm_ros.nodes.wire import JointStateWire
 

@@ -149,7 +149,11 @@ def test_recorder_stopped_by_a_signal_keeps_every_acknowledged_message(tmp_path,
     from rclpy.duration import Duration
     from std_msgs.msg import String
 
-    from pdtm_ros.nodes.common import LATCHED_QOS, T_DAQ, T_READY, JointState, joint_state, servo_qos
+    from pdtm_ros.interfaces import T_DAQ, T_READY
+
+    from pdtm_ros.nodes.publishing import JointState, joint_state
+
+    from pdtm_ros.nodes.qos import LATCHED_QOS, servo_qos
 
     cfg = load_config(CONFIG)
     bag = tmp_path / "bag"

@@ -67,7 +67,7 @@ def test_checkpoint_file_refuses_what_it_cannot_resume(tmp_path):
 
 
 def test_interlock_message_carries_the_verified_sample_exactly():
-    from pdtm_ros.nodes.common import TickClock
+    from pdtm_ros.nodes.timing import TickClock
     from pdtm_ros.nodes.safety import InterlockState
 
     lock = InterlockState(checked_ns=123, command_ns=99, checked_x=[0.1 + 0.2, -1e-300], checked_f=[5.0e5 / 3, 0.0])

@@ -231,7 +231,7 @@ def _daq_bytes(names, position, effort, k, rate=1024.0) -> bytes:
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import JointState
 
-    from pdtm_ros.nodes.common import TickClock
+    from pdtm_ros.nodes.timing import TickClock
 
     msg = JointState(name=list(names), position=list(map(float, position)), effort=list(map(float, effort)))
     msg.header.stamp = TickClock(rate).stamp(k)
@@ -284,7 +284,7 @@ def test_trajectory_gate_refuses_malformed_commands():
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
     from pdtm_ros.nodes.boundary import Rejects, TrajectoryGate
-    from pdtm_ros.nodes.common import TickClock
+    from pdtm_ros.nodes.timing import TickClock
 
     rejects = Rejects()
     gate = TrajectoryGate("/pdtc/command", ["floor_1", "floor_2"], rejects)
@@ -404,7 +404,9 @@ def _wait_published(env, node, topic, count, timeout=120.0) -> None:
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
 
-    from pdtm_ros.nodes.common import STEP_QOS, T_DIAGNOSTICS
+    from pdtm_ros.interfaces import T_DIAGNOSTICS
+
+    from pdtm_ros.nodes.qos import STEP_QOS
 
     seen: list[int] = []
 
@@ -559,7 +561,7 @@ def test_a_limit_trips_the_rig_as_it_trips_the_reference(batch_runs):
 
 _INJECT = textwrap.dedent("""
     import pathlib, sys, time
-    from pdtm_ros.nodes.common import LATCHED_QOS, servo_qos  # (and localhost-only DDS, as the rig's)
+    from pdtm_ros.nodes.qos import LATCHED_QOS, servo_qos  # (and localhost-only DDS, as the rig's)
     import rclpy
     from builtin_interfaces.msg import Time
     from sensor_msgs.msg import JointState
@@ -784,7 +786,7 @@ def pdtc_node(tmp_path, ros_env):
 
 def _lock_msg(**kw):
     from pdtm_ros.nodes.safety import InterlockState
-    from pdtm_ros.nodes.common import TickClock
+    from pdtm_ros.nodes.timing import TickClock
 
     return InterlockState(**kw).to_msg(TickClock(1024.0).stamp(0))
 

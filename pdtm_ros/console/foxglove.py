@@ -27,7 +27,9 @@ def serve(run: Path, port: int) -> int:
     from pdtm_ros.console.live import console_config
     from pdtm_ros.io.bag import ros2msg_schema, stamp_ns
     from pdtm_ros.launch.operator import DOMAIN_FILE
-    from pdtm_ros.nodes.common import SERVO_TOPICS, PolledReader, msg_class, rig_topics
+    from pdtm_ros.interfaces import SERVO_TOPICS
+    from pdtm_ros.nodes.publishing import PolledReader, msg_class
+    from pdtm_ros.nodes.qos import rig_topics
     from pdtm_ros.nodes.dds import keep_dds_local
 
     cfg = console_config(run)

@@ -3,7 +3,7 @@
 It is off the servo loop: its servo-stream readers are best effort (a slow console never holds a sim-clock
 lockstep back nor costs a real-clock writer a resend: it loses samples instead, and counts them) and are
 not woken per message — it takes their batches :data:`FRAME_RATE` times a second, as the recorder does
-(:class:`~pdtm_ros.nodes.common.PolledReader`), decodes every :attr:`LiveRig.decimate`-th servo tick only,
+(:class:`~pdtm_ros.nodes.publishing.PolledReader`), decodes every :attr:`LiveRig.decimate`-th servo tick only,
 and hands one frame per batch to the web server.  It publishes nothing, beats no heartbeat (no controller
 watches it) and takes no part in the ready handshake.  The command of each tick is rebuilt from
 ``/pdtc/command`` with the core's StepSchedule, as ``pdtm analyze`` does (exact with the sim clock; with the
@@ -118,8 +118,11 @@ class LiveRig:
         from std_msgs.msg import String
         from trajectory_msgs.msg import JointTrajectory
 
-        from pdtm_ros.nodes.common import (LATCHED_QOS, STEP_QOS, T_COMMAND, T_CURRENT, T_DAQ, T_DIAGNOSTICS,
-                                           T_HEARTBEAT, T_INTERLOCK, T_STATUS, PolledReader, floor_names)
+        from pdtm_ros.interfaces import (T_COMMAND, T_CURRENT, T_DAQ, T_DIAGNOSTICS, T_HEARTBEAT, T_INTERLOCK, T_STATUS, floor_names)
+
+        from pdtm_ros.nodes.publishing import PolledReader
+
+        from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
         from pdtm_ros.nodes.wire import JointStateWire
 
         self.rclpy = rclpy
