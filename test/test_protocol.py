@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import CONFIG
-from pdtm_ros.core.step_protocol import Abandoned, AcSequencer, Hold, Interlock, Issue, PdtcStepper
+from pdtm_ros.core.step_protocol import Abandoned, AcSequencer, Done, Hold, Interlock, Issue, PdtcStepper
 from pdtm_ros.params import assembly
 from pdtm_ros.params.config import load_config
 
@@ -217,6 +217,111 @@ def test_resume_after_a_crash_goes_on_exactly_as_the_uninterrupted_stepper(cfg):
     assert s.take_up(before) == (False, None)
     out = s.advance()
     assert kinds(out) == ["Issue"] and out[0].follows == 3 * TICKS and out[0].step == 4
+
+
+# --------------------------------------------------------------------------- a client in the integrator's place
+
+def client_stepper(cfg, interlocked=False, sim_clock=True):
+    """The stepper of the OpenSees site (nodes/site_server.py): the client's displacements, its integrator."""
+    from pdtm_ros.hil.generic_client_site import ClientIntegrator
+
+    ag = assembly.make_motion(cfg).accel
+    return PdtcStepper(ClientIntegrator(cfg.n_floors, 0.01), ag, cfg.n_floors, lambda k: k + TICKS, interlocked,
+                       sim_clock, client=True)
+
+
+def test_client_stepper_issues_the_clients_displacements_and_waits_for_each(cfg):
+    s = client_stepper(cfg)
+    out = s.on_sample(0, *sample(0))
+    assert kinds(out) == ["Integrated"] and out[0].first and out[0].checkpoint is None  # no prediction, no command
+    assert s.awaits_command() and s.held() is None  # waiting for the client is no operator-visible hold
+    assert s.advance() == []
+    d1 = np.array([1e-3, 2e-3])
+    s.integrator.trial(d1, [0.1, 0.2], [1.0, 2.0])
+    out = s.command(d1)
+    assert kinds(out) == ["Issue"] and not s.awaits_command()
+    assert out[0].step == 1 and out[0].follows == 0  # sim clock: it follows the sample integrated, however late
+    np.testing.assert_array_equal(out[0].d_prev, np.zeros(2))
+    np.testing.assert_array_equal(out[0].d_next, d1)
+    with pytest.raises(RuntimeError, match="step 1 is in progress"):
+        s.command(d1)  # one command per step
+    x, f = sample(1)
+    out = s.on_sample(TICKS, x, f)
+    assert kinds(out) == ["Integrated"] and out[0].step == 1 and s.awaits_command()
+    np.testing.assert_array_equal(out[0].state.d, d1)  # the PsD state is the client's, the force the measured one
+    np.testing.assert_array_equal(out[0].state.r, f)
+    np.testing.assert_array_equal(out[0].d_cmd, d1)
+    np.testing.assert_array_equal(s.integrator.r, f)  # what the site answers the client's getForce with
+    # the record does not end the test: the client does, past the record's steps too
+    for n in range(2, s.steps + 3):
+        d = d1 * n
+        out = s.command(d)
+        assert kinds(out) == ["Issue"] and out[0].follows == (n - 1) * TICKS
+        np.testing.assert_array_equal(out[0].d_prev, d1 * (n - 1))
+        out = s.on_sample(n * TICKS, *sample(n))
+        assert kinds(out) == ["Integrated"] and out[0].step == n
+    assert not s.done and s.step == s.steps + 2
+    out = s.end("the client sent code 99 (die)")
+    assert out == [Done(s.steps + 2, f"the client sent code 99 (die) after step {s.steps + 2}")] and s.done
+    assert s.advance() == [] and not s.awaits_command()
+
+
+def test_client_end_comes_after_the_step_in_progress(cfg):
+    s = client_stepper(cfg)
+    s.on_sample(0, *sample(0))
+    s.command([1e-3, 2e-3])
+    assert s.end("the client closed the connection") == []  # step 1 is in progress: it completes first
+    assert s.on_sample(TICKS - 1, *sample(1)) == []
+    out = s.on_sample(TICKS, *sample(1))
+    assert kinds(out) == ["Integrated", "Done"] and out[0].step == 1
+    assert out[1].why == "the client closed the connection after step 1"
+    # before the start: the first sample is taken, then the test ends at step 0
+    s = client_stepper(cfg)
+    assert s.end("the client sent code 99 (die)") == []
+    assert kinds(s.on_sample(0, *sample(0))) == ["Integrated", "Done"]
+
+
+def test_client_command_during_an_operator_pause_waits_for_the_resume(cfg):
+    s = client_stepper(cfg)
+    s.on_sample(0, *sample(0))
+    assert s.pause("operator", "operator pause") == [Hold(0, False, "operator pause")]
+    assert s.command([1e-3, 2e-3]) == [Hold(0, False, "operator pause")]  # known, not issued while held
+    assert not s.awaits_command()
+    was, out = s.resume()
+    assert was == "operator pause" and kinds(out) == ["Issue"] and out[0].follows == 0  # sim: no time passed
+
+
+def test_client_real_clock_command_follows_the_newest_sample(cfg):
+    s = client_stepper(cfg, sim_clock=False)
+    s.on_sample(0, *sample(0))
+    for k in range(1, 30):  # lab time goes on while the client computes
+        assert s.on_sample(k, *sample(0)) == []
+    out = s.command([1e-3, 2e-3])
+    assert kinds(out) == ["Issue"] and out[0].follows == 29
+
+
+def test_client_step_abandoned_at_a_trip_runs_again_after_the_reset_without_the_client(cfg):
+    s = client_stepper(cfg, interlocked=True)
+    lock = Interlock()
+    s.on_verdict(verdict(lock, 0, *sample(0)))
+    s.command([1e-3, 2e-3])
+    out = s.on_verdict(verdict(lock, TICKS, *sample(1)))
+    assert kinds(out) == ["Integrated"] and s.awaits_command()
+    d2 = np.array([3e-3, 4e-3])
+    issued = s.command(d2)[0]
+    tripped = verdict(lock, TICKS, *sample(1))
+    tripped.armed, tripped.trips, tripped.detail, tripped.resume_ns = False, 1, "e-stop: test", -1
+    out = s.on_verdict(tripped)
+    assert kinds(out) == ["Abandoned", "Hold"] and out[0] == Abandoned("step 2", 1)
+    assert not s.awaits_command()  # the client's step 2 is not complete: its getForce waits
+    reset = copy.deepcopy(tripped)
+    reset.armed, reset.resume_ns, reset.detail = True, 1000, "reset after: e-stop: test"
+    out = s.on_verdict(reset)
+    assert kinds(out) == ["Issue"] and out[0].step == 2 and out[0].follows == 1000
+    np.testing.assert_array_equal(out[0].d_prev, issued.d_prev)
+    np.testing.assert_array_equal(out[0].d_next, d2)
+    out = s.on_verdict(verdict(reset, 1000 + TICKS, *sample(2)))
+    assert kinds(out) == ["Integrated"] and out[0].step == 2 and s.awaits_command()
 
 
 # --------------------------------------------------------------------------- the AC sequencer

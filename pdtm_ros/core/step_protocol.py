@@ -25,6 +25,12 @@ Rules (README "Safety"):
 * after a crash the PDTC takes up its checkpoint and learns from the AC's present verdict whether its
   predecessor's last command reached the AC (``command_ns``): then the step is in progress (and its end
   sample, if verified, is the AC's ``checked_x``/``checked_f``), else the command is issued.
+
+With a client in the integrator's place (``PdtcStepper(..., client=True)``: OpenSees's ``genericClient``
+driving the lab as an experimental site, ``nodes/site_server.py``) the rules are the same; the client
+integrates the equation of motion itself, so after each completed step the stepper waits for the client's
+next displacement (:meth:`PdtcStepper.command`) instead of predicting it, and the test ends when the client
+ends it (:meth:`PdtcStepper.end`), after the step in progress, not with the record.
 """
 from __future__ import annotations
 
@@ -100,7 +106,10 @@ class Abandoned:
 
 @dataclass(frozen=True)
 class Done:
+    """The test is over after ``steps`` completed steps (``why``: who ended it, if not the record's end)."""
+
     steps: int
+    why: str = ""
 
 
 class PdtcStepper:
@@ -108,10 +117,16 @@ class PdtcStepper:
 
     ``end_of_step(follows)``: the stamp from which a sample ends the step whose command follows the sample
     ``follows``.  ``interlocked``: an AC verifies each step's end sample (realistic AC).  ``sim_clock``: no
-    lab time passes while the PDTC holds (else the next command follows the newest sample)."""
+    lab time passes while the PDTC holds (else the next command follows the newest sample).
+
+    ``client``: a client integrates the equation of motion (OpenSees's genericClient; the module doc): the
+    ``integrator`` only starts and corrects (``start(f, ag0)``, ``correct(f)``: the PsD state of a step
+    from the client's displacement and the measured force; it never predicts and keeps no checkpoint),
+    each next command is the client's (:meth:`command`, once :meth:`awaits_command`), and the client ends
+    the test (:meth:`end`); ``ag`` is then the configured record (its steps: the nominal length)."""
 
     def __init__(self, integrator, ag, n: int, end_of_step: Callable[[int], int], interlocked: bool,
-                 sim_clock: bool = True):
+                 sim_clock: bool = True, client: bool = False):
         self.integrator, self.ag = integrator, ag
         self.steps = len(ag) - 1
         self.end_of_step = end_of_step
@@ -131,6 +146,9 @@ class PdtcStepper:
         self.paused: dict[str, str] = {}  # why the PDTC holds: operator, watchdog, estop (ideal AC)
         self.resumed: dict | None = None  # a checkpoint taken up, until the AC's interlock told how to go on
         self.samples_from_ac = 0  # step end samples taken from the AC's verdict, not from the DAQ
+        self.client = client  # the next command is the client's (and the client ends the test)
+        self.awaiting: str | None = None  # client: why the next command is not known yet
+        self.ending: str | None = None  # client: why the test ends after the step in progress
 
     # -- events -----------------------------------------------------------------------------------
     def on_sample(self, stamp: int, x, f) -> list:
@@ -167,6 +185,32 @@ class PdtcStepper:
             why.append(f"interlock tripped: {self.lock.detail}")
         return "; ".join(why) if why else None
 
+    # -- a client in the integrator's place (``client=True``) ---------------------------------------
+    def awaits_command(self) -> bool:
+        """The last step (or the start) is complete and the client's next displacement is not in yet: the
+        step the client asked for is over (its measured force is the integrator's), :meth:`command` may come."""
+        return self.awaiting is not None and not self.done
+
+    def command(self, d) -> list:
+        """The client's next displacement (m): the command of step self.step + 1, issued unless the PDTC
+        holds (then once it goes on).  A hold for the client is a hold between steps like any other: with
+        the real clock lab time went on meanwhile, so the command follows the newest sample."""
+        if not self.awaits_command():
+            raise RuntimeError(f"command: step {self.step + 1} is in progress or the test is over; a client's next "
+                               "displacement waits until awaits_command()")
+        self.awaiting = None
+        self.d_cmd = np.array(d, dtype=float)
+        if not self.sim_clock:
+            self.next_follows = None
+        return self.advance()
+
+    def end(self, why: str) -> list:
+        """The client ended the test (``why``: how): Done once the step in progress is complete (a step
+        abandoned at a trip is not run again); nothing more is issued."""
+        if self.ending is None:
+            self.ending = why
+        return self.advance()
+
     # -- the step loop ----------------------------------------------------------------------------
     def advance(self) -> list:
         """Complete the step in progress if its end sample is in (and verified), then issue the next
@@ -194,7 +238,10 @@ class PdtcStepper:
                 out += self._complete(s)
                 if self.done:
                     return out
-        if self.started and not self.issued and self.held() is None:
+        if self.ending is not None and self.started and not self.issued:
+            self.done = True  # the client ended the test: after the step in progress, if any
+            return out + [Done(self.step, f"{self.ending} after step {self.step}")]
+        if self.started and not self.issued and self.held() is None and self.awaiting is None:
             out.append(self._issue())
         why = self.held()
         if why is not None:
@@ -243,12 +290,15 @@ class PdtcStepper:
         self.issued = False
         self.read_ns = None  # nothing to read until the next command is out
         d_done = self.d_cmd
-        if self.step >= self.steps:
+        if self.step >= self.steps and not self.client:
             self.done = True
             return [Integrated(self.step, first, state, d_done, stamp, x_m, f_m, None), Done(self.steps)]
         self.d_prev = self.d_cmd
-        self.d_cmd = self.integrator.predict(self.ag[self.step + 1])
         self.next_follows = stamp
+        if self.client:  # the client predicts: wait for its next displacement (no checkpoint: it holds the state)
+            self.awaiting = "waiting for the client's next displacement"
+            return [Integrated(self.step, first, state, d_done, stamp, x_m, f_m, None)]
+        self.d_cmd = self.integrator.predict(self.ag[self.step + 1])
         return [Integrated(self.step, first, state, d_done, stamp, x_m, f_m, self.checkpoint())]
 
     def _issue(self) -> Issue:

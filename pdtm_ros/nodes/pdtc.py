@@ -81,6 +81,7 @@ class PdtcNode(SafetyReporting, LabNode):
     """Messages in and out of the ROS-free :class:`~pdtm_ros.core.step_protocol.PdtcStepper`."""
 
     section = "pdtc"
+    aborted: str | None = None  # why the test ends unfinished, when a subclass knows better (the site's refusal)
 
     def __init__(self):
         super().__init__("pdtc")
@@ -236,7 +237,7 @@ class PdtcNode(SafetyReporting, LabNode):
                     self.write_checkpoint(a.checkpoint)
             elif isinstance(a, Done):
                 self.t_wall_end = time.monotonic()  # (the test's wall time ends here, not after the shut-down)
-                self.publish_status(STATUS_DONE, f"{self.steps} steps completed")
+                self.publish_status(STATUS_DONE, f"{a.steps} steps completed" + (f"; {a.why}" if a.why else ""))
                 self.stop("test done")
                 return
             elif isinstance(a, Issue):
@@ -261,7 +262,7 @@ class PdtcNode(SafetyReporting, LabNode):
 
     # -- operator ---------------------------------------------------------------------------------
     def on_pause(self) -> tuple[bool, str]:
-        if self.step >= self.steps or self.stop_reason is not None:
+        if self.stepper.done or self.stop_reason is not None:
             return False, "pause refused: the test is over"
         first = "operator" not in self.stepper.paused
         self.act(self.stepper.pause("operator", "operator pause"))
@@ -346,9 +347,10 @@ class PdtcNode(SafetyReporting, LabNode):
             self._status_sent = None
 
     def shutdown(self) -> None:
-        if self.step < self.steps:
+        if not self.stepper.done:
             self.failed = True  # exit non-zero: the test did not finish
-            self.publish_status(STATUS_ABORTED, f"stopped at step {self.step}/{self.steps}: {self.stop_reason}")
+            self.publish_status(STATUS_ABORTED, self.aborted or
+                                f"stopped at step {self.step}/{self.steps}: {self.stop_reason}")
         super().shutdown()  # lets the readers (the niced recorder) take the last state and status first
 
     def trouble(self) -> tuple[int, str] | None:

@@ -1,16 +1,19 @@
 """`site_server` node: the lab as an experimental site that OpenSees's ``genericClient`` drives.
 
 It takes the PDTC's place in the rig (``pdtm site``) and is the PDTC in everything but the integrator:
-a subclass of :class:`~pdtm_ros.nodes.pdtc.PdtcNode` under the same ROS node name (``pdtc``: the AC,
-the building, the recorder and the operator commands see the PDTC they know), so each step's command
-(ramp + hold, ``/pdtc/command`` stamped with the DAQ sample it follows), the interlock handshake with
-the AC, pause / resume / e-stop, ``/pdtc/state`` and ``/pdtc/status`` are the PDTC's own code.  What
-differs is where the next displacement comes from and where the measured force goes: the client, over
-the protocol of :mod:`pdtm_ros.hil.generic_client_site` (read there), instead of eq. (2) integrated here.
-The PdtcNode hooks it fills in: ``next_ready`` (a step is issued only once the client has sent its
-displacement), ``prepare_next`` (after a step: answer the client instead of predicting),
-``test_done`` (the client ends the test), ``publish_state`` (held until the client's corrected v, a are
-in), and the integrator object (:class:`ClientIntegrator`).
+a subclass of the PDTC's adapter :class:`~pdtm_ros.nodes.pdtc.PdtcNode` under the same ROS node name
+(``pdtc``: the AC, the building, the recorder and the operator commands see the PDTC they know), around
+the same step protocol, :class:`~pdtm_ros.core.step_protocol.PdtcStepper`, made with ``client=True`` and
+:class:`~pdtm_ros.hil.generic_client_site.ClientIntegrator` in the integrator's place.  So each step's
+command (ramp + hold, ``/pdtc/command`` stamped with the DAQ sample it follows), the interlock handshake
+with the AC, abandoning a step at a trip, pause / resume / e-stop, ``/pdtc/state`` and ``/pdtc/status``
+are the PDTC's own rules and code.  What differs is where the next displacement comes from and where the
+measured force goes: the client, over the protocol of :mod:`pdtm_ros.hil.generic_client_site` (read
+there), instead of eq. (2) integrated here.  This node only moves the client's messages in and out: a new
+trial displacement is the stepper's :meth:`~PdtcStepper.command` (once it :meth:`~PdtcStepper.awaits_command`:
+the step in progress is complete), a force request is answered once the step it follows is complete, the
+client's end is the stepper's :meth:`~PdtcStepper.end`; ``/pdtc/state`` of a step is held until the
+client's corrected v, a are in.
 
 The force the client gets is the load-cell reading at the end of the hold: the DAQ sample the PDTC
 code integrates — in a sim-clock rig with the realistic AC the sample as the AC verified it (its verdict
@@ -32,9 +35,10 @@ from collections import deque
 
 import numpy as np
 
+from pdtm_ros.core.step_protocol import Done, PdtcStepper
 from pdtm_ros.hil.generic_client_site import (COMMIT, DIE, GET_FORCE, SET_TRIAL, SITE_READY, ClientIntegrator,
                                               GenericClientProtocol, Refused, SiteConnection)
-from pdtm_ros.nodes.common import STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, run_node
+from pdtm_ros.nodes.common import STATUS_RUNNING, run_node
 from pdtm_ros.nodes.pdtc import PdtcNode
 from pdtm_ros.params import assembly
 from pdtm_ros.params.config import ConfigError, load_config
@@ -68,6 +72,9 @@ class _Record:
     def __init__(self, accel):
         self.accel = accel
 
+    def __len__(self) -> int:
+        return len(self.accel)  # (the stepper's nominal steps: the configured record's)
+
     def __getitem__(self, i: int) -> float:
         return float(self.accel[i]) if 0 <= i < len(self.accel) else float("nan")
 
@@ -93,50 +100,48 @@ class SiteServerNode(PdtcNode):
         full = load_config(_params_file(sys.argv))
         m, _c, k = assembly.pdtc_matrices(self.cfg)
         self.checkpoint_path = None  # the client holds the test's state: no restart from a checkpoint
-        self.ag = _Record(self.ag)
-        self.integrator = ClientIntegrator(self.n, self.cfg.shared["time_step"])
+        self.stepper = PdtcStepper(ClientIntegrator(self.n, self.cfg.shared["time_step"]), _Record(self.motion.accel),
+                                   self.n, self._end_of_step_ns, self.interlocked, self.sim, client=True)
+        self.integrator = self.stepper.integrator
         self.protocol = GenericClientProtocol(self.n, k, full.sections["actuator_controller"]["limits.displacement"])
         self.conn = SiteConnection(_listener(), self.protocol.handshake)
         host, port = self.conn.listener.getsockname()[:2]
         self.get_logger().info(f"genericClient site on {host}:{port}")
         self.inbox: deque = deque()  # the client's requests (and its end), served in order
-        self.want_step = False  # the client's new displacement is d_cmd; its step is not complete yet
-        self.force = np.zeros(self.n)  # the force of the last completed step (the start: at rest)
-        self.ended: str | None = None  # why the test ended (the client's end or a refusal)
+        self.ended: str | None = None  # how the test ended (the client's end, or the refusal)
         self.refused: str | None = None
-        self._unpublished = None  # the completed step's state, until the client's corrected v, a are in
+        self._unpublished = None  # the completed step's Integrated, until the client's corrected v, a are in
         self._ready_told = False
+        self._pumping = False
         self._t_request = None  # monotonic s of the step's code 3
         self.round_trips: list[float] = []  # s from a step's code 3 to its force reply
         self.loop = _SocketPoll(self)
 
-    # -- PdtcNode hooks ---------------------------------------------------------------------------
-    def next_ready(self) -> bool:
-        return self.want_step
+    # -- the stepper's actions (PdtcNode.act), and the client's answers they allow ---------------------
+    def act(self, actions) -> None:
+        for a in actions:
+            if isinstance(a, Done):  # the client ended the test (PdtcNode.act: status done, stop)
+                self._flush_state()
+                self.ended = a.why
+                self.conn.close()
+                self.get_logger().info(f"client ended the test: {self.ended}")
+            super().act([a])
+        if self.stepper.awaits_command() and self.stop_reason is None:
+            if not self._ready_told:
+                self._ready_told = True
+                self.publish_status(STATUS_RUNNING, SITE_READY)
+            self.pump()  # the force the client asks for is in
 
-    def test_done(self) -> bool:
-        return self.ended is not None
-
-    def prepare_next(self, stamp) -> None:
-        self.next_stamp = stamp
-        self.force = np.array(self.integrator.r, dtype=float)
-        self.want_step = False
-        if not self._ready_told:
-            self._ready_told = True
-            self.publish_status(STATUS_RUNNING, SITE_READY)
-        self.pump()
-
-    def publish_state(self, state, x_m, f_m, t_daq: float) -> None:
-        self._unpublished = (state, x_m, f_m, t_daq)
-        if self.step == 0:
+    def publish_state(self, a) -> None:
+        self._unpublished = a
+        if a.step == 0:
             self._flush_state()
 
     def _flush_state(self) -> None:
         if self._unpublished is not None:
-            state, x_m, f_m, t_daq = self._unpublished
-            self._unpublished = None
-            self.integrator.update_rates(state)
-            super().publish_state(state, x_m, f_m, t_daq)
+            a, self._unpublished = self._unpublished, None
+            self.integrator.update_rates(a.state)
+            super().publish_state(a)
 
     # -- the client -------------------------------------------------------------------------------
     def poll_client(self) -> None:
@@ -155,58 +160,46 @@ class SiteServerNode(PdtcNode):
 
     def pump(self) -> None:
         """Serve the client's requests in order, as far as the lab allows: a new step waits for the step
-        in progress, a force for the step it follows."""
-        while self.inbox and self.stop_reason is None:
-            req = self.inbox[0]
-            if isinstance(req, str) or req.code == DIE:
-                if self.want_step or not self.started:
-                    return  # the step in progress completes first
-                self.inbox.popleft()
-                self.end_test(req if isinstance(req, str) else "the client sent code 99 (die)")
-                return
-            if req.code == SET_TRIAL:
-                if req.step:
-                    if self.want_step or not self.started:
-                        return
-                    self._flush_state()
-                    self.d_prev, self.d_cmd = self.d_cmd, req.d.copy()
-                    self.want_step = True
-                    self._t_request = time.monotonic()
-                self.integrator.trial(req.d, req.v, req.a)
-                self.inbox.popleft()
-                if req.step:
-                    self.advance()
-                continue
-            if req.code == GET_FORCE:
-                if self.want_step or not self.started:
+        in progress, a force for the step it follows (both: until the stepper awaits the next command)."""
+        if self._pumping:
+            return  # (the stepper's actions of a request served below: this loop goes on with the next)
+        self._pumping = True
+        try:
+            while self.inbox and self.stop_reason is None:
+                req = self.inbox[0]
+                if isinstance(req, str) or req.code == DIE:
+                    self.inbox.popleft()  # (the stepper ends the test after the step in progress)
+                    self.act(self.stepper.end(req if isinstance(req, str) else "the client sent code 99 (die)"))
                     return
-                self.conn.send(self.protocol.force_reply(self.force))
-                if self._t_request is not None:
-                    self.round_trips.append(time.monotonic() - self._t_request)
-                    self._t_request = None
-            elif req.code == COMMIT:
-                self._flush_state()
-            else:  # 12-15: matrices
-                self.conn.send(self.protocol.matrix_reply(req.code))
-            self.inbox.popleft()
-
-    def end_test(self, why: str) -> None:
-        self._flush_state()
-        self.ended = f"{why} after step {self.step}"
-        self.conn.close()
-        self.t_wall_end = time.monotonic()
-        self.get_logger().info(f"client ended the test: {self.ended}")
-        self.publish_status(STATUS_DONE, f"{self.step} steps completed; {self.ended}")
-        self.stop("test done")
+                if req.code in (SET_TRIAL, GET_FORCE) and (req.code == GET_FORCE or req.step) \
+                        and not self.stepper.awaits_command():
+                    return
+                self.inbox.popleft()
+                if req.code == SET_TRIAL:
+                    if req.step:
+                        self._flush_state()
+                        self._t_request = time.monotonic()
+                    self.integrator.trial(req.d, req.v, req.a)
+                    if req.step:
+                        self.act(self.stepper.command(req.d))
+                elif req.code == GET_FORCE:
+                    self.conn.send(self.protocol.force_reply(self.integrator.r))
+                    if self._t_request is not None:
+                        self.round_trips.append(time.monotonic() - self._t_request)
+                        self._t_request = None
+                elif req.code == COMMIT:
+                    self._flush_state()
+                else:  # 12-15: matrices
+                    self.conn.send(self.protocol.matrix_reply(req.code))
+        finally:
+            self._pumping = False
 
     def refuse(self, reason: str) -> None:
-        """Close the connection; the test ends, aborted, with the reason (one line)."""
+        """Close the connection; the test ends, aborted, with the reason (one line: the log, /pdtc/status)."""
         self.refused = self.ended = reason
+        self.aborted = f"refused the client: {reason}"
         self.conn.close()
-        self.get_logger().error(f"refused the client: {reason}")
-        self.publish_status(STATUS_ABORTED, f"refused the client: {reason}")
-        self.failed = True
-        self.stop(f"refused the client: {reason}")
+        self.abort(self.aborted)
 
     def figures(self) -> dict:
         rep = super().figures()
