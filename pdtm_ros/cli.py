@@ -380,6 +380,47 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def cmd_tune(args) -> int:
+    """Gain design: the Pareto front of lab time against accuracy over the AC gains and the step schedule
+    (pdtm_ros/analysis/tune.py), every test a Dask task; pareto.csv / .png, tuned.yaml, summary.md."""
+    from tqdm import tqdm
+
+    from pdtm_ros.analysis.tune import (Constraints, default_schedules, parse_floors, parse_schedule,
+                                        shipped_schedule, tune, write_tune)
+
+    if args.ac != "realistic":
+        raise ConfigError(f"--ac {args.ac}: pdtm tune designs the realistic AC's gains; leave --ac out")
+    base = _load(args)
+    cfg = _config_with_motion(args)
+    _check_startable(cfg, "realistic")
+    out = Path(args.out) if args.out else Path("bags") / f"tune-{time.strftime('%Y%m%d-%H%M%S')}"
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ConfigError(f"--out {out}: exists and is not empty; choose a new directory (runs never overwrite)")
+    floors = parse_floors(args.floors, cfg.n_floors)
+    cons = Constraints(args.margin5, args.rho_max, args.limit_fraction)
+    cons.check()
+    schedules = [parse_schedule(t) for t in args.schedule] if args.schedule else default_schedules(cfg)
+    if shipped_schedule(cfg) not in schedules and not args.schedule:
+        schedules.append(shipped_schedule(cfg))
+    schedules = sorted(set(schedules), key=lambda s: (s.ticks, s.ramp))
+    per = args.popsize * 2 * cfg.n_floors * (args.maxiter + 1)
+    bar = tqdm(total=1 + per * len(schedules), unit="test", desc="tune", disable=args.quiet)
+    try:
+        res = tune(cfg, schedules, cons, floors, args.objective, args.max_error, args.max_step_time,
+                   args.popsize, args.maxiter, args.gain_span, args.seed, args.scheduler, args.workers,
+                   progress=bar.update)
+    finally:
+        bar.close()
+    files = write_tune(res, base, cfg, floors, cons, out)
+    c, s = res.chosen, res.shipped
+    print(f"pdtm tune: {len(res.candidates)} candidates, {len(res.front)} on the Pareto front")
+    print(f"pdtm tune: shipped {s.schedule.label()} ticks: lab time {s.lab_time_s:.3f} s, RMS error {s.error:.4g} % "
+          f"({s.status}); chosen {c.schedule.label()} ticks, gd {c.gd}, gf {c.gf}: lab time {c.lab_time_s:.3f} s, "
+          f"RMS error {c.error:.4g} %")
+    print(f"pdtm tune: wrote {', '.join(str(f) for f in files)}")
+    return 0
+
+
 def _growth_line(growth: dict) -> str:
     """The study protocol's p with its CI per window and floor, on one line."""
     def one(f):
@@ -580,6 +621,37 @@ def build_parser() -> argparse.ArgumentParser:
                          "lab_time_s, margin5, ratio6, spectral_radius")
     add_dask(sp)
     sp.set_defaults(func=cmd_sweep)
+
+    sp = sub.add_parser("tune", help="gain design: Pareto front of lab time against accuracy over the AC gains "
+                                     "and the step schedule (Dask tasks)")
+    add_config(sp)
+    add_motion(sp)
+    sp.add_argument("--objective", choices=["time", "error"], default="time",
+                    help="the chosen point: time (default) the shortest test within --max-error; error the most "
+                         "accurate within --max-step-time")
+    sp.add_argument("--max-error", type=float, metavar="PCT",
+                    help="--objective time: largest RMS error vs ideal AC, %% (default: the shipped gains')")
+    sp.add_argument("--max-step-time", type=float, metavar="S",
+                    help="longest PsD step (ramp + hold), s: schedules beyond it are not searched (default for "
+                         "--objective error: the shipped step)")
+    sp.add_argument("--floors", metavar="1,2", help="floors whose RMS error counts (the largest of them; default all)")
+    sp.add_argument("--schedule", action="append", metavar="RAMP+HOLD",
+                    help="a candidate step schedule in servo ticks, e.g. 32+64 (repeat; default: a grid around the "
+                         "config's)")
+    sp.add_argument("--margin5", type=float, default=1.5, help="condition (5): Kh Gf / Gd at least this (1.5)")
+    sp.add_argument("--rho-max", type=float, default=0.98, help="sampled-loop spectral radius at most this (0.98)")
+    sp.add_argument("--limit-fraction", type=float, default=0.8,
+                    help="peak |x|, |f|, |d - x|, |u| at most this fraction of each interlock limit (0.8)")
+    sp.add_argument("--gain-span", type=float, default=4.0,
+                    help="search gd, gf within [config / S, config x S] per floor (4)")
+    sp.add_argument("--popsize", type=int, default=4, help="differential evolution: population per dimension (4)")
+    sp.add_argument("--maxiter", type=int, default=3, help="differential evolution: generations per schedule (3)")
+    sp.add_argument("--seed", type=int, default=0, help="the search's random seed")
+    sp.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                    help="run the tests on this existing Dask cluster (default: a local cluster of this machine)")
+    sp.add_argument("--workers", type=int, metavar="N",
+                    help="worker processes of the local cluster (default: one per core)")
+    sp.set_defaults(func=cmd_tune)
 
     sp = sub.add_parser("rehearse", help="a test on the rig under a fault plan: interlocks fired, completion")
     add_config(sp)

@@ -117,9 +117,12 @@ def point_config(cfg: LabConfig, params: list[Param], point: tuple[float, ...]) 
     shared = copy.deepcopy(cfg.shared)
     sections = copy.deepcopy(cfg.sections)
     for p, v in zip(params, point):
-        val = int(v) if p.kind == "int" else float(v)
+        if isinstance(v, (list, tuple)):  # a per-floor key with a value per floor
+            val = [float(x) for x in v]
+        else:
+            val = int(v) if p.kind == "int" else float(v)
         target = shared if p.section == SHARED else sections.setdefault(p.section, {})
-        target[p.name] = [val] * cfg.n_floors if p.kind == "vec" else val
+        target[p.name] = [val] * cfg.n_floors if p.kind == "vec" and not isinstance(val, list) else val
     try:
         new = validate(cfg.path, shared, sections)
         assembly.make_integrator_from(new)
@@ -129,8 +132,14 @@ def point_config(cfg: LabConfig, params: list[Param], point: tuple[float, ...]) 
     return new, ""
 
 
-def evaluate_point(cfg: LabConfig, ac: str) -> dict:
-    """The metrics of one point (a Dask task): its ideal-AC and its ``ac`` test, and its loop design."""
+def evaluate_point(cfg: LabConfig, ac: str, servo_peaks: bool = False) -> dict:
+    """The metrics of one point (a Dask task): its ideal-AC and its ``ac`` test, and its loop design.
+
+    ``servo_peaks`` (realistic AC): also ``interlock_fraction``, per limit (displacement, force,
+    tracking_error, current) and floor the peak over every servo tick of what the AC's interlock checks
+    (|x|, |f|, |d - x| measured, |u|) as a fraction of its limit, and ``valve_saturated_ticks`` /
+    ``stroke_exceeded_ticks`` (ticks the valve current was clipped at u_max / the piston beyond the stroke).
+"""
     from pdtm_ros.params import assembly
     from pdtm_ros.core.metrics import global_errors
     from pdtm_ros.core.psd_test import run
@@ -139,11 +148,12 @@ def evaluate_point(cfg: LabConfig, ac: str) -> dict:
     motion = assembly.make_motion(cfg)
     ideal, _ = run(assembly.make_test(cfg, "ideal", motion), "ideal")
     test = assembly.make_test(cfg, ac, motion)
-    hist, wall = run(test, ac, keep_servo=False)
+    hist, wall = run(test, ac, keep_servo=servo_peaks)
     res = summarise(test, hist, ac, wall, cfg)
     design = assembly.loop_design(cfg)
     errs = [global_errors(ideal.d[:, i], hist.d[:, i]) for i in range(hist.d.shape[1])]
-    return {
+    extra = _servo_peaks(cfg, hist, res) if servo_peaks else {}
+    return {**extra,
         "rms_error_pct": [e["rms_error_pct"] for e in errs],
         "peak_error_pct": [e["peak_error_pct"] for e in errs],
         "tracking_error_peak": res.get("end_of_hold_tracking_error_peak"),
@@ -152,6 +162,19 @@ def evaluate_point(cfg: LabConfig, ac: str) -> dict:
         "ratio6": float(design.condition6_ratio),
         "spectral_radius": float(design.sampled_spectral_radius),
     }
+
+
+def _servo_peaks(cfg: LabConfig, hist, res: dict) -> dict:
+    from pdtm_ros.core.interlocks import LIMITS
+
+    ac = cfg.sections["actuator_controller"]
+    sv = hist.servo
+    seen = {"displacement": sv["x_meas"], "force": sv["f_meas"], "tracking_error": sv["d_cmd"] - sv["x_meas"],
+            "current": sv["u"]}
+    frac = {name: (np.abs(seen[name]).max(axis=0) / np.asarray(ac[f"limits.{name}"], dtype=float)).tolist()
+            for name in LIMITS}
+    return {"interlock_fraction": frac, "valve_saturated_ticks": res["valve_saturated_ticks"],
+            "stroke_exceeded_ticks": res["stroke_exceeded_ticks"]}
 
 
 def sweep_tasks(cfg: LabConfig, params: list[Param], ac: str):
