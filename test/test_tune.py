@@ -43,7 +43,7 @@ def test_front_is_monotone_feasible_reproducible_and_the_tuned_config_passes_che
         assert r["status"] == "feasible" and r["reason"] == ""
         assert min(_num(r, f"margin5_floor{i}") for i in (1, 2)) >= 1.5
         assert _num(r, "spectral_radius") <= 0.98
-        assert _num(r, "settling_time_s") <= int(r["hold_ticks"]) / 1024.0
+        assert _num(r, "settling_time_s") <= _num(r, "step_time_s")
         assert r["valve_saturated_ticks"] == "0" and r["stroke_exceeded_ticks"] == "0"
         for lim in ("displacement", "force", "tracking_error", "current"):
             assert max(_num(r, f"interlock_{lim}_fraction_floor{i}") for i in (1, 2)) <= 0.8

@@ -19,7 +19,8 @@ A candidate is *feasible* when (the constraints, :class:`Constraints`):
 
 1. condition (5) holds with a margin: ``Kh Gf / Gd >= margin5`` on every floor;
 2. the emulated sampled loop is stable with a margin: spectral radius ``<= rho_max``;
-3. a step command settles within the hold: the loop's 2 % settling time ``<= hold_time``;
+3. a step command settles within the step: the loop's 2 % settling time of a unit *step* command
+   ``<= ramp_time + hold_time`` (the step's smoother ramp settles no later);
 4. on the test's motion the valve current never saturates (``|u| <= u_max``) and the pistons stay within
    their stroke, and
 5. the AC's interlock limits are never approached: the peak of what each interlock checks (|x|, |f|,
@@ -204,7 +205,7 @@ def evaluate_candidate(cfg: LabConfig, schedule: Schedule, gd, gf, cons: Constra
         cand.metrics["violation"] = 1.0
         return cand
     design = assembly.loop_design(pcfg)
-    hold_s = schedule.hold / cfg.shared["servo_rate_hz"]
+    step_s = schedule.ticks / cfg.shared["servo_rate_hz"]
     cand.settling_time_s = float(design.settling_time)
     off = []
     m5 = float(np.min(design.condition5_margin))
@@ -213,9 +214,10 @@ def evaluate_candidate(cfg: LabConfig, schedule: Schedule, gd, gf, cons: Constra
     rho = float(design.sampled_spectral_radius)
     if rho > cons.rho_max:
         off.append((rho - cons.rho_max, f"spectral radius {rho:.4f} > {cons.rho_max:g}"))
-    if not design.settling_time <= hold_s:
-        over = design.settling_time / max(hold_s, 1e-9) - 1.0 if math.isfinite(design.settling_time) else 1e3
-        off.append((over, f"2 % settling time {design.settling_time * 1000:.1f} ms > hold {hold_s * 1000:.1f} ms"))
+    if not design.settling_time <= step_s:
+        over = design.settling_time / step_s - 1.0 if math.isfinite(design.settling_time) else 1e3
+        off.append((over, f"2 % settling time {design.settling_time * 1000:.1f} ms > ramp + hold "
+                          f"{step_s * 1000:.1f} ms"))
     if off:
         cand.reason = "; ".join(r for _, r in off)
         cand.metrics["violation"] = sum(v for v, _ in off)
@@ -446,7 +448,7 @@ def _summary(res: TuneResult, cfg: LabConfig, test_cfg: LabConfig, floors, cons:
              f"Error counted on floors {', '.join(map(str, floors))} (the largest of them); evaluated on the motion "
              f"{motion}.",
              f"Constraints: (5) margin >= {cons.margin5:g}, spectral radius <= {cons.rho_max:g}, 2 % settling "
-             f"time <= hold, no valve saturation or stroke excess, every interlock quantity <= "
+             f"time <= ramp + hold, no valve saturation or stroke excess, every interlock quantity <= "
              f"{cons.limit_fraction:g} of its limit.",
              f"{len(res.candidates)} candidates evaluated ({sum(k.status == 'feasible' for k in res.candidates)} "
              f"feasible, {sum(k.status == 'pruned' for k in res.candidates)} pruned by the loop design), "
