@@ -87,9 +87,11 @@ def test_a_config_with_no_feasible_point_is_refused_and_nothing_is_written(tmp_p
     out = tmp_path / "none"
     proc = pdtm("tune", path, *SHORT, "--schedule", "32+64", "--gain-span", "2", "--out", out, timeout=600)
     assert proc.returncode == 2, proc.stdout + proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("pdtm: error:") and "no feasible point" in lines[0]
-    assert "tracking_error" in lines[0]
+    # the one error line ends the output; on a loaded machine the local cluster's workers may log a missed
+    # heartbeat while it shuts down (distributed's own ERROR lines, not pdtm's)
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.startswith("pdtm")]
+    assert len(lines) == 1 and proc.stderr.strip().splitlines()[-1] == lines[0]
+    assert lines[0].startswith("pdtm: error:") and "no feasible point" in lines[0] and "tracking_error" in lines[0]
     assert not out.exists()
 
 
