@@ -291,6 +291,7 @@ class TuneResult:
     objective: str
     max_error: float | None
     max_step_time: float | None
+    limit: float | None = None  # the bound the chosen point met: error % (time) or step s (error); None: none
 
 
 def tune(cfg: LabConfig, schedules: list[Schedule], cons: Constraints, floors: tuple[int, ...],
@@ -366,7 +367,7 @@ def tune(cfg: LabConfig, schedules: list[Schedule], cons: Constraints, floors: t
         if not ok:
             raise ConfigError(f"--max-step-time {limit:g}: no feasible point has a step that short: raise it")
         chosen = min(ok, key=lambda c: (c.error, c.lab_time_s))
-    return TuneResult(shipped, cands, front, chosen, objective, max_error, max_step_time)
+    return TuneResult(shipped, cands, front, chosen, objective, max_error, max_step_time, limit)
 
 
 def tuned_config(cfg: LabConfig, cand: Candidate) -> LabConfig:
@@ -439,12 +440,7 @@ def _summary(res: TuneResult, cfg: LabConfig, test_cfg: LabConfig, floors, cons:
     a, b = col(s), col(c)
     motion = {k.split(".", 1)[1]: v for k, v in test_cfg.sections["pdtc"].items() if k.startswith("motion.")}
     lines = [f"# pdtm tune: {cfg.path}", "",
-             f"Objective: **{res.objective}** "
-             + (f"(least lab time with RMS error <= {res.max_error if res.max_error is not None else s.error:.4g} %"
-                + ("" if res.max_error is not None else ", the shipped gains' error") + ")" if res.objective == "time"
-                else f"(least RMS error with a step of <= "
-                     f"{(res.max_step_time or s.schedule.ticks / rate) * 1000:.1f} ms"
-                     + ("" if res.max_step_time is not None else ", the shipped step") + ")"),
+             f"Objective: **{res.objective}** " + _objective_text(res),
              f"Error counted on floors {', '.join(map(str, floors))} (the largest of them); evaluated on the motion "
              f"{motion}.",
              f"Constraints: (5) margin >= {cons.margin5:g}, spectral radius <= {cons.rho_max:g}, 2 % settling "
@@ -460,6 +456,16 @@ def _summary(res: TuneResult, cfg: LabConfig, test_cfg: LabConfig, floors, cons:
                       f"RMS error x {c.error / s.error:.3f} (floors {', '.join(map(str, floors))})."]
     lines += ["", f"The tuned params file: `{params_name}` (the config's own motion; `pdtm check {params_name}`)."]
     return "\n".join(lines) + "\n"
+
+
+def _objective_text(res: TuneResult) -> str:
+    if res.objective == "time":
+        if res.limit is None:
+            return "(least lab time; no error bound: the shipped gains are not feasible and no --max-error was given)"
+        return (f"(least lab time with RMS error <= {res.limit:.4g} %"
+                + ("" if res.max_error is not None else ", the shipped gains' error") + ")")
+    return (f"(least RMS error with a step of <= {res.limit * 1000:.1f} ms"
+            + ("" if res.max_step_time is not None else ", the shipped step") + ")")
 
 
 def write_tune(res: TuneResult, cfg: LabConfig, test_cfg: LabConfig, floors, cons: Constraints, out: Path) -> list[Path]:
