@@ -643,7 +643,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--limit-fraction", type=float, default=0.8,
                     help="peak |x|, |f|, |d - x|, |u| at most this fraction of each interlock limit (0.8)")
     sp.add_argument("--gain-span", type=float, default=4.0,
-                    help="search gd, gf within [config / S, config x S] per floor (4)")
+                    help="search gd within [config / S, config x S] per floor, and the (5) margin Kh Gf / Gd from "
+                         "--margin5 to S x the config's (4)")
     sp.add_argument("--popsize", type=int, default=4, help="differential evolution: population per dimension (4)")
     sp.add_argument("--maxiter", type=int, default=3, help="differential evolution: generations per schedule (3)")
     sp.add_argument("--seed", type=int, default=0, help="the search's random seed")

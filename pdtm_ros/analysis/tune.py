@@ -10,8 +10,10 @@ servo periods) for the **Pareto front** of
   the floors counted (``floors``); the peak error and the end-of-hold tracking error are reported with it.
 
 The search is an epsilon-constraint scan over lab time: each candidate schedule fixes the lab time, and
-:func:`scipy.optimize.differential_evolution` minimises the error over the gains (log10 of ``gd`` and
-``gf`` per floor, within ``gain_span`` of the shipped gains, the shipped gains in the first population),
+:func:`scipy.optimize.differential_evolution` minimises the error over the gains: per floor log10 ``gd``
+(within ``gain_span`` of the config's) and log10 of the condition-(5) margin ``Kh Gf / Gd`` (from ``margin5``
+to ``gain_span`` x the config's), so that (5) with its margin holds by construction and the budget is not
+spent on gains it refuses; the config's gains are in the first population;
 its evaluations Dask tasks (its ``workers=`` map runs them through :func:`pdtm_ros.analysis.runner.run_tasks`).
 The front is the non-dominated set of every feasible evaluation.
 
@@ -157,7 +159,8 @@ class Scored(float):
 
 @dataclass
 class GainObjective:
-    """``x`` (log10 gd per floor, then log10 gf per floor) -> the error of that candidate on ``schedule``.
+    """``x`` (log10 gd per floor, then log10 of Kh Gf / Gd per floor) -> the error of that candidate on
+    ``schedule``.
 
     Picklable (a Dask task): the base config (with the test's motion) travels with it."""
 
@@ -169,7 +172,9 @@ class GainObjective:
     def gains(self, x) -> tuple[list, list]:
         n = self.cfg.n_floors
         x = np.asarray(x, dtype=float)
-        return [float(v) for v in 10.0 ** x[:n]], [float(v) for v in 10.0 ** x[n:]]
+        kh = np.asarray(self.cfg.sections["hydraulic_actuators"]["kh"], dtype=float)
+        gd = 10.0 ** x[:n]
+        return [float(v) for v in gd], [float(v) for v in 10.0 ** x[n:] * gd / kh]
 
     def __call__(self, x) -> Scored:
         gd, gf = self.gains(x)
@@ -329,13 +334,16 @@ def tune(cfg: LabConfig, schedules: list[Schedule], cons: Constraints, floors: t
     gd0, gf0 = np.asarray(ac["gd"], dtype=float), np.asarray(ac["gf"], dtype=float)
     if np.any(gd0 <= 0) or np.any(gf0 <= 0):
         raise ConfigError("actuator_controller.gd/gf: the search is around the config's gains: give positive ones")
-    x0 = np.log10(np.concatenate([gd0, gf0]))
+    kh = np.asarray(cfg.sections["hydraulic_actuators"]["kh"], dtype=float)
     span = math.log10(gain_span)
-    bounds = [(v - span, v + span) for v in x0]
+    m0 = np.log10(kh * gf0 / gd0)
+    lo5 = math.log10(cons.margin5)
+    bounds = [(v - span, v + span) for v in np.log10(gd0)] + [(lo5, max(v + span, lo5 + span)) for v in m0]
+    x0 = np.clip(np.concatenate([np.log10(gd0), m0]), [b[0] for b in bounds], [b[1] for b in bounds])
     ship_sched = shipped_schedule(cfg)
     warm_up(cfg, "realistic")
     with cluster(scheduler, workers) as client:
-        shipped = run_tasks([Task("shipped", evaluate_candidate, (cfg, ship_sched, list(gd0), list(gf0), cons,
+        shipped = run_tasks([Task("shipped", evaluate_candidate, (cfg, ship_sched, gd0.tolist(), gf0.tolist(), cons,
                                                                    floors))], client, progress=progress)[0]
         cands = [shipped]
         for si, sched in enumerate(schedules):
