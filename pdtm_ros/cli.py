@@ -385,7 +385,7 @@ def cmd_tune(args) -> int:
     (pdtm_ros/analysis/tune.py), every test a Dask task; pareto.csv / .png, tuned.yaml, summary.md."""
     from tqdm import tqdm
 
-    from pdtm_ros.analysis.analyze.tune import (Constraints, default_schedules, parse_floors, parse_schedule,
+    from pdtm_ros.analysis.tune import (Constraints, default_schedules, parse_floors, parse_schedule,
                                         shipped_schedule, tune, write_tune)
 
     if args.ac != "realistic":

@@ -6,7 +6,7 @@ import pytest
 import yaml
 
 from conftest import CONFIG, pdtm
-from pdtm_ros.analysis.analyze.tune import Constraints, Schedule, evaluate_candidate
+from pdtm_ros.analysis.tune import Constraints, Schedule, evaluate_candidate
 from pdtm_ros.params.config import load_config
 
 SHORT = ["--duration", "0.3", "--popsize", "1", "--maxiter", "1", "--workers", "2", "--quiet"]
