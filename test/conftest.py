@@ -204,6 +204,18 @@ def operate(env, *where, only_limits=False, check=False) -> tuple[str, str | Non
     return text, None
 
 
+def node_pid(out, node) -> int:
+    """pid of the running process of ``out``'s rig that runs ``node``: its own, or the lab_container that
+    hosts it (`pdtm rig --compose`)."""
+    for line in project_processes(str(out)):
+        pid, cmd = line.split(":", 1)
+        hosted = cmd.split("lab_container --nodes ", 1)[1].split()[0].split(",") if "lab_container --nodes " in cmd \
+            else []
+        if f"pdtm_ros.nodes.{node} " in cmd or node in hosted:
+            return int(pid)
+    raise AssertionError(f"no running {node} for {out}")
+
+
 def project_processes(marker: str) -> list[str]:
     """Command lines of running processes that mention ``marker`` (e.g. a test's output dir)."""
     out = []

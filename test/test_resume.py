@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import CONFIG, operate, pdtm, project_processes, start_rig, wait_for_tick0
+from conftest import CONFIG, node_pid, operate, pdtm, project_processes, start_rig, wait_for_tick0
 from pdtm_ros.io import checkpoint
 from pdtm_ros.io.bag import custom_data, deserialize, read_messages
 from pdtm_ros.params.config import load_config
@@ -83,12 +83,7 @@ def _checkpoint_step(out) -> int:
         return -1
 
 
-def _pid_of(out, node) -> int:
-    for line in project_processes(str(out)):
-        pid, cmd = line.split(":", 1)
-        if f"pdtm_ros.nodes.{node} " in cmd:
-            return int(pid)
-    raise AssertionError(f"no running {node} for {out}")
+_pid_of = node_pid  # (conftest: its own process or the lab_container hosting it)
 
 
 def _steps_in_bag(bag) -> list[int]:

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, SHORT, batch_run, batch_scenario, pdtm, project_processes, start_rig, wait_for_tick0
+from conftest import (CONFIG, SHORT, batch_run, batch_scenario, node_pid, pdtm, project_processes, start_rig,
+                      wait_for_tick0)
 from pdtm_ros.io.bag import bag_metadata, custom_data
 from pdtm_ros.io.history import history_from_bag
 
@@ -128,14 +129,7 @@ def _wait_for_steps(out, proc, timeout=120.0):
     time.sleep(2.0)
 
 
-def _node_pid(out, node):
-    """pid of the process that runs ``node``: its own, or the lab_container that hosts it."""
-    for line in project_processes(str(out)):
-        pid, cmd = line.split(":", 1)
-        hosted = cmd.split("--nodes ", 1)[1].split()[0].split(",") if "lab_container --nodes " in cmd else []
-        if f"pdtm_ros.nodes.{node} " in cmd or node in hosted:
-            return int(pid)
-    raise AssertionError(f"no running {node} for {out}")
+_node_pid = node_pid  # (conftest: its own process or the lab_container hosting it)
 
 
 @batch_scenario("rig-killed-node", cost=1.0)
