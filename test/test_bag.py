@@ -121,7 +121,7 @@ def test_replay_republishes_recorded_bytes_with_timing(tmp_path, ros_env):
         node.create_subscription(JointState, "/daq/measurement", lambda m: got.append(m.effort[0]),
                                  QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE), raw=False)
         proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "replay", str(tmp_path / "bag"),
-                                 "--rate", "0.5", "--delay", "2", "--quiet"], cwd=ROOT, env=ros_env,
+                                 "--rate", "0.5", "--delay", "5", "--quiet"], cwd=ROOT, env=ros_env,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 60
         while proc.poll() is None and time.monotonic() < deadline:

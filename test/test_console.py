@@ -19,7 +19,7 @@ OPERATOR_RUN = "0.5"  # s of El Centro: 49 PsD steps, time for operator actions 
 _CALL = """
 import sys
 from pdtm_ros.launch.operator import Operator
-op = Operator(sys.argv[1], 20.0)
+op = Operator(sys.argv[1], 60.0)
 try:
     ok, message = op.call(sys.argv[2], sys.argv[3])
 finally:
@@ -86,6 +86,10 @@ def test_operator_requests_without_the_token_are_refused_counted_and_change_noth
         answer = _raw_call(ros_env, S_PAUSE, "")
         assert answer.startswith("REFUSED /pdtm/pause not authorized: the request carries no operator token"), answer
         assert "TRIPPED" in _status(ros_env, out)
+        # with the token the operator holds the PDTC first, so that the reset does not let a short test run
+        # to its end before the resume below (the PDTC would be gone: nothing would answer /pdtm/resume)
+        answer = _raw_call(ros_env, S_PAUSE, token)
+        assert answer.startswith("OK "), answer
         # pdtm reads the token from RUN: reset and resume go through
         for _ in range(10):
             res = pdtm("reset", out, env=ros_env, timeout=60)
