@@ -63,7 +63,7 @@ def _finish(proc, out) -> dict:
 
 
 def test_operator_requests_without_the_token_are_refused_counted_and_change_nothing(tmp_path, ros_env):
-    from pdtm_ros.nodes.safety import S_PAUSE, S_RESET, S_RESUME
+    from pdtm_ros.interfaces import S_PAUSE, S_RESET, S_RESUME
 
     out = tmp_path / "auth"
     proc = start_rig(out, ros_env, OPERATOR_RUN, timeout=400)

@@ -45,7 +45,8 @@ from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
 from pdtm_ros.nodes.runner import run_node
 from pdtm_ros.nodes.timing import RealTimeLoop
 from pdtm_ros.nodes.wire import JointStateWire
-from pdtm_ros.nodes.safety import S_RESET, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer
+from pdtm_ros.interfaces import S_RESET
+from pdtm_ros.nodes.safety import HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer
 
 WATCH_PERIOD = 0.05  # s between watchdog checks
 ACCEPTED_KEPT = 1024  # accepted commands remembered, to know a re-sent one (pdtc.KEPT of them are re-sent at most)

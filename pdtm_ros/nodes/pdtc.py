@@ -68,7 +68,8 @@ from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
 from pdtm_ros.nodes.runner import run_node
 from pdtm_ros.nodes.timing import stamp_seconds
 from pdtm_ros.nodes.wire import JointStateWire
-from pdtm_ros.nodes.safety import S_PAUSE, S_RESUME, HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer
+from pdtm_ros.interfaces import S_PAUSE, S_RESUME
+from pdtm_ros.nodes.safety import HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer
 
 BACKLOG_QUIET = 0.5  # s without an interlock message: a resumed PDTC holds the AC's present one
 KEPT = 128  # unacknowledged step messages kept for a restart at most (64 steps, ~6 s of a recorder's lag)

@@ -38,8 +38,7 @@ from std_msgs.msg import String
 
 from pdtm_ros.core.step_protocol import Interlock
 from pdtm_ros.nodes.boundary import Rejects
-from pdtm_ros.interfaces import (S_PAUSE, S_RESET, S_RESUME, T_HEARTBEAT, TOKEN_ENV,  # noqa: F401 (this module's API)
-                                 TOKEN_FILE)
+from pdtm_ros.interfaces import T_HEARTBEAT, TOKEN_ENV
 from pdtm_ros.nodes.qos import STEP_QOS
 
 OperatorRequest = AddDiagnostics  # the operator services' type: request ``load_namespace`` = the operator token
