@@ -8,9 +8,12 @@ to run if it fails.
 
 Sim clock: each DAQ sample is answered exactly once, in order; at a step
 boundary the sample waits until the next command is there (lockstep).  Real
-clock: a wall-clock loop at the servo rate uses the newest sample, holds the
-last target when a command is late (counted), and measures its loop period
-and the closure latency (DAQ sample time → current out).
+clock: a loop on absolute deadlines at the servo rate, phase-locked to the
+DAQ's sampling grid: tick k runs when sample k arrives, at the latest half a
+period after it is due (its transport budget; then on the newest sample), holds
+the last target when a command is late (counted), skips the ticks a stall made
+it miss (counted late), and measures its loop period and the closure latency
+(DAQ sample time → current out).
 
 Interlocks (:mod:`pdtm_ros.core.interlocks`, README "Safety"): every sample answered is checked
 against the per-actuator limits, the sample ending each step is verified before the PDTC may
@@ -36,7 +39,6 @@ from pdtm_ros.params.config import ConfigError
 from pdtm_ros.core.controller import condition5_violation
 from pdtm_ros.core.step_protocol import AcSequencer
 from pdtm_ros.core.warm_up import warm_up
-from pdtm_ros.interfaces import S_RESET
 from pdtm_ros.nodes.boundary import JointStateGate, TrajectoryGate, stamp_ns
 from pdtm_ros.interfaces import (STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, T_COMMAND, T_CURRENT, T_DAQ, T_ESTOP,
                                  T_INTERLOCK, T_STATUS)
@@ -105,15 +107,17 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.latency: list[float] = []
         self.periods: list[float] = []
         self._last_out = None
+        self._last_answered = None  # real clock: the stamp of the DAQ sample the last tick answered
+        self.repeated_samples = 0  # real clock: ticks that found no new DAQ sample
         if not self.sim:
-            self.loop = RealTimeLoop(self, self.ticks.h, self.real_tick)
+            # ticks on the DAQ's sampling grid: on each sample's arrival, at the latest half a period after
+            # it is due (its transport budget); from the first sample on (RealTimeLoop.follow)
+            self.loop = RealTimeLoop(self, self.ticks.h, self.real_tick, offset=0.5 * self.ticks.h, catch_up=False)
 
     def start(self) -> None:
         rec = int(self.recording)
         self.wait_for_peers([(self.pub, 1 + rec)], [(self.sub_daq, 1), (self.sub_cmd, 1)], self.peer_timeout)
         self.publish_interlock()
-        if self.loop is not None:
-            self.loop.start()
 
     # -- inputs -----------------------------------------------------------------------------------
     def on_command(self, msg: JointTrajectory) -> None:
@@ -164,6 +168,8 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         if self.latest_t is not None and now - self.latest_t > self.daq_gap:
             self.daq_gap = now - self.latest_t
         self.latest, self.latest_stamp, self.latest_t = got, stamp, now
+        if self.loop is not None:
+            self.loop.follow(stamp, now)
         if self.sim:
             self.samples.append((self.ticks.tick_of_ns(stamp), got, stamp))
             self.drain()
@@ -220,6 +226,9 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         u = g.current(x, f, d, k)
         self.check_trip()
         stamp = self.latest_stamp
+        if stamp == self._last_answered:
+            self.repeated_samples += 1  # no new DAQ sample since the last tick: the newest one again
+        self._last_answered = stamp
         self.send(self.pub, self.current_wire.encode(stamp, effort=u), T_CURRENT)
         now = time.monotonic()
         self.latency.append((self.now_ns() - stamp) * 1e-9)
@@ -343,7 +352,8 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
                         "closure latency p99 s": float(np.percentile(lat, 99)),
                         "loop period mean s": float(per.mean()),
                         "loop period p99 s": float(np.percentile(per, 99)),
-                        "ticks waiting for a command": self.waiting_ticks})
+                        "ticks waiting for a command": self.waiting_ticks,
+                        "ticks without a new DAQ sample": self.repeated_samples})
         return rep
 
 

@@ -79,16 +79,18 @@ class BuildingNode(LabNode):
         pubs = [(self.pub_daq, daq_readers(self.cfg)), (self.pub_true, rec)]
         if self.pub_pos is not None:
             pubs.append((self.pub_pos, 1 + rec))
+        if self.pub_clock is not None:  # the recorder's /clock reader, or it misses the first ticks' time
+            pubs.append((self.pub_clock, rec))
         self.wait_for_peers(pubs, [(self.sub, 1)], timeout=self.peer_timeout)
         self.ready.wait(peers, self.peer_timeout)
         self.get_logger().info(f"peers ready ({', '.join(sorted(peers))}): tick 0")
+        if self.loop is not None:  # real clock: tick 0 is now; the DAQ stamps its samples on this grid
+            self.loop.start(self.now_ns())
         if self.ideal:
             self.restoring = self.building.impose(self.imposed)
             self.publish_sample(0, self.imposed, self.restoring)
         elif self.sim:
             self.publish_tick()
-        if self.loop is not None:
-            self.loop.start()
 
     # -- realistic AC: the servo-rate plant ------------------------------------------------------
     def publish_tick(self) -> None:
@@ -107,8 +109,9 @@ class BuildingNode(LabNode):
         self.publish_truth(true_state, stamp)
 
     def stamp_of(self, k: int) -> int:
-        """Stamp (ns) of tick k: k / servo rate (sim clock) or now (real clock)."""
-        return self.ticks.stamp_ns(k) if self.sim else self.now_ns()
+        """Stamp (ns) of tick k: k / servo rate (sim clock), or its deadline on the real-clock loop's grid in
+        ROS time (a DAQ stamps a sample with its sampling clock's time, not with when it got out)."""
+        return self.ticks.stamp_ns(k) if self.sim else self.loop.stamp_ns(k)
 
     def daq_message(self, stamp_ns: int, x_true, f_true) -> bytes:
         """DAQ reading of the transducers (x_true, m) and load cells (f_true, N), as CDR bytes."""

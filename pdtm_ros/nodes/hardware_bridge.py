@@ -81,8 +81,10 @@ class HardwareBridgeNode(LabNode):
     def start(self) -> None:
         self.open_link()
         rec = int(self.recording)
-        self.wait_for_peers([(self.pub_daq, daq_readers(self.cfg)), (self.pub_true, rec)], [(self.sub, 1)],
-                            timeout=self.peer_timeout)
+        pubs = [(self.pub_daq, daq_readers(self.cfg)), (self.pub_true, rec)]
+        if self.pub_clock is not None:  # the recorder's /clock reader, or it misses the first ticks' time
+            pubs.append((self.pub_clock, rec))
+        self.wait_for_peers(pubs, [(self.sub, 1)], timeout=self.peer_timeout)
         peers = required_peers(self.cfg) - {"hydraulic_actuators"}
         self.ready.wait(peers, self.peer_timeout)
         self.get_logger().info(f"peers ready ({', '.join(sorted(peers))}): tick 0 over {self.kind}://"

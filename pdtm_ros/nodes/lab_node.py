@@ -141,8 +141,7 @@ class LabNode(Publishing, Node):
         deadline = time.monotonic() + timeout
         next_note = time.monotonic() + 10.0
         while True:
-            missing = [f"{p.topic_name} (subscribers {p.get_subscription_count()}/{n})"
-                       for p, n in publishers if p.get_subscription_count() < n]
+            missing = [f"{p.topic_name} (subscribers {subscribers(p)}/{n})" for p, n in publishers if subscribers(p) < n]
             missing += [f"{s.topic_name} (publishers {self.count_publishers(s.topic_name)}/{n})"
                         for s, n in subscriptions if self.count_publishers(s.topic_name) < n]
             if not missing:
@@ -162,6 +161,11 @@ class LabNode(Publishing, Node):
         end = time.monotonic() + seconds
         while time.monotonic() < end and self.stop_reason is None:
             self.executor_.spin_once(timeout_sec=min(0.01, max(end - time.monotonic(), 0.0)))
+
+
+def subscribers(pub) -> int:
+    """Subscriptions a publisher reaches: those DDS matched, and its container siblings' (nodes/handoff.py)."""
+    return pub.get_subscription_count() + len(getattr(pub, "local_readers", ()))
 
 
 def as_array(values) -> np.ndarray:

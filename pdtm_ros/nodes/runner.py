@@ -9,14 +9,17 @@ import gc
 import os
 import signal
 import sys
+import tempfile
 import time
 import traceback
+from pathlib import Path
 from typing import Callable
 
 import rclpy
 from rclpy.experimental import EventsExecutor
 
-from pdtm_ros.nodes.dds import keep_dds_local
+from pdtm_ros.nodes.dds import PROFILE_VARS, keep_dds_local
+from pdtm_ros.nodes.handoff import LocalDelivery, handoff_wanted, use_container_profile
 from pdtm_ros.nodes.lab_node import LabNode, Stopped
 from pdtm_ros.nodes.publishing import PeerError
 from pdtm_ros.nodes.realtime import RT_ENV, apply_realtime, realtime_options
@@ -40,6 +43,17 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
     by itself (done, or failed) stops its siblings, as a crash of the process would; the exit code is 1
     if any node failed."""
     keep_dds_local()
+    try:
+        handoff = len(factories) > 1 and handoff_wanted()
+    except ValueError as exc:
+        print(f"lab_container: error: {exc}", file=sys.stderr)
+        return 2
+    profile = None
+    if handoff:  # the container's nodes hand each other their messages (nodes/handoff.py), DDS the others
+        fd, name = tempfile.mkstemp(prefix="pdtm-container-", suffix=".xml")
+        os.close(fd)
+        profile = Path(name)
+        use_container_profile(os.environ, profile, PROFILE_VARS)
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=rclpy.SignalHandlerOptions.NO)
     nodes: list[LabNode] = []
     signals: list[str] = []
@@ -59,6 +73,9 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
             if signals:
                 raise Stopped(f"signal {signals[0]}")
         executor = EventsExecutor()
+        if handoff:
+            executor = LocalDelivery(executor)
+            executor.link(nodes)
         for node in nodes:
             executor.add_node(node)
             node.executor_ = executor
@@ -84,6 +101,8 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
+        if profile is not None:
+            profile.unlink(missing_ok=True)
     return code
 
 

@@ -39,24 +39,56 @@ def stamp_seconds(stamp: Time) -> float:
 class RealTimeLoop:
     """Servo-rate schedule on absolute wall-clock deadlines (real clock mode).
 
-    Tick k is due at ``t0 + k h``; a tick run more than one period after its
-    deadline is counted late (never skipped: the plant's lab time stays
-    aligned with the wall clock after a stall, by catching up).
+    Tick k is due at ``t0 + k h`` (monotonic s); a tick run more than one period after its deadline is
+    counted late (never skipped: the plant's lab time stays aligned with the wall clock after a stall, by
+    catching up).  A free-running loop (the plant's) starts its grid at :meth:`start`.  A loop that follows
+    a sampled stream (the AC's, :meth:`follow`) runs tick j as soon as sample j is in, as an AC's loop runs
+    on its transducers' sampling, and at the latest ``offset`` s after the samples' grid point (on the newest
+    sample then); with ``catch_up=False`` it does not replay the ticks a stall made it miss (each would
+    answer the same sample): they are counted late and skipped, and it goes on with the tick due now.
     """
 
-    def __init__(self, node, period: float, fn: Callable[[int], None]):
+    def __init__(self, node, period: float, fn: Callable[[int], None], offset: float = 0.0, catch_up: bool = True):
         self.node, self.h, self.fn = node, period, fn
+        self.offset, self.catch_up = offset, catch_up
+        self.sampled = -1  # a following loop: the index of the newest sample in
+        self.skipped = 0
         self.t0 = None
+        self.stamp0_ns = None  # ROS time (ns) of tick 0 (start) / of the first sample followed
         self.k = 0
         self.late = 0
         self.lateness: list[float] = []
+        self.t_last = None  # monotonic s of the last tick run
 
     @property
     def running(self) -> bool:
         return self.t0 is not None
 
-    def start(self) -> None:
+    def start(self, stamp0_ns: int | None = None) -> None:
+        """Start the grid now; ``stamp0_ns`` is tick 0's ROS time (the stamps of :meth:`stamp_ns`)."""
         self.t0 = time.monotonic()
+        self.stamp0_ns = stamp0_ns
+
+    def stamp_ns(self, k: int) -> int:
+        """ROS time (ns) of tick k on the grid: a sampling clock's stamp of sample k."""
+        return self.stamp0_ns + int(round(k * self.h * 1e9))
+
+    def follow(self, stamp_ns: int, arrival: float) -> None:
+        """Phase-lock to a stream sampled every ``h`` s: a sample stamped ``stamp_ns`` (ns, on the stream's
+        grid) arrived at ``arrival`` (monotonic s).  The grid's tick 0 is placed at the earliest
+        ``arrival - j h`` seen (j the sample's index since the first one; the least transport delay), and
+        this loop's tick j is due ``offset`` s after it.  Samples off the grid by more than h/4 (a
+        free-running source that was late) do not move the phase."""
+        if self.stamp0_ns is None:
+            self.stamp0_ns, self.k = stamp_ns, 0
+        rel = (stamp_ns - self.stamp0_ns) * 1e-9
+        j = round(rel / self.h)
+        self.sampled = max(self.sampled, j)
+        if abs(rel - j * self.h) > 0.25 * self.h:
+            return
+        t0 = arrival - j * self.h + self.offset
+        if self.t0 is None or t0 < self.t0:
+            self.t0 = t0
 
     def time_to_next(self) -> float:
         return self.t0 + self.k * self.h - time.monotonic()
@@ -65,25 +97,36 @@ class RealTimeLoop:
         """Run every tick that is due; ``fn(k)`` may return False when its inputs are not in yet,
         and the tick is tried again on the next event (its lateness counts)."""
         now = time.monotonic()
-        while self.node.stop_reason is None and now >= self.t0 + self.k * self.h:
+        while self.node.stop_reason is None and (now >= self.t0 + self.k * self.h or self.k <= self.sampled):
             lag = now - (self.t0 + self.k * self.h)
+            if lag > self.h and not self.catch_up:
+                behind = int(lag / self.h)
+                self.late += behind
+                self.skipped += behind
+                self.k += behind
+                lag -= behind * self.h
             if self.fn(self.k) is False:
                 return
+            lag = max(lag, 0.0)  # (a tick its sample started before the deadline is on time)
             self.lateness.append(lag)
             if lag > self.h:
                 self.late += 1
             self.k += 1
+            self.t_last = now
             now = time.monotonic()
 
     def report(self) -> dict:
-        """Ticks run, late ticks, tick lateness, and how far lab time (k h) is behind the wall clock now:
-        ``lab time lag s`` (wall s since t0 minus lab s; one period when on time) and ``lab/wall ratio``."""
+        """Ticks run, late ticks, tick lateness, and lab time against the wall clock over the ticks run:
+        ``lab time lag s`` (how far the last tick ran behind its deadline: the lab time k h behind the wall
+        clock then) and ``lab/wall ratio`` (lab time of the ticks run over the wall time they took)."""
         lag = np.asarray(self.lateness) if self.lateness else np.zeros(1)
-        wall = time.monotonic() - self.t0 if self.t0 is not None else 0.0
-        return {"servo ticks": self.k, "late ticks": self.late,
-                "late fraction": self.late / max(self.k, 1),
-                "tick lateness p50 s": float(np.percentile(lag, 50)),
-                "tick lateness p99 s": float(np.percentile(lag, 99)),
-                "lab time lag s": wall - self.k * self.h,
-                "lab/wall ratio": self.k * self.h / wall if wall > 0 else 0.0}
-
+        report = {"servo ticks": self.k, "late ticks": self.late, "ticks skipped after a stall": self.skipped,
+                  "late fraction": self.late / max(self.k, 1),
+                  "tick lateness p50 s": float(np.percentile(lag, 50)),
+                  "tick lateness p99 s": float(np.percentile(lag, 99)),
+                  "tick lateness max s": float(lag.max())}
+        if self.t_last is not None and self.k > 1:
+            wall = self.t_last - self.t0
+            report.update({"lab time lag s": float(lag[-1]),
+                           "lab/wall ratio": (self.k - 1) * self.h / wall if wall > 0 else 0.0})
+        return report
