@@ -123,6 +123,41 @@ def rig_topic_specs(cfg) -> dict[str, tuple[str, QosSpec]]:
     return topics
 
 
+# Live views (the browser console, the Foxglove bridge) read no servo topic: the recorder, which takes
+# every servo sample anyway, republishes every live_decimation()-th tick of each servo stream it records,
+# the same CDR bytes, on LIVE_NS + the topic's name (/daq/measurement -> /pdtm/live/daq/measurement),
+# and only while a live view reads it.  The live topics are not rig topics (rig_topic_specs): the
+# recorder does not record them (the bag holds the full-rate streams they copy).
+LIVE_NS = "/pdtm/live"
+LIVE_RATE_HZ = 256.0  # servo ticks/s of lab time a live view gets (1024 Hz: every 4th tick)
+# Best effort: a slow live view loses samples, never holds the recorder (nor so the sim lockstep) back.
+# Depth 1024: 4 s of a live stream between two batches of a live view.
+LIVE = QosSpec("live", "keep_last", 1024, reliability="best_effort")
+# A live view of a rig without a recorder reads the servo topics themselves (every tick: 4 s at 1 kHz);
+# then each of its readers costs every servo writer one more delivery per sample.
+LIVE_DIRECT = QosSpec("live, direct", "keep_last", 4096, reliability="best_effort")
+
+
+def live_topic(topic: str) -> str:
+    """The recorder's decimated copy of servo topic ``topic``."""
+    return LIVE_NS + topic
+
+
+def live_decimation(servo_rate_hz: float) -> int:
+    """Servo ticks per live sample: the ticks k with k % live_decimation == 0 are shown."""
+    return max(1, int(round(servo_rate_hz / LIVE_RATE_HZ)))
+
+
+def recorded_topics(cfg) -> list[str]:
+    """The rig topics its recorder records: ``recorder.topics``, or every rig topic when left out."""
+    return list(cfg.node("recorder").get("topics") or rig_topic_specs(cfg))
+
+
+def live_fed_topics(cfg) -> list[str]:
+    """The servo topics the rig's recorder republishes for live views (none without a recorder)."""
+    return [t for t in recorded_topics(cfg) if t in SERVO_TOPICS] if cfg.shared["record"] else []
+
+
 def faultable_topics(cfg) -> list[str]:
     """The signal paths (FAULTABLE_TOPICS) a rig in this configuration carries: what its fault plan may name."""
     return [t for t in FAULTABLE_TOPICS if t in rig_topic_specs(cfg)]

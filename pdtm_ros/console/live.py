@@ -1,8 +1,11 @@
 """The console's ROS node: what a running rig shows, sampled for a browser.
 
-It is off the servo loop: its servo-stream readers are best effort (a slow console never holds a sim-clock
-lockstep back nor costs a real-clock writer a resend: it loses samples instead, and counts them) and are
-not woken per message — it takes their batches :data:`FRAME_RATE` times a second, as the recorder does
+It is off the servo loop: it reads the DAQ and valve-current streams from the recorder's decimated copies
+(``/pdtm/live/...``, every :attr:`LiveRig.decimate`-th tick: :mod:`.feed`), so it adds no reader to any
+servo topic; only in a rig without a recorder does it read the servo topics themselves, and then says so
+(its log, the page) and what it costs.  Its readers are best effort (a slow console never holds a sim-clock
+lockstep back nor the recorder: it loses samples instead, and counts them) and are not woken per message —
+it takes their batches :data:`FRAME_RATE` times a second, as the recorder does
 (:class:`~pdtm_ros.nodes.publishing.PolledReader`), decodes every :attr:`LiveRig.decimate`-th servo tick only,
 and hands one frame per batch to the web server.  It publishes nothing, beats no heartbeat (no controller
 watches it) and takes no part in the ready handshake.  The command of each tick is rebuilt from
@@ -22,8 +25,6 @@ from pathlib import Path
 import numpy as np
 
 FRAME_RATE = 30.0  # frames/s to the browser
-SHOWN_RATE = 256.0  # servo ticks/s of lab time kept for the charts (1024 Hz: every 4th tick)
-BEST_EFFORT_DEPTH = 4096  # samples a reader holds between two batches (4 s at 1 kHz)
 
 
 def console_config(run: Path):
@@ -40,6 +41,7 @@ class LiveRig:
     """The console node of the rig in ``run`` and its frames (``on_frame(dict)`` called in its thread)."""
 
     def __init__(self, run: Path, domain: str, on_frame):
+        from pdtm_ros.interfaces import live_decimation
         from pdtm_ros.params.assembly import make_schedule
 
         self.run, self.domain, self.on_frame = Path(run), domain, on_frame
@@ -49,7 +51,8 @@ class LiveRig:
         self.sim = self.cfg.shared["clock_mode"] == "sim"
         self.realistic = self.cfg.shared["ac_mode"] == "realistic"
         self.sched = make_schedule(self.cfg)
-        self.decimate = max(1, int(round(self.rate / SHOWN_RATE)))
+        self.decimate = live_decimation(self.rate)  # the charts show every decimate-th tick
+        self.feed_note = ""  # where the servo samples come from and what that costs (feed.ServoFeed.note)
         self.stop_event = threading.Event()
         self.thread: threading.Thread | None = None
         self.ready = threading.Event()
@@ -65,7 +68,7 @@ class LiveRig:
         self.interlock: dict = {}
         self.heartbeats: dict[str, float] = {}
         self.reports: dict[str, dict] = {}
-        self.skipped = 0  # servo samples the best-effort readers lost (gaps in the tick sequence)
+        self.skipped = 0  # shown samples the best-effort readers lost (gaps in the shown ticks)
         self._last_tick: dict[str, int] = {}
         self.frames = 0
 
@@ -100,8 +103,7 @@ class LiveRig:
                     self.take_batch()
                     self.on_frame(self.frame())
         finally:
-            for r in self.polled:
-                r.destroy()
+            self.feed.destroy()
             self.node.destroy_node()
             self.rclpy.shutdown()
 
@@ -113,15 +115,13 @@ class LiveRig:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.experimental import EventsExecutor
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import JointState
         from std_msgs.msg import String
         from trajectory_msgs.msg import JointTrajectory
 
         from pdtm_ros.interfaces import (T_COMMAND, T_CURRENT, T_DAQ, T_DIAGNOSTICS, T_HEARTBEAT, T_INTERLOCK, T_STATUS, floor_names)
 
-        from pdtm_ros.nodes.publishing import PolledReader
-
+        from pdtm_ros.console.feed import ServoFeed
         from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
         from pdtm_ros.nodes.wire import JointStateWire
 
@@ -131,11 +131,10 @@ class LiveRig:
         names = floor_names(self.n)
         self.daq_wire = JointStateWire(names, ("position", "effort"))
         self.cur_wire = JointStateWire(names, ("effort",))
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=BEST_EFFORT_DEPTH,
-                         reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
-        self.polled = [PolledReader(self.node, JointState, T_DAQ, qos)]
-        if self.realistic:
-            self.polled.append(PolledReader(self.node, JointState, T_CURRENT, qos))
+        self.feed = ServoFeed(self.node, self.cfg, {T_DAQ: JointState, **({T_CURRENT: JointState} if self.realistic else {})})
+        self.feed_note = self.feed.note()
+        print(f"pdtm console: live servo samples: {self.feed_note}" if not self.feed.direct else
+              f"pdtm console: WARNING: {self.feed_note}", flush=True)
         n = self.node
         n.create_subscription(JointTrajectory, T_COMMAND, self._on_command, LATCHED_QOS)
         n.create_subscription(DiagnosticArray, T_STATUS, self._on_status, LATCHED_QOS)
@@ -185,17 +184,19 @@ class LiveRig:
     # -- batches and frames ------------------------------------------------------------------------
     def take_batch(self) -> None:
         """Take what waits in the servo readers; keep every ``decimate``-th tick (decoded only those)."""
+        from pdtm_ros.interfaces import T_DAQ
         from pdtm_ros.io.bag import stamp_ns
 
-        for reader in self.polled:
-            daq = reader.topic_name == self.polled[0].topic_name
-            last = self._last_tick.get(reader.topic_name)
-            for data, _info in reader.take_all():
+        every = self.decimate
+        for topic in self.feed.readers:
+            daq = topic == T_DAQ
+            last = self._last_tick.get(topic)
+            for data, _info in self.feed.take(topic):
                 k = self.tick_of(stamp_ns(data))
                 if self.first_tick is None:
                     self.first_tick = 0 if self.sim else k  # real clock: lab time from the first sample seen
-                if last is not None and k > last + 1:
-                    self.skipped += k - last - 1
+                if last is not None and k > last:
+                    self.skipped += (k - 1) // every - last // every  # shown ticks between last and k
                 last = k if last is None else max(last, k)
                 if k % self.decimate:
                     continue
@@ -206,7 +207,7 @@ class LiveRig:
                 else:
                     self.u[k] = self.cur_wire.decode(data).effort
             if last is not None:
-                self._last_tick[reader.topic_name] = last
+                self._last_tick[topic] = last
 
     def _series(self) -> dict:
         """The decimated ticks complete since the last frame: t, d, x, f, u (per floor lists)."""
@@ -256,12 +257,13 @@ class LiveRig:
         counts = {f"{name}: {k}": v for name, rep in sorted(self.reports.items())
                   for k, v in rep.get("values", {}).items()
                   if k.startswith(("rejected", "fault-dropped", "dropped", "publishes blocked", "operator requests"))}
-        counts["console: servo samples it skipped (best effort)"] = self.skipped
+        counts["console: shown samples lost (best effort)"] = self.skipped
         lab_time = None if self.newest_tick < 0 else (self.newest_tick - self.first_tick) / self.rate
         eta = self.eta()
         return {"type": "frame", "servo": self._series(), **self.status, "lab_time": lab_time,
                 "eta_s": None if eta is None or not math.isfinite(eta) else round(eta, 1),
-                "interlock": self.interlock, "nodes": nodes, "counts": counts}
+                "interlock": self.interlock, "nodes": nodes, "counts": counts,
+                "feed": {"note": self.feed_note, "direct": bool(self.feed.direct)}}
 
 
 def _short(value: str) -> str:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from pdtm_ros.interfaces import LATCHED, STEP, QosSpec, rig_topic_specs, servo_spec
+from pdtm_ros.interfaces import LATCHED, LIVE, LIVE_DIRECT, STEP, QosSpec, rig_topic_specs, servo_spec
 
 
 def qos_profile(spec: QosSpec) -> QoSProfile:
@@ -21,6 +21,8 @@ def servo_qos(sim: bool) -> QoSProfile:
 
 STEP_QOS = qos_profile(STEP)
 LATCHED_QOS = qos_profile(LATCHED)
+LIVE_QOS = qos_profile(LIVE)  # the recorder's copies for live views
+LIVE_DIRECT_QOS = qos_profile(LIVE_DIRECT)  # a live view's own servo readers (no recorder)
 
 
 def rig_topics(cfg) -> dict[str, tuple[str, QoSProfile]]:

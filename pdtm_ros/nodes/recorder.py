@@ -21,6 +21,13 @@ holds, on ``/pdtm/params_file``, the text of the params file(s) the recorder was
 started with (for a rig: the whole test).  A PDTC restarted after a crash sends again the step
 messages its predecessor had not seen acknowledged; a byte-identical copy of a /pdtc/state or
 /pdtc/command message already recorded is not recorded twice (counted in the bag's custom data).
+
+Live views: the recorder feeds the browser console and the Foxglove bridge, so that they add no reader
+to any servo topic (each remote reader costs a servo writer ~15-19 µs of CPU per sample, README).  Of each
+servo stream it records it republishes every ``interfaces.live_decimation``-th tick (256 Hz of lab time at
+1024 Hz), the received CDR bytes unchanged, on ``interfaces.live_topic(topic)`` (``/pdtm/live/...``, best
+effort, in time order, batch by batch), and only while that topic has a reader: with no live view it costs
+one subscriber count per topic and batch.  The live topics are not recorded (the bag holds what they copy).
 """
 from __future__ import annotations
 
@@ -36,10 +43,11 @@ from std_msgs.msg import String
 from pdtm_ros.io.bag import T_PARAMS_FILE, BagWriter, TopicInfo, stamp_ns
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from pdtm_ros.interfaces import SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_PSD_STATE, T_STATUS
+from pdtm_ros.interfaces import (SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_PSD_STATE, T_STATUS,
+                                  live_decimation, live_topic, recorded_topics)
 from pdtm_ros.nodes.lab_node import LabNode, Stopped
 from pdtm_ros.nodes.publishing import PeerError, PolledReader, msg_class
-from pdtm_ros.nodes.qos import LATCHED_QOS, rig_topics
+from pdtm_ros.nodes.qos import LATCHED_QOS, LIVE_QOS, rig_topics
 from pdtm_ros.nodes.runner import run_node
 
 
@@ -55,7 +63,7 @@ class RecorderNode(LabNode):
         super().__init__("recorder")
         p = self.params()
         available = rig_topics(self.cfg)
-        wanted = p["topics"] or list(available)
+        wanted = recorded_topics(self.cfg)
         unknown = [t for t in wanted if t not in available]
         if unknown:
             from pdtm_ros.params.config import ConfigError
@@ -65,6 +73,9 @@ class RecorderNode(LabNode):
         self.sim_now_ns = 0  # sim clock: the newest servo tick time recorded (ns)
         self.subs = []
         self.polled: list[PolledReader] = []
+        self.live = {}  # servo topic -> publisher of its decimated copy for live views
+        self.live_every = live_decimation(self.ticks.rate)
+        self.live_published = 0
         self.test_status = ("unknown", "no status from the pdtc")
         self.reported: dict[str, dict[str, int]] = {}
         self.resent: dict[str, int] = {}  # identical re-sends not recorded twice
@@ -78,6 +89,7 @@ class RecorderNode(LabNode):
                                     durability=qos.durability) if qos.history == HistoryPolicy.KEEP_LAST else qos
             if topic in SERVO_TOPICS:
                 self.polled.append(PolledReader(self, msg_class(msgtype), topic, reader_qos))
+                self.live[topic] = self.create_publisher(msg_class(msgtype), live_topic(topic), LIVE_QOS)
                 self.subs.append(self.polled[-1])
             else:
                 self.subs.append(self.create_subscription(msg_class(msgtype), topic, self._writer_for(topic),
@@ -86,22 +98,31 @@ class RecorderNode(LabNode):
             self.create_timer(POLL_PERIOD, self.take_polled)
 
     def take_polled(self) -> None:
-        """Record what waits in the servo-rate readers, in time order; sim: the newest tick time read
-        becomes the time stamp of the topics that arrive by callback."""
+        """Record what waits in the servo-rate readers, in time order, and republish its live ticks on the
+        live topics that have a reader; sim: the newest tick time read becomes the time stamp of the topics
+        that arrive by callback."""
         batch = []
         for reader in self.polled:
             topic = reader.topic_name
+            live = self.live[topic]
+            live = live if live.get_subscription_count() else None
             for data, info in reader.take_all():
                 # sim: the tick's time, header.stamp (or /clock's time: the same place in the CDR bytes)
-                batch.append((stamp_ns(data) if self.sim else info["received_timestamp"], topic, data))
+                batch.append((stamp_ns(data) if self.sim else info["received_timestamp"], topic, data, live))
         if not batch:
             return
         batch.sort(key=lambda item: item[0])
-        add = self.bag.add
-        for t, topic, data in batch:
+        add, tick_of, every = self.bag.add, self.ticks.tick_of_ns, self.live_every
+        for t, topic, data, live in batch:
             add(topic, data, t)
+            if live is not None and tick_of(stamp_ns(data)) % every == 0:
+                live.publish(data)
+                self.live_published += 1
         if self.sim:
             self.sim_now_ns = max(self.sim_now_ns, batch[-1][0])
+
+    def figures(self) -> dict:
+        return {**super().figures(), "live samples republished": self.live_published}
 
     def receive_time_ns(self) -> int:
         """Receive time stamp of a message that arrives by callback: the newest servo tick time recorded

@@ -268,6 +268,10 @@ function render() {
   showInterlock(m.interlock);
   showNodes(m.nodes);
   showCounts(m.counts);
+  if (m.feed) {  // from the recorder's decimated copies, or (no recorder) read directly: then it costs the servo loop
+    $("feed").textContent = m.feed.note;
+    $("feed").className = m.feed.direct ? "costly" : "";
+  }
 }
 setInterval(render, 1000 / RENDER_HZ);
 
