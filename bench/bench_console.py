@@ -1,12 +1,18 @@
 """What the browser console costs the rig: prints figures (not a test).
 
-    .venv/bin/python bench/bench_console.py [--duration S] [--pairs N]
+    .venv/bin/python bench/bench_console.py [--duration S] [--pairs N] [--browser-nice N]
 
-Sim-clock rigs of the default test (``--duration`` s of El Centro), alternating: a plain `pdtm rig`, and
-`pdtm rig --console` with a real headless Chromium (Debian's chromium + chromium-driver, selenium)
-showing the live page from tick 0 to the end.  Prints each run's servo ticks/s in the test phase
-(result.json ``ticks_per_s``), the frames/s the page received and drew, and the load average before and
-after each run: the machine is shared, so read the ratio of neighbouring runs, not the absolute figures.
+Sim-clock rigs of the default test (``--duration`` s of El Centro), in rounds of three alternating runs:
+a plain `pdtm rig`; `pdtm rig --console` with no browser (the console's server and ROS node, fed by the
+recorder's decimated /pdtm/live copies, and the recorder's republishing); and `pdtm rig --console` with a
+real headless Chromium (Debian's chromium + chromium-driver, selenium) showing the live page from tick 0
+to the end, so the console's cost is split between the server/node and the browser.  ``--browser-nice 19``
+runs chromedriver and Chromium under ``nice -n 19`` (an operator's browser is usually on another machine;
+here it shares the rig's cores).  Prints each run's servo ticks/s (result.json ``ticks_per_s``, and
+``test_phase_ticks_per_s``), the CPU seconds of the console process and of the browser during the run, the
+frames/s the page received, and the load average before and after each run; at the end, per kind, the
+mean, the spread (min-max) of the plain runs as the machine's noise, and each run's ratio to the plain run
+of its round.  The machine is shared: read the ratios of neighbouring runs, not the absolute figures.
 """
 from __future__ import annotations
 
@@ -21,9 +27,12 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+KINDS = ("plain", "console", "console + browser")
+TICK = os.sysconf("SC_CLK_TCK")
 
 
-def browser():
+def browser(nice: int, tmp: Path):
+    """A headless Chromium under selenium; ``nice`` > 0: chromedriver (and so Chromium) under ``nice -n``."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
@@ -32,63 +41,145 @@ def browser():
     for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu", "--window-size=1400,1900",
                 "--no-proxy-server"):
         opts.add_argument(arg)
-    return webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=opts)
+    driver_exe = shutil.which("chromedriver")
+    if nice:
+        wrapper = tmp / "chromedriver-nice"
+        wrapper.write_text(f'#!/bin/sh\nexec nice -n {nice} {driver_exe} "$@"\n')
+        wrapper.chmod(0o755)
+        driver_exe = str(wrapper)
+    return webdriver.Chrome(service=Service(driver_exe), options=opts)
 
 
-def one_run(out: Path, duration: float, console: bool, driver, timeout: float) -> dict:
+def _children() -> dict[int, list[int]]:
+    kids: dict[int, list[int]] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                ppid = int(Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            kids.setdefault(ppid, []).append(int(d))
+    return kids
+
+
+def cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) of process ``pid``; 0 once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / TICK
+
+
+def tree_cpu_s(pid: int) -> float:
+    """CPU seconds of ``pid`` and its live descendants (the browser: chromedriver, Chromium's processes)."""
+    kids, total, todo = _children(), 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        total += cpu_s(p)
+        todo.extend(kids.get(p, []))
+    return total
+
+
+def console_pid(out: Path) -> int | None:
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                cmd = Path(f"/proc/{d}/cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"pdtm_ros.console" in cmd and str(out).encode() in cmd:
+                return int(d)
+    return None
+
+
+def one_run(out: Path, duration: float, kind: str, driver, timeout: float) -> dict:
+    console = kind != "plain"
     cmd = [sys.executable, "-m", "pdtm_ros.cli", "rig", "--duration", str(duration), "--clock", "sim",
            "--out", str(out), "--quiet", "--timeout", str(timeout)] + (["--console"] if console else [])
     load0 = os.getloadavg()[0]
+    browser_pid = driver.service.process.pid
+    browser0 = tree_cpu_s(browser_pid)
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    frames = None
+    frames, console_cpu, pid = None, None, None
     if console:
         url_file = out / "console.url"
         while not url_file.is_file() and proc.poll() is None:
             time.sleep(0.2)
-        driver.get(url_file.read_text().strip())
+        pid = console_pid(out)
+        if kind == "console + browser":
+            driver.get(url_file.read_text().strip())
         t0, f0 = time.monotonic(), 0
         while proc.poll() is None:
             time.sleep(0.5)
+            if pid is not None:
+                console_cpu = cpu_s(pid) or console_cpu  # the last figure before it exits
+            if kind != "console + browser":
+                continue
             try:
                 f = driver.execute_script("return window.pdtmConsole ? window.pdtmConsole.frames : 0")
             except Exception:  # the console went away with the rig
-                break
+                continue
             if f and not f0:
                 t0, f0 = time.monotonic(), f
             if f:
                 frames = (f - f0) / max(time.monotonic() - t0, 1e-9)
+        if kind == "console + browser":
+            driver.get("about:blank")  # the page stops drawing before the next run
     proc.communicate()
+    browser_cpu = tree_cpu_s(browser_pid) - browser0
     result = json.loads((out / "result.json").read_text())
-    return {"ticks_per_s": result.get("ticks_per_s"), "status": result["status"], "frames_per_s": frames,
-            "load": (load0, os.getloadavg()[0]), "cpu_share": result.get("cpu_share", {})}
+    return {"ticks_per_s": result.get("ticks_per_s"), "test_phase": result.get("test_phase_ticks_per_s"),
+            "status": result["status"], "frames_per_s": frames, "load": (load0, os.getloadavg()[0]),
+            "cpu_share": result.get("cpu_share", {}), "wall_s": result.get("wall_time_s"),
+            "console_cpu_s": console_cpu, "browser_cpu_s": browser_cpu,
+            "republished": result.get("node_reports", {}).get("recorder", {}).get("live samples republished")}
+
+
+def _f(v, fmt="7.0f") -> str:
+    return format(v, fmt) if isinstance(v, (int, float)) else "    –"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=1.5, help="s of El Centro per run (default 1.5)")
-    ap.add_argument("--pairs", type=int, default=2, help="pairs of runs (plain, with the console)")
+    ap.add_argument("--pairs", type=int, default=2,
+                    help="rounds of runs (plain, console without a browser, console with one); default 2")
+    ap.add_argument("--browser-nice", type=int, default=0,
+                    help="run the browser under nice -n N (19: as if it were on another machine); default 0")
     ap.add_argument("--timeout", type=float, default=600.0,
                     help="s before a rig is given up (a watchdog may hold a rig on a saturated machine)")
     args = ap.parse_args()
-    driver = browser()
     rows = []
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
+    print(f"bench_console: {args.pairs} rounds of {args.duration} s of El Centro, sim clock; browser "
+          + (f"under nice -n {args.browser_nice}" if args.browser_nice else "at normal priority"), flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        driver = browser(args.browser_nice, Path(tmp))
+        try:
             for i in range(args.pairs):
-                for console in (False, True):
-                    r = one_run(Path(tmp) / f"run-{i}-{int(console)}", args.duration, console, driver, args.timeout)
-                    rows.append((console, r))
-                    print(f"{'console + browser' if console else 'plain':18s} {r['status']:9s} "
-                          f"{r['ticks_per_s'] or float('nan'):7.0f} servo ticks/s"
-                          + (f", page {r['frames_per_s']:.1f} frames/s" if r["frames_per_s"] else "")
-                          + f", load average {r['load'][0]:.1f} -> {r['load'][1]:.1f}", flush=True)
-    finally:
-        driver.quit()
-    plain = [r["ticks_per_s"] or float("nan") for c, r in rows if not c]
-    with_console = [r["ticks_per_s"] or float("nan") for c, r in rows if c]
-    ratios = [b / a for a, b in zip(plain, with_console)]
-    print(f"mean ticks/s: plain {sum(plain) / len(plain):.0f}, with the console and a browser "
-          f"{sum(with_console) / len(with_console):.0f}; pair ratios {', '.join(f'{x:.3f}' for x in ratios)}")
+                for kind in KINDS:
+                    r = one_run(Path(tmp) / f"run-{i}-{KINDS.index(kind)}", args.duration, kind, driver, args.timeout)
+                    rows.append((i, kind, r))
+                    share = r["cpu_share"]
+                    print(f"{kind:18s} {r['status']:9s} {_f(r['ticks_per_s'])} servo ticks/s (test phase "
+                          f"{_f(r['test_phase'], '.0f')}), wall {_f(r['wall_s'], '.1f')} s; cpu share plant "
+                          f"{_f(share.get('plant'), '.2f')} recorder {_f(share.get('recorder'), '.2f')}"
+                          + (f"; console process {_f(r['console_cpu_s'], '.1f')} s CPU, recorder republished "
+                             f"{r['republished']} live samples" if kind != "plain" else "")
+                          + (f"; browser {r['browser_cpu_s']:.1f} s CPU, page {_f(r['frames_per_s'], '.1f')} frames/s"
+                             if kind == "console + browser" else "")
+                          + f"; load average {r['load'][0]:.1f} -> {r['load'][1]:.1f}", flush=True)
+        finally:
+            driver.quit()
+    per_kind = {k: [r["ticks_per_s"] or float("nan") for _i, kk, r in rows if kk == k] for k in KINDS}
+    plain = per_kind["plain"]
+    mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
+    print(f"plain: mean {mean(plain):.0f} servo ticks/s, spread {min(plain):.0f}-{max(plain):.0f} "
+          f"({(max(plain) - min(plain)) / mean(plain):.1%} of the mean: the noise)")
+    for k in KINDS[1:]:
+        ratios = [b / a for a, b in zip(plain, per_kind[k])]
+        print(f"{k}: mean {mean(per_kind[k]):.0f} servo ticks/s ({mean(per_kind[k]) / mean(plain):.3f} of plain); "
+              f"round ratios {', '.join(f'{x:.3f}' for x in ratios)}")
 
 
 if __name__ == "__main__":

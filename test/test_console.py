@@ -108,6 +108,7 @@ def test_operator_requests_without_the_token_are_refused_counted_and_change_noth
     assert reports["actuator_controller"]["operator requests refused"] == "2", reports["actuator_controller"]
     assert reports["pdtc"]["operator requests refused"] == "1", reports["pdtc"]
     assert reports["actuator_controller"]["trips"] == "1"
+    assert reports["recorder"]["live samples republished"] == "0"  # no live view read them: none published
     log = (out / "logs" / "actuator_controller.log").read_text()
     assert "refused /pdtm/reset (#2): not authorized" in log and token not in log
     # the token is nowhere in what the rig keeps but its own file
@@ -280,6 +281,7 @@ def test_live_console_shows_the_rig_and_pauses_and_resumes_it(tmp_path, ros_env,
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "completed" and result["bag_status"] == "completed", result
     assert result["node_reports"]["pdtc"]["operator requests refused"] == "0"  # the browser's requests had the token
+    assert int(result["node_reports"]["recorder"]["live samples republished"]) > 0  # the page's samples
     assert shot.stat().st_size > 20_000
     _finished["out"] = out
     print(f"screenshot: {shot}; frames/s in the browser {rate:.0f}")
@@ -441,3 +443,50 @@ def test_foxglove_layout_shows_rig_topics():
     assert named and named <= set(topics), sorted(named - set(topics))
     panels = set(re.findall(r'"([A-Za-z]+![a-z0-9]+)"', json.dumps(layout["layout"])))
     assert panels == set(layout["configById"]), panels ^ set(layout["configById"])
+
+
+# -- where the live views take their servo samples (console/feed.py) --------------------------------------
+def _feed_subscriptions(cfg, domain: int) -> tuple[set[str], str, list[str]]:
+    """The topics a ServoFeed of the DAQ and valve-current streams subscribes to in a real rclpy node
+    (the DDS graph), its note and its direct topics."""
+    import rclpy
+    from sensor_msgs.msg import JointState
+
+    from pdtm_ros.console.feed import ServoFeed
+    from pdtm_ros.interfaces import T_CURRENT, T_DAQ
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    try:
+        node = rclpy.create_node("feed_probe", context=ctx, start_parameter_services=False)
+        feed = ServoFeed(node, cfg, {T_DAQ: JointState, T_CURRENT: JointState})
+        deadline, subs = time.monotonic() + 20.0, set()
+        while time.monotonic() < deadline and len(subs - {"/rosout", "/parameter_events"}) < 2:
+            time.sleep(0.2)
+            subs = {t for t, _ in node.get_subscriber_names_and_types_by_node("feed_probe", "/")}
+        feed.destroy()
+        node.destroy_node()
+        return subs - {"/rosout", "/parameter_events"}, feed.note(), feed.direct
+    finally:
+        ctx.try_shutdown()
+
+
+def test_live_views_read_the_recorders_copies_not_the_servo_topics_unless_there_is_no_recorder(ros_env):
+    from conftest import CONFIG
+    from pdtm_ros.interfaces import live_topic
+    from pdtm_ros.params.config import load_config
+
+    domain = int(ros_env["ROS_DOMAIN_ID"])
+    cfg = load_config(CONFIG).with_overrides(clock_mode="sim", ac_mode="realistic", record=True)
+    subs, note, direct = _feed_subscriptions(cfg, domain)
+    assert subs == {"/pdtm/live/daq/measurement", "/pdtm/live/ac/valve_current"} and not direct, subs
+    assert live_topic("/daq/measurement") == "/pdtm/live/daq/measurement"
+    assert "no reader on a servo topic" in note, note
+    # no recorder: the servo topics themselves, and the note says it costs the servo loop
+    subs, note, direct = _feed_subscriptions(cfg.with_overrides(record=False), domain)
+    assert subs == {"/daq/measurement", "/ac/valve_current"} == set(direct), subs
+    assert "costs the servo loop" in note, note
+    # a recorder that records only the valve currents: the DAQ stream is read directly
+    cfg.sections["recorder"]["topics"] = ["/ac/valve_current", "/pdtc/status"]
+    subs, note, direct = _feed_subscriptions(cfg, domain)
+    assert subs == {"/daq/measurement", "/pdtm/live/ac/valve_current"} and direct == ["/daq/measurement"], subs
