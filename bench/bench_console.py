@@ -2,13 +2,13 @@
 
     .venv/bin/python bench/bench_console.py [--duration S] [--pairs N] [--browser-nice N]
 
-Sim-clock rigs of the default test (``--duration`` s of El Centro), in rounds of three alternating runs:
-a plain `pdtm rig`; `pdtm rig --console` with no browser (the console's server and ROS node, fed by the
-recorder's decimated /pdtm/live copies, and the recorder's republishing); and `pdtm rig --console` with a
-real headless Chromium (Debian's chromium + chromium-driver, selenium) showing the live page from tick 0
-to the end, so the console's cost is split between the server/node and the browser.  ``--browser-nice 19``
-runs chromedriver and Chromium under ``nice -n 19`` (an operator's browser is usually on another machine;
-here it shares the rig's cores).  Prints each run's servo ticks/s (result.json ``ticks_per_s``, and
+Sim-clock rigs of the default test (``--duration`` s of El Centro), in rounds of alternating runs: a plain
+`pdtm rig`; `pdtm rig --console` with no browser (the console's server and ROS node, fed by the
+recorder's decimated /pdtm/live copies, and the recorder's republishing); `pdtm rig --console` with a real
+headless Chromium (Debian's chromium + chromium-driver, selenium) showing the live page from tick 0 to the
+end; and the same with that browser under ``nice -n N`` (``--browser-nice``, default 19; 0 leaves this run
+out: an operator's browser is usually on another machine, here it shares the rig's 2 cores), so the
+console's cost is split between the server/node and the browser.  Prints each run's servo ticks/s (result.json ``ticks_per_s``, and
 ``test_phase_ticks_per_s``), the CPU seconds of the console process and of the browser during the run, the
 frames/s the page received, and the load average before and after each run; at the end, per kind, the
 mean, the spread (min-max) of the plain runs as the machine's noise, and each run's ratio to the plain run
@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-KINDS = ("plain", "console", "console + browser")
+KINDS = ("plain", "console", "console + browser")  # + "console + browser nice N" with --browser-nice N > 0
 TICK = os.sysconf("SC_CLK_TCK")
 
 
@@ -94,12 +94,12 @@ def console_pid(out: Path) -> int | None:
 
 
 def one_run(out: Path, duration: float, kind: str, driver, timeout: float) -> dict:
-    console = kind != "plain"
+    console = kind != "plain"  # the rest have a console; with ``driver`` a browser shows its page
     cmd = [sys.executable, "-m", "pdtm_ros.cli", "rig", "--duration", str(duration), "--clock", "sim",
            "--out", str(out), "--quiet", "--timeout", str(timeout)] + (["--console"] if console else [])
     load0 = os.getloadavg()[0]
-    browser_pid = driver.service.process.pid
-    browser0 = tree_cpu_s(browser_pid)
+    browser_pid = driver.service.process.pid if driver is not None else None
+    browser0 = tree_cpu_s(browser_pid) if driver is not None else 0.0
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     frames, console_cpu, pid = None, None, None
     if console:
@@ -107,14 +107,14 @@ def one_run(out: Path, duration: float, kind: str, driver, timeout: float) -> di
         while not url_file.is_file() and proc.poll() is None:
             time.sleep(0.2)
         pid = console_pid(out)
-        if kind == "console + browser":
+        if driver is not None:
             driver.get(url_file.read_text().strip())
         t0, f0 = time.monotonic(), 0
         while proc.poll() is None:
             time.sleep(0.5)
             if pid is not None:
                 console_cpu = cpu_s(pid) or console_cpu  # the last figure before it exits
-            if kind != "console + browser":
+            if driver is None:
                 continue
             try:
                 f = driver.execute_script("return window.pdtmConsole ? window.pdtmConsole.frames : 0")
@@ -124,10 +124,10 @@ def one_run(out: Path, duration: float, kind: str, driver, timeout: float) -> di
                 t0, f0 = time.monotonic(), f
             if f:
                 frames = (f - f0) / max(time.monotonic() - t0, 1e-9)
-        if kind == "console + browser":
+        if driver is not None:
             driver.get("about:blank")  # the page stops drawing before the next run
     proc.communicate()
-    browser_cpu = tree_cpu_s(browser_pid) - browser0
+    browser_cpu = tree_cpu_s(browser_pid) - browser0 if driver is not None else None
     result = json.loads((out / "result.json").read_text())
     return {"ticks_per_s": result.get("ticks_per_s"), "test_phase": result.get("test_phase_ticks_per_s"),
             "status": result["status"], "frames_per_s": frames, "load": (load0, os.getloadavg()[0]),
@@ -145,41 +145,48 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=1.5, help="s of El Centro per run (default 1.5)")
     ap.add_argument("--pairs", type=int, default=2,
                     help="rounds of runs (plain, console without a browser, console with one); default 2")
-    ap.add_argument("--browser-nice", type=int, default=0,
-                    help="run the browser under nice -n N (19: as if it were on another machine); default 0")
+    ap.add_argument("--browser-nice", type=int, default=19,
+                    help="one more run per round with a browser under nice -n N (default 19: nearly as if it "
+                         "were on another machine); 0: no such run")
     ap.add_argument("--timeout", type=float, default=600.0,
                     help="s before a rig is given up (a watchdog may hold a rig on a saturated machine)")
     args = ap.parse_args()
     rows = []
-    print(f"bench_console: {args.pairs} rounds of {args.duration} s of El Centro, sim clock; browser "
-          + (f"under nice -n {args.browser_nice}" if args.browser_nice else "at normal priority"), flush=True)
+    kinds = KINDS + ((f"console + browser nice {args.browser_nice}",) if args.browser_nice else ())
+    print(f"bench_console: {args.pairs} rounds of {args.duration} s of El Centro, sim clock: {', '.join(kinds)}",
+          flush=True)
     with tempfile.TemporaryDirectory() as tmp:
-        driver = browser(args.browser_nice, Path(tmp))
+        drivers = {"plain": None, "console": None, "console + browser": browser(0, Path(tmp))}
         try:
+            if args.browser_nice:
+                drivers[kinds[-1]] = browser(args.browser_nice, Path(tmp))
             for i in range(args.pairs):
-                for kind in KINDS:
-                    r = one_run(Path(tmp) / f"run-{i}-{KINDS.index(kind)}", args.duration, kind, driver, args.timeout)
+                for j, kind in enumerate(kinds):
+                    r = one_run(Path(tmp) / f"run-{i}-{j}", args.duration, kind, drivers[kind], args.timeout)
                     rows.append((i, kind, r))
                     share = r["cpu_share"]
-                    print(f"{kind:18s} {r['status']:9s} {_f(r['ticks_per_s'])} servo ticks/s (test phase "
+                    print(f"{kind:26s} {r['status']:9s} {_f(r['ticks_per_s'])} servo ticks/s (test phase "
                           f"{_f(r['test_phase'], '.0f')}), wall {_f(r['wall_s'], '.1f')} s; cpu share plant "
                           f"{_f(share.get('plant'), '.2f')} recorder {_f(share.get('recorder'), '.2f')}"
                           + (f"; console process {_f(r['console_cpu_s'], '.1f')} s CPU, recorder republished "
                              f"{r['republished']} live samples" if kind != "plain" else "")
                           + (f"; browser {r['browser_cpu_s']:.1f} s CPU, page {_f(r['frames_per_s'], '.1f')} frames/s"
-                             if kind == "console + browser" else "")
+                             if drivers[kind] is not None else "")
                           + f"; load average {r['load'][0]:.1f} -> {r['load'][1]:.1f}", flush=True)
         finally:
-            driver.quit()
-    per_kind = {k: [r["ticks_per_s"] or float("nan") for _i, kk, r in rows if kk == k] for k in KINDS}
-    plain = per_kind["plain"]
+            for d in drivers.values():
+                if d is not None:
+                    d.quit()
     mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
-    print(f"plain: mean {mean(plain):.0f} servo ticks/s, spread {min(plain):.0f}-{max(plain):.0f} "
-          f"({(max(plain) - min(plain)) / mean(plain):.1%} of the mean: the noise)")
-    for k in KINDS[1:]:
-        ratios = [b / a for a, b in zip(plain, per_kind[k])]
-        print(f"{k}: mean {mean(per_kind[k]):.0f} servo ticks/s ({mean(per_kind[k]) / mean(plain):.3f} of plain); "
-              f"round ratios {', '.join(f'{x:.3f}' for x in ratios)}")
+    for key, what in (("ticks_per_s", "servo ticks/s over the whole run"), ("test_phase", "servo ticks/s in the test phase")):
+        per_kind = {k: [r[key] or float("nan") for _i, kk, r in rows if kk == k] for k in kinds}
+        plain = per_kind["plain"]
+        print(f"{what}: plain mean {mean(plain):.0f}, spread {min(plain):.0f}-{max(plain):.0f} "
+              f"({(max(plain) - min(plain)) / mean(plain):.1%} of the mean: the noise)")
+        for k in kinds[1:]:
+            ratios = [b / a for a, b in zip(plain, per_kind[k])]
+            print(f"  {k}: mean {mean(per_kind[k]):.0f} ({mean(per_kind[k]) / mean(plain):.3f} of plain); "
+                  f"round ratios {', '.join(f'{x:.3f}' for x in ratios)}")
 
 
 if __name__ == "__main__":
