@@ -6,7 +6,8 @@
 1. the machine's own timing noise: bare deadline loops at 1024 and 2048 Hz in one process (late-tick
    fraction, lag p99), and the load average (the machine is shared);
 2. sim clock, realistic AC: servo ticks per second in the test phase with the plant composed (the default,
-   target >= 4096) against ``--compose none`` (and ``all``), rig/reference wall time, CPU share per process;
+   target >= 4096) against ``--compose none`` (and ``all``, and the composed plant with Fast DDS's
+   intra-process delivery instead of the direct hand-off), rig/reference wall time, CPU share per process;
 3. real clock, composed plant, recorder on, at 1024 and 2048 Hz: late ticks of the AC and of the plant
    against the bare loop's at the same rate (target: within 0.5 percentage points), the AC's closure
    latency (DAQ sample -> current out) p50/p99 against one servo period (target p99 < 1 period), the
@@ -49,9 +50,9 @@ def bare_loop(seconds: float = 10.0, rate: float = 1024.0) -> dict:
             "max_ms": float(lag.max() * 1e3)}
 
 
-def pdtm(*args) -> subprocess.CompletedProcess:
+def pdtm(*args, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "pdtm_ros.cli", *map(str, args)], cwd=ROOT,
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, env={**os.environ, **(env or {})})
 
 
 def config_at(rate: float, tmp: Path) -> Path:
@@ -66,9 +67,10 @@ def load() -> str:
     return "load average " + " ".join(f"{x:.1f}" for x in os.getloadavg())
 
 
-def rig(cfg: Path, out: Path, clock: str, duration: float, plant: str = "ros", compose: str = "plant") -> dict:
+def rig(cfg: Path, out: Path, clock: str, duration: float, plant: str = "ros", compose: str = "plant",
+        delivery: str = "handoff") -> dict:
     proc = pdtm("rig", cfg, "--clock", clock, "--duration", duration, "--out", out, "--quiet", "--plant", plant,
-                "--compose", compose)
+                "--compose", compose, env={"PDTM_CONTAINER_DELIVERY": delivery})
     if proc.returncode:
         raise SystemExit(f"rig failed:\n{proc.stdout}\n{proc.stderr}")
     return json.loads((out / "result.json").read_text())
@@ -110,16 +112,20 @@ def main() -> None:
     print(f"\n2. sim clock, realistic AC, recorder on, {args.duration:g} s of El Centro; reference run "
           f"{ref_result['wall_time_s']:.2f} s")
     rate_of = {}
-    for compose in ("plant", "none", "all"):
-        sim = rig(CONFIG, tmp / f"sim-{compose}", "sim", args.duration, compose=compose)
+    for compose in ("plant", "none", "all", "plant/dds"):
+        # plant/dds: the composed plant with Fast DDS's intra-process delivery instead of the hand-off
+        mode, _, delivery = compose.partition("/")
+        sim = rig(CONFIG, tmp / f"sim-{mode}-{delivery or 'handoff'}", "sim", args.duration, compose=mode,
+                  delivery=delivery or "handoff")
         test_wall = float(sim["node_reports"]["pdtc"]["wall time s"])
         ticks = sim["servo_ticks"]
         rate_of[compose] = ticks / test_wall
-        print(f"   --compose {compose:5s}: {ticks / test_wall:5.0f} servo ticks/s in the test phase ({test_wall:.1f} s; "
+        print(f"   --compose {compose:9s}: {ticks / test_wall:5.0f} servo ticks/s in the test phase ({test_wall:.1f} s; "
               f"{ticks / sim['wall_time_s']:.0f} with start-up and shut-down), rig/reference "
               f"{test_wall / ref_result['wall_time_s']:.0f}x, drops {sim['dropped_messages']}, {load()}")
         print(f"      CPU share: {cpu_line(sim)}")
-    print(f"   composed plant / one process per node: {rate_of['plant'] / rate_of['none']:.2f}x; "
+    print(f"   composed plant / one process per node: {rate_of['plant'] / rate_of['none']:.2f}x; hand-off / "
+          f"Fast DDS intra-process: {rate_of['plant'] / rate_of['plant/dds']:.2f}x; "
           f"target 4096 ticks/s with the plant composed: {'met' if rate_of['plant'] >= 4096 else 'NOT met'}")
 
     print(f"\n3. real clock, realistic AC, recorder on, {args.real_duration:g} s of El Centro")

@@ -4,11 +4,12 @@
 
 Each node stays a node: its own name, its parameters (its section of the params file and ``/**``), its
 topics and QoS, as when it runs alone (``pdtm rig --compose`` relies on that: the ROS graph is the same in
-every mode, and ``test/test_contract.py`` checks it).  Messages between nodes of the container go through
-Fast DDS's intra-process delivery (one participant per process: a sample is handed to the local reader's
-history in the writer's call, no shared-memory segment, no wake-up of a receive thread), which
-``bench/bench_rig.py`` measures against one process per node.  The clock master (``building`` or
-``hardware_bridge``) is started last: it starts tick 0 once the others have announced themselves ready.
+every mode, and ``test/test_contract.py`` checks it).  Messages between nodes of the container go by a
+direct hand-off (:mod:`pdtm_ros.nodes.handoff`: the process's participant ignores its own endpoints, and the
+siblings' callbacks get the bytes from a queue the spin loop drains), DDS carries them to the other
+processes; ``PDTM_CONTAINER_DELIVERY=dds`` uses Fast DDS's intra-process delivery instead, for comparison
+(``bench/bench_rig.py``).  The clock master (``building`` or ``hardware_bridge``) is started last: it starts
+tick 0 once the others have announced themselves ready.
 
 The recorder is never hosted: it stops last, after the lab, to finalise the bag.
 

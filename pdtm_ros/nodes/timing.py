@@ -36,23 +36,31 @@ def stamp_seconds(stamp: Time) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
 
 
+CATCH_UP_PERIODS = 4  # a plant this many servo periods behind its deadline re-bases its grid instead of catching up
+
+
 class RealTimeLoop:
     """Servo-rate schedule on absolute wall-clock deadlines (real clock mode).
 
     Tick k is due at ``t0 + k h`` (monotonic s); a tick run more than one period after its deadline is
-    counted late (never skipped: the plant's lab time stays aligned with the wall clock after a stall, by
-    catching up).  A free-running loop (the plant's) starts its grid at :meth:`start`.  A loop that follows
-    a sampled stream (the AC's, :meth:`follow`) runs tick j as soon as sample j is in, as an AC's loop runs
-    on its transducers' sampling, and at the latest ``offset`` s after the samples' grid point (on the newest
-    sample then); with ``catch_up=False`` it does not replay the ticks a stall made it miss (each would
-    answer the same sample): they are counted late and skipped, and it goes on with the tick due now.
+    counted late.  A free-running loop (the plant's, :meth:`start`) catches up the ticks it is behind, back
+    to back, so that its lab time stays on the wall clock; but a stall longer than ``CATCH_UP_PERIODS``
+    (the VM descheduled it: no emulated physics ran) is not replayed at once — a burst of ticks on one held
+    valve current would be an open loop of that much lab time, which no lab has: the grid moves on by the
+    whole periods lost (``stall`` counted, the lab time lost reported, the DAQ's stamps stay on the grid).
+    A loop that follows a sampled stream (the AC's, :meth:`follow`) runs tick j as soon as sample j is in,
+    as an AC's loop runs on its transducers' sampling, and at the latest ``offset`` s after the samples'
+    grid point (on the newest sample then); with ``catch_up=False`` it does not replay the ticks a stall
+    made it miss (each would answer the same sample): they are counted late and skipped.
     """
 
     def __init__(self, node, period: float, fn: Callable[[int], None], offset: float = 0.0, catch_up: bool = True):
         self.node, self.h, self.fn = node, period, fn
         self.offset, self.catch_up = offset, catch_up
         self.sampled = -1  # a following loop: the index of the newest sample in
-        self.skipped = 0
+        self.skipped = 0  # catch_up=False: ticks not run after a stall
+        self.shift = 0  # free-running loop: grid periods given up to stalls (tick k is due at t0 + (k + shift) h)
+        self.stalls = 0
         self.t0 = None
         self.stamp0_ns = None  # ROS time (ns) of tick 0 (start) / of the first sample followed
         self.k = 0
@@ -71,7 +79,7 @@ class RealTimeLoop:
 
     def stamp_ns(self, k: int) -> int:
         """ROS time (ns) of tick k on the grid: a sampling clock's stamp of sample k."""
-        return self.stamp0_ns + int(round(k * self.h * 1e9))
+        return self.stamp0_ns + int(round((k + self.shift) * self.h * 1e9))
 
     def follow(self, stamp_ns: int, arrival: float) -> None:
         """Phase-lock to a stream sampled every ``h`` s: a sample stamped ``stamp_ns`` (ns, on the stream's
@@ -90,20 +98,28 @@ class RealTimeLoop:
         if self.t0 is None or t0 < self.t0:
             self.t0 = t0
 
+    def deadline(self, k: int) -> float:
+        return self.t0 + (k + self.shift) * self.h
+
     def time_to_next(self) -> float:
-        return self.t0 + self.k * self.h - time.monotonic()
+        return self.deadline(self.k) - time.monotonic()
 
     def poll(self) -> None:
         """Run every tick that is due; ``fn(k)`` may return False when its inputs are not in yet,
         and the tick is tried again on the next event (its lateness counts)."""
         now = time.monotonic()
-        while self.node.stop_reason is None and (now >= self.t0 + self.k * self.h or self.k <= self.sampled):
-            lag = now - (self.t0 + self.k * self.h)
-            if lag > self.h and not self.catch_up:
+        while self.node.stop_reason is None and (now >= self.deadline(self.k) or self.k <= self.sampled):
+            lag = now - self.deadline(self.k)
+            if not self.catch_up and lag > self.h:
                 behind = int(lag / self.h)
                 self.late += behind
                 self.skipped += behind
                 self.k += behind
+                lag -= behind * self.h
+            elif self.catch_up and lag > CATCH_UP_PERIODS * self.h:
+                behind = int(lag / self.h)
+                self.shift += behind
+                self.stalls += 1
                 lag -= behind * self.h
             if self.fn(self.k) is False:
                 return
@@ -116,17 +132,22 @@ class RealTimeLoop:
             now = time.monotonic()
 
     def report(self) -> dict:
-        """Ticks run, late ticks, tick lateness, and lab time against the wall clock over the ticks run:
-        ``lab time lag s`` (how far the last tick ran behind its deadline: the lab time k h behind the wall
-        clock then) and ``lab/wall ratio`` (lab time of the ticks run over the wall time they took)."""
+        """Ticks run, late ticks, tick lateness, stalls, and lab time against the wall clock over the ticks
+        run: ``lab time lag s`` (wall time since tick 0 minus lab time at the last tick: its lateness and
+        the lab time lost to stalls) and ``lab/wall ratio`` (lab time of the ticks run over the wall time
+        they took)."""
         lag = np.asarray(self.lateness) if self.lateness else np.zeros(1)
-        report = {"servo ticks": self.k, "late ticks": self.late, "ticks skipped after a stall": self.skipped,
-                  "late fraction": self.late / max(self.k, 1),
+        report = {"servo ticks": self.k, "late ticks": self.late, "late fraction": self.late / max(self.k, 1),
                   "tick lateness p50 s": float(np.percentile(lag, 50)),
                   "tick lateness p99 s": float(np.percentile(lag, 99)),
                   "tick lateness max s": float(lag.max())}
+        if self.catch_up:
+            report.update({"stalls past the catch-up window": self.stalls,
+                           "lab time lost to stalls s": self.shift * self.h})
+        else:
+            report["ticks skipped after a stall"] = self.skipped
         if self.t_last is not None and self.k > 1:
             wall = self.t_last - self.t0
-            report.update({"lab time lag s": float(lag[-1]),
+            report.update({"lab time lag s": wall - (self.k - 1) * self.h,
                            "lab/wall ratio": (self.k - 1) * self.h / wall if wall > 0 else 0.0})
         return report
