@@ -269,7 +269,8 @@ def cmd_demo(args) -> int:
     hist, wall = run(test, "realistic")
     write_outputs(out / "reference", summarise(test, hist, "realistic", wall, cfg), hist)
     print(f"pdtm demo:     {wall:.1f} s wall -> {out / 'reference'}")
-    print("pdtm demo: 2/3 distributed rig (one process per node, sim clock) ...")
+    print("pdtm demo: 2/3 distributed rig (the AC, the PDTC, the recorder and the composed plant as processes, "
+          "sim clock) ...")
     code, result = run_rig(cfg, out / "rig", "realistic", "sim", quiet=args.quiet)
     if code:
         print(f"pdtm demo: rig ABORTED: {result['reason']}", file=sys.stderr)
@@ -603,7 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--building", choices=["qhyst", "elastic", "both"], default="both",
                     help="story hysteresis of the specimen (default: both)")
     sp.add_argument("--rig", action="store_true",
-                    help="run every test on the sim-clock rig (one process per node, as `pdtm rig`), one after "
+                    help="run every test on the sim-clock rig (its processes as `pdtm rig` starts them), one after "
                          "the other, instead of the single-process reference: slow, keep --duration short")
     add_dask(sp)
     sp.set_defaults(func=cmd_study)

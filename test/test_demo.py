@@ -1,5 +1,5 @@
 """The main job, `pdtm demo`, end to end on a short motion: the reference run, the sim-clock rig of the same
-test (one process per node) and the paper's Figure 2; its rig-vs-reference difference must be <= 1e-9."""
+test (the default rig: the plant composed) and the paper's Figure 2; its rig-vs-reference difference must be <= 1e-9."""
 import json
 import re
 
