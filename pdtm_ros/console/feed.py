@@ -42,6 +42,12 @@ class ServoFeed:
                          "such reader costs the servo loop one more delivery per sample")
         return "; ".join(parts)
 
+    def announce(self, who: str) -> None:
+        """Say on stdout (the view's log) where its servo samples come from; a WARNING when a servo topic is
+        read directly."""
+        print(f"{who}: live servo samples: {self.note()}" if not self.direct else f"{who}: WARNING: {self.note()}",
+              flush=True)
+
     def destroy(self) -> None:
         for r in self.readers.values():
             r.destroy()

@@ -60,8 +60,7 @@ def serve(run: Path, port: int) -> int:
                 ch.log(bytes(data), log_time=newest[0] if sim else time.time_ns())
             node.create_subscription(msg_class(msgtype), topic, forward, qos, raw=True)
     feed = ServoFeed(node, cfg, servo)
-    print(f"pdtm foxglove: servo samples: {feed.note()}" if not feed.direct else
-          f"pdtm foxglove: WARNING: {feed.note()}", flush=True)
+    feed.announce("pdtm foxglove")
     executor = EventsExecutor()
     executor.add_node(node)
     print(f"pdtm foxglove: serving the rig's {len(channels)} topics on ws://127.0.0.1:{server.port} "

@@ -133,8 +133,7 @@ class LiveRig:
         self.cur_wire = JointStateWire(names, ("effort",))
         self.feed = ServoFeed(self.node, self.cfg, {T_DAQ: JointState, **({T_CURRENT: JointState} if self.realistic else {})})
         self.feed_note = self.feed.note()
-        print(f"pdtm console: live servo samples: {self.feed_note}" if not self.feed.direct else
-              f"pdtm console: WARNING: {self.feed_note}", flush=True)
+        self.feed.announce("pdtm console")
         n = self.node
         n.create_subscription(JointTrajectory, T_COMMAND, self._on_command, LATCHED_QOS)
         n.create_subscription(DiagnosticArray, T_STATUS, self._on_status, LATCHED_QOS)

@@ -38,29 +38,22 @@ def handoff_wanted() -> bool:
 def container_profile(profile: str | None) -> str:
     """The Fast DDS XML profile ``profile`` (a file's text, or None for none) with the default participant
     profile's ``fastdds.ignore_local_endpoints`` set: this process's writers do not match its own readers."""
-    ns = {"d": FASTDDS_NS}
-    if profile:
-        root = ET.fromstring(profile)
-    else:
-        root = ET.Element(f"{{{FASTDDS_NS}}}dds")
-    tag = (lambda name: f"{{{FASTDDS_NS}}}{name}") if root.tag.startswith("{") else (lambda name: name)
-    find = (lambda el, path: el.find(path, ns)) if root.tag.startswith("{") else \
-        (lambda el, path: el.find(path.replace("d:", "")))
-    profiles = find(root, "d:profiles")
-    if profiles is None:
-        profiles = ET.SubElement(root, tag("profiles"))
+    root = ET.fromstring(profile) if profile else ET.Element(f"{{{FASTDDS_NS}}}dds")
+    namespaced = root.tag.startswith("{")
+
+    def tag(name: str) -> str:
+        return f"{{{FASTDDS_NS}}}{name}" if namespaced else name
+
+    def child(parent: ET.Element, name: str) -> ET.Element:
+        """``parent``'s element ``name``, made if it has none."""
+        found = parent.find(tag(name))
+        return found if found is not None else ET.SubElement(parent, tag(name))
+
+    profiles = child(root, "profiles")
     part = next((p for p in profiles.findall(tag("participant")) if p.get("is_default_profile") == "true"), None)
     if part is None:
         part = ET.SubElement(profiles, tag("participant"), profile_name="pdtm_container", is_default_profile="true")
-    rtps = find(part, "d:rtps")
-    if rtps is None:
-        rtps = ET.SubElement(part, tag("rtps"))
-    policy = find(rtps, "d:propertiesPolicy")
-    if policy is None:
-        policy = ET.SubElement(rtps, tag("propertiesPolicy"))
-    props = find(policy, "d:properties")
-    if props is None:
-        props = ET.SubElement(policy, tag("properties"))
+    props = child(child(child(part, "rtps"), "propertiesPolicy"), "properties")
     prop = ET.SubElement(props, tag("property"))
     ET.SubElement(prop, tag("name")).text = IGNORE_LOCAL
     ET.SubElement(prop, tag("value")).text = "true"
