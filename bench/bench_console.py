@@ -1,6 +1,6 @@
 """What the browser console costs the rig: prints figures (not a test).
 
-    .venv/bin/python bench/bench_console.py [--duration S] [--pairs N] [--browser-nice N]
+    .venv/bin/python bench/bench_console.py [--duration S] [--pairs N] [--browser-nice N] [--clock real]
 
 Sim-clock rigs of the default test (``--duration`` s of El Centro), in rounds of alternating runs: a plain
 `pdtm rig`; `pdtm rig --console` with no browser (the console's server and ROS node, fed by the
@@ -13,6 +13,10 @@ console's cost is split between the server/node and the browser.  Prints each ru
 frames/s the page received, and the load average before and after each run; at the end, per kind, the
 mean, the spread (min-max) of the plain runs as the machine's noise, and each run's ratio to the plain run
 of its round.  The machine is shared: read the ratios of neighbouring runs, not the absolute figures.
+
+``--clock real``: the same runs in real clock (the servo rate is the wall clock's, so the console's cost is
+not in the ticks/s but in the servo loop's timing): per run the AC's and the plant's late ticks, the AC's
+closure latency p50/p99 and the plant's lab/wall ratio, and per kind their means against the plain runs'.
 """
 from __future__ import annotations
 
@@ -93,9 +97,9 @@ def console_pid(out: Path) -> int | None:
     return None
 
 
-def one_run(out: Path, duration: float, kind: str, driver, timeout: float) -> dict:
+def one_run(out: Path, duration: float, kind: str, driver, timeout: float, clock: str = "sim") -> dict:
     console = kind != "plain"  # the rest have a console; with ``driver`` a browser shows its page
-    cmd = [sys.executable, "-m", "pdtm_ros.cli", "rig", "--duration", str(duration), "--clock", "sim",
+    cmd = [sys.executable, "-m", "pdtm_ros.cli", "rig", "--duration", str(duration), "--clock", clock,
            "--out", str(out), "--quiet", "--timeout", str(timeout)] + (["--console"] if console else [])
     load0 = os.getloadavg()[0]
     browser_pid = driver.service.process.pid if driver is not None else None
@@ -129,11 +133,26 @@ def one_run(out: Path, duration: float, kind: str, driver, timeout: float) -> di
     proc.communicate()
     browser_cpu = tree_cpu_s(browser_pid) - browser0 if driver is not None else None
     result = json.loads((out / "result.json").read_text())
-    return {"ticks_per_s": result.get("ticks_per_s"), "test_phase": result.get("test_phase_ticks_per_s"),
+    reports = result.get("node_reports", {})
+    ac, plant = reports.get("actuator_controller", {}), reports.get("building", {})
+    timing = {"ac_late": ac.get("late fraction"), "plant_late": plant.get("late fraction"),
+              "closure_p50": ac.get("closure latency p50 s"), "closure_p99": ac.get("closure latency p99 s"),
+              "lab_wall": plant.get("lab/wall ratio")}
+    return {**{k: float(v) for k, v in timing.items() if v is not None},"ticks_per_s": result.get("ticks_per_s"), "test_phase": result.get("test_phase_ticks_per_s"),
             "status": result["status"], "frames_per_s": frames, "load": (load0, os.getloadavg()[0]),
             "cpu_share": result.get("cpu_share", {}), "wall_s": result.get("wall_time_s"),
             "console_cpu_s": console_cpu, "browser_cpu_s": browser_cpu,
             "republished": result.get("node_reports", {}).get("recorder", {}).get("live samples republished")}
+
+
+TIMING = ("ac_late", "plant_late", "closure_p50", "closure_p99", "lab_wall")
+
+
+def timing_line(r: dict) -> str:
+    nan = float("nan")
+    return (f"AC late {100 * r.get('ac_late', nan):.2f} %, plant late {100 * r.get('plant_late', nan):.2f} %, "
+            f"closure p50/p99 {1e3 * r.get('closure_p50', nan):.2f}/{1e3 * r.get('closure_p99', nan):.2f} ms, "
+            f"lab/wall {r.get('lab_wall', nan):.4f}")
 
 
 def _f(v, fmt="7.0f") -> str:
@@ -148,12 +167,14 @@ def main() -> None:
     ap.add_argument("--browser-nice", type=int, default=19,
                     help="one more run per round with a browser under nice -n N (default 19: nearly as if it "
                          "were on another machine); 0: no such run")
+    ap.add_argument("--clock", choices=("sim", "real"), default="sim",
+                    help="sim (default): the cost is in the servo ticks/s; real: in the servo loop's timing")
     ap.add_argument("--timeout", type=float, default=600.0,
                     help="s before a rig is given up (a watchdog may hold a rig on a saturated machine)")
     args = ap.parse_args()
     rows = []
     kinds = KINDS + ((f"console + browser nice {args.browser_nice}",) if args.browser_nice else ())
-    print(f"bench_console: {args.pairs} rounds of {args.duration} s of El Centro, sim clock: {', '.join(kinds)}",
+    print(f"bench_console: {args.pairs} rounds of {args.duration} s of El Centro, {args.clock} clock: {', '.join(kinds)}",
           flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         drivers = {"plain": None, "console": None, "console + browser": browser(0, Path(tmp))}
@@ -162,7 +183,7 @@ def main() -> None:
                 drivers[kinds[-1]] = browser(args.browser_nice, Path(tmp))
             for i in range(args.pairs):
                 for j, kind in enumerate(kinds):
-                    r = one_run(Path(tmp) / f"run-{i}-{j}", args.duration, kind, drivers[kind], args.timeout)
+                    r = one_run(Path(tmp) / f"run-{i}-{j}", args.duration, kind, drivers[kind], args.timeout, args.clock)
                     rows.append((i, kind, r))
                     share = r["cpu_share"]
                     print(f"{kind:26s} {r['status']:9s} {_f(r['ticks_per_s'])} servo ticks/s (test phase "
@@ -173,11 +194,18 @@ def main() -> None:
                           + (f"; browser {r['browser_cpu_s']:.1f} s CPU, page {_f(r['frames_per_s'], '.1f')} frames/s"
                              if drivers[kind] is not None else "")
                           + f"; load average {r['load'][0]:.1f} -> {r['load'][1]:.1f}", flush=True)
+                    if args.clock == "real":
+                        print(f"{'':26s} {timing_line(r)}", flush=True)
         finally:
             for d in drivers.values():
                 if d is not None:
                     d.quit()
     mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
+    if args.clock == "real":
+        print("servo loop timing, mean per kind:")
+        for k in kinds:
+            runs = [r for _i, kk, r in rows if kk == k]
+            print(f"  {k:26s} {timing_line({key: mean([r.get(key, float('nan')) for r in runs]) for key in TIMING})}")
     for key, what in (("ticks_per_s", "servo ticks/s over the whole run"), ("test_phase", "servo ticks/s in the test phase")):
         per_kind = {k: [r[key] or float("nan") for _i, kk, r in rows if kk == k] for k in kinds}
         plain = per_kind["plain"]

@@ -129,7 +129,8 @@ def rig_topic_specs(cfg) -> dict[str, tuple[str, QosSpec]]:
 # and only while a live view reads it.  The live topics are not rig topics (rig_topic_specs): the
 # recorder does not record them (the bag holds the full-rate streams they copy).
 LIVE_NS = "/pdtm/live"
-LIVE_RATE_HZ = 256.0  # servo ticks/s of lab time a live view gets (1024 Hz: every 4th tick)
+LIVE_RATE_HZ = 128.0  # servo ticks/s of lab time a live view gets (1024 Hz: every 8th tick: a PsD step of the
+# default test, a 64-tick ramp and a 96-tick hold, is shown by 20 points, its ramp by 8)
 # Best effort: a slow live view loses samples, never holds the recorder (nor so the sim lockstep) back.
 # Depth 1024: 4 s of a live stream between two batches of a live view.
 LIVE = QosSpec("live", "keep_last", 1024, reliability="best_effort")

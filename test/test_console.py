@@ -13,6 +13,7 @@ import time
 import pytest
 
 from conftest import ROOT, pdtm, start_rig, wait_for_tick0
+from pdtm_ros.interfaces import live_decimation
 
 OPERATOR_RUN = "0.5"  # s of El Centro: 49 PsD steps, time for operator actions mid-test
 
@@ -418,12 +419,12 @@ def test_foxglove_bridge_advertises_the_rig_topics_with_schemas_and_streams_them
         assert by_topic[topic], topic
         msg = deserialize(by_topic[topic][-1][2], "diagnostic_msgs/msg/DiagnosticArray")
         assert msg.status[0].name in ("pdtc/test", "actuator_controller/interlock"), msg.status[0].name
-    for topic in ("/daq/measurement", "/ac/valve_current"):  # the servo streams (every 4th tick), in tick order
+    for topic in ("/daq/measurement", "/ac/valve_current"):  # the servo streams (every 8th tick), in tick order
         assert len(by_topic[topic]) >= 3, (topic, len(by_topic[topic]))
         msgs = [deserialize(g[2], "sensor_msgs/msg/JointState") for g in by_topic[topic]]
         assert all(list(m.name) == ["floor_1", "floor_2"] for m in msgs)
         ticks = [round((m.header.stamp.sec * 1e9 + m.header.stamp.nanosec) * 1024 / 1e9) for m in msgs]
-        assert all(k % 4 == 0 for k in ticks) and ticks == sorted(ticks), ticks
+        assert all(k % live_decimation(1024.0) == 0 for k in ticks) and ticks == sorted(ticks), ticks
         assert [g[1] for g in by_topic[topic]] == [round(k * 1e9 / 1024) for k in ticks]  # log time = tick time
     assert not (out / "logs" / "foxglove.log").read_text().count("Traceback")
 
@@ -490,3 +491,18 @@ def test_live_views_read_the_recorders_copies_not_the_servo_topics_unless_there_
     cfg.sections["recorder"]["topics"] = ["/ac/valve_current", "/pdtc/status"]
     subs, note, direct = _feed_subscriptions(cfg, domain)
     assert subs == {"/daq/measurement", "/pdtm/live/ac/valve_current"} and direct == ["/daq/measurement"], subs
+
+
+def test_the_backlog_a_joining_browser_gets_is_bounded_by_samples_and_frames_are_encoded_only_for_browsers():
+    from pdtm_ros.console.server import BACKLOG_SAMPLES, Console
+
+    console = Console("live", "token")
+    per_frame = 7
+    for i in range(3 * BACKLOG_SAMPLES // per_frame):
+        t = [i * per_frame + j for j in range(per_frame)]
+        console._broadcast({"type": "frame", "servo": {"t": t, "d": [t], "x": [t], "f": [t], "u": [t]}})
+    kept = [k for series in console.backlog for k in series["t"]]
+    assert console.backlog_samples == len(kept)
+    assert BACKLOG_SAMPLES - per_frame < len(kept) <= BACKLOG_SAMPLES  # the newest samples, whole frames
+    assert kept == list(range(kept[0], kept[0] + len(kept))) and kept[-1] == 3 * BACKLOG_SAMPLES // per_frame * per_frame - 1
+    assert console.latest["servo"]["t"][-1] == kept[-1] and console.frames_sent == 0  # no browser: nothing sent

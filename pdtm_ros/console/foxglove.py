@@ -4,7 +4,7 @@ One more ROS node, off the loop as the console is (:mod:`.live`): the step-rate 
 message; the servo-rate streams from the recorder's decimated copies (``/pdtm/live/...``, :mod:`.feed`: no
 reader on a servo topic; without a recorder, best-effort readers of the servo topics themselves, which the
 log then says cost the servo loop), taken in batches (``PolledReader``) 30 times a second, every
-``interfaces.live_decimation``-th tick forwarded (256 Hz of lab time at 1024 Hz; a slow bridge loses
+``interfaces.live_decimation``-th tick forwarded (128 Hz of lab time at 1024 Hz; a slow bridge loses
 samples, never holds the recorder or the sim lockstep back).  Each topic is a Foxglove channel with the message's CDR
 bytes (``cdr``) and its ``ros2msg`` schema, the same as in the rig's bag (``io/bag.ros2msg_schema``), and
 the same time stamps as the bag (sim clock: a servo message's tick time, a step message the newest tick
@@ -34,10 +34,11 @@ def serve(run: Path, port: int) -> int:
     from pdtm_ros.nodes.publishing import msg_class
     from pdtm_ros.nodes.qos import rig_topics
     from pdtm_ros.nodes.dds import keep_dds_local
+    from pdtm_ros.nodes.timing import TickClock
 
     cfg = console_config(run)
     sim = cfg.shared["clock_mode"] == "sim"
-    rate = float(cfg.shared["servo_rate_hz"])
+    ticks = TickClock(float(cfg.shared["servo_rate_hz"]))
     os.environ["ROS_DOMAIN_ID"] = (Path(run) / DOMAIN_FILE).read_text().strip()
     keep_dds_local()
     import rclpy
@@ -48,7 +49,7 @@ def serve(run: Path, port: int) -> int:
     node = rclpy.create_node("foxglove_bridge", start_parameter_services=False)
     channels, servo = {}, {}
     newest = [0]  # ns: the newest servo tick time forwarded (sim clock: the step messages' time stamp)
-    every = live_decimation(rate)
+    every = live_decimation(ticks.rate)
     for topic, (msgtype, qos) in sorted(rig_topics(cfg).items()):
         channels[topic] = foxglove.Channel(topic, message_encoding="cdr",
                                            schema=foxglove.Schema(name=msgtype, encoding="ros2msg",
@@ -79,7 +80,7 @@ def serve(run: Path, port: int) -> int:
                 ch = channels[topic]
                 for data, info in feed.take(topic):
                     ns = stamp_ns(data)
-                    if int(round(ns * rate / 1e9)) % every:
+                    if ticks.tick_of_ns(ns) % every:
                         continue
                     newest[0] = max(newest[0], ns)
                     ch.log(bytes(data), log_time=ns if sim else info["received_timestamp"])

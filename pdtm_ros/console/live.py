@@ -5,7 +5,8 @@ It is off the servo loop: it reads the DAQ and valve-current streams from the re
 servo topic; only in a rig without a recorder does it read the servo topics themselves, and then says so
 (its log, the page) and what it costs.  Its readers are best effort (a slow console never holds a sim-clock
 lockstep back nor the recorder: it loses samples instead, and counts them) and are not woken per message —
-it takes their batches :data:`FRAME_RATE` times a second, as the recorder does
+it takes their batches :data:`FRAME_RATE` times a second while a browser watches (:data:`IDLE_FRAME_RATE`
+without one: the frames then only keep the backlog a joining browser gets and the HTTP state), as the recorder does
 (:class:`~pdtm_ros.nodes.publishing.PolledReader`), decodes every :attr:`LiveRig.decimate`-th servo tick only,
 and hands one frame per batch to the web server.  It publishes nothing, beats no heartbeat (no controller
 watches it) and takes no part in the ready handshake.  The command of each tick is rebuilt from
@@ -25,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 FRAME_RATE = 30.0  # frames/s to the browser
+IDLE_FRAME_RATE = 2.0  # frames/s made with no browser connected (the backlog, /api/state)
 
 
 def console_config(run: Path):
@@ -38,13 +40,14 @@ def console_config(run: Path):
 
 
 class LiveRig:
-    """The console node of the rig in ``run`` and its frames (``on_frame(dict)`` called in its thread)."""
+    """The console node of the rig in ``run`` and its frames (``on_frame(dict)`` called in its thread;
+    ``watched()``: whether a browser is connected, which sets the frame rate)."""
 
-    def __init__(self, run: Path, domain: str, on_frame):
+    def __init__(self, run: Path, domain: str, on_frame, watched=lambda: True):
         from pdtm_ros.interfaces import live_decimation
         from pdtm_ros.params.assembly import make_schedule
 
-        self.run, self.domain, self.on_frame = Path(run), domain, on_frame
+        self.run, self.domain, self.on_frame, self.watched = Path(run), domain, on_frame, watched
         self.cfg = console_config(run)
         self.n = self.cfg.n_floors
         self.rate = float(self.cfg.shared["servo_rate_hz"])
@@ -92,14 +95,16 @@ class LiveRig:
             self.ready.set()
             return
         self.ready.set()
-        period = 1.0 / FRAME_RATE
-        next_frame = time.monotonic()
+        last = time.monotonic()  # the grid time of the last frame
         try:
             while not self.stop_event.is_set():
-                self.executor.spin_once(timeout_sec=max(0.0, min(0.01, next_frame - time.monotonic())))
+                period = 1.0 / (FRAME_RATE if self.watched() else IDLE_FRAME_RATE)
+                due = last + period
+                # (woken at least FRAME_RATE times a second, so a browser that joins gets frames at once)
+                self.executor.spin_once(timeout_sec=max(0.0, min(due - time.monotonic(), 1.0 / FRAME_RATE)))
                 now = time.monotonic()
-                if now >= next_frame:
-                    next_frame = max(next_frame + period, now - period)
+                if now >= due:
+                    last = due if now - due < period else now
                     self.take_batch()
                     self.on_frame(self.frame())
         finally:

@@ -31,7 +31,7 @@ from pdtm_ros.console.paths import URL_FILE, add_arguments
 STATIC = Path(__file__).resolve().parent / "static"
 COOKIE = "pdtm_console_token"
 ACTIONS = ("pause", "resume", "estop", "reset")
-BACKLOG_FRAMES = 600  # live frames (20 s) whose series a browser that joins late gets first
+BACKLOG_SAMPLES = 12000  # shown servo samples (the page keeps as many) a browser that joins late gets first
 
 
 class Console:
@@ -42,7 +42,8 @@ class Console:
         self.mode, self.token, self.domain, self.record, self.floors = mode, token, domain, record, floors
         self.clients: set[web.WebSocketResponse] = set()
         self.latest: dict | None = None
-        self.backlog: deque = deque(maxlen=BACKLOG_FRAMES)
+        self.backlog: deque = deque()  # servo series of the newest frames, BACKLOG_SAMPLES samples at most
+        self.backlog_samples = 0
         self.loop: asyncio.AbstractEventLoop | None = None
         self.hosts: set[str] = set()
         self.any_host = False
@@ -58,8 +59,14 @@ class Console:
 
     def _broadcast(self, frame: dict) -> None:
         self.latest = frame
-        if frame.get("servo"):
-            self.backlog.append(frame["servo"])
+        series = frame.get("servo")
+        if series:
+            self.backlog.append(series)
+            self.backlog_samples += len(series["t"])
+            while self.backlog_samples > BACKLOG_SAMPLES:
+                self.backlog_samples -= len(self.backlog.popleft()["t"])
+        if not self.clients:
+            return
         text = json.dumps(frame)
         for ws in list(self.clients):
             if ws.closed:
@@ -115,7 +122,7 @@ class Console:
         why = self.same_origin(request)
         if why:
             return web.json_response({"ok": False, "message": why}, status=403)
-        ws = web.WebSocketResponse(heartbeat=20.0)
+        ws = web.WebSocketResponse(heartbeat=20.0, compress=False)  # (local frames: deflating them costs CPU both ends)
         await ws.prepare(request)
         control = self.authorized(request) and self.mode == "live"
         await ws.send_str(json.dumps({"type": "hello", "mode": self.mode, "control": control,
@@ -219,7 +226,7 @@ def open_console(path: Path) -> tuple[Console, object]:
 
         token = operator_token(str(path))
         console = Console("live", token, domain=(path / DOMAIN_FILE).read_text().strip())
-        live = LiveRig(path, console.domain, console.on_frame)
+        live = LiveRig(path, console.domain, console.on_frame, watched=lambda: bool(console.clients))
         console.floors = live.n
         return console, live
     from pdtm_ros.console.record import load_record

@@ -45,7 +45,7 @@ from pdtm_ros.interfaces import (STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, T_
 from pdtm_ros.nodes.lab_node import LabNode
 from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
 from pdtm_ros.nodes.runner import run_node
-from pdtm_ros.nodes.timing import RealTimeLoop
+from pdtm_ros.nodes.timing import Durations, RealTimeLoop
 from pdtm_ros.nodes.wire import JointStateWire
 from pdtm_ros.interfaces import S_RESET
 from pdtm_ros.nodes.safety import HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer
@@ -104,8 +104,8 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.duplicate_commands = 0
         self._accepted: dict = {}  # stamp ns -> (d_prev, d_next) of the newest accepted commands
         self.waiting_ticks = 0
-        self.latency: list[float] = []
-        self.periods: list[float] = []
+        self.latency = Durations()
+        self.periods = Durations()
         self._last_out = None
         self._last_answered = None  # real clock: the stamp of the DAQ sample the last tick answered
         self.repeated_samples = 0  # real clock: ticks that found no new DAQ sample
@@ -231,9 +231,9 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self._last_answered = stamp
         self.send(self.pub, self.current_wire.encode(stamp, effort=u), T_CURRENT)
         now = time.monotonic()
-        self.latency.append((self.now_ns() - stamp) * 1e-9)
+        self.latency.add((self.now_ns() - stamp) * 1e-9)
         if self._last_out is not None:
-            self.periods.append(now - self._last_out)
+            self.periods.add(now - self._last_out)
         self._last_out = now
 
     # -- trips, watchdogs, reset ------------------------------------------------------------------
@@ -346,12 +346,10 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         rep.update(self.rejects.figures())
         if self.loop is not None:
             rep.update(self.loop.report())
-            lat = np.asarray(self.latency) if self.latency else np.zeros(1)
-            per = np.asarray(self.periods) if self.periods else np.zeros(1)
-            rep.update({"closure latency p50 s": float(np.percentile(lat, 50)),
-                        "closure latency p99 s": float(np.percentile(lat, 99)),
-                        "loop period mean s": float(per.mean()),
-                        "loop period p99 s": float(np.percentile(per, 99)),
+            rep.update({"closure latency p50 s": self.latency.percentile(50),
+                        "closure latency p99 s": self.latency.percentile(99),
+                        "loop period mean s": self.periods.mean(),
+                        "loop period p99 s": self.periods.percentile(99),
                         "ticks waiting for a command": self.waiting_ticks,
                         "ticks without a new DAQ sample": self.repeated_samples})
         return rep

@@ -1,10 +1,10 @@
 """Servo time: tick <-> ROS time stamp, and the real-clock schedule on absolute deadlines."""
 from __future__ import annotations
 
+import math
 import time
 from typing import Callable
 
-import numpy as np
 from builtin_interfaces.msg import Time
 
 
@@ -37,6 +37,45 @@ def stamp_seconds(stamp: Time) -> float:
 
 
 CATCH_UP_PERIODS = 4  # a plant this many servo periods behind its deadline re-bases its grid instead of catching up
+# (the burst of ticks a catch-up runs is an open loop: at 2048 Hz a 10 ms window, 20 periods, tripped the force
+# limit in 1 of 4 short rigs, 4 periods never did)
+
+
+class Durations:
+    """A fixed-size record of durations (s), for figures over a whole test: counts in log-spaced bins
+    1 % wide from 1 µs to 100 s (below 1 µs counts as 0), plus the exact count, sum and maximum.  Its
+    percentiles are within one bin (1 %) of the exact ones; its memory does not grow with the ticks."""
+
+    LO, HI, PER_DECADE = 1e-6, 100.0, 230  # 10**(1/230) = 1.0101
+
+    def __init__(self):
+        self.bins = math.ceil(math.log10(self.HI / self.LO) * self.PER_DECADE)
+        self.counts = [0] * (self.bins + 2)  # [0]: below LO; [bins + 1]: above HI
+        self.n, self.total, self.max = 0, 0.0, 0.0
+
+    def add(self, x: float) -> None:
+        self.n += 1
+        self.total += x
+        if x > self.max:
+            self.max = x
+        i = 0 if x < self.LO else min(int(math.log10(x / self.LO) * self.PER_DECADE) + 1, self.bins + 1)
+        self.counts[i] += 1
+
+    def percentile(self, q: float) -> float:
+        """The q-th percentile (0-100): the geometric middle of its bin (0 below 1 µs, at most the max)."""
+        if self.n == 0:
+            return 0.0
+        rank, seen = q / 100.0 * (self.n - 1), 0
+        for i, c in enumerate(self.counts):
+            seen += c
+            if seen > rank:
+                break
+        if i == 0:
+            return 0.0
+        return min(self.LO * 10 ** ((i - 0.5) / self.PER_DECADE), self.max)
+
+    def mean(self) -> float:
+        return self.total / self.n if self.n else 0.0
 
 
 class RealTimeLoop:
@@ -65,7 +104,7 @@ class RealTimeLoop:
         self.stamp0_ns = None  # ROS time (ns) of tick 0 (start) / of the first sample followed
         self.k = 0
         self.late = 0
-        self.lateness: list[float] = []
+        self.lateness = Durations()
         self.t_last = None  # monotonic s of the last tick run
 
     @property
@@ -124,7 +163,7 @@ class RealTimeLoop:
             if self.fn(self.k) is False:
                 return
             lag = max(lag, 0.0)  # (a tick its sample started before the deadline is on time)
-            self.lateness.append(lag)
+            self.lateness.add(lag)
             if lag > self.h:
                 self.late += 1
             self.k += 1
@@ -136,11 +175,10 @@ class RealTimeLoop:
         run: ``lab time lag s`` (wall time since tick 0 minus lab time at the last tick: its lateness and
         the lab time lost to stalls) and ``lab/wall ratio`` (lab time of the ticks run over the wall time
         they took)."""
-        lag = np.asarray(self.lateness) if self.lateness else np.zeros(1)
+        lag = self.lateness
         report = {"servo ticks": self.k, "late ticks": self.late, "late fraction": self.late / max(self.k, 1),
-                  "tick lateness p50 s": float(np.percentile(lag, 50)),
-                  "tick lateness p99 s": float(np.percentile(lag, 99)),
-                  "tick lateness max s": float(lag.max())}
+                  "tick lateness p50 s": lag.percentile(50), "tick lateness p99 s": lag.percentile(99),
+                  "tick lateness max s": lag.max}
         if self.catch_up:
             report.update({"stalls past the catch-up window": self.stalls,
                            "lab time lost to stalls s": self.shift * self.h})

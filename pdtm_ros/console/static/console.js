@@ -4,13 +4,16 @@ const COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"
 const LIVE_WINDOW = 10.0;  // s of lab time shown live
 const MAX_KEEP = 12000;    // points kept per series live
 const state = {
-  mode: null, control: false, floors: 0, frames: 0,
+  mode: null, control: false, floors: 0, frames: 0, renders: 0, render_ms: 0,  // (renders: drawn; render_ms: their JS time)
   t: [], d: [], x: [], f: [], u: [],   // all series: t[i], d[floor][i], ...
   events: [], charts: null, record: null, latest: null,
 };
 window.pdtmConsole = state;  // (for tests and curious operators)
 const $ = (id) => document.getElementById(id);
 
+function setHtml(el, html) {  // a table is rebuilt (style and layout) only when its content changed
+  if (el._html !== html) { el.innerHTML = html; el._html = html; }
+}
 function fmt(v, digits = 3) { return v === null || v === undefined ? "–" : Number(v).toFixed(digits); }
 function esc(s) { return String(s).replace(/[&<>"]/g, (c) => ({"&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;"}[c])); }
 
@@ -88,7 +91,7 @@ function span(values) {
   return [lo - pad, hi + pad];
 }
 
-const MAX_DRAWN = 1500;  // points drawn per series (a chart is ~500 px wide): every k-th of the window
+const MAX_DRAWN = 600;  // points drawn per series (a chart is 520 px wide): every k-th of the window
 function draw(i0, i1) {  // the series' points i0 .. i1-1
   const c = state.charts;
   if (!c) return;
@@ -153,7 +156,7 @@ function showInterlock(lock) {
   const trip = lock.trip || {};
   const rows = [["detail", lock.detail]].concat(["cause", "floor", "value", "limit", "tick"].filter((k) => k in trip)
     .map((k) => [`trip ${k}`, trip[k]]));
-  $("trip").innerHTML = rows.map(([k, v]) => `<tr><th>${esc(k)}</th><td>${esc(v ?? "")}</td></tr>`).join("");
+  setHtml($("trip"), rows.map(([k, v]) => `<tr><th>${esc(k)}</th><td>${esc(v ?? "")}</td></tr>`).join(""));
 }
 
 function showNodes(nodes) {
@@ -162,11 +165,11 @@ function showNodes(nodes) {
     const age = n.heartbeat_age_s === null ? "–" : `${fmt(n.heartbeat_age_s, 2)} s`;
     return `<tr class="lvl${n.level ?? 0}"><th>${esc(name)}</th><td>heartbeat ${age}</td><td>${esc(n.message || "")}</td><td>${wd}</td></tr>`;
   });
-  $("nodes").innerHTML = rows.join("");
+  setHtml($("nodes"), rows.join(""));
 }
 
 function showCounts(counts) {
-  $("counts").innerHTML = Object.entries(counts || {}).map(([k, v]) => `<tr><th>${esc(k)}</th><td>${esc(v)}</td></tr>`).join("");
+  setHtml($("counts"), Object.entries(counts || {}).map(([k, v]) => `<tr><th>${esc(k)}</th><td>${esc(v)}</td></tr>`).join(""));
 }
 
 // -- the record's time slider ----------------------------------------------------------------------
@@ -252,12 +255,16 @@ function onMessage(ev) {
 }
 
 // Frames come ~30 times a second; the page is drawn at most RENDER_HZ times a second, whatever arrived
-// meanwhile at once (a slow or busy browser never queues up drawing work).
-const RENDER_HZ = 10;
+// meanwhile at once (a slow or busy browser never queues up drawing work), and not while it is hidden.
+// Each drawing is one repaint of the page, whose cost (raster and compositing, ~4 % of a core per repaint
+// a second in a headless Chromium without a GPU, against ~0.1 ms of this script) is what a browser on the
+// rig's machine takes from the servo loop: bench/bench_console.py.
+const RENDER_HZ = 5;
 let rendered = 0;
 function render() {
   const m = state.latest;
-  if (state.mode !== "live" || !m || state.frames === rendered) return;
+  if (state.mode !== "live" || !m || state.frames === rendered || document.hidden) return;
+  const t0 = performance.now();
   rendered = state.frames;
   $("frames").textContent = String(state.frames);
   if (state.t.length) {
@@ -272,6 +279,8 @@ function render() {
     $("feed").textContent = m.feed.note;
     $("feed").className = m.feed.direct ? "costly" : "";
   }
+  state.renders += 1;
+  state.render_ms += performance.now() - t0;
 }
 setInterval(render, 1000 / RENDER_HZ);
 
