@@ -8,10 +8,10 @@ recorder's decimated /pdtm/live copies, and the recorder's republishing); `pdtm 
 headless Chromium (Debian's chromium + chromium-driver, selenium) showing the live page from tick 0 to the
 end; and the same with that browser under ``nice -n N`` (``--browser-nice``, default 19; 0 leaves this run
 out: an operator's browser is usually on another machine, here it shares the rig's 2 cores), so the
-console's cost is split between the server/node and the browser.  Prints each run's servo ticks/s (result.json ``ticks_per_s``, and
-``test_phase_ticks_per_s``), the CPU seconds of the console process and of the browser during the run, the
-frames/s the page received, and the load average before and after each run; at the end, per kind, the
-mean, the spread (min-max) of the plain runs as the machine's noise, and each run's ratio to the plain run
+console's cost is split between the server/node and the browser.  Prints each run's servo ticks/s
+(result.json ``ticks_per_s``, and ``test_phase_ticks_per_s``), the CPU seconds of the console process and
+of the browser during the run, the frames/s the page received, its redraws and the time of its own script
+per redraw, and the load average before and after each run; at the end, per kind, the mean, the spread (min-max) of the plain runs as the machine's noise, and each run's ratio to the plain run
 of its round.  The machine is shared: read the ratios of neighbouring runs, not the absolute figures.
 
 ``--clock real``: the same runs in real clock (the servo rate is the wall clock's, so the console's cost is
@@ -105,7 +105,7 @@ def one_run(out: Path, duration: float, kind: str, driver, timeout: float, clock
     browser_pid = driver.service.process.pid if driver is not None else None
     browser0 = tree_cpu_s(browser_pid) if driver is not None else 0.0
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    frames, console_cpu, pid = None, None, None
+    frames, console_cpu, pid, page = None, None, None, None
     if console:
         url_file = out / "console.url"
         while not url_file.is_file() and proc.poll() is None:
@@ -121,9 +121,12 @@ def one_run(out: Path, duration: float, kind: str, driver, timeout: float, clock
             if driver is None:
                 continue
             try:
-                f = driver.execute_script("return window.pdtmConsole ? window.pdtmConsole.frames : 0")
+                f, renders, render_ms = driver.execute_script(
+                    "const s = window.pdtmConsole; return s ? [s.frames, s.renders, s.render_ms] : [0, 0, 0]")
             except Exception:  # the console went away with the rig
                 continue
+            if renders:
+                page = (renders, render_ms / renders)  # redraws, and the page's script per redraw (ms)
             if f and not f0:
                 t0, f0 = time.monotonic(), f
             if f:
@@ -138,11 +141,12 @@ def one_run(out: Path, duration: float, kind: str, driver, timeout: float, clock
     timing = {"ac_late": ac.get("late fraction"), "plant_late": plant.get("late fraction"),
               "closure_p50": ac.get("closure latency p50 s"), "closure_p99": ac.get("closure latency p99 s"),
               "lab_wall": plant.get("lab/wall ratio")}
-    return {**{k: float(v) for k, v in timing.items() if v is not None},"ticks_per_s": result.get("ticks_per_s"), "test_phase": result.get("test_phase_ticks_per_s"),
+    return {**{k: float(v) for k, v in timing.items() if v is not None},
+            "ticks_per_s": result.get("ticks_per_s"), "test_phase": result.get("test_phase_ticks_per_s"),
             "status": result["status"], "frames_per_s": frames, "load": (load0, os.getloadavg()[0]),
             "cpu_share": result.get("cpu_share", {}), "wall_s": result.get("wall_time_s"),
-            "console_cpu_s": console_cpu, "browser_cpu_s": browser_cpu,
-            "republished": result.get("node_reports", {}).get("recorder", {}).get("live samples republished")}
+            "console_cpu_s": console_cpu, "browser_cpu_s": browser_cpu, "page": page,
+            "republished": reports.get("recorder", {}).get("live samples republished")}
 
 
 TIMING = ("ac_late", "plant_late", "closure_p50", "closure_p99", "lab_wall")
@@ -192,6 +196,7 @@ def main() -> None:
                           + (f"; console process {_f(r['console_cpu_s'], '.1f')} s CPU, recorder republished "
                              f"{r['republished']} live samples" if kind != "plain" else "")
                           + (f"; browser {r['browser_cpu_s']:.1f} s CPU, page {_f(r['frames_per_s'], '.1f')} frames/s"
+                             + (f", {r['page'][0]} redraws of {r['page'][1]:.1f} ms of script" if r["page"] else "")
                              if drivers[kind] is not None else "")
                           + f"; load average {r['load'][0]:.1f} -> {r['load'][1]:.1f}", flush=True)
                     if args.clock == "real":

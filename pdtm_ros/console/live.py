@@ -45,12 +45,14 @@ class LiveRig:
 
     def __init__(self, run: Path, domain: str, on_frame, watched=lambda: True):
         from pdtm_ros.interfaces import live_decimation
+        from pdtm_ros.nodes.timing import TickClock
         from pdtm_ros.params.assembly import make_schedule
 
         self.run, self.domain, self.on_frame, self.watched = Path(run), domain, on_frame, watched
         self.cfg = console_config(run)
         self.n = self.cfg.n_floors
-        self.rate = float(self.cfg.shared["servo_rate_hz"])
+        self.ticks = TickClock(float(self.cfg.shared["servo_rate_hz"]))
+        self.rate = self.ticks.rate
         self.sim = self.cfg.shared["clock_mode"] == "sim"
         self.realistic = self.cfg.shared["ac_mode"] == "realistic"
         self.sched = make_schedule(self.cfg)
@@ -149,13 +151,10 @@ class LiveRig:
         self.executor.add_node(n)
 
     # -- callbacks -------------------------------------------------------------------------------
-    def tick_of(self, ns: int) -> int:
-        return int(round(ns * self.rate / 1e9))
-
     def _on_command(self, msg) -> None:
         from pdtm_ros.analysis.analyze import command_start
 
-        start = command_start(msg, lambda st: self.tick_of(st.sec * 1_000_000_000 + st.nanosec))
+        start = command_start(msg, self.ticks.tick_of)
         if not any(s[0] == start[0] for s in self.starts):  # (a restarted PDTC re-sends its last command)
             self.starts.append(start)
             self.starts.sort(key=lambda s: s[0])
@@ -196,7 +195,7 @@ class LiveRig:
             daq = topic == T_DAQ
             last = self._last_tick.get(topic)
             for data, _info in self.feed.take(topic):
-                k = self.tick_of(stamp_ns(data))
+                k = self.ticks.tick_of_ns(stamp_ns(data))
                 if self.first_tick is None:
                     self.first_tick = 0 if self.sim else k  # real clock: lab time from the first sample seen
                 if last is not None and k > last:

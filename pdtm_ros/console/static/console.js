@@ -257,7 +257,7 @@ function onMessage(ev) {
 // Frames come ~30 times a second; the page is drawn at most RENDER_HZ times a second, whatever arrived
 // meanwhile at once (a slow or busy browser never queues up drawing work), and not while it is hidden.
 // Each drawing is one repaint of the page, whose cost (raster and compositing, ~4 % of a core per repaint
-// a second in a headless Chromium without a GPU, against ~0.1 ms of this script) is what a browser on the
+// a second in a headless Chromium without a GPU, against ~1 ms of this script: state.render_ms) is what a browser on the
 // rig's machine takes from the servo loop: bench/bench_console.py.
 const RENDER_HZ = 5;
 let rendered = 0;
