@@ -254,18 +254,17 @@ def test_live_console_shows_the_rig_and_pauses_and_resumes_it(tmp_path, ros_env,
         nodes = browser.find_element("id", "nodes").text
         assert all(n in nodes for n in ("actuator_controller", "building", "pdtc", "hydraulic_actuators")), nodes
         assert "operator requests refused" in browser.find_element("id", "counts").text
-        frames0 = _js(browser, "window.pdtmConsole.frames")
-        time.sleep(2.0)
-        rate = (_js(browser, "window.pdtmConsole.frames") - frames0) / 2.0
-        assert rate > 0, rate  # frames keep coming (~30/s on an idle machine: bench/bench_console.py measures it)
-        # Pause: the PDTC holds (pdtm status says so), the page shows it
+        # Pause: the PDTC holds (pdtm status says so), the page shows it (at once: 99 steps end in seconds)
         browser.find_element("id", "btn-pause").click()
         msg = _wait("the pause answer", lambda: (t := browser.find_element("id", "msg").text).startswith("pause: ") and t)
         assert "REFUSED" not in msg and ("paused after step" in msg or "pausing" in msg), msg
         text = _wait("the PDTC paused", lambda: "pdtc: paused" in (t := _status(ros_env, out)) and t)
         _wait("the page to show the pause", lambda: browser.find_element("id", "pdtc-status").text == "paused")
         held = int(browser.find_element("id", "step").text)
-        time.sleep(1.5)
+        frames0 = _js(browser, "window.pdtmConsole.frames")
+        time.sleep(2.0)
+        rate = (_js(browser, "window.pdtmConsole.frames") - frames0) / 2.0
+        assert rate > 0, rate  # frames keep coming (~30/s on an idle machine: bench/bench_console.py measures it)
         assert int(browser.find_element("id", "step").text) == held  # no step while paused
         shot = _shot(browser, "console_live_paused.png")
         # a refusal shows its reason: reset with nothing to reset answers, resume goes on
