@@ -1,7 +1,8 @@
 """Benchmark of the distributed rig: prints figures and ratios against baselines measured in the same run
 (not a test).
 
-    .venv/bin/python bench/bench_rig.py [--duration S] [--real-duration S] [--more]
+    .venv/bin/python bench/bench_rig.py [--duration S] [--real-duration S] [--more] [--real-compose M,M]
+                                        [--rt SPEC] [--skip-sim]
 
 1. the machine's own timing noise: bare deadline loops at 1024 and 2048 Hz in one process (late-tick
    fraction, lag p99), and the load average (the machine is shared);
@@ -12,7 +13,9 @@
    against the bare loop's at the same rate (target: within 0.5 percentage points), the AC's closure
    latency (DAQ sample -> current out) p50/p99 against one servo period (target p99 < 1 period), the
    plant's lab time / wall time (target >= 0.999) and lag; ``--more`` adds ``--compose none`` and
-   ``--plant bridge`` at both rates.
+   ``--plant bridge`` at both rates; ``--real-compose plant,all`` picks the compose modes of these runs;
+   ``--rt fifo:50`` runs them (and the bare loops of part 1, in the bench's own thread) under that
+   ``PDTM_RT`` (:mod:`pdtm_ros.nodes.realtime`; what the OS refuses is logged by the nodes and skipped).
 """
 from __future__ import annotations
 
@@ -32,7 +35,18 @@ ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
 
 
-def bare_loop(seconds: float = 10.0, rate: float = 1024.0) -> dict:
+def bare_loop(seconds: float = 10.0, rate: float = 1024.0, rt: str = "") -> dict:
+    """A deadline loop doing nothing at ``rate`` Hz for ``seconds`` s, under the ``PDTM_RT`` settings ``rt``
+    (this thread's scheduling is put back afterwards)."""
+    if rt:
+        from pdtm_ros.nodes.realtime import apply_realtime, realtime_options
+        policy, param, cpus = os.sched_getscheduler(0), os.sched_getparam(0), os.sched_getaffinity(0)
+        applied = apply_realtime(realtime_options(rt), print)
+        try:
+            return {**bare_loop(seconds, rate), "applied": applied}
+        finally:
+            os.sched_setscheduler(0, policy, param)
+            os.sched_setaffinity(0, cpus)
     h = 1.0 / rate
     t0 = time.monotonic()
     lags = []
@@ -68,12 +82,16 @@ def load() -> str:
 
 
 def rig(cfg: Path, out: Path, clock: str, duration: float, plant: str = "ros", compose: str = "plant",
-        delivery: str = "handoff") -> dict:
+        delivery: str = "handoff", rt: str = "", timeout: float = 900.0) -> dict:
+    """result.json of a `pdtm rig`; a real-clock rig that trips (its PDTC holds for an operator) is aborted at
+    ``timeout`` s and its result returned with the reason (``status`` != completed), a sim rig must complete."""
+    env = {"PDTM_CONTAINER_DELIVERY": delivery, **({"PDTM_RT": rt} if rt else {})}
     proc = pdtm("rig", cfg, "--clock", clock, "--duration", duration, "--out", out, "--quiet", "--plant", plant,
-                "--compose", compose, env={"PDTM_CONTAINER_DELIVERY": delivery})
-    if proc.returncode:
+                "--compose", compose, "--timeout", timeout, env=env)
+    result = out / "result.json"
+    if proc.returncode and (clock == "sim" or not result.is_file()):
         raise SystemExit(f"rig failed:\n{proc.stdout}\n{proc.stderr}")
-    return json.loads((out / "result.json").read_text())
+    return json.loads(result.read_text())
 
 
 def plant_late_fraction(result: dict, plant: str) -> float:
@@ -85,7 +103,7 @@ def plant_late_fraction(result: dict, plant: str) -> float:
 
 
 def cpu_line(result: dict) -> str:
-    return ", ".join(f"{n} {100 * c:.0f}%" for n, c in sorted(result["cpu_share"].items()))
+    return ", ".join(f"{n} {100 * c:.0f}%" for n, c in sorted(result.get("cpu_share", {}).items()))
 
 
 def main() -> None:
@@ -93,16 +111,26 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=3.0, help="s of El Centro for the sim rigs (default 3)")
     ap.add_argument("--real-duration", type=float, default=2.0, help="s of El Centro for the real-clock rigs")
     ap.add_argument("--more", action="store_true", help="real clock also with --compose none and --plant bridge")
+    ap.add_argument("--real-compose", default="plant", metavar="M,M",
+                    help="compose modes of the real-clock runs (default plant)")
+    ap.add_argument("--rt", default="", metavar="SPEC", help="PDTM_RT of the real-clock runs and bare loops")
+    ap.add_argument("--skip-sim", action="store_true", help="leave out part 2 (sim clock)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="pdtm-bench-"))
     print(f"pdtm_ros rig benchmark ({time.strftime('%Y-%m-%d %H:%M')}), outputs in {tmp}; {load()}")
 
-    base = {rate: bare_loop(5.0, rate) for rate in (1024.0, 2048.0)}
-    print("\n1. machine noise: bare deadline loop, 5 s each")
+    base = {rate: bare_loop(5.0, rate, args.rt) for rate in (1024.0, 2048.0)}
+    print(f"\n1. machine noise: bare deadline loop, 5 s each{f' under PDTM_RT={args.rt}' if args.rt else ''}")
     for rate, b in base.items():
         print(f"   {rate:5.0f} Hz: late {100 * b['late_fraction']:.2f} %, lag p99 {b['p99_ms']:.2f} ms, "
-              f"max {b['max_ms']:.1f} ms")
+              f"max {b['max_ms']:.1f} ms{'; applied: ' + ', '.join(b['applied']) if 'applied' in b else ''}")
     print(f"   {load()}")
+    if not args.skip_sim:
+        sim_part(args, tmp)
+    real_part(args, tmp, base)
+
+
+def sim_part(args, tmp: Path) -> None:
 
     ref = tmp / "reference"
     proc = pdtm("simulate", CONFIG, "--duration", args.duration, "--out", ref, "--quiet")
@@ -128,15 +156,22 @@ def main() -> None:
           f"Fast DDS intra-process: {rate_of['plant'] / rate_of['plant/dds']:.2f}x; "
           f"target 4096 ticks/s with the plant composed: {'met' if rate_of['plant'] >= 4096 else 'NOT met'}")
 
-    print(f"\n3. real clock, realistic AC, recorder on, {args.real_duration:g} s of El Centro")
+
+
+def real_part(args, tmp: Path, base: dict) -> None:
+    print(f"\n3. real clock, realistic AC, recorder on, {args.real_duration:g} s of El Centro"
+          f"{f', PDTM_RT={args.rt}' if args.rt else ''}")
     print("   plant/compose   rate   AC late  plant late  (bare)  closure p50/p99 (period)   lab/wall  lag      load")
-    runs = [("ros", "plant", 1024.0), ("ros", "plant", 2048.0)]
+    runs = [("ros", compose, rate) for compose in args.real_compose.split(",") for rate in (1024.0, 2048.0)]
     if args.more:
         runs += [("ros", "none", 1024.0), ("ros", "none", 2048.0), ("bridge", "plant", 1024.0), ("bridge", "plant", 2048.0)]
     for plant, compose, rate in runs:
         res = rig(config_at(rate, tmp), tmp / f"real-{plant}-{compose}-{int(rate)}", "real", args.real_duration,
-                  plant, compose)
+                  plant, compose, rt=args.rt, timeout=60.0 + 40.0 * args.real_duration)
         ac = res["node_reports"]["actuator_controller"]
+        if res["status"] != "completed":
+            print(f"   {plant + '/' + compose:14s} {rate:5.0f}  {res['status'].upper()}: {res.get('reason')}; "
+                  f"{ac.get('trip detail', '')}")
         plant_late = plant_late_fraction(res, plant)
         bare = base[rate]["late_fraction"]
         b = res["node_reports"].get("building", {})
@@ -147,6 +182,12 @@ def main() -> None:
               f"{1e3 * float(ac['closure latency p99 s']):.2f} ms ({1e3 / rate:.3f})   {ratio}  {lag}  {load()}")
         print(f"      AC period mean/p99 {1e3 * float(ac['loop period mean s']):.3f}/"
               f"{1e3 * float(ac['loop period p99 s']):.2f} ms; CPU share: {cpu_line(res)}")
+        act = res["node_reports"].get("hydraulic_actuators", {})
+        if "waits for a fresher current" in act:
+            print(f"      the valves waited for a fresher current (hydraulic_actuators.current_lag_ticks) at "
+                  f"{act['waits for a fresher current']} of {act['ticks']} ticks, p99 "
+                  f"{1e3 * float(act['wait for a current p99 s']):.2f} ms, max {1e3 * float(act['wait for a current max s']):.1f} ms; "
+                  f"peak displacement {', '.join(f'{1e3 * v:.2f}' for v in res.get('peak_displacement', []))} mm")
         late_ok = float(ac["late fraction"]) - bare <= 0.005 and plant_late - bare <= 0.005
         closure_ok = float(ac["closure latency p99 s"]) < 1.0 / rate
         print(f"      targets: late within 0.5 pp of the bare loop {'met' if late_ok else 'NOT met'}; "

@@ -96,3 +96,43 @@ def test_warm_up_copy_leaves_the_plant_alone():
     device.warm_up()
     assert device.ticks == 0
     np.testing.assert_array_equal(device.plant.specimen.dynamics.x, before)
+
+
+def test_valve_hold_waits_for_a_fresh_current_or_a_repeated_answer():
+    """Real clock (core ValveHold, the rule of the hydraulic_actuators node and of the lab device): interval
+    j runs on the newest current if it answers a sample at most lag_max ticks before j; otherwise it waits,
+    counted once, until a fresher current, or the same sample answered again (none fresher exists)."""
+    from pdtm_ros.core.plant import ValveHold
+
+    hold = ValveHold(2, lag_max=2)
+    assert hold.ready(0) and hold.ready(1) and hold.u.tolist() == [0.0, 0.0]  # before the first current: zero
+    assert not hold.ready(2) and not hold.ready(2) and hold.waits == 1  # sample -1 is 3 ticks before 2
+    hold.take(0, np.array([0.01, 0.02]))
+    assert hold.ready(2) and hold.u.tolist() == [0.01, 0.02]
+    hold.take(1, np.array([0.03, 0.04]))
+    assert not hold.ready(4) and hold.waits == 2
+    hold.take(0, np.array([9.0, 9.0]))  # an older answer arriving late changes nothing, and is no repeat
+    assert not hold.ready(4) and hold.u.tolist() == [0.03, 0.04]
+    hold.take(1, np.array([0.05, 0.06]))  # sample 1 answered again: the AC has no fresher one
+    assert hold.ready(4) and hold.u.tolist() == [0.05, 0.06] and hold.waits == 2
+    never = ValveHold(2, lag_max=0)
+    assert never.ready(1000) and never.waits == 0
+
+
+def test_the_default_loop_is_stable_with_the_default_hold_and_not_much_longer():
+    """The delay margin behind hydraulic_actuators.current_lag_ticks (default 2): the default loop's
+    sampled spectral radius with the valves on the answer to sample j - lag (core/loop_design.py)."""
+    from pdtm_ros.core.loop_design import sampled_loop
+    from pdtm_ros.params.config import SCHEMA
+
+    cfg = load_config(CONFIG)
+    b, a, ac = assembly.make_building(cfg), assembly.actuator_params(cfg), cfg.sections["actuator_controller"]
+
+    def rho(rate, lag):
+        return float(np.max(np.abs(np.linalg.eigvals(sampled_loop(b.M, b.C, b.K, a, ac["gd"], ac["gf"], 1.0 / rate,
+                                                                  lag)[0]))))
+
+    lag_max = SCHEMA["hydraulic_actuators"]["current_lag_ticks"][2]
+    assert rho(1024.0, 1) < rho(1024.0, lag_max) < 0.98 < 1.0 < rho(1024.0, lag_max + 1)
+    assert rho(2048.0, 2 * lag_max) < 0.99 and rho(2048.0, 6) < 1.0 < rho(2048.0, 7)
+    assert np.isclose(rho(1024.0, 1), assembly.loop_design(cfg).sampled_spectral_radius)

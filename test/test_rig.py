@@ -22,6 +22,7 @@ from conftest import (CONFIG, SHORT, batch_run, batch_scenario, node_pid, pdtm, 
 from pdtm_ros.io.bag import bag_metadata, custom_data
 from pdtm_ros.io.history import history_from_bag
 
+
 def _rig(tmp_path, env, ac, clock="sim", duration=SHORT, name=None, timeout=240):
     out = tmp_path / (name or f"rig-{ac}-{clock}")
     proc = pdtm("rig", CONFIG, "--duration", duration, "--ac", ac, "--clock", clock, "--out", out, "--quiet",
@@ -100,14 +101,16 @@ def test_real_clock_rig_completes_at_servo_rate(tmp_path, ros_env):
 
 def test_real_clock_rig_at_2048_hz_completes(tmp_path, ros_env):
     """The lab's higher servo rate, the plant composed (the default): a short motion completes; timing only
-    within a loose band (this machine is shared and noisy; bench/bench_rig.py measures it)."""
+    within a loose band (this machine is shared and noisy; bench/bench_rig.py measures it).  A CI run before
+    the valves' hold limit (hydraulic_actuators.current_lag_ticks) tripped the force limit here: the AC's
+    closure p99 was 7.7 ms, the plant held stale currents past the loop's delay margin."""
     doc = yaml.safe_load(CONFIG.read_text())
     doc["/**"]["ros__parameters"]["servo_rate_hz"] = 2048.0
     cfg = tmp_path / "config-2048.yaml"
     cfg.write_text(yaml.safe_dump(doc))
     out = tmp_path / "rig-2048"
     proc = pdtm("rig", cfg, "--duration", "0.2", "--ac", "realistic", "--clock", "real", "--out", out, "--quiet",
-                "--timeout", 210, env=ros_env, timeout=240)
+                "--timeout", 120, env=ros_env, timeout=150)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "completed" and result["servo_rate_hz"] == 2048.0

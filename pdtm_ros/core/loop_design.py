@@ -94,14 +94,34 @@ def _continuous_loop(m, c, k, a: ActuatorParams, gd, gf):
     return A, B
 
 
-def sampled_loop(m, c, k, a: ActuatorParams, gd, gf, h):
+def sampled_loop(m, c, k, a: ActuatorParams, gd, gf, h, lag: int = 1):
     """Exact linear map of one emulated servo tick, state [x, v, acc, i, f, u], input d.
 
     Mirrors :class:`pdtm_ros.core.psd_test.ServoLoop` for linear springs: eq. (1)
     on noise-free measurements, applied to the valves one tick later (state u);
     explicit-Newmark predictor of the specimen, actuators over the displacement
-    increment, specimen corrector with f_{k+1}.
+    increment, specimen corrector with f_{k+1}.  ``lag`` > 1: the valves get, over
+    the interval from tick j, the current computed from sample j - lag (a slower AC;
+    the state grows by lag - 1 delayed currents, :class:`pdtm_ros.core.plant.ValveHold`).
     """
+    Ad, Bd = _sampled_loop(m, c, k, a, gd, gf, h)
+    if lag <= 1:
+        return Ad, Bd
+    n, N = len(gd), Ad.shape[0]
+    U = slice(5 * n, 6 * n)
+    extra = (lag - 1) * n
+    A2, B2 = np.zeros((N + extra, N + extra)), np.zeros((N + extra, n))
+    A2[:N, :N], B2[:N] = Ad, Bd
+    stage = [slice(N + j * n, N + (j + 1) * n) for j in range(lag - 1)]
+    A2[stage[0], :N], B2[stage[0]] = Ad[U, :], Bd[U]  # eq. (1) from this tick's sample goes in the queue ...
+    A2[U, :], B2[U] = 0.0, 0.0
+    for j in range(1, lag - 1):
+        A2[stage[j], stage[j - 1]] = np.eye(n)
+    A2[U, stage[-1]] = np.eye(n)  # ... and reaches the valves lag ticks later
+    return A2, B2
+
+
+def _sampled_loop(m, c, k, a: ActuatorParams, gd, gf, h):
     n = len(gd)
     N = 6 * n
     X, V, ACC, I, F, U = (slice(j * n, (j + 1) * n) for j in range(6))

@@ -93,6 +93,48 @@ class PlantActuators:
         return self.model.force
 
 
+class ValveHold:
+    """Real clock: the valves' zero-order hold of the AC's newest current, and when the emulated plant waits.
+
+    In the lockstep, as from a lab's AC, the valves take over the servo interval [t_j, t_{j+1}] the AC's
+    answer to DAQ sample j-1 (one period of computation, :mod:`pdtm_ros.core.psd_test`).  On the wall clock
+    they hold the newest current they have; but an AC held up by the emulating machine (not by its design)
+    would make them hold a stale one for longer than the servo loop's delay margin: the linearised default
+    loop (:func:`pdtm_ros.core.loop_design.sampled_loop` with a longer delay) has spectral radius 0.946 /
+    0.972 / 1.005 with the answer to sample j-1 / j-2 / j-3 at 1024 Hz, and goes unstable from j-7 at
+    2048 Hz.  So interval j waits (:meth:`ready` False, counted) for a current that answers a sample at
+    most ``lag_max`` ticks before j (0: never waits), and the plant's lab time then runs slower than the
+    wall clock; or for a current that answers the same sample as the one before (the AC has none fresher:
+    samples were lost on the way), which it takes, as a valve would.  Ticks are those of the DAQ's grid;
+    before the AC's first current the valves hold zero, as the answer to the sample before tick 0."""
+
+    def __init__(self, n: int, lag_max: int):
+        self.u = np.zeros(n)  # valve currents held, A
+        self.answered = -1  # the DAQ sample they answer
+        self.lag_max = lag_max
+        self.repeats = 0  # currents that answered the same sample as the one before
+        self.waits = 0  # intervals that waited
+        self._waiting = None  # self.repeats when the interval waiting started to wait
+
+    def take(self, answered: int, u: np.ndarray) -> None:
+        """A current ``u`` (A) from the AC, its answer to DAQ sample ``answered``."""
+        self.repeats += answered == self.answered
+        if answered >= self.answered:
+            self.u, self.answered = np.array(u, dtype=float), answered
+
+    def ready(self, interval: int) -> bool:
+        """May interval ``interval`` run now on the current held?  False: it waits (counted once), and is
+        asked again when the next current has been taken."""
+        fresh = self.lag_max == 0 or interval - self.answered <= self.lag_max
+        if fresh or (self._waiting is not None and self.repeats > self._waiting):
+            self._waiting = None
+            return True
+        if self._waiting is None:
+            self._waiting = self.repeats
+            self.waits += 1
+        return False
+
+
 class EmulatedPlant:
     """Actuators + specimen + DAQ advanced tick by tick (the read/write seam, see the module doc)."""
 

@@ -31,6 +31,7 @@ import time
 
 import numpy as np
 
+from pdtm_ros.core.plant import ValveHold
 from pdtm_ros.params import assembly
 from pdtm_ros.params.config import ConfigError, LabConfig, load_config
 from pdtm_ros.hil.link import (CLOCKS, REPORT_FIELDS, FrameError, Link, LinkError, MsgType, accept, expect_values,
@@ -94,12 +95,12 @@ class Device:
         self.rejected = 0
         self.resent = 0
         self.late = 0
-        self.waits = 0  # real clock: ticks that waited for a fresh current
+        self.hold = ValveHold(self.n, cfg.sections["hardware_bridge"]["current_lag_ticks"])  # real clock
         self.stopping = False  # set by SIGINT / SIGTERM
 
     def report(self) -> list[float]:
         acts = self.plant.actuators
-        return [self.plant.ticks, acts.saturated_ticks, acts.stroke_exceeded, self.late, self.waits, self.rejected,
+        return [self.plant.ticks, acts.saturated_ticks, acts.stroke_exceeded, self.late, self.hold.waits, self.rejected,
                 self.resent, self.link.dropped]
 
     def next_frame(self, timeout: float | None):
@@ -201,32 +202,29 @@ class Device:
         """Tick k at ``t0 + k h``: advance with the newest current held, sample, send DAQ k.  The emulated
         plant never runs open-loop through a stall of the controllers: a tick whose newest current answers
         a sample more than ``current_lag_ticks`` older than the last one sent waits for a fresher current
-        (counted), so the lab time then runs slower than the wall clock."""
+        (counted, :class:`pdtm_ros.core.plant.ValveHold`), so the lab time then runs slower than the wall
+        clock."""
         plant, link = self.plant, self.link
         h = 1.0 / self.rate
-        lag_max = self.cfg.sections["hardware_bridge"]["current_lag_ticks"]
-        self.u, self.u_tick = np.zeros(self.n), -1
         t0 = time.monotonic()
         k = 0
         last = t0
-        waiting = False
+        hold = self.hold
         while not self.stopping:
             now = time.monotonic()
             due = t0 + k * h
             if now >= due:
-                stale = lag_max and k > 0 and (k - 1) - self.u_tick > lag_max
-                if not stale:
-                    waiting = False
+                if k == 0 or hold.ready(k - 1):  # (tick k ends the interval k-1)
                     if k > 0:
-                        plant.step(self.u)
-                    link.send(MsgType.DAQ, k, self.u_tick, plant.sample())
+                        plant.step(hold.u)
+                    link.send(MsgType.DAQ, k, hold.answered, plant.sample())
                     if now - due > h:
                         self.late += 1
                     k += 1
                     continue
-                if not waiting:
-                    self.waits += 1
-                    waiting = True
+                waiting = True
+            else:
+                waiting = False
             frame = self.next_frame(max(due - now, 0.0) if not waiting else 0.05)
             if frame is None:
                 if time.monotonic() - last > self.link_timeout:
@@ -240,9 +238,7 @@ class Device:
     def take_realtime(self, frame, k: int) -> bool:
         """Real clock: a frame from the bridge; True if it is STOP."""
         if frame.type == MsgType.CURRENT:
-            if frame.tick >= self.u_tick:
-                self.u = expect_values(frame, self.n, "one valve current per floor, A").copy()
-                self.u_tick = frame.tick
+            self.hold.take(frame.tick, expect_values(frame, self.n, "one valve current per floor, A"))
         elif frame.type == MsgType.STOP:
             return True
         elif frame.type not in (MsgType.START, MsgType.HELLO):

@@ -9,20 +9,29 @@ Sim clock: tick k is computed once x_{k+1} and the current the AC computed
 from DAQ sample k-1 are there (the AC's output reaches the valves one period
 after its sample, as in the reference run).  Real clock: every new position
 is answered at once with the newest current (as a real actuator integrates
-whatever its valve gets).
+whatever its valve gets), unless that current answers a DAQ sample more than
+``current_lag_ticks`` (default 2) before the tick: then the position waits for a
+fresher current (counted), so an AC held up by this machine never makes the
+valves hold a stale current past the loop's delay margin
+(:class:`pdtm_ros.core.plant.ValveHold`, as in the lab device); an AC that
+answers the same sample again has none fresher (lost samples): its current is
+taken.
 """
 from __future__ import annotations
 
+import time
 from collections import deque
 
 import numpy as np
 from sensor_msgs.msg import JointState
 
 from pdtm_ros.params import assembly
-from pdtm_ros.core.plant import PlantActuators
+from pdtm_ros.core.faults import TopicFaults
+from pdtm_ros.core.plant import PlantActuators, ValveHold
 from pdtm_ros.interfaces import T_CURRENT, T_FORCE, T_POSITION
 from pdtm_ros.nodes.lab_node import LabNode
 from pdtm_ros.nodes.runner import run_node
+from pdtm_ros.nodes.timing import Durations
 from pdtm_ros.core.warm_up import warm_up
 from pdtm_ros.nodes.wire import JointStateWire, Sample
 
@@ -44,8 +53,21 @@ class HydraulicActuatorsNode(LabNode):
         self.force_wire = JointStateWire(self.names, ("position", "effort"))
         self.currents: deque = deque()
         self.positions: deque = deque()
-        self.u = np.zeros(self.n)
         self.k = 0
+        # real clock: the valves' hold of the newest current; the stamp (ns) of tick 0 on the DAQ's grid, the tick
+        # of the last position answered (x_j: interval j is next) and a position waiting for a fresher current
+        lag_max = self.cfg.sections["hydraulic_actuators"]["current_lag_ticks"]
+        if lag_max and TopicFaults(self.fault_plan, T_CURRENT):
+            lag_max = 0  # a rehearsal of late or lost valve currents: their effect on the loop is the point
+            if not self.sim:
+                self.get_logger().info(f"the fault plan delays or drops {T_CURRENT}: the valves hold the newest "
+                                       "current however old (current_lag_ticks 0)")
+        self.hold = ValveHold(self.n, lag_max)
+        self.tick0_ns = None
+        self.interval = None
+        self.waiting: Sample | None = None
+        self.wait_s = Durations()
+        self._wait_t0 = 0.0
         warm_up(self.n, self.ticks.h, self.actuators)  # load the compiled kernel before tick 0
 
     def start(self) -> None:
@@ -57,16 +79,31 @@ class HydraulicActuatorsNode(LabNode):
         if self.sim:
             self.currents.append(msg)
             self.advance()
-        else:
-            self.u = msg.effort
+            return
+        if self.tick0_ns is None:
+            return  # (no position yet: the valves hold zero)
+        self.hold.take(self.grid_tick(msg.stamp_ns), msg.effort)
+        if self.waiting is not None and self.hold.ready(self.interval):
+            self.wait_s.add(time.monotonic() - self._wait_t0)
+            pos, self.waiting = self.waiting, None
+            self.step(self.hold.u, pos)
 
     def on_position(self, data: bytes) -> None:
         msg = self.position_wire.decode(data)
         if self.sim:
             self.positions.append(msg)
             self.advance()
+            return
+        if self.tick0_ns is None:  # x_1, tick 0's: the grid starts
+            self.tick0_ns, self.interval = msg.stamp_ns - round(self.ticks.h * 1e9), 0
+        if self.hold.ready(self.interval):
+            self.step(self.hold.u, msg)
         else:
-            self.step(self.u, msg)
+            self.waiting, self._wait_t0 = msg, time.monotonic()
+
+    def grid_tick(self, stamp_ns: int) -> int:
+        """Real clock: the tick of a stamp on the DAQ's grid (tick 0 the plant's first)."""
+        return round((stamp_ns - self.tick0_ns) * 1e-9 * self.ticks.rate)
 
     def advance(self) -> None:
         """Sim: tick k pairs x_{k+1} with the current of DAQ sample k-1 (zero current at tick 0)."""
@@ -85,6 +122,8 @@ class HydraulicActuatorsNode(LabNode):
             self.step(u, self.positions.popleft())
 
     def step(self, u: np.ndarray, pos: Sample) -> None:
+        if self.tick0_ns is not None:
+            self.interval = self.grid_tick(pos.stamp_ns)  # x_{j+1}: interval j+1 is next
         x = pos.position
         force = self.plant.actuate(u, x)
         self.send(self.pub, self.force_wire.encode(pos.stamp_ns, position=x, effort=force), T_FORCE)
@@ -94,6 +133,9 @@ class HydraulicActuatorsNode(LabNode):
         rep = super().figures()
         rep.update({"ticks": self.k, "valve saturated ticks": self.actuators.saturated_ticks,
                     "stroke exceeded ticks": self.actuators.stroke_exceeded})
+        if not self.sim:
+            rep.update({"waits for a fresher current": self.hold.waits, "wait for a current p99 s":
+                        self.wait_s.percentile(99), "wait for a current max s": self.wait_s.max})
         return rep
 
 

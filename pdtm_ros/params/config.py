@@ -93,6 +93,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "leakage": (_V, "nonneg", None),
         "f_max": (_V, "pos", None),
         "stroke": (_V, "pos", None),
+        "current_lag_ticks": (_I, "nonneg", 2),
     },
     "building": {
         "mass": (_V, "pos", None),
