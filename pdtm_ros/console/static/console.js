@@ -1,6 +1,7 @@
 // pdtm console: live frames (or one record) over the WebSocket, drawn with uPlot (vendored, no CDN).
 "use strict";
 const COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"];
+const COMMAND_COLOR = "#222";  // the PsD command, against the measured floor's colour
 const LIVE_WINDOW = 10.0;  // s of lab time shown live
 const MAX_KEEP = 12000;    // points kept per series live
 const state = {
@@ -43,7 +44,8 @@ function panel(id, title) {
 function timeChart(id, title, labels, yLabel) {
   const div = panel(id, title);
   const series = [{label: "lab time s"}].concat(labels.map((l, i) => ({
-    label: l, stroke: COLORS[i % COLORS.length], width: 1.5, dash: l.startsWith("command") ? [6, 3] : undefined,
+    // 1 px lines, not dashed: a browser without a GPU strokes them ~5x faster than 1.5 px dashed ones
+    label: l, stroke: l.startsWith("command") ? COMMAND_COLOR : COLORS[i % COLORS.length], width: 1,
   })));
   return new uPlot({
     width: 520, height: 220, series,
@@ -57,7 +59,7 @@ const hyst = {x: [-1, 1], y: [-1, 1]};
 function hystChart(floors) {
   const div = panel("chart-hyst", "Load cell against displacement (hysteresis loops)");
   const series = [{}].concat([...Array(floors).keys()].map((i) => ({
-    label: `floor ${i + 1}`, stroke: COLORS[i % COLORS.length], width: 1.2, paths: loopPath, points: {show: false},
+    label: `floor ${i + 1}`, stroke: COLORS[i % COLORS.length], width: 1, paths: loopPath, points: {show: false},
     facets: [{scale: "x", auto: false}, {scale: "y", auto: false}],
   })));
   return new uPlot({
@@ -255,10 +257,11 @@ function onMessage(ev) {
 }
 
 // Frames come ~30 times a second; the page is drawn at most RENDER_HZ times a second, whatever arrived
-// meanwhile at once (a slow or busy browser never queues up drawing work), and not while it is hidden.
-// Each drawing is one repaint of the page, whose cost (raster and compositing, ~4 % of a core per repaint
-// a second in a headless Chromium without a GPU, against ~1 ms of this script: state.render_ms) is what a browser on the
-// rig's machine takes from the servo loop: bench/bench_console.py.
+// meanwhile at once (a slow or busy browser never queues up drawing work), and not while it is hidden;
+// the node health and message counts once a second.  What a browser on the rig's machine takes from the
+// servo loop is the browser's own drawing, not this script (~1 ms a redraw: state.render_ms): in a
+// headless Chromium without a GPU, ~3.5 % of a core per redraw a second with 1.5 px dashed lines, ~1.8 %
+// with 1 px lines, half of it compositing a 1400x1900 window (bench/bench_console.py).
 const RENDER_HZ = 5;
 let rendered = 0;
 function render() {
@@ -273,8 +276,10 @@ function render() {
   }
   showStatus(m);
   showInterlock(m.interlock);
-  showNodes(m.nodes);
-  showCounts(m.counts);
+  if (state.renders % RENDER_HZ === 0) {  // health and counts: once a second
+    showNodes(m.nodes);
+    showCounts(m.counts);
+  }
   if (m.feed) {  // from the recorder's decimated copies, or (no recorder) read directly: then it costs the servo loop
     $("feed").textContent = m.feed.note;
     $("feed").className = m.feed.direct ? "costly" : "";
