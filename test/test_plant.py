@@ -98,25 +98,26 @@ def test_warm_up_copy_leaves_the_plant_alone():
     np.testing.assert_array_equal(device.plant.specimen.dynamics.x, before)
 
 
-def test_valve_hold_waits_for_a_fresh_current_or_a_repeated_answer():
+def test_valve_hold_waits_for_a_fresh_current_but_not_for_ever():
     """Real clock (core ValveHold, the rule of the hydraulic_actuators node and of the lab device): interval
     j runs on the newest current if it answers a sample at most lag_max ticks before j; otherwise it waits,
-    counted once, until a fresher current, or the same sample answered again (none fresher exists)."""
+    counted once, for a fresher current, at most wait_max s (then it runs on the current held, counted)."""
     from pdtm_ros.core.plant import ValveHold
 
-    hold = ValveHold(2, lag_max=2)
-    assert hold.ready(0) and hold.ready(1) and hold.u.tolist() == [0.0, 0.0]  # before the first current: zero
-    assert not hold.ready(2) and not hold.ready(2) and hold.waits == 1  # sample -1 is 3 ticks before 2
+    hold = ValveHold(2, lag_max=2, wait_max=0.02)
+    assert hold.ready(0, 0.0) and hold.ready(1, 0.0) and hold.u.tolist() == [0.0, 0.0]  # zero before the first
+    assert hold.deadline() is None
+    assert not hold.ready(2, 1.0) and not hold.ready(2, 1.01) and hold.waits == 1  # sample -1: 3 ticks before 2
+    assert hold.deadline() == 1.02
     hold.take(0, np.array([0.01, 0.02]))
-    assert hold.ready(2) and hold.u.tolist() == [0.01, 0.02]
+    assert hold.ready(2, 1.011) and hold.u.tolist() == [0.01, 0.02] and hold.deadline() is None
     hold.take(1, np.array([0.03, 0.04]))
-    assert not hold.ready(4) and hold.waits == 2
-    hold.take(0, np.array([9.0, 9.0]))  # an older answer arriving late changes nothing, and is no repeat
-    assert not hold.ready(4) and hold.u.tolist() == [0.03, 0.04]
-    hold.take(1, np.array([0.05, 0.06]))  # sample 1 answered again: the AC has no fresher one
-    assert hold.ready(4) and hold.u.tolist() == [0.05, 0.06] and hold.waits == 2
+    assert not hold.ready(4, 2.0) and hold.waits == 2
+    hold.take(0, np.array([9.0, 9.0]))  # an older answer arriving late changes nothing
+    assert not hold.ready(4, 2.019) and hold.u.tolist() == [0.03, 0.04]
+    assert hold.ready(4, 2.02) and hold.gave_up == 1 and hold.u.tolist() == [0.03, 0.04]  # no fresher came
     never = ValveHold(2, lag_max=0)
-    assert never.ready(1000) and never.waits == 0
+    assert never.ready(1000, 0.0) and never.waits == 0
 
 
 def test_the_default_loop_is_stable_with_the_default_hold_and_not_much_longer():

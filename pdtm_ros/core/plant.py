@@ -104,35 +104,44 @@ class ValveHold:
     0.972 / 1.005 with the answer to sample j-1 / j-2 / j-3 at 1024 Hz, and goes unstable from j-7 at
     2048 Hz.  So interval j waits (:meth:`ready` False, counted) for a current that answers a sample at
     most ``lag_max`` ticks before j (0: never waits), and the plant's lab time then runs slower than the
-    wall clock; or for a current that answers the same sample as the one before (the AC has none fresher:
-    samples were lost on the way), which it takes, as a valve would.  Ticks are those of the DAQ's grid;
+    wall clock; but not longer than ``wait_max`` s (then it runs on what it holds, counted): no fresher
+    current may come (DAQ samples lost on the way, an AC gone).  Ticks are those of the DAQ's grid;
     before the AC's first current the valves hold zero, as the answer to the sample before tick 0."""
 
-    def __init__(self, n: int, lag_max: int):
+    WAIT_MAX = 0.02  # s: the AC's closure p99 was 7.4 ms in the worst 2048 Hz rig seen; 3 DAQ samples lost in a row
+
+    def __init__(self, n: int, lag_max: int, wait_max: float = WAIT_MAX):
         self.u = np.zeros(n)  # valve currents held, A
         self.answered = -1  # the DAQ sample they answer
-        self.lag_max = lag_max
-        self.repeats = 0  # currents that answered the same sample as the one before
+        self.lag_max, self.wait_max = lag_max, wait_max
         self.waits = 0  # intervals that waited
-        self._waiting = None  # self.repeats when the interval waiting started to wait
+        self.gave_up = 0  # intervals that waited wait_max and ran on the current held
+        self._since = None  # monotonic s when the interval waiting started to wait
 
     def take(self, answered: int, u: np.ndarray) -> None:
         """A current ``u`` (A) from the AC, its answer to DAQ sample ``answered``."""
-        self.repeats += answered == self.answered
         if answered >= self.answered:
             self.u, self.answered = np.array(u, dtype=float), answered
 
-    def ready(self, interval: int) -> bool:
-        """May interval ``interval`` run now on the current held?  False: it waits (counted once), and is
-        asked again when the next current has been taken."""
-        fresh = self.lag_max == 0 or interval - self.answered <= self.lag_max
-        if fresh or (self._waiting is not None and self.repeats > self._waiting):
-            self._waiting = None
+    def ready(self, interval: int, now: float) -> bool:
+        """May interval ``interval`` run at ``now`` (monotonic s) on the current held?  False: it waits
+        (counted once); ask again when the next current has been taken, and by ``deadline()``."""
+        if self.lag_max == 0 or interval - self.answered <= self.lag_max:
+            self._since = None
             return True
-        if self._waiting is None:
-            self._waiting = self.repeats
+        if self._since is None:
+            self._since = now
             self.waits += 1
+            return False
+        if now - self._since >= self.wait_max:
+            self._since = None
+            self.gave_up += 1
+            return True
         return False
+
+    def deadline(self) -> float | None:
+        """Monotonic s at which the interval waiting stops waiting (None: none waits)."""
+        return None if self._since is None else self._since + self.wait_max
 
 
 class EmulatedPlant:

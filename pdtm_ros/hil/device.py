@@ -214,7 +214,7 @@ class Device:
             now = time.monotonic()
             due = t0 + k * h
             if now >= due:
-                if k == 0 or hold.ready(k - 1):  # (tick k ends the interval k-1)
+                if k == 0 or hold.ready(k - 1, now):  # (tick k ends the interval k-1)
                     if k > 0:
                         plant.step(hold.u)
                     link.send(MsgType.DAQ, k, hold.answered, plant.sample())
@@ -225,7 +225,7 @@ class Device:
                 waiting = True
             else:
                 waiting = False
-            frame = self.next_frame(max(due - now, 0.0) if not waiting else 0.05)
+            frame = self.next_frame(max(due - now, 0.0) if not waiting else max(hold.deadline() - now, 0.0))
             if frame is None:
                 if time.monotonic() - last > self.link_timeout:
                     raise LinkError(f"no frame from the bridge for {self.link_timeout:g} s (tick {k})")

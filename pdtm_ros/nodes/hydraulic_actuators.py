@@ -13,9 +13,9 @@ whatever its valve gets), unless that current answers a DAQ sample more than
 ``current_lag_ticks`` (default 2) before the tick: then the position waits for a
 fresher current (counted), so an AC held up by this machine never makes the
 valves hold a stale current past the loop's delay margin
-(:class:`pdtm_ros.core.plant.ValveHold`, as in the lab device); an AC that
-answers the same sample again has none fresher (lost samples): its current is
-taken.
+(:class:`pdtm_ros.core.plant.ValveHold`, as in the lab device), for at most
+20 ms (then on what it holds: DAQ samples lost on the way; checked as currents
+come in).
 """
 from __future__ import annotations
 
@@ -83,7 +83,7 @@ class HydraulicActuatorsNode(LabNode):
         if self.tick0_ns is None:
             return  # (no position yet: the valves hold zero)
         self.hold.take(self.grid_tick(msg.stamp_ns), msg.effort)
-        if self.waiting is not None and self.hold.ready(self.interval):
+        if self.waiting is not None and self.hold.ready(self.interval, time.monotonic()):
             self.wait_s.add(time.monotonic() - self._wait_t0)
             pos, self.waiting = self.waiting, None
             self.step(self.hold.u, pos)
@@ -96,7 +96,7 @@ class HydraulicActuatorsNode(LabNode):
             return
         if self.tick0_ns is None:  # x_1, tick 0's: the grid starts
             self.tick0_ns, self.interval = msg.stamp_ns - round(self.ticks.h * 1e9), 0
-        if self.hold.ready(self.interval):
+        if self.hold.ready(self.interval, time.monotonic()):
             self.step(self.hold.u, msg)
         else:
             self.waiting, self._wait_t0 = msg, time.monotonic()
@@ -134,7 +134,8 @@ class HydraulicActuatorsNode(LabNode):
         rep.update({"ticks": self.k, "valve saturated ticks": self.actuators.saturated_ticks,
                     "stroke exceeded ticks": self.actuators.stroke_exceeded})
         if not self.sim:
-            rep.update({"waits for a fresher current": self.hold.waits, "wait for a current p99 s":
+            rep.update({"waits for a fresher current": self.hold.waits, "waits given up": self.hold.gave_up,
+                        "wait for a current p99 s":
                         self.wait_s.percentile(99), "wait for a current max s": self.wait_s.max})
         return rep
 
