@@ -111,11 +111,13 @@ def test_valve_hold_waits_for_a_fresh_current_but_not_for_ever():
     assert hold.deadline() == 1.02
     hold.take(0, np.array([0.01, 0.02]))
     assert hold.ready(2, 1.011) and hold.u.tolist() == [0.01, 0.02] and hold.deadline() is None
+    assert abs(hold.waited - 0.011) < 1e-12 and hold.ready(2, 1.5) and hold.waited == 0.0
     hold.take(1, np.array([0.03, 0.04]))
     assert not hold.ready(4, 2.0) and hold.waits == 2
     hold.take(0, np.array([9.0, 9.0]))  # an older answer arriving late changes nothing
     assert not hold.ready(4, 2.019) and hold.u.tolist() == [0.03, 0.04]
     assert hold.ready(4, 2.02) and hold.gave_up == 1 and hold.u.tolist() == [0.03, 0.04]  # no fresher came
+    assert abs(hold.waited - 0.02) < 1e-12
     never = ValveHold(2, lag_max=0)
     assert never.ready(1000, 0.0) and never.waits == 0
 

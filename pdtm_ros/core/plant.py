@@ -116,6 +116,7 @@ class ValveHold:
         self.lag_max, self.wait_max = lag_max, wait_max
         self.waits = 0  # intervals that waited
         self.gave_up = 0  # intervals that waited wait_max and ran on the current held
+        self.waited = 0.0  # s the interval last made ready had waited (0: it did not wait)
         self._since = None  # monotonic s when the interval waiting started to wait
 
     def take(self, answered: int, u: np.ndarray) -> None:
@@ -126,16 +127,15 @@ class ValveHold:
     def ready(self, interval: int, now: float) -> bool:
         """May interval ``interval`` run at ``now`` (monotonic s) on the current held?  False: it waits
         (counted once); ask again when the next current has been taken, and by ``deadline()``."""
-        if self.lag_max == 0 or interval - self.answered <= self.lag_max:
-            self._since = None
-            return True
-        if self._since is None:
+        fresh = self.lag_max == 0 or interval - self.answered <= self.lag_max
+        if not fresh and self._since is None:
             self._since = now
             self.waits += 1
             return False
-        if now - self._since >= self.wait_max:
-            self._since = None
-            self.gave_up += 1
+        waited = 0.0 if self._since is None else now - self._since
+        if fresh or waited >= self.wait_max:
+            self.gave_up += not fresh
+            self.waited, self._since = waited, None
             return True
         return False
 

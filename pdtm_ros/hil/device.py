@@ -222,10 +222,8 @@ class Device:
                         self.late += 1
                     k += 1
                     continue
-                waiting = True
-            else:
-                waiting = False
-            frame = self.next_frame(max(due - now, 0.0) if not waiting else max(hold.deadline() - now, 0.0))
+            until = due if hold.deadline() is None else hold.deadline()  # (a tick waiting for a fresher current)
+            frame = self.next_frame(max(until - now, 0.0))
             if frame is None:
                 if time.monotonic() - last > self.link_timeout:
                     raise LinkError(f"no frame from the bridge for {self.link_timeout:g} s (tick {k})")

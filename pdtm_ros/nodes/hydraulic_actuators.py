@@ -55,7 +55,8 @@ class HydraulicActuatorsNode(LabNode):
         self.positions: deque = deque()
         self.k = 0
         # real clock: the valves' hold of the newest current; the stamp (ns) of tick 0 on the DAQ's grid, the tick
-        # of the last position answered (x_j: interval j is next) and a position waiting for a fresher current
+        # of the last position answered (x_j: interval j is next), a position waiting for a fresher current and
+        # how long such waits took
         lag_max = self.cfg.sections["hydraulic_actuators"]["current_lag_ticks"]
         if lag_max and TopicFaults(self.fault_plan, T_CURRENT):
             lag_max = 0  # a rehearsal of late or lost valve currents: their effect on the loop is the point
@@ -67,7 +68,6 @@ class HydraulicActuatorsNode(LabNode):
         self.interval = None
         self.waiting: Sample | None = None
         self.wait_s = Durations()
-        self._wait_t0 = 0.0
         warm_up(self.n, self.ticks.h, self.actuators)  # load the compiled kernel before tick 0
 
     def start(self) -> None:
@@ -84,7 +84,7 @@ class HydraulicActuatorsNode(LabNode):
             return  # (no position yet: the valves hold zero)
         self.hold.take(self.grid_tick(msg.stamp_ns), msg.effort)
         if self.waiting is not None and self.hold.ready(self.interval, time.monotonic()):
-            self.wait_s.add(time.monotonic() - self._wait_t0)
+            self.wait_s.add(self.hold.waited)
             pos, self.waiting = self.waiting, None
             self.step(self.hold.u, pos)
 
@@ -99,7 +99,7 @@ class HydraulicActuatorsNode(LabNode):
         if self.hold.ready(self.interval, time.monotonic()):
             self.step(self.hold.u, msg)
         else:
-            self.waiting, self._wait_t0 = msg, time.monotonic()
+            self.waiting = msg
 
     def grid_tick(self, stamp_ns: int) -> int:
         """Real clock: the tick of a stamp on the DAQ's grid (tick 0 the plant's first)."""
