@@ -846,3 +846,34 @@ def test_pdtc_pause_holds_between_steps_and_resumes_where_it_stopped(pdtc_node):
     node.on_interlock(_lock_msg(armed=False, trips=1, checked_ns=_ns(160), detail="e-stop: y"))
     ok, message = node.on_resume()
     assert not ok and "pdtm reset first" in message
+
+
+def test_real_clock_valves_run_on_the_held_current_when_no_current_comes(tmp_path, ros_env):
+    """A real HydraulicActuatorsNode (real clock) driven by calling its callbacks: a position whose current
+    is too stale waits for a fresher one (ValveHold), but when the AC sends none at all (gone), the spin
+    loop's wake-up (``attend``) steps it on the current held once it has waited its limit."""
+    import rclpy
+
+    from pdtm_ros.core.plant import ValveHold
+    from pdtm_ros.interfaces import T_FORCE
+    from pdtm_ros.nodes.hydraulic_actuators import HydraulicActuatorsNode
+
+    cfg = load_config(CONFIG).with_overrides(clock_mode="real")
+    params = tmp_path / "params.yaml"
+    params.write_text(cfg.to_params_yaml())
+    rclpy.init(args=["--ros-args", "--params-file", str(params)])
+    try:
+        node = HydraulicActuatorsNode()
+        names = ["floor_1", "floor_2"]
+        for k in (1, 2, 3):  # x_1..x_3: intervals 0, 1 run on the zero current held (answer to sample -1)
+            node.on_position(_daq_bytes(names, [1e-4 * k, 2e-4 * k], [], k))  # (a position)
+        assert node.published.get(T_FORCE, 0) == 2 and node.waiting is not None and node.hold.waits == 1
+        assert 0.0 < node.attend() <= ValveHold.WAIT_MAX  # the loop wakes when the wait is up
+        assert node.published[T_FORCE] == 2
+        time.sleep(ValveHold.WAIT_MAX + 0.005)
+        node.attend()
+        assert node.published[T_FORCE] == 3 and node.waiting is None and node.hold.gave_up == 1
+        node.destroy_node()
+    finally:
+        rclpy.shutdown()
+

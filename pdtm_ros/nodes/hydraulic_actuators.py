@@ -14,8 +14,8 @@ whatever its valve gets), unless that current answers a DAQ sample more than
 fresher current (counted), so an AC held up by this machine never makes the
 valves hold a stale current past the loop's delay margin
 (:class:`pdtm_ros.core.plant.ValveHold`, as in the lab device), for at most
-20 ms (then on what it holds: DAQ samples lost on the way; checked as currents
-come in).
+20 ms (then on what it holds, whether or not a current comes: DAQ samples lost
+on the way, an AC gone).
 """
 from __future__ import annotations
 
@@ -83,10 +83,23 @@ class HydraulicActuatorsNode(LabNode):
         if self.tick0_ns is None:
             return  # (no position yet: the valves hold zero)
         self.hold.take(self.grid_tick(msg.stamp_ns), msg.effort)
+        self.release_waiting()
+
+    def release_waiting(self) -> None:
+        """Real clock: step the position waiting for a fresher current once the hold lets it run (a fresher
+        current came, or it waited ``ValveHold.wait_max``)."""
         if self.waiting is not None and self.hold.ready(self.interval, time.monotonic()):
             self.wait_s.add(self.hold.waited)
             pos, self.waiting = self.waiting, None
             self.step(self.hold.u, pos)
+
+    def attend(self) -> float:
+        """The spin loop's wake-up: a position that has waited its limit runs on the current held even if
+        no current comes at all (an AC gone)."""
+        wait = super().attend()
+        self.release_waiting()
+        deadline = self.hold.deadline()
+        return wait if deadline is None else min(wait, deadline - time.monotonic())
 
     def on_position(self, data: bytes) -> None:
         msg = self.position_wire.decode(data)

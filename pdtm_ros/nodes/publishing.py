@@ -86,6 +86,12 @@ class Publishing:
             self.published[topic] = self.published.get(topic, 0) + 1
         return self._delayed[0][0] - time.monotonic() if self._delayed else 1.0
 
+    def attend(self) -> float:
+        """Work whose time has come that no message or timer brings (the spin loop calls this before each
+        wait): here the messages a latency / jitter fault held back.  Returns s until the next such work,
+        so that the loop wakes then (a node that adds work of its own extends this)."""
+        return self.release_delayed() if self._delayed else 1.0
+
     def _publish_when_readers_catch_up(self, pub, msg, topic: str) -> None:
         deadline = time.monotonic() + self.peer_timeout
         while True:

@@ -144,7 +144,7 @@ def _spin(nodes: list[LabNode], executor) -> None:
                 node.diagnostics(0, "running", node.figures())
             next_report += 1.0
         try:
-            wait = min(node.release_delayed() if node._delayed else 0.05 for node in live)
+            wait = min(min(node.attend() for node in live), 0.05)
             loops = [node.loop for node in live if node.loop is not None and node.loop.running]
             if loops:
                 executor.spin_once(timeout_sec=min(max(min(lp.time_to_next() for lp in loops), 0.0), wait, 0.05))
