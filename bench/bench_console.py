@@ -10,7 +10,8 @@ end; and the same with that browser under ``nice -n N`` (``--browser-nice``, def
 out: an operator's browser is usually on another machine, here it shares the rig's 2 cores), so the
 console's cost is split between the server/node and the browser.  Prints each run's servo ticks/s
 (result.json ``ticks_per_s``, and ``test_phase_ticks_per_s``), the CPU seconds of the console process and
-of the browser during the run, the frames/s the page received, its redraws and the time of its own script
+of the browser during the run (and per kind of Chromium process: the renderer, which runs the page's
+script and draws it, the GPU process, which composites in software here, …), the frames/s the page received, its redraws and the time of its own script
 per redraw, and the load average before and after each run; at the end, per kind, the mean, the spread (min-max) of the plain runs as the machine's noise, and each run's ratio to the plain run
 of its round.  The machine is shared: read the ratios of neighbouring runs, not the absolute figures.
 
@@ -75,12 +76,30 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / TICK
 
 
-def tree_cpu_s(pid: int) -> float:
-    """CPU seconds of ``pid`` and its live descendants (the browser: chromedriver, Chromium's processes)."""
-    kids, total, todo = _children(), 0.0, [pid]
+def process_kind(pid: int) -> str:
+    """What a browser process does: Chromium's ``renderer`` (the page's script and drawing), ``gpu``
+    (compositing, in software here), ``network``, another ``--type``, or the executable's name."""
+    try:
+        args = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return "gone"
+    for arg in args:
+        if arg.startswith(b"--utility-sub-type=network."):
+            return "network"
+    for arg in args:
+        if arg.startswith(b"--type="):
+            return {"gpu-process": "gpu"}.get(arg[7:].decode(), arg[7:].decode())
+    return Path(args[0].decode(errors="replace")).name or "?"
+
+
+def tree_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds of ``pid`` and its live descendants (the browser: chromedriver, Chromium's processes),
+    per :func:`process_kind`."""
+    kids, total, todo = _children(), {}, [pid]
     while todo:
         p = todo.pop()
-        total += cpu_s(p)
+        kind = process_kind(p)
+        total[kind] = total.get(kind, 0.0) + cpu_s(p)
         todo.extend(kids.get(p, []))
     return total
 
@@ -103,7 +122,7 @@ def one_run(out: Path, duration: float, kind: str, driver, timeout: float, clock
            "--out", str(out), "--quiet", "--timeout", str(timeout)] + (["--console"] if console else [])
     load0 = os.getloadavg()[0]
     browser_pid = driver.service.process.pid if driver is not None else None
-    browser0 = tree_cpu_s(browser_pid) if driver is not None else 0.0
+    browser0 = tree_cpu_s(browser_pid) if driver is not None else {}
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     frames, console_cpu, pid, page = None, None, None, None
     if console:
@@ -134,7 +153,9 @@ def one_run(out: Path, duration: float, kind: str, driver, timeout: float, clock
         if driver is not None:
             driver.get("about:blank")  # the page stops drawing before the next run
     proc.communicate()
-    browser_cpu = tree_cpu_s(browser_pid) - browser0 if driver is not None else None
+    browser_cpu = None  # CPU s of the browser's processes during the run, per kind
+    if driver is not None:
+        browser_cpu = {k: v - browser0.get(k, 0.0) for k, v in tree_cpu_s(browser_pid).items()}
     result = json.loads((out / "result.json").read_text())
     reports = result.get("node_reports", {})
     ac, plant = reports.get("actuator_controller", {}), reports.get("building", {})
@@ -195,7 +216,10 @@ def main() -> None:
                           f"{_f(share.get('plant'), '.2f')} recorder {_f(share.get('recorder'), '.2f')}"
                           + (f"; console process {_f(r['console_cpu_s'], '.1f')} s CPU, recorder republished "
                              f"{r['republished']} live samples" if kind != "plain" else "")
-                          + (f"; browser {r['browser_cpu_s']:.1f} s CPU, page {_f(r['frames_per_s'], '.1f')} frames/s"
+                          + (f"; browser {sum(r['browser_cpu_s'].values()):.1f} s CPU ("
+                             + ", ".join(f"{k} {v:.1f}" for k, v in sorted(r["browser_cpu_s"].items(),
+                                                                           key=lambda kv: -kv[1]) if v >= 0.05)
+                             + f"), page {_f(r['frames_per_s'], '.1f')} frames/s"
                              + (f", {r['page'][0]} redraws of {r['page'][1]:.1f} ms of script" if r["page"] else "")
                              if drivers[kind] is not None else "")
                           + f"; load average {r['load'][0]:.1f} -> {r['load'][1]:.1f}", flush=True)

@@ -180,11 +180,12 @@ def real_part(args, tmp: Path, base: dict) -> None:
         print(f"   {plant + '/' + compose:14s} {rate:5.0f}  {100 * float(ac['late fraction']):6.2f} %  "
               f"{100 * plant_late:6.2f} %  ({100 * bare:.2f} %)  {1e3 * float(ac['closure latency p50 s']):.2f}/"
               f"{1e3 * float(ac['closure latency p99 s']):.2f} ms ({1e3 / rate:.3f})   {ratio}  {lag}  {load()}")
-        print(f"      AC period mean/p99 {1e3 * float(ac['loop period mean s']):.3f}/"
+        print(f"      AC period p50/mean/p99 {1e3 * float(ac['loop period p50 s']):.3f}/"
+              f"{1e3 * float(ac['loop period mean s']):.3f}/"
               f"{1e3 * float(ac['loop period p99 s']):.2f} ms; CPU share: {cpu_line(res)}")
         act = res["node_reports"].get("hydraulic_actuators", {})
         if "waits for a fresher current" in act:
-            print(f"      the valves waited for a fresher current (hydraulic_actuators.current_lag_ticks) at "
+            print(f"      the valves waited for a fresher current (hydraulic_actuators.current_lag_max) at "
                   f"{act['waits for a fresher current']} of {act['ticks']} ticks, p99 "
                   f"{1e3 * float(act['wait for a current p99 s']):.2f} ms, max {1e3 * float(act['wait for a current max s']):.1f} ms; "
                   f"peak displacement {', '.join(f'{1e3 * v:.2f}' for v in res.get('peak_displacement', []))} mm")

@@ -9,6 +9,7 @@ import copy
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from pdtm_ros.core.building import SpecimenDynamics
 from pdtm_ros.core.plant import EmulatedPlant, PlantActuators, PlantSpecimen
@@ -123,19 +124,26 @@ def test_valve_hold_waits_for_a_fresh_current_but_not_for_ever():
 
 
 def test_the_default_loop_is_stable_with_the_default_hold_and_not_much_longer():
-    """The delay margin behind hydraulic_actuators.current_lag_ticks (default 2): the default loop's
-    sampled spectral radius with the valves on the answer to sample j - lag (core/loop_design.py)."""
-    from pdtm_ros.core.loop_design import sampled_loop
-    from pdtm_ros.params.config import SCHEMA
+    """The delay margin behind hydraulic_actuators.current_lag_max (default 2 ms: 2 ticks at 1024 Hz, 4 at
+    2048 Hz): the default loop's sampled spectral radius with the valves on the answer to sample j - lag
+    (core/loop_design.py); a bound past the margin is refused at start."""
+    from pdtm_ros.core.loop_design import sampled_loop, spectral_radius
+    from pdtm_ros.params.config import ConfigError
 
-    cfg = load_config(CONFIG)
+    cfg = load_config(CONFIG).with_overrides(clock_mode="real")
     b, a, ac = assembly.make_building(cfg), assembly.actuator_params(cfg), cfg.sections["actuator_controller"]
 
     def rho(rate, lag):
-        return float(np.max(np.abs(np.linalg.eigvals(sampled_loop(b.M, b.C, b.K, a, ac["gd"], ac["gf"], 1.0 / rate,
-                                                                  lag)[0]))))
+        return spectral_radius(sampled_loop(b.M, b.C, b.K, a, ac["gd"], ac["gf"], 1.0 / rate, lag)[0])
 
-    lag_max = SCHEMA["hydraulic_actuators"]["current_lag_ticks"][2]
+    lag_max = assembly.valve_hold_ticks(cfg, "hydraulic_actuators")
+    assert lag_max == 2 and assembly.valve_hold_ticks(cfg.with_overrides(servo_rate_hz=2048.0), "hardware_bridge") == 4
     assert rho(1024.0, 1) < rho(1024.0, lag_max) < 0.98 < 1.0 < rho(1024.0, lag_max + 1)
     assert rho(2048.0, 2 * lag_max) < 0.99 and rho(2048.0, 6) < 1.0 < rho(2048.0, 7)
     assert np.isclose(rho(1024.0, 1), assembly.loop_design(cfg).sampled_spectral_radius)
+    assembly.check_loop(cfg)
+    cfg.sections["hardware_bridge"]["current_lag_max"] = 0.003  # 3 ticks at 1024 Hz
+    with pytest.raises(ConfigError, match=r"hardware_bridge.current_lag_max 0.003 s \(3 ticks at 1024 Hz\): the servo "
+                       r"loop is unstable .*spectral radius 1.00"):
+        assembly.check_loop(cfg)
+    assembly.check_loop(cfg.with_overrides(clock_mode="sim"))  # a real-clock bound: not checked in sim clock

@@ -87,14 +87,22 @@ def test_realistic_rig_tracks_with_error_ideal_without(batch_runs):
     assert err.max() > 1e-3 * np.abs(real.d_cmd).max()
 
 
+def _in_rate_band(ac: dict, rate: float) -> None:
+    """A loose band (this machine is shared and noisy; bench/bench_rig.py measures the timing): the AC's
+    median loop period within 30 % of 1/rate, so the loop ticks at the servo rate; its mean, which also
+    holds the lab time the valves spent waiting for a fresher current (ValveHold: the plant's lab/wall
+    ratio, a bench figure), under 2.5 periods, so the rig is not crawling."""
+    assert 0.7 / rate < float(ac["loop period p50 s"]) < 1.3 / rate, ac
+    assert float(ac["loop period mean s"]) < 2.5 / rate, ac
+
+
 def test_real_clock_rig_completes_at_servo_rate(tmp_path, ros_env):
     proc, out = _rig(tmp_path, ros_env, "realistic", clock="real", duration="0.2")
     assert proc.returncode == 0, proc.stdout + proc.stderr
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "completed"
     ac = result["node_reports"]["actuator_controller"]
-    # a loose band: the AC's mean loop period within 30 % of 1/1024 s on this shared machine
-    assert 0.7 / 1024 < float(ac["loop period mean s"]) < 1.3 / 1024, ac
+    _in_rate_band(ac, 1024.0)
     assert float(ac["closure latency p50 s"]) < 0.05
     assert np.isfinite(result["peak_displacement"]).all()
 
@@ -102,7 +110,7 @@ def test_real_clock_rig_completes_at_servo_rate(tmp_path, ros_env):
 def test_real_clock_rig_at_2048_hz_completes(tmp_path, ros_env):
     """The lab's higher servo rate, the plant composed (the default): a short motion completes; timing only
     within a loose band (this machine is shared and noisy; bench/bench_rig.py measures it).  A CI run before
-    the valves' hold limit (hydraulic_actuators.current_lag_ticks) tripped the force limit here: the AC's
+    the valves' hold limit (hydraulic_actuators.current_lag_max) tripped the force limit here: the AC's
     closure p99 was 7.7 ms, the plant held stale currents past the loop's delay margin."""
     doc = yaml.safe_load(CONFIG.read_text())
     doc["/**"]["ros__parameters"]["servo_rate_hz"] = 2048.0
@@ -116,10 +124,11 @@ def test_real_clock_rig_at_2048_hz_completes(tmp_path, ros_env):
     assert result["status"] == "completed" and result["servo_rate_hz"] == 2048.0
     assert result["processes"]["plant"] == ["building", "hydraulic_actuators"]
     ac = result["node_reports"]["actuator_controller"]
-    assert 0.7 / 2048 < float(ac["loop period mean s"]) < 1.3 / 2048, ac
+    _in_rate_band(ac, 2048.0)
     # the plant's lab time / wall time is a bench figure (target >= 0.999, bench/bench_rig.py), not checked here
     assert 0.0 < result["plant_lab_wall_ratio"] <= 1.0, result["plant_lab_wall_ratio"]
-    print(f"2048 Hz: AC period mean {float(ac['loop period mean s']) * 1e3:.3f} ms, plant lab/wall "
+    print(f"2048 Hz: AC period p50 {float(ac['loop period p50 s']) * 1e3:.3f} ms, mean "
+          f"{float(ac['loop period mean s']) * 1e3:.3f} ms, plant lab/wall "
           f"{result['plant_lab_wall_ratio']:.3f}, AC late {float(ac['late fraction']):.1%}")
     assert result["test_phase_s"] > 0 and np.isfinite(result["peak_displacement"]).all()
 

@@ -160,6 +160,12 @@ def _sampled_loop(m, c, k, a: ActuatorParams, gd, gf, h):
     return Ad, Bd
 
 
+def spectral_radius(ad: np.ndarray) -> float:
+    """max |eig(Ad)| of a sampled loop's state matrix: it is stable iff this is < 1; the closer to 1, the
+    slower its transients die out (by this factor each servo tick)."""
+    return float(np.max(np.abs(np.linalg.eigvals(ad))))
+
+
 def analyse_loop(m, c, k, a: ActuatorParams, gd, gf, h, horizon: float = 2.0) -> LoopDesign:
     """Design figures of the inner loop for specimen (M, C, initial K), actuators and gains."""
     gd = np.asarray(gd, dtype=float)
@@ -171,7 +177,7 @@ def analyse_loop(m, c, k, a: ActuatorParams, gd, gf, h, horizon: float = 2.0) ->
     A, _ = _continuous_loop(m, c, k, a, gd, gf)
     eig = np.linalg.eigvals(A)
     Ad, Bd = sampled_loop(m, c, k, a, gd, gf, h)
-    rho = float(np.max(np.abs(np.linalg.eigvals(Ad))))
+    rho = spectral_radius(Ad)
     try:
         err = np.linalg.solve(gd_m + gf_eff @ k, gf_eff @ k)
     except np.linalg.LinAlgError:

@@ -18,8 +18,8 @@ that comes again (a UDP resend) is answered again from a cache, never applied
 twice.  Real clock: after START the device samples and steps on its own
 servo-rate deadlines (never skipping, late ticks counted), holding the newest
 current it has (zero-order hold), and sends every DAQ sample unasked; it waits
-(counted) rather than run more than ``current_lag_ticks`` ahead of the newest
-current, so it never runs open-loop through a stall of the controllers.
+(counted) rather than run more than ``hardware_bridge.current_lag_max`` (s, at the
+servo rate a number of ticks) ahead of the newest current, so it never runs open-loop through a stall of the controllers.
 """
 from __future__ import annotations
 
@@ -95,7 +95,7 @@ class Device:
         self.rejected = 0
         self.resent = 0
         self.late = 0
-        self.hold = ValveHold(self.n, cfg.sections["hardware_bridge"]["current_lag_ticks"])  # real clock
+        self.hold = ValveHold(self.n, assembly.valve_hold_ticks(cfg, "hardware_bridge"))  # real clock
         self.stopping = False  # set by SIGINT / SIGTERM
 
     def report(self) -> list[float]:
@@ -201,7 +201,7 @@ class Device:
     def realtime(self) -> int:
         """Tick k at ``t0 + k h``: advance with the newest current held, sample, send DAQ k.  The emulated
         plant never runs open-loop through a stall of the controllers: a tick whose newest current answers
-        a sample more than ``current_lag_ticks`` older than the last one sent waits for a fresher current
+        a sample more than ``current_lag_max`` (in ticks) older than the last one sent waits for a fresher current
         (counted, :class:`pdtm_ros.core.plant.ValveHold`), so the lab time then runs slower than the wall
         clock."""
         plant, link = self.plant, self.link
@@ -255,6 +255,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.params_file)
+        if cfg.shared["clock_mode"] == "real":
+            assembly.check_valve_hold(cfg, "hardware_bridge")
         hb = cfg.sections["hardware_bridge"]
         kind = args.link or hb["link"]
         if args.listen_fd is not None:

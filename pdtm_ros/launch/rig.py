@@ -850,7 +850,7 @@ def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, repo
                 result[f"plant_{key.replace(' ', '_').replace('/', '_')}"] = float(plant[key])
         ac_rep = reports.get("actuator_controller", {})
         for key in ("late ticks", "late fraction", "closure latency p50 s", "closure latency p99 s",
-                    "loop period mean s", "loop period p99 s"):
+                    "loop period mean s", "loop period p50 s", "loop period p99 s"):
             if key in ac_rep:
                 result[f"ac_{key.replace(' ', '_')}"] = float(ac_rep[key])
         bridge = reports.get("hardware_bridge")

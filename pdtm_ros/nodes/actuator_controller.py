@@ -349,6 +349,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
             rep.update({"closure latency p50 s": self.latency.percentile(50),
                         "closure latency p99 s": self.latency.percentile(99),
                         "loop period mean s": self.periods.mean(),
+                        "loop period p50 s": self.periods.percentile(50),
                         "loop period p99 s": self.periods.percentile(99),
                         "ticks waiting for a command": self.waiting_ticks,
                         "ticks without a new DAQ sample": self.repeated_samples})

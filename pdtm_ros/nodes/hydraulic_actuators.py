@@ -10,8 +10,8 @@ from DAQ sample k-1 are there (the AC's output reaches the valves one period
 after its sample, as in the reference run).  Real clock: every new position
 is answered at once with the newest current (as a real actuator integrates
 whatever its valve gets), unless that current answers a DAQ sample more than
-``current_lag_ticks`` (default 2) before the tick: then the position waits for a
-fresher current (counted), so an AC held up by this machine never makes the
+``current_lag_max`` (default 2 ms: 2 ticks at 1024 Hz, 4 at 2048 Hz) before the
+tick: then the position waits for a fresher current (counted), so an AC held up by this machine never makes the
 valves hold a stale current past the loop's delay margin
 (:class:`pdtm_ros.core.plant.ValveHold`, as in the lab device), for at most
 20 ms (then on what it holds, whether or not a current comes: DAQ samples lost
@@ -57,12 +57,12 @@ class HydraulicActuatorsNode(LabNode):
         # real clock: the valves' hold of the newest current; the stamp (ns) of tick 0 on the DAQ's grid, the tick
         # of the last position answered (x_j: interval j is next), a position waiting for a fresher current and
         # how long such waits took
-        lag_max = self.cfg.sections["hydraulic_actuators"]["current_lag_ticks"]
+        lag_max = assembly.valve_hold_ticks(self.cfg, "hydraulic_actuators")
         if lag_max and TopicFaults(self.fault_plan, T_CURRENT):
             lag_max = 0  # a rehearsal of late or lost valve currents: their effect on the loop is the point
             if not self.sim:
                 self.get_logger().info(f"the fault plan delays or drops {T_CURRENT}: the valves hold the newest "
-                                       "current however old (current_lag_ticks 0)")
+                                       "current however old (no current_lag_max)")
         self.hold = ValveHold(self.n, lag_max)
         self.tick0_ns = None
         self.interval = None

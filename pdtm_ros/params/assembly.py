@@ -142,8 +142,35 @@ def loop_design(cfg: LabConfig) -> LoopDesign:
                         1.0 / cfg.shared["servo_rate_hz"])
 
 
+def valve_hold_ticks(cfg: LabConfig, section: str) -> int:
+    """Real clock: the most servo ticks a valve current may answer a DAQ sample before the interval it is
+    held over (``<section>.current_lag_max`` s at the servo rate, :class:`pdtm_ros.core.plant.ValveHold`;
+    0: no bound).  A time, not a count of ticks: the loop's delay margin is about the same time at every
+    servo rate (the default 2 ms is 2 ticks at 1024 Hz, 4 at 2048 Hz)."""
+    return int(cfg.sections[section]["current_lag_max"] * cfg.shared["servo_rate_hz"] + 1e-9)
+
+
+def check_valve_hold(cfg: LabConfig, section: str) -> None:
+    """Refuse (ConfigError) a valve-hold bound past the servo loop's delay margin: the default loop with the
+    valves on currents that old (:func:`pdtm_ros.core.loop_design.sampled_loop`) would be unstable."""
+    from pdtm_ros.core.loop_design import sampled_loop, spectral_radius
+
+    lag = valve_hold_ticks(cfg, section)
+    if lag <= 1:
+        return
+    b, ac = make_building(cfg), cfg.sections["actuator_controller"]
+    rho = spectral_radius(sampled_loop(b.M, b.C, b.K, actuator_params(cfg), ac["gd"], ac["gf"],
+                                       1.0 / cfg.shared["servo_rate_hz"], lag)[0])
+    if rho >= 1.0:
+        raise ConfigError(
+            f"{cfg.path}: {section}.current_lag_max {cfg.sections[section]['current_lag_max']:g} s ({lag} ticks "
+            f"at {cfg.shared['servo_rate_hz']:g} Hz): the servo loop is unstable with the valves on currents that "
+            f"old (spectral radius {rho:.4f} >= 1); lower it (0: the valves never wait for a fresher current)")
+
+
 def check_loop(cfg: LabConfig, design: LoopDesign | None = None) -> LoopDesign:
-    """Refuse (ConfigError) gains that violate condition (5) or a loop that is unstable."""
+    """Refuse (ConfigError) gains that violate condition (5), a loop that is unstable, or (real clock) a
+    valve-hold bound past the loop's delay margin."""
     design = design or loop_design(cfg)
     ac = cfg.sections["actuator_controller"]
     wrong = condition5_violation(actuator_params(cfg).kh, _vec(ac, "gd"), _vec(ac, "gf"))
@@ -153,6 +180,9 @@ def check_loop(cfg: LabConfig, design: LoopDesign | None = None) -> LoopDesign:
         raise ConfigError(
             f"{cfg.path}: actuator_controller: the servo loop is unstable at {cfg.shared['servo_rate_hz']:g} Hz "
             f"(spectral radius {design.sampled_spectral_radius:.4f} >= 1): lower the gains or raise servo_rate_hz")
+    if cfg.shared["clock_mode"] == "real":
+        for section in ("hydraulic_actuators", "hardware_bridge"):  # the ROS plant's valves, the lab device's
+            check_valve_hold(cfg, section)
     return design
 
 

@@ -93,7 +93,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "leakage": (_V, "nonneg", None),
         "f_max": (_V, "pos", None),
         "stroke": (_V, "pos", None),
-        "current_lag_ticks": (_I, "nonneg", 2),
+        "current_lag_max": (_F, "nonneg", 0.002),
     },
     "building": {
         "mass": (_V, "pos", None),
@@ -125,7 +125,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "resend_timeout": (_F, "pos", 0.02),
         "link_timeout": (_F, "pos", 10.0),
         "drop_every": (_I, "nonneg", 0),
-        "current_lag_ticks": (_I, "nonneg", 2),
+        "current_lag_max": (_F, "nonneg", 0.002),
     },
 }
 
