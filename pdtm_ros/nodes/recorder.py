@@ -43,8 +43,8 @@ from std_msgs.msg import String
 from pdtm_ros.io.bag import T_PARAMS_FILE, BagWriter, TopicInfo, stamp_ns
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from pdtm_ros.interfaces import (SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_PSD_STATE, T_STATUS,
-                                  live_decimation, live_topic, recorded_topics)
+from pdtm_ros.interfaces import (SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_HEARTBEAT, T_PSD_STATE,
+                                  T_STATUS, live_decimation, live_topic, recorded_topics)
 from pdtm_ros.nodes.lab_node import LabNode, Stopped
 from pdtm_ros.nodes.publishing import PeerError, PolledReader, msg_class
 from pdtm_ros.nodes.qos import LATCHED_QOS, LIVE_QOS, rig_topics
@@ -53,6 +53,7 @@ from pdtm_ros.nodes.runner import run_node
 
 RESENDABLE = (T_PSD_STATE, T_COMMAND)  # a restarted PDTC re-sends these (nodes/pdtc.py): kept once
 ON_DEMAND = (T_ESTOP,)  # recorded when published; no writer to wait for at the start
+LIVENESS = (T_HEARTBEAT, T_DIAGNOSTICS)  # periodic while any node lives, the recorder's own beats among them
 POLL_PERIOD = 0.01  # s between batches taken from the servo-rate readers
 
 
@@ -186,13 +187,14 @@ class RecorderNode(LabNode):
 
     def drain(self, quiet: float = 0.3, limit: float = 6.0) -> None:
         """Before closing: take every message still queued for the recorder (on a busy machine it may run
-        behind the test), until nothing came for ``quiet`` s or ``limit`` s passed."""
+        behind the test), until nothing but heartbeats and diagnostics came for ``quiet`` s (they never stop
+        while a node lives, this one included) or ``limit`` s passed."""
         end = time.monotonic() + limit
         last, idle_since = -1, time.monotonic()
         while time.monotonic() < end:
             self.executor_.spin_once(timeout_sec=0.05)
             self.take_polled()
-            total = sum(i.count for i in self.bag.topics.values())
+            total = sum(i.count for t, i in self.bag.topics.items() if t not in LIVENESS)
             if total != last:
                 last, idle_since = total, time.monotonic()
             elif time.monotonic() - idle_since > quiet:
