@@ -79,17 +79,16 @@ def cpu_s(pid: int) -> float:
 def process_kind(pid: int) -> str:
     """What a browser process does: Chromium's ``renderer`` (the page's script and drawing), ``gpu``
     (compositing, in software here), ``network``, another ``--type``, or the executable's name."""
-    try:
-        args = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    try:  # Chromium rewrites its processes' command lines (one string, its own name first): look for markers
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
     except OSError:
         return "gone"
-    for arg in args:
-        if arg.startswith(b"--utility-sub-type=network."):
-            return "network"
-    for arg in args:
-        if arg.startswith(b"--type="):
-            return {"gpu-process": "gpu"}.get(arg[7:].decode(), arg[7:].decode())
-    return Path(args[0].decode(errors="replace")).name or "?"
+    for marker, kind in ((b"--utility-sub-type=network.", "network"), (b"--renderer-client-id=", "renderer"),
+                         (b"--gpu-preferences=", "gpu"), (b"--type=zygote", "zygote"), (b"--type=utility", "utility")):
+        if marker in cmd:
+            return kind
+    name = Path(cmd.split(b" ", 1)[0].decode(errors="replace")).name
+    return "chromium" if "chromium" in name.lower() else name or "?"
 
 
 def tree_cpu_s(pid: int) -> dict[str, float]:
