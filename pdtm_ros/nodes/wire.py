@@ -83,6 +83,7 @@ class JointStateWire:
         self._skeleton = _merged(constant)  # what a message of this layout has in common with the template
         self._vec = struct.Struct(f"<{self.n}d")
         self._empty = np.zeros(0)
+        self._offsets = tuple(self._at.get(f) for f in FIELDS)  # of position, velocity, effort (None: empty)
         check = deserialize_message(bytes(self._template), JointState)  # rclpy must read the layout as meant
         if list(check.name) != self.names or any(len(getattr(check, f)) != (self.n if f in self.fields else 0)
                                                   for f in FIELDS):
@@ -93,17 +94,18 @@ class JointStateWire:
         buf = self._template[:]
         _STAMP.pack_into(buf, 4, *divmod(stamp_ns, 1_000_000_000))
         for field, values in (("position", position), ("velocity", velocity), ("effort", effort)):
-            if values is not None:
-                self._vec.pack_into(buf, self._at[field], *values)
+            if values is not None:  # (Python floats: struct takes them ~3x faster than numpy scalars)
+                self._vec.pack_into(buf, self._at[field], *(values.tolist() if isinstance(values, np.ndarray)
+                                                            else values))
         return bytes(buf)
 
     def decode(self, data: bytes) -> Sample:
         """A received message (CDR bytes); any layout is accepted, this one is the fast one."""
         if len(data) >= self.size and all(data[a:b] == same for a, b, same in self._skeleton):
             sec, nsec = _STAMP.unpack_from(data, 4)
-            arrays = {f: np.frombuffer(data, dtype="<f8", count=self.n, offset=at).copy() for f, at in self._at.items()}
-            return Sample(stamp_ns_of(sec, nsec), self.names, arrays.get("position", self._empty),
-                          arrays.get("velocity", self._empty), arrays.get("effort", self._empty))
+            unpack, empty = self._vec.unpack_from, self._empty
+            p, v, e = (empty if at is None else np.array(unpack(data, at)) for at in self._offsets)  # float64 copies
+            return Sample(stamp_ns_of(sec, nsec), self.names, p, v, e)
         msg = deserialize_message(data, JointState)
         return Sample(stamp_ns_of(msg.header.stamp.sec, msg.header.stamp.nanosec), list(msg.name),
                       np.asarray(msg.position, dtype=float), np.asarray(msg.velocity, dtype=float),
