@@ -90,7 +90,7 @@ class Publishing:
         """Work whose time has come that no message or timer brings (the spin loop calls this before each
         wait): here the messages a latency / jitter fault held back.  Returns s until the next such work,
         so that the loop wakes then (a node that adds work of its own extends this)."""
-        return self.release_delayed() if self._delayed else 1.0
+        return self.release_delayed()
 
     def _publish_when_readers_catch_up(self, pub, msg, topic: str) -> None:
         deadline = time.monotonic() + self.peer_timeout

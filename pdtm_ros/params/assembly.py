@@ -132,14 +132,18 @@ def make_motion(cfg: LabConfig, override: dict | None = None) -> GroundMotion:
         raise ConfigError(f"{cfg.path}: pdtc.motion: {exc}") from None
 
 
+def _loop_inputs(cfg: LabConfig) -> tuple:
+    """(M, C, initial K, actuator parameters, gd, gf, servo period h): what the loop analyses take."""
+    b = make_building(cfg)
+    ac = cfg.sections["actuator_controller"]
+    return b.M, b.C, b.K, actuator_params(cfg), ac["gd"], ac["gf"], 1.0 / cfg.shared["servo_rate_hz"]
+
+
 def loop_design(cfg: LabConfig) -> LoopDesign:
     """Design analysis of the inner loop with the specimen's initial stiffness."""
     from pdtm_ros.core.loop_design import analyse_loop
 
-    b = make_building(cfg)
-    ac = cfg.sections["actuator_controller"]
-    return analyse_loop(b.M, b.C, b.K, actuator_params(cfg), ac["gd"], ac["gf"],
-                        1.0 / cfg.shared["servo_rate_hz"])
+    return analyse_loop(*_loop_inputs(cfg))
 
 
 def valve_hold_ticks(cfg: LabConfig, section: str) -> int:
@@ -158,9 +162,7 @@ def check_valve_hold(cfg: LabConfig, section: str) -> None:
     lag = valve_hold_ticks(cfg, section)
     if lag <= 1:
         return
-    b, ac = make_building(cfg), cfg.sections["actuator_controller"]
-    rho = spectral_radius(sampled_loop(b.M, b.C, b.K, actuator_params(cfg), ac["gd"], ac["gf"],
-                                       1.0 / cfg.shared["servo_rate_hz"], lag)[0])
+    rho = spectral_radius(sampled_loop(*_loop_inputs(cfg), lag)[0])
     if rho >= 1.0:
         raise ConfigError(
             f"{cfg.path}: {section}.current_lag_max {cfg.sections[section]['current_lag_max']:g} s ({lag} ticks "
