@@ -7,7 +7,14 @@
      (3) has reliable writers send a heartbeat every 50 ms (Fast DDS's default: 3 s), so that their
          readers acknowledge within 50 ms: a writer's wait for every reader's acknowledgement (a node's
          shut-down, the PDTC's list of step messages kept for a restart) takes that long, not up to 3 s,
-         and a sample lost in a reader's full queue is repaired that soon (as in pdtm_ros/launch/multihost.py).
+         and a sample lost in a reader's full queue is repaired that soon (as in pdtm_ros/launch/multihost.py),
+     (4) has reliable writers ignore a reader's negative acknowledgement of a sample sent less than 10 ms ago
+         (nackSupressionDuration; Fast DDS's default: 0).  Every sample sent to a remote reliable reader
+         restarts that reader's suppression timer; with a duration of 0 the timer has always fired by the
+         next sample, so each restart wakes the participant's event thread: one thread wake-up per sample
+         per reader, 15 % of the composed plant's and of the AC's time in sim clock (py-spy, cond_signal).
+         With 10 ms a restart finds the timer still running and wakes nothing (bench/bench_dds.py: 2.1-2.8
+         event-thread wake-ups per round trip -> 0.06-0.11); a repair request comes at most 10 ms later.
      Shared memory carries the data between processes as usual. -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
@@ -41,6 +48,10 @@
           <sec>0</sec>
           <nanosec>50000000</nanosec>
         </heartbeatPeriod>
+        <nackSupressionDuration>
+          <sec>0</sec>
+          <nanosec>10000000</nanosec>
+        </nackSupressionDuration>
       </times>
     </data_writer>
   </profiles>

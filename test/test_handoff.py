@@ -94,3 +94,78 @@ def test_siblings_get_each_message_once_by_hand_off_and_others_by_dds(ros_env):
         assert "remote ['0', '1', '2', '3', '4']" in out, out
     finally:
         listener.kill()
+
+
+# A reliable writer in one process, its reader in another (raw messages, EventsExecutor): the writer counts the
+# voluntary context switches of its participant's event thread (dds.ev.*) over the samples it sends, paced 0.5 ms
+# apart (a servo rate), and prints them per sample.
+PACED_WRITER = textwrap.dedent("""
+    import os, re, sys, time, rclpy
+    from pathlib import Path
+    from rclpy.experimental import EventsExecutor
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+
+    def event_thread_switches():
+        n = 0
+        for tid in os.listdir("/proc/self/task"):
+            if Path(f"/proc/self/task/{tid}/comm").read_text().startswith("dds.ev"):
+                status = Path(f"/proc/self/task/{tid}/status").read_text()
+                n += int(re.search(r"^voluntary_ctxt_switches:\\s+(\\d+)", status, re.M).group(1))
+        return n
+
+    rclpy.init()
+    node = rclpy.create_node("paced_writer")
+    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+    pub = node.create_publisher(String, "/nack_test", qos)
+    ex = EventsExecutor(); ex.add_node(node)
+    end = time.monotonic() + 30
+    while pub.get_subscription_count() < 1 and time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+    time.sleep(0.5)
+    n, before = 1000, event_thread_switches()
+    for i in range(n):
+        pub.publish(String(data=str(i)))
+        time.sleep(0.0005)
+    print("per sample", (event_thread_switches() - before) / n, flush=True)
+""")
+
+PACED_READER = LISTENER.replace('"/handoff_test", lambda m: got.append(m.data), 10',
+                                '"/nack_test", lambda m: got.append(m.data), QOS').replace(
+    "len(got) < 5", "len(got) < 1000").replace(
+    "from std_msgs.msg import String",
+    "from std_msgs.msg import String\n"
+    "from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy\n"
+    "QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)")
+
+
+def _event_thread_wakeups_per_sample(env: dict) -> float:
+    reader = subprocess.Popen([sys.executable, "-c", PACED_READER], env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        assert reader.stdout.readline().strip() == "ready"
+        writer = subprocess.run([sys.executable, "-c", PACED_WRITER], env=env, capture_output=True, text=True,
+                                timeout=90)
+        assert writer.returncode == 0, writer.stderr
+        out, _ = reader.communicate(timeout=60)
+        assert out.count(",") == 999, out[-300:]  # every sample arrived
+        return float(writer.stdout.split("per sample")[1])
+    finally:
+        reader.kill()
+
+
+def test_the_rig_profile_keeps_fast_dds_event_thread_asleep_between_samples(ros_env, tmp_path):
+    """Fast DDS restarts a reliable reader's NACK-suppression timer on every sample sent to it; with its default
+    duration (0) that wakes the participant's event thread once per sample per reader (15 % of the plant's and
+    the AC's time in sim clock).  The rig's profile (10 ms) must not; the same profile without the setting, in the
+    same run, shows that the count tells them apart."""
+    from pdtm_ros.nodes.dds import PROFILE_VARS
+
+    root = ET.fromstring(LOCALHOST_PROFILE.read_text())
+    for times in root.iter(f"{{{FASTDDS_NS}}}times"):
+        for el in times.findall(f"{{{FASTDDS_NS}}}nackSupressionDuration"):
+            times.remove(el)
+    default = tmp_path / "fast_dds_default_nack_suppression.xml"
+    default.write_text(ET.tostring(root, encoding="unicode"))
+    ours = _event_thread_wakeups_per_sample({**ros_env, **{v: str(LOCALHOST_PROFILE) for v in PROFILE_VARS}})
+    theirs = _event_thread_wakeups_per_sample({**ros_env, **{v: str(default) for v in PROFILE_VARS}})
+    assert ours < 0.3 and theirs > 0.7, (ours, theirs)

@@ -46,6 +46,10 @@ SOCKET_BUFFER = 4 * 1024 * 1024
 # one heartbeat later; Fast DDS's default of 3 s would stall the lockstep, or lose the last steps of
 # a writer that exits (the PDTC), for that long.
 HEARTBEAT_PERIOD = 0.05
+# Reliable writers ignore a reader's NACK of a sample sent less than this long ago (s; Fast DDS's default 0):
+# with 0, every sample sent to a reliable reader wakes the participant's event thread (see
+# pdtm_ros/fastdds_localhost.xml, which sets the same).
+NACK_SUPPRESSION = 0.01
 
 
 def _ipv4(text: str, what: str) -> str:
@@ -96,9 +100,11 @@ def profile_xml(address: str, peers: list[str], shm: bool = False, max_peers: in
         ET.SubElement(user, "transport_id").text = t
     ET.SubElement(rtps, "useBuiltinTransports").text = "false"
     writer = ET.SubElement(profiles, "data_writer", profile_name="pdtm_multihost_writer", is_default_profile="true")
-    hb = ET.SubElement(ET.SubElement(writer, "times"), "heartbeatPeriod")
-    ET.SubElement(hb, "sec").text = "0"
-    ET.SubElement(hb, "nanosec").text = str(int(round(HEARTBEAT_PERIOD * 1e9)))
+    times = ET.SubElement(writer, "times")
+    for tag, seconds in (("heartbeatPeriod", HEARTBEAT_PERIOD), ("nackSupressionDuration", NACK_SUPPRESSION)):
+        period = ET.SubElement(times, tag)
+        ET.SubElement(period, "sec").text = "0"
+        ET.SubElement(period, "nanosec").text = str(int(round(seconds * 1e9)))
     ET.indent(root)
     head = ("<?xml version=\"1.0\" encoding=\"UTF-8\" ?>\n"
             f"<!-- pdtm_ros multi-host Fast DDS profile of host {address}: UDPv4 unicast on {address} "
