@@ -112,7 +112,7 @@ def main() -> None:
           f"{1e3 * float(ac.get('closure latency p50 s', 'nan')):.2f}/{1e3 * float(ac.get('closure latency p99 s', 'nan')):.2f} ms")
     print(f"   plant late {100 * float(b.get('late fraction', 'nan')):.2f} %, tick lateness p99 "
           f"{1e3 * float(b.get('tick lateness p99 s', 'nan')):.2f} ms, waits for forces "
-          f"{b.get('waits for actuator forces')}, lab/wall {b.get('lab/wall ratio')}, lag {b.get('lab time lag s')} s")
+          f"{b.get('ticks waiting for actuator forces')}, lab/wall {b.get('lab/wall ratio')}, lag {b.get('lab time lag s')} s")
     print("   RSS per process (MB) at tick 0 -> at the end: " + ", ".join(
         f"{n} {(s or 0) / 1024:.0f} -> {(e or 0) / 1024:.0f}" for n, (s, e) in sorted(rss.items())))
     sim_dir = args.sim

@@ -63,3 +63,72 @@ def test_a_stall_past_the_window_moves_the_grid_on_and_reports_the_lab_time_lost
     assert rep["lab time lost to stalls s"] == pytest.approx(0.1, abs=1.0 / rate)
     assert loop.k == 11  # one tick on the new grid, not a burst of 0.1 s on one held valve current
     assert loop.stamp_ns(loop.k) == round((loop.k + loop.shift) * 1e9 / rate)  # the DAQ stamps stay on the grid
+
+
+def test_a_tick_waiting_for_its_inputs_sleeps_until_an_event_and_is_counted_once(monkeypatch):
+    """The plant's tick k needs the actuator forces at x_k: until they are in, the spin loop must sleep on
+    its messages (time_to_next inf), not poll at full speed, and the tick counts once however often it is
+    tried."""
+    clock = [100.0]
+    monkeypatch.setattr(timing.time, "monotonic", lambda: clock[0])
+    inputs_in, ran = [True], []
+
+    def tick(k):
+        if not inputs_in[0]:
+            return False
+        ran.append(k)
+    loop = RealTimeLoop(_Node(), 1.0 / 1024, tick)
+    loop.start(0)
+    loop.poll()
+    assert ran == [0] and 0 < loop.time_to_next() <= loop.h
+    inputs_in[0] = False
+    clock[0] += loop.h
+    for _ in range(5):  # the events that woke the spin loop brought other messages
+        loop.poll()
+        assert loop.time_to_next() == float("inf")
+    assert ran == [0] and loop.waited == 1
+    inputs_in[0] = True  # the forces came
+    clock[0] += 0.2 * loop.h
+    loop.poll()
+    assert ran == [0, 1] and loop.waited == 1 and not loop.waiting
+    assert 0 < loop.time_to_next() <= loop.h  # back on its deadlines
+
+
+def test_pdtm_rt_options_parse_and_refuse_what_is_not_one():
+    from pdtm_ros.nodes.realtime import realtime_options
+
+    assert realtime_options("fifo:50, mlock,cpus:0+1,loop") == {"fifo": 50, "mlock": True, "cpus": {0, 1},
+                                                                "loop": True}
+    assert realtime_options("") == {}
+    for bad in ("fifo:0", "fifo:100", "fifo", "cpus:", "loop:1", "rr:5"):
+        with pytest.raises(ValueError, match="use fifo:PRIORITY"):
+            realtime_options(bad)
+
+
+def test_pdtm_rt_puts_every_thread_it_is_given_under_sched_fifo():
+    """The settings go to every thread named (a node process's loop thread and its DDS threads), here those
+    of a child process with three threads; where the OS refuses (no CAP_SYS_NICE) that is logged, nothing
+    claimed."""
+    import os
+    import subprocess
+    import sys
+
+    from pdtm_ros.nodes.realtime import apply_realtime
+
+    child = subprocess.Popen([sys.executable, "-c", "import threading, time\n"
+                              "for _ in range(2): threading.Thread(target=time.sleep, args=(30,), daemon=True).start()\n"
+                              "print('up', flush=True); time.sleep(30)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "up"
+        tids = sorted(int(t) for t in os.listdir(f"/proc/{child.pid}/task"))
+        assert len(tids) == 3
+        logged: list[str] = []
+        done = apply_realtime({"fifo": 10}, logged.append, tids)
+        if done:
+            assert done == ["SCHED_FIFO 10 (3 threads)"] and not logged
+            assert all(os.sched_getscheduler(t) == os.SCHED_FIFO for t in tids)
+        else:
+            assert len(logged) == 1 and "SCHED_FIFO 10 refused" in logged[0], logged
+    finally:
+        child.kill()
+        child.wait()

@@ -76,7 +76,7 @@ def report(out: Path, plan: FaultPlan, result: dict, cfg: LabConfig) -> dict:
     reports = result.get("node_reports", {})
     effects = {f"{node}: {k}": v for node, rep in reports.items() for k, v in rep.items()
                if k.startswith("fault-dropped") or k in ("valve saturated ticks", "stroke exceeded ticks",
-                                                          "late ticks", "waits for actuator forces")
+                                                          "late ticks", "ticks waiting for actuator forces")
                and str(v) not in ("0", "0.0")}
     rehearsal = {
         "faults": [f.describe() for f in plan.faults],

@@ -45,7 +45,6 @@ class BuildingNode(LabNode):
         self.specimen = self.plant.dynamics
         self.force = np.zeros(self.n)  # actuator forces acting now, N
         self.force_fresh = False
-        self.late_force = 0
         self.k = 0
         self.pub_daq = self.create_publisher(JointState, T_DAQ, self.servo_qos)
         self.pub_true = self.create_publisher(JointState, T_TRUE_STATE, self.servo_qos)
@@ -150,8 +149,7 @@ class BuildingNode(LabNode):
         forces for x_k are not in yet, the tick waits for them (counted) instead of using stale ones."""
         if k > 0:
             if not self.force_fresh:
-                self.late_force += 1
-                return False
+                return False  # (the loop counts the tick as waiting and sleeps until the next message)
             self.force_fresh = False
             self.plant.settle(self.force)
         self.k = k
@@ -172,10 +170,10 @@ class BuildingNode(LabNode):
 
     def figures(self) -> dict:
         rep = super().figures()
-        rep.update({"ticks": self.k, "waits for actuator forces": self.late_force,
-                    "DAQ readings": self.instruments.readings})
+        rep.update({"ticks": self.k, "DAQ readings": self.instruments.readings})
         if self.loop is not None:
             rep.update(self.loop.report())
+            rep["ticks waiting for actuator forces"] = self.loop.waited
         return rep
 
 

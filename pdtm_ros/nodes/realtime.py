@@ -1,9 +1,14 @@
 """Opt-in real-time settings for a node process with a servo loop (no ROS imports: the launcher checks them).
 
 ``PDTM_RT=fifo:50,mlock,cpus:1 pdtm rig --clock real ...``: every node process that runs a real-clock servo
-loop (the AC, the plant) puts its loop thread under SCHED_FIFO at that priority, locks its memory
-(mlockall) and pins the thread to those CPUs; the recorder and the PDTC are left alone, so the recorder
-stays fed.  Needs CAP_SYS_NICE / CAP_IPC_LOCK (root, or ``ulimit -r`` / ``-l``); what the OS refuses is
+loop (the AC, the plant) puts its threads under SCHED_FIFO at that priority, locks its memory
+(mlockall) and pins its threads to those CPUs; the recorder and the PDTC are left alone, so the recorder
+stays fed.  All its threads, not the loop thread alone: the loop sleeps until a DDS thread of the process
+(Fast DDS's shared-memory or UDP receiver, its event thread) hands it the sample it waits for, so a
+SCHED_FIFO loop behind a normal-priority receiver waits its turn behind every other process anyway.
+``loop`` restricts the settings to the loop thread (the DDS threads stay at normal priority): on a machine
+the loops nearly fill (2 cores at 2048 Hz), real-time DDS threads leave the PDTC and the recorder too little
+time, and the AC's watchdogs trip.  Needs CAP_SYS_NICE / CAP_IPC_LOCK (root, or ``ulimit -r`` / ``-l``); what the OS refuses is
 logged and skipped.  On a 2-core machine shared with other work a SCHED_FIFO loop can starve everything
 else on its core: pin the two loops to different CPUs or leave this off.
 """
@@ -14,45 +19,61 @@ RT_ENV = "PDTM_RT"  # opt-in real-time settings of a node process with a servo l
 
 def realtime_options(spec: str) -> dict:
     """Parse ``PDTM_RT``: comma-separated ``fifo:PRIORITY`` (SCHED_FIFO, 1-99), ``mlock`` (mlockall: no page
-    faults in the loop), ``cpus:A[+B...]`` (CPU affinity).  ValueError names a bad item."""
+    faults in the loop), ``cpus:A[+B...]`` (CPU affinity), ``loop`` (the loop thread only, not every thread
+    of the process).  ValueError names a bad item."""
     opts: dict = {}
     for item in (i.strip() for i in spec.split(",") if i.strip()):
         key, _, value = item.partition(":")
         if key == "fifo" and value.isdigit() and 1 <= int(value) <= 99:
             opts["fifo"] = int(value)
-        elif key == "mlock" and not value:
-            opts["mlock"] = True
+        elif key in ("mlock", "loop") and not value:
+            opts[key] = True
         elif key == "cpus" and value and all(c.isdigit() for c in value.split("+")):
             opts["cpus"] = {int(c) for c in value.split("+")}
         else:
-            raise ValueError(f"{RT_ENV}: {item!r}: use fifo:PRIORITY (1-99), mlock, cpus:A+B")
+            raise ValueError(f"{RT_ENV}: {item!r}: use fifo:PRIORITY (1-99), mlock, cpus:A+B, loop")
     return opts
 
 
-def apply_realtime(opts: dict, log) -> list[str]:
-    """Apply the options to the calling thread (the node's loop thread) and the process (mlockall); what the
-    OS refuses (no CAP_SYS_NICE / CAP_IPC_LOCK, a container's limits) is logged with ``log`` and skipped.
-    Returns what was applied."""
+def process_threads() -> list[int]:
+    """The ids of this process's threads now (Linux: /proc/self/task)."""
+    import os
+
+    return sorted(int(tid) for tid in os.listdir("/proc/self/task"))
+
+
+def apply_realtime(opts: dict, log, threads: list[int] | None = None) -> list[str]:
+    """Apply the options to ``threads`` (thread ids; None: the calling thread) and the process (mlockall);
+    what the OS refuses (no CAP_SYS_NICE / CAP_IPC_LOCK, a container's limits) is logged with ``log`` and
+    skipped.  A thread gone meanwhile is passed over.  Returns what was applied."""
     import ctypes
     import os
 
+    tids = [0] if threads is None else threads
+    of = "" if threads is None else f" ({len(tids)} threads)"
+
+    def each(call, what: str) -> bool:
+        """``call(tid)`` for every thread; False (logged) if the OS refused it."""
+        for tid in tids:
+            try:
+                call(tid)
+            except ProcessLookupError:
+                continue  # (the thread ended)
+            except OSError as exc:
+                log(f"{RT_ENV}: {what} refused: {exc}")
+                return False
+        return True
+
     done = []
-    if "cpus" in opts:
-        try:
-            os.sched_setaffinity(0, opts["cpus"])
-            done.append(f"cpus {sorted(opts['cpus'])}")
-        except OSError as exc:
-            log(f"{RT_ENV}: CPU affinity {sorted(opts['cpus'])} refused: {exc}")
+    if "cpus" in opts and each(lambda tid: os.sched_setaffinity(tid, opts["cpus"]), f"CPU affinity {sorted(opts['cpus'])}"):
+        done.append(f"cpus {sorted(opts['cpus'])}{of}")
     if opts.get("mlock"):
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         if libc.mlockall(3) == 0:  # MCL_CURRENT | MCL_FUTURE
             done.append("mlockall")
         else:
             log(f"{RT_ENV}: mlockall refused: {os.strerror(ctypes.get_errno())}")
-    if "fifo" in opts:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(opts["fifo"]))
-            done.append(f"SCHED_FIFO {opts['fifo']}")
-        except OSError as exc:
-            log(f"{RT_ENV}: SCHED_FIFO {opts['fifo']} refused: {exc}")
+    if "fifo" in opts and each(lambda tid: os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(opts["fifo"])),
+                               f"SCHED_FIFO {opts['fifo']}"):
+        done.append(f"SCHED_FIFO {opts['fifo']}{of}")
     return done

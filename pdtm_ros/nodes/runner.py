@@ -22,7 +22,7 @@ from pdtm_ros.nodes.dds import PROFILE_VARS, keep_dds_local
 from pdtm_ros.nodes.handoff import LocalDelivery, handoff_wanted, use_container_profile
 from pdtm_ros.nodes.lab_node import LabNode, Stopped
 from pdtm_ros.nodes.publishing import PeerError
-from pdtm_ros.nodes.realtime import RT_ENV, apply_realtime, realtime_options
+from pdtm_ros.nodes.realtime import RT_ENV, apply_realtime, process_threads, realtime_options
 from pdtm_ros.params.config import ConfigError
 
 
@@ -107,14 +107,17 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
 
 
 def _realtime(nodes: list[LabNode]) -> None:
-    """Opt-in (``PDTM_RT``, see :func:`pdtm_ros.nodes.timing.realtime_options`): SCHED_FIFO, mlockall, CPU
-    affinity for a process whose nodes run a real-clock servo loop (the AC, the plant); never the recorder's."""
+    """Opt-in (``PDTM_RT``, see :func:`pdtm_ros.nodes.realtime.realtime_options`): SCHED_FIFO, mlockall, CPU
+    affinity for every thread of a process whose nodes run a real-clock servo loop (the AC, the plant: its
+    loop thread and the DDS threads that wake it; those DDS makes later inherit them), or its loop thread
+    alone (``loop``); never the recorder's."""
     spec = os.environ.get(RT_ENV, "")
     if not spec or not any(node.loop is not None for node in nodes):
         return
     log = nodes[0].get_logger()
     try:
-        done = apply_realtime(realtime_options(spec), log.warning)
+        opts = realtime_options(spec)
+        done = apply_realtime(opts, log.warning, None if opts.get("loop") else process_threads())
     except ValueError as exc:
         log.warning(str(exc))
         return

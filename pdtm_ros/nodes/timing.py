@@ -106,6 +106,8 @@ class RealTimeLoop:
         self.late = 0
         self.lateness = Durations()
         self.t_last = None  # monotonic s of the last tick run
+        self.waiting = False  # the tick due returned False: it waits for inputs an event will bring
+        self.waited = 0  # ticks that had to wait for their inputs
 
     @property
     def running(self) -> bool:
@@ -141,11 +143,16 @@ class RealTimeLoop:
         return self.t0 + (k + self.shift) * self.h
 
     def time_to_next(self) -> float:
+        """s until this loop has work: its next deadline; none (inf) while its tick waits for inputs that
+        only an event can bring (the spin loop then sleeps until one comes instead of polling)."""
+        if self.waiting:
+            return math.inf
         return self.deadline(self.k) - time.monotonic()
 
     def poll(self) -> None:
-        """Run every tick that is due; ``fn(k)`` may return False when its inputs are not in yet,
-        and the tick is tried again on the next event (its lateness counts)."""
+        """Run every tick that is due; ``fn(k)`` may return False when its inputs are not in yet:
+        the tick then ``waiting`` (counted once in ``waited``) is tried again after the next event
+        (its lateness counts)."""
         now = time.monotonic()
         while self.node.stop_reason is None and (now >= self.deadline(self.k) or self.k <= self.sampled):
             lag = now - self.deadline(self.k)
@@ -161,7 +168,10 @@ class RealTimeLoop:
                 self.stalls += 1
                 lag -= behind * self.h
             if self.fn(self.k) is False:
+                if not self.waiting:
+                    self.waiting, self.waited = True, self.waited + 1
                 return
+            self.waiting = False
             lag = max(lag, 0.0)  # (a tick its sample started before the deadline is on time)
             self.lateness.add(lag)
             if lag > self.h:
