@@ -2,7 +2,7 @@
 (not a test).
 
     .venv/bin/python bench/bench_rig.py [--duration S] [--real-duration S] [--more] [--real-compose M,M]
-                                        [--rt SPEC] [--skip-sim]
+                                        [--rates R,R] [--rt SPEC] [--skip-sim]
 
 1. the machine's own timing noise: bare deadline loops at 1024 and 2048 Hz in one process (late-tick
    fraction, lag p99), and the load average (the machine is shared);
@@ -113,13 +113,14 @@ def main() -> None:
     ap.add_argument("--more", action="store_true", help="real clock also with --compose none and --plant bridge")
     ap.add_argument("--real-compose", default="plant", metavar="M,M",
                     help="compose modes of the real-clock runs (default plant)")
+    ap.add_argument("--rates", default="1024,2048", metavar="R,R", help="servo rates of the real-clock runs")
     ap.add_argument("--rt", default="", metavar="SPEC", help="PDTM_RT of the real-clock runs and bare loops")
     ap.add_argument("--skip-sim", action="store_true", help="leave out part 2 (sim clock)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="pdtm-bench-"))
     print(f"pdtm_ros rig benchmark ({time.strftime('%Y-%m-%d %H:%M')}), outputs in {tmp}; {load()}")
 
-    base = {rate: bare_loop(5.0, rate, args.rt) for rate in (1024.0, 2048.0)}
+    base = {rate: bare_loop(5.0, rate, args.rt) for rate in sorted({1024.0, *map(float, args.rates.split(","))})}
     print(f"\n1. machine noise: bare deadline loop, 5 s each{f' under PDTM_RT={args.rt}' if args.rt else ''}")
     for rate, b in base.items():
         print(f"   {rate:5.0f} Hz: late {100 * b['late_fraction']:.2f} %, lag p99 {b['p99_ms']:.2f} ms, "
@@ -162,9 +163,10 @@ def real_part(args, tmp: Path, base: dict) -> None:
     print(f"\n3. real clock, realistic AC, recorder on, {args.real_duration:g} s of El Centro"
           f"{f', PDTM_RT={args.rt}' if args.rt else ''}")
     print("   plant/compose   rate   AC late  plant late  (bare)  closure p50/p99 (period)   lab/wall  lag      load")
-    runs = [("ros", compose, rate) for compose in args.real_compose.split(",") for rate in (1024.0, 2048.0)]
+    rates = [float(r) for r in args.rates.split(",")]
+    runs = [("ros", compose, rate) for compose in args.real_compose.split(",") for rate in rates]
     if args.more:
-        runs += [("ros", "none", 1024.0), ("ros", "none", 2048.0), ("bridge", "plant", 1024.0), ("bridge", "plant", 2048.0)]
+        runs += [(plant, compose, rate) for plant, compose in (("ros", "none"), ("bridge", "plant")) for rate in rates]
     for plant, compose, rate in runs:
         res = rig(config_at(rate, tmp), tmp / f"real-{plant}-{compose}-{int(rate)}", "real", args.real_duration,
                   plant, compose, rt=args.rt, timeout=60.0 + 40.0 * args.real_duration)
