@@ -79,21 +79,28 @@ CONTAINER = textwrap.dedent("""
 """)
 
 
-def test_siblings_get_each_message_once_by_hand_off_and_others_by_dds(ros_env):
-    listener = subprocess.Popen([sys.executable, "-c", LISTENER], env=ros_env, stdout=subprocess.PIPE, text=True)
+def _talk(env: dict, listener_script: str, talker_script: str) -> tuple[str, str]:
+    """Start the listener process, run the talker process once the listener is ready: (talker's output,
+    listener's output)."""
+    listener = subprocess.Popen([sys.executable, "-c", listener_script], env=env, stdout=subprocess.PIPE, text=True)
     try:
         assert listener.stdout.readline().strip() == "ready"
-        container = subprocess.run([sys.executable, "-c", CONTAINER], env=ros_env, capture_output=True, text=True,
-                                   timeout=90)
-        assert container.returncode == 0, container.stderr
-        lines = container.stdout.splitlines()
-        # DDS matched the other process's reader only (the sibling's is ignored), the hand-off has the sibling
-        assert "matched 1 1" in lines, container.stdout
-        assert "sibling ['0', '1', '2', '3', '4'] 5" in lines, container.stdout  # once each, in order
+        talker = subprocess.run([sys.executable, "-c", talker_script], env=env, capture_output=True, text=True,
+                                timeout=90)
+        assert talker.returncode == 0, talker.stderr
         out, _ = listener.communicate(timeout=60)
-        assert "remote ['0', '1', '2', '3', '4']" in out, out
+        return talker.stdout, out
     finally:
         listener.kill()
+
+
+def test_siblings_get_each_message_once_by_hand_off_and_others_by_dds(ros_env):
+    container, out = _talk(ros_env, LISTENER, CONTAINER)
+    lines = container.splitlines()
+    # DDS matched the other process's reader only (the sibling's is ignored), the hand-off has the sibling
+    assert "matched 1 1" in lines, container
+    assert "sibling ['0', '1', '2', '3', '4'] 5" in lines, container  # once each, in order
+    assert "remote ['0', '1', '2', '3', '4']" in out, out
 
 
 # A reliable writer in one process, its reader in another (raw messages, EventsExecutor): the writer counts the
@@ -140,17 +147,9 @@ PACED_READER = LISTENER.replace('"/handoff_test", lambda m: got.append(m.data), 
 
 
 def _event_thread_wakeups_per_sample(env: dict) -> float:
-    reader = subprocess.Popen([sys.executable, "-c", PACED_READER], env=env, stdout=subprocess.PIPE, text=True)
-    try:
-        assert reader.stdout.readline().strip() == "ready"
-        writer = subprocess.run([sys.executable, "-c", PACED_WRITER], env=env, capture_output=True, text=True,
-                                timeout=90)
-        assert writer.returncode == 0, writer.stderr
-        out, _ = reader.communicate(timeout=60)
-        assert out.count(",") == 999, out[-300:]  # every sample arrived
-        return float(writer.stdout.split("per sample")[1])
-    finally:
-        reader.kill()
+    writer, out = _talk(env, PACED_READER, PACED_WRITER)
+    assert out.count(",") == 999, out[-300:]  # every sample arrived
+    return float(writer.split("per sample")[1])
 
 
 def test_the_rig_profile_keeps_fast_dds_event_thread_asleep_between_samples(ros_env, tmp_path):
