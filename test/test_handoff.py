@@ -154,7 +154,7 @@ def _event_thread_wakeups_per_sample(env: dict) -> float:
 
 def test_the_rig_profile_keeps_fast_dds_event_thread_asleep_between_samples(ros_env, tmp_path):
     """Fast DDS restarts a reliable reader's NACK-suppression timer on every sample sent to it; with its default
-    duration (0) that wakes the participant's event thread once per sample per reader (15 % of the plant's and
+    duration (0) that wakes the participant's event thread at least once per sample per reader (15 % of the plant's and
     the AC's time in sim clock).  The rig's profile (10 ms) must not; the same profile without the setting, in the
     same run, shows that the count tells them apart."""
     from pdtm_ros.nodes.dds import PROFILE_VARS
@@ -164,7 +164,8 @@ def test_the_rig_profile_keeps_fast_dds_event_thread_asleep_between_samples(ros_
         for el in times.findall(f"{{{FASTDDS_NS}}}nackSupressionDuration"):
             times.remove(el)
     default = tmp_path / "fast_dds_default_nack_suppression.xml"
+    ET.register_namespace("", FASTDDS_NS)  # (Fast DDS reads no prefixed tags)
     default.write_text(ET.tostring(root, encoding="unicode"))
     ours = _event_thread_wakeups_per_sample({**ros_env, **{v: str(LOCALHOST_PROFILE) for v in PROFILE_VARS}})
     theirs = _event_thread_wakeups_per_sample({**ros_env, **{v: str(default) for v in PROFILE_VARS}})
-    assert ours < 0.3 and theirs > 0.7, (ours, theirs)
+    assert ours < 1.0 and theirs > 2.0, (ours, theirs)  # (here: 0.17-0.23 and 3.46-3.49)
