@@ -408,3 +408,32 @@ def test_simulate_realistic_with_csv_motion(tmp_path):
     assert res["ac"] == "realistic" and res["motion"]["name"] == "short" and res["steps"] == 49
     with np.load(out / "history.npz") as z:
         assert len(z["servo_u"]) == 49 * 160
+
+
+def _rig_env(**extra) -> dict:
+    return dict(os.environ, PYTHONUNBUFFERED="1", **extra)
+
+
+def test_rig_refuses_a_bad_pdtm_rt_before_anything_starts(tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.run([*PDTM, "rig", str(SHIPPED), "--clock", "real", "--out", str(out)], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60, env=_rig_env(PDTM_RT="fifo:200"))
+    assert_user_error(proc, "PDTM_RT", "'fifo:200'", "use fifo:PRIORITY (1-99)")
+    assert_nothing_written(out)
+
+
+def test_rig_warns_that_real_time_threads_at_2048_hz_on_two_cpus_starve_the_pdtc(tmp_path):
+    """All of a loop process's threads under SCHED_FIFO at 2048 Hz on this 2-core machine tripped the AC's
+    command watchdog in 5 runs of 5 (README, Performance): the launcher says so and names ',loop'.  Checked
+    before anything starts (here a non-empty --out ends the run there, exit 2)."""
+    cfg = write_config(tmp_path, lambda d: d["/**"]["ros__parameters"].update(servo_rate_hz=2048.0), "cfg.yaml")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep").write_text("")
+    warned = "warning: PDTM_RT=fifo:50 at 2048 Hz"
+    for rt, warns in (("fifo:50", (os.cpu_count() or 1) <= 2), ("fifo:50,loop", False)):
+        proc = subprocess.run([*PDTM, "rig", str(cfg), "--clock", "real", "--out", str(out)], cwd=tmp_path,
+                              capture_output=True, text=True, timeout=60, env=_rig_env(PDTM_RT=rt))
+        assert proc.returncode == 2 and "exists and is not empty" in proc.stderr, proc.stderr
+        assert (warned in proc.stderr and "add ',loop' to PDTM_RT" in proc.stderr) == warns, proc.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["keep"]

@@ -543,9 +543,14 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     rig_processes(ac, plant, compose, controller)  # a bad mode says so before anything starts
     if os.environ.get(RT_ENV):
         try:
-            realtime_options(os.environ[RT_ENV])
+            rt = realtime_options(os.environ[RT_ENV])
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
+        rate = float(cfg.shared["servo_rate_hz"])
+        if clock == "real" and "fifo" in rt and not rt.get("loop") and rate > 1024 and (os.cpu_count() or 1) <= 2:
+            print(f"pdtm rig: warning: {RT_ENV}={os.environ[RT_ENV]} at {rate:g} Hz on {os.cpu_count()} CPUs: the AC's "
+                  "and the plant's real-time threads can leave the PDTC and the recorder no CPU (the AC's watchdogs "
+                  f"trip); add ',loop' to {RT_ENV} to give the loop threads alone real-time priority", file=sys.stderr)
     if compose == "all" and plant == "bridge":
         raise ConfigError("--compose all with --plant bridge: not supported; use --compose plant or none (with "
                           "the bridge there is no emulated plant to compose: the lab device is its own process)")
