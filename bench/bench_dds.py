@@ -16,29 +16,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import re
 import subprocess
 import sys
 import time
-from collections import Counter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-
-
-def context_switches() -> Counter:
-    """Voluntary context switches of this process's threads, by thread kind (digits dropped from the names)."""
-    out: Counter = Counter()
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            status = Path(f"/proc/self/task/{tid}/status").read_text()
-            name = re.sub(r"\d+", "#", Path(f"/proc/self/task/{tid}/comm").read_text().strip())
-        except OSError:
-            continue
-        out[name] += int(re.search(r"^voluntary_ctxt_switches:\s+(\d+)", status, re.M).group(1))
-    return out
 
 
 def peer(role: str, round_trips: int, readers_wanted: int = 1) -> None:
@@ -52,6 +36,7 @@ def peer(role: str, round_trips: int, readers_wanted: int = 1) -> None:
     from sensor_msgs.msg import JointState
 
     from pdtm_ros.nodes.publishing import PolledReader
+    from pdtm_ros.nodes.realtime import thread_switches
     from pdtm_ros.nodes.wire import JointStateWire
 
     rclpy.init()
@@ -94,12 +79,12 @@ def peer(role: str, round_trips: int, readers_wanted: int = 1) -> None:
     while pub.get_subscription_count() < readers_wanted or node.count_publishers(in_topic) < 1:
         executor.spin_once(timeout_sec=0.01)
     time.sleep(0.5)
-    cs0, t0, c0 = context_switches(), time.monotonic(), time.process_time()
+    cs0, t0, c0 = thread_switches(), time.monotonic(), time.process_time()
     if role == "a":
         pub.publish(data)
     while count[0] < round_trips and time.monotonic() - t0 < 120:
         executor.spin_once(timeout_sec=0.05)
-    wall, cpu, cs = time.monotonic() - t0, time.process_time() - c0, context_switches()
+    wall, cpu, cs = time.monotonic() - t0, time.process_time() - c0, thread_switches()
     if role == "a":
         n = max(count[0], 1)
         print("END " + json.dumps({"round_trips_per_s": n / wall, "cpu_per_round_trip_us": 1e6 * cpu / n,

@@ -35,10 +35,10 @@ def _pdtm_command() -> list[str]:
 PDTM = _pdtm_command()
 
 
-def pdtm(*args, cwd: Path, timeout: float = 120.0) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+def pdtm(*args, cwd: Path, timeout: float = 120.0, env: dict | None = None) -> subprocess.CompletedProcess:
+    """Run the real `pdtm` with this environment plus ``env``."""
     return subprocess.run([*PDTM, *map(str, args)], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout, env=env)
+                          timeout=timeout, env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})))
 
 
 def shipped_doc() -> dict:
@@ -410,14 +410,9 @@ def test_simulate_realistic_with_csv_motion(tmp_path):
         assert len(z["servo_u"]) == 49 * 160
 
 
-def _rig_env(**extra) -> dict:
-    return dict(os.environ, PYTHONUNBUFFERED="1", **extra)
-
-
 def test_rig_refuses_a_bad_pdtm_rt_before_anything_starts(tmp_path):
     out = tmp_path / "out"
-    proc = subprocess.run([*PDTM, "rig", str(SHIPPED), "--clock", "real", "--out", str(out)], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=60, env=_rig_env(PDTM_RT="fifo:200"))
+    proc = pdtm("rig", SHIPPED, "--clock", "real", "--out", out, cwd=tmp_path, env={"PDTM_RT": "fifo:200"})
     assert_user_error(proc, "PDTM_RT", "'fifo:200'", "use fifo:PRIORITY (1-99)")
     assert_nothing_written(out)
 
@@ -432,8 +427,7 @@ def test_rig_warns_that_real_time_threads_at_2048_hz_on_two_cpus_starve_the_pdtc
     (out / "keep").write_text("")
     warned = "warning: PDTM_RT=fifo:50 at 2048 Hz"
     for rt, warns in (("fifo:50", (os.cpu_count() or 1) <= 2), ("fifo:50,loop", False)):
-        proc = subprocess.run([*PDTM, "rig", str(cfg), "--clock", "real", "--out", str(out)], cwd=tmp_path,
-                              capture_output=True, text=True, timeout=60, env=_rig_env(PDTM_RT=rt))
+        proc = pdtm("rig", cfg, "--clock", "real", "--out", out, cwd=tmp_path, env={"PDTM_RT": rt})
         assert proc.returncode == 2 and "exists and is not empty" in proc.stderr, proc.stderr
         assert (warned in proc.stderr and "add ',loop' to PDTM_RT" in proc.stderr) == warns, proc.stderr
     assert sorted(p.name for p in out.iterdir()) == ["keep"]

@@ -32,21 +32,24 @@ def test_container_profile_adds_the_property_and_keeps_the_rest():
     assert len(_ignore_props(container_profile(None))) == 1  # no profile of the user's: one of its own
 
 
-LISTENER = textwrap.dedent("""
+# A process that takes ``{count}`` Strings on ``{topic}`` (QoS ``{qos}``) and prints them.
+LISTENER_SCRIPT = textwrap.dedent("""
     import sys, time, rclpy
     from rclpy.experimental import EventsExecutor
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import String
     rclpy.init()
     node = rclpy.create_node("listener")
     got = []
-    node.create_subscription(String, "/handoff_test", lambda m: got.append(m.data), 10)
+    node.create_subscription(String, "{topic}", lambda m: got.append(m.data), {qos})
     ex = EventsExecutor(); ex.add_node(node)
     print("ready", flush=True)
     end = time.monotonic() + 30
-    while time.monotonic() < end and len(got) < 5:
+    while time.monotonic() < end and len(got) < {count}:
         ex.spin_once(timeout_sec=0.05)
     print("remote", got, flush=True)
 """)
+LISTENER = LISTENER_SCRIPT.format(topic="/handoff_test", qos="10", count=5)
 
 CONTAINER = textwrap.dedent("""
     import os, sys, time, tempfile
@@ -107,19 +110,14 @@ def test_siblings_get_each_message_once_by_hand_off_and_others_by_dds(ros_env):
 # voluntary context switches of its participant's event thread (dds.ev.*) over the samples it sends, paced 0.5 ms
 # apart (a servo rate), and prints them per sample.
 PACED_WRITER = textwrap.dedent("""
-    import os, re, sys, time, rclpy
-    from pathlib import Path
+    import time, rclpy
     from rclpy.experimental import EventsExecutor
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import String
+    from pdtm_ros.nodes.realtime import thread_switches
 
     def event_thread_switches():
-        n = 0
-        for tid in os.listdir("/proc/self/task"):
-            if Path(f"/proc/self/task/{tid}/comm").read_text().startswith("dds.ev"):
-                status = Path(f"/proc/self/task/{tid}/status").read_text()
-                n += int(re.search(r"^voluntary_ctxt_switches:\\s+(\\d+)", status, re.M).group(1))
-        return n
+        return sum(n for kind, n in thread_switches().items() if kind.startswith("dds.ev"))
 
     rclpy.init()
     node = rclpy.create_node("paced_writer")
@@ -137,13 +135,9 @@ PACED_WRITER = textwrap.dedent("""
     print("per sample", (event_thread_switches() - before) / n, flush=True)
 """)
 
-PACED_READER = LISTENER.replace('"/handoff_test", lambda m: got.append(m.data), 10',
-                                '"/nack_test", lambda m: got.append(m.data), QOS').replace(
-    "len(got) < 5", "len(got) < 1000").replace(
-    "from std_msgs.msg import String",
-    "from std_msgs.msg import String\n"
-    "from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy\n"
-    "QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)")
+PACED_READER = LISTENER_SCRIPT.format(
+    topic="/nack_test", count=1000,
+    qos="QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)")
 
 
 def _event_thread_wakeups_per_sample(env: dict) -> float:

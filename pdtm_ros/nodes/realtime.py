@@ -8,11 +8,16 @@ stays fed.  All its threads, not the loop thread alone: the loop sleeps until a 
 SCHED_FIFO loop behind a normal-priority receiver waits its turn behind every other process anyway.
 ``loop`` restricts the settings to the loop thread (the DDS threads stay at normal priority): on a machine
 the loops nearly fill (2 cores at 2048 Hz), real-time DDS threads leave the PDTC and the recorder too little
-time, and the AC's watchdogs trip.  Needs CAP_SYS_NICE / CAP_IPC_LOCK (root, or ``ulimit -r`` / ``-l``); what the OS refuses is
-logged and skipped.  On a 2-core machine shared with other work a SCHED_FIFO loop can starve everything
+time, and the AC's watchdogs trip.  Needs CAP_SYS_NICE / CAP_IPC_LOCK (root, or ``ulimit -r`` / ``-l``);
+what the OS refuses is logged and skipped.  On a 2-core machine shared with other work a SCHED_FIFO loop can starve everything
 else on its core: pin the two loops to different CPUs or leave this off.
 """
 from __future__ import annotations
+
+import os
+import re
+from collections import Counter
+from pathlib import Path
 
 RT_ENV = "PDTM_RT"  # opt-in real-time settings of a node process with a servo loop, e.g. "fifo:50,mlock,cpus:1"
 
@@ -37,9 +42,21 @@ def realtime_options(spec: str) -> dict:
 
 def process_threads() -> list[int]:
     """The ids of this process's threads now (Linux: /proc/self/task)."""
-    import os
-
     return sorted(int(tid) for tid in os.listdir("/proc/self/task"))
+
+
+def thread_switches() -> Counter:
+    """Voluntary context switches of this process's threads so far, by thread kind (the thread's name with
+    digits as #: ``python``, ``dds.ev.#``, ``dds.shm.#``, ...); a thread gone meanwhile is passed over."""
+    out: Counter = Counter()
+    for tid in process_threads():
+        try:
+            status = Path(f"/proc/self/task/{tid}/status").read_text()
+            name = re.sub(r"\d+", "#", Path(f"/proc/self/task/{tid}/comm").read_text().strip())
+        except OSError:
+            continue
+        out[name] += int(re.search(r"^voluntary_ctxt_switches:\s+(\d+)", status, re.M).group(1))
+    return out
 
 
 def apply_realtime(opts: dict, log, threads: list[int] | None = None) -> list[str]:
@@ -47,7 +64,6 @@ def apply_realtime(opts: dict, log, threads: list[int] | None = None) -> list[st
     what the OS refuses (no CAP_SYS_NICE / CAP_IPC_LOCK, a container's limits) is logged with ``log`` and
     skipped.  A thread gone meanwhile is passed over.  Returns what was applied."""
     import ctypes
-    import os
 
     tids = [0] if threads is None else threads
     of = "" if threads is None else f" ({len(tids)} threads)"
