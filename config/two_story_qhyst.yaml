@@ -72,7 +72,8 @@ building:
       bits: 18
 recorder:
   ros__parameters: {}
-    # topics: [/daq/measurement]    # a list to record only some topics; left out = every rig topic
+    # topics: [/daq/measurement]    # record only some topics (and /pdtc/state, /pdtc/status and
+                                    # /building/true_state, which the result needs); left out = all
 hardware_bridge:
   ros__parameters:
     link: tcp                      # tcp | udp: the link to a lab device (pdtm rig --plant bridge, docs/hardware.md)

@@ -39,6 +39,9 @@ HEARTBEAT_PERIOD = 0.1  # s between a node's heartbeats (nodes/safety.py watches
 SERVO_TOPICS = (T_DAQ, T_TRUE_STATE, T_CURRENT, T_FORCE, T_POSITION, T_CLOCK)
 # between the emulated plant's two nodes only (a lab device replaces both: --plant bridge)
 PLANT_TOPICS = (T_FORCE, T_POSITION)
+# what `pdtm rig` records whatever recorder.topics says: its result (result.json) is computed from the PsD states
+# and the true states, and the recorder marks its bag complete when the PDTC's status says the test is done
+RESULT_TOPICS = (T_PSD_STATE, T_TRUE_STATE, T_STATUS)
 # The lab's signal paths, where a rehearsal can add latency, jitter or losses: PDTC -> AC, DAQ -> AC/PDTC,
 # AC -> servo valves.  (Position and force between the emulated building and actuators are physics.)
 FAULTABLE_TOPICS = (T_COMMAND, T_DAQ, T_CURRENT)
@@ -150,8 +153,26 @@ def live_decimation(servo_rate_hz: float) -> int:
 
 
 def recorded_topics(cfg) -> list[str]:
-    """The rig topics its recorder records: ``recorder.topics``, or every rig topic when left out."""
-    return list(cfg.node("recorder").get("topics") or rig_topic_specs(cfg))
+    """The rig topics its recorder records: ``recorder.topics``, or every rig topic when left out; a topic the
+    rig does not carry in its modes is a ConfigError."""
+    available = rig_topic_specs(cfg)
+    wanted = list(cfg.node("recorder").get("topics") or available)
+    unknown = [t for t in wanted if t not in available]
+    if unknown:
+        from pdtm_ros.params.config import ConfigError
+        raise ConfigError(f"recorder.topics: {unknown} are not rig topics in this mode "
+                          f"(known: {', '.join(sorted(available))})")
+    return wanted
+
+
+def recorder_reads(cfg, topic: str) -> int:
+    """Readers the rig's recorder has on ``topic`` (what its writer waits for before tick 0): 1 if the rig
+    records (``record``) and the recorder records ``topic``, else 0.  A writer reads the recorder's list
+    from the shared ``record_topics`` (pdtm rig copies ``recorder.topics`` there: a node sees its own section
+    and the shared one only); [] = every rig topic."""
+    if not cfg.shared["record"]:
+        return 0
+    return int(topic in (cfg.shared["record_topics"] or rig_topic_specs(cfg)))
 
 
 def live_fed_topics(cfg) -> list[str]:
@@ -171,8 +192,9 @@ def pdtc_reads_daq(cfg) -> bool:
 
 
 def daq_readers(cfg) -> int:
-    """Readers of /daq/measurement in this rig: the AC (realistic), the PDTC (see pdtc_reads_daq), the recorder."""
-    return (cfg.shared["ac_mode"] == "realistic") + pdtc_reads_daq(cfg) + bool(cfg.shared["record"])
+    """Readers of /daq/measurement in this rig: the AC (realistic), the PDTC (see pdtc_reads_daq), the recorder
+    (if it records it)."""
+    return (cfg.shared["ac_mode"] == "realistic") + pdtc_reads_daq(cfg) + recorder_reads(cfg, T_DAQ)
 
 
 def required_peers(cfg) -> set[str]:

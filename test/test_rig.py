@@ -11,7 +11,9 @@ batch scenarios, run alongside the other batch jobs.
 import json
 import os
 import signal
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +22,7 @@ import yaml
 from conftest import (CONFIG, SHORT, batch_run, batch_scenario, node_pid, pdtm, project_processes, start_rig,
                       wait_for_tick0)
 from pdtm_ros.io.bag import bag_metadata, custom_data
+from pdtm_ros.nodes.handoff import container_profile_prefix
 from pdtm_ros.io.history import history_from_bag
 
 
@@ -47,7 +50,19 @@ def _rig_run_name(ac: str, mode: str) -> str:
 @pytest.mark.parametrize("ac", ["ideal", "realistic"])
 def test_sim_rig_equals_reference(batch_runs, reference, ac, mode):
     """Every compose mode (which nodes share a process) gives the reference run's numbers."""
-    proc, out = batch_runs[_rig_run_name(ac, mode)]
+    ref_result, counts = _equals_reference(batch_runs[_rig_run_name(ac, mode)], reference, ac)
+    assert counts["/pdtc/state"] == ref_result["steps"] + 1
+    if ac == "realistic":
+        ticks = ref_result["steps"] * (ref_result["ramp_ticks"] + ref_result["hold_ticks"])
+        assert counts["/ac/valve_current"] == ticks
+        # the plant runs at most one tick past the last PDTC reading (the AC output is one period behind)
+        assert ticks + 1 <= counts["/daq/measurement"] <= ticks + 2
+
+
+def _equals_reference(run, reference, ac) -> tuple[dict, dict]:
+    """The sim rig ``run`` (batch outcome) completed, gave the reference run's numbers to 1e-9 and left no
+    process: (the reference's result, the bag's message count per topic)."""
+    proc, out = run
     assert proc.returncode == 0, proc.stdout + proc.stderr
     ref, ref_result, _ = reference(SHORT, ac)
     result = json.loads((out / "result.json").read_text())
@@ -64,13 +79,41 @@ def test_sim_rig_equals_reference(batch_runs, reference, ac, mode):
     assert project_processes(str(out)) == []
     meta = bag_metadata(out / "bag")
     assert meta["storage_identifier"] == "mcap"
-    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
-    assert counts["/pdtc/state"] == ref_result["steps"] + 1
-    if ac == "realistic":
-        ticks = ref_result["steps"] * (ref_result["ramp_ticks"] + ref_result["hold_ticks"])
-        assert counts["/ac/valve_current"] == ticks
-        # the plant runs at most one tick past the last PDTC reading (the AC output is one period behind)
-        assert ticks + 1 <= counts["/daq/measurement"] <= ticks + 2
+    return ref_result, {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
+
+
+def _some_topics_config(d) -> Path:
+    doc = yaml.safe_load(CONFIG.read_text())
+    doc["recorder"]["ros__parameters"]["topics"] = ["/daq/measurement"]
+    (d / "some-topics.yaml").write_text(yaml.safe_dump(doc))
+    return d / "some-topics.yaml"
+
+
+batch_run("rig-some-topics")(lambda d: ("rig", _some_topics_config(d), "--duration", SHORT, "--clock", "sim",
+                                        "--out", d / "out", "--quiet", "--timeout", 210))
+
+
+@pytest.mark.batch_runs("rig-some-topics")
+def test_a_recorder_of_some_topics_records_them_and_what_the_result_needs(batch_runs, reference):
+    """``recorder.topics`` lists the DAQ only: the writers of the other servo topics do not wait for the
+    recorder, the bag holds the DAQ and what the result is computed from, and the numbers are the reference's."""
+    ref_result, counts = _equals_reference(batch_runs["rig-some-topics"], reference, "realistic")
+    assert set(counts) - {"/pdtm/params_file"} == {"/daq/measurement", "/pdtc/state", "/pdtc/status",
+                                                   "/building/true_state"}
+    ticks = ref_result["steps"] * (ref_result["ramp_ticks"] + ref_result["hold_ticks"])
+    assert ticks + 1 <= counts["/daq/measurement"] <= ticks + 2
+
+
+def test_a_recorder_topic_the_rig_does_not_carry_is_refused_before_anything_starts(tmp_path, ros_env):
+    doc = yaml.safe_load(CONFIG.read_text())
+    doc["recorder"]["ros__parameters"]["topics"] = ["/clock"]  # a real-clock rig has no /clock
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(doc))
+    out = tmp_path / "out"
+    proc = pdtm("rig", tmp_path / "c.yaml", "--duration", SHORT, "--clock", "real", "--out", out, "--quiet",
+                env=ros_env, timeout=60)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "recorder.topics: ['/clock'] are not rig topics" in proc.stderr and "/daq/measurement" in proc.stderr
+    assert not out.exists() or not any(out.iterdir())
 
 
 @pytest.mark.batch_runs("rig-ideal", "rig-realistic")
@@ -152,7 +195,8 @@ def _killed_node_stops_the_rig(tmp_path, ros_env):
     proc, out = _start_rig(tmp_path, ros_env, "killed")
     try:
         _wait_for_steps(out, proc)
-        os.kill(_node_pid(out, "hydraulic_actuators"), signal.SIGKILL)
+        container = _node_pid(out, "hydraulic_actuators")
+        os.kill(container, signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
@@ -163,6 +207,8 @@ def _killed_node_stops_the_rig(tmp_path, ros_env):
     assert result["status"] == "aborted" and "hydraulic_actuators" in result["reason"]
     assert custom_data(out / "bag")["pdtm.status"] == "aborted"
     assert project_processes(str(out)) == []
+    # the container's DDS profile went when its participant had read it: a SIGKILL leaves no file behind
+    assert list(Path(tempfile.gettempdir()).glob(container_profile_prefix(container) + "*")) == []
     return stderr, result
 
 

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pdtm_ros.interfaces import PLANT_TOPICS
+from pdtm_ros.interfaces import PLANT_TOPICS, RESULT_TOPICS, recorded_topics
 from pdtm_ros.nodes.realtime import RT_ENV, realtime_options
 from pdtm_ros.params.config import ConfigError, LabConfig
 from pdtm_ros.io.files import write_text_atomic
@@ -570,10 +570,16 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
                           "run the multi-host rig with the emulated plant nodes")
     env = ros_environment()
     cfg = cfg.with_overrides(clock_mode=clock, ac_mode=ac, record=True)
-    cfg.sections["recorder"]["output"] = str((out / "bag").resolve())
+    recorded_topics(cfg)  # a recorder.topics naming a topic the rig does not carry is refused before anything starts
+    rec = cfg.sections["recorder"]
+    if rec["topics"]:  # some topics, and what the rig's result needs
+        rec["topics"] = list(dict.fromkeys([*rec["topics"], *RESULT_TOPICS]))
+    rec["output"] = str((out / "bag").resolve())
     if ac == "realistic" and site is None:  # (the site's client holds the test's state: no checkpoint)
         cfg.sections["pdtc"]["checkpoint"] = str((out / CHECKPOINT_FILE).resolve())
     device_socket = bridge_setup(cfg, link) if plant == "bridge" else None
+    # every writer waits for the recorder's reader on the topics it records, and sees only its own section
+    cfg = cfg.with_overrides(record_topics=recorded_topics(cfg))
     # Sim clock: the lockstep runs on the tick stamps of the messages, and the recorder stamps the bag with
     # them (see nodes/recorder.py); no node needs rclpy's own /clock reader, which would cost one more
     # delivery and callback per servo tick.

@@ -74,12 +74,11 @@ class BuildingNode(LabNode):
     def start(self) -> None:
         """Wait until every reader and peer is there, then sample tick 0 (and start the clock)."""
         peers = required_peers(self.cfg)
-        rec = int(self.recording)
-        pubs = [(self.pub_daq, daq_readers(self.cfg)), (self.pub_true, rec)]
+        pubs = [(self.pub_daq, daq_readers(self.cfg)), (self.pub_true, self.recorder_reads(T_TRUE_STATE))]
         if self.pub_pos is not None:
-            pubs.append((self.pub_pos, 1 + rec))
+            pubs.append((self.pub_pos, 1 + self.recorder_reads(T_POSITION)))
         if self.pub_clock is not None:  # the recorder's /clock reader, or it misses the first ticks' time
-            pubs.append((self.pub_clock, rec))
+            pubs.append((self.pub_clock, self.recorder_reads(T_CLOCK)))
         self.wait_for_peers(pubs, [(self.sub, 1)], timeout=self.peer_timeout)
         self.ready.wait(peers, self.peer_timeout)
         self.get_logger().info(f"peers ready ({', '.join(sorted(peers))}): tick 0")

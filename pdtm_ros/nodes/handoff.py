@@ -61,6 +61,12 @@ def container_profile(profile: str | None) -> str:
     return "<?xml version=\"1.0\" encoding=\"UTF-8\" ?>\n" + ET.tostring(root, encoding="unicode") + "\n"
 
 
+def container_profile_prefix(pid: int) -> str:
+    """File name prefix of the profile a container with process id ``pid`` writes to the temporary directory
+    (and removes once its participant has read it)."""
+    return f"pdtm-container-{pid}-"
+
+
 def use_container_profile(env: dict, path: Path, profile_vars: tuple[str, ...]) -> None:
     """Write the container's profile (the one ``env`` names, if any, with local endpoints ignored) to
     ``path`` and point ``env``'s profile variables at it."""

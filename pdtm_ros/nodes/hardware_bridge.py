@@ -80,10 +80,9 @@ class HardwareBridgeNode(LabNode):
     # -- start-up: link handshake, ROS peers, then tick 0 ------------------------------------------
     def start(self) -> None:
         self.open_link()
-        rec = int(self.recording)
-        pubs = [(self.pub_daq, daq_readers(self.cfg)), (self.pub_true, rec)]
+        pubs = [(self.pub_daq, daq_readers(self.cfg)), (self.pub_true, self.recorder_reads(T_TRUE_STATE))]
         if self.pub_clock is not None:  # the recorder's /clock reader, or it misses the first ticks' time
-            pubs.append((self.pub_clock, rec))
+            pubs.append((self.pub_clock, self.recorder_reads(T_CLOCK)))
         self.wait_for_peers(pubs, [(self.sub, 1)], timeout=self.peer_timeout)
         peers = required_peers(self.cfg) - {"hydraulic_actuators"}
         self.ready.wait(peers, self.peer_timeout)

@@ -18,7 +18,8 @@ from std_msgs.msg import String
 
 from pdtm_ros.core.faults import FaultPlan
 from pdtm_ros.params.assembly import make_fault_plan
-from pdtm_ros.interfaces import (HEARTBEAT_PERIOD, T_DIAGNOSTICS, T_HEARTBEAT, T_READY, floor_names, faultable_topics)
+from pdtm_ros.interfaces import (HEARTBEAT_PERIOD, T_DIAGNOSTICS, T_HEARTBEAT, T_READY, floor_names, faultable_topics,
+                                 recorder_reads)
 from pdtm_ros.nodes.publishing import PeerError, Publishing
 from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS, servo_qos
 from pdtm_ros.nodes.timing import RealTimeLoop, TickClock
@@ -55,7 +56,6 @@ class LabNode(Publishing, Node):
         self.failed = False
         self.peer_timeout = float(self.cfg.shared["peer_timeout"])
         self.loop: RealTimeLoop | None = None
-        self.recording = bool(self.cfg.shared["record"])
         self.fault_plan = self._load_fault_plan()
         self.t_start = time.monotonic()
 
@@ -65,6 +65,10 @@ class LabNode(Publishing, Node):
             return FaultPlan([])
         # (the bridge learns n from its parameters)
         return make_fault_plan(self.cfg, self.n, faultable_topics(self.cfg), path)
+
+    def recorder_reads(self, topic: str) -> int:
+        """1 if the rig's recorder reads ``topic`` (a reader to wait for), else 0 (interfaces.recorder_reads)."""
+        return recorder_reads(self.cfg, topic)
 
     def lab_time(self) -> float:
         """s since this node started its test (real clock: the lab time fault windows refer to)."""

@@ -182,9 +182,9 @@ class PdtcNode(SafetyReporting, LabNode):
         self.act(st.advance())
 
     def start(self) -> None:
-        rec = int(self.recording)
         self.pub_params.publish(String(data=self.cfg.to_params_yaml()))
-        self.wait_for_peers([(self.pub_cmd, 1 + rec), (self.pub_state, rec)],
+        self.wait_for_peers([(self.pub_cmd, 1 + self.recorder_reads(T_COMMAND)),
+                             (self.pub_state, self.recorder_reads(T_PSD_STATE))],
                             [(self.sub, 1)] if self.sub is not None else [], self.peer_timeout)
         if self.stepper.resumed is not None:
             self.publish_status(STATUS_RUNNING, f"restarted at step {self.step}/{self.steps}: waiting for the AC's "

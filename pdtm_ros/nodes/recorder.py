@@ -64,12 +64,7 @@ class RecorderNode(LabNode):
         super().__init__("recorder")
         p = self.params()
         available = rig_topics(self.cfg)
-        wanted = recorded_topics(self.cfg)
-        unknown = [t for t in wanted if t not in available]
-        if unknown:
-            from pdtm_ros.params.config import ConfigError
-            raise ConfigError(f"recorder.topics: {unknown} are not rig topics in this mode "
-                              f"(known: {', '.join(sorted(available))})")
+        wanted = recorded_topics(self.cfg)  # (a ConfigError if it names a topic the rig does not carry)
         self.bag = BagWriter(Path(p["output"]))
         self.sim_now_ns = 0  # sim clock: the newest servo tick time recorded (ns)
         self.subs = []

@@ -19,7 +19,7 @@ import rclpy
 from rclpy.experimental import EventsExecutor
 
 from pdtm_ros.nodes.dds import PROFILE_VARS, keep_dds_local
-from pdtm_ros.nodes.handoff import LocalDelivery, handoff_wanted, use_container_profile
+from pdtm_ros.nodes.handoff import LocalDelivery, container_profile_prefix, handoff_wanted, use_container_profile
 from pdtm_ros.nodes.lab_node import LabNode, Stopped
 from pdtm_ros.nodes.publishing import PeerError
 from pdtm_ros.nodes.realtime import RT_ENV, apply_realtime, process_threads, realtime_options
@@ -50,7 +50,7 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
         return 2
     profile = None
     if handoff:  # the container's nodes hand each other their messages (nodes/handoff.py), DDS the others
-        fd, name = tempfile.mkstemp(prefix="pdtm-container-", suffix=".xml")
+        fd, name = tempfile.mkstemp(prefix=container_profile_prefix(os.getpid()), suffix=".xml")
         os.close(fd)
         profile = Path(name)
         use_container_profile(os.environ, profile, PROFILE_VARS)
@@ -70,6 +70,8 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
     try:
         for factory in factories:
             nodes.append(factory())
+            if profile is not None:  # read once, when the first node made the process's DDS participant:
+                profile.unlink(missing_ok=True)  # gone now, so that a killed container leaves no file behind
             if signals:
                 raise Stopped(f"signal {signals[0]}")
         executor = EventsExecutor()

@@ -50,6 +50,9 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "ac_mode": (_S, ("ideal", "realistic"), "realistic"),
         "use_sim_time": (_B, "any", False),
         "record": (_B, "any", False),
+        # the topics the rig's recorder records, as every writer must know them (it waits for the recorder's
+        # reader on each before tick 0): pdtm rig sets it from recorder.topics; [] = every rig topic
+        "record_topics": (_L, "any", []),
         "peer_timeout": (_F, "pos", 60.0),
         "fault_plan": (_S, "any", ""),
         "heartbeat_timeout": (_F, "pos", 2.0),
