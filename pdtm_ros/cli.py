@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+from pdtm_ros.console.paths import tcp_port
 from pdtm_ros.params.config import ConfigError, LabConfig, load_config
 
 DEFAULT_CONFIG = "config/two_story_qhyst.yaml"
@@ -691,12 +692,12 @@ def build_parser() -> argparse.ArgumentParser:
                          "(same test, same bag) and follow the test to its end")
     sp.add_argument("--pdtc-wait", type=float, default=600.0, metavar="S",
                     help="after the PDTC died, how long the rig holds waiting for --resume (default 600 s)")
-    sp.add_argument("--console", nargs="?", type=int, const=0, metavar="PORT",
+    sp.add_argument("--console", nargs="?", type=tcp_port, const=0, metavar="PORT",
                     help="serve the browser console of the rig (pdtm console) on PORT (default: a free one); "
                          "its URL with the operator token is printed")
     sp.add_argument("--bind", default="127.0.0.1", metavar="ADDR",
                     help="--console: the address to serve on (default 127.0.0.1; another exposes the console)")
-    sp.add_argument("--foxglove", nargs="?", type=int, const=8765, metavar="PORT",
+    sp.add_argument("--foxglove", nargs="?", type=tcp_port, const=8765, metavar="PORT",
                     help="stream the rig's topics to Foxglove (foxglove-sdk WebSocket server on 127.0.0.1:PORT, "
                          "default 8765; layout config/foxglove/pdtm.json)")
     sp.set_defaults(func=cmd_rig)
@@ -705,7 +706,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      "in the PDTC's place")
     add_config(sp)
     add_motion(sp)
-    sp.add_argument("--port", type=int, default=0, help="TCP port on 127.0.0.1 (0, the default: any free one; "
+    sp.add_argument("--port", type=tcp_port, default=0, help="TCP port on 127.0.0.1 (0, the default: any free one; "
                                                          "printed once the site is ready)")
     sp.add_argument("--clock", choices=["sim", "real"], default="sim",
                     help="sim: deterministic lockstep; real: wall clock at the servo rate")

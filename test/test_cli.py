@@ -431,3 +431,16 @@ def test_rig_warns_that_real_time_threads_at_2048_hz_on_two_cpus_starve_the_pdtc
         assert proc.returncode == 2 and "exists and is not empty" in proc.stderr, proc.stderr
         assert (warned in proc.stderr and "add ',loop' to PDTM_RT" in proc.stderr) == warns, proc.stderr
     assert sorted(p.name for p in out.iterdir()) == ["keep"]
+
+
+@pytest.mark.parametrize("args", [("rig", "--console", "99999"), ("rig", "--foxglove", "http"), ("site", "--port", "-1"),
+                                  ("console", "RUN", "--port", "65536")])
+def test_a_port_out_of_range_is_refused_before_anything_starts(tmp_path, args):
+    """A console, Foxglove or site port that is no TCP port is a usage error (exit 2) naming the range, not a
+    rig whose console dies on a traceback while the test goes on."""
+    out = tmp_path / "out"
+    argv = [str(out) if a == "RUN" else a for a in args]
+    proc = pdtm(*argv, *(["--out", str(out)] if args[0] != "console" else []), cwd=tmp_path)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "is no TCP port: give 0 (any free one) to 65535" in proc.stderr
+    assert not out.exists()

@@ -95,11 +95,12 @@ def serve(run: Path, port: int) -> int:
 def main(argv=None) -> int:
     import argparse
 
+    from pdtm_ros.console.paths import tcp_port
     from pdtm_ros.params.config import ConfigError
 
     p = argparse.ArgumentParser(prog="pdtm_ros.console.foxglove")
     p.add_argument("run", help="the output directory of a running `pdtm rig`")
-    p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--port", type=tcp_port, default=8765)
     args = p.parse_args(argv)
     try:
         return serve(Path(args.run), args.port)
