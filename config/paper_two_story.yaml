@@ -77,8 +77,9 @@ building:
       bits: 18
 recorder:
   ros__parameters: {}
-    # topics: [/daq/measurement]    # record only some topics (and /pdtc/state, /pdtc/status and
-                                    # /building/true_state, which the result needs); left out = all
+    # topics: [/daq/measurement]    # record only some topics (and /pdtc/state, /pdtc/status,
+                                    # /building/true_state, /pdtm/test_parameters: the result and
+                                    # pdtm analyze need them); left out = every rig topic
 hardware_bridge:
   ros__parameters:
     link: tcp                      # tcp | udp: the link to a lab device (pdtm rig --plant bridge, docs/hardware.md)

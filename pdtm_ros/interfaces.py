@@ -40,8 +40,9 @@ SERVO_TOPICS = (T_DAQ, T_TRUE_STATE, T_CURRENT, T_FORCE, T_POSITION, T_CLOCK)
 # between the emulated plant's two nodes only (a lab device replaces both: --plant bridge)
 PLANT_TOPICS = (T_FORCE, T_POSITION)
 # what `pdtm rig` records whatever recorder.topics says: its result (result.json) is computed from the PsD states
-# and the true states, and the recorder marks its bag complete when the PDTC's status says the test is done
-RESULT_TOPICS = (T_PSD_STATE, T_TRUE_STATE, T_STATUS)
+# and the true states, the recorder marks its bag complete when the PDTC's status says the test is done, and
+# pdtm analyze reads the test from its parameters
+RESULT_TOPICS = (T_PSD_STATE, T_TRUE_STATE, T_STATUS, T_PARAMETERS)
 # The lab's signal paths, where a rehearsal can add latency, jitter or losses: PDTC -> AC, DAQ -> AC/PDTC,
 # AC -> servo valves.  (Position and force between the emulated building and actuators are physics.)
 FAULTABLE_TOPICS = (T_COMMAND, T_DAQ, T_CURRENT)

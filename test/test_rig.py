@@ -96,10 +96,13 @@ batch_run("rig-some-topics")(lambda d: ("rig", _some_topics_config(d), "--durati
 @pytest.mark.batch_runs("rig-some-topics")
 def test_a_recorder_of_some_topics_records_them_and_what_the_result_needs(batch_runs, reference):
     """``recorder.topics`` lists the DAQ only: the writers of the other servo topics do not wait for the
-    recorder, the bag holds the DAQ and what the result is computed from, and the numbers are the reference's."""
+    recorder, the bag holds the DAQ and what the result and pdtm analyze need, and the numbers are the reference's."""
     ref_result, counts = _equals_reference(batch_runs["rig-some-topics"], reference, "realistic")
+    out = batch_runs["rig-some-topics"][1]
+    analysed = pdtm("analyze", out, "--out", out / "analysis")
+    assert analysed.returncode == 0, analysed.stdout + analysed.stderr
     assert set(counts) - {"/pdtm/params_file"} == {"/daq/measurement", "/pdtc/state", "/pdtc/status",
-                                                   "/building/true_state"}
+                                                   "/building/true_state", "/pdtm/test_parameters"}
     ticks = ref_result["steps"] * (ref_result["ramp_ticks"] + ref_result["hold_ticks"])
     assert ticks + 1 <= counts["/daq/measurement"] <= ticks + 2
 
