@@ -154,16 +154,9 @@ def live_decimation(servo_rate_hz: float) -> int:
 
 
 def recorded_topics(cfg) -> list[str]:
-    """The rig topics its recorder records: ``recorder.topics``, or every rig topic when left out; a topic the
-    rig does not carry in its modes is a ConfigError."""
-    available = rig_topic_specs(cfg)
-    wanted = list(cfg.node("recorder").get("topics") or available)
-    unknown = [t for t in wanted if t not in available]
-    if unknown:
-        from pdtm_ros.params.config import ConfigError
-        raise ConfigError(f"recorder.topics: {unknown} are not rig topics in this mode "
-                          f"(known: {', '.join(sorted(available))})")
-    return wanted
+    """The rig topics its recorder records: ``recorder.topics`` (each one the rig carries: the config's
+    validation checks it), or every rig topic when left out."""
+    return list(cfg.node("recorder").get("topics") or rig_topic_specs(cfg))
 
 
 def recorder_reads(cfg, topic: str) -> int:

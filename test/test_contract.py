@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import CONFIG, ROOT
+from conftest import CONFIG, ROOT, batch_scenario
 
 pytestmark = pytest.mark.filterwarnings("ignore:module 'sre_:DeprecationWarning")
 
@@ -421,11 +421,8 @@ def _settled_graph(env, clock: str, cfg, expected=None, timeout=120.0):
         time.sleep(1.0)
 
 
-@pytest.mark.parametrize("clock", ["sim", "real"])
-def test_rig_graph_is_the_same_in_every_compose_mode(tmp_path, clock):
-    """`pdtm rig --compose plant|none|all` puts nodes into fewer processes; what the graph shows of each node
-    (name, topics with types, each endpoint's reliability, durability, history and depth, services, clients)
-    must not change."""
+def _graphs_in_every_compose_mode(tmp_path, clock: str) -> dict:
+    """The rig's graph (_settled_graph) with each compose mode in turn, each rig in a DDS domain of its own."""
     from conftest import _domain_env
     from pdtm_ros.launch.rig import COMPOSE_MODES, RigRun, release_domain
     from pdtm_ros.params.config import load_config
@@ -447,6 +444,24 @@ def test_rig_graph_is_the_same_in_every_compose_mode(tmp_path, clock):
         finally:
             run.stop_all()
             release_domain(domain)
+    return graphs
+
+
+# sim clock: the graph does not depend on the machine's load, so the three rigs run in the session's batch
+batch_scenario("graph-every-compose-mode-sim", cost=3.0)(
+    lambda d, _env: _graphs_in_every_compose_mode(d, "sim"))
+
+
+@pytest.mark.batch_runs("graph-every-compose-mode-sim")
+@pytest.mark.parametrize("clock", ["sim", "real"])
+def test_rig_graph_is_the_same_in_every_compose_mode(tmp_path, batch_runs, clock):
+    """`pdtm rig --compose plant|none|all` puts nodes into fewer processes; what the graph shows of each node
+    (name, topics with types, each endpoint's reliability, durability, history and depth, services, clients)
+    must not change."""
+    from pdtm_ros.launch.rig import COMPOSE_MODES
+
+    graphs = batch_runs["graph-every-compose-mode-sim"] if clock == "sim" else \
+        _graphs_in_every_compose_mode(tmp_path, clock)
     for mode in COMPOSE_MODES[1:]:
         for n in RIG_NODES:
             assert graphs[mode][n] == graphs["plant"][n], f"{n}: --compose {mode} differs from --compose plant"

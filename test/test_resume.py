@@ -12,7 +12,8 @@ import time
 import numpy as np
 import pytest
 
-from conftest import CONFIG, node_pid, operate, pdtm, project_processes, start_rig, wait_for_tick0
+from conftest import (CONFIG, batch_scenario, node_pid, operate, pdtm, project_processes, start_rig,
+                      wait_for_tick0)
 from pdtm_ros.io import checkpoint
 from pdtm_ros.io.bag import custom_data, deserialize, read_messages
 from pdtm_ros.params.config import load_config
@@ -150,7 +151,8 @@ def _resumed_result(out, proc, killed_after) -> dict:
     return result
 
 
-def test_killed_pdtc_resumes_from_its_checkpoint_exactly_sim_clock(tmp_path, ros_env):
+@batch_scenario("resume-sim", cost=3.0)
+def _killed_pdtc_resumes_from_its_checkpoint_exactly_sim_clock(tmp_path, ros_env):
     out = tmp_path / "rig"
     proc = start_rig(out, ros_env, "1.0", timeout=400)
     try:
@@ -174,6 +176,12 @@ def test_killed_pdtc_resumes_from_its_checkpoint_exactly_sim_clock(tmp_path, ros
         assert np.abs(getattr(hist, key) - ref_hist[key]).max() <= 1e-9 * scale, key
     res = pdtm("rig", "--resume", out, env=ros_env, timeout=60)
     assert res.returncode == 2 and "that rig has ended" in res.stderr
+
+
+@pytest.mark.batch_runs("resume-sim")
+def test_killed_pdtc_resumes_from_its_checkpoint_exactly_sim_clock(batch_runs):
+    """The scenario above (a sim-clock rig whose result does not depend on the load), in the session's batch."""
+    batch_runs["resume-sim"]
 
 
 def test_killed_pdtc_resumes_after_a_reset_real_clock(tmp_path, ros_env):

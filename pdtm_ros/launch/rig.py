@@ -570,8 +570,7 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
                           "run the multi-host rig with the emulated plant nodes")
     env = ros_environment()
     cfg = cfg.with_overrides(clock_mode=clock, ac_mode=ac, record=True)
-    recorded_topics(cfg)  # a recorder.topics naming a topic the rig does not carry is refused before anything starts
-    rec = cfg.sections["recorder"]
+    rec = cfg.sections["recorder"]  # (with_overrides refused a recorder.topics naming a topic the rig does not carry)
     if rec["topics"]:  # some topics, and what the rig's result needs
         rec["topics"] = list(dict.fromkeys([*rec["topics"], *RESULT_TOPICS]))
     rec["output"] = str((out / "bag").resolve())

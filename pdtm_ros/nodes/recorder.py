@@ -64,7 +64,7 @@ class RecorderNode(LabNode):
         super().__init__("recorder")
         p = self.params()
         available = rig_topics(self.cfg)
-        wanted = recorded_topics(self.cfg)  # (a ConfigError if it names a topic the rig does not carry)
+        wanted = recorded_topics(self.cfg)  # (each one the rig carries: node_config checked it)
         self.bag = BagWriter(Path(p["output"]))
         self.sim_now_ns = 0  # sim clock: the newest servo tick time recorded (ns)
         self.subs = []

@@ -26,6 +26,8 @@ from typing import Any
 
 import yaml
 
+from pdtm_ros.interfaces import rig_topic_specs
+
 NODES = ("pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder", "hardware_bridge")
 SHARED = "/**"
 # interlock limits of the AC that must stay within what the actuators can do: limit key -> actuator key
@@ -338,6 +340,14 @@ def node_config(node: str, params: dict[str, Any], source: str) -> LabConfig:
 def _cross_checks(cfg: LabConfig) -> None:
     p = cfg.path
     sec = cfg.sections
+    chosen = sec.get("recorder", {}).get("topics")
+    if chosen:
+        available = rig_topic_specs(cfg)
+        unknown = [t for t in chosen if t not in available]
+        if unknown:
+            raise ConfigError(f"{p}: recorder.topics: {unknown} are not rig topics with clock_mode "
+                              f"{cfg.shared['clock_mode']} and ac_mode {cfg.shared['ac_mode']} "
+                              f"(known: {', '.join(sorted(available))})")
     if "actuator_controller" in sec:
         for peer in sec["actuator_controller"]["watchdog.peers"]:
             if not isinstance(peer, str) or not peer or peer == "actuator_controller":
