@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import CONFIG, ROOT, pdtm, project_processes
+from conftest import CONFIG, ROOT, batch_scenario, pdtm, project_processes
 from pdtm_ros.io.bag import (BagError, BagWriter, TopicInfo, bag_metadata, custom_data, deserialize, read_messages,
                           repair, typestore)
 from pdtm_ros.params.config import load_config
@@ -74,7 +74,8 @@ def test_repair_of_something_that_is_no_bag(tmp_path):
         repair(tmp_path)
 
 
-def test_recorder_killed_mid_test_leaves_a_repairable_bag(tmp_path, ros_env):
+@batch_scenario("recorder-killed", cost=1.5)
+def _recorder_killed_mid_test_leaves_a_repairable_bag(tmp_path, ros_env):
     out = tmp_path / "killed-recorder"
     proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", str(CONFIG), "--duration", "3",
                              "--out", str(out), "--quiet"], cwd=ROOT, env=ros_env, stdout=subprocess.PIPE,
@@ -103,6 +104,12 @@ def test_recorder_killed_mid_test_leaves_a_repairable_bag(tmp_path, ros_env):
     hist = history_from_bag(bag, 2, 1024.0)
     assert len(hist.d) > 5 and np.isfinite(hist.d).all()
     shutil.rmtree(out)
+
+
+@pytest.mark.batch_runs("recorder-killed")
+def test_recorder_killed_mid_test_leaves_a_repairable_bag(batch_runs):
+    """The scenario above (a sim-clock rig), in the session's batch."""
+    batch_runs["recorder-killed"]
 
 
 def test_replay_republishes_recorded_bytes_with_timing(tmp_path, ros_env):
