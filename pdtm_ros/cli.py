@@ -173,8 +173,6 @@ def cmd_site(args) -> int:
     out = _out_dir(args, "site")
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"--out {out}: exists and is not empty; choose a new directory (runs never overwrite)")
-    if not 0 <= args.port <= 65535:
-        raise ConfigError(f"--port {args.port}: a TCP port is 0 (any free one) to 65535")
     listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     try:
         listener.bind(("127.0.0.1", args.port))

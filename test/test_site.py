@@ -439,11 +439,11 @@ def test_site_refuses_bad_arguments_and_writes_nothing(tmp_path):
     busy = socket.socket()
     busy.bind(("127.0.0.1", 0))
     busy.listen(1)
-    for args, why in ((["--port", "70000"], "--port 70000: a TCP port is 0"),
-                      (["--port", str(busy.getsockname()[1])], f"--port {busy.getsockname()[1]}: cannot listen on "
+    for args, why in ((["--port", "70000"], "pdtm site: error: argument --port: '70000' is no TCP port"),
+                      (["--port", str(busy.getsockname()[1])], f"pdtm: error: --port {busy.getsockname()[1]}: cannot listen on "
                                                                f"127.0.0.1:{busy.getsockname()[1]}")):
         res = pdtm("site", CONFIG, *args, "--out", tmp_path / "x", timeout=60)
-        assert res.returncode == 2 and "pdtm: error: " + why in res.stderr, res.stderr
+        assert res.returncode == 2 and why in res.stderr, res.stderr
         assert not (tmp_path / "x").exists()
     busy.close()
     bad = tmp_path / "bad.yaml"
