@@ -1,6 +1,7 @@
 """The error-growth Monte Carlo (pdtm study error-growth)."""
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -196,12 +197,21 @@ def _study(out, *extra, runs=4, duration=1.5, timeout=300):
                 "--seed", 3, "--out", out, "--quiet", *extra, timeout=timeout)
 
 
-def test_one_and_two_workers_give_the_same_study(tmp_path):
+@pytest.fixture(scope="module")
+def one_worker_study(tmp_path_factory) -> Path:
+    """The output of _study on a local cluster of one worker (the tests below compare with it; copy it to
+    change it)."""
+    out = tmp_path_factory.mktemp("study") / "one"
+    one = _study(out, "--workers", 1)
+    assert one.returncode == 0, one.stderr
+    return out
+
+
+def test_one_and_two_workers_give_the_same_study(tmp_path, one_worker_study):
     """Seeded per task and merged in task order: the variances do not depend on the number of workers."""
-    one = _study(tmp_path / "one", "--workers", 1)
     two = _study(tmp_path / "two", "--workers", 2)
-    assert one.returncode == 0 and two.returncode == 0, one.stderr + two.stderr
-    a = np.load(tmp_path / "one" / "variance.npz")["qhyst_variance"]
+    assert two.returncode == 0, two.stderr
+    a = np.load(one_worker_study / "variance.npz")["qhyst_variance"]
     b = np.load(tmp_path / "two" / "variance.npz")["qhyst_variance"]
     assert a.shape == (150, 2) and np.all(a[-1] > 0)
     np.testing.assert_array_equal(a, b)
@@ -241,11 +251,11 @@ def test_a_worker_killed_mid_study_loses_nothing(tmp_path):
                                   np.load(tmp_path / "ref" / "variance.npz")["qhyst_variance"])
 
 
-def test_a_stopped_study_resumes_with_the_runs_it_has(tmp_path):
+def test_a_stopped_study_resumes_with_the_runs_it_has(tmp_path, one_worker_study):
     """--resume OUT runs only the missing tests (the others' files are not rewritten) and ends with the
     uninterrupted study's result; other options than the stopped study's are refused."""
     out = tmp_path / "s"
-    assert _study(out, "--workers", 1).returncode == 0
+    shutil.copytree(one_worker_study, out)
     full = np.load(out / "variance.npz")["qhyst_variance"]
     tasks = out / "tasks"
     (tasks / "qhyst-seed-4.pkl").unlink()
@@ -265,7 +275,7 @@ def test_a_stopped_study_resumes_with_the_runs_it_has(tmp_path):
     assert again.returncode == 2 and "--resume" in again.stderr
 
 
-def test_study_on_a_separate_scheduler_and_worker(tmp_path):
+def test_study_on_a_separate_scheduler_and_worker(tmp_path, one_worker_study):
     """`dask scheduler` and `dask worker` as processes of their own on 127.0.0.1: --scheduler runs the study
     there, with the local study's result; an address where no scheduler answers is a one-line error."""
     dask = Path(sys.executable).with_name("dask")
@@ -293,10 +303,8 @@ def test_study_on_a_separate_scheduler_and_worker(tmp_path):
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
-    local = _study(tmp_path / "local", "--workers", 1)
-    assert local.returncode == 0, local.stderr
     np.testing.assert_array_equal(np.load(tmp_path / "remote" / "variance.npz")["qhyst_variance"],
-                                  np.load(tmp_path / "local" / "variance.npz")["qhyst_variance"])
+                                  np.load(one_worker_study / "variance.npz")["qhyst_variance"])
     gone = _study(tmp_path / "nowhere", "--scheduler", "tcp://127.0.0.1:9", timeout=60)
     assert gone.returncode == 2 and "no Dask scheduler answers" in gone.stderr
     assert len(gone.stderr.strip().splitlines()) == 1 and not (tmp_path / "nowhere").exists()
