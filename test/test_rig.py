@@ -68,6 +68,8 @@ def _equals_reference(run, reference, ac) -> tuple[dict, dict]:
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "completed" and result["bag_status"] == "completed"
     assert json.loads(result["dropped_messages"]) == {}
+    # every process's CPU share, the PDTC's too (gone when the test ended: from its last report)
+    assert set(result["cpu_share"]) == set(result["processes"]) and all(c > 0 for c in result["cpu_share"].values())
     hist = history_from_bag(out / "bag", 2, 1024.0)
     assert len(hist.d) == len(ref["d"]) == ref_result["steps"] + 1
     for key in ("d", "v", "a", "d_cmd", "x_meas", "f_meas", "x_true", "r_true", "t", "ag"):

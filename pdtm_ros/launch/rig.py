@@ -210,10 +210,9 @@ class RigRun:
     device_socket: socket.socket | None = None  # --plant bridge: the lab device's bound socket
     failure: str | None = None
     interrupted: str | None = None
-    cpu: dict[str, float] = field(default_factory=dict)
+    cpu: dict[str, float] = field(default_factory=dict)  # CPU s of each node process still there at the end
     pdtc_lost: float | None = None  # monotonic s since the PDTC died (waiting for pdtm rig --resume)
     pdtc_restarts: int = 0
-    cpu_done: float = 0.0  # CPU s of node processes that have been replaced
     controller: str = "pdtc"  # the node in the PDTC's place: pdtc, or site_server (pdtm site)
     site_socket: socket.socket | None = None  # pdtm site: the bound listening socket the site_server serves
 
@@ -288,7 +287,6 @@ class RigRun:
         """The PDTC died: keep the lab holding and wait for pdtm rig --resume; the message to show."""
         p = self.procs["pdtc"]
         self.pdtc_lost = time.monotonic()
-        self.cpu_done += p.cpu_seconds() or 0.0
         write_text_atomic(self.out / LOST_FILE, f"{p.popen.returncode}\n")
         return (f"node 'pdtc' died (exit code {p.popen.returncode}) at step {step}; last lines of {p.log_path}:\n"
                 f"{p.tail(6)}\nthe lab holds; continue the test with: pdtm rig --resume {self.out}")
@@ -621,9 +619,7 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
             run.failure = outcome.reason
     finally:
         test_wall = time.monotonic() - t0
-        run.cpu = {n: c / test_wall for n, p in run.procs.items() if (c := p.cpu_seconds()) is not None}
-        if "pdtc" in run.cpu:
-            run.cpu["pdtc"] += run.cpu_done / test_wall
+        run.cpu = {n: c for n, p in run.procs.items() if (c := p.cpu_seconds()) is not None}
         run.stop_all()
         _stop_sidecars(locals().get("sidecars") or {})
         (out / LOST_FILE).unlink(missing_ok=True)
@@ -651,7 +647,7 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     result = rig_result(cfg, run.bag_path, ac, clock, wall, reports, phase, site=site is not None)
     result["compose"] = compose
     result["processes"] = {name: list(p.nodes) for name, p in run.procs.items()}
-    result["cpu_share"] = run.cpu
+    result["cpu_share"] = _cpu_shares(run, reports, test_wall)
     if run.pdtc_restarts:
         result["pdtc_restarts"] = run.pdtc_restarts
     if placement:
@@ -660,6 +656,23 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
         result["reason"] = f"the bag says {result.get('bag_status')!r}: {custom_reason(run.bag_path)}"
     _finish(out, result)
     return (0 if result["status"] == "completed" else 1), result
+
+
+def _cpu_shares(run: RigRun, reports: dict, test_wall: float) -> dict[str, float]:
+    """CPU time of each node process over the rig's wall time (1.0: one core): read from /proc at the end,
+    or, for a process that had exited by then (the PDTC, once its test is done), from its nodes' last
+    report (PROCESS_CPU; a restarted PDTC's: its own, not its dead predecessor's)."""
+    from pdtm_ros.nodes.lab_node import PROCESS_CPU
+
+    shares = {}
+    for name, p in run.procs.items():
+        cpu = run.cpu.get(name)
+        if cpu is None:
+            reported = [float(reports[n][PROCESS_CPU]) for n in p.nodes if PROCESS_CPU in reports.get(n, {})]
+            cpu = max(reported, default=None)
+        if cpu is not None:
+            shares[name] = cpu / test_wall
+    return shares
 
 
 def _start_sidecars(run: RigRun, console: tuple[str, int] | None, foxglove: int | None) -> dict:

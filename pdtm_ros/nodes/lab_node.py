@@ -30,6 +30,9 @@ class Stopped(Exception):
     """Raised inside the spin loop to end a node cleanly."""
 
 
+PROCESS_CPU = "process CPU s"  # a node's figure: user + system CPU time of its process, every thread, s
+
+
 class LabNode(Publishing, Node):
     """Base of the rig nodes: validated parameters, status on /diagnostics, a stoppable spin loop."""
 
@@ -134,6 +137,7 @@ class LabNode(Publishing, Node):
         """Figures so far, for /diagnostics (counts of what was published, timing): every second while
         the node runs, and once more when it stops."""
         figures = self.publishing_figures()
+        figures[PROCESS_CPU] = round(time.process_time(), 3)  # (a container's nodes: their process's, each)
         return figures
 
     def stop(self, reason: str) -> None:
