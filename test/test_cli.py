@@ -433,8 +433,8 @@ def test_rig_warns_that_real_time_threads_at_2048_hz_on_two_cpus_starve_the_pdtc
     assert sorted(p.name for p in out.iterdir()) == ["keep"]
 
 
-@pytest.mark.parametrize("args", [("rig", "--console", "99999"), ("rig", "--foxglove", "http"), ("site", "--port", "-1"),
-                                  ("console", "RUN", "--port", "65536")])
+@pytest.mark.parametrize("args", [("rig", "--console", "99999"), ("rig", "--foxglove", "http"),
+                                  ("site", "--port", "-1"), ("console", "RUN", "--port", "65536")])
 def test_a_port_out_of_range_is_refused_before_anything_starts(tmp_path, args):
     """A console, Foxglove or site port that is no TCP port is a usage error (exit 2) naming the range, not a
     rig whose console dies on a traceback while the test goes on."""

@@ -440,8 +440,8 @@ def test_site_refuses_bad_arguments_and_writes_nothing(tmp_path):
     busy.bind(("127.0.0.1", 0))
     busy.listen(1)
     for args, why in ((["--port", "70000"], "pdtm site: error: argument --port: '70000' is no TCP port"),
-                      (["--port", str(busy.getsockname()[1])], f"pdtm: error: --port {busy.getsockname()[1]}: cannot listen on "
-                                                               f"127.0.0.1:{busy.getsockname()[1]}")):
+                      (["--port", str(busy.getsockname()[1])],
+                       f"pdtm: error: --port {busy.getsockname()[1]}: cannot listen on 127.0.0.1:{busy.getsockname()[1]}")):
         res = pdtm("site", CONFIG, *args, "--out", tmp_path / "x", timeout=60)
         assert res.returncode == 2 and why in res.stderr, res.stderr
         assert not (tmp_path / "x").exists()

@@ -115,7 +115,8 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
             self.loop = RealTimeLoop(self, self.ticks.h, self.real_tick, offset=0.5 * self.ticks.h, catch_up=False)
 
     def start(self) -> None:
-        self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_CURRENT))], [(self.sub_daq, 1), (self.sub_cmd, 1)], self.peer_timeout)
+        self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_CURRENT))], [(self.sub_daq, 1), (self.sub_cmd, 1)],
+                            self.peer_timeout)
         self.publish_interlock()
 
     # -- inputs -----------------------------------------------------------------------------------

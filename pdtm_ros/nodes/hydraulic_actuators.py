@@ -71,7 +71,8 @@ class HydraulicActuatorsNode(LabNode):
         warm_up(self.n, self.ticks.h, self.actuators)  # load the compiled kernel before tick 0
 
     def start(self) -> None:
-        self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_FORCE))], [(self.sub_u, 1), (self.sub_x, 1)], self.peer_timeout)
+        self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_FORCE))], [(self.sub_u, 1), (self.sub_x, 1)],
+                            self.peer_timeout)
 
     def on_current(self, data: bytes) -> None:
         msg = self.current_wire.decode(data)
