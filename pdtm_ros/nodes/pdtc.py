@@ -40,6 +40,11 @@ ends the step before the PDTC may integrate it, and its verdict on ``/pdtm/inter
 sample bit for bit (``checked_x``/``checked_f``: floats as shortest round-trip text), so the PDTC takes
 it from there, as a PsD computer takes its feedback from the controller in OpenFresco-style labs.
 That spares the rig one delivery and one callback per servo tick (159 of 160 were thrown away).
+In a real-clock rig with the realistic AC the PDTC reads the stream, for the newest sample a command
+after a hold follows, but takes it in batches (:class:`~pdtm_ros.nodes.publishing.PolledReader`: every
+DAQ_TAKE_PERIOD s and before each event it acts on); the end-of-step sample is its own copy or, if the
+verdict came first, the AC's, the same sample.  At 2048 Hz: 0.14-0.15 of a core, against 0.26-0.28 with a
+callback per sample (``bench`` figures in the README's Performance section).
 """
 from __future__ import annotations
 
@@ -64,6 +69,7 @@ from pdtm_ros.interfaces import (STATE_FIELDS, STATUS_ABORTED, STATUS_DONE, STAT
                                  T_DAQ, T_ESTOP, T_INTERLOCK, T_PARAMETERS, T_PSD_STATE, T_STATUS, pdtc_reads_daq,
                                  state_layout, state_size)
 from pdtm_ros.nodes.lab_node import LabNode
+from pdtm_ros.nodes.publishing import PolledReader
 from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
 from pdtm_ros.nodes.runner import run_node
 from pdtm_ros.nodes.timing import stamp_seconds
@@ -71,6 +77,7 @@ from pdtm_ros.nodes.wire import JointStateWire
 from pdtm_ros.interfaces import S_PAUSE, S_RESUME
 from pdtm_ros.nodes.safety import HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer
 
+DAQ_TAKE_PERIOD = 0.02  # s: real clock with the AC, the PDTC takes the DAQ samples waiting this often at least
 BACKLOG_QUIET = 0.5  # s without an interlock message: a resumed PDTC holds the AC's present one
 KEPT = 128  # unacknowledged step messages kept for a restart at most (64 steps, ~6 s of a recorder's lag)
 NO_WAIT = rclpy.duration.Duration(seconds=0)
@@ -104,8 +111,17 @@ class PdtcNode(SafetyReporting, LabNode):
         # the DAQ at the servo rate, as CDR bytes (nodes/wire.py); one sample per step is used (sim clock
         # with the AC: none, the AC's verdict carries the step's end sample; see the module doc)
         self.reads_daq = pdtc_reads_daq(cfg)
-        self.sub = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos, raw=True) \
-            if self.reads_daq else None
+        # real clock with the AC: the step's end sample comes with the AC's verdict too (the same sample, bit
+        # for bit), so the DAQ serves the newest sample a command after a hold follows: taken in batches
+        # (no executor wake-up per sample), every DAQ_TAKE_PERIOD s and before each event the stepper gets
+        self.polled_daq = self.reads_daq and self.interlocked and not self.sim
+        if self.polled_daq:
+            self.sub = PolledReader(self, JointState, T_DAQ, self.servo_qos)
+            self.create_timer(DAQ_TAKE_PERIOD, self.take_daq)
+        elif self.reads_daq:
+            self.sub = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos, raw=True)
+        else:
+            self.sub = None
         self.daq_wire = JointStateWire(self.names, ("position", "effort"))
         self.inject_faults_on(T_COMMAND)
         self.operator_services({S_PAUSE: self.on_pause, S_RESUME: self.on_resume})
@@ -164,6 +180,7 @@ class PdtcNode(SafetyReporting, LabNode):
         ck, lock = st.resumed, st.lock
         if ck is None or not self.up or lock is None or time.monotonic() - self._lock_heard < BACKLOG_QUIET:
             return  # (not before start(): a re-sent message must find every reader matched)
+        self.take_daq()
         if not self.sim and not st.recent:
             return  # real clock: the next command follows the newest DAQ sample
         self.resend_unacknowledged((t, bytes.fromhex(d)) for t, d in ck["unacked"])
@@ -194,6 +211,12 @@ class PdtcNode(SafetyReporting, LabNode):
         self.up = True
 
     # -- inputs -----------------------------------------------------------------------------------
+    def take_daq(self) -> None:
+        """Real clock with the AC: hand the stepper the DAQ samples waiting in the reader, oldest first."""
+        if self.polled_daq:
+            for data, _info in self.sub.take_all():
+                self.on_daq(data)
+
     def on_daq(self, data: bytes) -> None:
         if self.stop_reason is not None:
             return
@@ -205,6 +228,7 @@ class PdtcNode(SafetyReporting, LabNode):
         self.act(self.stepper.on_sample(*got))
 
     def on_interlock(self, msg: DiagnosticArray) -> None:
+        self.take_daq()  # (the samples before the verdict first, as they came)
         lock = InterlockState.from_msg(msg)
         if lock is not None:
             if self.stepper.lock is None and not self.reads_daq and self.stepper.resumed is None:
@@ -218,6 +242,7 @@ class PdtcNode(SafetyReporting, LabNode):
         self.act(self.stepper.pause("estop", why))
 
     def watch(self) -> None:
+        self.take_daq()
         silent = self.heartbeats.silent()
         if silent and "watchdog" not in self.stepper.paused:
             why = self.heartbeats.describe(silent)
@@ -268,6 +293,7 @@ class PdtcNode(SafetyReporting, LabNode):
     def on_pause(self) -> tuple[bool, str]:
         if self.stepper.done or self.stop_reason is not None:
             return False, "pause refused: the test is over"
+        self.take_daq()
         first = "operator" not in self.stepper.paused
         self.act(self.stepper.pause("operator", "operator pause"))
         if first:
@@ -288,6 +314,7 @@ class PdtcNode(SafetyReporting, LabNode):
                 return False, f"resume refused: {self.heartbeats.describe(silent)}"
         if not self.stepper.paused:
             return True, f"not paused (step {self.step}/{self.steps})"
+        self.take_daq()  # real clock: the next command follows the newest sample
         self._status_sent = None
         was, actions = self.stepper.resume()
         self.get_logger().info(f"resumed after step {self.step}/{self.steps} (was: {was})")
@@ -355,6 +382,9 @@ class PdtcNode(SafetyReporting, LabNode):
             self.failed = True  # exit non-zero: the test did not finish
             self.publish_status(STATUS_ABORTED, self.aborted or
                                 f"stopped at step {self.step}/{self.steps}: {self.stop_reason}")
+        if self.polled_daq:
+            self.polled_daq = False
+            self.sub.destroy()
         super().shutdown()  # lets the readers (the niced recorder) take the last state and status first
 
     def trouble(self) -> tuple[int, str] | None:
