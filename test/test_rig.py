@@ -84,15 +84,16 @@ def _equals_reference(run, reference, ac) -> tuple[dict, dict]:
     return ref_result, {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
 
 
-def _some_topics_config(d) -> Path:
+def _recording(d, topics: list[str]) -> Path:
+    """The shipped config with ``recorder.topics`` set to ``topics``, written into ``d``."""
     doc = yaml.safe_load(CONFIG.read_text())
-    doc["recorder"]["ros__parameters"]["topics"] = ["/daq/measurement"]
-    (d / "some-topics.yaml").write_text(yaml.safe_dump(doc))
-    return d / "some-topics.yaml"
+    doc["recorder"]["ros__parameters"]["topics"] = topics
+    (d / "recording.yaml").write_text(yaml.safe_dump(doc))
+    return d / "recording.yaml"
 
 
-batch_run("rig-some-topics")(lambda d: ("rig", _some_topics_config(d), "--duration", SHORT, "--clock", "sim",
-                                        "--out", d / "out", "--quiet", "--timeout", 210))
+batch_run("rig-some-topics")(lambda d: ("rig", _recording(d, ["/daq/measurement"]), "--duration", SHORT, "--clock",
+                                        "sim", "--out", d / "out", "--quiet", "--timeout", 210))
 
 
 @pytest.mark.batch_runs("rig-some-topics")
@@ -110,11 +111,9 @@ def test_a_recorder_of_some_topics_records_them_and_what_the_result_needs(batch_
 
 
 def test_a_recorder_topic_the_rig_does_not_carry_is_refused_before_anything_starts(tmp_path, ros_env):
-    doc = yaml.safe_load(CONFIG.read_text())
-    doc["recorder"]["ros__parameters"]["topics"] = ["/clock"]  # a real-clock rig has no /clock
-    (tmp_path / "c.yaml").write_text(yaml.safe_dump(doc))
+    cfg = _recording(tmp_path, ["/clock"])  # a real-clock rig has no /clock
     out = tmp_path / "out"
-    proc = pdtm("rig", tmp_path / "c.yaml", "--duration", SHORT, "--clock", "real", "--out", out, "--quiet",
+    proc = pdtm("rig", cfg, "--duration", SHORT, "--clock", "real", "--out", out, "--quiet",
                 env=ros_env, timeout=60)
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "recorder.topics: ['/clock'] are not rig topics" in proc.stderr and "/daq/measurement" in proc.stderr

@@ -108,12 +108,9 @@ class PdtcNode(SafetyReporting, LabNode):
         self.pub_state = self.create_publisher(Float64MultiArray, T_PSD_STATE, STEP_QOS)
         self.pub_status = self.create_publisher(DiagnosticArray, T_STATUS, LATCHED_QOS)
         self.pub_params = self.create_publisher(String, T_PARAMETERS, LATCHED_QOS)
-        # the DAQ at the servo rate, as CDR bytes (nodes/wire.py); one sample per step is used (sim clock
-        # with the AC: none, the AC's verdict carries the step's end sample; see the module doc)
+        # the DAQ at the servo rate, as CDR bytes (nodes/wire.py); one sample per step is used. Sim clock with
+        # the AC: not read; real clock with the AC: taken in batches (take_daq); see the module doc
         self.reads_daq = pdtc_reads_daq(cfg)
-        # real clock with the AC: the step's end sample comes with the AC's verdict too (the same sample, bit
-        # for bit), so the DAQ serves the newest sample a command after a hold follows: taken in batches
-        # (no executor wake-up per sample), every DAQ_TAKE_PERIOD s and before each event the stepper gets
         self.polled_daq = self.reads_daq and self.interlocked and not self.sim
         if self.polled_daq:
             self.sub = PolledReader(self, JointState, T_DAQ, self.servo_qos)

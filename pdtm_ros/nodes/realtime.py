@@ -9,8 +9,8 @@ SCHED_FIFO loop behind a normal-priority receiver waits its turn behind every ot
 ``loop`` restricts the settings to the loop thread (the DDS threads stay at normal priority): on a machine
 the loops nearly fill (2 cores at 2048 Hz), real-time DDS threads leave the PDTC and the recorder too little
 time, and the AC's watchdogs trip.  Needs CAP_SYS_NICE / CAP_IPC_LOCK (root, or ``ulimit -r`` / ``-l``);
-what the OS refuses is logged and skipped.  On a 2-core machine shared with other work a SCHED_FIFO loop can starve everything
-else on its core: pin the two loops to different CPUs or leave this off.
+what the OS refuses is logged and skipped.  On a 2-core machine shared with other work a SCHED_FIFO loop can
+starve everything else on its core: pin the two loops to different CPUs or leave this off.
 """
 from __future__ import annotations
 
@@ -81,7 +81,8 @@ def apply_realtime(opts: dict, log, threads: list[int] | None = None) -> list[st
         return True
 
     done = []
-    if "cpus" in opts and each(lambda tid: os.sched_setaffinity(tid, opts["cpus"]), f"CPU affinity {sorted(opts['cpus'])}"):
+    if "cpus" in opts and each(lambda tid: os.sched_setaffinity(tid, opts["cpus"]),
+                               f"CPU affinity {sorted(opts['cpus'])}"):
         done.append(f"cpus {sorted(opts['cpus'])}{of}")
     if opts.get("mlock"):
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
