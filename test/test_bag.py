@@ -15,6 +15,7 @@ from pdtm_ros.io.bag import (BagError, BagWriter, TopicInfo, bag_metadata, custo
                           repair, typestore)
 from pdtm_ros.params.config import load_config
 from pdtm_ros.io.history import history_from_bag
+from pdtm_ros.launch.rig import CHECKPOINT_FILE
 
 
 def _joint_state_cdr(i: int) -> bytes:
@@ -86,7 +87,13 @@ def _recorder_killed_mid_test_leaves_a_repairable_bag(tmp_path, ros_env):
         while not (log.exists() and "tick 0" in log.read_text(errors="replace")):
             assert time.monotonic() < deadline and proc.poll() is None, "the rig did not start its test"
             time.sleep(0.2)
-        time.sleep(4.0)  # a few chunks on disk
+        # a few chunks on disk: the recorder writes a 256 KiB chunk every couple of PsD steps, so wait for the
+        # PDTC's 20th step (its checkpoint), however loaded the machine is, then a moment more
+        checkpoint = out / CHECKPOINT_FILE
+        while not (checkpoint.exists() and json.loads(checkpoint.read_text())["step"] >= 20):
+            assert time.monotonic() < deadline and proc.poll() is None, "the rig did not reach step 20"
+            time.sleep(0.2)
+        time.sleep(1.0)
         rec = [int(line.split(":")[0]) for line in project_processes(str(out)) if "nodes.recorder " in line]
         assert rec, project_processes(str(out))
         os.kill(rec[0], signal.SIGKILL)

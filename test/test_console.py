@@ -12,10 +12,8 @@ import time
 
 import pytest
 
-from conftest import ROOT, pdtm, start_rig, wait_for_tick0
+from conftest import OPERATOR_RUN, ROOT, pdtm, start_rig, wait_for_tick0
 from pdtm_ros.interfaces import live_decimation
-
-OPERATOR_RUN = "0.5"  # s of El Centro: 49 PsD steps, time for operator actions mid-test
 
 _CALL = """
 import sys

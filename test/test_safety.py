@@ -25,7 +25,8 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, ROOT, batch_scenario, operate, pdtm, project_processes, start_rig, wait_for_tick0
+from conftest import (CONFIG, OPERATOR_RUN, ROOT, batch_scenario, operate, pdtm, project_processes, start_rig,
+                      wait_for_tick0)
 from pdtm_ros.params import assembly
 from pdtm_ros.io.bag import custom_data, deserialize, read_messages
 from pdtm_ros.params.config import ConfigError, load_config
@@ -453,11 +454,6 @@ def _currents(bag, rate=1024.0):
         u.append(msg.effort)
     order = np.argsort(ticks, kind="stable")
     return np.asarray(ticks)[order], np.asarray(u)[order]
-
-
-# the operator tests' motion: long enough (49 PsD steps, about 6 s of a sim rig here) for the operator
-# commands to act mid-test, short enough not to make the module slow
-OPERATOR_RUN = "0.5"
 
 
 @batch_scenario("safety-pause", cost=2.2)

@@ -205,6 +205,7 @@ class Operator:
         before = locks[-1] if locks else None
         paused.clear()
         pub.publish(String(data=reason))
+        readers = pub.get_subscription_count()
 
         def confirmed() -> bool:
             if paused:
@@ -214,8 +215,10 @@ class Operator:
                                                             or last.trips > before.trips)
 
         if not self.spin_until(confirmed, self.timeout):
-            raise OperatorError(f"e-stop sent to {pub.get_subscription_count()} node(s) but nothing confirmed it "
-                                f"within {self.timeout:g} s")
+            gone = "" if heard_by_a_controller() else \
+                "; the rig's controllers have left the graph meanwhile: did its test end (pdtm status, result.json)?"
+            raise OperatorError(f"e-stop sent to {readers} node(s) but nothing confirmed it within "
+                                f"{self.timeout:g} s{gone}")
         if paused:
             return f"the PDTC holds: {paused[-1]}"
         return f"interlock tripped: {locks[-1].detail}"
