@@ -220,6 +220,14 @@ def node_pid(out, node) -> int:
     raise AssertionError(f"no running {node} for {out}")
 
 
+def shm_held_by(pid: int) -> list[Path]:
+    """The Fast DDS shared-memory lock files (/dev/shm/fastrtps_*_el, nodes/dds.py) process ``pid`` holds
+    now, by /proc/locks: its segments and ports."""
+    inodes = {int(f.split()[5].rsplit(":", 1)[1]) for f in Path("/proc/locks").read_text().splitlines()
+              if len(f.split()) > 5 and f.split()[4] == str(pid)}
+    return [p for p in Path("/dev/shm").glob("fastrtps_*_el") if p.stat().st_ino in inodes]
+
+
 def project_processes(marker: str) -> list[str]:
     """Command lines of running processes that mention ``marker`` (e.g. a test's output dir)."""
     out = []

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import CONFIG, ROOT, batch_scenario
+from conftest import CONFIG, ROOT, batch_scenario, wait_for_tick0
 
 pytestmark = pytest.mark.filterwarnings("ignore:module 'sre_:DeprecationWarning")
 
@@ -439,6 +439,9 @@ def _graphs_in_every_compose_mode(tmp_path, clock: str) -> dict:
             run.start()
             assert len(run.procs) == {"none": 5, "plant": 4, "all": 2}[mode], run.procs
             graphs[mode] = _settled_graph(env, clock, cfg, graphs.get("plant"))
+            # and every node found its peers (a reader the graph shows but a container's hand-off did not link
+            # leaves a writer waiting for it): the test got under way
+            wait_for_tick0(out, run.process_of("building").popen, timeout=90.0)
             for p in run.procs.values():
                 assert p.alive(), f"{p.describe()} exited ({p.popen.returncode}):\n{p.tail()}"
         finally:

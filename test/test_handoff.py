@@ -1,5 +1,6 @@
 """The direct hand-off between the nodes of a container (nodes/handoff.py): its Fast DDS profile, and real rclpy
-nodes in two processes — a sibling gets each message once, by the hand-off, another process by DDS."""
+nodes in two processes — a sibling gets each message once, by the hand-off (a subscription, or a polled reader
+that takes them in batches), another process by DDS."""
 import subprocess
 import sys
 import textwrap
@@ -60,15 +61,19 @@ CONTAINER = textwrap.dedent("""
     use_container_profile(os.environ, Path(tempfile.mkdtemp()) / "container.xml", PROFILE_VARS)
     import rclpy
     from rclpy.experimental import EventsExecutor
+    from rclpy.qos import QoSProfile
+    from rclpy.serialization import deserialize_message
     from std_msgs.msg import String
+    from pdtm_ros.nodes.publishing import PolledReader
     rclpy.init()
-    a, b = rclpy.create_node("talker"), rclpy.create_node("sibling")
+    a, b, c = rclpy.create_node("talker"), rclpy.create_node("sibling"), rclpy.create_node("poller")
     pub = a.create_publisher(String, "/handoff_test", 10)
     got = []
     b.create_subscription(String, "/handoff_test", lambda m: got.append(m.data), 10)
+    polled = PolledReader(c, String, "/handoff_test", QoSProfile(depth=10))  # (the real-clock PDTC's DAQ reader)
     ex = LocalDelivery(EventsExecutor())
-    ex.link([a, b])
-    ex.add_node(a); ex.add_node(b)
+    ex.link([a, b, c])
+    ex.add_node(a); ex.add_node(b); ex.add_node(c)
     end = time.monotonic() + 30
     while pub.get_subscription_count() < 1 and time.monotonic() < end:  # the other process's reader
         ex.spin_once(timeout_sec=0.05)
@@ -79,6 +84,8 @@ CONTAINER = textwrap.dedent("""
     while time.monotonic() < end:
         ex.spin_once(timeout_sec=0.05)
     print("sibling", got, ex.handed, flush=True)
+    print("polled", [deserialize_message(d, String).data for d, _info in polled.take_all()], polled.take_all(),
+          flush=True)
 """)
 
 
@@ -100,9 +107,11 @@ def _talk(env: dict, listener_script: str, talker_script: str) -> tuple[str, str
 def test_siblings_get_each_message_once_by_hand_off_and_others_by_dds(ros_env):
     container, out = _talk(ros_env, LISTENER, CONTAINER)
     lines = container.splitlines()
-    # DDS matched the other process's reader only (the sibling's is ignored), the hand-off has the sibling
-    assert "matched 1 1" in lines, container
-    assert "sibling ['0', '1', '2', '3', '4'] 5" in lines, container  # once each, in order
+    # DDS matched the other process's reader only (the siblings' are ignored), the hand-off has the siblings:
+    # a subscription, and a polled reader (taken in a batch, as the real-clock PDTC takes the DAQ)
+    assert "matched 1 2" in lines, container
+    assert "sibling ['0', '1', '2', '3', '4'] 10" in lines, container  # once each, in order
+    assert "polled ['0', '1', '2', '3', '4'] []" in lines, container
     assert "remote ['0', '1', '2', '3', '4']" in out, out
 
 

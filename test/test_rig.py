@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import (CONFIG, SHORT, batch_run, batch_scenario, node_pid, pdtm, project_processes, start_rig,
-                      wait_for_tick0)
+from conftest import (CONFIG, SHORT, batch_run, batch_scenario, node_pid, pdtm, project_processes, shm_held_by,
+                      start_rig, wait_for_tick0)
 from pdtm_ros.io.bag import bag_metadata, custom_data
 from pdtm_ros.nodes.handoff import container_profile_prefix
 from pdtm_ros.io.history import history_from_bag
@@ -200,6 +200,8 @@ def _killed_node_stops_the_rig(tmp_path, ros_env):
     try:
         _wait_for_steps(out, proc)
         container = _node_pid(out, "hydraulic_actuators")
+        shm = shm_held_by(container)
+        assert shm  # (the container's participant: a segment and its ports)
         os.kill(container, signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
@@ -213,6 +215,9 @@ def _killed_node_stops_the_rig(tmp_path, ros_env):
     assert project_processes(str(out)) == []
     # the container's DDS profile went when its participant had read it: a SIGKILL leaves no file behind
     assert list(Path(tempfile.gettempdir()).glob(container_profile_prefix(container) + "*")) == []
+    # nor its Fast DDS shared memory: the launcher removed what the dead process left in /dev/shm
+    assert [p for p in shm if p.exists() or p.with_name(p.name[:-3]).exists()] == [], shm
+    assert result["dead_shm_removed"] >= 1
     return stderr, result
 
 

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from pdtm_ros.interfaces import PLANT_TOPICS, RESULT_TOPICS, recorded_topics
+from pdtm_ros.nodes.dds import remove_dead_shm
 from pdtm_ros.nodes.realtime import RT_ENV, realtime_options
 from pdtm_ros.params.config import ConfigError, LabConfig
 from pdtm_ros.io.files import write_text_atomic
@@ -215,6 +216,8 @@ class RigRun:
     pdtc_restarts: int = 0
     controller: str = "pdtc"  # the node in the PDTC's place: pdtc, or site_server (pdtm site)
     site_socket: socket.socket | None = None  # pdtm site: the bound listening socket the site_server serves
+    started_at: float = 0.0  # time.time() at the start (what shared memory its dead processes left is newer)
+    shm_removed: int = 0  # Fast DDS segments and ports its dead processes left, removed at the end
 
     @property
     def bag_path(self) -> Path:
@@ -244,6 +247,7 @@ class RigRun:
         from pdtm_ros.launch.operator import write_token
         from pdtm_ros.interfaces import TOKEN_ENV
 
+        self.started_at = time.time()
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.env = {**self.env, TOKEN_ENV: str(write_token(self.out))}  # the nodes' operator authorization
         self.params_file().write_text(self.cfg.to_params_yaml())
@@ -333,6 +337,8 @@ class RigRun:
                 deadline = time.monotonic() + 3.0
             for p in procs:
                 p.popen.wait()
+        # a node process killed (or crashed) left its Fast DDS shared memory: gone with it now
+        self.shm_removed += remove_dead_shm(self.started_at)
 
 
 class _Watcher:
@@ -642,6 +648,8 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
                   "bag": str(run.bag_path), "wall_time_s": wall, "node_reports": reports}
         if placement:
             result["hosts"] = placement
+        if run.shm_removed:
+            result["dead_shm_removed"] = run.shm_removed
         _finish(out, result)
         return 1, result
     result = rig_result(cfg, run.bag_path, ac, clock, wall, reports, phase, site=site is not None)
@@ -650,6 +658,8 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     result["cpu_share"] = _cpu_shares(run, reports, test_wall)
     if run.pdtc_restarts:
         result["pdtc_restarts"] = run.pdtc_restarts
+    if run.shm_removed:  # (a PDTC that died and was resumed)
+        result["dead_shm_removed"] = run.shm_removed
     if placement:
         result["hosts"] = placement
     if result["status"] != "completed":

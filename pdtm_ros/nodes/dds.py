@@ -1,7 +1,11 @@
-"""DDS settings that keep a rig on this machine (no ROS imports: safe before rclpy.init)."""
+"""DDS settings that keep a rig on this machine, and the shared memory its killed processes leave (no ROS
+imports: safe before rclpy.init)."""
 from __future__ import annotations
 
+import fcntl
 import os
+import re
+import time
 from pathlib import Path
 
 LOCALHOST_PROFILE = Path(__file__).resolve().parent.parent / "fastdds_localhost.xml"
@@ -19,3 +23,58 @@ def keep_dds_local() -> None:
     """Default this process to localhost-only DDS unless the user configured otherwise."""
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.update(localhost_profile_env(dict(os.environ)))
+
+
+# -- Fast DDS's shared memory of dead processes ----------------------------------------------------------
+# A participant keeps its data in a segment /dev/shm/fastrtps_<16 hex>, and listens on shared-memory ports
+# /dev/shm/fastrtps_port<N> (with a semaphore sem.fastrtps_port<N>_mutex); beside each is a lock file
+# (<name>_el) that the owner process holds (flock) while it lives.  A participant that closes removes its
+# files; a process killed (SIGKILL, a crash) leaves them (a segment ~0.5 MB) until someone removes them.
+SHM_DIR = Path("/dev/shm")
+_LOCK_FILE = re.compile(r"^fastrtps_(port\d{1,5}|[0-9a-z]{16})_el$")
+SETTLE_S = 2.0  # a lock file younger than this may belong to a participant still being made: left alone
+
+
+def _held(path: Path) -> bool:
+    """Some process holds the lock file ``path`` (flock), or it cannot be checked."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError:
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return False
+    except OSError:
+        return True
+    finally:
+        os.close(fd)
+
+
+def dead_shm(since: float, shm_dir: Path = SHM_DIR) -> list[Path]:
+    """The lock files of the Fast DDS segments and ports made since ``since`` (time.time() s) whose owner
+    process is gone."""
+    try:
+        names = sorted(n for n in os.listdir(shm_dir) if _LOCK_FILE.match(n))
+    except OSError:
+        return []
+    now, out = time.time(), []
+    for name in names:
+        path = shm_dir / name
+        try:
+            made = path.stat().st_mtime
+        except OSError:
+            continue
+        if since <= made <= now - SETTLE_S and not _held(path):
+            out.append(path)
+    return out
+
+
+def remove_dead_shm(since: float, shm_dir: Path = SHM_DIR) -> int:
+    """Remove what the Fast DDS participants of processes gone since ``since`` left in shared memory (the
+    files of :func:`dead_shm`: segment or port, its lock, a port's semaphore): how many segments and ports."""
+    found = dead_shm(since, shm_dir)
+    for lock in found:
+        name = lock.name[:-3]
+        for path in (shm_dir / name, shm_dir / f"sem.{name}_mutex", lock):
+            path.unlink(missing_ok=True)
+    return len(found)

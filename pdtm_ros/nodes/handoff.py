@@ -91,7 +91,7 @@ class LocalDelivery:
         self.executor.add_node(node)
 
     def remove_node(self, node) -> None:
-        self.gone.update(id(sub) for sub in node.subscriptions)
+        self.gone.update(id(sub) for sub in [*node.subscriptions, *getattr(node, "polled_readers", ())])
         self.executor.remove_node(node)
 
     def link(self, nodes) -> None:
@@ -99,7 +99,7 @@ class LocalDelivery:
         them; its ``local_readers`` lists them (DDS's matched count no longer includes them)."""
         readers: dict[str, list] = {}
         for node in nodes:
-            for sub in node.subscriptions:
+            for sub in [*node.subscriptions, *getattr(node, "polled_readers", ())]:  # (publishing.PolledReader)
                 readers.setdefault(sub.topic_name, []).append(sub)
         for node in nodes:
             for pub in node.publishers:

@@ -141,22 +141,36 @@ class PolledReader:
     :meth:`take_all`.  For a node that only stores what it reads (the recorder): an executor callback
     costs two thread wake-ups per message (DDS receive thread, then the executor's), a batch taken every
     few milliseconds one wake-up and ~3 µs per message.  Quacks like a subscription for
-    :meth:`LabNode.wait_for_peers` (``topic_name``); not in ``node.subscriptions``, so the executor never
-    sees it — :meth:`destroy` it explicitly."""
+    :meth:`LabNode.wait_for_peers` (``topic_name``) and for a container's direct hand-off
+    (:class:`~pdtm_ros.nodes.handoff.LocalDelivery`: a sibling's message comes by :meth:`callback` and waits
+    beside DDS's); not in ``node.subscriptions``, so the executor never sees it (the node lists it in
+    ``polled_readers``) — :meth:`destroy` it explicitly."""
+
+    raw = True  # (a hand-off gives it CDR bytes)
 
     def __init__(self, node: Node, msg_type, topic: str, qos: QoSProfile):
         check_is_valid_msg_type(msg_type)  # loads the type support
         with node.handle:
             self.handle = _rclpy.Subscription(node.handle, msg_type, topic, qos.get_c_qos_profile())
         self.msg_type, self.topic_name = msg_type, topic
+        self.handed: list[tuple[bytes, dict]] = []  # messages a sibling in this process handed it, not taken yet
+        self.destroyed = False
+        node.polled_readers = [*getattr(node, "polled_readers", ()), self]
+
+    def callback(self, data: bytes) -> None:
+        """A sibling's message, handed over in this process (its participant ignores its own endpoints)."""
+        if not self.destroyed:
+            self.handed.append((data, {"received_timestamp": time.time_ns()}))
 
     def take_all(self) -> list[tuple[bytes, dict]]:
-        """Every message waiting, oldest first: (CDR bytes, info with ``received_timestamp`` ns)."""
-        out = []
+        """Every message waiting, oldest first: (CDR bytes, info with ``received_timestamp`` ns).  (A topic's
+        writer is either in this process, its messages handed over, or not: one of the two is empty.)"""
+        out, self.handed = self.handed, []
         with self.handle:
             while (got := self.handle.take_message(self.msg_type, True)) is not None:
                 out.append(got)
         return out
 
     def destroy(self) -> None:
+        self.destroyed, self.handed = True, []
         self.handle.destroy_when_not_in_use()
