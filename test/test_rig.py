@@ -215,9 +215,10 @@ def _killed_node_stops_the_rig(tmp_path, ros_env):
     assert project_processes(str(out)) == []
     # the container's DDS profile went when its participant had read it: a SIGKILL leaves no file behind
     assert list(Path(tempfile.gettempdir()).glob(container_profile_prefix(container) + "*")) == []
-    # nor its Fast DDS shared memory: the launcher removed what the dead process left in /dev/shm
+    # nor its Fast DDS shared memory: the launcher removed what the dead process left in /dev/shm (this one's, or
+    # that of a rig of the batch that ended meanwhile: each removes every dead process's files made since it started,
+    # so result.json's dead_shm_removed may be the other's)
     assert [p for p in shm if p.exists() or p.with_name(p.name[:-3]).exists()] == [], shm
-    assert result["dead_shm_removed"] >= 1
     return stderr, result
 
 
