@@ -22,6 +22,7 @@ import yaml
 from conftest import (CONFIG, SHORT, batch_run, batch_scenario, node_pid, pdtm, project_processes, shm_held_by,
                       start_rig, wait_for_tick0)
 from pdtm_ros.io.bag import bag_metadata, custom_data
+from pdtm_ros.nodes.dds import lock_held
 from pdtm_ros.nodes.handoff import container_profile_prefix
 from pdtm_ros.io.history import history_from_bag
 
@@ -216,9 +217,11 @@ def _killed_node_stops_the_rig(tmp_path, ros_env):
     # the container's DDS profile went when its participant had read it: a SIGKILL leaves no file behind
     assert list(Path(tempfile.gettempdir()).glob(container_profile_prefix(container) + "*")) == []
     # nor its Fast DDS shared memory: the launcher removed what the dead process left in /dev/shm (this one's, or
-    # that of a rig of the batch that ended meanwhile: each removes every dead process's files made since it started,
-    # so result.json's dead_shm_removed may be the other's)
-    assert [p for p in shm if p.exists() or p.with_name(p.name[:-3]).exists()] == [], shm
+    # that of a rig of the batch that ended meanwhile: each removes every dead process's files made since it
+    # started, so result.json's dead_shm_removed may be the other's). A port of the container's may be in use
+    # again, its number taken by a participant started since (in another domain): then a live process holds it
+    assert [p for p in shm if p.exists() and not lock_held(p)] == [], shm
+    assert not any(p.with_name(p.name[:-3]).exists() for p in shm if "port" not in p.name), shm  # its segments
     return stderr, result
 
 
@@ -236,6 +239,37 @@ def test_killed_container_stops_the_rig_and_names_its_nodes(batch_runs):
     assert said in stderr and said in result["reason"], stderr
     assert "last lines of" in result["reason"] and "plant.log" in result["reason"]
     assert "[building]" in result["reason"] or "[hydraulic_actuators]" in result["reason"], result["reason"]
+
+
+def test_the_shared_memory_of_dead_processes_goes_and_the_living_keep_theirs(tmp_path):
+    """remove_dead_shm's rules on a directory laid out as Fast DDS lays out /dev/shm: a segment or port whose lock
+    file nobody holds goes, with its lock file and a port's semaphore; one a live process holds stays, as do those
+    from before the rig started, one made less than SETTLE_S ago (a participant still being made), and files of
+    another program."""
+    import fcntl
+    from pdtm_ros.nodes.dds import SETTLE_S, remove_dead_shm
+
+    now = time.time()
+
+    def made(name: str, age: float) -> Path:
+        for f in (name, f"{name}_el") + ((f"sem.{name}_mutex",) if "port" in name else ()):
+            (tmp_path / f).write_bytes(b"x")
+            os.utime(tmp_path / f, (now - age, now - age))
+        return tmp_path / f"{name}_el"
+
+    made("fastrtps_0123456789abcdef", 10)  # dead
+    made("fastrtps_port7011", 10)  # dead
+    alive = made("fastrtps_fedcba9876543210", 10)
+    made("fastrtps_00000000deadbeef", 1000)  # dead, from before the rig
+    made("fastrtps_port7012", SETTLE_S / 4)  # dead or in the making: too young to tell
+    (tmp_path / "someone_else_el").write_bytes(b"x")
+    with open(alive, "rb") as holder:
+        fcntl.flock(holder, fcntl.LOCK_EX)
+        assert remove_dead_shm(now - 100, tmp_path) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([
+        "fastrtps_fedcba9876543210", "fastrtps_fedcba9876543210_el",
+        "fastrtps_00000000deadbeef", "fastrtps_00000000deadbeef_el",
+        "fastrtps_port7012", "fastrtps_port7012_el", "sem.fastrtps_port7012_mutex", "someone_else_el"])
 
 
 @batch_scenario("rig-sigterm", cost=0.8)

@@ -166,6 +166,7 @@ class NodeProcess:
     popen: subprocess.Popen
     log_path: Path
     nodes: tuple[str, ...] = ()  # the ROS nodes it hosts (a lab_container: several)
+    cpu_seen: float | None = None  # its CPU time (s) when the launcher last looked (sample_cpu)
 
     def __post_init__(self):
         self.nodes = self.nodes or (self.name,)
@@ -186,6 +187,12 @@ class NodeProcess:
         except OSError:
             return None
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+    def sample_cpu(self) -> None:
+        """Keep :meth:`cpu_seconds` as of now (a process that exits is gone from /proc once reaped)."""
+        cpu = self.cpu_seconds()
+        if cpu is not None:
+            self.cpu_seen = cpu
 
     def tail(self, lines: int = 12) -> str:
         try:
@@ -448,6 +455,8 @@ class RigSupervisor:
 
     def poll(self) -> Outcome | None:
         self.watcher.spin(0.1)
+        for p in self.run.procs.values():
+            p.sample_cpu()
         self._progress()
         if self.on_ready is not None and self.watcher.site_ready:
             self.on_ready()
@@ -670,8 +679,9 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
 
 def _cpu_shares(run: RigRun, reports: dict, test_wall: float) -> dict[str, float]:
     """CPU time of each node process over the rig's wall time (1.0: one core): read from /proc at the end,
-    or, for a process that had exited by then (the PDTC, once its test is done), from its nodes' last
-    report (PROCESS_CPU; a restarted PDTC's: its own, not its dead predecessor's)."""
+    or, for a process that had exited by then (the PDTC, once its test is done), the later of its nodes'
+    last report (PROCESS_CPU) and the launcher's last look at /proc (every 0.1 s, NodeProcess.sample_cpu:
+    the report may not have reached the launcher).  A restarted PDTC's: its own, not its dead predecessor's."""
     from pdtm_ros.nodes.lab_node import PROCESS_CPU
 
     shares = {}
@@ -679,7 +689,7 @@ def _cpu_shares(run: RigRun, reports: dict, test_wall: float) -> dict[str, float
         cpu = run.cpu.get(name)
         if cpu is None:
             reported = [float(reports[n][PROCESS_CPU]) for n in p.nodes if PROCESS_CPU in reports.get(n, {})]
-            cpu = max(reported, default=None)
+            cpu = max(reported + ([p.cpu_seen] if p.cpu_seen else []), default=None)
         if cpu is not None:
             shares[name] = cpu / test_wall
     return shares

@@ -35,46 +35,62 @@ _LOCK_FILE = re.compile(r"^fastrtps_(port\d{1,5}|[0-9a-z]{16})_el$")
 SETTLE_S = 2.0  # a lock file younger than this may belong to a participant still being made: left alone
 
 
-def _held(path: Path) -> bool:
-    """Some process holds the lock file ``path`` (flock), or it cannot be checked."""
+def _lock(path: Path) -> int | None:
+    """An fd of the lock file ``path`` with its flock taken (no process holds it: its owner is gone), or None."""
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
     except OSError:
-        return True
+        return None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        return False
+        return fd
     except OSError:
-        return True
-    finally:
         os.close(fd)
+        return None
 
 
-def dead_shm(since: float, shm_dir: Path = SHM_DIR) -> list[Path]:
-    """The lock files of the Fast DDS segments and ports made since ``since`` (time.time() s) whose owner
-    process is gone."""
+def lock_held(path: Path) -> bool:
+    """A live process holds the lock file ``path`` (or it cannot be checked)."""
+    fd = _lock(path)
+    if fd is None:
+        return True
+    os.close(fd)
+    return False
+
+
+def _candidates(since: float, shm_dir: Path) -> list[Path]:
+    """The lock files made since ``since`` (time.time() s) and at least SETTLE_S ago."""
     try:
         names = sorted(n for n in os.listdir(shm_dir) if _LOCK_FILE.match(n))
     except OSError:
         return []
     now, out = time.time(), []
     for name in names:
-        path = shm_dir / name
         try:
-            made = path.stat().st_mtime
+            made = (shm_dir / name).stat().st_mtime
         except OSError:
             continue
-        if since <= made <= now - SETTLE_S and not _held(path):
-            out.append(path)
+        if since <= made <= now - SETTLE_S:
+            out.append(shm_dir / name)
     return out
 
 
 def remove_dead_shm(since: float, shm_dir: Path = SHM_DIR) -> int:
-    """Remove what the Fast DDS participants of processes gone since ``since`` left in shared memory (the
-    files of :func:`dead_shm`: segment or port, its lock, a port's semaphore): how many segments and ports."""
-    found = dead_shm(since, shm_dir)
-    for lock in found:
-        name = lock.name[:-3]
-        for path in (shm_dir / name, shm_dir / f"sem.{name}_mutex", lock):
-            path.unlink(missing_ok=True)
-    return len(found)
+    """Remove what the Fast DDS participants of processes gone since ``since`` left in shared memory: each
+    segment or port made since then whose lock file no process holds (its file, the lock file, a port's
+    semaphore).  The lock is held while they are removed, so that a participant starting meanwhile cannot
+    take a port over while its files go (its port numbers are reused machine-wide).  How many segments and
+    ports."""
+    removed = 0
+    for lock in _candidates(since, shm_dir):
+        fd = _lock(lock)
+        if fd is None:
+            continue  # alive
+        try:
+            name = lock.name[:-3]
+            for path in (shm_dir / name, shm_dir / f"sem.{name}_mutex", lock):
+                path.unlink(missing_ok=True)
+        finally:
+            os.close(fd)
+        removed += 1
+    return removed
