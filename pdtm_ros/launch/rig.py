@@ -224,7 +224,7 @@ class RigRun:
     controller: str = "pdtc"  # the node in the PDTC's place: pdtc, or site_server (pdtm site)
     site_socket: socket.socket | None = None  # pdtm site: the bound listening socket the site_server serves
     started_at: float = 0.0  # time.time() at the start (what shared memory its dead processes left is newer)
-    shm_removed: int = 0  # Fast DDS segments and ports its dead processes left, removed at the end
+    shm_removed: int = 0  # Fast DDS segments and ports of dead processes (its killed nodes') removed at the end
 
     @property
     def bag_path(self) -> Path:
@@ -667,7 +667,7 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     result["cpu_share"] = _cpu_shares(run, reports, test_wall)
     if run.pdtc_restarts:
         result["pdtc_restarts"] = run.pdtc_restarts
-    if run.shm_removed:  # (a PDTC that died and was resumed)
+    if run.shm_removed:  # (a PDTC that died and was resumed, or another rig's dead process)
         result["dead_shm_removed"] = run.shm_removed
     if placement:
         result["hosts"] = placement
