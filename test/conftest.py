@@ -53,8 +53,8 @@ def pdtm(*args, env=None, timeout=300, check=False) -> subprocess.CompletedProce
 # batch jobs at once (below): the machine has 2 cores, and a rig's nodes mostly wait for each other
 BATCH_JOBS = int(os.environ.get("PDTM_TEST_JOBS", "3"))
 SHORT = "0.3"  # s of El Centro: 29 PsD steps, 4640 servo ticks
-# the operator tests' motion (test_safety, test_console): 147 PsD steps, 7.8 s of a sim rig's test phase on
-# the idle machine (0.5 s of El Centro took 2.6 s there), so that a `pdtm pause | estop` (1.5-3 s to start and
+# the operator tests' motion (test_safety, test_console): 149 PsD steps, about 8 s of a sim rig's test phase on
+# the idle machine (0.5 s of El Centro, 49 steps, took 2.6 s there), so that a `pdtm pause | estop` (1.5-3 s to start and
 # join the rig's graph) acts mid-test however fast the rig runs, the module not much slower
 OPERATOR_RUN = "1.5"
 

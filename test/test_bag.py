@@ -15,6 +15,7 @@ from pdtm_ros.io.bag import (BagError, BagWriter, TopicInfo, bag_metadata, custo
                           repair, typestore)
 from pdtm_ros.params.config import load_config
 from pdtm_ros.io.history import history_from_bag
+from pdtm_ros.io.checkpoint import read as read_checkpoint
 from pdtm_ros.launch.rig import CHECKPOINT_FILE
 
 
@@ -90,7 +91,7 @@ def _recorder_killed_mid_test_leaves_a_repairable_bag(tmp_path, ros_env):
         # a few chunks on disk: the recorder writes a 256 KiB chunk every couple of PsD steps, so wait for the
         # PDTC's 20th step (its checkpoint), however loaded the machine is, then a moment more
         checkpoint = out / CHECKPOINT_FILE
-        while not (checkpoint.exists() and json.loads(checkpoint.read_text())["step"] >= 20):
+        while not (checkpoint.exists() and read_checkpoint(checkpoint)["step"] >= 20):
             assert time.monotonic() < deadline and proc.poll() is None, "the rig did not reach step 20"
             time.sleep(0.2)
         time.sleep(1.0)

@@ -652,13 +652,12 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     wall = time.monotonic() - t0
     placement = {ns: {"address": h.address, "nodes": h.nodes, "dds_profile": str(h.profile)}
                  for ns, h in run.hosts.items()}
+    extra = {"hosts": placement} if placement else {}
+    if run.shm_removed:  # (a killed node's, a PDTC that died and was resumed, or another rig's dead process)
+        extra["dead_shm_removed"] = run.shm_removed
     if run.failure or run.interrupted:
         result = {"status": "aborted", "reason": run.failure or run.interrupted, "ac": ac, "clock": clock,
-                  "bag": str(run.bag_path), "wall_time_s": wall, "node_reports": reports}
-        if placement:
-            result["hosts"] = placement
-        if run.shm_removed:
-            result["dead_shm_removed"] = run.shm_removed
+                  "bag": str(run.bag_path), "wall_time_s": wall, "node_reports": reports, **extra}
         _finish(out, result)
         return 1, result
     result = rig_result(cfg, run.bag_path, ac, clock, wall, reports, phase, site=site is not None)
@@ -667,10 +666,7 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     result["cpu_share"] = _cpu_shares(run, reports, test_wall)
     if run.pdtc_restarts:
         result["pdtc_restarts"] = run.pdtc_restarts
-    if run.shm_removed:  # (a PDTC that died and was resumed, or another rig's dead process)
-        result["dead_shm_removed"] = run.shm_removed
-    if placement:
-        result["hosts"] = placement
+    result.update(extra)
     if result["status"] != "completed":
         result["reason"] = f"the bag says {result.get('bag_status')!r}: {custom_reason(run.bag_path)}"
     _finish(out, result)

@@ -90,8 +90,13 @@ class LocalDelivery:
     def add_node(self, node) -> None:
         self.executor.add_node(node)
 
+    @staticmethod
+    def readers(node) -> list:
+        """``node``'s subscriptions and its polled readers (publishing.PolledReader, which the executor never sees)."""
+        return [*node.subscriptions, *getattr(node, "polled_readers", ())]
+
     def remove_node(self, node) -> None:
-        self.gone.update(id(sub) for sub in [*node.subscriptions, *getattr(node, "polled_readers", ())])
+        self.gone.update(id(sub) for sub in self.readers(node))
         self.executor.remove_node(node)
 
     def link(self, nodes) -> None:
@@ -99,7 +104,7 @@ class LocalDelivery:
         them; its ``local_readers`` lists them (DDS's matched count no longer includes them)."""
         readers: dict[str, list] = {}
         for node in nodes:
-            for sub in [*node.subscriptions, *getattr(node, "polled_readers", ())]:  # (publishing.PolledReader)
+            for sub in self.readers(node):
                 readers.setdefault(sub.topic_name, []).append(sub)
         for node in nodes:
             for pub in node.publishers:
