@@ -11,11 +11,17 @@ recorder's place: its readers cost the writers) taking its messages as an execut
 a batch every 10 ms (nodes/publishing.PolledReader).  CPU per round trip and context switches per round trip
 of each thread kind (python = the executor thread; dds.shm = Fast DDS's shared-memory receiver; dds.ev =
 its event thread) of the first process.
+
+``--joins N``: then the time a participant that joins a running one takes to see its subscription in the
+graph (what a node of a starting rig, `pdtm status` or `pdtm estop` waits for), N joins each, with the rig's
+profile (pdtm_ros/fastdds_localhost.xml) and with the same profile but Fast DDS's default announcement period
+(leaseAnnouncement 3 s).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -94,6 +100,68 @@ def peer(role: str, round_trips: int, readers_wanted: int = 1) -> None:
         time.sleep(1.0)  # let 'a' take its last answer
 
 
+def holder() -> None:
+    """A participant with a subscription on /bench/join, spinning until stdin closes (the joins' peer)."""
+    import threading
+
+    from pdtm_ros.nodes.dds import keep_dds_local
+
+    keep_dds_local()
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from std_msgs.msg import String
+
+    rclpy.init()
+    node = rclpy.create_node("bench_dds_holder")
+    node.create_subscription(String, "/bench/join", lambda _m: None, 10)
+    executor = EventsExecutor()
+    executor.add_node(node)
+    threading.Thread(target=lambda: (sys.stdin.read(), os._exit(0)), daemon=True).start()
+    print("READY", flush=True)
+    while True:
+        executor.spin_once(timeout_sec=0.1)
+
+
+def joiner() -> None:
+    """Join, then print the s from the node's creation until the holder's subscription is in the graph."""
+    from pdtm_ros.nodes.dds import keep_dds_local
+
+    keep_dds_local()
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+
+    rclpy.init()
+    node = rclpy.create_node("bench_dds_joiner")
+    executor = EventsExecutor()
+    executor.add_node(node)
+    t0 = time.monotonic()
+    while not node.get_subscriptions_info_by_topic("/bench/join") and time.monotonic() - t0 < 30:
+        executor.spin_once(timeout_sec=0.01)
+    print(f"JOINED {time.monotonic() - t0:.4f}", flush=True)
+
+
+def joins(n: int, profile: Path) -> list[float]:
+    """s a joining participant took to see a running one's subscription, ``n`` joins, Fast DDS profile ``profile``."""
+    from pdtm_ros.launch.rig import release_domain, ros_environment
+    from pdtm_ros.nodes.dds import PROFILE_VARS
+
+    env = {**ros_environment(), **{v: str(profile) for v in PROFILE_VARS}}
+    me = [sys.executable, __file__, "--peer"]
+    hold = subprocess.Popen([*me, "holder"], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert hold.stdout.readline().startswith("READY")
+        time.sleep(1.0)
+        out = []
+        for _ in range(n):
+            res = subprocess.run([*me, "joiner"], env=env, capture_output=True, text=True, timeout=60)
+            out.append(float(next(ln for ln in res.stdout.splitlines() if ln.startswith("JOINED")).split()[1]))
+        return out
+    finally:
+        hold.stdin.close()
+        hold.wait(timeout=30)
+        release_domain(int(env["ROS_DOMAIN_ID"]))
+
+
 def run(round_trips: int, third: str | None) -> dict:
     from pdtm_ros.launch.rig import release_domain, ros_environment
 
@@ -127,9 +195,13 @@ def run(round_trips: int, third: str | None) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--round-trips", type=int, default=20000)
-    ap.add_argument("--peer", choices=("a", "b", "c", "cpoll"), help=argparse.SUPPRESS)
+    ap.add_argument("--joins", type=int, default=0, help="also time N joins of a running participant's graph")
+    ap.add_argument("--peer", choices=("a", "b", "c", "cpoll", "holder", "joiner"), help=argparse.SUPPRESS)
     ap.add_argument("--readers", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.peer in ("holder", "joiner"):
+        (holder if args.peer == "holder" else joiner)()
+        return
     if args.peer:
         peer(args.peer, args.round_trips, args.readers or 1)
         return
@@ -144,6 +216,21 @@ def main() -> None:
         if third:
             line += f"; third reader {r['third_reader']['cpu_per_message_us']:.0f} µs CPU per message"
         print(line)
+    if args.joins:
+        import re
+        import tempfile
+
+        from pdtm_ros.nodes.dds import LOCALHOST_PROFILE
+
+        print(f"joining a running participant (s until its subscription is in the graph), {args.joins} joins each:")
+        with tempfile.TemporaryDirectory() as tmp:
+            default = Path(tmp) / "default_announcements.xml"
+            default.write_text(re.sub(r"<builtin>.*?</builtin>", "", LOCALHOST_PROFILE.read_text(), flags=re.S))
+            for profile, what in ((LOCALHOST_PROFILE, "the rig's profile (announcements every 0.25 s)"),
+                                  (default, "Fast DDS's default announcements (every 3 s)")):
+                took = sorted(joins(args.joins, profile))
+                print(f"  {what:48s}: median {took[len(took) // 2]:.2f} s, max {took[-1]:.2f} s "
+                      f"({', '.join(f'{t:.2f}' for t in took)})")
 
 
 if __name__ == "__main__":

@@ -14,7 +14,12 @@
          next sample, so each restart wakes the participant's event thread: one thread wake-up per sample
          per reader, 15 % of the composed plant's and of the AC's time in sim clock (py-spy, cond_signal).
          With 10 ms a restart finds the timer still running and wakes nothing (bench/bench_dds.py: 2.1-2.8
-         event-thread wake-ups per round trip -> 0.06-0.11); a repair request comes at most 10 ms later.
+         event-thread wake-ups per round trip -> 0.06-0.11); a repair request comes at most 10 ms later,
+     (5) has each participant announce itself every 250 ms (leaseAnnouncement; Fast DDS's default: 3 s).  A
+         participant that joins a running rig (a node, `pdtm status | estop`, the console) learns of the
+         others only from their periodic announcements: with 3 s it waited 0-3 s for each (measured 0.0-2.8 s,
+         bench/bench_dds.py), which was most of an e-stop's 3 s and of a rig's start; with 250 ms, 0-0.25 s.
+         The cost: 4 small datagrams a second per participant and probed port.
      Shared memory carries the data between processes as usual. -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
@@ -40,6 +45,14 @@
           <transport_id>pdtm_udp_loopback</transport_id>
         </userTransports>
         <useBuiltinTransports>false</useBuiltinTransports>
+        <builtin>
+          <discovery_config>
+            <leaseAnnouncement>
+              <sec>0</sec>
+              <nanosec>250000000</nanosec>
+            </leaseAnnouncement>
+          </discovery_config>
+        </builtin>
       </rtps>
     </participant>
     <data_writer profile_name="pdtm_localhost_writer" is_default_profile="true">

@@ -53,10 +53,11 @@ def pdtm(*args, env=None, timeout=300, check=False) -> subprocess.CompletedProce
 # batch jobs at once (below): the machine has 2 cores, and a rig's nodes mostly wait for each other
 BATCH_JOBS = int(os.environ.get("PDTM_TEST_JOBS", "3"))
 SHORT = "0.3"  # s of El Centro: 29 PsD steps, 4640 servo ticks
-# the operator tests' motion (test_safety, test_console): 149 PsD steps, about 8 s of a sim rig's test phase on
-# the idle machine (0.5 s of El Centro, 49 steps, took 2.6 s there), so that a `pdtm pause | estop` (1.5-3 s to start and
-# join the rig's graph) acts mid-test however fast the rig runs, the module not much slower
-OPERATOR_RUN = "1.5"
+# the operator tests' motion (test_safety, test_console): 99 PsD steps, about 5 s of a sim rig's test phase
+# on the idle machine (0.5 s of El Centro, 49 steps, took 2.6 s there), so that a `pdtm pause | estop` (0.5-1 s to start
+# and join the rig's graph; 1.5-3 s before its announcements came every 0.25 s, fastdds_localhost.xml) acts mid-test
+# however fast the rig runs
+OPERATOR_RUN = "1.0"
 
 
 def pdtm_all(*commands, check=False) -> list[subprocess.CompletedProcess]:
@@ -130,6 +131,8 @@ class BatchRuns:
 
     def __init__(self, base: Path):
         self.base, self.done = base, {}
+        self.took: dict[str, tuple[float, float]] = {}  # name -> (start, end), s from the first batch's start
+        self.t0 = time.monotonic()
 
     def run(self, names) -> None:
         todo = sorted((n for n in set(names) if n not in self.done), key=lambda n: -_BATCH[n][1])
@@ -137,10 +140,13 @@ class BatchRuns:
 
         def job(n):
             (self.base / n).mkdir()
+            start = time.monotonic() - self.t0
             try:
                 return _BATCH[n][0](self.base / n, envs[n][0])
             except BaseException as exc:  # noqa: BLE001 - pytest.fail too: the test that reads it re-raises it
                 return exc
+            finally:
+                self.took[n] = (start, time.monotonic() - self.t0)
 
         try:
             with ThreadPoolExecutor(max_workers=BATCH_JOBS) as pool:
@@ -157,11 +163,25 @@ class BatchRuns:
         return outcome
 
 
+_RUNS: list[BatchRuns] = []  # (for the terminal summary)
+
+
 @pytest.fixture(scope="session")
 def batch_runs(request, tmp_path_factory) -> BatchRuns:
     runs = BatchRuns(tmp_path_factory.mktemp("batch"))
+    _RUNS.append(runs)
     runs.run({n for item in request.session.items for m in item.iter_markers("batch_runs") for n in m.args})
     return runs
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    """With ``--durations``: when each batch job ran (s from the batch's start), longest first."""
+    if config.option.durations is None or not _RUNS or not _RUNS[0].took:
+        return
+    took = _RUNS[0].took
+    terminalreporter.section(f"batch jobs ({len(took)}, {BATCH_JOBS} at a time)")
+    for name, (start, end) in sorted(took.items(), key=lambda kv: kv[1][0] - kv[1][1]):
+        terminalreporter.write_line(f"{end - start:7.1f}s  {name:<40} {start:6.1f} -> {end:6.1f}")
 
 
 for _ac in ("ideal", "realistic"):  # the shipped test's SHORT sim rig (test_rig.py, test_analysis.py)

@@ -15,8 +15,6 @@ from pdtm_ros.io.bag import (BagError, BagWriter, TopicInfo, bag_metadata, custo
                           repair, typestore)
 from pdtm_ros.params.config import load_config
 from pdtm_ros.io.history import history_from_bag
-from pdtm_ros.io.checkpoint import read as read_checkpoint
-from pdtm_ros.launch.rig import CHECKPOINT_FILE
 
 
 def _joint_state_cdr(i: int) -> bytes:
@@ -76,6 +74,22 @@ def test_repair_of_something_that_is_no_bag(tmp_path):
         repair(tmp_path)
 
 
+def _steps_on_disk(bag, copy) -> int:
+    """PsD steps in the complete chunks of ``bag``'s file now, as `pdtm bag repair` would keep them (on a copy
+    made at ``copy``)."""
+    shutil.rmtree(copy, ignore_errors=True)
+    if not list(bag.glob("*.mcap")):
+        return 0
+    copy.mkdir()
+    for f in bag.glob("*.mcap"):
+        shutil.copyfile(f, copy / f.name)
+    try:
+        repair(copy)
+        return len(history_from_bag(copy, 2, 1024.0).d)
+    except BagError:  # (no channel, or no step, on disk yet)
+        return 0
+
+
 @batch_scenario("recorder-killed", cost=1.5)
 def _recorder_killed_mid_test_leaves_a_repairable_bag(tmp_path, ros_env):
     out = tmp_path / "killed-recorder"
@@ -88,13 +102,12 @@ def _recorder_killed_mid_test_leaves_a_repairable_bag(tmp_path, ros_env):
         while not (log.exists() and "tick 0" in log.read_text(errors="replace")):
             assert time.monotonic() < deadline and proc.poll() is None, "the rig did not start its test"
             time.sleep(0.2)
-        # a few chunks on disk: the recorder writes a 256 KiB chunk every couple of PsD steps, so wait for the
-        # PDTC's 20th step (its checkpoint), however loaded the machine is, then a moment more
-        checkpoint = out / CHECKPOINT_FILE
-        while not (checkpoint.exists() and read_checkpoint(checkpoint)["step"] >= 20):
-            assert time.monotonic() < deadline and proc.poll() is None, "the rig did not reach step 20"
-            time.sleep(0.2)
-        time.sleep(1.0)
+        # a few chunks on disk: the recorder writes a 256 KiB chunk every couple of PsD steps, but on a loaded
+        # machine it may lag the PDTC by tens of steps (its readers' KEEP_ALL history), so wait until a repaired
+        # copy of the bag as it is on disk holds more than 5 steps, however loaded the machine is
+        while _steps_on_disk(out / "bag", tmp_path / "copy") <= 5:
+            assert time.monotonic() < deadline and proc.poll() is None, "the recorder wrote no 6 PsD steps"
+            time.sleep(0.5)
         rec = [int(line.split(":")[0]) for line in project_processes(str(out)) if "nodes.recorder " in line]
         assert rec, project_processes(str(out))
         os.kill(rec[0], signal.SIGKILL)

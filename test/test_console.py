@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from conftest import OPERATOR_RUN, ROOT, pdtm, start_rig, wait_for_tick0
+from conftest import OPERATOR_RUN, ROOT, batch_scenario, pdtm, start_rig, wait_for_tick0
 from pdtm_ros.interfaces import live_decimation
 
 _CALL = """
@@ -61,7 +61,9 @@ def _finish(proc, out) -> dict:
     return result
 
 
-def test_operator_requests_without_the_token_are_refused_counted_and_change_nothing(tmp_path, ros_env):
+@batch_scenario("operator-token", cost=2.0)
+def _operator_requests_without_the_token(tmp_path, ros_env):
+    """(A sim-clock rig and the operator's requests: load-independent, so in the session's batch.)"""
     from pdtm_ros.interfaces import S_PAUSE, S_RESET, S_RESUME
 
     out = tmp_path / "auth"
@@ -114,6 +116,11 @@ def test_operator_requests_without_the_token_are_refused_counted_and_change_noth
     for path in out.rglob("*"):
         if path.is_file() and path.name != "operator_token":
             assert token.encode() not in path.read_bytes(), path
+
+
+@pytest.mark.batch_runs("operator-token")
+def test_operator_requests_without_the_token_are_refused_counted_and_change_nothing(batch_runs):
+    batch_runs["operator-token"]
 
 
 # -- the browser console ------------------------------------------------------------------------------

@@ -150,7 +150,7 @@ def import_closure(name: str) -> set[str]:
 @pytest.mark.parametrize("node", CONTROLLERS)
 def test_controllers_import_nothing_of_the_plant(node):
     closure = import_closure(f"pdtm_ros.nodes.{node}")
-    assert "pdtm_ros.params.assembly" in closure and "pdtm_ros.core.controller" in closure  # the scan follows imports
+    assert {"pdtm_ros.params.assembly", "pdtm_ros.core.integrators"} <= closure  # the scan follows imports
     assert not closure & PLANT, f"{node} imports the emulated plant: {sorted(closure & PLANT)}"
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import CONFIG, ROOT, batch_run, pdtm
+from conftest import CONFIG, ROOT, batch_run, batch_scenario, pdtm
 from pdtm_ros.params.config import load_config
 from pdtm_ros.analysis.study import _with, error_growth
 
@@ -275,9 +275,9 @@ def test_a_stopped_study_resumes_with_the_runs_it_has(tmp_path, one_worker_study
     assert again.returncode == 2 and "--resume" in again.stderr
 
 
-def test_study_on_a_separate_scheduler_and_worker(tmp_path, one_worker_study):
-    """`dask scheduler` and `dask worker` as processes of their own on 127.0.0.1: --scheduler runs the study
-    there, with the local study's result; an address where no scheduler answers is a one-line error."""
+@batch_scenario("study-scheduler", cost=1.5)
+def _study_on_a_separate_scheduler_and_worker(tmp_path, _env):
+    """(Dask processes, a study, and a 10 s wait for a scheduler that is not there: in the session's batch.)"""
     dask = Path(sys.executable).with_name("dask")
     sched_file = tmp_path / "scheduler.json"
     procs = [subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
@@ -303,8 +303,16 @@ def test_study_on_a_separate_scheduler_and_worker(tmp_path, one_worker_study):
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
-    np.testing.assert_array_equal(np.load(tmp_path / "remote" / "variance.npz")["qhyst_variance"],
-                                  np.load(one_worker_study / "variance.npz")["qhyst_variance"])
     gone = _study(tmp_path / "nowhere", "--scheduler", "tcp://127.0.0.1:9", timeout=60)
+    return tmp_path / "remote", gone, tmp_path / "nowhere"
+
+
+@pytest.mark.batch_runs("study-scheduler")
+def test_study_on_a_separate_scheduler_and_worker(batch_runs, one_worker_study):
+    """`dask scheduler` and `dask worker` as processes of their own on 127.0.0.1: --scheduler runs the study
+    there, with the local study's result; an address where no scheduler answers is a one-line error."""
+    remote, gone, nowhere = batch_runs["study-scheduler"]
+    np.testing.assert_array_equal(np.load(remote / "variance.npz")["qhyst_variance"],
+                                  np.load(one_worker_study / "variance.npz")["qhyst_variance"])
     assert gone.returncode == 2 and "no Dask scheduler answers" in gone.stderr
-    assert len(gone.stderr.strip().splitlines()) == 1 and not (tmp_path / "nowhere").exists()
+    assert len(gone.stderr.strip().splitlines()) == 1 and not nowhere.exists()

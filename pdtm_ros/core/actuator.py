@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from pdtm_ros.core.jit_cache import njit
 
 
 @njit(cache=True, inline="always")

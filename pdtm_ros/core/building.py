@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from pdtm_ros.core.jit_cache import njit
 
 from pdtm_ros.core.hysteresis import StorySpring, initial_state, spring_trial
 from pdtm_ros.core.structure import natural_frequencies, rayleigh_damping, shear_stiffness

@@ -9,7 +9,7 @@ closes (which needs a model of the actuators and the specimen) is in
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from pdtm_ros.core.jit_cache import njit
 
 
 @njit(cache=True, inline="always")

@@ -21,7 +21,7 @@ stays with the caller, :func:`.psd_test.run_realistic`.  Units: SI; ticks at the
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from pdtm_ros.core.jit_cache import njit
 
 from pdtm_ros.core.actuator import actuator_step
 from pdtm_ros.core.building import specimen_correct, specimen_predict

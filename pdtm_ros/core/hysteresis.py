@@ -21,7 +21,7 @@ slope until it meets the skeleton curve, so the force never jumps.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from pdtm_ros.core.jit_cache import njit
 
 ELASTIC, BILINEAR, QHYST = 0, 1, 2
 KIND_NAMES = {"elastic": ELASTIC, "bilinear": BILINEAR, "qhyst": QHYST}

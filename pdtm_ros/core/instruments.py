@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from pdtm_ros.core.jit_cache import njit
 
 _BLOCK = 4096
 

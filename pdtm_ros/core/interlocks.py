@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+from pdtm_ros.core.jit_cache import njit
 
 from pdtm_ros.core.controller import ActuatorController, ac_current
 from pdtm_ros.core.steps import StepSchedule

@@ -6,12 +6,16 @@ instruments' and the AC's kernels).  Edited there, such a callee would leave a s
 cache -- and a reference run that no longer equals the rig.  This locator stamps every cached core
 function with a digest of all of ``pdtm_ros/core/*.py`` instead.  (It subclasses a class of
 ``numba.core.caching``, an internal module: numba is pinned in requirements.txt.)
+
+The core's modules take :data:`njit` from here: importing this module installs the locator, before any
+``@njit(cache=True)`` below it builds its cache.
 """
 from __future__ import annotations
 
 import hashlib
 from pathlib import Path
 
+from numba import njit
 from numba.core import caching
 
 CORE = Path(__file__).resolve().parent
@@ -45,3 +49,7 @@ class CoreCacheLocator(caching.InTreeCacheLocator):
 def install() -> None:
     if CoreCacheLocator not in caching.CacheImpl._locator_classes:
         caching.CacheImpl._locator_classes.insert(0, CoreCacheLocator)
+
+
+install()
+__all__ = ["njit", "install"]

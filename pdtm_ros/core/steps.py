@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+from pdtm_ros.core.jit_cache import njit
 
 
 RAMP_SHAPES = ("cosine", "linear")

@@ -50,6 +50,9 @@ HEARTBEAT_PERIOD = 0.05
 # with 0, every sample sent to a reliable reader wakes the participant's event thread (see
 # pdtm_ros/fastdds_localhost.xml, which sets the same).
 NACK_SUPPRESSION = 0.01
+# Period (s) of each participant's announcement of itself (Fast DDS's default 3 s): a participant that joins
+# learns of the others only from theirs (see pdtm_ros/fastdds_localhost.xml, which sets the same).
+LEASE_ANNOUNCEMENT = 0.25
 
 
 def _ipv4(text: str, what: str) -> str:
@@ -85,6 +88,9 @@ def profile_xml(address: str, peers: list[str], shm: bool = False, max_peers: in
     part = ET.SubElement(profiles, "participant", profile_name="pdtm_multihost", is_default_profile="true")
     rtps = ET.SubElement(part, "rtps")
     builtin = ET.SubElement(rtps, "builtin")
+    announce = ET.SubElement(ET.SubElement(builtin, "discovery_config"), "leaseAnnouncement")
+    ET.SubElement(announce, "sec").text = "0"
+    ET.SubElement(announce, "nanosec").text = str(int(round(LEASE_ANNOUNCEMENT * 1e9)))
 
     def locators(parent: ET.Element, tag: str, addrs: list[str]) -> None:
         lst = ET.SubElement(parent, tag)

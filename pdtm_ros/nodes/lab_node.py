@@ -20,6 +20,7 @@ from pdtm_ros.core.faults import FaultPlan
 from pdtm_ros.params.assembly import make_fault_plan
 from pdtm_ros.interfaces import (HEARTBEAT_PERIOD, T_DIAGNOSTICS, T_HEARTBEAT, T_READY, floor_names, faultable_topics,
                                  recorder_reads)
+from pdtm_ros.nodes.node_log import NodeLogger
 from pdtm_ros.nodes.publishing import PeerError, Publishing
 from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS, servo_qos
 from pdtm_ros.nodes.timing import RealTimeLoop, TickClock
@@ -40,6 +41,7 @@ class LabNode(Publishing, Node):
 
     def __init__(self, name: str):
         super().__init__(name, automatically_declare_parameters_from_overrides=True)
+        self._logger = NodeLogger(self.get_logger().name)  # (rclpy's costs ~4 ms a message: nodes/node_log.py)
         # the parameters given to this node (params file, /** and its own section), not rclpy's built-ins
         params = {name: p.value for name, p in self._parameter_overrides.items()
                   if name not in ("use_sim_time", "start_type_description_service")}

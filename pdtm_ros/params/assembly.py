@@ -8,6 +8,9 @@ model of the plant, and importing this module loads none: the plant's
 factories (specimen, actuators, instruments, loop design, whole test) import
 theirs when called.  So the PDTC and AC nodes run on a lab's controller PC
 with nothing of the emulated plant (docs/hardware.md, test/test_contract.py).
+The factories of compiled objects (the AC, its guard, the step schedule) import
+theirs when called too: a node that needs none of them (the recorder) never loads
+numba.
 """
 from __future__ import annotations
 
@@ -17,14 +20,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pdtm_ros.params.config import ConfigError, LabConfig
-from pdtm_ros.core.controller import ActuatorController, condition5_violation
 from pdtm_ros.core.ground_motion import GroundMotion, GroundMotionError, load_from_config
 from pdtm_ros.core.integrators import UnstableTimeStepError, make_integrator, numerical_damping
-from pdtm_ros.core.interlocks import LIMITS, Limits, ServoGuard
-from pdtm_ros.core.steps import StepSchedule
 from pdtm_ros.core.structure import shear_stiffness
 
-if TYPE_CHECKING:  # the plant's types, for annotations only
+if TYPE_CHECKING:  # the plant's types and the compiled objects', for annotations only
+    from pdtm_ros.core.controller import ActuatorController
+    from pdtm_ros.core.interlocks import ServoGuard
+    from pdtm_ros.core.steps import StepSchedule
     from pdtm_ros.core.actuator import ActuatorParams, HydraulicActuators
     from pdtm_ros.core.faults import FaultPlan
     from pdtm_ros.core.building import ShearBuilding
@@ -63,6 +66,8 @@ def make_actuators(cfg: LabConfig) -> HydraulicActuators:
 
 
 def make_controller(cfg: LabConfig) -> ActuatorController:
+    from pdtm_ros.core.controller import ActuatorController
+
     ac = cfg.sections["actuator_controller"]
     return ActuatorController(ac["gd"], ac["gf"])
 
@@ -70,6 +75,8 @@ def make_controller(cfg: LabConfig) -> ActuatorController:
 def make_guard(cfg: LabConfig, controller: ActuatorController | None = None) -> ServoGuard:
     """Eq. (1) with the AC's interlocks (actuator_controller.limits.*) and its safe hold, whose target
     ramp lasts trip_ramp_time (rounded to whole servo periods, at least one)."""
+    from pdtm_ros.core.interlocks import LIMITS, Limits, ServoGuard
+
     ac = cfg.sections["actuator_controller"]
     limits = Limits(*(_vec(ac, f"limits.{name}") for name in LIMITS))
     ramp_ticks = max(1, int(round(ac["trip_ramp_time"] * cfg.shared["servo_rate_hz"])))
@@ -173,6 +180,8 @@ def check_valve_hold(cfg: LabConfig, section: str) -> None:
 def check_loop(cfg: LabConfig, design: LoopDesign | None = None) -> LoopDesign:
     """Refuse (ConfigError) gains that violate condition (5), a loop that is unstable, or (real clock) a
     valve-hold bound past the loop's delay margin."""
+    from pdtm_ros.core.controller import condition5_violation
+
     design = design or loop_design(cfg)
     ac = cfg.sections["actuator_controller"]
     wrong = condition5_violation(actuator_params(cfg).kh, _vec(ac, "gd"), _vec(ac, "gf"))
@@ -213,6 +222,8 @@ def refuse_daq_faults(plan: FaultPlan) -> None:
 
 
 def make_schedule(cfg: LabConfig) -> StepSchedule:
+    from pdtm_ros.core.steps import StepSchedule
+
     """Ramp + hold of every PsD step in servo ticks (shared keys ramp_time, hold_time, ramp_shape)."""
     s = cfg.shared
     rate = s["servo_rate_hz"]
