@@ -172,3 +172,21 @@ def test_the_rig_profile_keeps_fast_dds_event_thread_asleep_between_samples(ros_
     ours = _event_thread_wakeups_per_sample({**ros_env, **{v: str(LOCALHOST_PROFILE) for v in PROFILE_VARS}})
     theirs = _event_thread_wakeups_per_sample({**ros_env, **{v: str(default) for v in PROFILE_VARS}})
     assert ours < 1.0 and theirs > 2.0, (ours, theirs)  # (here: 0.17-0.23 and 3.46-3.49)
+
+
+def test_the_operators_profile_is_the_rigs_without_shared_memory():
+    """nodes/dds.udp_only_profile (pdtm status | estop | ...): the SHM transport goes, UDP loopback and the rest
+    stay; a profile with no SHM transport comes back unchanged."""
+    from pdtm_ros.nodes.dds import udp_only_profile
+
+    out = ET.fromstring(udp_only_profile(LOCALHOST_PROFILE.read_text()))
+    kinds = [d.findtext("d:type", namespaces=NS) for d in
+             out.findall("d:profiles/d:transport_descriptors/d:transport_descriptor", NS)]
+    used = [t.text for t in out.findall("d:profiles/d:participant/d:rtps/d:userTransports/d:transport_id", NS)]
+    assert kinds == ["UDPv4"] and used == ["pdtm_udp_loopback"]
+    assert out.findtext("d:profiles/d:participant/d:rtps/d:useBuiltinTransports", namespaces=NS) == "false"
+    before = ET.fromstring(LOCALHOST_PROFILE.read_text())
+    for path in ("d:profiles/d:data_writer", "d:profiles/d:participant/d:rtps/d:builtin"):
+        assert ET.tostring(out.find(path, NS)) == ET.tostring(before.find(path, NS)), path
+    udp_only = profile_xml("10.0.0.2", ["10.0.0.3"])  # (no SHM transport)
+    assert udp_only_profile(udp_only) == udp_only

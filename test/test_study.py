@@ -220,9 +220,9 @@ def test_one_and_two_workers_give_the_same_study(tmp_path, one_worker_study):
         ["qhyst-noise-free.pkl"] + [f"qhyst-seed-{s}.pkl" for s in range(3, 7)])
 
 
-def test_a_worker_killed_mid_study_loses_nothing(tmp_path):
-    """SIGKILL one of the two workers once results come in: Dask runs its tasks again, the study
-    completes with the variances of an undisturbed one."""
+@batch_scenario("study-worker-killed", cost=1.0)
+def _a_worker_killed_mid_study_loses_nothing(tmp_path, _env):
+    """(Two local studies: load-independent results, so in the session's batch.)"""
     import psutil
 
     ref = _study(tmp_path / "ref", "--workers", 1, runs=8)
@@ -249,6 +249,13 @@ def test_a_worker_killed_mid_study_loses_nothing(tmp_path):
     assert len(list((out / "tasks").glob("*.pkl"))) == 9
     np.testing.assert_array_equal(np.load(out / "variance.npz")["qhyst_variance"],
                                   np.load(tmp_path / "ref" / "variance.npz")["qhyst_variance"])
+
+
+@pytest.mark.batch_runs("study-worker-killed")
+def test_a_worker_killed_mid_study_loses_nothing(batch_runs):
+    """SIGKILL one of the two workers once results come in: Dask runs its tasks again, the study
+    completes with the variances of an undisturbed one (the scenario above)."""
+    batch_runs["study-worker-killed"]
 
 
 def test_a_stopped_study_resumes_with_the_runs_it_has(tmp_path, one_worker_study):

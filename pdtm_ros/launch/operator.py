@@ -80,7 +80,9 @@ class Operator:
     """One rclpy node in the rig's domain for the operator's requests."""
 
     def __init__(self, domain: str, timeout: float = 10.0):
-        from pdtm_ros.nodes.dds import keep_dds_local
+        import tempfile
+
+        from pdtm_ros.nodes.dds import LOCALHOST_PROFILE, PROFILE_VARS, keep_dds_local, udp_only_profile
 
         os.environ["ROS_DOMAIN_ID"] = domain
         keep_dds_local()
@@ -90,9 +92,25 @@ class Operator:
         self.rclpy = rclpy
         self.domain, self.timeout = domain, timeout
         self.owns_rclpy = not rclpy.ok()  # (in a process that already runs rclpy, e.g. the console: its own node)
-        if self.owns_rclpy:
-            rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
-        self.node = rclpy.create_node(f"pdtm_operator_{os.getpid()}_{id(self) & 0xffff:x}")
+        profile = None
+        if self.owns_rclpy and os.environ.get(PROFILE_VARS[0]) == str(LOCALHOST_PROFILE):
+            # this process's participant over UDP loopback only (nodes/dds.udp_only_profile: no shared-memory
+            # port a killed node left); the file goes once the participant has read it
+            fd, name = tempfile.mkstemp(prefix="pdtm-operator-", suffix=".xml")
+            with os.fdopen(fd, "w") as fh:
+                fh.write(udp_only_profile(LOCALHOST_PROFILE.read_text()))
+            profile = Path(name)
+            for var in PROFILE_VARS:
+                os.environ[var] = name
+        try:
+            if self.owns_rclpy:
+                rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
+            self.node = rclpy.create_node(f"pdtm_operator_{os.getpid()}_{id(self) & 0xffff:x}")
+        finally:
+            if profile is not None:
+                profile.unlink(missing_ok=True)
+                for var in PROFILE_VARS:
+                    os.environ[var] = str(LOCALHOST_PROFILE)
         self.executor = EventsExecutor()
         self.executor.add_node(self.node)
 

@@ -25,6 +25,39 @@ def keep_dds_local() -> None:
     os.environ.update(localhost_profile_env(dict(os.environ)))
 
 
+def udp_only_profile(text: str) -> str:
+    """The Fast DDS profile ``text`` with its shared-memory transports taken out of every participant profile
+    (what is left: its UDP transports).
+
+    For a short-lived tool that joins a running rig (`pdtm status | estop | ...`), so that it needs no shared
+    memory at all: Fast DDS numbers its shared-memory ports machine-wide and a new participant takes a number
+    that is free, so after a node was killed a newcomer may open the port the dead process left (session 13
+    saw a rig of another domain take a killed container's port within seconds), in whatever state it was
+    left.  The likely cause of a `pdtm status` that got no PDTC status for its whole 10 s after a killed
+    building (session 12's CI; the soak of 2026-12-24: 1 in 18 rounds); not proven.  Over UDP loopback the
+    tool's sockets are its own.  A profile without a shared-memory transport is
+    returned unchanged."""
+    import xml.etree.ElementTree as ET
+
+    ns = "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"
+    ET.register_namespace("", ns)
+    root = ET.fromstring(text)
+    q = (lambda tag: f"{{{ns}}}{tag}") if root.tag.startswith("{") else (lambda tag: tag)
+    shm = set()
+    for descs in root.iter(q("transport_descriptors")):
+        for desc in list(descs):
+            if (desc.findtext(q("type")) or "").strip() == "SHM":
+                shm.add((desc.findtext(q("transport_id")) or "").strip())
+                descs.remove(desc)
+    if not shm:
+        return text
+    for user in root.iter(q("userTransports")):
+        for tid in list(user):
+            if (tid.text or "").strip() in shm:
+                user.remove(tid)
+    return "<?xml version=\"1.0\" encoding=\"UTF-8\" ?>\n" + ET.tostring(root, encoding="unicode") + "\n"
+
+
 # -- Fast DDS's shared memory of dead processes ----------------------------------------------------------
 # A participant keeps its data in a segment /dev/shm/fastrtps_<16 hex>, and listens on shared-memory ports
 # /dev/shm/fastrtps_port<N> (with a semaphore sem.fastrtps_port<N>_mutex); beside each is a lock file
