@@ -7,8 +7,8 @@ import textwrap
 import xml.etree.ElementTree as ET
 
 from pdtm_ros.launch.multihost import profile_xml
-from pdtm_ros.nodes.dds import LOCALHOST_PROFILE
-from pdtm_ros.nodes.handoff import FASTDDS_NS, IGNORE_LOCAL, container_profile
+from pdtm_ros.nodes.dds import FASTDDS_NS, LOCALHOST_PROFILE
+from pdtm_ros.nodes.handoff import IGNORE_LOCAL, container_profile
 
 NS = {"d": FASTDDS_NS}
 
@@ -53,12 +53,11 @@ LISTENER_SCRIPT = textwrap.dedent("""
 LISTENER = LISTENER_SCRIPT.format(topic="/handoff_test", qos="10", count=5)
 
 CONTAINER = textwrap.dedent("""
-    import os, sys, time, tempfile
-    from pathlib import Path
-    from pdtm_ros.nodes.dds import PROFILE_VARS, keep_dds_local
+    import os, sys, time
+    from pdtm_ros.nodes.dds import keep_dds_local
     from pdtm_ros.nodes.handoff import LocalDelivery, use_container_profile
     keep_dds_local()
-    use_container_profile(os.environ, Path(tempfile.mkdtemp()) / "container.xml", PROFILE_VARS)
+    profile = use_container_profile(os.environ, os.getpid())
     import rclpy
     from rclpy.experimental import EventsExecutor
     from rclpy.qos import QoSProfile
@@ -67,6 +66,7 @@ CONTAINER = textwrap.dedent("""
     from pdtm_ros.nodes.publishing import PolledReader
     rclpy.init()
     a, b, c = rclpy.create_node("talker"), rclpy.create_node("sibling"), rclpy.create_node("poller")
+    profile.unlink()  # (read by the participant)
     pub = a.create_publisher(String, "/handoff_test", 10)
     got = []
     b.create_subscription(String, "/handoff_test", lambda m: got.append(m.data), 10)

@@ -31,10 +31,9 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pdtm_ros.nodes.dds import FASTDDS_NS, PROFILE_VARS
 from pdtm_ros.params.config import ConfigError
 
-FASTDDS_NS = "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"
-PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
 # Node groups a --host option may name besides single nodes.
 GROUPS = {"lab": ("actuator_controller", "hydraulic_actuators", "building", "recorder")}
 # participant ids probed on each initial peer (ports 7410 + 250 d + 2 i): a host runs up to ~6

@@ -80,9 +80,8 @@ class Operator:
     """One rclpy node in the rig's domain for the operator's requests."""
 
     def __init__(self, domain: str, timeout: float = 10.0):
-        import tempfile
-
-        from pdtm_ros.nodes.dds import LOCALHOST_PROFILE, PROFILE_VARS, keep_dds_local, udp_only_profile
+        from pdtm_ros.nodes.dds import (LOCALHOST_PROFILE, PROFILE_VARS, keep_dds_local, udp_only_profile,
+                                        use_derived_profile)
 
         os.environ["ROS_DOMAIN_ID"] = domain
         keep_dds_local()
@@ -96,12 +95,7 @@ class Operator:
         if self.owns_rclpy and os.environ.get(PROFILE_VARS[0]) == str(LOCALHOST_PROFILE):
             # this process's participant over UDP loopback only (nodes/dds.udp_only_profile: no shared-memory
             # port a killed node left); the file goes once the participant has read it
-            fd, name = tempfile.mkstemp(prefix="pdtm-operator-", suffix=".xml")
-            with os.fdopen(fd, "w") as fh:
-                fh.write(udp_only_profile(LOCALHOST_PROFILE.read_text()))
-            profile = Path(name)
-            for var in PROFILE_VARS:
-                os.environ[var] = name
+            profile = use_derived_profile(os.environ, udp_only_profile, "pdtm-operator-")
         try:
             if self.owns_rclpy:
                 rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)

@@ -5,11 +5,15 @@ from __future__ import annotations
 import fcntl
 import os
 import re
+import tempfile
 import time
+import xml.etree.ElementTree as ET
 from pathlib import Path
+from typing import Callable
 
 LOCALHOST_PROFILE = Path(__file__).resolve().parent.parent / "fastdds_localhost.xml"
 PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+FASTDDS_NS = "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"
 
 
 def localhost_profile_env(env: dict) -> dict:
@@ -37,12 +41,8 @@ def udp_only_profile(text: str) -> str:
     building (session 12's CI; the soak of 2026-12-24: 1 in 18 rounds); not proven.  Over UDP loopback the
     tool's sockets are its own.  A profile without a shared-memory transport is
     returned unchanged."""
-    import xml.etree.ElementTree as ET
-
-    ns = "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"
-    ET.register_namespace("", ns)
     root = ET.fromstring(text)
-    q = (lambda tag: f"{{{ns}}}{tag}") if root.tag.startswith("{") else (lambda tag: tag)
+    q = qualifier(root)
     shm = set()
     for descs in root.iter(q("transport_descriptors")):
         for desc in list(descs):
@@ -55,7 +55,31 @@ def udp_only_profile(text: str) -> str:
         for tid in list(user):
             if (tid.text or "").strip() in shm:
                 user.remove(tid)
+    return profile_text(root)
+
+
+def qualifier(root: ET.Element) -> Callable[[str], str]:
+    """The element names of the profile ``root``: in Fast DDS's namespace if its root element is."""
+    return (lambda tag: f"{{{FASTDDS_NS}}}{tag}") if root.tag.startswith("{") else (lambda tag: tag)
+
+
+def profile_text(root: ET.Element) -> str:
+    """The XML text of the profile ``root`` (Fast DDS's namespace as the default one)."""
+    ET.register_namespace("", FASTDDS_NS)
     return "<?xml version=\"1.0\" encoding=\"UTF-8\" ?>\n" + ET.tostring(root, encoding="unicode") + "\n"
+
+
+def use_derived_profile(env: dict, derive: Callable[[str | None], str], prefix: str) -> Path:
+    """Point ``env``'s Fast DDS profile variables at a new temporary file (its name starts with ``prefix``)
+    holding ``derive(text)`` of the profile they name now (None: none).  The caller removes the file once its
+    participant has read it (at the first node it makes), so that a killed process leaves none behind."""
+    current = next((env[v] for v in PROFILE_VARS if env.get(v)), None)
+    fd, name = tempfile.mkstemp(prefix=prefix, suffix=".xml")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(derive(Path(current).read_text() if current else None))
+    for var in PROFILE_VARS:
+        env[var] = name
+    return Path(name)
 
 
 # -- Fast DDS's shared memory of dead processes ----------------------------------------------------------

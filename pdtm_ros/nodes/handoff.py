@@ -23,9 +23,10 @@ from pathlib import Path
 
 from rclpy.serialization import deserialize_message, serialize_message
 
+from pdtm_ros.nodes.dds import FASTDDS_NS, profile_text, qualifier, use_derived_profile
+
 DELIVERY_ENV = "PDTM_CONTAINER_DELIVERY"  # "handoff" (default) or "dds" (Fast DDS intra-process delivery)
 IGNORE_LOCAL = "fastdds.ignore_local_endpoints"
-FASTDDS_NS = "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"
 
 
 def handoff_wanted() -> bool:
@@ -39,10 +40,7 @@ def container_profile(profile: str | None) -> str:
     """The Fast DDS XML profile ``profile`` (a file's text, or None for none) with the default participant
     profile's ``fastdds.ignore_local_endpoints`` set: this process's writers do not match its own readers."""
     root = ET.fromstring(profile) if profile else ET.Element(f"{{{FASTDDS_NS}}}dds")
-    namespaced = root.tag.startswith("{")
-
-    def tag(name: str) -> str:
-        return f"{{{FASTDDS_NS}}}{name}" if namespaced else name
+    tag = qualifier(root)
 
     def child(parent: ET.Element, name: str) -> ET.Element:
         """``parent``'s element ``name``, made if it has none."""
@@ -57,8 +55,7 @@ def container_profile(profile: str | None) -> str:
     prop = ET.SubElement(props, tag("property"))
     ET.SubElement(prop, tag("name")).text = IGNORE_LOCAL
     ET.SubElement(prop, tag("value")).text = "true"
-    ET.register_namespace("", FASTDDS_NS)
-    return "<?xml version=\"1.0\" encoding=\"UTF-8\" ?>\n" + ET.tostring(root, encoding="unicode") + "\n"
+    return profile_text(root)
 
 
 def container_profile_prefix(pid: int) -> str:
@@ -67,14 +64,10 @@ def container_profile_prefix(pid: int) -> str:
     return f"pdtm-container-{pid}-"
 
 
-def use_container_profile(env: dict, path: Path, profile_vars: tuple[str, ...]) -> None:
-    """Write the container's profile (the one ``env`` names, if any, with local endpoints ignored) to
-    ``path`` and point ``env``'s profile variables at it."""
-    current = next((env[v] for v in profile_vars if env.get(v)), None)
-    text = Path(current).read_text() if current else None
-    path.write_text(container_profile(text))
-    for var in profile_vars:
-        env[var] = str(path)
+def use_container_profile(env: dict, pid: int) -> Path:
+    """Point ``env``'s profile variables at the container's profile (the one ``env`` names, if any, with local
+    endpoints ignored), a temporary file for the container with process id ``pid`` (the caller removes it)."""
+    return use_derived_profile(env, container_profile, container_profile_prefix(pid))
 
 
 class LocalDelivery:

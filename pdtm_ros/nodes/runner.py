@@ -9,17 +9,15 @@ import gc
 import os
 import signal
 import sys
-import tempfile
 import time
 import traceback
-from pathlib import Path
 from typing import Callable
 
 import rclpy
 from rclpy.experimental import EventsExecutor
 
-from pdtm_ros.nodes.dds import PROFILE_VARS, keep_dds_local
-from pdtm_ros.nodes.handoff import LocalDelivery, container_profile_prefix, handoff_wanted, use_container_profile
+from pdtm_ros.nodes.dds import keep_dds_local
+from pdtm_ros.nodes.handoff import LocalDelivery, handoff_wanted, use_container_profile
 from pdtm_ros.nodes.lab_node import LabNode, Stopped
 from pdtm_ros.nodes.publishing import PeerError
 from pdtm_ros.nodes.realtime import RT_ENV, apply_realtime, process_threads, realtime_options
@@ -50,10 +48,7 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
         return 2
     profile = None
     if handoff:  # the container's nodes hand each other their messages (nodes/handoff.py), DDS the others
-        fd, name = tempfile.mkstemp(prefix=container_profile_prefix(os.getpid()), suffix=".xml")
-        os.close(fd)
-        profile = Path(name)
-        use_container_profile(os.environ, profile, PROFILE_VARS)
+        profile = use_container_profile(os.environ, os.getpid())
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=rclpy.SignalHandlerOptions.NO)
     nodes: list[LabNode] = []
     signals: list[str] = []

@@ -222,9 +222,9 @@ def refuse_daq_faults(plan: FaultPlan) -> None:
 
 
 def make_schedule(cfg: LabConfig) -> StepSchedule:
+    """Ramp + hold of every PsD step in servo ticks (shared keys ramp_time, hold_time, ramp_shape)."""
     from pdtm_ros.core.steps import StepSchedule
 
-    """Ramp + hold of every PsD step in servo ticks (shared keys ramp_time, hold_time, ramp_shape)."""
     s = cfg.shared
     rate = s["servo_rate_hz"]
     return StepSchedule(int(round(s["ramp_time"] * rate)), int(round(s["hold_time"] * rate)), s["ramp_shape"])
