@@ -9,7 +9,7 @@ reliable KEEP_ALL over Fast DDS shared memory, raw subscriptions under rclpy's E
 process answering what it receives at once; then again with a third process reading both topics (the
 recorder's place: its readers cost the writers) taking its messages as an executor callback each and as
 a batch every 10 ms (nodes/publishing.PolledReader).  CPU per round trip and context switches per round trip
-of each thread kind (python = the executor thread; dds.shm = Fast DDS's shared-memory receiver; dds.ev =
+of each thread kind (main = the executor thread; dds.shm = Fast DDS's shared-memory receiver; dds.ev =
 its event thread) of the first process.
 
 ``--joins N``: then the time a participant that joins a running one takes to see its subscription in the

@@ -8,14 +8,17 @@
    fraction, lag p99), and the load average (the machine is shared);
 2. sim clock, realistic AC: servo ticks per second in the test phase with the plant composed (the default,
    target >= 4096) against ``--compose none`` (and ``all``, and the composed plant with Fast DDS's
-   intra-process delivery instead of the direct hand-off), rig/reference wall time, CPU share per process;
+   intra-process delivery instead of the direct hand-off), rig/reference wall time, CPU share per process,
+   and where it goes: each process's CPU per servo tick of the test phase by thread (the main thread: the
+   executor, the nodes' Python, their DDS writes; Fast DDS's receiver and event threads) and its context switches per tick (result.json ``test_phase_threads``);
 3. real clock, composed plant, recorder on, at 1024 and 2048 Hz: late ticks of the AC and of the plant
    against the bare loop's at the same rate (target: within 0.5 percentage points), the AC's closure
    latency (DAQ sample -> current out) p50/p99 against one servo period (target p99 < 1 period), the
    plant's lab time / wall time (target >= 0.999) and lag; ``--more`` adds ``--compose none`` and
    ``--plant bridge`` at both rates; ``--real-compose plant,all`` picks the compose modes of these runs;
    ``--rt fifo:50`` runs them (and the bare loops of part 1, in the bench's own thread) under that
-   ``PDTM_RT`` (:mod:`pdtm_ros.nodes.realtime`; what the OS refuses is logged by the nodes and skipped).
+   ``PDTM_RT`` (:mod:`pdtm_ros.nodes.realtime`; what the OS refuses is logged by the nodes and skipped); each
+   run with its CPU per servo tick by process and thread, as in part 2.
 """
 from __future__ import annotations
 
@@ -106,6 +109,27 @@ def cpu_line(result: dict) -> str:
     return ", ".join(f"{n} {100 * c:.0f}%" for n, c in sorted(result.get("cpu_share", {}).items()))
 
 
+def tick_cost_lines(result: dict) -> list[str]:
+    """Where each process's CPU goes per servo tick of the test phase (result.json ``test_phase_threads``):
+    µs of CPU per tick by thread kind (main: the executor, the nodes' Python and their synchronous DDS writes;
+    dds.*: Fast DDS's receiver and event threads),
+    and context switches per tick (voluntary / involuntary), over its whole process."""
+    lines = []
+    for name, entry in sorted(result.get("test_phase_threads", {}).items()):
+        ticks = entry.get("servo_ticks")
+        if not ticks:
+            continue
+        threads = entry["threads"]
+        kinds = sorted(threads, key=lambda k: -threads[k]["cpu_s"])
+        cost = ", ".join(f"{k} {1e6 * threads[k]['cpu_s'] / ticks:.0f}" for k in kinds if threads[k]["cpu_s"] > 0)
+        total = sum(t["cpu_s"] for t in threads.values())
+        vol = sum(t["voluntary_switches"] for t in threads.values()) / ticks
+        invol = sum(t["involuntary_switches"] for t in threads.values()) / ticks
+        lines.append(f"{name}: {1e6 * total / ticks:.0f} µs CPU/tick ({cost}); switches/tick {vol:.1f} voluntary, "
+                     f"{invol:.1f} involuntary")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=3.0, help="s of El Centro for the sim rigs (default 3)")
@@ -153,6 +177,8 @@ def sim_part(args, tmp: Path) -> None:
               f"{ticks / sim['wall_time_s']:.0f} with start-up and shut-down), rig/reference "
               f"{test_wall / ref_result['wall_time_s']:.0f}x, drops {sim['dropped_messages']}, {load()}")
         print(f"      CPU share: {cpu_line(sim)}")
+        for line in tick_cost_lines(sim):
+            print(f"      {line}")
     print(f"   composed plant / one process per node: {rate_of['plant'] / rate_of['none']:.2f}x; hand-off / "
           f"Fast DDS intra-process: {rate_of['plant'] / rate_of['plant/dds']:.2f}x; "
           f"target 4096 ticks/s with the plant composed: {'met' if rate_of['plant'] >= 4096 else 'NOT met'}")
@@ -185,6 +211,8 @@ def real_part(args, tmp: Path, base: dict) -> None:
         print(f"      AC period p50/mean/p99 {1e3 * float(ac['loop period p50 s']):.3f}/"
               f"{1e3 * float(ac['loop period mean s']):.3f}/"
               f"{1e3 * float(ac['loop period p99 s']):.2f} ms; CPU share: {cpu_line(res)}")
+        for line in tick_cost_lines(res):
+            print(f"      {line}")
         act = res["node_reports"].get("hydraulic_actuators", {})
         if "waits for a fresher current" in act:
             print(f"      the valves waited for a fresher current (hydraulic_actuators.current_lag_max) at "

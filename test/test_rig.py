@@ -71,6 +71,14 @@ def _equals_reference(run, reference, ac) -> tuple[dict, dict]:
     assert json.loads(result["dropped_messages"]) == {}
     # every process's CPU share, the PDTC's too (gone when the test ended: from its last report)
     assert set(result["cpu_share"]) == set(result["processes"]) and all(c > 0 for c in result["cpu_share"].values())
+    if ac == "realistic":  # where the CPU went in the test phase, by process and thread (bench/bench_rig.py)
+        threads = result["test_phase_threads"]
+        plant = next(name for name, nodes in result["processes"].items() if "building" in nodes)
+        assert set(threads) <= set(result["processes"]) and plant in threads
+        for entry in threads.values():
+            assert 0 < entry["window_s"] <= result["test_phase_s"]
+            assert entry["servo_ticks"] == pytest.approx(entry["window_s"] * result["test_phase_ticks_per_s"], abs=1)
+        assert threads[plant]["threads"]["main"]["cpu_s"] > 0
     hist = history_from_bag(out / "bag", 2, 1024.0)
     assert len(hist.d) == len(ref["d"]) == ref_result["steps"] + 1
     for key in ("d", "v", "a", "d_cmd", "x_meas", "f_meas", "x_true", "r_true", "t", "ag"):

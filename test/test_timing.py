@@ -132,3 +132,56 @@ def test_pdtm_rt_puts_every_thread_it_is_given_under_sched_fifo():
     finally:
         child.kill()
         child.wait()
+
+
+THREADED_CHILD = """
+import threading, time
+done = threading.Event()
+def named(name, work):
+    with open(f"/proc/self/task/{threading.get_native_id()}/comm", "w") as f:
+        f.write(name)
+    end = time.thread_time() + work  # (this thread's own CPU time)
+    while time.thread_time() < end:
+        pass
+    done.set()
+    time.sleep(30)
+threading.Thread(target=named, args=("dds.shm.7411", 0.0), daemon=True).start()
+done.wait()
+print("up", flush=True)
+input()
+done.clear()
+threading.Thread(target=named, args=("dds.ev.3", 0.3), daemon=True).start()
+done.wait()
+print("busy", flush=True)
+time.sleep(30)
+"""
+
+
+def test_thread_usage_reads_each_threads_cpu_and_switches_by_kind():
+    """The launcher's test-phase profile (launch/rig.PhaseThreads) reads another process's threads from
+    /proc: the main thread is `main`, the others their name with digits as #; between two samples a thread
+    born in between counts from zero, and the CPU lands on the thread that used it."""
+    import subprocess
+    import sys
+
+    from pdtm_ros.nodes.realtime import thread_usage, usage_by_kind
+
+    child = subprocess.Popen([sys.executable, "-c", THREADED_CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             text=True)
+    try:
+        assert child.stdout.readline().strip() == "up"
+        before = thread_usage(child.pid)
+        assert sorted(kind for kind, *_ in before.values()) == ["dds.shm.#", "main"]
+        assert all(cpu >= 0 and vol >= 0 and invol >= 0 for _k, cpu, vol, invol in before.values())
+        child.stdin.write("\n")
+        child.stdin.flush()
+        assert child.stdout.readline().strip() == "busy"
+        use = usage_by_kind(before, thread_usage(child.pid))
+        assert set(use) == {"main", "dds.shm.#", "dds.ev.#"}
+        assert use["dds.ev.#"]["cpu_s"] >= 0.28  # its 0.3 s of work (clock ticks of 10 ms), counted from its birth
+        assert use["dds.shm.#"]["cpu_s"] <= 0.05 and use["main"]["cpu_s"] <= 0.05
+        assert use["main"]["voluntary_switches"] >= 1  # (it slept in between)
+    finally:
+        child.kill()
+        child.wait()
+    assert thread_usage(child.pid) == {}  # a process gone: nothing, no error

@@ -36,7 +36,7 @@ import numpy as np
 
 from pdtm_ros.interfaces import PLANT_TOPICS, RESULT_TOPICS, recorded_topics
 from pdtm_ros.nodes.dds import remove_dead_shm
-from pdtm_ros.nodes.realtime import RT_ENV, realtime_options
+from pdtm_ros.nodes.realtime import RT_ENV, realtime_options, thread_usage, usage_by_kind
 from pdtm_ros.params.config import ConfigError, LabConfig
 from pdtm_ros.io.files import write_text_atomic
 from pdtm_ros.hil.generic_client_site import SITE_READY
@@ -202,6 +202,51 @@ class NodeProcess:
         return "\n".join(text[-lines:])
 
 
+class PhaseThreads:
+    """Where each node process's CPU goes in the test phase: every ``EVERY`` s from the PDTC's first completed
+    step to its ``done`` (:meth:`sample`, from the supervisor's poll), each thread's CPU time and context
+    switches (/proc, :func:`pdtm_ros.nodes.realtime.thread_usage`); :meth:`report` gives, per process, what
+    its threads used between its first and its last sample, by thread kind (``main``: the executor, the
+    nodes' Python and their synchronous DDS writes; ``dds.shm.#``, ``dds.ev.#``, ...: Fast DDS's threads),
+    and that window's servo ticks.  A process started again (a resumed PDTC) counts from its new start."""
+
+    EVERY = 0.5  # s between samples (~50 small /proc reads each)
+
+    def __init__(self):
+        self.first: dict[str, tuple[float, int, dict]] = {}  # process -> (monotonic s, pid, thread_usage)
+        self.last: dict[str, tuple[float, int, dict]] = {}
+        self.next_at = 0.0
+
+    def sample(self, procs: dict[str, "NodeProcess"], in_phase: bool) -> None:
+        now = time.monotonic()
+        if not in_phase or now < self.next_at:
+            return
+        self.next_at = now + self.EVERY
+        for name, p in procs.items():
+            use = thread_usage(p.popen.pid) if p.alive() else {}
+            if not use:
+                continue
+            if name not in self.first or self.first[name][1] != p.popen.pid:
+                self.first[name] = (now, p.popen.pid, use)
+            self.last[name] = (now, p.popen.pid, use)
+
+    def report(self, ticks_per_s: float | None) -> dict:
+        """process -> {``window_s``, ``servo_ticks`` (the window's, at the test phase's rate; realistic AC),
+        ``threads``: kind -> {``cpu_s``, ``voluntary_switches``, ``involuntary_switches``}}; processes sampled
+        once or not at all are left out."""
+        out = {}
+        for name, (t0, pid, before) in self.first.items():
+            t1, pid1, after = self.last[name]
+            if t1 <= t0 or pid1 != pid:
+                continue
+            entry = {"window_s": round(t1 - t0, 3)}
+            if ticks_per_s:
+                entry["servo_ticks"] = round((t1 - t0) * ticks_per_s)
+            entry["threads"] = usage_by_kind(before, after)
+            out[name] = entry
+        return out
+
+
 @dataclass
 class RigRun:
     """One rig run: its processes, where it writes, and how it ended."""
@@ -225,6 +270,7 @@ class RigRun:
     site_socket: socket.socket | None = None  # pdtm site: the bound listening socket the site_server serves
     started_at: float = 0.0  # time.time() at the start (what shared memory its dead processes left is newer)
     shm_removed: int = 0  # Fast DDS segments and ports of dead processes (its killed nodes') removed at the end
+    threads: PhaseThreads = field(default_factory=PhaseThreads)  # the node processes' threads in the test phase
 
     @property
     def bag_path(self) -> Path:
@@ -457,6 +503,8 @@ class RigSupervisor:
         self.watcher.spin(0.1)
         for p in self.run.procs.values():
             p.sample_cpu()
+        w = self.watcher
+        self.run.threads.sample(self.run.procs, w.first_step is not None and w.done_at is None)
         self._progress()
         if self.on_ready is not None and self.watcher.site_ready:
             self.on_ready()
@@ -664,6 +712,7 @@ def run_rig(cfg: LabConfig, out: Path, ac: str, clock: str, quiet: bool = False,
     result["compose"] = compose
     result["processes"] = {name: list(p.nodes) for name, p in run.procs.items()}
     result["cpu_share"] = _cpu_shares(run, reports, test_wall)
+    result["test_phase_threads"] = run.threads.report(result.get("test_phase_ticks_per_s"))
     if run.pdtc_restarts:
         result["pdtc_restarts"] = run.pdtc_restarts
     result.update(extra)

@@ -11,6 +11,10 @@ the loops nearly fill (2 cores at 2048 Hz), real-time DDS threads leave the PDTC
 time, and the AC's watchdogs trip.  Needs CAP_SYS_NICE / CAP_IPC_LOCK (root, or ``ulimit -r`` / ``-l``);
 what the OS refuses is logged and skipped.  On a 2-core machine shared with other work a SCHED_FIFO loop can
 starve everything else on its core: pin the two loops to different CPUs or leave this off.
+
+What a process's threads use (:func:`thread_usage`: CPU time and context switches of each, from /proc) is read
+here too: the launcher reports it for the test phase (``result.json`` ``test_phase_threads``), the DDS
+benchmark for its round trips.
 """
 from __future__ import annotations
 
@@ -45,17 +49,57 @@ def process_threads() -> list[int]:
     return sorted(int(tid) for tid in os.listdir("/proc/self/task"))
 
 
-def thread_switches() -> Counter:
-    """Voluntary context switches of this process's threads so far, by thread kind (the thread's name with
-    digits as #: ``python``, ``dds.ev.#``, ``dds.shm.#``, ...); a thread gone meanwhile is passed over."""
-    out: Counter = Counter()
-    for tid in process_threads():
+def thread_kind(comm: str, main: bool) -> str:
+    """A thread's kind: ``main`` for a process's main thread (rclpy's executor, the nodes' Python and their
+    synchronous DDS writes), else its
+    name with digits as # (``dds.shm.#``: Fast DDS's shared-memory receiver, ``dds.ev.#``: its event thread,
+    ``dds.udp.#``, ``dds.asyn.#.#``, ``python``: another Python thread)."""
+    return "main" if main else re.sub(r"\d+", "#", comm)
+
+
+def thread_usage(pid: int | str = "self") -> dict[int, tuple[str, float, int, int]]:
+    """Each thread of process ``pid`` now (Linux /proc): thread id -> (kind, user + system CPU s, voluntary and
+    involuntary context switches).  A thread (or the process) gone meanwhile is passed over."""
+    task = Path(f"/proc/{pid}/task")
+    try:
+        tids = sorted(int(t) for t in os.listdir(task))
+        main = int(Path(f"/proc/{pid}/stat").read_text().split(" ", 1)[0])
+    except (OSError, ValueError):
+        return {}
+    tick = os.sysconf("SC_CLK_TCK")
+    out = {}
+    for tid in tids:
         try:
-            status = Path(f"/proc/self/task/{tid}/status").read_text()
-            name = re.sub(r"\d+", "#", Path(f"/proc/self/task/{tid}/comm").read_text().strip())
+            stat = (task / str(tid) / "stat").read_text()
+            status = (task / str(tid) / "status").read_text()
         except OSError:
             continue
-        out[name] += int(re.search(r"^voluntary_ctxt_switches:\s+(\d+)", status, re.M).group(1))
+        comm, fields = stat[stat.index("(") + 1:stat.rindex(")")], stat[stat.rindex(")") + 2:].split()
+        switches = [int(re.search(rf"^{k}_ctxt_switches:\s+(\d+)", status, re.M).group(1))
+                    for k in ("voluntary", "nonvoluntary")]
+        out[tid] = (thread_kind(comm, tid == main), (int(fields[11]) + int(fields[12])) / tick, *switches)
+    return out
+
+
+def usage_by_kind(before: dict, after: dict) -> dict[str, dict[str, float]]:
+    """What the threads of a process used between two :func:`thread_usage` samples, summed by kind:
+    kind -> {``cpu_s``, ``voluntary_switches``, ``involuntary_switches``}.  A thread born in between counts
+    from zero; one that ended in between is not in ``after`` and is left out."""
+    out: dict[str, dict[str, float]] = {}
+    for tid, (kind, cpu, vol, invol) in after.items():
+        _k, cpu0, vol0, invol0 = before.get(tid, (kind, 0.0, 0, 0))
+        use = out.setdefault(kind, {"cpu_s": 0.0, "voluntary_switches": 0, "involuntary_switches": 0})
+        use["cpu_s"] = round(use["cpu_s"] + cpu - cpu0, 3)
+        use["voluntary_switches"] += vol - vol0
+        use["involuntary_switches"] += invol - invol0
+    return out
+
+
+def thread_switches() -> Counter:
+    """Voluntary context switches of this process's threads so far, by kind (:func:`thread_kind`)."""
+    out: Counter = Counter()
+    for kind, _cpu, vol, _invol in thread_usage().values():
+        out[kind] += vol
     return out
 
 
