@@ -12,6 +12,12 @@ a batch every 10 ms (nodes/publishing.PolledReader).  CPU per round trip and con
 of each thread kind (main = the executor thread; dds.shm = Fast DDS's shared-memory receiver; dds.ev =
 its event thread) of the first process.
 
+Last, the composed plant's sim lockstep with no work in its nodes: the DDS floor under the rig's 4 096 ticks/s
+target.  The plant's stand-in writes a tick's five servo samples (four of them only the recorder reads), the
+AC's answers each DAQ sample with a current, two round trips in flight as in the lockstep (the current of
+sample k-1 drives tick k), and the recorder's stand-in takes all six streams in batches: ticks per second and
+each process's CPU per tick, whose sum over the CPUs bounds the rig whatever its nodes' Python costs.
+
 ``--joins N``: then the time a participant that joins a running one takes to see its subscription in the
 graph (what a node of a starting rig, `pdtm status` or `pdtm estop` waits for), N joins each, with the rig's
 profile (pdtm_ros/fastdds_localhost.xml) and with the same profile but Fast DDS's default announcement period
@@ -31,8 +37,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def peer(role: str, round_trips: int, readers_wanted: int = 1) -> None:
-    """One side of the ping-pong ('a' starts it and prints the figures) or the third reader ('c' / 'cpoll')."""
+def peer(role: str, round_trips: int, readers_wanted: int = 1, extra: int = 0, in_flight: int = 1) -> None:
+    """One side of the ping-pong ('a' starts it and prints the figures) or the third reader ('c' / 'cpoll').
+    ``extra``: 'a' also writes that many more samples per round trip on topics only the third reader reads,
+    and the third reader reads them; ``in_flight``: 'a' starts that many round trips at once."""
     from pdtm_ros.nodes.dds import keep_dds_local
 
     keep_dds_local()
@@ -49,17 +57,18 @@ def peer(role: str, round_trips: int, readers_wanted: int = 1) -> None:
     node = rclpy.create_node(f"bench_dds_{role}")
     qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
     executor = EventsExecutor()
+    extra_topics = [f"/bench/extra{i}" for i in range(extra)]
     if role in ("c", "cpoll"):
         got = [0]
+        topics = ("/bench/ping", "/bench/pong", *extra_topics)
         if role == "c":
-            for topic in ("/bench/ping", "/bench/pong"):
+            for topic in topics:
                 node.create_subscription(JointState, topic, lambda _d: got.__setitem__(0, got[0] + 1), qos, raw=True)
-        readers = [PolledReader(node, JointState, t, qos) for t in ("/bench/ping", "/bench/pong")] \
-            if role == "cpoll" else []
+        readers = [PolledReader(node, JointState, t, qos) for t in topics] if role == "cpoll" else []
         executor.add_node(node)
         print("READY", flush=True)
         t0 = c0 = None
-        while got[0] < 2 * round_trips - 1 and (t0 is None or time.monotonic() - t0 < 60):
+        while got[0] < (2 + extra) * round_trips - 1 and (t0 is None or time.monotonic() - t0 < 60):
             if readers:
                 time.sleep(0.01)
                 got[0] += sum(len(r.take_all()) for r in readers)
@@ -73,30 +82,37 @@ def peer(role: str, round_trips: int, readers_wanted: int = 1) -> None:
     out_topic, in_topic = ("/bench/ping", "/bench/pong") if role == "a" else ("/bench/pong", "/bench/ping")
     pub = node.create_publisher(JointState, out_topic, qos)
     data = JointStateWire(["floor_1", "floor_2"], ("position", "effort")).encode(0, position=(0.0, 0.0), effort=(0.0, 0.0))
+    extras = [node.create_publisher(JointState, t, qos) for t in extra_topics] if role == "a" else []
+    before, after = extras[:len(extras) // 2], extras[len(extras) // 2:]  # (the rig's order: force, position, DAQ, ...)
     count = [0]
 
     def answer(raw):
         count[0] += 1
+        for p in before:
+            p.publish(data)
         pub.publish(raw)
+        for p in after:
+            p.publish(data)
 
     node.create_subscription(JointState, in_topic, answer, qos, raw=True)
     node.create_timer(0.1, lambda: None)  # as in a rig node (heartbeat)
     executor.add_node(node)
-    while pub.get_subscription_count() < readers_wanted or node.count_publishers(in_topic) < 1:
+    while pub.get_subscription_count() < readers_wanted or node.count_publishers(in_topic) < 1 or \
+            any(p.get_subscription_count() < 1 for p in extras):
         executor.spin_once(timeout_sec=0.01)
     time.sleep(0.5)
     cs0, t0, c0 = thread_switches(), time.monotonic(), time.process_time()
     if role == "a":
-        pub.publish(data)
+        for _ in range(in_flight):
+            pub.publish(data)
     while count[0] < round_trips and time.monotonic() - t0 < 120:
         executor.spin_once(timeout_sec=0.05)
     wall, cpu, cs = time.monotonic() - t0, time.process_time() - c0, thread_switches()
-    if role == "a":
-        n = max(count[0], 1)
-        print("END " + json.dumps({"round_trips_per_s": n / wall, "cpu_per_round_trip_us": 1e6 * cpu / n,
-                                   "switches_per_round_trip": {k: (cs[k] - cs0[k]) / n for k in cs
-                                                               if cs[k] > cs0[k]}}), flush=True)
-    else:
+    n = max(count[0], 1)
+    print("END " + json.dumps({"round_trips_per_s": n / wall, "cpu_per_round_trip_us": 1e6 * cpu / n,
+                               "switches_per_round_trip": {k: (cs[k] - cs0[k]) / n for k in cs
+                                                           if cs[k] > cs0[k]}}), flush=True)
+    if role == "b":
         time.sleep(1.0)  # let 'a' take its last answer
 
 
@@ -162,24 +178,24 @@ def joins(n: int, profile: Path) -> list[float]:
         release_domain(int(env["ROS_DOMAIN_ID"]))
 
 
-def run(round_trips: int, third: str | None) -> dict:
+def run(round_trips: int, third: str | None, extra: int = 0, in_flight: int = 1) -> dict:
     from pdtm_ros.launch.rig import release_domain, ros_environment
 
     env = ros_environment()  # (localhost DDS, a domain of its own unless ROS_DOMAIN_ID is set)
     me = [sys.executable, __file__, "--peer"]
     procs, readers = [], "2" if third else "1"
+    shape = ["--round-trips", str(round_trips), "--extra", str(extra), "--in-flight", str(in_flight)]
     try:
         if third:
-            c = subprocess.Popen([*me, third, "--round-trips", str(round_trips)], env=env, stdout=subprocess.PIPE,
-                                 text=True)
+            c = subprocess.Popen([*me, third, *shape], env=env, stdout=subprocess.PIPE, text=True)
             procs.append(c)
             assert c.stdout.readline().startswith("READY")
-        procs.append(subprocess.Popen([*me, "b", "--round-trips", str(round_trips), "--readers", readers], env=env,
-                                      stdout=subprocess.DEVNULL))
-        a = subprocess.Popen([*me, "a", "--round-trips", str(round_trips), "--readers", readers], env=env,
-                             stdout=subprocess.PIPE, text=True)
+        b = subprocess.Popen([*me, "b", *shape, "--readers", readers], env=env, stdout=subprocess.PIPE, text=True)
+        procs.append(b)
+        a = subprocess.Popen([*me, "a", *shape, "--readers", readers], env=env, stdout=subprocess.PIPE, text=True)
         procs.append(a)
         out = json.loads(next(ln for ln in a.stdout if ln.startswith("END "))[4:])
+        out["b"] = json.loads(next(ln for ln in b.stdout if ln.startswith("END "))[4:])
         if third:
             out["third_reader"] = json.loads(next(ln for ln in procs[0].stdout if ln.startswith("END "))[4:])
         return out
@@ -198,12 +214,14 @@ def main() -> None:
     ap.add_argument("--joins", type=int, default=0, help="also time N joins of a running participant's graph")
     ap.add_argument("--peer", choices=("a", "b", "c", "cpoll", "holder", "joiner"), help=argparse.SUPPRESS)
     ap.add_argument("--readers", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--extra", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--in-flight", type=int, default=1, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.peer in ("holder", "joiner"):
         (holder if args.peer == "holder" else joiner)()
         return
     if args.peer:
-        peer(args.peer, args.round_trips, args.readers or 1)
+        peer(args.peer, args.round_trips, args.readers or 1, args.extra, args.in_flight)
         return
     print(f"pdtm_ros DDS floor ({time.strftime('%Y-%m-%d %H:%M')}), {args.round_trips} round trips each; a sim "
           "rig makes one per servo tick on its critical path (building -> hydraulic_actuators -> building)")
@@ -216,6 +234,16 @@ def main() -> None:
         if third:
             line += f"; third reader {r['third_reader']['cpu_per_message_us']:.0f} µs CPU per message"
         print(line)
+    # the composed plant's sim lockstep with no work in its nodes: the plant ('a') writes a tick's five samples
+    # (force, position, DAQ, true state, /clock: four only the recorder reads), the AC ('b') answers each DAQ
+    # sample with a current, two round trips in flight (the current of sample k-1 drives tick k), and the
+    # recorder ('cpoll') reads all six streams in batches
+    r = run(args.round_trips, "cpoll", extra=4, in_flight=2)
+    rec = r["third_reader"]["cpu_per_message_us"] * 6
+    print(f"  {'the composed plant without its nodes (sim)':45s}: {r['round_trips_per_s']:6.0f} ticks/s; CPU per tick: "
+          f"plant {r['cpu_per_round_trip_us']:.0f} µs, AC {r['b']['cpu_per_round_trip_us']:.0f} µs, recorder "
+          f"{rec:.0f} µs; sum {r['cpu_per_round_trip_us'] + r['b']['cpu_per_round_trip_us'] + rec:.0f} µs on "
+          f"{os.cpu_count()} CPUs (the rig's 4 096 ticks/s target: {1e6 * (os.cpu_count() or 1) / 4096:.0f} µs)")
     if args.joins:
         import re
         import tempfile

@@ -10,7 +10,8 @@
    target >= 4096) against ``--compose none`` (and ``all``, and the composed plant with Fast DDS's
    intra-process delivery instead of the direct hand-off), rig/reference wall time, CPU share per process,
    and where it goes: each process's CPU per servo tick of the test phase by thread (the main thread: the
-   executor, the nodes' Python, their DDS writes; Fast DDS's receiver and event threads) and its context switches per tick (result.json ``test_phase_threads``);
+   executor, the nodes' Python, their DDS writes; Fast DDS's receiver and event threads) and its context
+   switches per tick (result.json ``test_phase_threads``);
 3. real clock, composed plant, recorder on, at 1024 and 2048 Hz: late ticks of the AC and of the plant
    against the bare loop's at the same rate (target: within 0.5 percentage points), the AC's closure
    latency (DAQ sample -> current out) p50/p99 against one servo period (target p99 < 1 period), the
@@ -112,8 +113,8 @@ def cpu_line(result: dict) -> str:
 def tick_cost_lines(result: dict) -> list[str]:
     """Where each process's CPU goes per servo tick of the test phase (result.json ``test_phase_threads``):
     µs of CPU per tick by thread kind (main: the executor, the nodes' Python and their synchronous DDS writes;
-    dds.*: Fast DDS's receiver and event threads),
-    and context switches per tick (voluntary / involuntary), over its whole process."""
+    dds.*: Fast DDS's receiver and event threads), and context switches per tick (voluntary / involuntary) of
+    its whole process."""
     lines = []
     for name, entry in sorted(result.get("test_phase_threads", {}).items()):
         ticks = entry.get("servo_ticks")
