@@ -12,7 +12,7 @@ import pytest
 
 from conftest import CONFIG, ROOT, batch_scenario, pdtm, project_processes
 from pdtm_ros.io.bag import (BagError, BagWriter, TopicInfo, bag_metadata, custom_data, deserialize, read_messages,
-                          repair, typestore)
+                          repair, ros2msg_schema, typestore)
 from pdtm_ros.params.config import load_config
 from pdtm_ros.io.history import history_from_bag
 
@@ -45,6 +45,29 @@ def test_round_trip_keeps_cdr_bytes_and_counts(tmp_path):
     meta = bag_metadata(tmp_path / "bag")
     assert meta["message_count"] == len(sent) and meta["storage_identifier"] == "mcap"
     assert custom_data(tmp_path / "bag")["pdtm.status"] == "completed"
+
+
+def test_the_mcap_file_says_what_ros2_tools_need(tmp_path):
+    """Read with the `mcap` library (not the writer's): the ros2 profile, the type's ros2msg schema, CDR
+    messages on a channel with rosbag2's offered QoS, log and publish time as given, zstd chunks."""
+    from mcap.reader import make_reader
+
+    w, sent = _write_bag(tmp_path / "bag", n=100)
+    w.close({"pdtm.status": "completed"})
+    with open(tmp_path / "bag" / w.file_name, "rb") as fh:
+        reader = make_reader(fh)
+        assert reader.get_header().profile == "ros2"
+        got = list(reader.iter_messages())
+        summary = reader.get_summary()
+    assert [bytes(m.data) for _s, _c, m in got] == sent
+    schema, channel, message = got[-1]
+    assert (schema.name, schema.encoding) == ("sensor_msgs/msg/JointState", "ros2msg")
+    assert schema.data.decode().startswith(ros2msg_schema("sensor_msgs/msg/JointState").decode()[:40])
+    assert channel.topic == "/daq/measurement" and channel.message_encoding == "cdr"
+    assert "reliability: reliable" in channel.metadata["offered_qos_profiles"]
+    assert message.log_time == message.publish_time == 100 * 1_000_000
+    assert summary.statistics.message_count == 100
+    assert {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
 
 
 def test_torn_chunk_is_repaired_not_a_traceback(tmp_path):

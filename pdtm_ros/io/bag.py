@@ -2,7 +2,9 @@
 
 The writer streams zstd-compressed MCAP chunks to disk as they fill, with
 ``ros2msg`` schemas (so ``ros2 bag``, Foxglove and PlotJuggler open it), and
-writes ``metadata.yaml`` when the bag is closed.  A bag closed by
+writes ``metadata.yaml`` when the bag is closed.  It writes through the MCAP writer of
+``foxglove-sdk`` (Rust: 2.6 µs a message on this machine against 10 µs for the pure-Python
+``mcap`` writer, which the readers here use); a channel appears in the file with its first message.  A bag closed by
 :meth:`BagWriter.close` records in its custom data whether the test completed
 or was aborted, and why; a bag whose recorder died has no metadata.yaml and
 is not mistaken for a complete one.
@@ -14,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
-from mcap.writer import CompressionType, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from pdtm_ros.io.files import write_text_atomic
@@ -63,7 +64,6 @@ class TopicInfo:
     transient_local: bool = False
     depth: int = 10
     count: int = 0
-    channel_id: int = 0
     qos_yaml: str | None = None  # offered_qos_profiles as stored (else made from the three fields above)
 
     def offered_qos(self) -> str:
@@ -83,26 +83,36 @@ class BagWriter:
             raise FileExistsError(f"{self.path} exists already: choose another --out (bags are never overwritten)")
         self.path.mkdir(parents=True)
         self.file_name = f"{self.path.name}_0.mcap"
-        self._fh = open(self.path / self.file_name, "wb")
-        self._writer = Writer(self._fh, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
-        self._writer.start(profile="ros2", library="pdtm_ros")
-        self._schemas: dict[str, int] = {}
+        import foxglove
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        self._foxglove = foxglove
+        self._context = foxglove.Context()  # this bag's channels and its writer, apart from any other
+        # zstd chunks of 256 KiB, compressed in the recorder's thread (no compression threads)
+        options = MCAPWriteOptions(compression=MCAPCompression.Zstd, profile="ros2", chunk_size=256 * 1024,
+                                   compression_threads=0)
+        self._writer = foxglove.open_mcap(self.path / self.file_name, context=self._context, writer_options=options)
+        self._channels: dict[str, object] = {}
+        self._schemas: dict[str, object] = {}
         self.t_first: int | None = None
         self.t_last = 0
         self.closed = False
 
     def add_topic(self, info: TopicInfo) -> None:
+        fg = self._foxglove
         if info.msgtype not in self._schemas:
-            self._schemas[info.msgtype] = self._writer.register_schema(info.msgtype, "ros2msg",
-                                                                       ros2msg_schema(info.msgtype))
-        info.channel_id = self._writer.register_channel(
-            info.name, "cdr", self._schemas[info.msgtype],
-            {"offered_qos_profiles": info.offered_qos()})
+            self._schemas[info.msgtype] = fg.Schema(name=info.msgtype, encoding="ros2msg",
+                                                    data=ros2msg_schema(info.msgtype))
+        channel = fg.Channel(info.name, schema=self._schemas[info.msgtype], message_encoding="cdr",
+                             context=self._context, metadata={"offered_qos_profiles": info.offered_qos()})
+        self._channels[info.name] = channel
         self.topics[info.name] = info
 
     def add(self, topic: str, data: bytes, log_time_ns: int) -> None:
+        """One message, its CDR bytes as received, at ``log_time_ns`` (its log and publish time)."""
         info = self.topics[topic]
-        self._writer.add_message(info.channel_id, log_time_ns, data, log_time_ns)
+        # (bytes: the writer would take another buffer for a JSON message)
+        self._channels[topic].log(data if type(data) is bytes else bytes(data), log_time=log_time_ns)
         info.count += 1
         if self.t_first is None:
             self.t_first = log_time_ns
@@ -112,8 +122,7 @@ class BagWriter:
         """Finish the MCAP file, then write metadata.yaml (the mark of a finalised bag)."""
         if self.closed:
             return
-        self._writer.finish()
-        self._fh.close()
+        self._writer.close()
         start = self.t_first or 0
         duration = max(self.t_last - start, 0)
         ts = typestore()
