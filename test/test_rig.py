@@ -77,7 +77,8 @@ def _equals_reference(run, reference, ac) -> tuple[dict, dict]:
         assert set(threads) <= set(result["processes"]) and plant in threads
         for entry in threads.values():
             assert 0 < entry["window_s"] <= result["test_phase_s"]
-            assert entry["servo_ticks"] == pytest.approx(entry["window_s"] * result["test_phase_ticks_per_s"], abs=1)
+            rate = result["test_phase_ticks_per_s"]  # (window_s is rounded to 1 ms)
+            assert entry["servo_ticks"] == pytest.approx(entry["window_s"] * rate, abs=1 + 1e-3 * rate)
         assert threads[plant]["threads"]["main"]["cpu_s"] > 0
     hist = history_from_bag(out / "bag", 2, 1024.0)
     assert len(hist.d) == len(ref["d"]) == ref_result["steps"] + 1
