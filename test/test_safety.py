@@ -873,3 +873,31 @@ def test_real_clock_valves_run_on_the_held_current_when_no_current_comes(tmp_pat
     finally:
         rclpy.shutdown()
 
+
+
+def test_an_operator_request_sent_again_gets_its_first_answer_and_runs_once():
+    """The operator's client sends a request again when DDS lost the answer (launch/operator.Operator.call):
+    the service answers the same request id as it did the first time, without running or counting it again;
+    a request without an id (another client's) is served as always."""
+    from types import SimpleNamespace
+
+    from pdtm_ros.nodes.safety import OperatorRequest, operator_service
+
+    served, logged = {}, []
+    node = SimpleNamespace(create_service=lambda _type, name, cb: served.setdefault(name, cb),
+                           get_logger=lambda: SimpleNamespace(warning=logged.append),
+                           diagnostics=lambda *a: None, figures=dict)
+    authority = SimpleNamespace(refused=0, refusal=lambda token: None if token == "secret" else "wrong token")
+    runs = []
+    operator_service(node, "/pdtm/pause", lambda: (runs.append(1) or True, f"paused ({len(runs)})"), authority)
+    serve = served["/pdtm/pause"]
+
+    def ask(field):
+        res = serve(OperatorRequest.Request(load_namespace=field), OperatorRequest.Response())
+        return res.success, res.message
+
+    assert ask("secret\nid-1") == ask("secret\nid-1") == (True, "paused (1)") and len(runs) == 1
+    assert ask("secret\nid-2") == (True, "paused (2)")
+    assert ask("secret") == (True, "paused (3)") and ask("secret") == (True, "paused (4)")  # no id: each runs
+    assert ask("bad\nid-3") == ask("bad\nid-3") == (False, "/pdtm/pause not authorized: wrong token")
+    assert authority.refused == 1 and len(logged) == 1 and len(runs) == 4

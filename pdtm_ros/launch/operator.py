@@ -11,11 +11,13 @@ from __future__ import annotations
 import os
 import secrets
 import time
+import uuid
 from pathlib import Path
 
 from pdtm_ros.params.config import ConfigError
 
 DOMAIN_FILE = "ros_domain_id"
+RESEND = 2.0  # s without an answer before an operator request is sent again (the same request)
 
 
 def write_token(out: Path) -> Path:
@@ -135,16 +137,23 @@ class Operator:
 
     def call(self, service: str, token: str) -> tuple[bool, str]:
         """Call an operator service of the rig with the operator token: (success, message)."""
-        from pdtm_ros.nodes.safety import OperatorRequest
+        from pdtm_ros.nodes.safety import REQUEST_ID_SEP, OperatorRequest
 
         client = self.node.create_client(OperatorRequest, service)
         if not self.spin_until(client.service_is_ready, self.timeout):
             raise OperatorError(f"nothing answers {service} on ROS_DOMAIN_ID {self.domain} within {self.timeout:g} s: "
                                 "is the rig running (and, for reset, with the realistic AC)?")
-        future = client.call_async(OperatorRequest.Request(load_namespace=token))
-        if not self.spin_until(future.done, self.timeout):
-            raise OperatorError(f"{service} did not answer within {self.timeout:g} s")
-        res = future.result()
+        # the same request (token and a request id) again every RESEND s until one is answered: DDS may lose an
+        # answer (nodes/safety.operator_service), and the rig answers a request sent again as it did the first
+        request = OperatorRequest.Request(load_namespace=f"{token}{REQUEST_ID_SEP}{uuid.uuid4().hex}")
+        futures = []
+        end = time.monotonic() + self.timeout
+        while not any(f.done() for f in futures):
+            if time.monotonic() > end:
+                raise OperatorError(f"{service} did not answer within {self.timeout:g} s")
+            futures.append(client.call_async(request))
+            self.spin_until(lambda: any(f.done() for f in futures), min(RESEND, max(end - time.monotonic(), 0.0)))
+        res = next(f for f in futures if f.done()).result()
         return res.success, res.message
 
     def latched(self, topic: str, settle: float = 0.3) -> list:

@@ -189,18 +189,43 @@ class OperatorAuthority:
         return None
 
 
+REQUEST_ID_SEP = "\n"  # the operator's client sends "TOKEN\nREQUEST-ID": a request sent again gets its first answer
+ANSWERS_KEPT = 64  # answers remembered by request id, per service
+
+
+def split_request(field: str) -> tuple[str, str | None]:
+    """(token, request id or None) of an operator request's ``load_namespace``."""
+    token, sep, request_id = field.rpartition(REQUEST_ID_SEP)
+    return (token, request_id or None) if sep else (field, None)
+
+
 def operator_service(node, name: str, handler: Callable[[], tuple[bool, str]], authority: OperatorAuthority):
     """An operator service (:data:`OperatorRequest`) whose answer is ``handler() -> (success, message)`` for a
-    request with the operator token; any other is refused "not authorized: ...", counted and logged."""
+    request with the operator token; any other is refused "not authorized: ...", counted and logged.
+
+    A request that carries a request id (``split_request``) and was answered already gets that answer again,
+    and nothing runs or is counted twice: a client whose answer DDS lost sends the same request again (a
+    server may answer before it has matched the client's reply reader; under load that took longer than
+    rmw_fastrtps waits for it, and the answer was gone)."""
+    answered: dict[str, tuple[bool, str]] = {}
+
     def serve(request, response):
-        why = authority.refusal(request.load_namespace)
+        token, request_id = split_request(request.load_namespace)
+        if request_id is not None and request_id in answered:
+            response.success, response.message = answered[request_id]
+            return response
+        why = authority.refusal(token)
         if why is None:
             response.success, response.message = handler()
-            return response
-        authority.refused += 1
-        response.success, response.message = False, f"{name} not authorized: {why}"
-        node.get_logger().warning(f"refused {name} (#{authority.refused}): not authorized: {why}")
-        node.diagnostics(1, f"refused {name}: not authorized", {**node.figures(), "detail": why})
+        else:
+            authority.refused += 1
+            response.success, response.message = False, f"{name} not authorized: {why}"
+            node.get_logger().warning(f"refused {name} (#{authority.refused}): not authorized: {why}")
+            node.diagnostics(1, f"refused {name}: not authorized", {**node.figures(), "detail": why})
+        if request_id is not None:
+            answered[request_id] = (response.success, response.message)
+            while len(answered) > ANSWERS_KEPT:
+                answered.pop(next(iter(answered)))
         return response
 
     return node.create_service(OperatorRequest, name, serve)
