@@ -33,7 +33,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 KINDS = ("plain", "console", "console + browser")  # + "console + browser nice N" with --browser-nice N > 0
-TICK = os.sysconf("SC_CLK_TCK")
 
 
 def browser(nice: int, tmp: Path):
@@ -69,11 +68,12 @@ def _children() -> dict[int, list[int]]:
 
 def cpu_s(pid: int) -> float:
     """CPU seconds (user + system) of process ``pid``; 0 once it is gone."""
+    from pdtm_ros.nodes.realtime import stat_cpu_seconds
+
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return stat_cpu_seconds(Path(f"/proc/{pid}/stat").read_text())
     except OSError:
         return 0.0
-    return (int(fields[11]) + int(fields[12])) / TICK
 
 
 def process_kind(pid: int) -> str:

@@ -238,8 +238,9 @@ def main() -> None:
     # (force, position, DAQ, true state, /clock: four only the recorder reads), the AC ('b') answers each DAQ
     # sample with a current, two round trips in flight (the current of sample k-1 drives tick k), and the
     # recorder ('cpoll') reads all six streams in batches
-    r = run(args.round_trips, "cpoll", extra=4, in_flight=2)
-    rec = r["third_reader"]["cpu_per_message_us"] * 6
+    recorder_only = 4
+    r = run(args.round_trips, "cpoll", extra=recorder_only, in_flight=2)
+    rec = r["third_reader"]["cpu_per_message_us"] * (2 + recorder_only)  # (the recorder's messages a tick)
     print(f"  {'the composed plant without its nodes (sim)':45s}: {r['round_trips_per_s']:6.0f} ticks/s; CPU per tick: "
           f"plant {r['cpu_per_round_trip_us']:.0f} µs, AC {r['b']['cpu_per_round_trip_us']:.0f} µs, recorder "
           f"{rec:.0f} µs; sum {r['cpu_per_round_trip_us'] + r['b']['cpu_per_round_trip_us'] + rec:.0f} µs on "

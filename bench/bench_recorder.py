@@ -94,8 +94,9 @@ def publisher(rate: float, seconds: float, topics: list[str], name: str) -> None
 
 
 def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    from pdtm_ros.nodes.realtime import stat_cpu_seconds
+
+    return stat_cpu_seconds(Path(f"/proc/{pid}/stat").read_text())
 
 
 def settle(pid: int, idle: float = 0.3, limit: float = 30.0) -> float:

@@ -86,7 +86,6 @@ class BagWriter:
         import foxglove
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
-        self._foxglove = foxglove
         self._context = foxglove.Context()  # this bag's channels and its writer, apart from any other
         # zstd chunks of 256 KiB, compressed in the recorder's thread (no compression threads)
         options = MCAPWriteOptions(compression=MCAPCompression.Zstd, profile="ros2", chunk_size=256 * 1024,
@@ -99,11 +98,12 @@ class BagWriter:
         self.closed = False
 
     def add_topic(self, info: TopicInfo) -> None:
-        fg = self._foxglove
+        import foxglove
+
         if info.msgtype not in self._schemas:
-            self._schemas[info.msgtype] = fg.Schema(name=info.msgtype, encoding="ros2msg",
-                                                    data=ros2msg_schema(info.msgtype))
-        channel = fg.Channel(info.name, schema=self._schemas[info.msgtype], message_encoding="cdr",
+            self._schemas[info.msgtype] = foxglove.Schema(name=info.msgtype, encoding="ros2msg",
+                                                          data=ros2msg_schema(info.msgtype))
+        channel = foxglove.Channel(info.name, schema=self._schemas[info.msgtype], message_encoding="cdr",
                              context=self._context, metadata={"offered_qos_profiles": info.offered_qos()})
         self._channels[info.name] = channel
         self.topics[info.name] = info

@@ -147,13 +147,17 @@ class Operator:
         # answer (nodes/safety.operator_service), and the rig answers a request sent again as it did the first
         request = OperatorRequest.Request(load_namespace=f"{token}{REQUEST_ID_SEP}{uuid.uuid4().hex}")
         futures = []
+
+        def answer():
+            return next((f.result() for f in futures if f.done()), None)
+
         end = time.monotonic() + self.timeout
-        while not any(f.done() for f in futures):
+        while answer() is None:
             if time.monotonic() > end:
                 raise OperatorError(f"{service} did not answer within {self.timeout:g} s")
             futures.append(client.call_async(request))
-            self.spin_until(lambda: any(f.done() for f in futures), min(RESEND, max(end - time.monotonic(), 0.0)))
-        res = next(f for f in futures if f.done()).result()
+            self.spin_until(lambda: answer() is not None, min(RESEND, max(end - time.monotonic(), 0.0)))
+        res = answer()
         return res.success, res.message
 
     def latched(self, topic: str, settle: float = 0.3) -> list:

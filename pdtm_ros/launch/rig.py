@@ -36,7 +36,7 @@ import numpy as np
 
 from pdtm_ros.interfaces import PLANT_TOPICS, RESULT_TOPICS, recorded_topics
 from pdtm_ros.nodes.dds import remove_dead_shm
-from pdtm_ros.nodes.realtime import RT_ENV, realtime_options, thread_usage, usage_by_kind
+from pdtm_ros.nodes.realtime import RT_ENV, realtime_options, stat_cpu_seconds, thread_usage, usage_by_kind
 from pdtm_ros.params.config import ConfigError, LabConfig
 from pdtm_ros.io.files import write_text_atomic
 from pdtm_ros.hil.generic_client_site import SITE_READY
@@ -183,10 +183,9 @@ class NodeProcess:
     def cpu_seconds(self) -> float | None:
         """User + system CPU time (s) the node has used so far (Linux /proc)."""
         try:
-            fields = Path(f"/proc/{self.popen.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return stat_cpu_seconds(Path(f"/proc/{self.popen.pid}/stat").read_text())
         except OSError:
             return None
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
     def sample_cpu(self) -> None:
         """Keep :meth:`cpu_seconds` as of now (a process that exits is gone from /proc once reaped)."""
@@ -214,7 +213,7 @@ class PhaseThreads:
 
     def __init__(self):
         self.first: dict[str, tuple[float, int, dict]] = {}  # process -> (monotonic s, pid, thread_usage)
-        self.last: dict[str, tuple[float, int, dict]] = {}
+        self.last: dict[str, tuple[float, dict]] = {}  # process -> (monotonic s, thread_usage), of first's pid
         self.next_at = 0.0
 
     def sample(self, procs: dict[str, "NodeProcess"], in_phase: bool) -> None:
@@ -228,16 +227,16 @@ class PhaseThreads:
                 continue
             if name not in self.first or self.first[name][1] != p.popen.pid:
                 self.first[name] = (now, p.popen.pid, use)
-            self.last[name] = (now, p.popen.pid, use)
+            self.last[name] = (now, use)
 
     def report(self, ticks_per_s: float | None) -> dict:
         """process -> {``window_s``, ``servo_ticks`` (the window's, at the test phase's rate; realistic AC),
         ``threads``: kind -> {``cpu_s``, ``voluntary_switches``, ``involuntary_switches``}}; processes sampled
         once or not at all are left out."""
         out = {}
-        for name, (t0, pid, before) in self.first.items():
-            t1, pid1, after = self.last[name]
-            if t1 <= t0 or pid1 != pid:
+        for name, (t0, _pid, before) in self.first.items():
+            t1, after = self.last[name]
+            if t1 <= t0:
                 continue
             entry = {"window_s": round(t1 - t0, 3)}
             if ticks_per_s:

@@ -51,22 +51,27 @@ def process_threads() -> list[int]:
 
 def thread_kind(comm: str, main: bool) -> str:
     """A thread's kind: ``main`` for a process's main thread (rclpy's executor, the nodes' Python and their
-    synchronous DDS writes), else its
-    name with digits as # (``dds.shm.#``: Fast DDS's shared-memory receiver, ``dds.ev.#``: its event thread,
-    ``dds.udp.#``, ``dds.asyn.#.#``, ``python``: another Python thread)."""
+    synchronous DDS writes), else its name with digits as # (``dds.shm.#``: Fast DDS's shared-memory
+    receiver, ``dds.ev.#``: its event thread, ``dds.udp.#``, ``dds.asyn.#.#``, ``python``: another Python
+    thread)."""
     return "main" if main else re.sub(r"\d+", "#", comm)
+
+
+def stat_cpu_seconds(stat: str) -> float:
+    """User + system CPU time (s) in the text of a /proc ``stat`` file (a process's or a thread's)."""
+    fields = stat[stat.rindex(")") + 2:].split()  # (after the command name, which may hold spaces)
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def thread_usage(pid: int | str = "self") -> dict[int, tuple[str, float, int, int]]:
     """Each thread of process ``pid`` now (Linux /proc): thread id -> (kind, user + system CPU s, voluntary and
     involuntary context switches).  A thread (or the process) gone meanwhile is passed over."""
     task = Path(f"/proc/{pid}/task")
+    main = os.getpid() if pid == "self" else int(pid)  # (the main thread's id is the process's)
     try:
         tids = sorted(int(t) for t in os.listdir(task))
-        main = int(Path(f"/proc/{pid}/stat").read_text().split(" ", 1)[0])
-    except (OSError, ValueError):
+    except OSError:
         return {}
-    tick = os.sysconf("SC_CLK_TCK")
     out = {}
     for tid in tids:
         try:
@@ -74,10 +79,10 @@ def thread_usage(pid: int | str = "self") -> dict[int, tuple[str, float, int, in
             status = (task / str(tid) / "status").read_text()
         except OSError:
             continue
-        comm, fields = stat[stat.index("(") + 1:stat.rindex(")")], stat[stat.rindex(")") + 2:].split()
         switches = [int(re.search(rf"^{k}_ctxt_switches:\s+(\d+)", status, re.M).group(1))
                     for k in ("voluntary", "nonvoluntary")]
-        out[tid] = (thread_kind(comm, tid == main), (int(fields[11]) + int(fields[12])) / tick, *switches)
+        comm = stat[stat.index("(") + 1:stat.rindex(")")]
+        out[tid] = (thread_kind(comm, tid == main), stat_cpu_seconds(stat), *switches)
     return out
 
 
