@@ -16,7 +16,10 @@ Last, the composed plant's sim lockstep with no work in its nodes: the DDS floor
 target.  The plant's stand-in writes a tick's five servo samples (four of them only the recorder reads), the
 AC's answers each DAQ sample with a current, two round trips in flight as in the lockstep (the current of
 sample k-1 drives tick k), and the recorder's stand-in takes all six streams in batches: ticks per second and
-each process's CPU per tick, whose sum over the CPUs bounds the rig whatever its nodes' Python costs.
+each process's CPU per tick, whose sum over the CPUs bounds the rig whatever its nodes' Python costs.  Then the
+same lockstep with the plant's and the AC's stand-ins written in C on rcl (bench/dds_floor_peer.c, compiled here
+against the ROS wheels' headers and libraries; skipped without a C compiler): the floor under a compiled per-tick
+path, without rclpy's executor and publisher in it.
 
 ``--joins N``: then the time a participant that joins a running one takes to see its subscription in the
 graph (what a node of a starting rig, `pdtm status` or `pdtm estop` waits for), N joins each, with the rig's
@@ -49,7 +52,7 @@ def peer(role: str, round_trips: int, readers_wanted: int = 1, extra: int = 0, i
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    from pdtm_ros.nodes.publishing import PolledReader
+    from pdtm_ros.nodes.publishing import BytesPublisher, PolledReader
     from pdtm_ros.nodes.realtime import thread_switches
     from pdtm_ros.nodes.wire import JointStateWire
 
@@ -80,9 +83,10 @@ def peer(role: str, round_trips: int, readers_wanted: int = 1, extra: int = 0, i
               flush=True)
         return
     out_topic, in_topic = ("/bench/ping", "/bench/pong") if role == "a" else ("/bench/pong", "/bench/ping")
-    pub = node.create_publisher(JointState, out_topic, qos)
+    pub = node.create_publisher(JointState, out_topic, qos, publisher_class=BytesPublisher)  # (a lab node's)
     data = JointStateWire(["floor_1", "floor_2"], ("position", "effort")).encode(0, position=(0.0, 0.0), effort=(0.0, 0.0))
-    extras = [node.create_publisher(JointState, t, qos) for t in extra_topics] if role == "a" else []
+    extras = [node.create_publisher(JointState, t, qos, publisher_class=BytesPublisher) for t in extra_topics] \
+        if role == "a" else []
     before, after = extras[:len(extras) // 2], extras[len(extras) // 2:]  # (the rig's order: force, position, DAQ, ...)
     count = [0]
 
@@ -178,7 +182,31 @@ def joins(n: int, profile: Path) -> list[float]:
         release_domain(int(env["ROS_DOMAIN_ID"]))
 
 
-def run(round_trips: int, third: str | None, extra: int = 0, in_flight: int = 1) -> dict:
+def build_c_peer(out_dir: Path) -> Path | None:
+    """Compile bench/dds_floor_peer.c against this environment's rcl (the ROS wheels' headers and libraries);
+    None if there is no C compiler (``apt install gcc``)."""
+    import shutil
+    import sysconfig
+
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        return None
+    prefix = Path(sys.prefix)
+    libdirs = [d for d in os.environ.get("LD_LIBRARY_PATH", "").split(os.pathsep) if d]
+    pylib = sysconfig.get_config_var("LIBDIR")
+    exe = out_dir / "dds_floor_peer"
+    cmd = [cc, "-O2", "-o", str(exe), str(ROOT / "bench" / "dds_floor_peer.c"),
+           *(f"-I{d}" for d in sorted((prefix / "include").iterdir()) if d.is_dir()),
+           f"-L{prefix / 'lib'}", *(f"-Wl,-rpath-link,{d}" for d in libdirs), f"-L{pylib}", f"-Wl,-rpath,{pylib}",
+           # (the wheels' librcl needs libpython: it links the rosidl Python generators' libraries)
+           "-Wl,--no-as-needed", f"-lpython{sysconfig.get_python_version()}",
+           "-lrcl", "-lrcutils", "-lrmw", "-lsensor_msgs__rosidl_typesupport_c"]
+    subprocess.run(cmd, check=True)
+    return exe
+
+
+def run(round_trips: int, third: str | None, extra: int = 0, in_flight: int = 1, c_peer: Path | None = None) -> dict:
+    """One ping-pong (module doc); ``c_peer``: the two sides are bench/dds_floor_peer.c, compiled, on rcl."""
     from pdtm_ros.launch.rig import release_domain, ros_environment
 
     env = ros_environment()  # (localhost DDS, a domain of its own unless ROS_DOMAIN_ID is set)
@@ -190,9 +218,18 @@ def run(round_trips: int, third: str | None, extra: int = 0, in_flight: int = 1)
             c = subprocess.Popen([*me, third, *shape], env=env, stdout=subprocess.PIPE, text=True)
             procs.append(c)
             assert c.stdout.readline().startswith("READY")
-        b = subprocess.Popen([*me, "b", *shape, "--readers", readers], env=env, stdout=subprocess.PIPE, text=True)
+        if c_peer is None:
+            side = {role: [*me, role, *shape, "--readers", readers] for role in ("a", "b")}
+        else:
+            from pdtm_ros.nodes.wire import JointStateWire
+
+            data = JointStateWire(["floor_1", "floor_2"], ("position", "effort")).encode(0, position=(0.0, 0.0),
+                                                                                        effort=(0.0, 0.0))
+            side = {role: [str(c_peer), role, str(round_trips), readers, str(extra), str(in_flight), data.hex()]
+                    for role in ("a", "b")}
+        b = subprocess.Popen(side["b"], env=env, stdout=subprocess.PIPE, text=True)
         procs.append(b)
-        a = subprocess.Popen([*me, "a", *shape, "--readers", readers], env=env, stdout=subprocess.PIPE, text=True)
+        a = subprocess.Popen(side["a"], env=env, stdout=subprocess.PIPE, text=True)
         procs.append(a)
         out = json.loads(next(ln for ln in a.stdout if ln.startswith("END "))[4:])
         out["b"] = json.loads(next(ln for ln in b.stdout if ln.startswith("END "))[4:])
@@ -238,13 +275,24 @@ def main() -> None:
     # (force, position, DAQ, true state, /clock: four only the recorder reads), the AC ('b') answers each DAQ
     # sample with a current, two round trips in flight (the current of sample k-1 drives tick k), and the
     # recorder ('cpoll') reads all six streams in batches
+    # then the same with the plant's and the AC's stand-ins in C on rcl (no Python, no executor): the floor a
+    # compiled per-tick path would stand on
     recorder_only = 4
-    r = run(args.round_trips, "cpoll", extra=recorder_only, in_flight=2)
-    rec = r["third_reader"]["cpu_per_message_us"] * (2 + recorder_only)  # (the recorder's messages a tick)
-    print(f"  {'the composed plant without its nodes (sim)':45s}: {r['round_trips_per_s']:6.0f} ticks/s; CPU per tick: "
-          f"plant {r['cpu_per_round_trip_us']:.0f} µs, AC {r['b']['cpu_per_round_trip_us']:.0f} µs, recorder "
-          f"{rec:.0f} µs; sum {r['cpu_per_round_trip_us'] + r['b']['cpu_per_round_trip_us'] + rec:.0f} µs on "
-          f"{os.cpu_count()} CPUs (the rig's 4 096 ticks/s target: {1e6 * (os.cpu_count() or 1) / 4096:.0f} µs)")
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        c_peer = build_c_peer(Path(tmp))
+        for in_c, what in ((False, "the composed plant without its nodes (sim)"),
+                           (True, "the same, plant and AC in C on rcl")):
+            if in_c and c_peer is None:
+                print(f"  {what:45s}: not measured (no C compiler: apt install gcc)")
+                continue
+            r = run(args.round_trips, "cpoll", extra=recorder_only, in_flight=2, c_peer=c_peer if in_c else None)
+            rec = r["third_reader"]["cpu_per_message_us"] * (2 + recorder_only)  # (the recorder's messages a tick)
+            plant, ac = r["cpu_per_round_trip_us"], r["b"]["cpu_per_round_trip_us"]
+            print(f"  {what:45s}: {r['round_trips_per_s']:6.0f} ticks/s; CPU per tick: plant {plant:.0f} µs, AC "
+                  f"{ac:.0f} µs, recorder {rec:.0f} µs; sum {plant + ac + rec:.0f} µs on {os.cpu_count()} CPUs "
+                  f"(the rig's 4 096 ticks/s target: {1e6 * (os.cpu_count() or 1) / 4096:.0f} µs)")
     if args.joins:
         import re
         import tempfile

@@ -1,6 +1,7 @@
 """The direct hand-off between the nodes of a container (nodes/handoff.py): its Fast DDS profile, and real rclpy
 nodes in two processes — a sibling gets each message once, by the hand-off (a subscription, or a polled reader
-that takes them in batches), another process by DDS."""
+that takes them in batches), another process by DDS, whether a lab node's publisher (publishing.BytesPublisher) was
+given ready CDR bytes or a message."""
 import subprocess
 import sys
 import textwrap
@@ -61,13 +62,19 @@ CONTAINER = textwrap.dedent("""
     import rclpy
     from rclpy.experimental import EventsExecutor
     from rclpy.qos import QoSProfile
-    from rclpy.serialization import deserialize_message
+    from rclpy.node import Node
+    from rclpy.serialization import deserialize_message, serialize_message
     from std_msgs.msg import String
-    from pdtm_ros.nodes.publishing import PolledReader
+    from pdtm_ros.nodes.publishing import BytesPublisher, PolledReader, Publishing
+
+    class Talker(Publishing, Node):  # (a lab node's publishers)
+        pass
+
     rclpy.init()
-    a, b, c = rclpy.create_node("talker"), rclpy.create_node("sibling"), rclpy.create_node("poller")
+    a, b, c = Talker("talker"), rclpy.create_node("sibling"), rclpy.create_node("poller")
     profile.unlink()  # (read by the participant)
     pub = a.create_publisher(String, "/handoff_test", 10)
+    assert isinstance(pub, BytesPublisher)
     got = []
     b.create_subscription(String, "/handoff_test", lambda m: got.append(m.data), 10)
     polled = PolledReader(c, String, "/handoff_test", QoSProfile(depth=10))  # (the real-clock PDTC's DAQ reader)
@@ -78,8 +85,8 @@ CONTAINER = textwrap.dedent("""
     while pub.get_subscription_count() < 1 and time.monotonic() < end:  # the other process's reader
         ex.spin_once(timeout_sec=0.05)
     print("matched", pub.get_subscription_count(), len(pub.local_readers), flush=True)
-    for i in range(5):
-        pub.publish(String(data=str(i)))
+    for i in range(5):  # ready CDR bytes (a servo message) and message objects, alternately
+        pub.publish(serialize_message(String(data=str(i))) if i % 2 else String(data=str(i)))
     end = time.monotonic() + 2
     while time.monotonic() < end:
         ex.spin_once(timeout_sec=0.05)

@@ -10,6 +10,7 @@ from builtin_interfaces.msg import Time
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile
 from rclpy.type_support import check_is_valid_msg_type
 from sensor_msgs.msg import JointState
@@ -23,11 +24,35 @@ class PeerError(RuntimeError):
     """A peer node the node needs did not appear."""
 
 
+class BytesPublisher(Publisher):
+    """rclpy's Publisher, but ready CDR bytes (the servo messages, nodes/wire.py) go straight to rcl's
+    serialized publish: rclpy's ``publish`` checks the message against the publisher's type (a metaclass
+    instance check) and enters the handle's context on every call, ~4-6 µs of a servo write's ~20 µs
+    (bench/bench_dds.py).  The handle needs no guard here: a lab node publishes and is destroyed on one
+    thread, and a call on a destroyed publisher still fails (RCLError, where rclpy's raises InvalidHandle).
+    A message object takes rclpy's path."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._publish_bytes = self.handle.publish_raw
+
+    def publish(self, msg) -> None:
+        if type(msg) is bytes:
+            self._publish_bytes(msg)
+        else:
+            super().publish(msg)
+
+
 class Publishing:
     """Mixin of :class:`pdtm_ros.nodes.lab_node.LabNode`: every publish goes through :meth:`send`, which counts
     it, applies the fault plan's latency / jitter / drop faults to the topics :meth:`inject_faults_on` names,
     and rides out a slow reader's back-pressure (sim clock).  Needs ``self.fault_plan``, ``self.peer_timeout``,
     ``self.stop_reason`` and ``self._beat`` from the node."""
+
+    def create_publisher(self, *args, **kwargs):
+        """rclpy's, with :class:`BytesPublisher` (unless a ``publisher_class`` is given)."""
+        kwargs.setdefault("publisher_class", BytesPublisher)
+        return super().create_publisher(*args, **kwargs)
 
     def _init_publishing(self) -> None:
         self.published: dict[str, int] = {}
