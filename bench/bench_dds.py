@@ -33,11 +33,20 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+
+def sample_bytes() -> bytes:
+    """The sample every peer sends: a rig servo message (a JointState of two floors as CDR bytes)."""
+    from pdtm_ros.nodes.wire import JointStateWire
+
+    return JointStateWire(["floor_1", "floor_2"], ("position", "effort")).encode(0, position=(0.0, 0.0),
+                                                                                effort=(0.0, 0.0))
 
 
 def peer(role: str, round_trips: int, readers_wanted: int = 1, extra: int = 0, in_flight: int = 1) -> None:
@@ -54,7 +63,6 @@ def peer(role: str, round_trips: int, readers_wanted: int = 1, extra: int = 0, i
 
     from pdtm_ros.nodes.publishing import BytesPublisher, PolledReader
     from pdtm_ros.nodes.realtime import thread_switches
-    from pdtm_ros.nodes.wire import JointStateWire
 
     rclpy.init()
     node = rclpy.create_node(f"bench_dds_{role}")
@@ -84,7 +92,7 @@ def peer(role: str, round_trips: int, readers_wanted: int = 1, extra: int = 0, i
         return
     out_topic, in_topic = ("/bench/ping", "/bench/pong") if role == "a" else ("/bench/pong", "/bench/ping")
     pub = node.create_publisher(JointState, out_topic, qos, publisher_class=BytesPublisher)  # (a lab node's)
-    data = JointStateWire(["floor_1", "floor_2"], ("position", "effort")).encode(0, position=(0.0, 0.0), effort=(0.0, 0.0))
+    data = sample_bytes()
     extras = [node.create_publisher(JointState, t, qos, publisher_class=BytesPublisher) for t in extra_topics] \
         if role == "a" else []
     before, after = extras[:len(extras) // 2], extras[len(extras) // 2:]  # (the rig's order: force, position, DAQ, ...)
@@ -221,11 +229,8 @@ def run(round_trips: int, third: str | None, extra: int = 0, in_flight: int = 1,
         if c_peer is None:
             side = {role: [*me, role, *shape, "--readers", readers] for role in ("a", "b")}
         else:
-            from pdtm_ros.nodes.wire import JointStateWire
-
-            data = JointStateWire(["floor_1", "floor_2"], ("position", "effort")).encode(0, position=(0.0, 0.0),
-                                                                                        effort=(0.0, 0.0))
-            side = {role: [str(c_peer), role, str(round_trips), readers, str(extra), str(in_flight), data.hex()]
+            side = {role: [str(c_peer), role, str(round_trips), readers, str(extra), str(in_flight),
+                           sample_bytes().hex()]
                     for role in ("a", "b")}
         b = subprocess.Popen(side["b"], env=env, stdout=subprocess.PIPE, text=True)
         procs.append(b)
@@ -278,8 +283,6 @@ def main() -> None:
     # then the same with the plant's and the AC's stand-ins in C on rcl (no Python, no executor): the floor a
     # compiled per-tick path would stand on
     recorder_only = 4
-    import tempfile
-
     with tempfile.TemporaryDirectory() as tmp:
         c_peer = build_c_peer(Path(tmp))
         for in_c, what in ((False, "the composed plant without its nodes (sim)"),
@@ -295,7 +298,6 @@ def main() -> None:
                   f"(the rig's 4 096 ticks/s target: {1e6 * (os.cpu_count() or 1) / 4096:.0f} µs)")
     if args.joins:
         import re
-        import tempfile
 
         from pdtm_ros.nodes.dds import LOCALHOST_PROFILE
 
