@@ -6,8 +6,8 @@
  *
  * ROLE a: writes /bench/ping, reads /bench/pong; b: the other way round.  EXTRA: 'a' also writes that many
  * samples per round trip on /bench/extra0.. (half before its answer, half after, as the rig's plant does);
- * IN_FLIGHT: 'a' starts that many round trips at once.  Prints "READY" once matched and
- * "END {json}" (round_trips_per_s, cpu_per_round_trip_us) at the end, as the Python peer does. */
+ * IN_FLIGHT: 'a' starts that many round trips at once.  Prints "END {json}" (round_trips_per_s,
+ * cpu_per_round_trip_us) at the end, as the Python peer does. */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -24,6 +24,8 @@
 #define CHECK(call) do { rcl_ret_t rc_ = (call); if (rc_ != RCL_RET_OK) { \
     fprintf(stderr, "dds_floor_peer: %s failed (%d): %s\n", #call, (int)rc_, rcl_get_error_string().str); \
     exit(1); } } while (0)
+
+#define MAX_EXTRA 16  /* extra topics 'a' writes at most */
 
 static double now_s(clockid_t clock) {
   struct timespec ts;
@@ -55,6 +57,10 @@ int main(int argc, char **argv) {
   const size_t readers_wanted = (size_t)atol(argv[3]);
   const int extra = atoi(argv[4]), in_flight = atoi(argv[5]);
   const char *hex = argv[6];
+  if (extra < 0 || extra > MAX_EXTRA) {
+    fprintf(stderr, "dds_floor_peer: EXTRA %d: use 0 to %d\n", extra, MAX_EXTRA);
+    return 2;
+  }
 
   rcl_allocator_t alloc = rcl_get_default_allocator();
   rcl_context_t context = rcl_get_zero_initialized_context();
@@ -72,8 +78,8 @@ int main(int argc, char **argv) {
   qos.durability = RMW_QOS_POLICY_DURABILITY_VOLATILE;
   const char *out_topic = is_a ? "/bench/ping" : "/bench/pong", *in_topic = is_a ? "/bench/pong" : "/bench/ping";
   rcl_publisher_t pub = make_publisher(&node, ts, out_topic, &qos);
-  rcl_publisher_t extras[16];
-  const int n_extra = is_a ? (extra < 16 ? extra : 16) : 0;
+  rcl_publisher_t extras[MAX_EXTRA];
+  const int n_extra = is_a ? extra : 0;
   for (int i = 0; i < n_extra; i++) {
     char topic[32];
     snprintf(topic, sizeof topic, "/bench/extra%d", i);
@@ -108,8 +114,6 @@ int main(int argc, char **argv) {
     if (subs >= readers_wanted && pubs >= 1 && ok) break;
     usleep(10000);
   }
-  printf("READY\n");
-  fflush(stdout);
   usleep(500000);
 
   long count = 0;

@@ -874,7 +874,6 @@ def test_real_clock_valves_run_on_the_held_current_when_no_current_comes(tmp_pat
         rclpy.shutdown()
 
 
-
 def test_an_operator_request_sent_again_gets_its_first_answer_and_runs_once():
     """The operator's client sends a request again when DDS lost the answer (launch/operator.Operator.call):
     the service answers the same request id as it did the first time, without running or counting it again;
