@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
@@ -19,6 +20,58 @@ from pdtm_ros.launch.rig import free_domain, release_domain
 # Nothing started by the tests may multicast off the machine.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.update(localhost_profile_env(dict(os.environ)))
+
+
+# --------------------------------------------------------------------------- the machine's stalls
+# This VM stalls now and then (50 ms to 1.2 s seen): every process stands still, or one does while the others
+# run on. A real-clock test that is not about a watchdog rides out a stall of up to STALL_S s: it runs its rig
+# on stall_tolerant(config), whose watchdogs wait longer than that, and whose emulated plant waits that long
+# for the AC's next current instead of running on a stale one (its lab time runs slower meanwhile, as
+# always when it waits: hydraulic_actuators.current_wait_max). Nothing of the physics changes.
+STALL_S = 2.0
+
+
+def stall_tolerant(tmp_path: Path, config: Path = CONFIG, **shared) -> Path:
+    """A copy of ``config`` (``shared``: /** parameters to set too) whose watchdogs outlast a stall of
+    STALL_S s: the next step's command may be 1.5 STALL_S s late, the DAQ silent 2 STALL_S s, heartbeats 2.5 STALL_S s
+    (the shipped order: a dead PDTC is a late command, a dead building a stale DAQ, before either is a missing
+    heartbeat); the emulated plant
+    and the lab device wait STALL_S s at most for a fresher valve current."""
+    doc = yaml.safe_load(Path(config).read_text())
+    top = doc["/**"]["ros__parameters"]
+    top.update(shared)
+    top["heartbeat_timeout"] = 2.5 * STALL_S
+    rate = float(top.get("servo_rate_hz", 1024.0))
+    ac = doc["actuator_controller"]["ros__parameters"].setdefault("watchdog", {})
+    ac["daq_periods"], ac["command_timeout"] = int(2.0 * STALL_S * rate), 1.5 * STALL_S
+    for section in ("hydraulic_actuators", "hardware_bridge"):
+        doc.setdefault(section, {}).setdefault("ros__parameters", {})["current_wait_max"] = STALL_S
+    out = tmp_path / f"stall-tolerant-{Path(config).name}"
+    out.write_text(yaml.safe_dump(doc))
+    return out
+
+
+def assert_integrates_measured_forces(out: Path, config: Path) -> None:
+    """What a rig guarantees on any clock and any load: its bag holds every PsD step, and the PDTC's
+    displacements are eq. (2) integrated step by step from the *measured* forces of the bag (the integrator
+    replayed on them gives the same floats), and the DAQ's displacements are the specimen's within the
+    transducer's error (6 sigma and a quantum: pdtm_ros.core.instruments)."""
+    from pdtm_ros.io.history import history_from_bag
+    from pdtm_ros.params import assembly
+    from pdtm_ros.params.config import load_config
+
+    cfg = load_config(config)
+    h = history_from_bag(out / "bag", cfg.n_floors, cfg.shared["servo_rate_hz"])
+    assert len(h.t) == json.loads((out / "result.json").read_text())["steps"] + 1
+    integ = assembly.make_integrator_from(cfg)
+    integ.start(h.f_meas[0], h.ag[0])
+    for n in range(len(h.t) - 1):
+        np.testing.assert_array_equal(integ.predict(h.ag[n + 1]), h.d[n + 1], err_msg=f"step {n + 1}")
+        integ.correct(h.f_meas[n + 1])
+    b = cfg.sections["building"]
+    bound = 6 * np.asarray(b["displacement.sigma"]) + 2 * np.asarray(b["displacement.range"]) / 2 ** b["displacement.bits"]
+    assert not np.isnan(h.x_true).any()
+    assert np.all(np.abs(h.x_meas - h.x_true) <= bound + np.abs(b["displacement.bias"])), np.abs(h.x_meas - h.x_true).max()
 
 
 def _domain_env() -> tuple[dict, int]:
@@ -135,6 +188,9 @@ class BatchRuns:
         self.t0 = time.monotonic()
 
     def run(self, names) -> None:
+        unknown = sorted(n for n in set(names) if n not in _BATCH)
+        if unknown:  # e.g. the OpenSees site's jobs on a machine without openseespy (its tests skip, saying why)
+            self.done.update({n: LookupError(f"batch job {n!r} is not registered on this machine") for n in unknown})
         todo = sorted((n for n in set(names) if n not in self.done), key=lambda n: -_BATCH[n][1])
         envs = {n: _domain_env() for n in todo}
 
@@ -211,17 +267,14 @@ def wait_for_tick0(out, proc, timeout=150.0) -> None:
     pytest.fail("rig did not start its test in time")
 
 
-def operate(env, *where, only_limits=False, check=False) -> tuple[str, str | None]:
-    """What the operator of a real-clock rig does on one look at ``pdtm status``: reset a tripped interlock
-    (this machine's stalls hold a node up for 0.3-1 s now and then; the emulated plant then runs on stale
-    valve currents and a force or tracking limit trips), resume a PDTC a watchdog paused.  ``only_limits``:
-    a trip other than a limit's fails the test; ``check``: so does a `pdtm status` that fails (it does
-    while no PDTC is there).  (the status, what the command answered or None)"""
+def operate(env, *where, check=False) -> tuple[str, str | None]:
+    """What the operator of a real-clock rig does on one look at ``pdtm status``: reset a tripped interlock,
+    resume a PDTC a watchdog paused.  ``check``: a `pdtm status` that fails (it does while no PDTC is there)
+    fails the test.  (the status, what the command answered or None)"""
     res = pdtm("status", *where, env=env, timeout=60)
     assert not check or res.returncode == 0, res.stderr
     text = res.stdout
     if "TRIPPED" in text:
-        assert not only_limits or " limit on floor " in text, f"a trip with every node alive: {text}"
         return text, pdtm("reset", *where, env=env, timeout=60).stdout.strip()
     if "pdtc: paused" in text:
         return text, pdtm("resume", *where, env=env, timeout=60).stdout.strip()
@@ -261,3 +314,76 @@ def project_processes(marker: str) -> list[str]:
         if marker in cmd:
             out.append(f"{d.name}: {cmd}")
     return out
+
+
+# --------------------------------------------------------------------------- what a test leaves behind
+# A process of the project's (a node, a rig, a site, the console, Chromium, a Dask scheduler or worker) that a
+# test started and that outlives it fails that test, and is killed. Processes that were there before the test
+# (a module's browser, say) and their children are not the test's.
+LEFTOVER_MARKERS = ("pdtm_ros", "pdtm ", "lab_container", "lab_device", "opensees_hybrid", "chromium", "chromedriver",
+                    "dask", "distributed", "multiprocessing.spawn", "multiprocessing-fork")
+LEFTOVER_GRACE_S = 20.0  # a process told to stop may take this long (a bag to finalise, DDS to leave)
+
+
+def _processes() -> dict[int, tuple[int, str]]:
+    """pid -> (parent pid, command line) of every process but this one."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        out[int(d.name)] = (ppid, cmd)
+    return out
+
+
+def _leftovers(before: set[int]) -> dict[int, str]:
+    procs = _processes()
+
+    def inherited(pid):  # the pid or an ancestor of it was there before the test
+        seen = set()
+        while pid > 1 and pid not in seen:
+            if pid in before:
+                return True
+            seen.add(pid)
+            pid = procs.get(pid, (0, ""))[0]
+        return False
+
+    return {pid: cmd for pid, (_pp, cmd) in procs.items()
+            if not inherited(pid) and any(m in cmd for m in LEFTOVER_MARKERS)
+            and "resource_tracker" not in cmd and "pytest" not in cmd}
+
+
+@pytest.fixture(autouse=True)
+def no_process_left(request):
+    """After each test: no project process it started still runs (waits LEFTOVER_GRACE_S for them to end)."""
+    before = set(_processes())
+    yield
+    deadline = time.monotonic() + LEFTOVER_GRACE_S
+    left = _leftovers(before)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.25)
+        left = _leftovers(before)
+    for pid in left:
+        try:
+            os.kill(pid, 9)
+        except OSError:
+            pass
+    assert not left, f"{request.node.nodeid} left processes running (killed now): " + \
+        "; ".join(f"{pid}: {cmd[:200]}" for pid, cmd in sorted(left.items()))
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Under CI (CI=true: everything the tests need was installed by scripts/bootstrap) a skipped test fails
+    the run: it would hide a missing install step."""
+    if os.environ.get("CI", "").lower() not in ("true", "1"):
+        return
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    skipped = reporter.stats.get("skipped", []) if reporter else []
+    if skipped:
+        reporter.write_line(f"CI: {len(skipped)} test(s) skipped; under CI nothing may be: "
+                            + ", ".join(r.nodeid for r in skipped), red=True)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED

@@ -17,6 +17,21 @@ def runs(tmp_path_factory):
     return base, out
 
 
+def _tracking_metrics_here(x_d, x_m, dt) -> dict:
+    """J1-J3 (vRTHS benchmark) and TI (OpenFresco) as shared/reference/facts.md defines them, computed here
+    with scipy: J1 the lag (0-49 samples) maximising the correlation of measured with desired displacement."""
+    from scipy.integrate import trapezoid
+    from scipy.stats import pearsonr
+
+    n = len(x_d)
+    corr = [pearsonr(x_d[:n - k], x_m[k:]).statistic for k in range(50)]
+    e = x_m - x_d
+    return {"J1_delay_s": int(np.argmax(corr)) * dt,
+            "J2_rms_pct": 100 * np.sqrt(np.mean((e - e.mean()) ** 2)) / np.sqrt(np.mean((x_d - x_d.mean()) ** 2)),
+            "J3_peak_pct": 100 * np.abs(e).max() / np.abs(x_d).max(),
+            "TI_m2": 0.5 * (trapezoid(x_m, x_d) - trapezoid(x_d, x_m))}
+
+
 def test_analyze_simulate_output_against_ideal(runs):
     base, out = runs
     dest = base / "an-sim"
@@ -24,10 +39,14 @@ def test_analyze_simulate_output_against_ideal(runs):
     assert "J1" in proc.stdout and "RMS error" in proc.stdout
     metrics = json.loads((dest / "metrics.json").read_text())
     assert [t["floor"] for t in metrics["tracking"]] == [1, 2]
-    for t in metrics["tracking"]:
+    with np.load(out["sim-realistic"] / "history.npz") as z:
+        d_cmd, x_meas = z["servo_d_cmd"], z["servo_x_meas"]
+    for i, t in enumerate(metrics["tracking"]):
         assert t["basis"] == "servo ticks"
-        assert t["J1_delay_s"] > 0  # the realistic AC lags its command
-        assert t["J2_rms_pct"] > 0 and t["J3_peak_pct"] > 0
+        expected = _tracking_metrics_here(d_cmd[:, i], x_meas[:, i], 1.0 / 1024.0)
+        assert t["J1_delay_s"] == expected["J1_delay_s"] > 0  # the realistic AC lags its command
+        for key in ("J2_rms_pct", "J3_peak_pct", "TI_m2"):
+            assert t[key] == pytest.approx(expected[key], rel=1e-9), key
         assert t["TI_m2"] < 0  # a lag: damping removed
     assert all(g["rms_error_pct"] > 0 for g in metrics["global_errors"])
     energy = metrics["energy"]

@@ -158,7 +158,7 @@ def test_recorder_killed_mid_test_leaves_a_repairable_bag(batch_runs):
 
 def test_replay_republishes_recorded_bytes_with_timing(tmp_path, ros_env):
     """`pdtm replay` in its own process: a subscriber here gets every message, in order; the replay
-    takes the bag's duration divided by the rate."""
+    takes at least the bag's duration divided by the rate."""
     w, sent = _write_bag(tmp_path / "bag", n=300)  # 300 messages, 1 ms apart
     w.close({"pdtm.status": "completed"})
     import rclpy
@@ -187,15 +187,17 @@ def test_replay_republishes_recorded_bytes_with_timing(tmp_path, ros_env):
     assert "300 messages republished" in out
     assert got == [float(i) for i in range(300)]
     played = float(out.split(" in ")[-1].split(" s")[0])
-    assert 0.55 < played < 3.0  # 0.299 s of bag at half speed = 0.6 s (loose above: a shared machine)
+    # never ahead of the bag's time at the rate: 0.299 s of bag (1 ms apart) at half speed takes at least
+    # 0.598 s (printed to 1 ms); how much longer it takes is the machine's
+    assert played >= 0.299 / 0.5 - 0.0005, played
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_recorder_stopped_by_a_signal_keeps_every_acknowledged_message(tmp_path, ros_env, sig):
     """The recorder alone, recording a servo stream, gets SIGINT / SIGTERM mid-recording: it takes what its
     reader still holds, finalises the bag (metadata.yaml, status aborted, the signal as reason), and every
-    message it had acknowledged is in the bag, readable by rosbags, in order; so are the params it was
-    started with."""
+    message it had acknowledged before the signal is in the bag, readable by rosbags, in order, with no gap;
+    so are the params it was started with."""
     import rclpy
     from rclpy.duration import Duration
     from std_msgs.msg import String
@@ -235,11 +237,12 @@ def test_recorder_stopped_by_a_signal_keeps_every_acknowledged_message(tmp_path,
         assert pub.wait_for_all_acked(Duration(seconds=30))  # these are acknowledged for sure
         for i in range(before, before + around // 2):
             send(i)
-        rec.send_signal(sig)  # mid-stream: many of these are on their way or in the reader's queue
-        for i in range(before + around // 2, before + around):
+        # acknowledged: each is in the recorder's reader (its queue, not yet taken, or taken)
+        assert pub.wait_for_all_acked(Duration(seconds=30))
+        acked = before + around // 2
+        rec.send_signal(sig)  # mid-stream: more are on their way
+        for i in range(acked, before + around):
             send(i)
-        # the recorder acknowledges until it stops taking; if it took them all in time, all are acknowledged
-        all_acked = pub.wait_for_all_acked(Duration(seconds=10))
         log, _ = rec.communicate(timeout=60)
         node.destroy_node()
     finally:
@@ -253,7 +256,7 @@ def test_recorder_stopped_by_a_signal_keeps_every_acknowledged_message(tmp_path,
     got = [deserialize(raw, "sensor_msgs/msg/JointState").effort[0]
            for _t, _ts, raw in read_messages(bag, [T_DAQ])]
     assert got == [float(i) for i in range(len(got))]  # in order, no gap
-    assert len(got) == before + around if all_acked else len(got) >= before  # every acknowledged one
+    assert acked <= len(got) <= before + around  # every acknowledged one (and those it took after the signal)
     assert json.loads(data["pdtm.recorded_counts"])[T_DAQ] == len(got)
     assert meta["message_count"] == len(got) + 1  # and the params file
     text = [deserialize(raw, "std_msgs/msg/String").data for _t, _ts, raw in read_messages(bag, ["/pdtm/params_file"])]

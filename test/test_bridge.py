@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, ROOT, SHORT, batch_run, batch_scenario, pdtm, project_processes
+from conftest import (CONFIG, ROOT, SHORT, assert_integrates_measured_forces, batch_run, batch_scenario, pdtm,
+                      project_processes, stall_tolerant)
 from pdtm_ros.hil import link as L
 from pdtm_ros.io.bag import custom_data
 from pdtm_ros.io.history import history_from_bag
@@ -115,14 +116,19 @@ def test_device_applies_the_fault_plan_as_the_ros_plant_does(batch_runs):
     assert bridge_result["valve_saturated_ticks"] == ros_result["valve_saturated_ticks"] > 0
 
 
-def test_real_clock_rig_through_tcp_completes(tmp_path, ros_env):
-    proc, out = _bridge_rig(tmp_path, ros_env, "tcp", clock="real", duration="0.2")
+def test_real_clock_rig_through_tcp_completes_and_integrates_the_measured_forces(tmp_path, ros_env):
+    """Real clock through the TCP link: the test completes, every device sample became a DAQ message, and the
+    PDTC integrated the measured forces (conftest).  Watchdogs and the device's wait for a fresher current ride
+    out this machine's stalls (conftest.stall_tolerant); the link's round trip is a bench figure
+    (bench/bench_bridge.py)."""
+    cfg = stall_tolerant(tmp_path)
+    proc, out = _bridge_rig(tmp_path, ros_env, "tcp", cfg=cfg, clock="real", duration="0.2")
     assert proc.returncode == 0, proc.stdout + proc.stderr
     result = json.loads((out / "result.json").read_text())
-    assert result["status"] == "completed" and np.isfinite(result["peak_displacement"]).all()
+    assert result["status"] == "completed" and result["steps"] == 19
     rep = result["node_reports"]["hardware_bridge"]
     assert int(rep["published /daq/measurement"]) == int(rep["device servo ticks"]) + 1
-    assert float(result["bridge"]["round_trip_p50_s"]) < 0.05  # a loose band on this shared machine
+    assert_integrates_measured_forces(out, cfg)
     assert project_processes(str(out)) == []
 
 

@@ -36,10 +36,11 @@ BUILD_INPUTS = ["package.xml", "setup.py", "setup.cfg", "resource", PACKAGE, "co
 COLCON = Path(sys.executable).parent / "colcon"
 BUILD_TIMEOUT = 180
 SITE = f"lib/python{sys.version_info.major}.{sys.version_info.minor}/site-packages"
-STARTUP_S = 10.0  # the AC must stay up (waiting for its peers) at least this long
-STARTUP_DEADLINE_S = 40.0  # ... and answer a parameter query within this
-SIGINT_EXIT_S = 10.0
-BAD_EXIT_S = 40.0
+# Hang guards, not timing (the machine's speed is a bench figure): a node that has not done what is awaited
+# by then is stuck.
+STARTUP_DEADLINE_S = 120.0  # answer a parameter query, say it waits for its peers
+SIGINT_EXIT_S = 60.0
+BAD_EXIT_S = 120.0
 
 
 def _log_tail(ws: Path) -> str:
@@ -197,9 +198,11 @@ def test_actuator_controller_starts_from_the_install(prefix, node_env, tmp_path)
         assert proc.poll() is None, f"actuator_controller exited with {proc.returncode}:\n{log}"
         assert got is not None, f"actuator_controller did not answer a parameter query:\n{log}"
         assert [list(v) for v in got] == [ac["gd"], ac["gf"], ac["kh"]], got
-        while time.monotonic() < t0 + STARTUP_S:  # it keeps waiting for its peers
+        while "waiting for peers: " not in out.read_text(errors="replace"):  # it keeps waiting, and says so
             assert proc.poll() is None, f"actuator_controller exited with {proc.returncode}:\n{out.read_text()}"
+            assert time.monotonic() < t0 + STARTUP_DEADLINE_S, f"no 'waiting for peers' line:\n{out.read_text()}"
             time.sleep(0.2)
+        assert proc.poll() is None
         log = out.read_text(errors="replace")
         assert not _bad_output(log), log
         proc.send_signal(signal.SIGINT)

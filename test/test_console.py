@@ -267,9 +267,8 @@ def test_live_console_shows_the_rig_and_pauses_and_resumes_it(tmp_path, ros_env,
         _wait("the page to show the pause", lambda: browser.find_element("id", "pdtc-status").text == "paused")
         held = int(browser.find_element("id", "step").text)
         frames0 = _js(browser, "window.pdtmConsole.frames")
-        time.sleep(2.0)
-        rate = (_js(browser, "window.pdtmConsole.frames") - frames0) / 2.0
-        assert rate > 0, rate  # frames keep coming (~30/s on an idle machine: bench/bench_console.py measures it)
+        # frames keep coming while the PDTC holds (their rate is a bench figure: bench/bench_console.py)
+        _wait("frames while paused", lambda: _js(browser, "window.pdtmConsole.frames") >= frames0 + 10)
         assert int(browser.find_element("id", "step").text) == held  # no step while paused
         shot = _shot(browser, "console_live_paused.png")
         # a refusal shows its reason: reset with nothing to reset answers, resume goes on

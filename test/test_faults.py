@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 import yaml
-from conftest import pdtm
+from conftest import assert_integrates_measured_forces, pdtm, stall_tolerant
 
 from pdtm_ros.core.actuator import ActuatorParams
 from pdtm_ros.core.faults import ActuatorFaults, FaultPlan, FaultPlanError, SensorFaults, TopicFaults
@@ -105,14 +105,17 @@ def test_actuator_faults_lower_limits_and_restore_them(tmp_path):
 
 def test_rehearsal_on_the_rig_reports_faults_and_completion(tmp_path, ros_env):
     """Real clock, a short motion: lost DAQ samples and a biased load cell are injected, counted by the
-    building, none is mistaken for a recording drop, and the report says the test completed."""
+    building, none is mistaken for a recording drop, the report says the test completed, and the PDTC
+    integrated the (biased) measured forces it got.  No operator resets a rehearsal: its watchdogs ride out
+    this machine's stalls (conftest.stall_tolerant), so that only the fault plan acts on it."""
     faults = tmp_path / "faults.yaml"
     faults.write_text(yaml.safe_dump({"seed": 2, "faults": [
         {"kind": "drop", "topic": "/daq/measurement", "rate": 0.05},
         {"kind": "sensor", "channel": "force", "floor": 1, "mode": "bias", "value": 2000.0, "start": 0.2}]}))
     out = tmp_path / "reh"
     # a tripped rehearsal holds until an operator acts: --timeout ends it, and the test fails saying why
-    proc = pdtm("rehearse", "--faults", faults, "--duration", "0.2", "--out", out, "--quiet", "--timeout", 150,
+    cfg = stall_tolerant(tmp_path)
+    proc = pdtm("rehearse", cfg, "--faults", faults, "--duration", "0.2", "--out", out, "--quiet", "--timeout", 150,
                 env=ros_env, timeout=240)
     assert proc.returncode == 0, proc.stderr + proc.stdout
     r = json.loads((out / "rehearsal.json").read_text())
@@ -122,6 +125,7 @@ def test_rehearsal_on_the_rig_reports_faults_and_completion(tmp_path, ros_env):
     result = json.loads((out / "result.json").read_text())
     assert result["dropped_messages"] in ("{}", {}), result["dropped_messages"]
     assert (out / "rehearsal.png").stat().st_size > 10_000 and "COMPLETED" in (out / "rehearsal.md").read_text()
+    assert_integrates_measured_forces(out, cfg)
 
 
 def test_a_tripped_rehearsal_ends_after_its_hold_timeout_and_says_why(tmp_path, ros_env):

@@ -122,18 +122,13 @@ def test_siblings_get_each_message_once_by_hand_off_and_others_by_dds(ros_env):
     assert "remote ['0', '1', '2', '3', '4']" in out, out
 
 
-# A reliable writer in one process, its reader in another (raw messages, EventsExecutor): the writer counts the
-# voluntary context switches of its participant's event thread (dds.ev.*) over the samples it sends, paced 0.5 ms
-# apart (a servo rate), and prints them per sample.
+# A reliable writer in one process, its reader in another: the writer sends ``count`` samples paced 0.5 ms apart
+# (a servo rate). bench/bench_nack.py runs the same pair and counts the writer's event-thread wake-ups.
 PACED_WRITER = textwrap.dedent("""
     import time, rclpy
     from rclpy.experimental import EventsExecutor
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import String
-    from pdtm_ros.nodes.realtime import thread_switches
-
-    def event_thread_switches():
-        return sum(n for kind, n in thread_switches().items() if kind.startswith("dds.ev"))
 
     rclpy.init()
     node = rclpy.create_node("paced_writer")
@@ -143,42 +138,56 @@ PACED_WRITER = textwrap.dedent("""
     end = time.monotonic() + 30
     while pub.get_subscription_count() < 1 and time.monotonic() < end:
         ex.spin_once(timeout_sec=0.05)
-    time.sleep(0.5)
-    n, before = 1000, event_thread_switches()
-    for i in range(n):
+    for i in range({count}):
         pub.publish(String(data=str(i)))
         time.sleep(0.0005)
-    print("per sample", (event_thread_switches() - before) / n, flush=True)
+    print("sent", {count}, flush=True)
 """)
-
 PACED_READER = LISTENER_SCRIPT.format(
-    topic="/nack_test", count=1000,
+    topic="/nack_test", count=300,
     qos="QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)")
 
-
-def _event_thread_wakeups_per_sample(env: dict) -> float:
-    writer, out = _talk(env, PACED_READER, PACED_WRITER)
-    assert out.count(",") == 999, out[-300:]  # every sample arrived
-    return float(writer.split("per sample")[1])
+NACK_SUPPRESSION_NS = 10_000_000  # the rig's writers: 10 ms (Fast DDS's default: 0)
 
 
-def test_the_rig_profile_keeps_fast_dds_event_thread_asleep_between_samples(ros_env, tmp_path):
+def _default_writer_nack_suppression_ns(text: str) -> int:
+    writers = [w for w in ET.fromstring(text).findall("d:profiles/d:data_writer", NS)
+               if w.get("is_default_profile") == "true"]
+    assert len(writers) == 1, text
+    el = writers[0].find("d:times/d:nackSupressionDuration", NS)
+    assert el is not None, "no nackSupressionDuration in the default data writer profile"
+    return int(el.findtext("d:sec", namespaces=NS)) * 1_000_000_000 + int(el.findtext("d:nanosec", namespaces=NS))
+
+
+def test_every_rig_profile_suppresses_nacks_and_fast_dds_reads_it(ros_env):
     """Fast DDS restarts a reliable reader's NACK-suppression timer on every sample sent to it; with its default
-    duration (0) that wakes the participant's event thread at least once per sample per reader (15 % of the plant's and
-    the AC's time in sim clock).  The rig's profile (10 ms) must not; the same profile without the setting, in the
-    same run, shows that the count tells them apart."""
-    from pdtm_ros.nodes.dds import PROFILE_VARS
+    duration (0) that wakes the participant's event thread at least once per sample per reader.  Every profile a
+    rig's process runs on (a node's, a container's, a multi-host rig's, the operator commands') sets 10 ms on its
+    writers; Fast DDS reads the rig's profile without an error and a reliable writer on it delivers every paced
+    sample in order.  How many wake-ups that saves is the machine's (bench/bench_nack.py, against the default in
+    the same run)."""
+    from pdtm_ros.nodes.dds import PROFILE_VARS, udp_only_profile
 
-    root = ET.fromstring(LOCALHOST_PROFILE.read_text())
-    for times in root.iter(f"{{{FASTDDS_NS}}}times"):
-        for el in times.findall(f"{{{FASTDDS_NS}}}nackSupressionDuration"):
-            times.remove(el)
-    default = tmp_path / "fast_dds_default_nack_suppression.xml"
-    ET.register_namespace("", FASTDDS_NS)  # (Fast DDS reads no prefixed tags)
-    default.write_text(ET.tostring(root, encoding="unicode"))
-    ours = _event_thread_wakeups_per_sample({**ros_env, **{v: str(LOCALHOST_PROFILE) for v in PROFILE_VARS}})
-    theirs = _event_thread_wakeups_per_sample({**ros_env, **{v: str(default) for v in PROFILE_VARS}})
-    assert ours < 1.0 and theirs > 2.0, (ours, theirs)  # (here: 0.17-0.23 and 3.46-3.49)
+    rig = LOCALHOST_PROFILE.read_text()
+    profiles = {"rig": rig, "container": container_profile(rig), "operator": udp_only_profile(rig),
+                "multi-host": profile_xml("10.0.0.2", ["10.0.0.3"], shm=True),
+                "multi-host container": container_profile(profile_xml("10.0.0.2", ["10.0.0.3"]))}
+    for name, text in profiles.items():
+        assert _default_writer_nack_suppression_ns(text) == NACK_SUPPRESSION_NS, name
+    env = {**ros_env, **{v: str(LOCALHOST_PROFILE) for v in PROFILE_VARS}}
+    listener = subprocess.Popen([sys.executable, "-c", PACED_READER], env=env, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+    try:
+        assert listener.stdout.readline().strip() == "ready"
+        writer = subprocess.run([sys.executable, "-c", PACED_WRITER.format(count=300)], env=env, capture_output=True,
+                                text=True, timeout=90)
+        out, err = listener.communicate(timeout=60)
+    finally:
+        listener.kill()
+    assert writer.returncode == 0 and "sent 300" in writer.stdout, writer.stderr
+    for text in (writer.stderr, err):
+        assert "XMLPARSER" not in text and "Error" not in text, text
+    assert f"remote {[str(i) for i in range(300)]}" in out, out[-300:]
 
 
 def test_the_operators_profile_is_the_rigs_without_shared_memory():

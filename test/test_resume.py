@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import (CONFIG, batch_scenario, node_pid, operate, pdtm, project_processes, start_rig,
+from conftest import (CONFIG, batch_scenario, node_pid, operate, pdtm, project_processes, stall_tolerant, start_rig,
                       wait_for_tick0)
 from pdtm_ros.io import checkpoint
 from pdtm_ros.io.bag import custom_data, deserialize, read_messages
@@ -194,12 +194,16 @@ def test_killed_pdtc_resumes_after_a_reset_real_clock(tmp_path, ros_env):
     from conftest import ROOT
 
     out = tmp_path / "rig"
-    proc = start_rig(out, ros_env, "1.0", clock="real", timeout=400)
+    proc = start_rig(out, ros_env, "1.0", config=stall_tolerant(tmp_path), clock="real", timeout=400)
     resume = None
     try:
         operator = []  # what the operator had to do (the machine's stalls may trip the real-clock rig more)
         killed_after = _kill_pdtc_mid_test(out, proc, ros_env, operator=operator)
         before_kill = len(operator)
+        ac_log, deadline = out / "logs" / "actuator_controller.log", time.monotonic() + 60
+        while "command late" not in ac_log.read_text(errors="replace"):  # the AC holds the lab of the dead PDTC
+            assert time.monotonic() < deadline and proc.poll() is None, ac_log.read_text(errors="replace")[-3000:]
+            time.sleep(0.2)
         resume = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", "--resume", str(out),
                                    "--timeout", "240"], cwd=ROOT, env=ros_env, stdout=subprocess.PIPE,
                                   stderr=subprocess.PIPE, text=True)
@@ -217,14 +221,11 @@ def test_killed_pdtc_resumes_after_a_reset_real_clock(tmp_path, ros_env):
                 p.communicate()
     print("operator:", operator)
     resets = [line for line in operator[before_kill:] if "interlock reset" in line]
-    assert resets  # the AC held the lab of the dead PDTC: nothing resumed by itself
-    if "(was: command late" in resets[0]:
-        # the usual path: the step in progress at the crash ended and was verified, then the AC's command
-        # watchdog tripped; the restarted PDTC integrates that verified sample
-        assert int(result["node_reports"]["pdtc"]["end samples from the AC's verdict"]) >= 1
-    else:  # the machine stood still and another watchdog (a stale DAQ) tripped before that step ended: it
-        # was abandoned and ran again after the reset (every step once in the bag: _resumed_result)
-        print("the step in progress at the crash was abandoned:", resets[0])
+    # the AC held the lab of the dead PDTC (nothing resumed by itself): the step in progress at the crash ended
+    # and was verified, then the AC's command watchdog tripped (its watchdogs outlast a stall of the machine:
+    # conftest.stall_tolerant); the restarted PDTC integrates that verified sample
+    assert resets and "(was: command late" in resets[0], operator
+    assert int(result["node_reports"]["pdtc"]["end samples from the AC's verdict"]) >= 1
 
 
 def test_resume_refuses_without_a_running_rig(tmp_path, ros_env):

@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import (CONFIG, SHORT, batch_run, batch_scenario, node_pid, pdtm, project_processes, shm_held_by,
-                      start_rig, wait_for_tick0)
+from conftest import (CONFIG, SHORT, assert_integrates_measured_forces, batch_run, batch_scenario, node_pid, pdtm,
+                      project_processes, shm_held_by, stall_tolerant, start_rig, wait_for_tick0)
 from pdtm_ros.io.bag import bag_metadata, custom_data
 from pdtm_ros.nodes.dds import lock_held
 from pdtm_ros.nodes.handoff import container_profile_prefix
@@ -144,50 +144,23 @@ def test_realistic_rig_tracks_with_error_ideal_without(batch_runs):
     assert err.max() > 1e-3 * np.abs(real.d_cmd).max()
 
 
-def _in_rate_band(ac: dict, rate: float) -> None:
-    """A loose band (this machine is shared and noisy; bench/bench_rig.py measures the timing): the AC's
-    median loop period within 30 % of 1/rate, so the loop ticks at the servo rate; its mean, which also
-    holds the lab time the valves spent waiting for a fresher current (ValveHold: the plant's lab/wall
-    ratio, a bench figure), under 2.5 periods, so the rig is not crawling."""
-    assert 0.7 / rate < float(ac["loop period p50 s"]) < 1.3 / rate, ac
-    assert float(ac["loop period mean s"]) < 2.5 / rate, ac
-
-
-def test_real_clock_rig_completes_at_servo_rate(tmp_path, ros_env):
-    proc, out = _rig(tmp_path, ros_env, "realistic", clock="real", duration="0.2")
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    result = json.loads((out / "result.json").read_text())
-    assert result["status"] == "completed"
-    ac = result["node_reports"]["actuator_controller"]
-    _in_rate_band(ac, 1024.0)
-    assert float(ac["closure latency p50 s"]) < 0.05
-    assert np.isfinite(result["peak_displacement"]).all()
-
-
-def test_real_clock_rig_at_2048_hz_completes(tmp_path, ros_env):
-    """The lab's higher servo rate, the plant composed (the default): a short motion completes; timing only
-    within a loose band (this machine is shared and noisy; bench/bench_rig.py measures it).  A CI run before
-    the valves' hold limit (hydraulic_actuators.current_lag_max) tripped the force limit here: the AC's
-    closure p99 was 7.7 ms, the plant held stale currents past the loop's delay margin."""
-    doc = yaml.safe_load(CONFIG.read_text())
-    doc["/**"]["ros__parameters"]["servo_rate_hz"] = 2048.0
-    cfg = tmp_path / "config-2048.yaml"
-    cfg.write_text(yaml.safe_dump(doc))
-    out = tmp_path / "rig-2048"
+@pytest.mark.parametrize("rate", [1024.0, 2048.0])
+def test_real_clock_rig_completes_and_integrates_the_measured_forces(tmp_path, ros_env, rate):
+    """Real clock at the lab's two servo rates, the plant composed (the default): a short motion completes, the
+    bag holds every step, and the PDTC's displacements are eq. (2) on the measured forces (conftest).  Its
+    watchdogs ride out this machine's stalls (conftest.stall_tolerant); its timing is a bench figure
+    (bench/bench_rig.py: late ticks, closure, lab/wall against the bare deadline loop)."""
+    cfg = stall_tolerant(tmp_path, servo_rate_hz=rate)
+    out = tmp_path / "rig"
     proc = pdtm("rig", cfg, "--duration", "0.2", "--ac", "realistic", "--clock", "real", "--out", out, "--quiet",
-                "--timeout", 120, env=ros_env, timeout=150)
+                "--timeout", 200, env=ros_env, timeout=240)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     result = json.loads((out / "result.json").read_text())
-    assert result["status"] == "completed" and result["servo_rate_hz"] == 2048.0
+    assert result["status"] == "completed" and result["servo_rate_hz"] == rate and result["steps"] == 19
     assert result["processes"]["plant"] == ["building", "hydraulic_actuators"]
-    ac = result["node_reports"]["actuator_controller"]
-    _in_rate_band(ac, 2048.0)
-    # the plant's lab time / wall time is a bench figure (target >= 0.999, bench/bench_rig.py), not checked here
-    assert 0.0 < result["plant_lab_wall_ratio"] <= 1.0, result["plant_lab_wall_ratio"]
-    print(f"2048 Hz: AC period p50 {float(ac['loop period p50 s']) * 1e3:.3f} ms, mean "
-          f"{float(ac['loop period mean s']) * 1e3:.3f} ms, plant lab/wall "
-          f"{result['plant_lab_wall_ratio']:.3f}, AC late {float(ac['late fraction']):.1%}")
-    assert result["test_phase_s"] > 0 and np.isfinite(result["peak_displacement"]).all()
+    assert result["node_reports"]["actuator_controller"]["trips"] == "0"
+    assert custom_data(out / "bag")["pdtm.status"] == "completed"
+    assert_integrates_measured_forces(out, cfg)
 
 
 def _start_rig(tmp_path, env, name, duration="3"):

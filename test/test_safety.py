@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import (CONFIG, OPERATOR_RUN, ROOT, batch_scenario, operate, pdtm, project_processes, start_rig,
+from conftest import (CONFIG, OPERATOR_RUN, ROOT, batch_scenario, pdtm, project_processes, stall_tolerant, start_rig,
                       wait_for_tick0)
 from pdtm_ros.params import assembly
 from pdtm_ros.io.bag import custom_data, deserialize, read_messages
@@ -642,7 +642,7 @@ def _rig_nodes(tmp_path, env, name, clock, duration=3.0):
     rig at once when a node dies): the tests below watch what the others do about a dead one."""
     from pdtm_ros.launch.rig import RigRun
 
-    cfg = load_config(CONFIG)
+    cfg = load_config(stall_tolerant(tmp_path) if clock == "real" else CONFIG)
     cfg.sections["pdtc"]["motion.duration"] = duration
     cfg = cfg.with_overrides(clock_mode=clock, ac_mode="realistic", record=True)
     out = tmp_path / name
@@ -660,12 +660,13 @@ def _kill(run, node):
 
 
 def _running_and_armed(env, where, timeout=120.0) -> str:
-    """Wait until the real-clock rig runs with its interlock armed; a limit trip on the way is reset as an
-    operator would (conftest.operate: the interlock doing its job on a plant this machine's stalls let run
-    away).  A watchdog trip before any node is harmed would be false: it fails the test."""
+    """Wait until the real-clock rig runs with its interlock armed.  Its watchdogs ride out this machine's
+    stalls, and its plant waits through them for the AC's next current (conftest.stall_tolerant): a trip
+    before any node is harmed fails the test."""
     deadline = time.monotonic() + timeout
     while True:
-        text, _answer = operate(env, *where, only_limits=True, check=True)
+        text = _status(env, *where)
+        assert "TRIPPED" not in text, f"a trip with every node alive: {text}"
         if "pdtc: running, step" in text and "interlock: armed" in text:
             return text
         if time.monotonic() > deadline:
@@ -674,6 +675,9 @@ def _running_and_armed(env, where, timeout=120.0) -> str:
 
 
 def test_a_killed_building_trips_the_daq_watchdog_and_pauses_the_pdtc_real_clock(tmp_path, ros_env):
+    """The first cause: a stale DAQ runs out before the building's heartbeat does (conftest.stall_tolerant keeps
+    the shipped order), also when the AC itself stood still meanwhile (its watchdogs trip in the order their
+    limits ran out); the PDTC pauses on it, and a reset is refused while the DAQ is silent."""
     run, out, where = _rig_nodes(tmp_path, ros_env, "killed-real", "real")
     try:
         wait_for_tick0(out, run.procs["building"].popen)
@@ -683,22 +687,12 @@ def test_a_killed_building_trips_the_daq_watchdog_and_pauses_the_pdtc_real_clock
         text = _wait_status(ros_env, where, "interlock: TRIPPED", timeout=60)
         seen = time.monotonic() - killed
         ac = run.procs["actuator_controller"]
-        if " limit on floor " in text:
-            # the emulated plant ran away just before the kill (a stall of this machine, as above): that
-            # limit took the trip; the AC still notices the silent DAQ and ramps the valve currents down
-            deadline = time.monotonic() + 30
-            while "while tripped: the valve currents ramp to zero" not in ac.tail(40) and time.monotonic() < deadline:
-                time.sleep(0.5)
-            assert "while tripped: the valve currents ramp to zero" in ac.tail(40), text + ac.tail(40)
-            stale = float("nan")  # the DAQ watchdog did not take the trip
-        else:
-            # the first cause: a stale DAQ (1 s) runs out before the building's heartbeat (2 s), also when
-            # the AC itself stood still meanwhile (its watchdogs trip in the order their limits ran out)
-            assert "DAQ stale: no sample for" in text, text + ac.tail()
-            stale = float(text.split("no sample for ")[1].split(" s")[0])
-            assert stale >= 1.0  # the watchdog's 1024 servo periods, not earlier
-            text = _wait_status(ros_env, where, "pdtc: paused")
-            assert "interlock tripped: DAQ stale" in text
+        assert "DAQ stale: no sample for" in text, text + ac.tail()
+        stale = float(text.split("no sample for ")[1].split(" s")[0])
+        wd = run.cfg.sections["actuator_controller"]
+        assert stale >= wd["watchdog.daq_periods"] / run.cfg.shared["servo_rate_hz"]  # the watchdog's periods
+        text = _wait_status(ros_env, where, "pdtc: paused")
+        assert "interlock tripped: DAQ stale" in text
         res = pdtm("reset", *where, env=ros_env, timeout=60)
         assert res.returncode == 1 and "reset refused" in res.stderr and "DAQ stale: no sample for" in res.stderr
         print(f"building killed: interlock trip seen by pdtm status {seen:.1f} s later (DAQ silent {stale:.3f} s)")

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import CONFIG, ROOT, SHORT, batch_scenario, operate, pdtm
+from conftest import CONFIG, ROOT, SHORT, batch_scenario, pdtm, stall_tolerant
 from pdtm_ros.hil.generic_client_site import (ID_BYTES, ClientIntegrator, GenericClientProtocol, Refused,
                                               SiteConnection, expected_id, min_data_size)
 from pdtm_ros.io.bag import custom_data
@@ -220,16 +220,21 @@ def site_run(d: Path, env: dict, ac: str, client, duration: str = SHORT, config=
     return {"code": site.returncode, "stdout": line + so, "stderr": se, "out": out, "client": got, "result": result}
 
 
-def opensees_client(integrator="newmark", duration=SHORT, alpha=1.0, kill_after=None):
-    def run(port, d, _env):
+def opensees_client(integrator="newmark", duration=SHORT, alpha=1.0, kill_at_step=None):
+    """The OpenSees client (examples/opensees_hybrid.py); with ``kill_at_step``, SIGKILLed once `pdtm status`
+    shows the site past that step."""
+    def run(port, d, env):
         args = [sys.executable, str(EXAMPLE), "--port", str(port), "--duration", duration, "--integrator", integrator,
                 "--alpha", repr(alpha), "--out", str(d / "client.json")]
         proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        if kill_after is not None:
-            time.sleep(kill_after)
-            proc.send_signal(signal.SIGKILL)
+        if kill_at_step is not None:
+            try:
+                _wait_for(env, d / "out", lambda t: int((re.search(r"step (\d+)/", t) or [0, 0])[1]) >= kill_at_step,
+                          f"past step {kill_at_step}")
+            finally:
+                proc.send_signal(signal.SIGKILL)
         log, _ = proc.communicate(timeout=240)
-        if kill_after is None:
+        if kill_at_step is None:
             assert proc.returncode == 0, log
             return json.loads((d / "client.json").read_text())
         return {"returncode": proc.returncode, "log": log}
@@ -320,6 +325,7 @@ batch_scenario("site-estop", cost=3.0)(
 batch_scenario("site-paused", cost=3.0)(
     lambda d, env: site_run(d, env, "realistic", operated_client(pause_and_resume), OPERATOR_RUN))
 ALPHA = 2.0 / 3.0
+KILL_AT_STEP = 10  # the killed client's: of the 200 steps of 2 s of El Centro
 for _name, _ac, _client in (
         ("site-ideal", "ideal", opensees_client()),
         ("site-realistic", "realistic", opensees_client()),
@@ -328,7 +334,7 @@ for _name, _ac, _client in (
         ("site-dofs", "ideal", raw_client(client_id(1))),
         ("site-nan", "ideal", raw_client(client_id(2), _msg(3), _msg(3, (float("nan"), 0.0), 0.01))),
         ("site-limit", "ideal", raw_client(client_id(2), _msg(3), _msg(3, (0.0, 0.25), 0.01))),
-        ("site-killed", "realistic", opensees_client(duration="2.0", kill_after=8.0))):
+        ("site-killed", "realistic", opensees_client(duration="2.0", kill_at_step=KILL_AT_STEP))):
     if OPENSEES is None or _name in ("site-garbage", "site-dofs", "site-nan", "site-limit"):
         batch_scenario(_name, cost=1.5)(lambda d, env, ac=_ac, c=_client: site_run(d, env, ac, c))
 
@@ -396,7 +402,7 @@ def test_opensees_alpha_os_with_linear_initial_completes_and_is_near_the_project
     rel = np.abs(theirs - ours) / ours
     print(f"OpenSees AlphaOS({ALPHA:.4f}) vs the project's alpha_os (alpha {ALPHA:.4f}), peak floor displacement: "
           f"{theirs} vs {ours} m, relative difference {rel}")
-    assert np.all(np.isfinite(theirs)) and np.all(rel < 0.5)  # the same test (issue 12 owns the fidelity)
+    np.testing.assert_allclose(theirs, ours, rtol=1e-5)  # the same integrator on the same measured forces
 
 
 @pytest.mark.parametrize("name, why", [
@@ -428,7 +434,7 @@ def test_a_killed_client_ends_the_test_and_the_site_finalises_its_bag(batch_runs
     assert run["code"] == 0, run["stderr"]
     res = run["result"]
     assert res["status"] == "completed" and res["bag_status"] == "completed"
-    assert 0 < res["steps"] < 200
+    assert KILL_AT_STEP <= res["steps"] < 200  # killed mid-test: the steps it ran, not the motion's 200
     end = res["site"]["client_end"]
     assert re.fullmatch(r"(the client closed the connection|connection lost \(.*\)).* after step \d+", end), end
     assert end.endswith(f"after step {res['steps']}")
@@ -448,8 +454,8 @@ def test_site_refuses_bad_arguments_and_writes_nothing(tmp_path):
     busy.close()
     bad = tmp_path / "bad.yaml"
     bad.write_text(CONFIG.read_text().replace("gd: [30.0, 30.0]", "gd: [3000.0, 3000.0]"))
-    cfg = load_config(str(CONFIG))
-    assert cfg.sections["actuator_controller"]["gd"] == [30.0, 30.0] or pytest.skip("shipped gains changed")
+    ac = load_config(str(bad)).sections["actuator_controller"]
+    assert not all(k * f > g for k, f, g in zip(ac["kh"], ac["gf"], ac["gd"]))  # (5) Kh Gf > Gd broken
     res = pdtm("site", bad, "--ac", "realistic", "--out", tmp_path / "y", timeout=60)
     assert res.returncode == 2 and "(5)" in res.stderr, res.stderr
     assert not (tmp_path / "y").exists()
@@ -497,32 +503,28 @@ def test_an_estop_trips_the_site_holds_and_a_reset_lets_it_go_on(batch_runs, ref
              for _t, _s, raw in read_messages(run["out"] / "bag", ["/pdtc/state"])]
     assert sorted(steps) == list(range(ref["steps"] + 1))
     # a trip changes the test: the specimen went part of a step and back, and the instruments' noise draws
-    # of the hold's ticks shift every later reading (0.1 mm peaks here: 24 % / 7 % off the reference)
+    # of the hold's ticks shift every later reading, so its peaks are not the uninterrupted test's: what the
+    # client computed is checked against the site's own record of the same test
     peaks = np.asarray(op["client"]["peak_displacement"])
-    assert np.all(np.isfinite(peaks)) and np.all(peaks < 0.2)
+    np.testing.assert_allclose(peaks, res["peak_displacement"], rtol=1e-5)
     print("site e-stop: OpenSees peaks", peaks, "reference", ref["peak_displacement"])
 
 
 @needs_opensees
 def test_real_clock_site_completes(tmp_path, ros_env):
     """Real clock: the next command follows the newest DAQ sample when the client's displacement arrives
-    (time goes on while OpenSees computes).  This machine's stalls can trip a real-clock rig's watchdogs
-    now and then: the operator resets them (conftest.operate), as in test_rig's real-clock test."""
+    (time goes on while OpenSees computes).  No operator: the rig's watchdogs ride out this machine's stalls
+    (conftest.stall_tolerant), so nothing trips."""
     def client(port, d, env):
-        proc = subprocess.Popen([sys.executable, str(EXAMPLE), "--port", str(port), "--duration", SHORT,
-                                 "--out", str(d / "client.json")], cwd=ROOT, stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True)
-        end = time.monotonic() + 240
-        while proc.poll() is None and time.monotonic() < end:
-            time.sleep(2.0)
-            if proc.poll() is None:
-                operate(env, d / "out", only_limits=False)
-        log, _ = proc.communicate(timeout=10)
-        assert proc.returncode == 0, log
+        proc = subprocess.run([sys.executable, str(EXAMPLE), "--port", str(port), "--duration", SHORT,
+                               "--out", str(d / "client.json")], cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True, timeout=240)
+        assert proc.returncode == 0, proc.stdout
         return json.loads((d / "client.json").read_text())
 
-    run = site_run(tmp_path, ros_env, "realistic", client, clock="real")
+    run = site_run(tmp_path, ros_env, "realistic", client, config=stall_tolerant(tmp_path), clock="real")
     assert run["code"] == 0, run["stderr"]
     res = run["result"]
     assert res["status"] == "completed" and res["clock"] == "real" and res["steps"] == 29
+    assert res["node_reports"]["actuator_controller"]["trips"] == "0"
     assert res["site"]["client_end"] == "the client sent code 99 (die) after step 29"

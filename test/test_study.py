@@ -23,10 +23,19 @@ def test_study_writes_metrics_plot_and_variances(tmp_path):
     assert "var ~ n^p" in proc.stdout
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["buildings"]) == {"qhyst", "elastic"} and metrics["runs"] == 4
-    for res in metrics["buildings"].values():
+    from scipy.stats import linregress
+
+    variances = np.load(out / "variance.npz")
+    for kind, res in metrics["buildings"].items():
         assert [f["floor"] for f in res["fit"]] == [1, 2]
-        assert all(np.isfinite(f["p"]) and f["r2"] <= 1.0 for f in res["fit"])
-    var = np.load(out / "variance.npz")["qhyst_variance"]
+        var = variances[f"{kind}_variance"]
+        for i, fit in enumerate(res["fit"]):  # var ~ c n^p over the steps with a variance, fitted here again
+            n = np.arange(len(var))
+            ok = (n > 0) & (var[:, i] > 0)
+            line = linregress(np.log(n[ok]), np.log(var[ok, i]))
+            assert fit["p"] == pytest.approx(line.slope, rel=1e-9) and fit["r2"] == pytest.approx(line.rvalue ** 2,
+                                                                                                   rel=1e-9), fit
+    var = variances["qhyst_variance"]
     assert var.shape == (100, 2)
     assert np.all(var[0] == 0.0) and np.all(var[-1] > 0.0)
     assert (out / "error_growth.png").stat().st_size > 10_000

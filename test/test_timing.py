@@ -105,6 +105,18 @@ def test_pdtm_rt_options_parse_and_refuse_what_is_not_one():
             realtime_options(bad)
 
 
+def _may_set_fifo(tid: int) -> bool:
+    """Whether the OS lets this process put thread ``tid`` under SCHED_FIFO 10 (tried, then undone)."""
+    import os
+
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(10))
+    except PermissionError:
+        return False
+    os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
 def test_pdtm_rt_puts_every_thread_it_is_given_under_sched_fifo():
     """The settings go to every thread named (a node process's loop thread and its DDS threads), here those
     of a child process with three threads; where the OS refuses (no CAP_SYS_NICE) that is logged, nothing
@@ -122,13 +134,14 @@ def test_pdtm_rt_puts_every_thread_it_is_given_under_sched_fifo():
         assert child.stdout.readline().strip() == "up"
         tids = sorted(int(t) for t in os.listdir(f"/proc/{child.pid}/task"))
         assert len(tids) == 3
+        may = _may_set_fifo(tids[0])  # what the OS allows this process, asked directly
         logged: list[str] = []
         done = apply_realtime({"fifo": 10}, logged.append, tids)
-        if done:
+        assert [os.sched_getscheduler(t) == os.SCHED_FIFO for t in tids] == [may] * 3
+        if may:
             assert done == ["SCHED_FIFO 10 (3 threads)"] and not logged
-            assert all(os.sched_getscheduler(t) == os.SCHED_FIFO for t in tids)
-        else:
-            assert len(logged) == 1 and "SCHED_FIFO 10 refused" in logged[0], logged
+        else:  # (no CAP_SYS_NICE, no RLIMIT_RTPRIO): refused, logged, nothing claimed
+            assert done == [] and len(logged) == 1 and "SCHED_FIFO 10 refused" in logged[0], logged
     finally:
         child.kill()
         child.wait()

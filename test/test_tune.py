@@ -60,8 +60,8 @@ def test_front_is_monotone_feasible_reproducible_and_the_tuned_config_passes_che
     doc = json.loads((out / "tune.json").read_text())
     shipped, chosen = doc["shipped"], doc["chosen"]
     assert chosen["on_front"] and chosen["status"] == "feasible"
-    if shipped["status"] == "feasible":
-        assert chosen["error"] <= shipped["error"] and chosen["lab_time_s"] <= shipped["lab_time_s"]
+    assert shipped["status"] == "feasible", shipped  # the shipped gains meet the default constraints
+    assert chosen["error"] <= shipped["error"] and chosen["lab_time_s"] <= shipped["lab_time_s"]
     # its params file: the config's own test (whole motion) with the tuned gains and schedule; pdtm check accepts it
     tuned = yaml.safe_load((out / "tuned.yaml").read_text())
     ac = tuned["actuator_controller"]["ros__parameters"]

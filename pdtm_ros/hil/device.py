@@ -31,7 +31,6 @@ import time
 
 import numpy as np
 
-from pdtm_ros.core.plant import ValveHold
 from pdtm_ros.params import assembly
 from pdtm_ros.params.config import ConfigError, LabConfig, load_config
 from pdtm_ros.hil.link import (CLOCKS, REPORT_FIELDS, FrameError, Link, LinkError, MsgType, accept, expect_values,
@@ -95,7 +94,7 @@ class Device:
         self.rejected = 0
         self.resent = 0
         self.late = 0
-        self.hold = ValveHold(self.n, assembly.valve_hold_ticks(cfg, "hardware_bridge"))  # real clock
+        self.hold = assembly.valve_hold(cfg, "hardware_bridge")  # real clock
         self.stopping = False  # set by SIGINT / SIGTERM
 
     def report(self) -> list[float]:

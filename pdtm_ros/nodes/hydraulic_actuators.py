@@ -14,7 +14,7 @@ whatever its valve gets), unless that current answers a DAQ sample more than
 tick: then the position waits for a fresher current (counted), so an AC held up by this machine never makes the
 valves hold a stale current past the loop's delay margin
 (:class:`pdtm_ros.core.plant.ValveHold`, as in the lab device), for at most
-20 ms (then on what it holds, whether or not a current comes: DAQ samples lost
+``current_wait_max`` (default 20 ms; then on what it holds, whether or not a current comes: DAQ samples lost
 on the way, an AC gone).
 """
 from __future__ import annotations
@@ -27,7 +27,7 @@ from sensor_msgs.msg import JointState
 
 from pdtm_ros.params import assembly
 from pdtm_ros.core.faults import TopicFaults
-from pdtm_ros.core.plant import PlantActuators, ValveHold
+from pdtm_ros.core.plant import PlantActuators
 from pdtm_ros.interfaces import T_CURRENT, T_FORCE, T_POSITION
 from pdtm_ros.nodes.lab_node import LabNode
 from pdtm_ros.nodes.runner import run_node
@@ -63,7 +63,7 @@ class HydraulicActuatorsNode(LabNode):
             if not self.sim:
                 self.get_logger().info(f"the fault plan delays or drops {T_CURRENT}: the valves hold the newest "
                                        "current however old (no current_lag_max)")
-        self.hold = ValveHold(self.n, lag_max)
+        self.hold = assembly.valve_hold(self.cfg, "hydraulic_actuators", lag_max)
         self.tick0_ns = None
         self.interval = None
         self.waiting: Sample | None = None

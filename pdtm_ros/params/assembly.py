@@ -161,6 +161,16 @@ def valve_hold_ticks(cfg: LabConfig, section: str) -> int:
     return int(cfg.sections[section]["current_lag_max"] * cfg.shared["servo_rate_hz"] + 1e-9)
 
 
+def valve_hold(cfg: LabConfig, section: str, lag_max: int | None = None):
+    """Real clock: the valves' hold of ``section`` (:class:`pdtm_ros.core.plant.ValveHold`): currents at most
+    ``lag_max`` ticks (default :func:`valve_hold_ticks`) before the interval they are held over, a wait for
+    a fresher one of at most ``<section>.current_wait_max`` s."""
+    from pdtm_ros.core.plant import ValveHold
+
+    lag = valve_hold_ticks(cfg, section) if lag_max is None else lag_max
+    return ValveHold(cfg.n_floors, lag, cfg.sections[section]["current_wait_max"])
+
+
 def check_valve_hold(cfg: LabConfig, section: str) -> None:
     """Refuse (ConfigError) a valve-hold bound past the servo loop's delay margin: the default loop with the
     valves on currents that old (:func:`pdtm_ros.core.loop_design.sampled_loop`) would be unstable."""

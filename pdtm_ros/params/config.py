@@ -99,6 +99,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "f_max": (_V, "pos", None),
         "stroke": (_V, "pos", None),
         "current_lag_max": (_F, "nonneg", 0.002),
+        "current_wait_max": (_F, "pos", 0.02),
     },
     "building": {
         "mass": (_V, "pos", None),
@@ -131,6 +132,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "link_timeout": (_F, "pos", 10.0),
         "drop_every": (_I, "nonneg", 0),
         "current_lag_max": (_F, "nonneg", 0.002),
+        "current_wait_max": (_F, "pos", 0.02),
     },
 }
 
