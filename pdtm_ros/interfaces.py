@@ -89,7 +89,7 @@ class QosSpec:
 # Servo-rate streams. Sim clock: reliable KEEP_ALL, so a reader that falls behind (the recorder on a busy
 # machine) holds the lockstep back instead of losing samples. Real clock: reliable KEEP_LAST 5000 (about 5 s
 # at 1 kHz): a stalled reader can never stall the servo loop, and the nice-10 recorder rides out stalls of a
-# busy machine (1000, one second, lost samples at load average 12).
+# busy machine (a depth of one second lost samples under load).
 SERVO_SIM = QosSpec("servo (sim clock)", "keep_all", 0)
 SERVO_REAL = QosSpec("servo (real clock)", "keep_last", 5000)
 STEP = QosSpec("step", "keep_last", 1000)

@@ -5,7 +5,7 @@ With a recorder in the rig (``record: true``, every `pdtm rig`): from the record
 nodes/recorder.py), so the live view adds no reader to any servo topic and costs the servo loop nothing
 but the recorder's republishing (one publish per shown sample, 1/8 of one stream's samples per topic at 1024 Hz).
 Without one: from the servo topics themselves, with best-effort readers, every tick; each such reader
-costs every servo writer one more delivery per sample (~15-19 µs of CPU, README), which :meth:`note` says.
+costs every servo writer one more delivery per sample (bench/bench_dds.py), which :meth:`note` says.
 Both kinds are :class:`~pdtm_ros.nodes.publishing.PolledReader` s taken in batches.
 """
 from __future__ import annotations

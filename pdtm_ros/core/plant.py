@@ -108,7 +108,7 @@ class ValveHold:
     current may come (DAQ samples lost on the way, an AC gone).  Ticks are those of the DAQ's grid;
     before the AC's first current the valves hold zero, as the answer to the sample before tick 0."""
 
-    WAIT_MAX = 0.02  # s: the AC's closure p99 was 7.4 ms in the worst 2048 Hz rig seen; 3 DAQ samples lost in a row
+    WAIT_MAX = 0.02  # s: the default of current_wait_max: past the AC's closure tail at 2048 Hz, and 3 DAQ samples lost in a row
 
     def __init__(self, n: int, lag_max: int, wait_max: float = WAIT_MAX):
         self.u = np.zeros(n)  # valve currents held, A

@@ -3,8 +3,8 @@
 The writer streams zstd-compressed MCAP chunks to disk as they fill, with
 ``ros2msg`` schemas (so ``ros2 bag``, Foxglove and PlotJuggler open it), and
 writes ``metadata.yaml`` when the bag is closed.  It writes through the MCAP writer of
-``foxglove-sdk`` (Rust: 2.6 µs a message on this machine against 10 µs for the pure-Python
-``mcap`` writer, which the readers here use); a channel appears in the file with its first message.  A bag closed by
+``foxglove-sdk`` (Rust, several times cheaper a message than the pure-Python
+``mcap`` writer, which the readers here use: bench/bench_recorder.py); a channel appears in the file with its first message.  A bag closed by
 :meth:`BagWriter.close` records in its custom data whether the test completed
 or was aborted, and why; a bag whose recorder died has no metadata.yaml and
 is not mistaken for a complete one.

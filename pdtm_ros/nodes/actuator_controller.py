@@ -148,7 +148,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         while len(self._accepted) > ACCEPTED_KEPT:
             self._accepted.pop(next(iter(self._accepted)))
         if self.sim:
-            self.drain()  # first the lockstep's next current, then the news (a DiagnosticArray: ~0.4 ms)
+            self.drain()  # first the lockstep's next current, then the news (a DiagnosticArray is slow to build)
         self.publish_interlock()  # a restarted PDTC learns from it that this command arrived
 
     def is_resent(self, msg: JointTrajectory) -> bool:

@@ -49,7 +49,7 @@ class BuildingNode(LabNode):
         self.pub_daq = self.create_publisher(JointState, T_DAQ, self.servo_qos)
         self.pub_true = self.create_publisher(JointState, T_TRUE_STATE, self.servo_qos)
         self.pub_clock = self.create_publisher(Clock, T_CLOCK, self.servo_qos) if self.sim else None
-        # servo messages go out as ready CDR bytes (nodes/wire.py: 3 µs instead of ~40 µs each)
+        # servo messages go out as ready CDR bytes (nodes/wire.py: far cheaper than message objects)
         self.daq_wire = JointStateWire(self.names, ("position", "effort"))
         self.true_wire = JointStateWire(self.names, ("position", "velocity", "effort"))
         self.position_wire = JointStateWire(self.names, ("position",))

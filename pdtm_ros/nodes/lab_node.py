@@ -41,7 +41,7 @@ class LabNode(Publishing, Node):
 
     def __init__(self, name: str):
         super().__init__(name, automatically_declare_parameters_from_overrides=True)
-        self._logger = NodeLogger(self.get_logger().name)  # (rclpy's costs ~4 ms a message: nodes/node_log.py)
+        self._logger = NodeLogger(self.get_logger().name)  # (rclpy's looks up its caller on every message: nodes/node_log.py)
         # the parameters given to this node (params file, /** and its own section), not rclpy's built-ins
         params = {name: p.value for name, p in self._parameter_overrides.items()
                   if name not in ("use_sim_time", "start_type_description_service")}

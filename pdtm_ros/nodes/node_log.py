@@ -1,10 +1,9 @@
 """A node's logger without rclpy's per-call source lookup.
 
 rclpy's ``RcutilsLogger.log`` finds its caller with ``inspect.getframeinfo`` three times a call, each reading
-source lines and walking ``sys.modules`` (``inspect.getmodule``): measured on this machine in a node process
-with numpy, numba and rclpy loaded, 70 ms for the first message and ~1-4 ms for each one after.  In a real-clock
-node that is 4-8 servo periods at 1-2 kHz lost to a log line (a late tick's warning, a trip's message), and
-~0.15 s of CPU per node at start-up.  :class:`NodeLogger` takes the caller's function, file and line straight
+source lines and walking ``sys.modules`` (``inspect.getmodule``): in a node process with numpy, numba and
+rclpy loaded that costs servo periods in a real-clock node for each log line (a late tick's warning, a trip's
+message), and CPU at start-up.  :class:`NodeLogger` takes the caller's function, file and line straight
 from its frame (``f_code``, ``f_lineno``) and hands them to rcutils as rclpy does, so what reaches the log
 (format, severity, the node's logger name, the console output format's ``{file_name}`` and
 ``{line_number}``) is the same.  A call with one of rclpy's filters (``once``, ``throttle_duration_sec``,

@@ -43,8 +43,8 @@ That spares the rig one delivery and one callback per servo tick (159 of 160 wer
 In a real-clock rig with the realistic AC the PDTC reads the stream, for the newest sample a command
 after a hold follows, but takes it in batches (:class:`~pdtm_ros.nodes.publishing.PolledReader`: every
 DAQ_TAKE_PERIOD s and before each event it acts on); the end-of-step sample is its own copy or, if the
-verdict came first, the AC's, the same sample.  At 2048 Hz: 0.14-0.15 of a core, against 0.26-0.28 with a
-callback per sample (``bench`` figures in the README's Performance section).
+verdict came first, the AC's, the same sample: far less CPU than a callback per sample (bench/bench_rig.py
+measures both).
 """
 from __future__ import annotations
 

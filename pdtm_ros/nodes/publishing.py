@@ -27,7 +27,7 @@ class PeerError(RuntimeError):
 class BytesPublisher(Publisher):
     """rclpy's Publisher, but ready CDR bytes (the servo messages, nodes/wire.py) go straight to rcl's
     serialized publish: rclpy's ``publish`` checks the message against the publisher's type (a metaclass
-    instance check) and enters the handle's context on every call, ~4-6 µs of a servo write's ~20 µs
+    instance check) and enters the handle's context on every call, a good part of a servo write
     (bench/bench_dds.py).  The handle needs no guard here: a lab node publishes and is destroyed on one
     thread, and a call on a destroyed publisher still fails (RCLError, where rclpy's raises InvalidHandle).
     A message object takes rclpy's path."""
@@ -165,7 +165,7 @@ class PolledReader:
     """A raw DDS reader that no executor wakes up: its messages wait in the reader's history until
     :meth:`take_all`.  For a node that only stores what it reads (the recorder): an executor callback
     costs two thread wake-ups per message (DDS receive thread, then the executor's), a batch taken every
-    few milliseconds one wake-up and ~3 µs per message.  Quacks like a subscription for
+    few milliseconds one wake-up and a copy per message.  Quacks like a subscription for
     :meth:`LabNode.wait_for_peers` (``topic_name``) and for a container's direct hand-off
     (:class:`~pdtm_ros.nodes.handoff.LocalDelivery`: a sibling's message comes by :meth:`callback` and waits
     beside DDS's); not in ``node.subscriptions``, so the executor never sees it (the node lists it in

@@ -23,7 +23,7 @@ messages its predecessor had not seen acknowledged; a byte-identical copy of a /
 /pdtc/command message already recorded is not recorded twice (counted in the bag's custom data).
 
 Live views: the recorder feeds the browser console and the Foxglove bridge, so that they add no reader
-to any servo topic (each remote reader costs a servo writer ~15-19 µs of CPU per sample, README).  Of each
+to any servo topic (each remote reader costs a servo writer one more delivery per sample: bench/bench_dds.py).  Of each
 servo stream it records it republishes every ``interfaces.live_decimation``-th tick (128 Hz of lab time at
 1024 Hz), the received CDR bytes unchanged, on ``interfaces.live_topic(topic)`` (``/pdtm/live/...``, best
 effort, in time order, batch by batch), and only while that topic has a reader: with no live view it costs

@@ -37,8 +37,8 @@ def stamp_seconds(stamp: Time) -> float:
 
 
 CATCH_UP_PERIODS = 4  # a plant this many servo periods behind its deadline re-bases its grid instead of catching up
-# (the burst of ticks a catch-up runs is an open loop: at 2048 Hz a 10 ms window, 20 periods, tripped the force
-# limit in 1 of 4 short rigs, 4 periods never did)
+# (the burst of ticks a catch-up runs is an open loop on one held current: a window of 20 periods at 2048 Hz
+# tripped the force limit in short rigs, 4 periods did not)
 
 
 class Durations:

@@ -1,13 +1,11 @@
 """Fast path for the servo-rate messages: CDR bytes of a fixed-layout JointState or Clock.
 
 At 1–2 kHz the rig's cost is rclpy's conversion between Python message
-objects and CDR, not physics (measured on this machine: building a JointState
-25 µs, publishing it 12 µs, converting a received one 35 µs; publishing ready
-bytes 5 µs).  The rig's servo messages always have the same layout — the same
-joint names, the same number of values per field — so each is a template with
-its stamp and values written at fixed offsets (3 µs), published as bytes
-(rclpy's ``publish`` takes serialized messages) and read back from raw
-subscriptions with numpy views (3 µs).  Received bytes of any other layout
+objects and CDR, not physics (bench/bench_dds.py).  The rig's servo messages
+always have the same layout — the same joint names, the same number of values
+per field — so each is a template with its stamp and values written at fixed
+offsets, published as bytes (rclpy's ``publish`` takes serialized messages)
+and read back from raw subscriptions with numpy views.  Received bytes of any other layout
 (another publisher, a real DAQ driver with other names or a frame id) go
 through rclpy's deserializer: nothing is refused here, it is only slower.
 A published message is exactly what ``ros2 bag record`` stores for it.
