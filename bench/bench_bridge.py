@@ -1,6 +1,6 @@
 """Benchmark of the hardware bridge: prints figures (not a test).
 
-    .venv/bin/python bench/bench_bridge.py [--duration S] [--link-ticks N]
+    .venv/bin/python bench/bench_bridge.py [--duration S] [--link-ticks N] [--json FILE]
 
 1. the link alone: a lab_device process and a plain-Python lockstep client (no ROS), N sim-clock ticks over
    TCP and over UDP: ticks/s and round trip per tick (CURRENT k out -> DAQ k+2 in) p50 / p99;
@@ -29,6 +29,7 @@ from pdtm_ros.hil import link as L  # noqa: E402
 from pdtm_ros.io.history import history_from_bag  # noqa: E402
 
 from bench_rig import pdtm  # noqa: E402  (the same `pdtm` runner as the rig benchmark; bench/ is on sys.path)
+from benchjson import Figures, add_json_argument  # noqa: E402
 
 
 def link_alone(kind: str, ticks: int) -> dict:
@@ -82,7 +83,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=3.0, help="s of El Centro for the rigs (default 3)")
     ap.add_argument("--link-ticks", type=int, default=20000, help="ticks through the link alone (default 20000)")
+    add_json_argument(ap)
     args = ap.parse_args()
+    figs = Figures("bench_bridge", args)
     tmp = Path(tempfile.mkdtemp(prefix="pdtm-bench-bridge-"))
     print(f"pdtm_ros hardware-bridge benchmark ({time.strftime('%Y-%m-%d %H:%M')}, load average "
           f"{os.getloadavg()[0]:.1f}), outputs in {tmp}")
@@ -91,6 +94,9 @@ def main() -> None:
     for kind in L.LINKS:
         r = link_alone(kind, args.link_ticks)
         print(f"   {kind}: {r['ticks_per_s']:7.0f} ticks/s, round trip p50 {r['p50_us']:.0f} us, p99 {r['p99_us']:.0f} us")
+        figs.add(f"link alone, {kind}: ticks/s", r["ticks_per_s"], "ticks/s")
+        figs.add(f"link alone, {kind}: round trip p50", r["p50_us"], "us")
+        figs.add(f"link alone, {kind}: round trip p99", r["p99_us"], "us")
 
     print(f"\n2. sim-clock rig, realistic AC, {args.duration:g} s of El Centro")
     runs = {"all-ROS": rig(tmp / "ros", args.duration)}
@@ -98,6 +104,7 @@ def main() -> None:
         runs[f"bridge {kind}"] = rig(tmp / kind, args.duration, "--plant", "bridge", "--link", kind)
     base = history_from_bag(Path(runs["all-ROS"]["bag"]), 2, 1024.0)
     print("   plant        ticks/s (test)  wall s   round trip p50/p99     max rel diff   CPU share")
+    base_tps = runs["all-ROS"]["servo_ticks"] / float(runs["all-ROS"]["node_reports"]["pdtc"]["wall time s"])
     for name, res in runs.items():
         test_wall = float(res["node_reports"]["pdtc"]["wall time s"])
         b = res.get("bridge")
@@ -108,6 +115,13 @@ def main() -> None:
         cpu = ", ".join(f"{n} {100 * c:.0f}%" for n, c in sorted(res["cpu_share"].items()))
         print(f"   {name:12s} {res['servo_ticks'] / test_wall:9.0f}       {res['wall_time_s']:6.1f}   {lat}   "
               f"{diff:9.1e}      {cpu}")
+        figs.add(f"sim rig, {name}: servo ticks/s (test phase)", res["servo_ticks"] / test_wall, "ticks/s",
+                 None if name == "all-ROS" else ("all-ROS", base_tps))
+        figs.add(f"sim rig, {name}: largest relative difference from all-ROS", diff, "")
+        if b:
+            figs.add(f"sim rig, {name}: round trip p50", 1e6 * b["round_trip_p50_s"], "us")
+            figs.add(f"sim rig, {name}: round trip p99", 1e6 * b["round_trip_p99_s"], "us")
+    figs.write(args.json)
 
 
 if __name__ == "__main__":

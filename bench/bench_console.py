@@ -1,6 +1,6 @@
 """What the browser console costs the rig: prints figures (not a test).
 
-    .venv/bin/python bench/bench_console.py [--duration S] [--pairs N] [--browser-nice N] [--clock real]
+    .venv/bin/python bench/bench_console.py [--duration S] [--pairs N] [--browser-nice N] [--clock real] [--json FILE]
 
 Sim-clock rigs of the default test (``--duration`` s of El Centro), in rounds of alternating runs: a plain
 `pdtm rig`; `pdtm rig --console` with no browser (the console's server and ROS node, fed by the
@@ -30,6 +30,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from benchjson import Figures, add_json_argument
 
 ROOT = Path(__file__).resolve().parent.parent
 KINDS = ("plain", "console", "console + browser")  # + "console + browser nice N" with --browser-nice N > 0
@@ -195,7 +197,9 @@ def main() -> None:
                     help="sim (default): the cost is in the servo ticks/s; real: in the servo loop's timing")
     ap.add_argument("--timeout", type=float, default=600.0,
                     help="s before a rig is given up (a watchdog may hold a rig on a saturated machine)")
+    add_json_argument(ap)
     args = ap.parse_args()
+    figs = Figures("bench_console", args)
     rows = []
     kinds = KINDS + ((f"console + browser nice {args.browser_nice}",) if args.browser_nice else ())
     print(f"bench_console: {args.pairs} rounds of {args.duration} s of El Centro, {args.clock} clock: {', '.join(kinds)}",
@@ -233,7 +237,10 @@ def main() -> None:
         print("servo loop timing, mean per kind:")
         for k in kinds:
             runs = [r for _i, kk, r in rows if kk == k]
-            print(f"  {k:26s} {timing_line({key: mean([r.get(key, float('nan')) for r in runs]) for key in TIMING})}")
+            means = {key: mean([r.get(key, float('nan')) for r in runs]) for key in TIMING}
+            print(f"  {k:26s} {timing_line(means)}")
+            for key in TIMING:
+                figs.add(f"real clock, {k}: {key} (mean)", means[key], "s" if "closure" in key else "")
     for key, what in (("ticks_per_s", "servo ticks/s over the whole run"), ("test_phase", "servo ticks/s in the test phase")):
         per_kind = {k: [r[key] or float("nan") for _i, kk, r in rows if kk == k] for k in kinds}
         plain = per_kind["plain"]
@@ -243,6 +250,10 @@ def main() -> None:
             ratios = [b / a for a, b in zip(plain, per_kind[k])]
             print(f"  {k}: mean {mean(per_kind[k]):.0f} ({mean(per_kind[k]) / mean(plain):.3f} of plain); "
                   f"round ratios {', '.join(f'{x:.3f}' for x in ratios)}")
+        figs.add(f"{what}, plain", mean(plain), "ticks/s")
+        for k in kinds[1:]:
+            figs.add(f"{what}, {k}", mean(per_kind[k]), "ticks/s", ("plain", mean(plain)))
+    figs.write(args.json)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Benchmark of the DDS floor under the rig: prints figures (not a test).
 
-    .venv/bin/python bench/bench_dds.py [--round-trips N]
+    .venv/bin/python bench/bench_dds.py [--round-trips N] [--json FILE]
 
 A sim-clock rig's lockstep makes one round trip between two processes per servo tick (building ->
 hydraulic_actuators -> building), so the rate of round trips between two rclpy processes bounds its
@@ -39,6 +39,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from benchjson import Figures, add_json_argument  # noqa: E402
 
 
 def sample_bytes() -> bytes:
@@ -258,7 +260,9 @@ def main() -> None:
     ap.add_argument("--readers", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--extra", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--in-flight", type=int, default=1, help=argparse.SUPPRESS)
+    add_json_argument(ap)
     args = ap.parse_args()
+    figs = Figures("bench_dds", args)
     if args.peer in ("holder", "joiner"):
         (holder if args.peer == "holder" else joiner)()
         return
@@ -267,9 +271,14 @@ def main() -> None:
         return
     print(f"pdtm_ros DDS floor ({time.strftime('%Y-%m-%d %H:%M')}), {args.round_trips} round trips each; a sim "
           "rig makes one per servo tick on its critical path (building -> hydraulic_actuators -> building)")
+    base_rt = None
     for third, what in ((None, "two processes"), ("c", "+ a third reader, a callback per message"),
                         ("cpoll", "+ a third reader taking batches every 10 ms")):
         r = run(args.round_trips, third)
+        figs.add(f"ping-pong, {what}: round trips/s", r["round_trips_per_s"], "round trips/s",
+                 None if third is None else ("two processes", base_rt))
+        figs.add(f"ping-pong, {what}: CPU per round trip", r["cpu_per_round_trip_us"], "us")
+        base_rt = base_rt if third else r["round_trips_per_s"]
         switches = ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["switches_per_round_trip"].items()) if v >= 0.01)
         line = (f"  {what:45s}: {r['round_trips_per_s']:6.0f} round trips/s, CPU {r['cpu_per_round_trip_us']:.0f} "
                 f"µs per round trip; context switches per round trip: {switches}")
@@ -296,6 +305,8 @@ def main() -> None:
             print(f"  {what:45s}: {r['round_trips_per_s']:6.0f} ticks/s; CPU per tick: plant {plant:.0f} µs, AC "
                   f"{ac:.0f} µs, recorder {rec:.0f} µs; sum {plant + ac + rec:.0f} µs on {os.cpu_count()} CPUs "
                   f"(the rig's 4 096 ticks/s target: {1e6 * (os.cpu_count() or 1) / 4096:.0f} µs)")
+            figs.add(f"{what}: ticks/s", r["round_trips_per_s"], "ticks/s", ("target", 4096.0))
+            figs.add(f"{what}: CPU per tick, plant + AC + recorder", plant + ac + rec, "us")
     if args.joins:
         import re
 
@@ -310,6 +321,8 @@ def main() -> None:
                 took = sorted(joins(args.joins, profile))
                 print(f"  {what:48s}: median {took[len(took) // 2]:.2f} s, max {took[-1]:.2f} s "
                       f"({', '.join(f'{t:.2f}' for t in took)})")
+                figs.add(f"join, {what}: median", took[len(took) // 2], "s")
+    figs.write(args.json)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""The error-growth study's measurements (README "Fidelity to the paper"): p with its bootstrap 95 % CI.
+"""The error-growth study's measurements (docs/validation.md, "The paper's error growth"): p with its bootstrap 95 % CI.
 
 For the paper's PDTC (config/paper_two_story.yaml: no numerical damping) and the shipped default
 (config/two_story_qhyst.yaml: 5 % Rayleigh), each with the ideal and the realistic AC, the elastic and
@@ -16,9 +16,9 @@ the whole test).  Then, for the elastic building and the paper's PDTC, the linea
 
 Usage: ``.venv/bin/python bench/bench_error_growth.py [--runs-ideal 100] [--runs-realistic 50]
 [--ac ideal|realistic|both] [--configs paper|default|both] [--building elastic|qhyst|both] [--out DIR]
-[--duration S]``.  Not a test: the realistic runs take ~3 s each on a quiet machine (2
-workers), 10-25 min in all on this shared VM.  Writes each study's metrics.json / error_growth.png under
-DIR (default bags/bench-error-growth).
+[--duration S] [--json FILE]``.  Not a test, and a long one with the defaults (every realistic run is a
+whole reference test): use fewer runs and a shorter --duration for a quick look.  Writes each study's
+metrics.json / error_growth.png under DIR (default bags/bench-error-growth).
 """
 from __future__ import annotations
 
@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from benchjson import Figures, add_json_argument  # noqa: E402
 from pdtm_ros.params import assembly  # noqa: E402
 from pdtm_ros.params.config import load_config  # noqa: E402
 from pdtm_ros.core import error_growth as eg  # noqa: E402
@@ -65,7 +66,15 @@ def ratio_line(pred: np.ndarray, mc: np.ndarray, n0: int) -> str:
     return " / ".join(f"median {q[1, i]:.2f} (10-90 % {q[0, i]:.2f}-{q[2, i]:.2f})" for i in range(r.shape[1]))
 
 
-def model_checks(ac: str, cfg, study) -> None:
+def add_growth(figs: Figures, what: str, growth: dict) -> None:
+    for w in eg.WINDOWS:
+        for i, f in enumerate(growth[w]):
+            figs.add(f"{what}, p {w}, floor {i + 1}", f["p"], "")
+            figs.add(f"{what}, p {w}, floor {i + 1}, 95 % CI low", f["p_ci"][0], "")
+            figs.add(f"{what}, p {w}, floor {i + 1}, 95 % CI high", f["p_ci"][1], "")
+
+
+def model_checks(ac: str, cfg, study, figs: Figures) -> None:
     """The linear model against the Monte Carlo of the elastic building with the paper's (undamped) PDTC."""
     res = study["buildings"]["elastic"]
     mc, err, n0 = res["variance"], res["errors"], res["growth"]["period_steps"]
@@ -82,6 +91,10 @@ def model_checks(ac: str, cfg, study) -> None:
         print(f"  closed-form slope {slope} m²/step; exact var at the end / (slope n): "
               f"{exact[-1] / (slope * steps)}; model p: "
               + ", ".join(pstr(f) for f in eg.fit_growth(exact, n0, 'late')), flush=True)
+        for i, v in enumerate(np.atleast_1d(slope)):
+            figs.add(f"closed-form variance slope, floor {i + 1}", v, "m²/step")
+        for i, f in enumerate(eg.fit_growth(exact, n0, "late")):
+            figs.add(f"exact linear model, p late, floor {i + 1}", f["p"], "")
         return
     base_cfg = _with(cfg, "elastic", noise=False)
     hist, _wall = run(assembly.make_test(base_cfg, "realistic"), "realistic", keep_servo=False)
@@ -96,6 +109,8 @@ def model_checks(ac: str, cfg, study) -> None:
     print(f"  C = {c_rate.round(1).tolist()} N s/m: equivalent damping ratio per mode {zeta.round(5)} "
           f"(from K x_true alone: {eg.modal_damping_ratios(m, k, c_x).round(6)}: the damping is in the "
           f"load cell's reading of the specimen's own damping and inertia at the end of the hold)")
+    for i, z in enumerate(zeta):
+        figs.add(f"realistic AC: equivalent damping ratio, mode {i + 1}", z, "")
     cov, lag1 = eg.effective_force_noise(err, m, k + dk, c_rate, dt)
     print(f"  force noise fed to the PDTC: std {np.sqrt(np.diag(cov)).round(1)} N (load cells alone "
           f"{np.sqrt(np.diag(sigma_f))}), correlation {cov[0, 1] / np.sqrt(cov[0, 0] * cov[1, 1]):.2f}, "
@@ -107,6 +122,8 @@ def model_checks(ac: str, cfg, study) -> None:
     for name, v in (("with", pred), ("without", pred0)):
         print(f"  model {name} the damping: p " + "; ".join(
             f"{w} " + "/".join(pstr(f) for f in eg.fit_growth(v, n0, w)) for w in eg.WINDOWS), flush=True)
+        for i, f in enumerate(eg.fit_growth(v, n0, "late")):
+            figs.add(f"realistic AC: linear model {name} the damping, p late, floor {i + 1}", f["p"], "")
 
 
 def main() -> int:
@@ -118,7 +135,9 @@ def main() -> int:
     ap.add_argument("--ac", choices=["ideal", "realistic", "both"], default="both")
     ap.add_argument("--configs", choices=["paper", "default", "both"], default="both")
     ap.add_argument("--building", choices=["elastic", "qhyst", "both"], default="both")
+    add_json_argument(ap)
     args = ap.parse_args()
+    figs = Figures("bench_error_growth", args)
     acs = ("ideal", "realistic") if args.ac == "both" else (args.ac,)
     configs = list(CONFIGS.items()) if args.configs == "both" else [list(CONFIGS.items())[args.configs == "default"]]
     kinds = ("elastic", "qhyst") if args.building == "both" else (args.building,)
@@ -134,8 +153,10 @@ def main() -> int:
             write_study(study, args.out / f"{ac}-{path.stem}", cfg.shared["time_step"])
             for kind, res in study["buildings"].items():
                 print(f"{ac:9s} {label:24s} {kind:7s} {runs} runs ({wall:.0f} s): {fmt(res['growth'])}", flush=True)
+                add_growth(figs, f"{ac} AC, {label}, {kind}, {runs} runs", res["growth"])
             if path.stem == "paper_two_story" and "elastic" in kinds:
-                model_checks(ac, cfg, study)
+                model_checks(ac, cfg, study, figs)
+    figs.write(args.json)
     return 0
 
 

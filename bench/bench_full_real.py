@@ -1,7 +1,7 @@
 """The whole shipped test in real clock (not a test: 312 s of lab time at 1024 Hz, 5+ min), against the
 sim-clock rig of the same test, with the machine's noise measured in the same run.
 
-    .venv/bin/python bench/bench_full_real.py [--compose plant|none|all] [--sim RUN] [--out DIR]
+    .venv/bin/python bench/bench_full_real.py [--compose plant|none|all] [--sim RUN] [--out DIR] [--json FILE]
 
 Prints: a bare 1024 Hz deadline loop's late fraction and the load average (before and after); the
 real-clock rig's status, drops, test phase, AC and plant late ticks, tick lateness and closure latency
@@ -23,6 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_rig import CONFIG, ROOT, bare_loop, load, pdtm  # noqa: E402
+from benchjson import Figures, add_json_argument  # noqa: E402
 
 
 def rss_kb(pid: int) -> int | None:
@@ -93,7 +94,9 @@ def main() -> None:
     ap.add_argument("--compose", default="plant", choices=["plant", "none", "all"])
     ap.add_argument("--sim", type=Path, help="a finished sim-clock rig of the default test to compare with")
     ap.add_argument("--out", type=Path, help="where to write (default: a new temporary directory)")
+    add_json_argument(ap)
     args = ap.parse_args()
+    figs = Figures("bench_full_real", args)
     tmp = args.out or Path(tempfile.mkdtemp(prefix="pdtm-bench-full-"))
     tmp.mkdir(parents=True, exist_ok=True)
     print(f"full default test in real clock ({time.strftime('%Y-%m-%d %H:%M')}), outputs in {tmp}; {load()}")
@@ -113,6 +116,12 @@ def main() -> None:
     print(f"   plant late {100 * float(b.get('late fraction', 'nan')):.2f} %, tick lateness p99 "
           f"{1e3 * float(b.get('tick lateness p99 s', 'nan')):.2f} ms, waits for forces "
           f"{b.get('ticks waiting for actuator forces')}, lab/wall {b.get('lab/wall ratio')}, lag {b.get('lab time lag s')} s")
+    ac_late, plant_late = float(ac.get("late fraction", "nan")), float(b.get("late fraction", "nan"))
+    figs.add("AC late ticks", 100 * ac_late, "%", ("bare 1024 Hz deadline loop, before", 100 * base["late_fraction"]))
+    figs.add("plant late ticks", 100 * plant_late, "%",
+             ("bare 1024 Hz deadline loop, before", 100 * base["late_fraction"]))
+    figs.add("AC closure latency p99", 1e3 * float(ac.get("closure latency p99 s", "nan")), "ms")
+    figs.add("test phase", real.get("test_phase_ticks_per_s"), "ticks/s")
     print("   RSS per process (MB) at tick 0 -> at the end: " + ", ".join(
         f"{n} {(s or 0) / 1024:.0f} -> {(e or 0) / 1024:.0f}" for n, (s, e) in sorted(rss.items())))
     sim_dir = args.sim
@@ -127,12 +136,20 @@ def main() -> None:
     for label, f in (("real clock", f_real), ("sim clock", f_sim)):
         print(f"   {label:10s}: " + "; ".join(f"floor {g['floor']} {g['rms_error_pct']:.2f} / {g['peak_error_pct']:.2f}"
                                               for g in f.get("global_errors", [])))
+    for g_real, g_sim in zip(f_real.get("global_errors", []), f_sim.get("global_errors", [])):
+        figs.add(f"Figure 2 RMS error, real clock, floor {g_real['floor']}", g_real["rms_error_pct"], "%",
+                 ("sim clock", g_sim["rms_error_pct"]))
     pr, ps = real["peak_displacement"], sim["peak_displacement"]
+    for i, (a, s) in enumerate(zip(pr, ps)):
+        figs.add(f"peak floor displacement, real clock, floor {i + 1}", 1e3 * a, "mm", ("sim clock", 1e3 * s))
     print("   peak floor displacement (mm), real vs sim: " + ", ".join(
         f"{1e3 * a:.2f} vs {1e3 * s:.2f} ({100 * (a - s) / s:+.2f} %)" for a, s in zip(pr, ps)))
     base2 = bare_loop(10.0, 1024.0)
     print(f"\nbare 1024 Hz deadline loop after: late {100 * base2['late_fraction']:.2f} %, lag p99 "
           f"{base2['p99_ms']:.2f} ms; {load()}")
+    figs.add("bare 1024 Hz deadline loop after: late", 100 * base2["late_fraction"], "%",
+             ("before", 100 * base["late_fraction"]))
+    figs.write(args.json)
     os.sync()
 
 

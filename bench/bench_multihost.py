@@ -1,6 +1,6 @@
 """Benchmark of the multi-host rig: prints figures (not a test).  Needs root (ip netns).
 
-    .venv/bin/python bench/bench_multihost.py [--duration S] [--real-duration S] [--repeat N]
+    .venv/bin/python bench/bench_multihost.py [--duration S] [--real-duration S] [--repeat N] [--json FILE]
 
 Two network namespaces joined by a veth pair (made here, removed at the end), the PDTC in one, the
 lab (AC, actuators, building, recorder) in the other, DDS over UDP unicast between them:
@@ -34,6 +34,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
 
+from benchjson import Figures, add_json_argument  # noqa: E402
 from pdtm_ros.io.bag import read_messages, stamp_ns  # noqa: E402
 from pdtm_ros.io.history import history_from_bag  # noqa: E402
 from pdtm_ros.launch.multihost import create_host_pair, delete_hosts  # noqa: E402
@@ -89,7 +90,9 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=2.0, help="s of El Centro for the sim rigs (default 2)")
     ap.add_argument("--real-duration", type=float, default=1.0, help="s of El Centro for the real-clock rigs")
     ap.add_argument("--repeat", type=int, default=2, help="runs of each rig (default 2)")
+    add_json_argument(ap)
     args = ap.parse_args()
+    figs = Figures("bench_multihost", args)
     if os.geteuid() != 0:
         raise SystemExit("bench_multihost: needs root (it creates network namespaces with ip netns)")
     tmp = Path(tempfile.mkdtemp(prefix="pdtm-bench-mh-"))
@@ -121,6 +124,8 @@ def main() -> None:
                 wire = f"{'-':>8}         {'-':>7}"
             print(f"   {kind:24s} {tps(res):7.0f}   {1e6 * (1 / tps(res) - 1 / base_tps):+8.0f} us      {wire}"
                   f"     {diff:.1e}")
+            figs.add(f"sim clock, {kind}: servo ticks/s", tps(res), "ticks/s", ("one host, median", base_tps))
+            figs.add(f"sim clock, {kind}: largest difference from one host", diff, "")
 
         print(f"\n2. real clock, realistic AC, {args.real_duration:g} s of El Centro")
         print("   rig                       AC late   plant late  closure p50/p99      PDTC turnaround p50/p99")
@@ -134,9 +139,13 @@ def main() -> None:
                       f"   {1e3 * float(ac['closure latency p50 s']):6.3f}/{1e3 * float(ac['closure latency p99 s']):7.2f} ms"
                       f"   {1e3 * np.percentile(turn, 50):6.2f}/{1e3 * np.percentile(turn, 99):7.2f} ms"
                       f" ({len(turn)} steps)")
+                figs.add(f"real clock, {kind}: AC late ticks", 100 * float(ac["late fraction"]), "%")
+                figs.add(f"real clock, {kind}: AC closure latency p99", 1e3 * float(ac["closure latency p99 s"]), "ms")
+                figs.add(f"real clock, {kind}: PDTC turnaround p50", 1e3 * np.percentile(turn, 50), "ms")
         print("   (one servo period: 0.977 ms; the PDTC's turnaround includes its integrator step)")
     finally:
         delete_hosts(names)
+    figs.write(args.json)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Benchmark of the rig's NACK suppression (prints a table; not a test).
 
-    .venv/bin/python bench/bench_nack.py [--samples N] [--pairs K]
+    .venv/bin/python bench/bench_nack.py [--samples N] [--pairs K] [--json FILE]
 
 Fast DDS restarts a reliable reader's NACK-suppression timer on every sample sent to it; with its default
 duration (0) that wakes the writer's participant event thread (dds.ev.*) about once per sample per reader.
@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from benchjson import Figures, add_json_argument  # noqa: E402
 from pdtm_ros.launch.rig import free_domain, release_domain, ros_environment  # noqa: E402
 from pdtm_ros.nodes.dds import FASTDDS_NS, LOCALHOST_PROFILE, PROFILE_VARS  # noqa: E402
 
@@ -111,7 +112,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--samples", type=int, default=1000, help="samples per run (default 1000)")
     ap.add_argument("--pairs", type=int, default=3, help="alternating pairs of runs (default 3)")
+    add_json_argument(ap)
     args = ap.parse_args()
+    figs = Figures("bench_nack", args)
     with tempfile.TemporaryDirectory() as tmp:
         default = default_profile(Path(tmp) / "fast_dds_default_nack_suppression.xml")
         runs = {"rig profile (10 ms)": [], "Fast DDS default (0)": []}
@@ -123,6 +126,9 @@ def main() -> None:
         print(f"  {name:<22} median {statistics.median(got):6.3f}   runs {' '.join(f'{v:.3f}' for v in got)}")
     ours, theirs = (statistics.median(v) for v in runs.values())
     print(f"  default / rig profile: {theirs / ours:.1f}x" if ours > 0 else "  rig profile: no wake-ups")
+    figs.add("writer event-thread wake-ups per sample, rig profile (10 ms)", ours, "wake-ups/sample",
+             ("Fast DDS default (0)", theirs))
+    figs.write(args.json)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Benchmark of the recorder node: its CPU share at the rig's rates and the highest rate it records
 with zero drops (prints a table; not a test).
 
-    .venv/bin/python bench/bench_recorder.py [--seconds S] [--rates HZ ...] [--publishers N] [--nice N]
+    .venv/bin/python bench/bench_recorder.py [--seconds S] [--rates HZ ...] [--publishers N] [--nice N] [--json FILE]
 
 Publisher processes (this script with ``--publisher``; the streams shared among N of them) stream
 synthetic ``sensor_msgs/JointState``
@@ -34,7 +34,9 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
 
-# the rig's servo streams and which JointState fields each carries (see the README topic map)
+from benchjson import Figures, add_json_argument  # noqa: E402
+
+# the rig's servo streams and which JointState fields each carries (docs/hardware.md, Topics)
 STREAMS = {
     "/daq/measurement": ("position", "effort"),
     "/ac/valve_current": ("effort",),
@@ -173,6 +175,7 @@ def main() -> None:
     ap.add_argument("--rate", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--name", help=argparse.SUPPRESS)
     ap.add_argument("--topics", nargs="+", help=argparse.SUPPRESS)
+    add_json_argument(ap)
     args = ap.parse_args()
     if args.publisher:
         publisher(args.rate, args.seconds, args.topics, args.name)
@@ -180,6 +183,7 @@ def main() -> None:
     from pdtm_ros.launch.rig import ros_environment
 
     env = ros_environment()
+    figs = Figures("bench_recorder", args)
     tmp = Path(tempfile.mkdtemp(prefix="pdtm-bench-recorder-"))
     print(f"pdtm_ros recorder benchmark ({time.strftime('%Y-%m-%d %H:%M')}), {len(STREAMS)} servo streams, "
           f"{args.seconds:g} s per rate, {args.publishers} publisher process(es), recorder at nice {args.nice}, "
@@ -191,6 +195,10 @@ def main() -> None:
         note = "" if r["acked"] and r["reported"] == r["sent"] else "  (publisher's counts not all delivered)"
         print(f"  {rate:8.0f} Hz  {r['msg_per_s']:10.0f}   {r['recorded']:7d}/{r['sent']:<7d}  {r['dropped']:7d}"
               f"   {100 * r['recorder_cpu']:9.0f} %   {100 * r['publisher_cpu']:10.0f} %{note}", flush=True)
+        figs.add(f"{rate:g} Hz per stream: messages/s recorded", r["recorded"] / args.seconds, "msg/s",
+                 ("sent", r["sent"] / args.seconds))
+        figs.add(f"{rate:g} Hz per stream: dropped", r["dropped"], "messages")
+        figs.add(f"{rate:g} Hz per stream: recorder CPU", 100 * r["recorder_cpu"], "% of a core")
         if r["dropped"] == 0 and r["recorded"] == r["sent"]:
             best = r
     if best is None:
@@ -201,6 +209,9 @@ def main() -> None:
               f"recorder CPU {100 * best['recorder_cpu']:.0f} % of a core")
     print("(1024 Hz is the rig's full servo rate; a publisher CPU near 100 % means the publisher, not the "
           "recorder, set the pace: msg/s sent below rate x streams)")
+    if best is not None:
+        figs.add("highest rate recorded with zero drops", best["msg_per_s"], "msg/s")
+    figs.write(args.json)
 
 
 if __name__ == "__main__":

@@ -16,12 +16,13 @@ Prints, for the whole configured test (El Centro, the configured duration), with
   load-cell reading at the end of the hold that is not restoring force,
   ``max|f_meas - r_true| / max|r_true|`` per floor, for several (ramp, hold) schedules.
 
-Usage: ``.venv/bin/python bench/bench_reference.py [CONFIG]``  (not a test; takes about a minute).
+Usage: ``.venv/bin/python bench/bench_reference.py [CONFIG] [--json FILE]``  (not a test).
 Numba compiles on first use (and caches to __pycache__): a warm-up run on a short motion comes
 first so compile time is never counted.
 """
 from __future__ import annotations
 
+import argparse
 import copy
 import cProfile
 import gc
@@ -41,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from benchjson import Figures, add_json_argument  # noqa: E402
 from pdtm_ros.params import assembly  # noqa: E402
 from pdtm_ros.params.config import load_config  # noqa: E402
 from pdtm_ros.core.psd_test import run  # noqa: E402
@@ -77,9 +79,9 @@ def load() -> str:
     return "load average " + ", ".join(f"{x:.1f}" for x in os.getloadavg())
 
 
-def simulate_process(cfg_path: str, repeats: int = 3) -> list[str]:
+def simulate_process(cfg_path: str, repeats: int = 3) -> tuple[list[str], float]:
     """Wall and CPU (user + sys) time of whole `pdtm simulate` processes (warm numba cache), and the heavy
-    packages its start-up imports."""
+    packages its start-up imports: the lines to print and the best wall time."""
     import subprocess
     import tempfile
 
@@ -108,7 +110,7 @@ def simulate_process(cfg_path: str, repeats: int = 3) -> list[str]:
     out.append(f"  heavy packages imported: {', '.join(heavy) if heavy else 'none'}"
                + ("  (scipy: numba's own BLAS probe when its compiler target starts, test_startup.py; no pdtm_ros "
                "module imports it)" if heavy and all(h.startswith("scipy") for h in heavy) else ""))
-    return out
+    return out, best
 
 
 def traced_peak_mb(cfg, ac, motion, keep_servo=True) -> float:
@@ -321,8 +323,12 @@ def noise_free(cfg):
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    cfg_path = argv[0] if argv else str(ROOT / "config" / "two_story_qhyst.yaml")
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("config", nargs="?", default=str(ROOT / "config" / "two_story_qhyst.yaml"))
+    add_json_argument(ap)
+    args = ap.parse_args(argv)
+    figs = Figures("bench_reference", args)
+    cfg_path = args.config
     cfg = load_config(cfg_path)
     rate = cfg.shared["servo_rate_hz"]
     print(f"pdtm_ros reference-run benchmark: {cfg_path}")
@@ -365,10 +371,18 @@ def main(argv=None) -> int:
         print(f"  {label:<34} {wall:>8.3f} {cpu:>7.3f} {test.steps / wall:>10.0f} "
               f"{(f'{tps:.0f}' if ac == 'realistic' else '-'):>10} "
               f"{(f'{ticks / cpu:.0f}' if ac == 'realistic' and cpu > 0 else '-'):>11} {flag:>7}")
+        figs.add(f"whole test, {label}: wall", wall, "s")
+        figs.add(f"whole test, {label}: PsD steps/s", test.steps / wall, "steps/s")
+        if ac == "realistic":
+            figs.add(f"whole test, {label}: servo ticks/s", tps, "ticks/s", ("target", TICKS_TARGET))
     print(f"\nwhole `pdtm simulate` process of the default test, warm numba cache (3 runs)")
-    for line in simulate_process(cfg_path):
+    lines, sim_best = simulate_process(cfg_path)
+    for line in lines:
         print(line)
+    figs.add("whole `pdtm simulate` process, best wall", sim_best, "s", ("target", SIMULATE_TARGET_S))
     real_wall = results["realistic AC (keep_servo, as CLI)"][2]
+    figs.add("lab time of the test", ticks / rate, "s")
+    figs.add("realistic run, lab time / wall time", ticks / rate / real_wall, "x")
     print(f"  realistic run is {ticks / rate / real_wall:.0f}x faster than the lab "
           f"({ticks / rate:.1f} s lab time in {real_wall:.2f} s)")
     h = results["ideal AC"][1]
@@ -380,7 +394,9 @@ def main(argv=None) -> int:
     print("\npeak memory (separate runs under tracemalloc, which slows them; numpy buffers are traced)")
     for label, ac, keep in (("ideal AC", "ideal", True), ("realistic AC (keep_servo, as CLI)", "realistic", True),
                             ("realistic AC (keep_servo=False)", "realistic", False)):
-        print(f"  {label:<34} tracemalloc peak {traced_peak_mb(cfg, ac, motion, keep):8.1f} MB")
+        peak_mb = traced_peak_mb(cfg, ac, motion, keep)
+        print(f"  {label:<34} tracemalloc peak {peak_mb:8.1f} MB")
+        figs.add(f"tracemalloc peak, {label}", peak_mb, "MB")
     servo_mb = hr.servo and sum(a.nbytes for a in hr.servo.values()) / 1e6
     print(f"  per-tick servo arrays of the realistic history: {servo_mb:.1f} MB "
           f"({len(hr.servo)} arrays x {ticks} ticks)")
@@ -417,7 +433,12 @@ def main(argv=None) -> int:
         devs = ", ".join(f"{100 * x:+.1f}%" for x in dev)
         print(f"  {f'{ramp}+{hold}':<16} {test.steps * (ramp + hold) / rate:>10.1f} {wall:>7.2f} {cols} "
               f"{devs:>22}  {note}")
+        for i, r in enumerate(ratio):
+            figs.add(f"noise-free, {ramp}+{hold} ticks: inertia force ratio at the end of the hold, floor {i + 1}",
+                     100 * r, "%")
     print(f"\nprocess ru_maxrss at exit: {maxrss_mb():.0f} MB; {load()}")
+    figs.add("process ru_maxrss at exit", maxrss_mb(), "MB")
+    figs.write(args.json)
     return 0
 
 

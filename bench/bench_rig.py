@@ -1,7 +1,7 @@
 """Benchmark of the distributed rig: prints figures and ratios against baselines measured in the same run
 (not a test).
 
-    .venv/bin/python bench/bench_rig.py [--duration S] [--real-duration S] [--more] [--real-compose M,M]
+    .venv/bin/python bench/bench_rig.py [--duration S] [--real-duration S] [--more] [--real-compose M,M] [--json FILE]
                                         [--rates R,R] [--rt SPEC] [--skip-sim]
 
 1. the machine's own timing noise: bare deadline loops at 1024 and 2048 Hz in one process (late-tick
@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from benchjson import Figures, add_json_argument
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
@@ -141,7 +142,9 @@ def main() -> None:
     ap.add_argument("--rates", default="1024,2048", metavar="R,R", help="servo rates of the real-clock runs")
     ap.add_argument("--rt", default="", metavar="SPEC", help="PDTM_RT of the real-clock runs and bare loops")
     ap.add_argument("--skip-sim", action="store_true", help="leave out part 2 (sim clock)")
+    add_json_argument(ap)
     args = ap.parse_args()
+    figs = Figures("bench_rig", args)
     tmp = Path(tempfile.mkdtemp(prefix="pdtm-bench-"))
     print(f"pdtm_ros rig benchmark ({time.strftime('%Y-%m-%d %H:%M')}), outputs in {tmp}; {load()}")
 
@@ -150,13 +153,16 @@ def main() -> None:
     for rate, b in base.items():
         print(f"   {rate:5.0f} Hz: late {100 * b['late_fraction']:.2f} %, lag p99 {b['p99_ms']:.2f} ms, "
               f"max {b['max_ms']:.1f} ms{'; applied: ' + ', '.join(b['applied']) if 'applied' in b else ''}")
+        figs.add(f"bare {rate:g} Hz deadline loop: late", 100 * b["late_fraction"], "%")
+        figs.add(f"bare {rate:g} Hz deadline loop: lag p99", b["p99_ms"], "ms")
     print(f"   {load()}")
     if not args.skip_sim:
-        sim_part(args, tmp)
-    real_part(args, tmp, base)
+        sim_part(args, tmp, figs)
+    real_part(args, tmp, base, figs)
+    figs.write(args.json)
 
 
-def sim_part(args, tmp: Path) -> None:
+def sim_part(args, tmp: Path, figs: Figures) -> None:
 
     ref = tmp / "reference"
     proc = pdtm("simulate", CONFIG, "--duration", args.duration, "--out", ref, "--quiet")
@@ -178,6 +184,8 @@ def sim_part(args, tmp: Path) -> None:
               f"{ticks / sim['wall_time_s']:.0f} with start-up and shut-down), rig/reference "
               f"{test_wall / ref_result['wall_time_s']:.0f}x, drops {sim['dropped_messages']}, {load()}")
         print(f"      CPU share: {cpu_line(sim)}")
+        figs.add(f"sim rig, --compose {compose}: servo ticks/s (test phase)", ticks / test_wall, "ticks/s",
+                 ("reference run", ticks / ref_result["wall_time_s"]))
         for line in tick_cost_lines(sim):
             print(f"      {line}")
     print(f"   composed plant / one process per node: {rate_of['plant'] / rate_of['none']:.2f}x; hand-off / "
@@ -186,7 +194,7 @@ def sim_part(args, tmp: Path) -> None:
 
 
 
-def real_part(args, tmp: Path, base: dict) -> None:
+def real_part(args, tmp: Path, base: dict, figs: Figures) -> None:
     print(f"\n3. real clock, realistic AC, recorder on, {args.real_duration:g} s of El Centro"
           f"{f', PDTM_RT={args.rt}' if args.rt else ''}")
     print("   plant/compose   rate   AC late  plant late  (bare)  closure p50/p99 (period)   lab/wall  lag      load")
@@ -209,6 +217,11 @@ def real_part(args, tmp: Path, base: dict) -> None:
         print(f"   {plant + '/' + compose:14s} {rate:5.0f}  {100 * float(ac['late fraction']):6.2f} %  "
               f"{100 * plant_late:6.2f} %  ({100 * bare:.2f} %)  {1e3 * float(ac['closure latency p50 s']):.2f}/"
               f"{1e3 * float(ac['closure latency p99 s']):.2f} ms ({1e3 / rate:.3f})   {ratio}  {lag}  {load()}")
+        what = f"real clock, {plant}/{compose}, {rate:g} Hz"
+        figs.add(f"{what}: AC late ticks", 100 * float(ac["late fraction"]), "%", ("bare loop", 100 * bare))
+        figs.add(f"{what}: plant late ticks", 100 * plant_late, "%", ("bare loop", 100 * bare))
+        figs.add(f"{what}: AC closure latency p99", 1e3 * float(ac["closure latency p99 s"]), "ms",
+                 ("one servo period", 1e3 / rate))
         print(f"      AC period p50/mean/p99 {1e3 * float(ac['loop period p50 s']):.3f}/"
               f"{1e3 * float(ac['loop period mean s']):.3f}/"
               f"{1e3 * float(ac['loop period p99 s']):.2f} ms; CPU share: {cpu_line(res)}")

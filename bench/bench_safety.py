@@ -1,6 +1,6 @@
 """What the safety layer costs per servo tick: prints figures (not a test).
 
-    .venv/bin/python bench/bench_safety.py [--n N]
+    .venv/bin/python bench/bench_safety.py [--n N] [--json FILE]
 
 1. boundary validation of one JointState (names, lengths, finiteness, stamp, arrays out), against the
    bare array conversion the nodes did before; one JointTrajectory (per PsD step);
@@ -16,6 +16,7 @@ import timeit
 from pathlib import Path
 
 import numpy as np
+from benchjson import Figures, add_json_argument
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
@@ -28,7 +29,9 @@ def per_call_us(fn, n: int) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=50_000, help="calls per repeat")
+    add_json_argument(ap)
     args = ap.parse_args()
+    figs = Figures("bench_safety", args)
     n = args.n
 
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -52,6 +55,7 @@ def main() -> None:
     bare = per_call_us(lambda: wire.decode(next(it)), n)
     print(f"JointState at the boundary (CDR bytes decoded, then checked): {accept:.2f} us per message (decoding "
           f"alone: {bare:.2f} us; validation adds {accept - bare:.2f} us)")
+    figs.add("JointState at the boundary, decoded and checked", accept, "us/message", ("decoding alone", bare))
 
     trajs = []
     for k in range(6 * n):
@@ -62,8 +66,9 @@ def main() -> None:
         trajs.append(t)
     tgate = TrajectoryGate("/pdtc/command", names, Rejects())
     it = iter(trajs)
-    print(f"JointTrajectory at the boundary: {per_call_us(lambda: tgate.accept(next(it)), n):.2f} us per command "
-          "(one per PsD step)")
+    traj_us = per_call_us(lambda: tgate.accept(next(it)), n)
+    print(f"JointTrajectory at the boundary: {traj_us:.2f} us per command (one per PsD step)")
+    figs.add("JointTrajectory at the boundary", traj_us, "us/command")
 
     cfg = load_config(CONFIG)
     guard = assembly.make_guard(cfg)
@@ -75,10 +80,12 @@ def main() -> None:
     c_us = per_call_us(lambda: ctrl.current(x, f, d), n)
     print(f"AC law per tick: ServoGuard.current {g_us:.2f} us, bare eq. (1) {c_us:.2f} us "
           f"(the interlock check adds {g_us - c_us:.2f} us)")
+    figs.add("AC law per tick, ServoGuard.current", g_us, "us/tick", ("bare eq. (1)", c_us))
     lock = InterlockState(checked_ns=123, checked_trips=0)
     stamp = clock.stamp(5)
-    print(f"end-of-step verdict message: {per_call_us(lambda: lock.to_msg(stamp), n // 10):.1f} us per step "
-          f"(÷ 160 ticks)")
+    verdict_us = per_call_us(lambda: lock.to_msg(stamp), n // 10)
+    print(f"end-of-step verdict message: {verdict_us:.1f} us per step (÷ 160 ticks)")
+    figs.add("end-of-step verdict message", verdict_us, "us/step")
 
     cfg.sections["pdtc"]["motion.duration"] = 5.0
     walls = {"bare": np.inf, "guarded": np.inf}
@@ -93,6 +100,9 @@ def main() -> None:
     print(f"reference run, 5 s of El Centro ({ticks} ticks): bare {ticks / walls['bare']:,.0f} ticks/s, "
           f"guarded {ticks / walls['guarded']:,.0f} ticks/s "
           f"({(walls['guarded'] - walls['bare']) / ticks * 1e6:.2f} us per tick)")
+    figs.add("reference run, 5 s of El Centro, guarded", ticks / walls["guarded"], "ticks/s",
+             ("unguarded", ticks / walls["bare"]))
+    figs.write(args.json)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Benchmark of `pdtm site` (the lab as an OpenSees genericClient site): prints figures (not a test).
 
-    .venv/bin/python bench/bench_site.py [--duration S]
+    .venv/bin/python bench/bench_site.py [--duration S] [--json FILE]
 
 1. sim clock, realistic AC, the same S s of El Centro: PsD steps/s of the test phase of `pdtm rig` (the PDTC
    node's own wall time from its first sample to its last step) next to `pdtm site` driven by OpenSees
@@ -29,6 +29,7 @@ CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
 sys.path.insert(0, str(ROOT))
 
 from bench_rig import pdtm  # noqa: E402  (bench/ is on sys.path)
+from benchjson import Figures, add_json_argument  # noqa: E402
 
 LINE = re.compile(r"pdtm site: listening on 127\.0\.0\.1:(\d+)\n")
 
@@ -59,7 +60,9 @@ def site(out: Path, ac: str, duration: float) -> tuple[dict, dict]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=1.0, help="s of El Centro per run (default 1)")
+    add_json_argument(ap)
     args = ap.parse_args()
+    figs = Figures("bench_site", args)
     tmp = Path(tempfile.mkdtemp(prefix="bench_site-"))
     print(f"load average before: {load()}")
     rates = {"rig": [], "site": []}
@@ -80,13 +83,18 @@ def main() -> None:
     rig, st = np.mean(rates["rig"]), np.mean(rates["site"])
     print(f"realistic AC, sim clock, {args.duration:g} s of El Centro: rig {rig:.2f} PsD steps/s, site {st:.2f} "
           f"(site / rig = {st / rig:.2f})")
+    figs.add("realistic AC, sim clock: pdtm site, PsD steps/s", st, "steps/s", ("pdtm rig", rig))
     res, client = site(tmp / "site-ideal", "ideal", args.duration)
     rt = np.asarray(client["step_wall_s"])
     print(f"ideal AC, sim clock: per-step round trip seen by OpenSees p50 {1e3 * np.percentile(rt, 50):.2f} ms, "
           f"p99 {1e3 * np.percentile(rt, 99):.2f} ms ({len(rt)} steps, {len(rt) / rt.sum():.0f} steps/s); by the site "
           f"(code 3 in -> force out) p50 {1e3 * res['site']['step_round_trip_p50_s']:.2f} ms, "
           f"p99 {1e3 * res['site']['step_round_trip_p99_s']:.2f} ms")
+    figs.add("ideal AC: step round trip seen by OpenSees, p50", 1e3 * np.percentile(rt, 50), "ms")
+    figs.add("ideal AC: step round trip seen by OpenSees, p99", 1e3 * np.percentile(rt, 99), "ms")
+    figs.add("ideal AC: step round trip seen by the site, p50", 1e3 * res["site"]["step_round_trip_p50_s"], "ms")
     print(f"load average after: {load()}  (outputs in {tmp})")
+    figs.write(args.json)
 
 
 if __name__ == "__main__":

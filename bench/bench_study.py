@@ -6,7 +6,7 @@ Every run is the default test (El Centro, 20 s, realistic AC, no servo history),
 The machine is shared: the load average is printed with every figure, and the CPU time of the
 in-process baseline beside its wall time.
 
-Usage: ``.venv/bin/python bench/bench_study.py [--full] [--runs N]``  (not a test).
+Usage: ``.venv/bin/python bench/bench_study.py [--full] [--runs N] [--json FILE]``  (not a test).
 """
 from __future__ import annotations
 
@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from benchjson import Figures, add_json_argument  # noqa: E402
 from pdtm_ros.params.config import load_config  # noqa: E402
 from pdtm_ros.analysis.runner import Task, cluster, run_tasks  # noqa: E402
 from pdtm_ros.analysis.study import _displacements, _with, study_tasks, warm_up  # noqa: E402
@@ -44,7 +45,9 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=20, help="runs per measurement (default 20)")
     ap.add_argument("--full", action="store_true", help="also time `pdtm study error-growth --runs 100 --building both`")
+    add_json_argument(ap)
     args = ap.parse_args()
+    figs = Figures("bench_study", args)
     cfg = load_config(CONFIG)
     print(f"pdtm_ros study benchmark (Dask), default test; {os.cpu_count()} cores; {load()}")
     warm_up(cfg, "realistic")
@@ -54,6 +57,8 @@ def main() -> int:
     base_wall, base_cpu = (time.perf_counter() - t0) / 3, (time.process_time() - c0) / 3
     print(f"  one run in this process: {base_wall:.3f} s wall, {base_cpu:.3f} s CPU "
           f"({1 / base_wall:.2f} runs/s); {load()}")
+    figs.add("one run in this process, wall", base_wall, "s")
+    figs.add("one run in this process, CPU", base_cpu, "s")
     tasks = study_tasks(cfg, args.runs - 1, 0, "realistic", ("qhyst",))
     ref = None
     for workers in (1, 2):
@@ -77,9 +82,15 @@ def main() -> int:
         print(f"  {workers} worker(s): cluster start {t1 - t0:.2f} s; {n} runs in {t2 - t1:.2f} s = "
               f"{n / (t2 - t1):.2f} runs/s ({(t2 - t1) / n * workers / base_wall:.2f}x a run's in-process wall "
               f"per run and worker); results identical to 1 worker: {same}; {load()}")
+        figs.add(f"{workers} worker(s): runs/s", n / (t2 - t1), "runs/s", ("in-process", 1 / base_wall))
+        figs.add(f"{workers} worker(s): cluster start", t1 - t0, "s")
+        figs.add(f"{workers} worker(s): results identical to 1 worker", float(same), "bool")
     print(f"  Dask overhead: {1e3 * per_task:.1f} ms per task at 200 trivial tasks on 2 workers (a run's result "
           f"array {shape} returned), {1e3 * latency:.1f} ms round trip of one task; a run is "
           f"{base_wall * 1e3:.0f} ms: overhead {100 * per_task / base_wall:.1f} % of it")
+    figs.add("Dask overhead per task (200 trivial tasks, 2 workers)", 1e3 * per_task, "ms",
+             ("one run in this process", base_wall * 1e3))
+    figs.add("round trip of one task", 1e3 * latency, "ms")
     if args.full:
         with tempfile.TemporaryDirectory() as tmp:
             l0 = load()
@@ -91,6 +102,8 @@ def main() -> int:
             print(f"  `pdtm study error-growth --runs 100 --building both` (202 runs, default workers): {wall:.1f} s "
                   f"(target <= 60 s: {'ok' if wall <= 60 else 'NOT MET'}), exit {proc.returncode}; {l0} before, "
                   f"{load()} after")
+            figs.add("pdtm study error-growth --runs 100 --building both", wall, "s", ("target", 60.0))
+    figs.write(args.json)
     return 0
 
 

@@ -1,13 +1,13 @@
 """Soak of the real-clock tests that must finish without an operator (issue 11): prints one line per round.
 
-    .venv/bin/python bench/soak_real_clock.py [--rounds N] [--extra TEST ...]
+    .venv/bin/python bench/soak_real_clock.py [--rounds N] [--extra TEST ...] [--json FILE]
 
 Each round runs, in one pytest process, the real-clock rigs of the suite that no operator attends: the
 default rig and the 2048 Hz rig (`test_rig.py`), the rig through the TCP link (`test_bridge.py`), the two
 kill tests (`test_safety.py`) and the fault rehearsal with 5 % DAQ drops (`test_faults.py`).  Rounds follow
 one another until ``--rounds`` are done (default 20); the summary says how many passed and, for a round that
 failed, where its pytest output is.  The machine is shared: say the load average with the result (it is
-printed per round).  Not a test: it takes about 100 s a round.
+printed per round).  Not a test, and a long one: every round starts several real-clock rigs.
 """
 from __future__ import annotations
 
@@ -18,6 +18,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from benchjson import Figures, add_json_argument
 
 ROOT = Path(__file__).resolve().parent.parent
 TESTS = (
@@ -34,7 +36,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=20, help="rounds in a row (default 20)")
     ap.add_argument("--extra", nargs="*", default=[], metavar="TEST", help="more pytest node ids per round")
+    add_json_argument(ap)
     args = ap.parse_args()
+    figs = Figures("soak_real_clock", args)
     logs = Path(tempfile.mkdtemp(prefix="pdtm-soak-"))
     print(f"soak: {args.rounds} rounds of {len(TESTS) + len(args.extra)} real-clock tests; pytest output in {logs}",
           flush=True)
@@ -50,8 +54,12 @@ def main() -> int:
               f"load average {os.getloadavg()[0]:.2f}", flush=True)
         if code != 0:
             failed.append((i, log))
+        figs.add(f"round {i}: passed", float(code == 0), "bool")
+        figs.add(f"round {i}: wall", time.monotonic() - t0, "s")
     print(f"soak: {args.rounds - len(failed)} of {args.rounds} rounds passed"
           + "".join(f"\n  round {i} failed: {log}" for i, log in failed))
+    figs.add("rounds passed", args.rounds - len(failed), "rounds", ("rounds run", args.rounds))
+    figs.write(args.json)
     return 1 if failed else 0
 
 

@@ -128,7 +128,7 @@ def _violate_5(doc):
 def test_check_config_violating_condition_5(tmp_path):
     cfg = write_config(tmp_path, _violate_5)
     proc = pdtm("check", cfg, cwd=tmp_path)
-    assert proc.returncode == 1  # a design check that fails (the README's exit 1), not a bad config (2)
+    assert proc.returncode == 1  # a design check that fails (the README: exit 1 if unsafe), not a bad config (2)
     assert "VIOLATED" in proc.stdout  # the table is still printed
     err = proc.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("pdtm: error:")
@@ -430,8 +430,8 @@ def test_rig_refuses_a_bad_pdtm_rt_before_anything_starts(tmp_path):
 
 
 def test_rig_warns_that_real_time_threads_at_2048_hz_on_two_cpus_starve_the_pdtc(tmp_path):
-    """All of a loop process's threads under SCHED_FIFO at 2048 Hz on this 2-core machine tripped the AC's
-    command watchdog in 5 runs of 5 (README, Performance): the launcher says so and names ',loop'.  Checked
+    """All of a loop process's threads under SCHED_FIFO at 2048 Hz on a 2-core machine can starve the rest and
+    trip the AC's command watchdog (docs/rig.md, real time): the launcher says so and names ',loop'.  Checked
     before anything starts (here a non-empty --out ends the run there, exit 2)."""
     cfg = write_config(tmp_path, lambda d: d["/**"]["ros__parameters"].update(servo_rate_hz=2048.0), "cfg.yaml")
     out = tmp_path / "out"

@@ -14,7 +14,7 @@ Layout (``ros2 run ... --ros-args --params-file FILE`` reads the same file)::
 
 Nested mappings are ROS parameter namespaces (``motion.source``).  Every key is
 validated on load; a violation raises :class:`ConfigError` whose one-line
-message names the key and the rule.  Units are SI (see the README table).
+message names the key and the rule.  Units are SI (KEY_DOCS; docs/configuration.md).
 """
 from __future__ import annotations
 
@@ -136,6 +136,114 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     },
 }
 
+
+# What each key of SCHEMA means, for the generated configuration reference (docs/configuration.md, written by
+# ``python scripts/docs_reference.py``): key -> (SI unit, who sets it, one line). LAUNCHER: ``pdtm rig`` /
+# ``rehearse`` / ``site`` write the key into the params file they hand the nodes (from their options); a node
+# started by hand takes it from its file like any other key. Validation does not read this table.
+USER, LAUNCHER = "user", "launcher"
+KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
+    SHARED: {
+        "servo_rate_hz": ("Hz", USER, "rate of the DAQ, the AC's servo loop and the emulated plant"),
+        "time_step": ("s", USER, "T_e: earthquake time per PsD step"),
+        "ramp_time": ("s", USER, "lab time of each step's ramp to the new command, a whole number of servo periods"),
+        "hold_time": ("s", USER, "lab time the command is held before the PDTC reads the DAQ, whole servo periods"),
+        "ramp_shape": ("–", USER, "shape of the ramp from d_n to d_{n+1}"),
+        "clock_mode": ("–", LAUNCHER, "sim: deterministic lockstep on the servo tick; real: the wall clock "
+                       "(pdtm rig --clock)"),
+        "ac_mode": ("–", LAUNCHER, "realistic: the AC closes the servo loop; ideal: each command is imposed "
+                    "exactly (pdtm rig --ac)"),
+        "use_sim_time": ("–", LAUNCHER, "rclpy's own parameter; the launcher sets it for the sim-clock recorder"),
+        "record": ("–", LAUNCHER, "a recorder is part of the rig: every writer waits for its readers too"),
+        "record_topics": ("–", LAUNCHER, "the topics the recorder records, copied from recorder.topics "
+                          "(empty: every rig topic)"),
+        "peer_timeout": ("s", USER, "how long a node waits for its peers' readers and writers at start-up"),
+        "fault_plan": ("–", LAUNCHER, "a rehearsal's fault plan YAML (pdtm rehearse --faults; empty: none)"),
+        "heartbeat_timeout": ("s", USER, "a watched node silent this long trips the AC and pauses the PDTC"),
+    },
+    "pdtc": {
+        "integrator": ("–", USER, "the PsD integration scheme of eq. (2) (alpha_os: OpenSees AlphaOS, "
+                       "alpha_os_tp: AlphaOS_TP)"),
+        "alpha": ("–", USER, "α of the alpha-OS schemes, in [2/3, 1]"),
+        "mass": ("kg", USER, "numerical floor masses M, one per floor"),
+        "story_stiffness": ("N/m", USER, "the PDTC's estimate of the initial story stiffnesses K"),
+        "damping_ratio": ("–", USER, "numerical viscous damping ratio C of the PsD equation"),
+        "damping_kind": ("–", USER, "rayleigh (on modes 1 and n) or modal damping"),
+        "motion.source": ("–", USER, "el_centro, kanai_tajimi, or a .AT2 / CSV / text ground-motion file"),
+        "motion.component": ("–", USER, "El Centro 1940 component (PEER RSN6)"),
+        "motion.units": ("–", USER, "units of a ground-motion file's accelerations"),
+        "motion.dt": ("s", USER, "sample interval of a file that does not state one (0: from the file)"),
+        "motion.scale": ("–", USER, "scale factor on the record's accelerations"),
+        "motion.duration": ("s", USER, "length of the record tested (0: all of it)"),
+        "motion.seed": ("–", USER, "seed of the Kanai-Tajimi synthetic record"),
+        "motion.pga": ("m/s²", USER, "peak ground acceleration of the Kanai-Tajimi record"),
+        "checkpoint": ("–", LAUNCHER, "file the PDTC rewrites after every completed step (empty: none)"),
+        "resume": ("–", LAUNCHER, "start from that checkpoint after a crash (pdtm rig --resume)"),
+    },
+    "actuator_controller": {
+        "gd": ("A/m", USER, "displacement gain G^d of eq. (1), per floor"),
+        "gf": ("A/N", USER, "force gain G^f of eq. (1), per floor"),
+        "kh": ("N/m", USER, "the actuators' hydraulic stiffness K_h, for the condition (5) check; equals "
+               "hydraulic_actuators.kh"),
+        "limits.displacement": ("m", USER, "interlock: trip beyond this |x| measured, within the actuators' stroke"),
+        "limits.force": ("N", USER, "interlock: trip beyond this |f| measured, within the actuators' f_max"),
+        "limits.tracking_error": ("m", USER, "interlock: trip beyond this |d − x|, d the command tracked"),
+        "limits.current": ("A", USER, "interlock: trip beyond this |u| of the AC's output, within u_max"),
+        "trip_ramp_time": ("s", USER, "after a trip the target ramps to the last completed step's command in this time"),
+        "watchdog.daq_periods": ("servo periods", USER, "real clock: no accepted DAQ sample for this long trips the AC"),
+        "watchdog.command_timeout": ("s", USER, "real clock: the next step's command this late (or this stale) trips "
+                                     "the AC"),
+        "watchdog.peers": ("–", USER, "nodes whose heartbeats the AC watches (empty: every node heard from when the "
+                           "test starts, but the recorder)"),
+    },
+    "hydraulic_actuators": {
+        "kh": ("N/m", USER, "hydraulic stiffness K_h of eq. (3)"),
+        "kq": ("(m/s)/A", USER, "current influence K_q of eq. (3)"),
+        "u_max": ("A", USER, "rated servo-valve current (the current saturates there)"),
+        "valve_tau": ("s", USER, "servo-valve first-order lag"),
+        "leakage": ("(m/s)/N", USER, "piston leakage coefficient (acts as force feedback)"),
+        "f_max": ("N", USER, "force capacity (relief valves)"),
+        "stroke": ("m", USER, "half stroke: |x| beyond it is counted as a stroke excess"),
+        "current_lag_max": ("s", USER, "real clock: the valves wait rather than hold a current that answers a "
+                            "sample older than this (0: never wait)"),
+        "current_wait_max": ("s", USER, "real clock: the longest a servo interval waits for that fresher current "
+                             "before it runs on the one held"),
+    },
+    "building": {
+        "mass": ("kg", USER, "the specimen's floor masses"),
+        "story_stiffness": ("N/m", USER, "the specimen's initial story stiffnesses"),
+        "yield_force": ("N", USER, "story yield shears"),
+        "post_yield_ratio": ("–", USER, "post-yield stiffness over initial stiffness, per story"),
+        "hysteresis": ("–", USER, "story force-deformation law, per story"),
+        "damping_ratio": ("–", USER, "the specimen's own (physical) Rayleigh damping ratio"),
+        "noise_seed": ("–", USER, "seed of the instruments' noise"),
+        "displacement.sigma": ("m", USER, "displacement transducers' noise standard deviation"),
+        "displacement.bias": ("m", USER, "displacement transducers' constant offset"),
+        "displacement.range": ("m", USER, "displacement transducers' full scale, ±"),
+        "displacement.bits": ("–", USER, "A/D resolution of the displacement channels over ±range (0: none)"),
+        "force.sigma": ("N", USER, "load cells' noise standard deviation"),
+        "force.bias": ("N", USER, "load cells' constant offset"),
+        "force.range": ("N", USER, "load cells' full scale, ±"),
+        "force.bits": ("–", USER, "A/D resolution of the force channels over ±range (0: none)"),
+    },
+    "recorder": {
+        "topics": ("–", USER, "topics to record (empty: all; the result's own topics are always recorded)"),
+        "output": ("–", LAUNCHER, "the bag directory (pdtm rig: OUT/bag)"),
+    },
+    "hardware_bridge": {
+        "link": ("–", LAUNCHER, "the link to the lab device (pdtm rig --link)"),
+        "host": ("–", USER, "the device's address"),
+        "port": ("–", LAUNCHER, "the device's port (pdtm rig --plant bridge picks a free one)"),
+        "floors": ("–", LAUNCHER, "floors the device must have (0: any)"),
+        "resend_timeout": ("s", USER, "UDP, sim clock: resend a frame whose answer has not come in this time"),
+        "link_timeout": ("s", USER, "no answer (sim) or no sample (real) for this long: the link has failed"),
+        "drop_every": ("–", USER, "UDP fault injection: each end drops every Nth datagram it would send (0: none)"),
+        "current_lag_max": ("s", USER, "real clock: the device waits rather than run past the sample its newest "
+                            "current answers by more than this"),
+        "current_wait_max": ("s", USER, "real clock: the longest a device tick waits for that fresher current "
+                             "before it runs on the one held"),
+    },
+}
 
 class _RosYamlLoader(yaml.SafeLoader):
     """YAML as ROS 2 reads a params file: ``1e-3`` and ``5E+6`` are numbers (PyYAML's YAML 1.1
