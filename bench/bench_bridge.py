@@ -26,7 +26,7 @@ CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
 sys.path.insert(0, str(ROOT))
 
 from pdtm_ros.hil import link as L  # noqa: E402
-from pdtm_ros.io.history import history_from_bag  # noqa: E402
+from pdtm_ros.records.history import history_from_bag  # noqa: E402
 
 from bench_rig import pdtm  # noqa: E402  (the same `pdtm` runner as the rig benchmark; bench/ is on sys.path)
 from benchjson import Figures, add_json_argument  # noqa: E402

@@ -70,7 +70,7 @@ def _children() -> dict[int, list[int]]:
 
 def cpu_s(pid: int) -> float:
     """CPU seconds (user + system) of process ``pid``; 0 once it is gone."""
-    from pdtm_ros.nodes.realtime import stat_cpu_seconds
+    from pdtm_ros.platform.scheduling import stat_cpu_seconds
 
     try:
         return stat_cpu_seconds(Path(f"/proc/{pid}/stat").read_text())

@@ -8,7 +8,7 @@ ticks per second before any work is done.  Measured as the rig's servo messages 
 reliable KEEP_ALL over Fast DDS shared memory, raw subscriptions under rclpy's EventsExecutor, each
 process answering what it receives at once; then again with a third process reading both topics (the
 recorder's place: its readers cost the writers) taking its messages as an executor callback each and as
-a batch every 10 ms (nodes/publishing.PolledReader).  CPU per round trip and context switches per round trip
+a batch every 10 ms (ros/publishing.PolledReader).  CPU per round trip and context switches per round trip
 of each thread kind (main = the executor thread; dds.shm = Fast DDS's shared-memory receiver; dds.ev =
 its event thread) of the first process.
 
@@ -45,7 +45,7 @@ from benchjson import Figures, add_json_argument  # noqa: E402
 
 def sample_bytes() -> bytes:
     """The sample every peer sends: a rig servo message (a JointState of two floors as CDR bytes)."""
-    from pdtm_ros.nodes.wire import JointStateWire
+    from pdtm_ros.ros.servo_cdr import JointStateWire
 
     return JointStateWire(["floor_1", "floor_2"], ("position", "effort")).encode(0, position=(0.0, 0.0),
                                                                                 effort=(0.0, 0.0))
@@ -55,7 +55,7 @@ def peer(role: str, round_trips: int, readers_wanted: int = 1, extra: int = 0, i
     """One side of the ping-pong ('a' starts it and prints the figures) or the third reader ('c' / 'cpoll').
     ``extra``: 'a' also writes that many more samples per round trip on topics only the third reader reads,
     and the third reader reads them; ``in_flight``: 'a' starts that many round trips at once."""
-    from pdtm_ros.nodes.dds import keep_dds_local
+    from pdtm_ros.platform.dds import keep_dds_local
 
     keep_dds_local()
     import rclpy
@@ -63,8 +63,8 @@ def peer(role: str, round_trips: int, readers_wanted: int = 1, extra: int = 0, i
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    from pdtm_ros.nodes.publishing import BytesPublisher, PolledReader
-    from pdtm_ros.nodes.realtime import thread_switches
+    from pdtm_ros.ros.publishing import BytesPublisher, PolledReader
+    from pdtm_ros.platform.scheduling import thread_switches
 
     rclpy.init()
     node = rclpy.create_node(f"bench_dds_{role}")
@@ -134,7 +134,7 @@ def holder() -> None:
     """A participant with a subscription on /bench/join, spinning until stdin closes (the joins' peer)."""
     import threading
 
-    from pdtm_ros.nodes.dds import keep_dds_local
+    from pdtm_ros.platform.dds import keep_dds_local
 
     keep_dds_local()
     import rclpy
@@ -154,7 +154,7 @@ def holder() -> None:
 
 def joiner() -> None:
     """Join, then print the s from the node's creation until the holder's subscription is in the graph."""
-    from pdtm_ros.nodes.dds import keep_dds_local
+    from pdtm_ros.platform.dds import keep_dds_local
 
     keep_dds_local()
     import rclpy
@@ -173,7 +173,7 @@ def joiner() -> None:
 def joins(n: int, profile: Path) -> list[float]:
     """s a joining participant took to see a running one's subscription, ``n`` joins, Fast DDS profile ``profile``."""
     from pdtm_ros.launch.rig import release_domain, ros_environment
-    from pdtm_ros.nodes.dds import PROFILE_VARS
+    from pdtm_ros.platform.dds import PROFILE_VARS
 
     env = {**ros_environment(), **{v: str(profile) for v in PROFILE_VARS}}
     me = [sys.executable, __file__, "--peer"]
@@ -310,7 +310,7 @@ def main() -> None:
     if args.joins:
         import re
 
-        from pdtm_ros.nodes.dds import LOCALHOST_PROFILE
+        from pdtm_ros.platform.dds import LOCALHOST_PROFILE
 
         print(f"joining a running participant (s until its subscription is in the graph), {args.joins} joins each:")
         with tempfile.TemporaryDirectory() as tmp:

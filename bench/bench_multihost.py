@@ -36,7 +36,7 @@ CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
 
 from benchjson import Figures, add_json_argument  # noqa: E402
 from pdtm_ros.io.bag import read_messages, stamp_ns  # noqa: E402
-from pdtm_ros.io.history import history_from_bag  # noqa: E402
+from pdtm_ros.records.history import history_from_bag  # noqa: E402
 from pdtm_ros.launch.multihost import create_host_pair, delete_hosts  # noqa: E402
 
 KEYS = ("d", "v", "a", "d_cmd", "x_meas", "f_meas")

@@ -28,7 +28,7 @@ if str(ROOT) not in sys.path:
 
 from benchjson import Figures, add_json_argument  # noqa: E402
 from pdtm_ros.launch.rig import free_domain, release_domain, ros_environment  # noqa: E402
-from pdtm_ros.nodes.dds import FASTDDS_NS, LOCALHOST_PROFILE, PROFILE_VARS  # noqa: E402
+from pdtm_ros.platform.dds import FASTDDS_NS, LOCALHOST_PROFILE, PROFILE_VARS  # noqa: E402
 
 READER = textwrap.dedent("""
     import time, rclpy
@@ -53,7 +53,7 @@ WRITER = textwrap.dedent("""
     from rclpy.experimental import EventsExecutor
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import String
-    from pdtm_ros.nodes.realtime import thread_switches
+    from pdtm_ros.platform.scheduling import thread_switches
 
     def event_thread_switches():
         return sum(n for kind, n in thread_switches().items() if kind.startswith("dds.ev"))

@@ -55,9 +55,9 @@ def publisher(rate: float, seconds: float, topics: list[str], name: str) -> None
 
     from pdtm_ros.interfaces import T_DIAGNOSTICS, T_READY
 
-    from pdtm_ros.nodes.publishing import JointState, joint_state
+    from pdtm_ros.ros.publishing import JointState, joint_state
 
-    from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS, servo_qos
+    from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS, servo_qos
 
     rclpy.init(args=[])
     node = rclpy.create_node(name)
@@ -96,7 +96,7 @@ def publisher(rate: float, seconds: float, topics: list[str], name: str) -> None
 
 
 def cpu_seconds(pid: int) -> float:
-    from pdtm_ros.nodes.realtime import stat_cpu_seconds
+    from pdtm_ros.platform.scheduling import stat_cpu_seconds
 
     return stat_cpu_seconds(Path(f"/proc/{pid}/stat").read_text())
 

@@ -18,7 +18,7 @@
    plant's lab time / wall time (target >= 0.999) and lag; ``--more`` adds ``--compose none`` and
    ``--plant bridge`` at both rates; ``--real-compose plant,all`` picks the compose modes of these runs;
    ``--rt fifo:50`` runs them (and the bare loops of part 1, in the bench's own thread) under that
-   ``PDTM_RT`` (:mod:`pdtm_ros.nodes.realtime`; what the OS refuses is logged by the nodes and skipped); each
+   ``PDTM_RT`` (:mod:`pdtm_ros.platform.scheduling`; what the OS refuses is logged by the nodes and skipped); each
    run with its CPU per servo tick by process and thread, as in part 2.
 """
 from __future__ import annotations
@@ -44,7 +44,7 @@ def bare_loop(seconds: float = 10.0, rate: float = 1024.0, rt: str = "") -> dict
     """A deadline loop doing nothing at ``rate`` Hz for ``seconds`` s, under the ``PDTM_RT`` settings ``rt``
     (this thread's scheduling is put back afterwards)."""
     if rt:
-        from pdtm_ros.nodes.realtime import apply_realtime, realtime_options
+        from pdtm_ros.platform.scheduling import apply_realtime, realtime_options
         policy, param, cpus = os.sched_getscheduler(0), os.sched_getparam(0), os.sched_getaffinity(0)
         applied = apply_realtime(realtime_options(rt), print)
         try:

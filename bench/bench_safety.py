@@ -39,10 +39,10 @@ def main() -> None:
     from pdtm_ros.params import assembly
     from pdtm_ros.params.config import load_config
     from pdtm_ros.core.psd_test import run_realistic
-    from pdtm_ros.nodes.boundary import JointStateGate, Rejects, TrajectoryGate
-    from pdtm_ros.nodes.timing import TickClock
-    from pdtm_ros.nodes.safety import InterlockState
-    from pdtm_ros.nodes.wire import JointStateWire
+    from pdtm_ros.ros.message_checks import JointStateGate, Rejects, TrajectoryGate
+    from pdtm_ros.ros.servo_time import TickClock
+    from pdtm_ros.ros.safety import InterlockState
+    from pdtm_ros.ros.servo_cdr import JointStateWire
 
     names = ["floor_1", "floor_2"]
     clock = TickClock(1024.0)

@@ -83,7 +83,7 @@ def cmd_simulate(args) -> int:
 
     from pdtm_ros.params import assembly
     from pdtm_ros.core.psd_test import run
-    from pdtm_ros.io.results import summarise, write_outputs
+    from pdtm_ros.records.results import summarise, write_outputs
 
     cfg = _config_with_motion(args)
     test = assembly.make_test(cfg, args.ac)
@@ -254,8 +254,8 @@ def cmd_demo(args) -> int:
 
     from pdtm_ros.params import assembly
     from pdtm_ros.core.psd_test import run
-    from pdtm_ros.io.history import history_from_bag
-    from pdtm_ros.io.results import summarise, write_outputs
+    from pdtm_ros.records.history import history_from_bag
+    from pdtm_ros.records.results import summarise, write_outputs
     from pdtm_ros.launch.rig import run_rig
 
     cfg = _load(args)
@@ -479,7 +479,7 @@ def cmd_replay(args) -> int:
     from tqdm import tqdm
 
     from pdtm_ros.io.bag import BagError, find_bag
-    from pdtm_ros.io.replay import replay
+    from pdtm_ros.launch.replay import replay
 
     bag = find_bag(Path(args.bag)) or Path(args.bag)
     bar = tqdm(unit="msg", desc=f"replay x{args.rate:g}", disable=args.quiet, mininterval=0.5)

@@ -3,7 +3,7 @@
 What the launcher, the operator commands and the analysis need to know about the lab's ROS graph without
 loading rclpy (the README's topic map and docs/hardware.md; ``test/test_contract.py`` checks them against
 the nodes).  The rclpy side — :class:`rclpy.qos.QoSProfile` objects from the :class:`QosSpec` here — is
-:mod:`pdtm_ros.nodes.qos`.
+:mod:`pdtm_ros.ros.qos`.
 
 Time: a servo tick k has the time stamp ``k / servo_rate_hz`` s (sim clock) or the wall-clock time of its
 DAQ sample (real clock).
@@ -34,7 +34,7 @@ TOKEN_ENV = "PDTM_OPERATOR_TOKEN_FILE"  # names the rig's operator token file (R
 TOKEN_FILE = "operator_token"  # in the rig's output directory: the operator token, mode 0600
 CONSOLE_URL_FILE = "console.url"  # RUN/console.url (0600): the browser console's URL with the operator token
 
-HEARTBEAT_PERIOD = 0.1  # s between a node's heartbeats (nodes/safety.py watches them)
+HEARTBEAT_PERIOD = 0.1  # s between a node's heartbeats (ros/safety.py watches them)
 # one message per servo tick, each stamped with its tick's time (header.stamp, or /clock's own time)
 SERVO_TOPICS = (T_DAQ, T_TRUE_STATE, T_CURRENT, T_FORCE, T_POSITION, T_CLOCK)
 # between the emulated plant's two nodes only (a lab device replaces both: --plant bridge)

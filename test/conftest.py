@@ -14,7 +14,7 @@ import yaml
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
 
-from pdtm_ros.nodes.dds import localhost_profile_env
+from pdtm_ros.platform.dds import localhost_profile_env
 from pdtm_ros.launch.rig import free_domain, release_domain
 
 # Nothing started by the tests may multicast off the machine.
@@ -56,7 +56,7 @@ def assert_integrates_measured_forces(out: Path, config: Path) -> None:
     displacements are eq. (2) integrated step by step from the *measured* forces of the bag (the integrator
     replayed on them gives the same floats), and the DAQ's displacements are the specimen's within the
     transducer's error (6 sigma and a quantum: pdtm_ros.core.instruments)."""
-    from pdtm_ros.io.history import history_from_bag
+    from pdtm_ros.records.history import history_from_bag
     from pdtm_ros.params import assembly
     from pdtm_ros.params.config import load_config
 
@@ -294,7 +294,7 @@ def node_pid(out, node) -> int:
 
 
 def shm_held_by(pid: int) -> list[Path]:
-    """The Fast DDS shared-memory lock files (/dev/shm/fastrtps_*_el, nodes/dds.py) process ``pid`` holds
+    """The Fast DDS shared-memory lock files (/dev/shm/fastrtps_*_el, platform/dds.py) process ``pid`` holds
     now, by /proc/locks: its segments and ports."""
     inodes = {int(f.split()[5].rsplit(":", 1)[1]) for f in Path("/proc/locks").read_text().splitlines()
               if len(f.split()) > 5 and f.split()[4] == str(pid)}

@@ -14,7 +14,7 @@ from conftest import CONFIG, ROOT, batch_scenario, pdtm, project_processes
 from pdtm_ros.io.bag import (BagError, BagWriter, TopicInfo, bag_metadata, custom_data, deserialize, read_messages,
                           repair, ros2msg_schema, typestore)
 from pdtm_ros.params.config import load_config
-from pdtm_ros.io.history import history_from_bag
+from pdtm_ros.records.history import history_from_bag
 
 
 def _joint_state_cdr(i: int) -> bytes:
@@ -204,9 +204,9 @@ def test_recorder_stopped_by_a_signal_keeps_every_acknowledged_message(tmp_path,
 
     from pdtm_ros.interfaces import T_DAQ, T_READY
 
-    from pdtm_ros.nodes.publishing import JointState, joint_state
+    from pdtm_ros.ros.publishing import JointState, joint_state
 
-    from pdtm_ros.nodes.qos import LATCHED_QOS, servo_qos
+    from pdtm_ros.ros.qos import LATCHED_QOS, servo_qos
 
     cfg = load_config(CONFIG)
     bag = tmp_path / "bag"

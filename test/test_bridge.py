@@ -22,7 +22,7 @@ from conftest import (CONFIG, ROOT, SHORT, assert_integrates_measured_forces, ba
                       project_processes, stall_tolerant)
 from pdtm_ros.hil import link as L
 from pdtm_ros.io.bag import custom_data
-from pdtm_ros.io.history import history_from_bag
+from pdtm_ros.records.history import history_from_bag
 from test_contract import _graph, _params, _stop_nodes, check_node_against_table, doc_table
 
 pytestmark = pytest.mark.filterwarnings("ignore:module 'sre_:DeprecationWarning")

@@ -388,7 +388,7 @@ def _foxglove_session(port: int, want: list[str], count: int = 5, timeout: float
 
 def test_foxglove_bridge_advertises_the_rig_topics_with_schemas_and_streams_them(tmp_path, ros_env):
     from pdtm_ros.io.bag import deserialize
-    from pdtm_ros.nodes.qos import rig_topics
+    from pdtm_ros.ros.qos import rig_topics
 
     port = _free_port()
     out = tmp_path / "foxglove"
@@ -436,7 +436,7 @@ def test_foxglove_layout_shows_rig_topics():
     """config/foxglove/pdtm.json: valid JSON whose panels name only topics the rig carries."""
     import re
 
-    from pdtm_ros.nodes.qos import rig_topics
+    from pdtm_ros.ros.qos import rig_topics
     from pdtm_ros.params.config import load_config
 
     layout = json.loads((ROOT / "config" / "foxglove" / "pdtm.json").read_text())

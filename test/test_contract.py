@@ -167,9 +167,9 @@ from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from pdtm_ros.nodes.actuator_controller import ActuatorControllerNode
 from pdtm_ros.interfaces import T_CURRENT, T_DAQ, floor_names
-from pdtm_ros.nodes.publishing import joint_state
-from pdtm_ros.nodes.qos import servo_qos
-from pdtm_ros.nodes.timing import TickClock
+from pdtm_ros.ros.publishing import joint_state
+from pdtm_ros.ros.qos import servo_qos
+from pdtm_ros.ros.servo_time import TickClock
 from pdtm_ros.nodes.pdtc import PdtcNode
 
 rclpy.init(args=["--ros-args", "--params-file", sys.argv[1]])
@@ -362,7 +362,7 @@ def test_services_table_names_the_controllers():
 def test_every_rig_topic_of_the_controllers_is_in_the_table():
     """The table covers what the code's topic map gives the controllers and the lab."""
     from pdtm_ros.params.config import load_config
-    from pdtm_ros.nodes.qos import rig_topics
+    from pdtm_ros.ros.qos import rig_topics
 
     cfg = load_config(CONFIG).with_overrides(clock_mode="sim", ac_mode="realistic")
     rows = topic_rows()
@@ -379,7 +379,7 @@ def test_every_rig_topic_of_the_controllers_is_in_the_table():
 def test_qos_table_is_the_code():
     from rclpy.qos import HistoryPolicy
 
-    from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS, servo_qos
+    from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS, servo_qos
 
     code = {"servo (sim clock)": servo_qos(True), "servo (real clock)": servo_qos(False), "step": STEP_QOS,
             "latched": LATCHED_QOS}
@@ -410,7 +410,7 @@ def _settled_graph(env, clock: str, cfg, expected=None, timeout=120.0):
     """The rig nodes' graph once it is complete: the recorder reads every rig topic (a node's endpoints
     appear over seconds on a busy machine, so a graph stable for a second may still be partial), and, given
     ``expected``, until it equals it (or ``timeout`` s: the last one, for the assertion to show)."""
-    from pdtm_ros.nodes.qos import rig_topics
+    from pdtm_ros.ros.qos import rig_topics
 
     deadline = time.monotonic() + timeout
     while True:

@@ -1,4 +1,4 @@
-"""The direct hand-off between the nodes of a container (nodes/handoff.py): its Fast DDS profile, and real rclpy
+"""The direct hand-off between the nodes of a container (ros/intra_process.py): its Fast DDS profile, and real rclpy
 nodes in two processes — a sibling gets each message once, by the hand-off (a subscription, or a polled reader
 that takes them in batches), another process by DDS, whether a lab node's publisher (publishing.BytesPublisher) was
 given ready CDR bytes or a message."""
@@ -8,8 +8,8 @@ import textwrap
 import xml.etree.ElementTree as ET
 
 from pdtm_ros.launch.multihost import profile_xml
-from pdtm_ros.nodes.dds import FASTDDS_NS, LOCALHOST_PROFILE
-from pdtm_ros.nodes.handoff import IGNORE_LOCAL, container_profile
+from pdtm_ros.platform.dds import FASTDDS_NS, LOCALHOST_PROFILE
+from pdtm_ros.ros.intra_process import IGNORE_LOCAL, container_profile
 
 NS = {"d": FASTDDS_NS}
 
@@ -55,8 +55,8 @@ LISTENER = LISTENER_SCRIPT.format(topic="/handoff_test", qos="10", count=5)
 
 CONTAINER = textwrap.dedent("""
     import os, sys, time
-    from pdtm_ros.nodes.dds import keep_dds_local
-    from pdtm_ros.nodes.handoff import LocalDelivery, use_container_profile
+    from pdtm_ros.platform.dds import keep_dds_local
+    from pdtm_ros.ros.intra_process import LocalDelivery, use_container_profile
     keep_dds_local()
     profile = use_container_profile(os.environ, os.getpid())
     import rclpy
@@ -65,7 +65,7 @@ CONTAINER = textwrap.dedent("""
     from rclpy.node import Node
     from rclpy.serialization import deserialize_message, serialize_message
     from std_msgs.msg import String
-    from pdtm_ros.nodes.publishing import BytesPublisher, PolledReader, Publishing
+    from pdtm_ros.ros.publishing import BytesPublisher, PolledReader, Publishing
 
     class Talker(Publishing, Node):  # (a lab node's publishers)
         pass
@@ -166,7 +166,7 @@ def test_every_rig_profile_suppresses_nacks_and_fast_dds_reads_it(ros_env):
     writers; Fast DDS reads the rig's profile without an error and a reliable writer on it delivers every paced
     sample in order.  How many wake-ups that saves is the machine's (bench/bench_nack.py, against the default in
     the same run)."""
-    from pdtm_ros.nodes.dds import PROFILE_VARS, udp_only_profile
+    from pdtm_ros.platform.dds import PROFILE_VARS, udp_only_profile
 
     rig = LOCALHOST_PROFILE.read_text()
     profiles = {"rig": rig, "container": container_profile(rig), "operator": udp_only_profile(rig),
@@ -191,9 +191,9 @@ def test_every_rig_profile_suppresses_nacks_and_fast_dds_reads_it(ros_env):
 
 
 def test_the_operators_profile_is_the_rigs_without_shared_memory():
-    """nodes/dds.udp_only_profile (pdtm status | estop | ...): the SHM transport goes, UDP loopback and the rest
+    """platform/dds.udp_only_profile (pdtm status | estop | ...): the SHM transport goes, UDP loopback and the rest
     stay; a profile with no SHM transport comes back unchanged."""
-    from pdtm_ros.nodes.dds import udp_only_profile
+    from pdtm_ros.platform.dds import udp_only_profile
 
     out = ET.fromstring(udp_only_profile(LOCALHOST_PROFILE.read_text()))
     kinds = [d.findtext("d:type", namespaces=NS) for d in

@@ -24,25 +24,22 @@ PACKAGE = ROOT / "pdtm_ros"
 # of one rank do not import each other unless ALSO_ALLOWED says so.
 LAYERS = {
     "core": (0, "physics, the step protocol: numpy/scipy/numba, ROS-free"),
+    "platform": (0, "what a rig needs of the machine: the DDS profile and environment, real-time scheduling; ROS-free"),
     "interfaces": (1, "topic / service names, message layouts: ROS-free"),
     "params": (2, "the params file: schema, validation, assembly of the core objects; ROS-free"),
-    "io": (3, "files, bags, results, checkpoints: ROS-free (rosbags decodes CDR)"),
+    "io": (3, "files, bags, checkpoints: ROS-free (rosbags decodes CDR)"),
     "hil": (4, "the hardware link and the lab device behind it: ROS-free"),
-    "nodes": (4, "the ROS 2 nodes and their infrastructure"),
-    "records": (4.5, "a run read back: its bag as per-step arrays, result.json (io/history.py, io/results.py)"),
-    "launch": (5, "the launcher, multi-host, the operator commands: start and talk to a rig"),
-    "analysis": (6, "analysis, report, studies (which run rigs), rehearsals"),
-    "console": (6, "the operator console (browser) and the Foxglove bridge: a rig's live view, beside analysis"),
-    "cli": (7, "pdtm"),
+    "ros": (4, "the rclpy layer: node base, runner, QoS, safety services, message checks, CDR, intra-process"),
+    "records": (4, "a run read back: its bag as per-step arrays, result.json; ROS-free"),
+    "nodes": (5, "the ROS 2 node executables, thin adapters of the core"),
+    "launch": (6, "the launcher, multi-host, the operator commands, replay: start and talk to a rig"),
+    "analysis": (7, "analysis, report, studies (which run rigs), rehearsals"),
+    "console": (7, "the operator console (browser) and the Foxglove bridge: a rig's live view, beside analysis"),
+    "cli": (8, "pdtm"),
 }
-ALSO_ALLOWED = {("nodes", "hil"),  # the hardware_bridge node speaks the hil link (the site_server its site protocol)
-                ("console", "analysis")}  # the console of a finished run reads it as pdtm analyze does
+ALSO_ALLOWED = {("console", "analysis")}  # the console of a finished run reads it as pdtm analyze does
 NOT_ALLOWED = {("cli", "nodes"): "the CLI talks to a rig through launch/ (the names it needs: interfaces)"}
-# a module whose role is another layer's than its folder's, and why
-LAYER_OF = {"pdtm_ros.io.replay": "launch",  # republishes a bag on DDS: a ROS tool beside the operator
-            "pdtm_ros.io.history": "records",  # read a run back, after it: never what a node needs
-            "pdtm_ros.io.results": "records"}
-ROS_FREE = {"core", "interfaces", "params", "io", "hil", "records"}
+ROS_FREE = {"core", "platform", "interfaces", "params", "io", "hil", "records"}
 ROS_PACKAGES = re.compile(r"^(rclpy|rosidl_\w+|builtin_interfaces|rosgraph_msgs|\w+_msgs|std_srvs|rmw\w*)$")
 NODE_EXECUTABLES = {f"pdtm_ros.nodes.{n}" for n in
                     ("pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder", "hardware_bridge",
@@ -65,8 +62,6 @@ MODULES = _modules()
 
 
 def layer(module: str) -> str:
-    if module in LAYER_OF:
-        return LAYER_OF[module]
     parts = module.split(".")
     return parts[1] if len(parts) > 1 else "cli"  # (pdtm_ros itself: the package, imports nothing)
 

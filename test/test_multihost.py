@@ -27,7 +27,7 @@ import pytest
 from conftest import CONFIG, ROOT, SHORT, pdtm, project_processes
 from pdtm_ros.io.bag import bag_metadata, custom_data, read_messages
 from pdtm_ros.params.config import ConfigError
-from pdtm_ros.io.history import history_from_bag
+from pdtm_ros.records.history import history_from_bag
 from pdtm_ros.launch.multihost import (create_host_pair, delete_hosts, enter_netns, netns_pids, parse_hosts,
                                 profile_summary, profile_xml)
 from pdtm_ros.launch.rig import rig_nodes

@@ -18,7 +18,7 @@ from pdtm_ros.io import checkpoint
 from pdtm_ros.io.bag import custom_data, deserialize, read_messages
 from pdtm_ros.params.config import load_config
 from pdtm_ros.core.integrators import make_integrator
-from pdtm_ros.io.history import history_from_bag
+from pdtm_ros.records.history import history_from_bag
 from pdtm_ros.launch.rig import CHECKPOINT_FILE, LOST_FILE
 
 
@@ -68,8 +68,8 @@ def test_checkpoint_file_refuses_what_it_cannot_resume(tmp_path):
 
 
 def test_interlock_message_carries_the_verified_sample_exactly():
-    from pdtm_ros.nodes.timing import TickClock
-    from pdtm_ros.nodes.safety import InterlockState
+    from pdtm_ros.ros.servo_time import TickClock
+    from pdtm_ros.ros.safety import InterlockState
 
     lock = InterlockState(checked_ns=123, command_ns=99, checked_x=[0.1 + 0.2, -1e-300], checked_f=[5.0e5 / 3, 0.0])
     back = InterlockState.from_msg(lock.to_msg(TickClock(1024.0).stamp(0)))

@@ -22,9 +22,9 @@ import yaml
 from conftest import (CONFIG, SHORT, assert_integrates_measured_forces, batch_run, batch_scenario, node_pid, pdtm,
                       project_processes, shm_held_by, stall_tolerant, start_rig, wait_for_tick0)
 from pdtm_ros.io.bag import bag_metadata, custom_data
-from pdtm_ros.nodes.dds import lock_held
-from pdtm_ros.nodes.handoff import container_profile_prefix
-from pdtm_ros.io.history import history_from_bag
+from pdtm_ros.platform.dds import lock_held
+from pdtm_ros.ros.intra_process import container_profile_prefix
+from pdtm_ros.records.history import history_from_bag
 
 
 def _rig(tmp_path, env, ac, clock="sim", duration=SHORT, name=None, timeout=240):
@@ -229,7 +229,7 @@ def test_the_shared_memory_of_dead_processes_goes_and_the_living_keep_theirs(tmp
     from before the rig started, one made less than SETTLE_S ago (a participant still being made), and files of
     another program."""
     import fcntl
-    from pdtm_ros.nodes.dds import SETTLE_S, remove_dead_shm
+    from pdtm_ros.platform.dds import SETTLE_S, remove_dead_shm
 
     now = time.time()
 

@@ -32,7 +32,7 @@ from pdtm_ros.io.bag import custom_data, deserialize, read_messages
 from pdtm_ros.params.config import ConfigError, load_config
 from pdtm_ros.core.interlocks import LIMITS
 from pdtm_ros.core.psd_test import run_realistic
-from pdtm_ros.io.history import history_from_bag
+from pdtm_ros.records.history import history_from_bag
 
 RAMP, SETTLE = 128, 96  # trip_ramp_time 0.125 s and hold_time 0.09375 s at 1024 Hz
 
@@ -232,7 +232,7 @@ def _daq_bytes(names, position, effort, k, rate=1024.0) -> bytes:
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import JointState
 
-    from pdtm_ros.nodes.timing import TickClock
+    from pdtm_ros.ros.servo_time import TickClock
 
     msg = JointState(name=list(names), position=list(map(float, position)), effort=list(map(float, effort)))
     msg.header.stamp = TickClock(rate).stamp(k)
@@ -240,15 +240,15 @@ def _daq_bytes(names, position, effort, k, rate=1024.0) -> bytes:
 
 
 def _js(names, position, effort, k, rate=1024.0):
-    """A DAQ message as the controllers' gates get it: its CDR bytes decoded by nodes/wire.py."""
-    from pdtm_ros.nodes.wire import JointStateWire
+    """A DAQ message as the controllers' gates get it: its CDR bytes decoded by ros/servo_cdr.py."""
+    from pdtm_ros.ros.servo_cdr import JointStateWire
 
     return JointStateWire(["floor_1", "floor_2"], ("position", "effort")).decode(
         _daq_bytes(names, position, effort, k, rate))
 
 
 def test_joint_state_gate_refuses_and_counts_each_kind():
-    from pdtm_ros.nodes.boundary import JointStateGate, Rejects
+    from pdtm_ros.ros.message_checks import JointStateGate, Rejects
 
     first = []
     rejects = Rejects(lambda topic, reason, detail: first.append(reason))
@@ -284,8 +284,8 @@ def test_joint_state_gate_refuses_and_counts_each_kind():
 def test_trajectory_gate_refuses_malformed_commands():
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-    from pdtm_ros.nodes.boundary import Rejects, TrajectoryGate
-    from pdtm_ros.nodes.timing import TickClock
+    from pdtm_ros.ros.message_checks import Rejects, TrajectoryGate
+    from pdtm_ros.ros.servo_time import TickClock
 
     rejects = Rejects()
     gate = TrajectoryGate("/pdtc/command", ["floor_1", "floor_2"], rejects)
@@ -310,7 +310,7 @@ def test_trajectory_gate_refuses_malformed_commands():
 def test_the_watchdog_timer_skips_one_check_after_its_node_stood_still_never_two(monkeypatch):
     """A check right after the node's own stall would judge peers on data still in its queue: skipped
     once; a node late on every run (a loaded machine) still checks every other run."""
-    from pdtm_ros.nodes import safety
+    from pdtm_ros.ros import safety
 
     class FakeNode:
         def __init__(self):
@@ -407,7 +407,7 @@ def _wait_published(env, node, topic, count, timeout=120.0) -> None:
 
     from pdtm_ros.interfaces import T_DIAGNOSTICS
 
-    from pdtm_ros.nodes.qos import STEP_QOS
+    from pdtm_ros.ros.qos import STEP_QOS
 
     seen: list[int] = []
 
@@ -557,7 +557,7 @@ def test_a_limit_trips_the_rig_as_it_trips_the_reference(batch_runs):
 
 _INJECT = textwrap.dedent("""
     import pathlib, sys, time
-    from pdtm_ros.nodes.qos import LATCHED_QOS, servo_qos  # (and localhost-only DDS, as the rig's)
+    from pdtm_ros.ros.qos import LATCHED_QOS, servo_qos  # (and localhost-only DDS, as the rig's)
     import rclpy
     from builtin_interfaces.msg import Time
     from sensor_msgs.msg import JointState
@@ -775,8 +775,8 @@ def pdtc_node(tmp_path, ros_env):
 
 
 def _lock_msg(**kw):
-    from pdtm_ros.nodes.safety import InterlockState
-    from pdtm_ros.nodes.timing import TickClock
+    from pdtm_ros.ros.safety import InterlockState
+    from pdtm_ros.ros.servo_time import TickClock
 
     return InterlockState(**kw).to_msg(TickClock(1024.0).stamp(0))
 
@@ -874,7 +874,7 @@ def test_an_operator_request_sent_again_gets_its_first_answer_and_runs_once():
     a request without an id (another client's) is served as always."""
     from types import SimpleNamespace
 
-    from pdtm_ros.nodes.safety import OperatorRequest, operator_service
+    from pdtm_ros.ros.safety import OperatorRequest, operator_service
 
     served, logged = {}, []
     node = SimpleNamespace(create_service=lambda _type, name, cb: served.setdefault(name, cb),

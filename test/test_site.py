@@ -372,7 +372,7 @@ def test_opensees_through_the_realistic_site_equals_pdtm_simulate_realistic(batc
     assert res["servo_ticks"] == ref["servo_ticks"]
     # what the client got is the load cell at the end of the hold, as the AC verified it: the same
     # measured forces as the reference's, step by step
-    from pdtm_ros.io.history import history_from_bag
+    from pdtm_ros.records.history import history_from_bag
 
     site_hist = history_from_bag(res["bag"] and Path(res["bag"]), 2, ref["servo_rate_hz"])
     scale = np.abs(hist["f_meas"]).max()
@@ -478,7 +478,7 @@ def test_pause_and_resume_of_the_site_end_exactly_as_an_uninterrupted_test(batch
     assert f"resumed after step {held}/" in op["resume"], op["resume"]
     hist, ref, _out = reference(OPERATOR_RUN, "realistic")
     np.testing.assert_allclose(op["client"]["peak_displacement"], ref["peak_displacement"], rtol=1e-5)
-    from pdtm_ros.io.history import history_from_bag
+    from pdtm_ros.records.history import history_from_bag
 
     site_hist = history_from_bag(run["out"] / "bag", 2, ref["servo_rate_hz"])
     assert np.abs(site_hist.f_meas - hist["f_meas"]).max() <= 1e-9 * np.abs(hist["f_meas"]).max()

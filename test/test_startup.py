@@ -44,7 +44,7 @@ def test_the_recorder_and_the_operators_commands_load_no_numba():
     """Only the nodes with compiled kernels (AC, PDTC, plant) pay for loading numba (~0.4 s of CPU each): not
     the recorder, which only stores bytes, nor `pdtm status | pause | estop`, which an operator wants at once."""
     code = ("import sys\n"
-            "import pdtm_ros.nodes.recorder, pdtm_ros.launch.operator, pdtm_ros.nodes.safety, pdtm_ros.cli\n"
+            "import pdtm_ros.nodes.recorder, pdtm_ros.launch.operator, pdtm_ros.ros.safety, pdtm_ros.cli\n"
             "from pdtm_ros.params.assembly import make_fault_plan\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'numba')[:3])\n"
             "import pdtm_ros.nodes.actuator_controller\n"
@@ -55,7 +55,7 @@ def test_the_recorder_and_the_operators_commands_load_no_numba():
 
 
 def test_the_nodes_logger_names_its_caller_and_keeps_rclpys_filters(tmp_path, ros_env):
-    """nodes/node_log.NodeLogger: rcutils gets the caller's function, file and line (not the logger's own),
+    """ros/node_log.NodeLogger: rcutils gets the caller's function, file and line (not the logger's own),
     and a `once` call still logs once."""
     caller = tmp_path / "caller.py"
     caller.write_text("def tell(logger, k):\n"
@@ -66,7 +66,7 @@ def test_the_nodes_logger_names_its_caller_and_keeps_rclpys_filters(tmp_path, ro
     code = (f"import sys; sys.path.insert(0, {str(tmp_path)!r})\n"
             "import rclpy\n"
             "from caller import tell, tell_once\n"
-            "from pdtm_ros.nodes.node_log import NodeLogger\n"
+            "from pdtm_ros.ros.node_log import NodeLogger\n"
             "rclpy.init()\n"
             "log = NodeLogger(rclpy.create_node('probe').get_logger().name)\n"
             "for k in range(3):\n"

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pdtm_ros.nodes import timing
-from pdtm_ros.nodes.timing import CATCH_UP_PERIODS, Durations, RealTimeLoop
+from pdtm_ros.ros import servo_time as timing
+from pdtm_ros.ros.servo_time import CATCH_UP_PERIODS, Durations, RealTimeLoop
 
 
 def test_durations_percentiles_are_within_one_bin_of_the_exact_ones_in_constant_memory():
@@ -95,7 +95,7 @@ def test_a_tick_waiting_for_its_inputs_sleeps_until_an_event_and_is_counted_once
 
 
 def test_pdtm_rt_options_parse_and_refuse_what_is_not_one():
-    from pdtm_ros.nodes.realtime import realtime_options
+    from pdtm_ros.platform.scheduling import realtime_options
 
     assert realtime_options("fifo:50, mlock,cpus:0+1,loop") == {"fifo": 50, "mlock": True, "cpus": {0, 1},
                                                                 "loop": True}
@@ -125,7 +125,7 @@ def test_pdtm_rt_puts_every_thread_it_is_given_under_sched_fifo():
     import subprocess
     import sys
 
-    from pdtm_ros.nodes.realtime import apply_realtime
+    from pdtm_ros.platform.scheduling import apply_realtime
 
     child = subprocess.Popen([sys.executable, "-c", "import threading, time\n"
                               "for _ in range(2): threading.Thread(target=time.sleep, args=(30,), daemon=True).start()\n"
@@ -177,7 +177,7 @@ def test_thread_usage_reads_each_threads_cpu_and_switches_by_kind():
     import subprocess
     import sys
 
-    from pdtm_ros.nodes.realtime import thread_usage, usage_by_kind
+    from pdtm_ros.platform.scheduling import thread_usage, usage_by_kind
 
     child = subprocess.Popen([sys.executable, "-c", THREADED_CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                              text=True)

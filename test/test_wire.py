@@ -1,12 +1,12 @@
-"""The servo messages' fast CDR path (nodes/wire.py) against rclpy's own serializer (no DDS needed)."""
+"""The servo messages' fast CDR path (ros/servo_cdr.py) against rclpy's own serializer (no DDS needed)."""
 import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from pdtm_ros.nodes import wire
-from pdtm_ros.nodes.wire import ClockWire, JointStateWire
+from pdtm_ros.ros import servo_cdr as wire
+from pdtm_ros.ros.servo_cdr import ClockWire, JointStateWire
 
 NAMES = ["floor_1", "floor_2"]
 

@@ -18,7 +18,7 @@ from pdtm_ros.io.bag import T_PARAMS_FILE, BagError, deserialize, find_bag, read
 from pdtm_ros.params.config import LabConfig, load_config, parse_params
 from pdtm_ros.core import metrics as M
 from pdtm_ros.core.psd_test import RunHistory
-from pdtm_ros.io.history import history_from_bag
+from pdtm_ros.records.history import history_from_bag
 from pdtm_ros.interfaces import T_COMMAND, T_CURRENT, T_DAQ, T_PARAMETERS  # T_PARAMETERS: the PDTC's parameters
 
 
@@ -100,7 +100,7 @@ def reference_run(cfg: LabConfig, out: Path, ac: str = "ideal") -> Run:
     """Run the single-process reference of the test ``cfg`` (``pdtm simulate``), write its result.json and
     history.npz to ``out`` and load it as a Run."""
     from pdtm_ros.core.psd_test import run
-    from pdtm_ros.io.results import summarise, write_outputs
+    from pdtm_ros.records.results import summarise, write_outputs
 
     test = make_test(cfg, ac)
     hist, wall = run(test, ac)

@@ -113,7 +113,7 @@ def _plot(path: Path, bag: Path, cfg: LabConfig, plan: FaultPlan, events: list[d
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pdtm_ros.io.history import history_from_bag
+    from pdtm_ros.records.history import history_from_bag
 
     from pdtm_ros.params.assembly import make_schedule
 

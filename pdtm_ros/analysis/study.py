@@ -60,7 +60,7 @@ def _rig_displacements(cfg: LabConfig, ac: str, out: Path) -> np.ndarray:
     """PDTC displacement history of one sim-clock rig run (`pdtm rig` in its own process: the launcher
     needs a main thread), read from its bag; the run's directory is removed once read (kept, with its
     logs, if the run failed)."""
-    from pdtm_ros.io.history import history_from_bag
+    from pdtm_ros.records.history import history_from_bag
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

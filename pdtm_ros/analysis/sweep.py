@@ -143,7 +143,7 @@ def evaluate_point(cfg: LabConfig, ac: str, servo_peaks: bool = False) -> dict:
     from pdtm_ros.params import assembly
     from pdtm_ros.core.metrics import global_errors
     from pdtm_ros.core.psd_test import run
-    from pdtm_ros.io.results import summarise
+    from pdtm_ros.records.results import summarise
 
     motion = assembly.make_motion(cfg)
     ideal, _ = run(assembly.make_test(cfg, "ideal", motion), "ideal")

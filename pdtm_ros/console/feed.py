@@ -6,7 +6,7 @@ nodes/recorder.py), so the live view adds no reader to any servo topic and costs
 but the recorder's republishing (one publish per shown sample, 1/8 of one stream's samples per topic at 1024 Hz).
 Without one: from the servo topics themselves, with best-effort readers, every tick; each such reader
 costs every servo writer one more delivery per sample (bench/bench_dds.py), which :meth:`note` says.
-Both kinds are :class:`~pdtm_ros.nodes.publishing.PolledReader` s taken in batches.
+Both kinds are :class:`~pdtm_ros.ros.publishing.PolledReader` s taken in batches.
 """
 from __future__ import annotations
 
@@ -17,8 +17,8 @@ class ServoFeed:
     """Polled readers of the servo topics ``topics`` (name -> message class) for a live view on ``node``."""
 
     def __init__(self, node, cfg, topics: dict):
-        from pdtm_ros.nodes.publishing import PolledReader
-        from pdtm_ros.nodes.qos import LIVE_DIRECT_QOS, LIVE_QOS
+        from pdtm_ros.ros.publishing import PolledReader
+        from pdtm_ros.ros.qos import LIVE_DIRECT_QOS, LIVE_QOS
 
         fed = set(live_fed_topics(cfg))
         self.direct = [t for t in topics if t not in fed]

@@ -31,10 +31,10 @@ def serve(run: Path, port: int) -> int:
     from pdtm_ros.io.bag import ros2msg_schema, stamp_ns
     from pdtm_ros.launch.operator import DOMAIN_FILE
     from pdtm_ros.interfaces import SERVO_TOPICS, live_decimation
-    from pdtm_ros.nodes.publishing import msg_class
-    from pdtm_ros.nodes.qos import rig_topics
-    from pdtm_ros.nodes.dds import keep_dds_local
-    from pdtm_ros.nodes.timing import TickClock
+    from pdtm_ros.ros.publishing import msg_class
+    from pdtm_ros.ros.qos import rig_topics
+    from pdtm_ros.platform.dds import keep_dds_local
+    from pdtm_ros.ros.servo_time import TickClock
 
     cfg = console_config(run)
     sim = cfg.shared["clock_mode"] == "sim"

@@ -7,7 +7,7 @@ servo topic; only in a rig without a recorder does it read the servo topics them
 lockstep back nor the recorder: it loses samples instead, and counts them) and are not woken per message —
 it takes their batches :data:`FRAME_RATE` times a second while a browser watches (:data:`IDLE_FRAME_RATE`
 without one: the frames then only keep the backlog a joining browser gets and the HTTP state), as the recorder does
-(:class:`~pdtm_ros.nodes.publishing.PolledReader`), decodes every :attr:`LiveRig.decimate`-th servo tick only,
+(:class:`~pdtm_ros.ros.publishing.PolledReader`), decodes every :attr:`LiveRig.decimate`-th servo tick only,
 and hands one frame per batch to the web server.  It publishes nothing, beats no heartbeat (no controller
 watches it) and takes no part in the ready handshake.  The command of each tick is rebuilt from
 ``/pdtc/command`` with the core's StepSchedule, as ``pdtm analyze`` does (exact with the sim clock; with the
@@ -45,7 +45,7 @@ class LiveRig:
 
     def __init__(self, run: Path, domain: str, on_frame, watched=lambda: True):
         from pdtm_ros.interfaces import live_decimation
-        from pdtm_ros.nodes.timing import TickClock
+        from pdtm_ros.ros.servo_time import TickClock
         from pdtm_ros.params.assembly import make_schedule
 
         self.run, self.domain, self.on_frame, self.watched = Path(run), domain, on_frame, watched
@@ -115,7 +115,7 @@ class LiveRig:
             self.rclpy.shutdown()
 
     def _setup(self) -> None:
-        from pdtm_ros.nodes.dds import keep_dds_local
+        from pdtm_ros.platform.dds import keep_dds_local
 
         os.environ["ROS_DOMAIN_ID"] = self.domain
         keep_dds_local()
@@ -129,8 +129,8 @@ class LiveRig:
         from pdtm_ros.interfaces import (T_COMMAND, T_CURRENT, T_DAQ, T_DIAGNOSTICS, T_HEARTBEAT, T_INTERLOCK, T_STATUS, floor_names)
 
         from pdtm_ros.console.feed import ServoFeed
-        from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
-        from pdtm_ros.nodes.wire import JointStateWire
+        from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS
+        from pdtm_ros.ros.servo_cdr import JointStateWire
 
         self.rclpy = rclpy
         rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
@@ -168,7 +168,7 @@ class LiveRig:
         self.progress.append((time.monotonic(), step))
 
     def _on_interlock(self, msg) -> None:
-        from pdtm_ros.nodes.safety import InterlockState
+        from pdtm_ros.ros.safety import InterlockState
 
         lock = InterlockState.from_msg(msg)
         if lock is not None:

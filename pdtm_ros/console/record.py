@@ -56,7 +56,7 @@ def _events(bag: Path) -> list[dict]:
     """The bag's interlock changes and PDTC status messages, each at its lab time (the bag's time stamp:
     sim clock, the newest tick recorded before it; real clock, from the first message on)."""
     from pdtm_ros.io.bag import deserialize, read_messages
-    from pdtm_ros.nodes.safety import InterlockState
+    from pdtm_ros.ros.safety import InterlockState
 
     out, t0 = [], None
     for topic, t_ns, raw in read_messages(bag, ["/pdtm/interlock", "/pdtc/status"]):

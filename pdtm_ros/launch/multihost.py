@@ -31,7 +31,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pdtm_ros.nodes.dds import FASTDDS_NS, PROFILE_VARS
+from pdtm_ros.platform.dds import FASTDDS_NS, PROFILE_VARS
 from pdtm_ros.params.config import ConfigError
 
 # Node groups a --host option may name besides single nodes.

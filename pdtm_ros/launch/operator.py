@@ -3,7 +3,7 @@
 Each is a small rclpy client in the rig's DDS domain (read from ``OUT/ros_domain_id``, which
 ``pdtm rig`` writes, or given with ``--domain`` / ``ROS_DOMAIN_ID``), with the rig's conventions:
 localhost discovery and the loopback-only Fast DDS profile unless the user set them.  Pause, resume and
-reset carry the rig's operator token (``OUT/operator_token``, see :mod:`pdtm_ros.nodes.safety`); an e-stop
+reset carry the rig's operator token (``OUT/operator_token``, see :mod:`pdtm_ros.ros.safety`); an e-stop
 and a status need none.
 """
 from __future__ import annotations
@@ -82,7 +82,7 @@ class Operator:
     """One rclpy node in the rig's domain for the operator's requests."""
 
     def __init__(self, domain: str, timeout: float = 10.0):
-        from pdtm_ros.nodes.dds import (LOCALHOST_PROFILE, PROFILE_VARS, keep_dds_local, udp_only_profile,
+        from pdtm_ros.platform.dds import (LOCALHOST_PROFILE, PROFILE_VARS, keep_dds_local, udp_only_profile,
                                         use_derived_profile)
 
         os.environ["ROS_DOMAIN_ID"] = domain
@@ -95,7 +95,7 @@ class Operator:
         self.owns_rclpy = not rclpy.ok()  # (in a process that already runs rclpy, e.g. the console: its own node)
         profile = None
         if self.owns_rclpy and os.environ.get(PROFILE_VARS[0]) == str(LOCALHOST_PROFILE):
-            # this process's participant over UDP loopback only (nodes/dds.udp_only_profile: no shared-memory
+            # this process's participant over UDP loopback only (platform/dds.udp_only_profile: no shared-memory
             # port a killed node left); the file goes once the participant has read it
             profile = use_derived_profile(os.environ, udp_only_profile, "pdtm-operator-")
         try:
@@ -137,14 +137,14 @@ class Operator:
 
     def call(self, service: str, token: str) -> tuple[bool, str]:
         """Call an operator service of the rig with the operator token: (success, message)."""
-        from pdtm_ros.nodes.safety import REQUEST_ID_SEP, OperatorRequest
+        from pdtm_ros.ros.safety import REQUEST_ID_SEP, OperatorRequest
 
         client = self.node.create_client(OperatorRequest, service)
         if not self.spin_until(client.service_is_ready, self.timeout):
             raise OperatorError(f"nothing answers {service} on ROS_DOMAIN_ID {self.domain} within {self.timeout:g} s: "
                                 "is the rig running (and, for reset, with the realistic AC)?")
         # the same request (token and a request id) again every RESEND s until one is answered: DDS may lose an
-        # answer (nodes/safety.operator_service), and the rig answers a request sent again as it did the first
+        # answer (ros/safety.operator_service), and the rig answers a request sent again as it did the first
         request = OperatorRequest.Request(load_namespace=f"{token}{REQUEST_ID_SEP}{uuid.uuid4().hex}")
         futures = []
 
@@ -165,7 +165,7 @@ class Operator:
         first message is in, so collect for ``settle`` s more; empty if no writer turns up in time."""
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from pdtm_ros.nodes.qos import LATCHED_QOS
+        from pdtm_ros.ros.qos import LATCHED_QOS
 
         got: list = []
         sub = self.node.create_subscription(DiagnosticArray, topic, got.append, LATCHED_QOS)
@@ -179,7 +179,7 @@ class Operator:
     def status(self) -> list[str]:
         """Lines: the PDTC's test status and the AC's interlock, as the rig has them now."""
         from pdtm_ros.interfaces import T_INTERLOCK, T_STATUS
-        from pdtm_ros.nodes.safety import InterlockState
+        from pdtm_ros.ros.safety import InterlockState
 
         lines = []
         status = self.latched(T_STATUS)
@@ -203,8 +203,8 @@ class Operator:
         from std_msgs.msg import String
 
         from pdtm_ros.interfaces import T_ESTOP, T_INTERLOCK, T_STATUS
-        from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
-        from pdtm_ros.nodes.safety import InterlockState
+        from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS
+        from pdtm_ros.ros.safety import InterlockState
 
         locks: list = []  # the interlock's states in order (the latched history first)
         paused: list[str] = []

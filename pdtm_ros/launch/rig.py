@@ -35,8 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from pdtm_ros.interfaces import PLANT_TOPICS, RESULT_TOPICS, recorded_topics
-from pdtm_ros.nodes.dds import remove_dead_shm
-from pdtm_ros.nodes.realtime import RT_ENV, realtime_options, stat_cpu_seconds, thread_usage, usage_by_kind
+from pdtm_ros.platform.dds import remove_dead_shm
+from pdtm_ros.platform.scheduling import RT_ENV, realtime_options, stat_cpu_seconds, thread_usage, usage_by_kind
 from pdtm_ros.params.config import ConfigError, LabConfig
 from pdtm_ros.io.files import write_text_atomic
 from pdtm_ros.hil.generic_client_site import SITE_READY
@@ -131,7 +131,7 @@ def release_domain(domain: int) -> None:
 
 def ros_environment(base: dict | None = None) -> dict:
     """Environment for rig processes: DDS on localhost and a fresh domain unless the user chose."""
-    from pdtm_ros.nodes.dds import localhost_profile_env
+    from pdtm_ros.platform.dds import localhost_profile_env
 
     env = dict(os.environ if base is None else base)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -204,7 +204,7 @@ class NodeProcess:
 class PhaseThreads:
     """Where each node process's CPU goes in the test phase: every ``EVERY`` s from the PDTC's first completed
     step to its ``done`` (:meth:`sample`, from the supervisor's poll), each thread's CPU time and context
-    switches (/proc, :func:`pdtm_ros.nodes.realtime.thread_usage`); :meth:`report` gives, per process, what
+    switches (/proc, :func:`pdtm_ros.platform.scheduling.thread_usage`); :meth:`report` gives, per process, what
     its threads used between its first and its last sample, by thread kind (``main``: the executor, the
     nodes' Python and their synchronous DDS writes; ``dds.shm.#``, ``dds.ev.#``, ...: Fast DDS's threads),
     and that window's servo ticks.  A process started again (a resumed PDTC) counts from its new start."""
@@ -406,7 +406,7 @@ class _Watcher:
         from rclpy.experimental import EventsExecutor
 
         from pdtm_ros.interfaces import T_DIAGNOSTICS, T_INTERLOCK, T_STATUS
-        from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
+        from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS
 
         self.rclpy = rclpy
         rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
@@ -726,7 +726,7 @@ def _cpu_shares(run: RigRun, reports: dict, test_wall: float) -> dict[str, float
     or, for a process that had exited by then (the PDTC, once its test is done), the later of its nodes'
     last report (PROCESS_CPU) and the launcher's last look at /proc (every 0.1 s, NodeProcess.sample_cpu:
     the report may not have reached the launcher).  A restarted PDTC's: its own, not its dead predecessor's."""
-    from pdtm_ros.nodes.lab_node import PROCESS_CPU
+    from pdtm_ros.ros.lab_node import PROCESS_CPU
 
     shares = {}
     for name, p in run.procs.items():
@@ -795,7 +795,7 @@ def _stop_sidecars(procs: dict) -> None:
 
 def _finish(out: Path, result: dict) -> None:
     """result.json, then the launcher's pid file goes (pdtm rig --resume waits for that order)."""
-    from pdtm_ros.io.results import write_outputs
+    from pdtm_ros.records.results import write_outputs
 
     write_outputs(out, result)
     (out / LAUNCHER_FILE).unlink(missing_ok=True)
@@ -905,8 +905,8 @@ def rig_result(cfg: LabConfig, bag: Path, ac: str, clock: str, wall: float, repo
     client decided how many steps ran; ``site``: how the client ended, its messages)."""
     from pdtm_ros.params import assembly
     from pdtm_ros.io.bag import custom_data
-    from pdtm_ros.io.history import history_from_bag
-    from pdtm_ros.io.results import summarise
+    from pdtm_ros.records.history import history_from_bag
+    from pdtm_ros.records.results import summarise
 
     test = assembly.make_test(cfg, ac)
     hist = history_from_bag(bag, cfg.n_floors, test.servo_rate_hz)

@@ -20,7 +20,7 @@ against the per-actuator limits, the sample ending each step is verified before 
 integrate it (``/pdtm/interlock`` says so), and a limit, an e-stop (``/pdtm/estop``) or a watchdog
 trips the AC into its safe hold and pauses the PDTC.  Watchdogs: heartbeats of the peers (both
 clocks); real clock only, a stale DAQ and a late command.  Sim clock: the hold runs for its ramp and
-the step's hold ticks, then the lockstep waits.  ``/pdtm/reset`` (with the operator token, nodes/safety.py) clears a trip
+the step's hold ticks, then the lockstep waits.  ``/pdtm/reset`` (with the operator token, ros/safety.py) clears a trip
 once no cause remains.  Malformed messages are refused at the boundary (:mod:`.boundary`).
 """
 from __future__ import annotations
@@ -39,16 +39,16 @@ from pdtm_ros.params.config import ConfigError
 from pdtm_ros.core.controller import condition5_violation
 from pdtm_ros.core.step_protocol import AcSequencer
 from pdtm_ros.core.warm_up import warm_up
-from pdtm_ros.nodes.boundary import JointStateGate, TrajectoryGate, stamp_ns
+from pdtm_ros.ros.message_checks import JointStateGate, TrajectoryGate, stamp_ns
 from pdtm_ros.interfaces import (STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, T_COMMAND, T_CURRENT, T_DAQ, T_ESTOP,
                                  T_INTERLOCK, T_STATUS)
-from pdtm_ros.nodes.lab_node import LabNode
-from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
-from pdtm_ros.nodes.runner import run_node
-from pdtm_ros.nodes.timing import Durations, RealTimeLoop
-from pdtm_ros.nodes.wire import JointStateWire
+from pdtm_ros.ros.lab_node import LabNode
+from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS
+from pdtm_ros.ros.runner import run_node
+from pdtm_ros.ros.servo_time import Durations, RealTimeLoop
+from pdtm_ros.ros.servo_cdr import JointStateWire
 from pdtm_ros.interfaces import S_RESET
-from pdtm_ros.nodes.safety import HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer
+from pdtm_ros.ros.safety import HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer
 
 WATCH_PERIOD = 0.05  # s between watchdog checks
 ACCEPTED_KEPT = 1024  # accepted commands remembered, to know a re-sent one (pdtc.KEPT of them are re-sent at most)
@@ -79,7 +79,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.cmd_gate = TrajectoryGate(T_COMMAND, self.names, rejects)
         self.pub = self.create_publisher(JointState, T_CURRENT, self.servo_qos)
         self.pub_interlock = self.create_publisher(DiagnosticArray, T_INTERLOCK, LATCHED_QOS)
-        # servo messages as CDR bytes (nodes/wire.py)
+        # servo messages as CDR bytes (ros/servo_cdr.py)
         self.sub_daq = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos, raw=True)
         self.daq_wire = JointStateWire(self.names, ("position", "effort"))
         self.current_wire = JointStateWire(self.names, ("effort",))

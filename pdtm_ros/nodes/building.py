@@ -22,13 +22,13 @@ from pdtm_ros.core.building import SpecimenDynamics
 from pdtm_ros.core.plant import PlantSpecimen
 from pdtm_ros.interfaces import (T_CLOCK, T_COMMAND, T_DAQ, T_FORCE, T_POSITION, T_TRUE_STATE, daq_readers,
                                  required_peers)
-from pdtm_ros.nodes.lab_node import LabNode, as_array
-from pdtm_ros.nodes.qos import STEP_QOS
-from pdtm_ros.nodes.runner import run_node
-from pdtm_ros.nodes.timing import RealTimeLoop
+from pdtm_ros.ros.lab_node import LabNode, as_array
+from pdtm_ros.ros.qos import STEP_QOS
+from pdtm_ros.ros.runner import run_node
+from pdtm_ros.ros.servo_time import RealTimeLoop
 from pdtm_ros.core.warm_up import warm_up
-from pdtm_ros.nodes.ready import ReadyPeers
-from pdtm_ros.nodes.wire import ClockWire, JointStateWire
+from pdtm_ros.ros.ready import ReadyPeers
+from pdtm_ros.ros.servo_cdr import ClockWire, JointStateWire
 
 
 class BuildingNode(LabNode):
@@ -49,7 +49,7 @@ class BuildingNode(LabNode):
         self.pub_daq = self.create_publisher(JointState, T_DAQ, self.servo_qos)
         self.pub_true = self.create_publisher(JointState, T_TRUE_STATE, self.servo_qos)
         self.pub_clock = self.create_publisher(Clock, T_CLOCK, self.servo_qos) if self.sim else None
-        # servo messages go out as ready CDR bytes (nodes/wire.py: far cheaper than message objects)
+        # servo messages go out as ready CDR bytes (ros/servo_cdr.py: far cheaper than message objects)
         self.daq_wire = JointStateWire(self.names, ("position", "effort"))
         self.true_wire = JointStateWire(self.names, ("position", "velocity", "effort"))
         self.position_wire = JointStateWire(self.names, ("position",))

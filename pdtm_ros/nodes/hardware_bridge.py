@@ -37,11 +37,11 @@ from pdtm_ros.hil.link import (CLOCKS, REPORT_FIELDS, FrameError, LinkError, Msg
                     percentiles)
 from pdtm_ros.interfaces import (T_CLOCK, T_CURRENT, T_DAQ, T_TRUE_STATE, daq_readers, floor_names,
                                  required_peers)
-from pdtm_ros.nodes.lab_node import LabNode, Stopped
-from pdtm_ros.nodes.publishing import PeerError
-from pdtm_ros.nodes.runner import run_node
-from pdtm_ros.nodes.ready import ReadyPeers
-from pdtm_ros.nodes.wire import ClockWire, JointStateWire
+from pdtm_ros.ros.lab_node import LabNode, Stopped
+from pdtm_ros.ros.publishing import PeerError
+from pdtm_ros.ros.runner import run_node
+from pdtm_ros.ros.ready import ReadyPeers
+from pdtm_ros.ros.servo_cdr import ClockWire, JointStateWire
 
 
 class HardwareBridgeNode(LabNode):

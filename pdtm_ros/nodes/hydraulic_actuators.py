@@ -29,11 +29,11 @@ from pdtm_ros.params import assembly
 from pdtm_ros.core.faults import TopicFaults
 from pdtm_ros.core.plant import PlantActuators
 from pdtm_ros.interfaces import T_CURRENT, T_FORCE, T_POSITION
-from pdtm_ros.nodes.lab_node import LabNode
-from pdtm_ros.nodes.runner import run_node
-from pdtm_ros.nodes.timing import Durations
+from pdtm_ros.ros.lab_node import LabNode
+from pdtm_ros.ros.runner import run_node
+from pdtm_ros.ros.servo_time import Durations
 from pdtm_ros.core.warm_up import warm_up
-from pdtm_ros.nodes.wire import JointStateWire, Sample
+from pdtm_ros.ros.servo_cdr import JointStateWire, Sample
 
 
 class HydraulicActuatorsNode(LabNode):
@@ -45,7 +45,7 @@ class HydraulicActuatorsNode(LabNode):
         self.plant = PlantActuators(assembly.make_actuators(self.cfg), self.fault_plan)
         self.actuators = self.plant.model
         self.pub = self.create_publisher(JointState, T_FORCE, self.servo_qos)
-        # servo messages as CDR bytes (nodes/wire.py)
+        # servo messages as CDR bytes (ros/servo_cdr.py)
         self.sub_u = self.create_subscription(JointState, T_CURRENT, self.on_current, self.servo_qos, raw=True)
         self.sub_x = self.create_subscription(JointState, T_POSITION, self.on_position, self.servo_qos, raw=True)
         self.current_wire = JointStateWire(self.names, ("effort",))

@@ -5,7 +5,7 @@
 Each node stays a node: its own name, its parameters (its section of the params file and ``/**``), its
 topics and QoS, as when it runs alone (``pdtm rig --compose`` relies on that: the ROS graph is the same in
 every mode, and ``test/test_contract.py`` checks it).  Messages between nodes of the container go by a
-direct hand-off (:mod:`pdtm_ros.nodes.handoff`: the process's participant ignores its own endpoints, and the
+direct hand-off (:mod:`pdtm_ros.ros.intra_process`: the process's participant ignores its own endpoints, and the
 siblings' callbacks get the bytes from a queue the spin loop drains), DDS carries them to the other
 processes; ``PDTM_CONTAINER_DELIVERY=dds`` uses Fast DDS's intra-process delivery instead, for comparison
 (``bench/bench_rig.py``).  The clock master (``building`` or ``hardware_bridge``) is started last: it starts
@@ -84,7 +84,7 @@ def main(args=None) -> int:
     except UsageError as exc:
         print(f"lab_container: error: {exc}", file=sys.stderr)
         return 2
-    from pdtm_ros.nodes.runner import run_nodes
+    from pdtm_ros.ros.runner import run_nodes
 
     return run_nodes([node_class(n) for n in names], ["lab_container", *ros_args])
 

@@ -41,7 +41,7 @@ sample bit for bit (``checked_x``/``checked_f``: floats as shortest round-trip t
 it from there, as a PsD computer takes its feedback from the controller in OpenFresco-style labs.
 That spares the rig one delivery and one callback per servo tick (159 of 160 were thrown away).
 In a real-clock rig with the realistic AC the PDTC reads the stream, for the newest sample a command
-after a hold follows, but takes it in batches (:class:`~pdtm_ros.nodes.publishing.PolledReader`: every
+after a hold follows, but takes it in batches (:class:`~pdtm_ros.ros.publishing.PolledReader`: every
 DAQ_TAKE_PERIOD s and before each event it acts on); the end-of-step sample is its own copy or, if the
 verdict came first, the AC's, the same sample: far less CPU than a callback per sample (bench/bench_rig.py
 measures both).
@@ -64,18 +64,18 @@ from pdtm_ros.params import assembly
 from pdtm_ros.io import checkpoint
 from pdtm_ros.params.config import ConfigError
 from pdtm_ros.core.step_protocol import Abandoned, Done, Hold, Integrated, Issue, PdtcStepper
-from pdtm_ros.nodes.boundary import JointStateGate, stamp_ns
+from pdtm_ros.ros.message_checks import JointStateGate, stamp_ns
 from pdtm_ros.interfaces import (STATE_FIELDS, STATUS_ABORTED, STATUS_DONE, STATUS_PAUSED, STATUS_RUNNING, T_COMMAND,
                                  T_DAQ, T_ESTOP, T_INTERLOCK, T_PARAMETERS, T_PSD_STATE, T_STATUS, pdtc_reads_daq,
                                  state_layout, state_size)
-from pdtm_ros.nodes.lab_node import LabNode
-from pdtm_ros.nodes.publishing import PolledReader
-from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS
-from pdtm_ros.nodes.runner import run_node
-from pdtm_ros.nodes.timing import stamp_seconds
-from pdtm_ros.nodes.wire import JointStateWire
+from pdtm_ros.ros.lab_node import LabNode
+from pdtm_ros.ros.publishing import PolledReader
+from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS
+from pdtm_ros.ros.runner import run_node
+from pdtm_ros.ros.servo_time import stamp_seconds
+from pdtm_ros.ros.servo_cdr import JointStateWire
 from pdtm_ros.interfaces import S_PAUSE, S_RESUME
-from pdtm_ros.nodes.safety import HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer
+from pdtm_ros.ros.safety import HeartbeatMonitor, InterlockState, SafetyReporting, WatchdogTimer
 
 DAQ_TAKE_PERIOD = 0.02  # s: real clock with the AC, the PDTC takes the DAQ samples waiting this often at least
 BACKLOG_QUIET = 0.5  # s without an interlock message: a resumed PDTC holds the AC's present one
@@ -108,7 +108,7 @@ class PdtcNode(SafetyReporting, LabNode):
         self.pub_state = self.create_publisher(Float64MultiArray, T_PSD_STATE, STEP_QOS)
         self.pub_status = self.create_publisher(DiagnosticArray, T_STATUS, LATCHED_QOS)
         self.pub_params = self.create_publisher(String, T_PARAMETERS, LATCHED_QOS)
-        # the DAQ at the servo rate, as CDR bytes (nodes/wire.py); one sample per step is used. Sim clock with
+        # the DAQ at the servo rate, as CDR bytes (ros/servo_cdr.py); one sample per step is used. Sim clock with
         # the AC: not read; real clock with the AC: taken in batches (take_daq); see the module doc
         self.reads_daq = pdtc_reads_daq(cfg)
         self.polled_daq = self.reads_daq and self.interlocked and not self.sim

@@ -45,10 +45,10 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from pdtm_ros.interfaces import (SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_HEARTBEAT, T_PSD_STATE,
                                   T_STATUS, live_decimation, live_topic, recorded_topics)
-from pdtm_ros.nodes.lab_node import LabNode, Stopped
-from pdtm_ros.nodes.publishing import PeerError, PolledReader, msg_class
-from pdtm_ros.nodes.qos import LATCHED_QOS, LIVE_QOS, rig_topics
-from pdtm_ros.nodes.runner import run_node
+from pdtm_ros.ros.lab_node import LabNode, Stopped
+from pdtm_ros.ros.publishing import PeerError, PolledReader, msg_class
+from pdtm_ros.ros.qos import LATCHED_QOS, LIVE_QOS, rig_topics
+from pdtm_ros.ros.runner import run_node
 
 
 RESENDABLE = (T_PSD_STATE, T_COMMAND)  # a restarted PDTC re-sends these (nodes/pdtc.py): kept once

@@ -39,7 +39,7 @@ from pdtm_ros.core.step_protocol import Done, PdtcStepper
 from pdtm_ros.hil.generic_client_site import (COMMIT, DIE, GET_FORCE, SET_TRIAL, SITE_READY, ClientIntegrator,
                                               GenericClientProtocol, Refused, SiteConnection)
 from pdtm_ros.interfaces import STATUS_RUNNING
-from pdtm_ros.nodes.runner import run_node
+from pdtm_ros.ros.runner import run_node
 from pdtm_ros.nodes.pdtc import PdtcNode
 from pdtm_ros.params import assembly
 from pdtm_ros.params.config import ConfigError, load_config

@@ -1,6 +1,6 @@
 """Running lab nodes: one node in its own process (:func:`run_node`), as ``ros2 run pdtm_ros <node>`` does.
 
-A node process keeps DDS on this machine unless the user configured it (:func:`pdtm_ros.nodes.dds.keep_dds_local`,
+A node process keeps DDS on this machine unless the user configured it (:func:`pdtm_ros.platform.dds.keep_dds_local`,
 called here before ``rclpy.init``, not as a side effect of an import).
 """
 from __future__ import annotations
@@ -16,11 +16,11 @@ from typing import Callable
 import rclpy
 from rclpy.experimental import EventsExecutor
 
-from pdtm_ros.nodes.dds import keep_dds_local
-from pdtm_ros.nodes.handoff import LocalDelivery, handoff_wanted, use_container_profile
-from pdtm_ros.nodes.lab_node import LabNode, Stopped
-from pdtm_ros.nodes.publishing import PeerError
-from pdtm_ros.nodes.realtime import RT_ENV, apply_realtime, process_threads, realtime_options
+from pdtm_ros.platform.dds import keep_dds_local
+from pdtm_ros.ros.intra_process import LocalDelivery, handoff_wanted, use_container_profile
+from pdtm_ros.ros.lab_node import LabNode, Stopped
+from pdtm_ros.ros.publishing import PeerError
+from pdtm_ros.platform.scheduling import RT_ENV, apply_realtime, process_threads, realtime_options
 from pdtm_ros.params.config import ConfigError
 
 
@@ -47,7 +47,7 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
         print(f"lab_container: error: {exc}", file=sys.stderr)
         return 2
     profile = None
-    if handoff:  # the container's nodes hand each other their messages (nodes/handoff.py), DDS the others
+    if handoff:  # the container's nodes hand each other their messages (ros/intra_process.py), DDS the others
         profile = use_container_profile(os.environ, os.getpid())
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=rclpy.SignalHandlerOptions.NO)
     nodes: list[LabNode] = []
@@ -104,7 +104,7 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
 
 
 def _realtime(nodes: list[LabNode]) -> None:
-    """Opt-in (``PDTM_RT``, see :func:`pdtm_ros.nodes.realtime.realtime_options`): SCHED_FIFO, mlockall, CPU
+    """Opt-in (``PDTM_RT``, see :func:`pdtm_ros.platform.scheduling.realtime_options`): SCHED_FIFO, mlockall, CPU
     affinity for every thread of a process whose nodes run a real-clock servo loop (the AC, the plant: its
     loop thread and the DDS threads that wake it; those DDS makes later inherit them), or its loop thread
     alone (``loop``); never the recorder's."""

@@ -20,7 +20,7 @@ def replay(bag: Path, rate: float = 1.0, topics: list[str] | None = None, loop: 
            clock: bool = False, delay: float = 1.0, progress=None) -> tuple[int, float]:
     """Play the bag once (or until interrupted with ``loop``) after ``delay`` s for discovery;
     returns the number of messages sent and the seconds the playing took."""
-    from pdtm_ros.nodes.dds import keep_dds_local
+    from pdtm_ros.platform.dds import keep_dds_local
 
     keep_dds_local()
     import rclpy
@@ -29,7 +29,7 @@ def replay(bag: Path, rate: float = 1.0, topics: list[str] | None = None, loop: 
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
 
-    from pdtm_ros.nodes.publishing import msg_class
+    from pdtm_ros.ros.publishing import msg_class
 
     if rate <= 0:
         raise ValueError(f"--rate {rate}: must be > 0")

@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from pdtm_ros.nodes.wire import Sample
+from pdtm_ros.ros.servo_cdr import Sample
 
 REASONS = ("nan_inf", "length", "unknown_joint", "missing_joint", "duplicate_joint", "stamp_backwards")
 

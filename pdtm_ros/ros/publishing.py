@@ -25,7 +25,7 @@ class PeerError(RuntimeError):
 
 
 class BytesPublisher(Publisher):
-    """rclpy's Publisher, but ready CDR bytes (the servo messages, nodes/wire.py) go straight to rcl's
+    """rclpy's Publisher, but ready CDR bytes (the servo messages, ros/servo_cdr.py) go straight to rcl's
     serialized publish: rclpy's ``publish`` checks the message against the publisher's type (a metaclass
     instance check) and enters the handle's context on every call, a good part of a servo write
     (bench/bench_dds.py).  The handle needs no guard here: a lab node publishes and is destroyed on one
@@ -44,7 +44,7 @@ class BytesPublisher(Publisher):
 
 
 class Publishing:
-    """Mixin of :class:`pdtm_ros.nodes.lab_node.LabNode`: every publish goes through :meth:`send`, which counts
+    """Mixin of :class:`pdtm_ros.ros.lab_node.LabNode`: every publish goes through :meth:`send`, which counts
     it, applies the fault plan's latency / jitter / drop faults to the topics :meth:`inject_faults_on` names,
     and rides out a slow reader's back-pressure (sim clock).  Needs ``self.fault_plan``, ``self.peer_timeout``,
     ``self.stop_reason`` and ``self._beat`` from the node."""
@@ -167,7 +167,7 @@ class PolledReader:
     costs two thread wake-ups per message (DDS receive thread, then the executor's), a batch taken every
     few milliseconds one wake-up and a copy per message.  Quacks like a subscription for
     :meth:`LabNode.wait_for_peers` (``topic_name``) and for a container's direct hand-off
-    (:class:`~pdtm_ros.nodes.handoff.LocalDelivery`: a sibling's message comes by :meth:`callback` and waits
+    (:class:`~pdtm_ros.ros.intra_process.LocalDelivery`: a sibling's message comes by :meth:`callback` and waits
     beside DDS's); not in ``node.subscriptions``, so the executor never sees it (the node lists it in
     ``polled_readers``) — :meth:`destroy` it explicitly."""
 

@@ -37,9 +37,9 @@ from diagnostic_msgs.srv import AddDiagnostics
 from std_msgs.msg import String
 
 from pdtm_ros.core.step_protocol import Interlock
-from pdtm_ros.nodes.boundary import Rejects
+from pdtm_ros.ros.message_checks import Rejects
 from pdtm_ros.interfaces import T_HEARTBEAT, TOKEN_ENV
-from pdtm_ros.nodes.qos import STEP_QOS
+from pdtm_ros.ros.qos import STEP_QOS
 
 OperatorRequest = AddDiagnostics  # the operator services' type: request ``load_namespace`` = the operator token
 INTERLOCK_NAME = "actuator_controller/interlock"

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from rclpy.serialization import deserialize_message, serialize_message
 
-from pdtm_ros.nodes.dds import FASTDDS_NS, profile_text, qualifier, use_derived_profile
+from pdtm_ros.platform.dds import FASTDDS_NS, profile_text, qualifier, use_derived_profile
 
 DELIVERY_ENV = "PDTM_CONTAINER_DELIVERY"  # "handoff" (default) or "dds" (Fast DDS intra-process delivery)
 IGNORE_LOCAL = "fastdds.ignore_local_endpoints"

@@ -2,7 +2,7 @@
 
 Nodes are thin adapters: they turn messages into numpy arrays, call the core (:mod:`pdtm_ros.core`) exactly
 as the single-process reference does, and turn the results back into messages.  A node runs alone in its
-process (:func:`pdtm_ros.nodes.runner.run_node`) or with others in a container (``lab_container``).
+process (:func:`pdtm_ros.ros.runner.run_node`) or with others in a container (``lab_container``).
 """
 from __future__ import annotations
 
@@ -20,10 +20,10 @@ from pdtm_ros.core.faults import FaultPlan
 from pdtm_ros.params.assembly import make_fault_plan
 from pdtm_ros.interfaces import (HEARTBEAT_PERIOD, T_DIAGNOSTICS, T_HEARTBEAT, T_READY, floor_names, faultable_topics,
                                  recorder_reads)
-from pdtm_ros.nodes.node_log import NodeLogger
-from pdtm_ros.nodes.publishing import PeerError, Publishing
-from pdtm_ros.nodes.qos import LATCHED_QOS, STEP_QOS, servo_qos
-from pdtm_ros.nodes.timing import RealTimeLoop, TickClock
+from pdtm_ros.ros.node_log import NodeLogger
+from pdtm_ros.ros.publishing import PeerError, Publishing
+from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS, servo_qos
+from pdtm_ros.ros.servo_time import RealTimeLoop, TickClock
 from pdtm_ros.params.config import LabConfig, node_config
 
 
@@ -41,7 +41,7 @@ class LabNode(Publishing, Node):
 
     def __init__(self, name: str):
         super().__init__(name, automatically_declare_parameters_from_overrides=True)
-        self._logger = NodeLogger(self.get_logger().name)  # (rclpy's looks up its caller on every message: nodes/node_log.py)
+        self._logger = NodeLogger(self.get_logger().name)  # (rclpy's looks up its caller on every message: ros/node_log.py)
         # the parameters given to this node (params file, /** and its own section), not rclpy's built-ins
         params = {name: p.value for name, p in self._parameter_overrides.items()
                   if name not in ("use_sim_time", "start_type_description_service")}
@@ -174,7 +174,7 @@ class LabNode(Publishing, Node):
 
 
 def subscribers(pub) -> int:
-    """Subscriptions a publisher reaches: those DDS matched, and its container siblings' (nodes/handoff.py)."""
+    """Subscriptions a publisher reaches: those DDS matched, and its container siblings' (ros/intra_process.py)."""
     return pub.get_subscription_count() + len(getattr(pub, "local_readers", ()))
 
 

@@ -1,7 +1,7 @@
 """The ready handshake, the clock master's side: tick 0 only once every peer has said it is ready.
 
 Every node announces itself on ``/pdtm/ready`` (latched) when its own readers and writers are matched
-(:meth:`~pdtm_ros.nodes.lab_node.LabNode.announce_ready`); the node that starts the lab's clock (the
+(:meth:`~pdtm_ros.ros.lab_node.LabNode.announce_ready`); the node that starts the lab's clock (the
 building, or the hardware bridge in its place) waits for the names it needs.
 """
 from __future__ import annotations
@@ -10,7 +10,7 @@ from std_msgs.msg import String
 
 from pdtm_ros.interfaces import T_READY
 
-from pdtm_ros.nodes.qos import LATCHED_QOS
+from pdtm_ros.ros.qos import LATCHED_QOS
 
 
 class ReadyPeers:
