@@ -79,8 +79,6 @@ def cmd_check(args) -> int:
 
 def cmd_simulate(args) -> int:
     """Single-process reference run of the whole PsD test."""
-    from tqdm import tqdm
-
     from pdtm_ros.params import assembly
     from pdtm_ros.core.psd_test import run
     from pdtm_ros.records.results import summarise, write_outputs
@@ -88,16 +86,20 @@ def cmd_simulate(args) -> int:
     cfg = _config_with_motion(args)
     test = assembly.make_test(cfg, args.ac)
     out = _out_dir(args, "simulate")
-    bar = tqdm(total=test.steps, unit="step", desc=f"simulate ({args.ac} AC)", disable=args.quiet,
-               mininterval=0.5)
-    last = [0]
+    progress = bar = None
+    if not args.quiet:  # (tqdm is imported only for its bar)
+        from tqdm import tqdm
 
-    def progress(n):
-        bar.update(n - last[0])
-        last[0] = n
+        bar = tqdm(total=test.steps, unit="step", desc=f"simulate ({args.ac} AC)", mininterval=0.5)
+        last = [0]
+
+        def progress(n):
+            bar.update(n - last[0])
+            last[0] = n
 
     hist, wall = run(test, args.ac, progress)
-    bar.close()
+    if bar is not None:
+        bar.close()
     result = summarise(test, hist, args.ac, wall, cfg)
     write_outputs(out, result, hist)
     print(f"pdtm simulate: {test.steps} steps, {args.ac} AC, peak floor displacement {_peak_mm(result)}, "

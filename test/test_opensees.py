@@ -38,6 +38,7 @@ from pdtm_ros.core.hysteresis import StorySpring
 from pdtm_ros.core.instruments import ChannelSpec, Instruments
 from pdtm_ros.core.integrators import make_integrator
 from pdtm_ros.core.psd_test import PsDTest, StepSchedule, run_ideal
+from pdtm_ros.hil.opensees_model import shear_building_run
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "two_story_qhyst.yaml"
 DURATION = 10.0  # s of El Centro
@@ -98,42 +99,7 @@ def opensees_run(cfg, accel, dt, material="Steel01", beta_k="init", integrator=(
     zeta = cfg.sections["pdtc"]["damping_ratio"]
     a0, a1 = rayleigh_coefficients(m, k, zeta)
     np.testing.assert_allclose(a0 * m + a1 * k, c, rtol=1e-12, atol=1e-9)  # the PDTC's own C
-    ops.wipe()
-    ops.model("basic", "-ndm", 1, "-ndf", 1)
-    ops.node(0, 0.0)
-    ops.fix(0, 1)
-    for i, mass in enumerate(masses):
-        ops.node(i + 1, 0.0)
-        ops.mass(i + 1, mass)
-    for i, (ks, fy, alpha) in enumerate(props):
-        if material == "Steel01":
-            # a1 = a3 = 0: no isotropic hardening (a2 = a4 = 1 are then irrelevant)
-            ops.uniaxialMaterial("Steel01", i + 1, fy, ks, alpha, 0.0, 1.0, 0.0, 1.0)
-        else:
-            ops.uniaxialMaterial("Elastic", i + 1, ks)
-        ops.element("zeroLength", i + 1, i, i + 1, "-mat", i + 1, "-dir", 1, "-doRayleigh", 1)
-    ops.timeSeries("Path", 1, "-dt", dt, "-values", *map(float, accel))
-    ops.pattern("UniformExcitation", 1, 1, "-accel", 1)
-    if beta_k == "init":
-        ops.rayleigh(a0, 0.0, a1, 0.0)
-    else:
-        ops.rayleigh(a0, a1, 0.0, 0.0)
-    ops.constraints("Plain")
-    ops.numberer("Plain")
-    ops.system("FullGeneral")
-    ops.algorithm(*algorithm)
-    ops.integrator(*integrator)
-    ops.analysis("Transient")
-    n = len(masses)
-    steps = len(accel) - 1
-    u = np.zeros((steps + 1, n))
-    v = np.zeros((steps + 1, n))
-    for s in range(steps):
-        assert ops.analyze(1, dt) == 0, f"OpenSees failed at step {s + 1}"
-        u[s + 1] = [ops.nodeDisp(i + 1, 1) for i in range(n)]
-        v[s + 1] = [ops.nodeVel(i + 1, 1) for i in range(n)]
-    ops.wipe()
-    return u, v
+    return shear_building_run(masses, props, a0, a1, accel, dt, material, beta_k, integrator, algorithm)
 
 
 @pytest.fixture(scope="module")

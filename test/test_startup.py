@@ -1,7 +1,12 @@
-"""`pdtm simulate` loads only what it needs (issue 13): no matplotlib, rclpy or Dask, and scipy only as
-numba's own import (numba looks for scipy's BLAS when its compiler target starts)."""
+"""Each `pdtm` command loads only what it needs (issues 13 and 33): `pdtm simulate` no matplotlib, rclpy or
+Dask, and scipy only as numba's own import (its version check; not scipy's linear algebra, which numba's
+BLAS probe would load); `pdtm --help`, `pdtm check` and the ideal-AC reference run no numba at all (their
+kernels run as plain Python, to the same bits); `pdtm analyze` no ROS."""
 import subprocess
 import sys
+
+import numpy as np
+import pytest
 
 from conftest import CONFIG, ROOT
 
@@ -41,17 +46,105 @@ def test_simulate_imports_no_plotting_ros_or_dask_and_scipy_only_through_numba(t
 
 
 def test_the_recorder_and_the_operators_commands_load_no_numba():
-    """Only the nodes with compiled kernels (AC, PDTC, plant) pay for loading numba (~0.4 s of CPU each): not
-    the recorder, which only stores bytes, nor `pdtm status | pause | estop`, which an operator wants at once."""
+    """Only the nodes that run compiled kernels (AC, plant) pay for loading numba (~0.4 s of CPU each), when
+    they load their kernels before tick 0: not the recorder, which only stores bytes, nor `pdtm status |
+    pause | estop`, which an operator wants at once."""
     code = ("import sys\n"
             "import pdtm_ros.nodes.recorder, pdtm_ros.launch.operator, pdtm_ros.ros.safety, pdtm_ros.cli\n"
             "from pdtm_ros.params.assembly import make_fault_plan\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'numba')[:3])\n"
             "import pdtm_ros.nodes.actuator_controller\n"
+            "from pdtm_ros.core.controller import ac_current\n"
+            "ac_current.compiled\n"  # what the AC's warm-up does first
             "print('numba' in sys.modules)\n")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.splitlines() == ["[]", "True"]  # (the AC does load it: the check sees numba when it is there)
+
+
+HEAVY = ("numba", "llvmlite", "scipy", "rclpy", "dask", "distributed", "matplotlib")
+
+
+def _imported(*args) -> list[str]:
+    """The modules `pdtm ARGS` imports (``python -X importtime``), in their order."""
+    proc = subprocess.run([sys.executable, "-X", "importtime", "-m", "pdtm_ros.cli", *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return [m for _, m in _import_tree(proc.stderr)]
+
+
+def _packages(modules: list[str], among) -> list[str]:
+    return sorted({m.split(".")[0] for m in modules} & set(among))
+
+
+@pytest.mark.parametrize("args,sign", [(("--help",), "pdtm_ros.params.config"),
+                                       (("check", CONFIG), "pdtm_ros.core.loop_design")])
+def test_help_and_check_load_no_numba_scipy_ros_dask_or_plotting(args, sign):
+    modules = _imported(*args)
+    assert sign in modules  # the scan sees what the command imports
+    assert not _packages(modules, HEAVY), _packages(modules, HEAVY)
+
+
+def test_the_ideal_reference_run_loads_no_numba(tmp_path):
+    """`pdtm simulate --ac ideal`: the integrator and the hysteresis kernels (plain Python), nothing compiled;
+    --quiet: no progress bar, no tqdm either."""
+    modules = _imported("simulate", CONFIG, "--ac", "ideal", "--duration", "0.2", "--out", tmp_path / "s", "--quiet")
+    assert {"pdtm_ros.core.integrators", "pdtm_ros.core.hysteresis"} <= set(modules)
+    assert not _packages(modules, HEAVY + ("tqdm",)), _packages(modules, HEAVY + ("tqdm",))
+
+
+def test_the_realistic_run_loads_numba_but_not_scipys_linear_algebra(tmp_path):
+    modules = _imported("simulate", CONFIG, "--duration", "0.2", "--out", tmp_path / "s", "--quiet")
+    assert "numba" in modules and "pdtm_ros.core.fused_servo" in modules
+    heavy = [m for m in modules if m in ("scipy.linalg", "numpy.f2py")]  # (what scipy.linalg.cython_blas needs)
+    assert not heavy, heavy
+
+
+def test_analysis_loads_no_ros(tmp_path):
+    """`pdtm analyze` of a run, with the ideal-AC reference of its test run in the same process."""
+    proc = subprocess.run([sys.executable, "-m", "pdtm_ros.cli", "simulate", str(CONFIG), "--duration", "0.2",
+                           "--out", str(tmp_path / "s"), "--quiet"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    modules = _imported("analyze", tmp_path / "s", "--against-reference", "--out", tmp_path / "a")
+    assert "pdtm_ros.analysis.analyze" in modules and "matplotlib" in modules
+    ros = sorted(m for m in modules if m.split(".")[0] in ("rclpy", "rosidl_runtime_py", "rmw", "rcl_interfaces")
+                 or m.split(".")[0].endswith("_msgs"))
+    assert not ros, ros
+    assert not _packages(modules, ("numba", "dask", "distributed")), _packages(modules, ("numba", "dask"))
+
+
+def test_the_plain_kernels_give_the_compiled_ones_bits():
+    """The ideal-AC run takes the kernels as plain Python (jit_cache.Kernel.plain): on every branch of the
+    story laws (a yielding walk of drifts with many reversals) and through the DAQ's clipping and
+    quantisation (readings that round to -0.0 included), the same bits as numba's compiled kernels."""
+    from pdtm_ros.core.building import ShearBuilding
+    from pdtm_ros.core.hysteresis import StorySpring
+    from pdtm_ros.core.instruments import ChannelSpec, Instruments
+
+    def building():
+        return ShearBuilding([3e4] * 3, [StorySpring("qhyst", 24e6, 150e3, 0.05),
+                                         StorySpring("bilinear", 18e6, 110e3, 0.05), StorySpring("elastic", 1e7)])
+
+    def instruments():
+        spec = ChannelSpec(np.array([5e-6, 5e-6, 0.0]), np.array([0.0, 1e-6, 0.0]), np.full(3, 0.03), 12)
+        return Instruments(spec, ChannelSpec(np.full(3, 200.0), np.zeros(3), np.full(3, 2e5), 18), 7)
+
+    rng = np.random.default_rng(3)
+    x = np.zeros((5000, 3))
+    for k in range(1, len(x)):  # drifts around zero, well past the stories' yield drifts both ways
+        x[k] = 0.98 * x[k - 1] + 3e-3 * rng.standard_normal(3)
+    x[::97] *= 1e-4  # near zero: readings that round to +-0
+    (bp, ip), (bc, ic) = (building(), instruments()), (building(), instruments())
+    yielded = 0
+    for row in x:
+        fp, fc = bp.impose(row, plain=True), bc.impose(row)
+        assert fp.tobytes() == fc.tobytes()
+        yp, yc = ip.read(row, fp, plain=True), ic.read(row, fc)
+        assert yp[0].tobytes() + yp[1].tobytes() == yc[0].tobytes() + yc[1].tobytes()
+        yielded += int(abs(fp[0] + fp[1]) > 149e3)
+    assert bp.committed.tobytes() == bc.committed.tobytes()
+    assert yielded > 100  # the first story did yield, many times
 
 
 def test_the_nodes_logger_names_its_caller_and_keeps_rclpys_filters(tmp_path, ros_env):

@@ -99,22 +99,24 @@ class ShearBuilding:
     def periods(self) -> np.ndarray:
         return 2.0 * np.pi / self.omega
 
-    def trial_force(self, x) -> np.ndarray:
-        """Restoring force F(x) (N) at trial floor displacements x (m); nothing committed."""
-        restoring_force(self.kinds, self.params, self.committed, self.trial,
-                        np.asarray(x, dtype=float), self._force)
+    def trial_force(self, x, plain: bool = False) -> np.ndarray:
+        """Restoring force F(x) (N) at trial floor displacements x (m); nothing committed.  ``plain``: the
+        kernels as plain Python (the same numbers without loading numba, :mod:`.jit_cache`)."""
+        (restoring_force.plain if plain else restoring_force)(self.kinds, self.params, self.committed, self.trial,
+                                                              np.asarray(x, dtype=float), self._force)
         return self._force.copy()
 
-    def commit(self) -> None:
-        commit_states(self.committed, self.trial)
+    def commit(self, plain: bool = False) -> None:
+        (commit_states.plain if plain else commit_states)(self.committed, self.trial)
 
     def revert(self) -> None:
         self.trial[:, :] = self.committed
 
-    def impose(self, x) -> np.ndarray:
-        """Impose x (m) quasi-statically and commit: the ideal actuator controller."""
-        f = self.trial_force(x)
-        self.commit()
+    def impose(self, x, plain: bool = False) -> np.ndarray:
+        """Impose x (m) quasi-statically and commit: the ideal actuator controller (``plain``: see
+        :meth:`trial_force`)."""
+        f = self.trial_force(x, plain)
+        self.commit(plain)
         return f
 
 

@@ -20,6 +20,8 @@ slope until it meets the skeleton curve, so the force never jumps.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from pdtm_ros.core.jit_cache import njit
 
@@ -156,7 +158,7 @@ def _qhyst(p, s, u):
 @njit(cache=True, inline="always")
 def _start_unloading(s, k0, dy, prev_mode):
     dm = max(s[S_UMAXP], -s[S_UMAXN], dy)
-    s[S_KU] = k0 * (dy / dm) ** 0.5
+    s[S_KU] = k0 * math.sqrt(dy / dm)
     s[S_UR], s[S_FR] = s[S_U], s[S_F]
     s[S_PREV] = prev_mode
     s[S_MODE] = M_UNLOAD

@@ -38,7 +38,7 @@ def _read(true, noise, sigma, bias, rng_, lsb, out):
         elif y < -rng_[i]:
             y = -rng_[i]
         if lsb[i] > 0.0:
-            y = np.round(y / lsb[i]) * lsb[i]
+            y = np.rint(y / lsb[i]) * lsb[i]  # round half to even, as llvm.rint
         out[i] = y
 
 
@@ -93,9 +93,10 @@ class Instruments:
         self._next += m
         self.readings += m
 
-    def read(self, x_true: np.ndarray, f_true: np.ndarray):
-        """One DAQ sample: (x measured (m), f measured (N)); arrays are reused, copy to keep."""
+    def read(self, x_true: np.ndarray, f_true: np.ndarray, plain: bool = False):
+        """One DAQ sample: (x measured (m), f measured (N)); arrays are reused, copy to keep.  ``plain``: the
+        kernel as plain Python (the same numbers without loading numba, :mod:`.jit_cache`)."""
         row = self.noise_rows(1)[0]
         self.consume(1)
-        read_channels(x_true, f_true, row, *self.read_args())
+        (read_channels.plain if plain else read_channels)(x_true, f_true, row, *self.read_args())
         return self.x, self.f

@@ -110,16 +110,18 @@ def _store(hist: RunHistory, i: int, state, d_cmd, x_meas, f_meas, x_true, r_tru
 def run_ideal(test: PsDTest, progress: Callable[[int], None] | None = None) -> RunHistory:
     """Ideal AC: each command is imposed exactly; the force is read by the load cells from F(d).
 
-    The PDTC's side is the rig's :class:`~pdtm_ros.core.step_protocol.PdtcStepper` (stamps: one per step)."""
+    The PDTC's side is the rig's :class:`~pdtm_ros.core.step_protocol.PdtcStepper` (stamps: one per step).
+    The kernels (a few calls a step) run as plain Python, the same numbers as compiled
+    (:mod:`.jit_cache`): the run does not load numba."""
     b, integ, ins = test.building, test.integrator, test.instruments
     ag = test.motion.accel
     hist = _new_history(test.steps, b.n, ag, integ.dt)
-    stepper = PdtcStepper(integ, ag, b.n, lambda k: k + 1, interlocked=False)
+    stepper = PdtcStepper(integ, ag, b.n, lambda k: k + 1, interlocked=False, checkpoints=False)
     d = np.zeros(b.n)
-    r = b.impose(d)
+    r = b.impose(d, plain=True)
     k = 0
     while not stepper.done:
-        x_m, f_m = ins.read(d, r)
+        x_m, f_m = ins.read(d, r, plain=True)
         for act in stepper.on_sample(k, x_m.copy(), f_m.copy()):
             if isinstance(act, Integrated):
                 _store(hist, act.step, act.state, act.d_cmd, act.x, act.f, act.d_cmd, r)
@@ -127,7 +129,7 @@ def run_ideal(test: PsDTest, progress: Callable[[int], None] | None = None) -> R
                     progress(act.step)
             elif isinstance(act, Issue):
                 d = act.d_next
-                r = b.impose(d)
+                r = b.impose(d, plain=True)
         k += 1
     return hist
 
@@ -161,7 +163,8 @@ def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
     if guard is not None:  # room for the hold after a trip in the last step
         total += guard.ramp.ramp_ticks + sched.hold_ticks
     servo = np.zeros((len(SERVO_KEYS), total if keep_servo else 0, n))
-    stepper = PdtcStepper(integ, ag, n, lambda tick: tick + sched.ticks, interlocked=seq is not None)
+    stepper = PdtcStepper(integ, ag, n, lambda tick: tick + sched.ticks, interlocked=seq is not None,
+                          checkpoints=False)
     x_m, f_m = loop.sample()
     k = 0
     done = 0

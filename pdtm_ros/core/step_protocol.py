@@ -75,7 +75,8 @@ class Issue:
 class Integrated:
     """The end sample of step ``step`` (0: the first sample, the start) was integrated: ``state`` (d m, v m/s,
     a m/s^2) from the measured force ``f`` (N) of the sample (``stamp``, ``x`` m) that ended the step to
-    command ``d_cmd`` (m).  ``checkpoint``: what a restarted PDTC needs (None once the test is done)."""
+    command ``d_cmd`` (m).  ``checkpoint``: what a restarted PDTC needs (None once the test is done, and from a
+    stepper that keeps no checkpoints)."""
 
     step: int
     first: bool
@@ -123,11 +124,15 @@ class PdtcStepper:
     ``integrator`` only starts and corrects (``start(f, ag0)``, ``correct(f)``: the PsD state of a step
     from the client's displacement and the measured force; it never predicts and keeps no checkpoint),
     each next command is the client's (:meth:`command`, once :meth:`awaits_command`), and the client ends
-    the test (:meth:`end`); ``ag`` is then the configured record (its steps: the nominal length)."""
+    the test (:meth:`end`); ``ag`` is then the configured record (its steps: the nominal length).
+
+    ``checkpoints``: each :class:`Integrated` carries the checkpoint of its step (what the PDTC node writes);
+    False: none (a run in one process, which is never restarted)."""
 
     def __init__(self, integrator, ag, n: int, end_of_step: Callable[[int], int], interlocked: bool,
-                 sim_clock: bool = True, client: bool = False):
+                 sim_clock: bool = True, client: bool = False, checkpoints: bool = True):
         self.integrator, self.ag = integrator, ag
+        self.checkpoints = checkpoints
         self.steps = len(ag) - 1
         self.end_of_step = end_of_step
         self.interlocked, self.sim_clock = interlocked, sim_clock
@@ -299,7 +304,8 @@ class PdtcStepper:
             self.awaiting = "waiting for the client's next displacement"
             return [Integrated(self.step, first, state, d_done, stamp, x_m, f_m, None)]
         self.d_cmd = self.integrator.predict(self.ag[self.step + 1])
-        return [Integrated(self.step, first, state, d_done, stamp, x_m, f_m, self.checkpoint())]
+        return [Integrated(self.step, first, state, d_done, stamp, x_m, f_m,
+                           self.checkpoint() if self.checkpoints else None)]
 
     def _issue(self) -> Issue:
         """The command of step self.step + 1, following the sample just integrated or, after a trip or
