@@ -288,7 +288,7 @@ def test_live_console_shows_the_rig_and_pauses_and_resumes_it(tmp_path, ros_env,
     assert int(result["node_reports"]["recorder"]["live samples republished"]) > 0  # the page's samples
     assert shot.stat().st_size > 20_000
     _finished["out"] = out
-    print(f"screenshot: {shot}; frames/s in the browser {rate:.0f}")
+    print(f"screenshot: {shot}")
 
 
 def test_console_of_a_bag_shows_the_record_with_a_time_slider(tmp_path, ros_env, browser):
