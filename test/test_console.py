@@ -247,10 +247,12 @@ def test_live_console_shows_the_rig_and_pauses_and_resumes_it(tmp_path, ros_env,
         assert browser.find_element("id", "btn-pause").is_enabled()
         step0 = int(_wait("a step number", lambda: browser.find_element("id", "step").text.strip().isdigit()
                           and browser.find_element("id", "step").text))
-        points0 = _js(browser, "window.pdtmConsole.t.length")
+        _wait("servo samples on the page", lambda: _js(browser, "window.pdtmConsole.t.length") > 0)
+        newest0 = _js(browser, "window.pdtmConsole.t[window.pdtmConsole.t.length - 1]")
         drawn0 = _js(browser, "window.pdtmConsole.charts.floor[0].data[0].length")
         _wait("the step counter to move", lambda: int(browser.find_element("id", "step").text) > step0 + 3)
-        assert _js(browser, "window.pdtmConsole.t.length") > points0
+        # newer samples came (the live view keeps a window of them: their count stops growing once it is full)
+        assert _js(browser, "window.pdtmConsole.t[window.pdtmConsole.t.length - 1]") > newest0
         assert _js(browser, "window.pdtmConsole.charts.floor[0].data[0].length") > 0
         assert _js(browser, "window.pdtmConsole.charts.hyst.data[1][0].length") > 0  # the hysteresis loop has points
         assert _js(browser, "window.pdtmConsole.charts.current.data[1].filter(v => v !== null).length") > 0
@@ -491,7 +493,7 @@ def test_live_views_read_the_recorders_copies_not_the_servo_topics_unless_there_
     assert subs == {"/daq/measurement", "/ac/valve_current"} == set(direct), subs
     assert "costs the servo loop" in note, note
     # a recorder that records only the valve currents: the DAQ stream is read directly
-    cfg.sections["recorder"]["topics"] = ["/ac/valve_current", "/pdtc/status"]
+    cfg = cfg.replace(recorder={"topics": ["/ac/valve_current", "/pdtc/status"]})
     subs, note, direct = _feed_subscriptions(cfg, domain)
     assert subs == {"/daq/measurement", "/pdtm/live/ac/valve_current"} and direct == ["/daq/measurement"], subs
 

@@ -463,9 +463,12 @@ def _pause_and_resume_end_exactly_as_an_uninterrupted_run(tmp_path, ros_env):
         assert res.returncode == 0, res.stderr
         paused_at = res.stdout
         first = _wait_status(ros_env, [out], "pdtc: paused")
-        time.sleep(2.0)
-        assert _status(ros_env, out) == first  # held: no step taken meanwhile
         assert "holding after step" in first and "operator pause" in first
+        held_at = first.split("holding after step ")[1].split("/")[0]
+        # a later request the PDTC answers: it still holds after that step, and took none meanwhile
+        again = pdtm("pause", out, env=ros_env, timeout=60)
+        assert again.returncode == 0 and f"paused after step {held_at}/" in again.stdout, again.stdout + again.stderr
+        assert _status(ros_env, out) == first
         res = pdtm("resume", out, env=ros_env, timeout=60)
         assert res.returncode == 0 and "resumed after step" in res.stdout, res.stdout + res.stderr
         steps = _completed(proc, out)["steps"]

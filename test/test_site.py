@@ -301,8 +301,8 @@ def operated_client(operator):
 def pause_and_resume(env, out) -> dict:
     pause = pdtm("pause", out, env=env, timeout=60)
     held = _wait_for(env, out, lambda t: "pdtc: paused" in t, "paused")
-    time.sleep(2.0)
-    again = _status(env, out)
+    # a later request the PDTC answers (it still holds after the same step: checked by the test)
+    again = pdtm("pause", out, env=env, timeout=60).stdout + _status(env, out)
     resume = pdtm("resume", out, env=env, timeout=60)
     return {"pause": pause.stdout + pause.stderr, "held": held, "again": again, "resume": resume.stdout + resume.stderr}
 
@@ -474,7 +474,8 @@ def test_pause_and_resume_of_the_site_end_exactly_as_an_uninterrupted_test(batch
     run, op = _operated(batch_runs, "site-paused")
     assert "operator pause" in op["held"] and "holding after step" in op["held"], op
     held = int(op["held"].split("holding after step ")[1].split("/")[0])
-    assert 5 <= held < 99 and f"holding after step {held}/" in op["again"]  # no step taken while held
+    assert 5 <= held < 99 and f"holding after step {held}/" in op["again"]  # no step taken while held:
+    assert f"paused after step {held}/" in op["again"]  # the PDTC's answer to a later pause says the same
     assert f"resumed after step {held}/" in op["resume"], op["resume"]
     hist, ref, _out = reference(OPERATOR_RUN, "realistic")
     np.testing.assert_allclose(op["client"]["peak_displacement"], ref["peak_displacement"], rtol=1e-5)

@@ -326,9 +326,27 @@ def create_host_pair(names: tuple[str, str], addresses: tuple[str, str] = ("10.2
             _ip("-n", ns, "addr", "add", f"{addr}/{prefix}", "dev", ifname)
             _ip("-n", ns, "link", "set", ifname, "up")
             _ip("-n", ns, "link", "set", "lo", "up")
+        for ns in names:
+            _wait_until_up(ns, ifname)
     except (OSError, subprocess.TimeoutExpired):
         delete_hosts(made)
         raise
+
+
+def _wait_until_up(netns: str, ifname: str, timeout: float = 10.0) -> None:
+    """Block until ``ifname`` in ``netns`` is operationally up.  The kernel brings a veth's carrier up
+    after ``ip link set up`` returns, at its next link-watch event (up to a second later on a busy
+    machine); a Fast DDS participant started before that filters the interface out of its whitelist and
+    has no locator on it.  OSError if it is not up in ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while True:
+        out = subprocess.run(["ip", "-n", netns, "-o", "link", "show", ifname], capture_output=True, text=True,
+                             timeout=20)
+        if " state UP " in out.stdout:
+            return
+        if time.monotonic() > deadline:
+            raise OSError(f"{ifname} in network namespace {netns} is not up after {timeout:g} s: {out.stdout.strip()}")
+        time.sleep(0.02)
 
 
 def netns_pids(netns: str) -> list[int]:

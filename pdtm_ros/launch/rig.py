@@ -207,7 +207,9 @@ class PhaseThreads:
     switches (/proc, :func:`pdtm_ros.platform.scheduling.thread_usage`); :meth:`report` gives, per process, what
     its threads used between its first and its last sample, by thread kind (``main``: the executor, the
     nodes' Python and their synchronous DDS writes; ``dds.shm.#``, ``dds.ev.#``, ...: Fast DDS's threads),
-    and that window's servo ticks.  A process started again (a resumed PDTC) counts from its new start."""
+    and that window's servo ticks.  A process started again (a resumed PDTC) counts from its new start.  The
+    first call after the phase has ended samples once more, so that a phase shorter than ``EVERY`` (a fast
+    machine, a short motion) still has its window."""
 
     EVERY = 0.5  # s between samples (~50 small /proc reads each)
 
@@ -215,12 +217,21 @@ class PhaseThreads:
         self.first: dict[str, tuple[float, int, dict]] = {}  # process -> (monotonic s, pid, thread_usage)
         self.last: dict[str, tuple[float, dict]] = {}  # process -> (monotonic s, thread_usage), of first's pid
         self.next_at = 0.0
+        self.ended = False  # the phase's last sample is taken
 
     def sample(self, procs: dict[str, "NodeProcess"], in_phase: bool) -> None:
         now = time.monotonic()
-        if not in_phase or now < self.next_at:
+        if not in_phase:
+            if self.first and not self.ended:  # the phase has just ended: its last sample
+                self.ended = True
+                self._take(procs, now)
+            return
+        if now < self.next_at:
             return
         self.next_at = now + self.EVERY
+        self._take(procs, now)
+
+    def _take(self, procs: dict[str, "NodeProcess"], now: float) -> None:
         for name, p in procs.items():
             use = thread_usage(p.popen.pid) if p.alive() else {}
             if not use:
