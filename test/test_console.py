@@ -251,8 +251,10 @@ def test_live_console_shows_the_rig_and_pauses_and_resumes_it(tmp_path, ros_env,
         newest0 = _js(browser, "window.pdtmConsole.t[window.pdtmConsole.t.length - 1]")
         drawn0 = _js(browser, "window.pdtmConsole.charts.floor[0].data[0].length")
         _wait("the step counter to move", lambda: int(browser.find_element("id", "step").text) > step0 + 3)
-        # newer samples came (the live view keeps a window of them: their count stops growing once it is full)
-        assert _js(browser, "window.pdtmConsole.t[window.pdtmConsole.t.length - 1]") > newest0
+        # newer samples come (the live view keeps a window of them: their count stops growing once it is full);
+        # they follow the step counter by the recorder's and the page's batches
+        _wait("newer samples on the page",
+              lambda: _js(browser, "window.pdtmConsole.t[window.pdtmConsole.t.length - 1]") > newest0)
         assert _js(browser, "window.pdtmConsole.charts.floor[0].data[0].length") > 0
         assert _js(browser, "window.pdtmConsole.charts.hyst.data[1][0].length") > 0  # the hysteresis loop has points
         assert _js(browser, "window.pdtmConsole.charts.current.data[1].filter(v => v !== null).length") > 0
