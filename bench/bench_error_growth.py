@@ -146,7 +146,7 @@ def main() -> int:
         for label, path in configs:
             cfg = load_config(path)
             if args.duration:
-                cfg.sections["pdtc"]["motion.duration"] = args.duration
+                cfg = cfg.replace(pdtc={"motion.duration": args.duration})
             t0 = time.perf_counter()
             study = error_growth(cfg, runs, seed=0, ac=ac, buildings=kinds)
             wall = time.perf_counter() - t0

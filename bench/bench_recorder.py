@@ -121,7 +121,7 @@ def one_rate(rate: float, seconds: float, publishers: int, nice: int, env: dict,
 
     cfg = load_config(CONFIG).with_overrides(clock_mode="real")
     bag = tmp / f"bag-{int(rate)}"
-    cfg.sections["recorder"] = {"topics": [*STREAMS, "/diagnostics"], "output": str(bag)}
+    cfg = cfg.replace(recorder={"topics": [*STREAMS, "/diagnostics"], "output": str(bag)})
     params = tmp / f"params-{int(rate)}.yaml"
     params.write_text(cfg.to_params_yaml())
     rec = subprocess.Popen([sys.executable, "-m", "pdtm_ros.nodes.recorder", "--ros-args", "--params-file",

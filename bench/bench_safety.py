@@ -41,8 +41,8 @@ def main() -> None:
     from pdtm_ros.core.psd_test import run_realistic
     from pdtm_ros.ros.message_checks import JointStateGate, Rejects, TrajectoryGate
     from pdtm_ros.ros.servo_time import TickClock
-    from pdtm_ros.ros.safety import InterlockState
-    from pdtm_ros.ros.servo_cdr import JointStateWire
+    from pdtm_ros.core.step_protocol import Interlock
+    from pdtm_ros.ros.codecs import JointStateWire, encode_interlock
 
     names = ["floor_1", "floor_2"]
     clock = TickClock(1024.0)
@@ -81,13 +81,13 @@ def main() -> None:
     print(f"AC law per tick: ServoGuard.current {g_us:.2f} us, bare eq. (1) {c_us:.2f} us "
           f"(the interlock check adds {g_us - c_us:.2f} us)")
     figs.add("AC law per tick, ServoGuard.current", g_us, "us/tick", ("bare eq. (1)", c_us))
-    lock = InterlockState(checked_ns=123, checked_trips=0)
+    lock = Interlock(checked_ns=123, checked_trips=0)
     stamp = clock.stamp(5)
-    verdict_us = per_call_us(lambda: lock.to_msg(stamp), n // 10)
+    verdict_us = per_call_us(lambda: encode_interlock(lock, stamp), n // 10)
     print(f"end-of-step verdict message: {verdict_us:.1f} us per step (÷ 160 ticks)")
     figs.add("end-of-step verdict message", verdict_us, "us/step")
 
-    cfg.sections["pdtc"]["motion.duration"] = 5.0
+    cfg = cfg.replace(pdtc={"motion.duration": 5.0})
     walls = {"bare": np.inf, "guarded": np.inf}
     for _ in range(5):  # interleaved, best of 5 each
         for label in walls:

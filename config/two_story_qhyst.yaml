@@ -10,7 +10,6 @@
     ramp_time: 0.0625          # lab time to ramp to each new command, s (64 servo periods)
     hold_time: 0.09375         # lab time to hold before the DAQ is read, s (96 servo periods)
     ramp_shape: cosine         # cosine (smooth, zero end velocity) | linear
-    clock_mode: sim            # rig clock: sim (lockstep on /clock) | real (wall clock)
     ac_mode: realistic         # realistic (servo loop) | ideal (command imposed exactly)
     heartbeat_timeout: 2.0     # s without a peer's heartbeat (every node beats at 10 Hz) before the AC trips / the PDTC pauses
 pdtc:
@@ -79,4 +78,3 @@ hardware_bridge:
   ros__parameters:
     link: tcp                      # tcp | udp: the link to a lab device (pdtm rig --plant bridge, docs/hardware.md)
     host: 127.0.0.1                # the device's address
-    port: 0                        # the device's port (pdtm rig --plant bridge sets it)

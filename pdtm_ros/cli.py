@@ -7,13 +7,12 @@ exit code 2, with nothing written.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 from pdtm_ros.console.paths import tcp_port
-from pdtm_ros.params.config import ConfigError, LabConfig, load_config
+from pdtm_ros.params.config import ConfigError, LabConfig, load_test_config
 
 DEFAULT_CONFIG = "config/two_story_qhyst.yaml"
 
@@ -46,18 +45,20 @@ def _motion_override(args) -> dict:
 
 
 def _warn_drops(result: dict) -> None:
-    drops = json.loads(result.get("dropped_messages") or "{}")
-    if drops:
-        print(f"pdtm: WARNING: MESSAGES DROPPED between publisher and recorder (published - recorded): {drops}",
-              file=sys.stderr)
+    from pdtm_ros.records.results import drops_warning
+
+    if drops_warning(result):
+        print(drops_warning(result), file=sys.stderr)
 
 
 def _peak_mm(result: dict) -> str:
-    return "[" + ", ".join(f"{p * 1000:.2f}" for p in result["peak_displacement"]) + "] mm"
+    from pdtm_ros.records.results import peak_mm
+
+    return peak_mm(result)
 
 
 def _load(args) -> LabConfig:
-    return load_config(args.config)
+    return load_test_config(args.config)
 
 
 def cmd_check(args) -> int:
@@ -79,34 +80,9 @@ def cmd_check(args) -> int:
 
 def cmd_simulate(args) -> int:
     """Single-process reference run of the whole PsD test."""
-    from pdtm_ros.params import assembly
-    from pdtm_ros.core.psd_test import run
-    from pdtm_ros.records.results import summarise, write_outputs
+    from pdtm_ros.analysis.simulate import simulate_command
 
-    cfg = _config_with_motion(args)
-    test = assembly.make_test(cfg, args.ac)
-    out = _out_dir(args, "simulate")
-    progress = bar = None
-    if not args.quiet:  # (tqdm is imported only for its bar)
-        from tqdm import tqdm
-
-        bar = tqdm(total=test.steps, unit="step", desc=f"simulate ({args.ac} AC)", mininterval=0.5)
-        last = [0]
-
-        def progress(n):
-            bar.update(n - last[0])
-            last[0] = n
-
-    hist, wall = run(test, args.ac, progress)
-    if bar is not None:
-        bar.close()
-    result = summarise(test, hist, args.ac, wall, cfg)
-    write_outputs(out, result, hist)
-    print(f"pdtm simulate: {test.steps} steps, {args.ac} AC, peak floor displacement {_peak_mm(result)}, "
-          f"{wall:.2f} s wall")
-    print(f"pdtm simulate: wrote {out / 'result.json'} and {out / 'history.npz'}")
-    return 0
-
+    return simulate_command(_config_with_motion(args), args, _out_dir(args, "simulate"))
 
 def _config_with_motion(args) -> LabConfig:
     """The config with the CLI's ground-motion overrides written into pdtc.motion.* (validated)."""
@@ -115,39 +91,31 @@ def _config_with_motion(args) -> LabConfig:
     cfg = _load(args)
     over = _motion_override(args)
     if over:
-        pd = cfg.sections["pdtc"]
-        for key, val in over.items():
-            pd[f"motion.{key}"] = val
-        from pdtm_ros.params.config import validate
-
-        cfg = validate(cfg.path, dict(cfg.shared), {k: dict(v) for k, v in cfg.sections.items()})
+        cfg = cfg.replace(pdtc={f"motion.{key}": val for key, val in over.items()})
     assembly.make_motion(cfg)  # unreadable motion files fail here, before anything starts
     return cfg
 
 
 def _check_startable(cfg: LabConfig, ac: str) -> None:
-    """Refuse a test whose T_e is unstable or (realistic AC) whose gains break (5) or the loop."""
     from pdtm_ros.params import assembly
 
-    assembly.make_integrator_from(cfg)
-    if ac == "realistic":
-        assembly.check_loop(cfg)
+    assembly.check_startable(cfg, ac)
 
 
 def cmd_rig(args) -> int:
     """Distributed rig: one OS process per lab node."""
-    from pdtm_ros.launch.rig import request_resume, run_rig
+    from pdtm_ros.launch.rig import RigSpec, request_resume, run_rig
 
     if args.resume:
         return request_resume(Path(args.resume), quiet=args.quiet, timeout=args.timeout)
     cfg = _config_with_motion(args)
     _check_startable(cfg, args.ac)
     out = _out_dir(args, "rig")
-    code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout,
-                           hosts=args.host, host_shm=args.host_shm, plant=args.plant, link=args.link,
-                           pdtc_wait=args.pdtc_wait, compose=args.compose,
-                           console=None if args.console is None else (args.bind, args.console),
-                           foxglove=args.foxglove)
+    code, result = run_rig(RigSpec(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout,
+                                   hosts=tuple(args.host or ()), host_shm=args.host_shm, plant=args.plant,
+                                   link=args.link, pdtc_wait=args.pdtc_wait, compose=args.compose,
+                                   console=None if args.console is None else (args.bind, args.console),
+                                   foxglove=args.foxglove))
     if code:
         print(f"pdtm rig: ABORTED: {result['reason']}", file=sys.stderr)
         print(f"pdtm rig: bag (aborted) in {out / 'bag'}; logs in {out / 'logs'}", file=sys.stderr)
@@ -166,27 +134,20 @@ def cmd_rig(args) -> int:
 def cmd_site(args) -> int:
     """The lab as an experimental site for OpenSees's genericClient: the rig with the site_server node
     in the PDTC's place (nodes/site_server.py, hil/generic_client_site.py)."""
-    import socket
-
-    from pdtm_ros.launch.rig import run_rig
+    from pdtm_ros.launch.rig import RigSpec, run_rig
+    from pdtm_ros.launch.spec import site_listener
 
     cfg = _config_with_motion(args)
     _check_startable(cfg, args.ac)  # T_e and, realistic AC, condition (5) and the loop gate the start
     out = _out_dir(args, "site")
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"--out {out}: exists and is not empty; choose a new directory (runs never overwrite)")
-    listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    try:
-        listener.bind(("127.0.0.1", args.port))
-    except OSError as exc:
-        listener.close()
-        raise ConfigError(f"--port {args.port}: cannot listen on 127.0.0.1:{args.port} ({exc.strerror}); "
-                          "choose another port, or 0 for any free one") from None
-    listener.listen(1)
+    listener = site_listener(args.port)
     port = listener.getsockname()[1]
     try:
-        code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout, site=listener,
-                               on_ready=lambda: print(f"pdtm site: listening on 127.0.0.1:{port}", flush=True))
+        code, result = run_rig(RigSpec(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout,
+                                       site=listener, on_ready=lambda: print(f"pdtm site: listening on "
+                                                                             f"127.0.0.1:{port}", flush=True)))
     finally:
         listener.close()
     if code:
@@ -203,35 +164,11 @@ def cmd_site(args) -> int:
 
 def cmd_rehearse(args) -> int:
     """A test on the rig under a fault plan: which interlocks fired, when, and did the test complete."""
-    from pdtm_ros.analysis.rehearsal import load_plan, report
-    from pdtm_ros.launch.rig import run_rig
+    from pdtm_ros.analysis.rehearsal import rehearse_command
 
     cfg = _config_with_motion(args)
     _check_startable(cfg, args.ac)
-    plan = load_plan(cfg, args.faults, args.clock, args.ac)
-    cfg.shared["fault_plan"] = str(Path(args.faults).resolve())
-    out = _out_dir(args, "rehearse")
-    code, result = run_rig(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout,
-                           hold_timeout=args.hold_timeout)
-    if not find_bag_in(out):
-        print(f"pdtm rehearse: ABORTED before a bag was written: {result.get('reason')}", file=sys.stderr)
-        return code or 1
-    r = report(out, plan, result, cfg)
-    print(f"pdtm rehearse: {len(plan.faults)} faults; test {'completed' if r['completed'] else 'DID NOT COMPLETE'} "
-          f"({r['steps_completed']}/{r['steps']} steps: {r['outcome']})")
-    for e in r["interlocks"]:
-        print(f"  t = {e['t_s']:8.3f} s  {e['node']}: {e['cause']}")
-    if not r["interlocks"]:
-        print("  no interlock fired")
-    print(f"pdtm rehearse: report in {out / 'rehearsal.md'} (+ .json, .png); bag in {out / 'bag'}")
-    return 0 if r["completed"] else 1
-
-
-def find_bag_in(out: Path) -> bool:
-    from pdtm_ros.io.bag import find_bag
-
-    bag = find_bag(out)
-    return bag is not None and (bag / "metadata.yaml").is_file()
+    return rehearse_command(cfg, args, _out_dir(args, "rehearse"))
 
 
 def cmd_dds_profile(args) -> int:
@@ -250,217 +187,48 @@ def cmd_dds_profile(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    """The main job: the default test on the distributed rig (sim clock, realistic AC), checked
-    number for number against the single-process reference run of the same test."""
-    import numpy as np
+    """The main job: the default test on the distributed rig, checked against the reference run."""
+    from pdtm_ros.analysis.demo import run_demo
 
-    from pdtm_ros.params import assembly
-    from pdtm_ros.core.psd_test import run
-    from pdtm_ros.records.history import history_from_bag
-    from pdtm_ros.records.results import summarise, write_outputs
-    from pdtm_ros.launch.rig import run_rig
-
-    cfg = _load(args)
-    _check_startable(cfg, "realistic")
     out = Path(args.out) if args.out else Path("bags") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}"
-    test = assembly.make_test(cfg, "realistic")
-    print(f"pdtm demo: {test.motion.name}, {test.steps} PsD steps of {test.integrator.dt:g} s, "
-          f"{test.steps * test.schedule.ticks} servo ticks at {test.servo_rate_hz:g} Hz")
-    print("pdtm demo: 1/3 single-process reference run ...")
-    hist, wall = run(test, "realistic")
-    write_outputs(out / "reference", summarise(test, hist, "realistic", wall, cfg), hist)
-    print(f"pdtm demo:     {wall:.1f} s wall -> {out / 'reference'}")
-    print("pdtm demo: 2/3 distributed rig (the AC, the PDTC, the recorder and the composed plant as processes, "
-          "sim clock) ...")
-    code, result = run_rig(cfg, out / "rig", "realistic", "sim", quiet=args.quiet)
-    if code:
-        print(f"pdtm demo: rig ABORTED: {result['reason']}", file=sys.stderr)
-        return code
-    _warn_drops(result)
-    rig_hist = history_from_bag(out / "rig" / "bag", cfg.n_floors, test.servo_rate_hz)
-    diff = max(float(np.abs(getattr(rig_hist, k) - getattr(hist, k)).max() / np.abs(getattr(hist, k)).max())
-               for k in ("d", "v", "a", "x_meas", "f_meas"))
-    print(f"pdtm demo:     {result['wall_time_s']:.1f} s wall, {result['ticks_per_s']:.0f} servo ticks/s, "
-          f"peak floor displacement {_peak_mm(result)}")
-    print(f"pdtm demo: rig vs reference, largest relative difference of d, v, a, x_meas, f_meas: {diff:.1e}")
-    print("pdtm demo: 3/3 the paper's Figure 2: the rig's bag against the ideal-AC test ...")
-    from pdtm_ros.analysis.analyze import analyze, load_run, reference_run
-
-    analysis = analyze(load_run(out / "rig"), out / "analysis", reference_run(cfg, out / "ideal", "ideal"))
-    for g in analysis["global_errors"]:
-        print(f"pdtm demo:     floor {g['floor']}: realistic vs ideal AC, RMS error {g['rms_error_pct']:.2f} %, "
-              f"peak error {g['peak_error_pct']:.2f} %")
-    print(f"pdtm demo: bag in {out / 'rig' / 'bag'}")
-    print(f"pdtm demo: results in {out / 'rig' / 'result.json'} and {out / 'reference' / 'result.json'}")
-    print(f"pdtm demo: figures and metrics in {out / 'analysis'} (figure2.png, metrics.json, summary.md)")
-    return 0 if diff <= 1e-9 else 1
-
-
-def _task_store(args, out: Path, manifest: dict):
-    """The partial results of a study or sweep in OUT/tasks (``--resume OUT``: continue them)."""
-    from pdtm_ros.analysis.runner import TaskStore
-
-    return TaskStore(out / "tasks", manifest, resume=bool(args.resume))
-
-
-def _study_out(args, kind: str) -> Path:
-    if args.resume:
-        return Path(args.resume)
-    return Path(args.out) if args.out else Path("bags") / f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return run_demo(_load(args), out, quiet=args.quiet)
 
 
 def cmd_study(args) -> int:
     """Monte Carlo error-growth study on the reference run (or, --rig, on the sim-clock rig), as Dask tasks."""
-    from tqdm import tqdm
-
-    from pdtm_ros.analysis.study import StudyError, error_growth, write_study
+    from pdtm_ros.analysis.study import study_command
 
     cfg = _config_with_motion(args)
     _check_startable(cfg, args.ac)
-    if args.runs < 2:
-        raise ConfigError(f"--runs {args.runs}: the study needs at least 2 runs")
-    kinds = ("qhyst", "elastic") if args.building == "both" else (args.building,)
-    out = _study_out(args, "error-growth")
-    store = _task_store(args, out, {"study": "error-growth", "params": cfg.to_params_yaml(), "runs": args.runs,
-                                    "seed": args.seed, "ac": args.ac, "buildings": list(kinds), "rig": args.rig})
-    bar = tqdm(total=(args.runs + 1) * len(kinds), unit="run", desc="error growth" + (" (rig)" if args.rig else ""),
-               disable=args.quiet)
-    try:
-        study = error_growth(cfg, args.runs, args.seed, args.ac, kinds, workers=args.workers, progress=bar.update,
-                             rig_dir=out / "rig-runs" if args.rig else None, scheduler=args.scheduler, store=store)
-    except StudyError as exc:
-        print(f"pdtm study: ABORTED: {exc}; the runs done are kept: continue with --resume {out}", file=sys.stderr)
-        return 1
-    finally:
-        bar.close()
-    if args.rig:
-        (out / "rig-runs").rmdir()  # every run's directory was removed once read
-    metrics = write_study(study, out, cfg.shared["time_step"])
-    for kind, res in metrics["buildings"].items():
-        fits = ", ".join(f"floor {f['floor']}: " + (f"p = {f['p']:.2f} (R² {f['r2']:.3f})" if f["p"] is not None
-                                                     else f["note"]) for f in res["fit"])
-        print(f"pdtm study: {kind} building, var ~ n^p: {fits}")
-        print(f"pdtm study: {kind} building, envelope p [95 % CI]: {_growth_line(res['growth'])}")
-    print(f"pdtm study: wrote {out / 'metrics.json'}, {out / 'error_growth.png'}, {out / 'variance.npz'} "
-          f"(each run's result in {out / 'tasks'})")
-    return 0
+    return study_command(cfg, args)
 
 
 def cmd_sweep(args) -> int:
     """The reference test over a grid of parameters, every point a Dask task: sweep.csv / .json / .png."""
-    from tqdm import tqdm
+    from pdtm_ros.analysis.sweep import parse_params, sweep_command
 
-    from pdtm_ros.analysis.sweep import METRICS, parse_params, run_sweep, write_sweep
-
-    params = parse_params(args.param or [])
-    cfg = _config_with_motion(args)
-    out = _study_out(args, "sweep")
-    meta = {"config": str(cfg.path), "ac": args.ac, "floors": cfg.n_floors, "params_file": cfg.to_params_yaml()}
-    store = _task_store(args, out, {"sweep": [[p.key, list(p.values)] for p in params], "ac": args.ac,
-                                    "params": meta["params_file"]})
-    if args.metric not in METRICS:
-        raise ConfigError(f"--metric {args.metric}: use one of {', '.join(METRICS)}")
-    bar = None
-
-    def on_points(points, tasks):
-        nonlocal bar
-        refused = [p for p in points if p["status"] != "ok"]
-        print(f"pdtm sweep: {len(points)} points, {len(refused)} refused, {len(tasks)} to run")
-        for p in refused:
-            print(f"pdtm sweep:   refused {p['values']}: {p['reason']}")
-        bar = tqdm(total=len(tasks), unit="point", desc="sweep", disable=args.quiet)
-
-    try:
-        points = run_sweep(cfg, params, args.ac, args.scheduler, args.workers, store,
-                           progress=lambda k: bar.update(k), on_points=on_points)
-    finally:
-        if bar is not None:
-            bar.close()
-    files = write_sweep(points, params, args.metric, out, meta)
-    print(f"pdtm sweep: wrote {', '.join(str(f) for f in files)}" + ("" if len(params) <= 2 else
-                                                                        " (no plot for more than two parameters)"))
-    return 0
+    parse_params(args.param or [])  # (a bad --param is refused before the config is read)
+    return sweep_command(_config_with_motion(args), args)
 
 
 def cmd_tune(args) -> int:
     """Gain design: the Pareto front of lab time against accuracy over the AC gains and the step schedule
     (pdtm_ros/analysis/tune.py), every test a Dask task; pareto.csv / .png, tuned.yaml, summary.md."""
-    from tqdm import tqdm
-
-    from pdtm_ros.analysis.tune import (Constraints, default_schedules, parse_floors, parse_schedule,
-                                        shipped_schedule, tune, write_tune)
+    from pdtm_ros.analysis.tune import tune_command
 
     if args.ac != "realistic":
         raise ConfigError(f"--ac {args.ac}: pdtm tune designs the realistic AC's gains; leave --ac out")
     base = _load(args)
     cfg = _config_with_motion(args)
     _check_startable(cfg, "realistic")
-    out = Path(args.out) if args.out else Path("bags") / f"tune-{time.strftime('%Y%m%d-%H%M%S')}"
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise ConfigError(f"--out {out}: exists and is not empty; choose a new directory (runs never overwrite)")
-    floors = parse_floors(args.floors, cfg.n_floors)
-    cons = Constraints(args.margin5, args.rho_max, args.limit_fraction)
-    cons.check()
-    schedules = [parse_schedule(t) for t in args.schedule] if args.schedule else default_schedules(cfg)
-    if shipped_schedule(cfg) not in schedules and not args.schedule:
-        schedules.append(shipped_schedule(cfg))
-    schedules = sorted(set(schedules), key=lambda s: (s.ticks, s.ramp))
-    per = args.popsize * 2 * cfg.n_floors * (args.maxiter + 1)
-    bar = tqdm(total=1 + per * len(schedules), unit="test", desc="tune", disable=args.quiet)
-    try:
-        res = tune(cfg, schedules, cons, floors, args.objective, args.max_error, args.max_step_time,
-                   args.popsize, args.maxiter, args.gain_span, args.seed, args.scheduler, args.workers,
-                   progress=bar.update)
-    finally:
-        bar.close()
-    files = write_tune(res, base, cfg, floors, cons, out)
-    c, s = res.chosen, res.shipped
-    print(f"pdtm tune: {len(res.candidates)} candidates, {len(res.front)} on the Pareto front")
-    print(f"pdtm tune: shipped {s.schedule.label()} ticks: lab time {s.lab_time_s:.3f} s, RMS error {s.error:.4g} % "
-          f"({s.status}); chosen {c.schedule.label()} ticks, gd {c.gd}, gf {c.gf}: lab time {c.lab_time_s:.3f} s, "
-          f"RMS error {c.error:.4g} %")
-    print(f"pdtm tune: wrote {', '.join(str(f) for f in files)}")
-    return 0
-
-
-def _growth_line(growth: dict) -> str:
-    """The study protocol's p with its CI per window and floor, on one line."""
-    def one(f):
-        if f["p"] is None:
-            return f"floor {f['floor']}: -"
-        lo, hi = f["p_ci"]
-        ci = f" [{lo:.2f}, {hi:.2f}]" if lo is not None else ""
-        return f"floor {f['floor']}: {f['p']:.2f}{ci}"
-
-    return "; ".join(f"{w} (n >= {growth[w][0]['n0']}) " + ", ".join(one(f) for f in growth[w])
-                     for w in ("late", "whole"))
+    return tune_command(base, cfg, args)
 
 
 def cmd_analyze(args) -> int:
     """Figures and tracking metrics of a run; Figure 2 with --against or --against-reference."""
-    from pdtm_ros.analysis.analyze import against_reference, analyze, load_run
-    from pdtm_ros.io.bag import BagError
+    from pdtm_ros.analysis.analyze import analyze_command
 
-    out = Path(args.out) if args.out else Path(args.run) / "analysis"
-    try:
-        run = load_run(args.run)
-        against = load_run(args.against) if args.against else None
-        if args.against_reference:
-            against = against_reference(run, out)
-            print(f"pdtm analyze: ran the ideal-AC reference of the test ({len(against.hist.d) - 1} steps) "
-                  f"-> {out / 'reference-ideal'}")
-    except (BagError, OSError, KeyError) as exc:
-        raise ConfigError(f"{exc}") from None
-    result = analyze(run, out, against)
-    for t in result["tracking"]:
-        print(f"pdtm analyze: floor {t['floor']}: J1 {1e3 * t['J1_delay_s']:.1f} ms, J2 {t['J2_rms_pct']:.2f} %, "
-              f"J3 {t['J3_peak_pct']:.2f} %, TI {t['TI_m2']:.2e} m² ({t['basis']})")
-    for g in result.get("global_errors", []):
-        print(f"pdtm analyze: floor {g['floor']} against {result['against']}: RMS error {g['rms_error_pct']:.2f} %, "
-              f"peak error {g['peak_error_pct']:.2f} %")
-    print(f"pdtm analyze: wrote {out / 'metrics.json'}, {out / 'summary.md'} and {len(result['figures'])} figures")
-    return 0
-
+    return analyze_command(args)
 
 def cmd_bag_repair(args) -> int:
     """Rebuild a bag whose recorder was killed."""
@@ -478,45 +246,15 @@ def cmd_bag_repair(args) -> int:
 
 def cmd_replay(args) -> int:
     """Republish a bag with its recorded timing."""
-    from tqdm import tqdm
+    from pdtm_ros.launch.replay import replay_command
 
-    from pdtm_ros.io.bag import BagError, find_bag
-    from pdtm_ros.launch.replay import replay
-
-    bag = find_bag(Path(args.bag)) or Path(args.bag)
-    bar = tqdm(unit="msg", desc=f"replay x{args.rate:g}", disable=args.quiet, mininterval=0.5)
-    try:
-        sent, played = replay(bag, args.rate, args.topics, args.loop, args.clock, args.delay, progress=bar.update)
-    except (BagError, ValueError) as exc:
-        raise ConfigError(str(exc)) from None
-    finally:
-        bar.close()
-    print(f"pdtm replay: {sent} messages republished from {bag} in {played:.3f} s")
-    return 0
-
+    return replay_command(args)
 
 def cmd_operator(args) -> int:
     """pdtm pause | resume | reset | estop | status: one request to a running rig."""
-    from pdtm_ros.interfaces import S_PAUSE, S_RESET, S_RESUME
-    from pdtm_ros.launch.operator import Operator, OperatorError, operator_token, rig_domain
+    from pdtm_ros.launch.operator import operator_command
 
-    domain = rig_domain(args.run, args.domain)
-    token = operator_token(args.run) if args.command in ("pause", "resume", "reset") else None
-    op = Operator(domain, args.timeout)
-    try:
-        ok, message = op.act(args.command, token, getattr(args, "reason", ""))
-    except OperatorError as exc:
-        print(f"pdtm {args.command}: error: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        op.close()
-    if args.command == "status":
-        message = "\n".join(f"pdtm status: {line}" for line in message.splitlines())
-        print(message)
-        return 0
-    print(f"pdtm {args.command}: {message}", file=sys.stdout if ok else sys.stderr)
-    return 0 if ok else 1
-
+    return operator_command(args)
 
 def cmd_console(args) -> int:
     """pdtm console RUN: serve the page until Ctrl-C."""

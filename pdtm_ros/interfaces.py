@@ -199,3 +199,35 @@ def required_peers(cfg) -> set[str]:
     if cfg.shared["record"]:
         peers.add("recorder")
     return peers
+
+
+# The nodes' figures a run's result carries.  A node reports them on /diagnostics under a report key (its
+# display text); the launcher's result (launch/result.py) reads a report only through these tables, so the
+# display text is written in one place: here, where the nodes can take it from too.
+@dataclass(frozen=True)
+class Figure:
+    key: str  # the report's key on /diagnostics
+    field: str  # the result's field (result.json)
+    kind: type = float
+
+
+LATE_TICKS = "late ticks"  # every servo loop's count of ticks that missed their deadline
+VALVE_SATURATED_TICKS = "valve saturated ticks"
+STROKE_EXCEEDED_TICKS = "stroke exceeded ticks"
+PLANT_FIGURES = tuple(Figure(k, f"plant_{f}") for k, f in (
+    ("late fraction", "late_fraction"), ("tick lateness p99 s", "tick_lateness_p99_s"),
+    ("lab time lag s", "lab_time_lag_s"), ("lab/wall ratio", "lab_wall_ratio")))  # the building's
+AC_FIGURES = tuple(Figure(k, f"ac_{k.replace(' ', '_')}") for k in (
+    LATE_TICKS, "late fraction", "closure latency p50 s", "closure latency p99 s", "loop period mean s",
+    "loop period p50 s", "loop period p99 s"))  # the actuator_controller's
+BRIDGE_FIGURES = tuple(Figure(k, k.replace(" ", "_")) for k in (
+    "round trip p50 s", "round trip p99 s", "round trips", "resends", "frames rejected", "device late ticks",
+    "device waits for a current"))  # the hardware_bridge's (result["bridge"])
+SITE_FIGURES = tuple(Figure(k, k.replace(" ", "_")) for k in ("step round trip p50 s", "step round trip p99 s"))
+SITE_CLIENT_END = "client end"  # the site_server's: how its client ended the test
+SITE_CLIENT_MESSAGES = "client "  # the site_server's: prefix of its counts of the client's messages by kind
+
+
+def figures(report: dict, table: tuple[Figure, ...]) -> dict:
+    """The figures of ``table`` that a node's report has, as the result's fields, typed."""
+    return {f.field: f.kind(report[f.key]) for f in table if f.key in report}

@@ -210,7 +210,7 @@ def test_recorder_stopped_by_a_signal_keeps_every_acknowledged_message(tmp_path,
 
     cfg = load_config(CONFIG)
     bag = tmp_path / "bag"
-    cfg.sections["recorder"] = {"topics": [T_DAQ], "output": str(bag)}
+    cfg = cfg.replace(recorder={"topics": [T_DAQ], "output": str(bag)})
     params = tmp_path / "params.yaml"
     params.write_text(cfg.to_params_yaml())
     rec = subprocess.Popen([sys.executable, "-m", "pdtm_ros.nodes.recorder", "--ros-args", "--params-file",

@@ -300,7 +300,7 @@ def test_bridge_keeps_the_lab_side_of_the_contract(tmp_path, ros_env):
 
     cfg = load_config(str(_params(tmp_path, "sim")))
     with _device(tmp_path, "tcp") as (dev, port):
-        cfg.sections["hardware_bridge"].update(port=port, floors=2)
+        cfg = cfg.replace(hardware_bridge=dict(port=port, floors=2))
         params = tmp_path / "bridge-params.yaml"
         params.write_text(cfg.to_params_yaml())
         log = open(tmp_path / "hardware_bridge.log", "wb")

@@ -522,3 +522,34 @@ def test_exponent_without_decimal_point_is_a_number_as_in_ros(tmp_path):
     path.write_text(text)
     cfg = load_config(path)
     assert cfg.sections["hydraulic_actuators"]["leakage"] == [1e-10, 1e-10]
+
+
+def test_a_config_is_frozen_and_replace_gives_a_validated_copy():
+    cfg = load_config(SHIPPED)
+    with pytest.raises(TypeError):
+        cfg.sections["pdtc"]["motion.duration"] = 1.0
+    with pytest.raises(TypeError):
+        cfg.shared["ramp_time"] = 1.0
+    short = cfg.replace(ramp_time=32 / 1024, pdtc={"motion.duration": 1.0})
+    assert short.sections["pdtc"]["motion.duration"] == 1.0 and round(short.shared["ramp_time"] * 1024) == 32
+    assert cfg.sections["pdtc"]["motion.duration"] == 20.0 and cfg.shared["ramp_time"] == 0.0625  # left as it was
+    assert short.sections["pdtc"]["integrator"] == cfg.sections["pdtc"]["integrator"]  # the other keys stay
+    with pytest.raises(ConfigError) as info:
+        cfg.replace(pdtc={"motion.duration": -1.0})
+    assert "pdtc.motion.duration" in one_line(info.value)
+
+
+def test_a_tests_config_may_not_hold_the_launchers_keys(tmp_path):
+    from pdtm_ros.params.config import launch_only_keys, load_test_config
+
+    assert set(launch_only_keys()) == {(SHARED, "clock_mode"), ("pdtc", "checkpoint"), ("pdtc", "resume"),
+                                       ("recorder", "output"), ("hardware_bridge", "port")}
+    assert load_test_config(SHIPPED).shared["clock_mode"] == "sim"  # (the launcher's default until it sets it)
+    for section, key, value in ((SHARED, "clock_mode", "real"), ("hardware_bridge", "port", 5000)):
+        path = dump(set_key(shipped_doc(), section, key, value), tmp_path, f"{key}.yaml")
+        assert load_config(path)  # a params file as the nodes read it: allowed
+        with pytest.raises(ConfigError) as info:
+            load_test_config(path)
+        assert f"{section}.{key}: set by the launcher" in one_line(info.value)
+    text = load_config(SHIPPED).replace(clock_mode="real").to_params_yaml(launch_keys=False)
+    assert "clock_mode" not in text and load_test_config(dump(yaml.safe_load(text), tmp_path, "back.yaml"))

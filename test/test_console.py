@@ -495,7 +495,7 @@ def test_live_views_read_the_recorders_copies_not_the_servo_topics_unless_there_
     assert subs == {"/daq/measurement", "/ac/valve_current"} == set(direct), subs
     assert "costs the servo loop" in note, note
     # a recorder that records only the valve currents: the DAQ stream is read directly
-    cfg.sections["recorder"]["topics"] = ["/ac/valve_current", "/pdtc/status"]
+    cfg = cfg.replace(recorder={"topics": ["/ac/valve_current", "/pdtc/status"]})
     subs, note, direct = _feed_subscriptions(cfg, domain)
     assert subs == {"/daq/measurement", "/pdtm/live/ac/valve_current"} and direct == ["/daq/measurement"], subs
 

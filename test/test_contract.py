@@ -431,9 +431,9 @@ def _graphs_in_every_compose_mode(tmp_path, clock: str) -> dict:
     for mode in COMPOSE_MODES:
         env, domain = _domain_env()
         cfg = load_config(CONFIG).with_overrides(clock_mode=clock, ac_mode="realistic", record=True)
-        cfg.sections["pdtc"]["motion.duration"] = 10.0  # the test must outlast the look at the graph
+        cfg = cfg.replace(pdtc={"motion.duration": 10.0})  # the test must outlast the look at the graph
         out = tmp_path / mode
-        cfg.sections["recorder"]["output"] = str(out / "bag")
+        cfg = cfg.replace(recorder={"output": str(out / "bag")})
         run = RigRun(cfg, out, "realistic", clock, env, compose=mode)
         try:
             run.start()

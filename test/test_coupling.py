@@ -24,7 +24,7 @@ def _noise_free(n):
 
 def _elastic_cfg():
     cfg = load_config("config/two_story_qhyst.yaml")
-    cfg.sections["building"]["hysteresis"] = ["elastic", "elastic"]
+    cfg = cfg.replace(building={"hysteresis": ["elastic", "elastic"]})
     return cfg
 
 

@@ -78,12 +78,11 @@ def test_the_generated_references_are_current():
 
 
 def test_every_schema_key_is_documented():
-    from pdtm_ros.params.config import KEY_DOCS, SCHEMA, LAUNCHER, USER
+    from pdtm_ros.params.config import LAUNCH_ONLY, LAUNCHER, SCHEMA, USER
 
     for section, keys in SCHEMA.items():
-        assert set(keys) == set(KEY_DOCS[section]), section
-        for key, (unit, setter, text) in KEY_DOCS[section].items():
-            assert unit and text and setter in (USER, LAUNCHER), (section, key)
+        for key, e in keys.items():
+            assert e.unit and e.doc and e.who in (USER, LAUNCHER, LAUNCH_ONLY), (section, key)
 
 
 def test_readme_starts_with_the_set_up_commands_and_is_short():

@@ -142,7 +142,7 @@ def test_the_default_loop_is_stable_with_the_default_hold_and_not_much_longer():
     assert rho(2048.0, 2 * lag_max) < 0.99 and rho(2048.0, 6) < 1.0 < rho(2048.0, 7)
     assert np.isclose(rho(1024.0, 1), assembly.loop_design(cfg).sampled_spectral_radius)
     assembly.check_loop(cfg)
-    cfg.sections["hardware_bridge"]["current_lag_max"] = 0.003  # 3 ticks at 1024 Hz
+    cfg = cfg.replace(hardware_bridge={"current_lag_max": 0.003})  # 3 ticks at 1024 Hz
     with pytest.raises(ConfigError, match=r"hardware_bridge.current_lag_max 0.003 s \(3 ticks at 1024 Hz\): the servo "
                        r"loop is unstable .*spectral radius 1.00"):
         assembly.check_loop(cfg)

@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import copy
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from conftest import CONFIG
-from pdtm_ros.core.step_protocol import Abandoned, AcSequencer, Done, Hold, Interlock, Issue, PdtcStepper
+from pdtm_ros.core.ac_sequencer import AcSequencer
+from pdtm_ros.core.step_protocol import Abandoned, Done, Hold, Interlock, Issue, PdtcStepper
 from pdtm_ros.params import assembly
 from pdtm_ros.params.config import load_config
 
@@ -21,7 +23,7 @@ TICKS = 160  # ramp 64 + hold 96 servo ticks per PsD step (the shipped test)
 @pytest.fixture(scope="module")
 def cfg():
     c = load_config(CONFIG)
-    c.sections["pdtc"]["motion.duration"] = 0.1  # 9 PsD steps
+    c = c.replace(pdtc={"motion.duration": 0.1})  # 9 PsD steps
     return c
 
 
@@ -42,10 +44,8 @@ def sample(step):
 
 def verdict(lock, tick, x, f):
     """The AC verified the sample at ``tick``: its interlock message as the PDTC reads it."""
-    lock = copy.deepcopy(lock)
-    lock.checked_ns, lock.checked_trips = tick, lock.trips
-    lock.checked_x, lock.checked_f = [float(v) for v in x], [float(v) for v in f]
-    return lock
+    return replace(lock, checked_ns=tick, checked_trips=lock.trips, checked_x=[float(v) for v in x],
+                   checked_f=[float(v) for v in f])
 
 
 # --------------------------------------------------------------------------- the PDTC stepper
@@ -109,18 +109,16 @@ def test_trip_abandons_the_step_holds_and_reissues_it_from_the_last_completed_st
     assert issued.step == 2
     # tripped during step 2: void, the PDTC holds
     tripped = verdict(lock, TICKS, *sample(1))
-    tripped.armed, tripped.trips, tripped.detail, tripped.resume_ns = False, 1, "force limit on floor 1", -1
+    tripped = replace(tripped, armed=False, trips=1, detail="force limit on floor 1", resume_ns=-1)
     out = s.on_verdict(tripped)
     assert kinds(out) == ["Abandoned", "Hold"]
     assert out[0] == Abandoned("step 2", 1)
     assert out[1].step == 1 and not out[1].in_progress and "interlock tripped: force limit on floor 1" in out[1].why
     # a verdict from before the trip on a later sample never completes the void step
-    late = copy.deepcopy(tripped)
-    late.checked_ns, late.checked_trips, late.checked_x, late.checked_f = 2 * TICKS, 0, [1.0, 1.0], [1.0, 1.0]
+    late = replace(tripped, checked_ns=2 * TICKS, checked_trips=0, checked_x=[1.0, 1.0], checked_f=[1.0, 1.0])
     assert kinds(s.on_verdict(late)) == ["Hold"] and s.step == 1
     # reset: the same step again, from the sample the AC resumes at
-    reset = copy.deepcopy(tripped)
-    reset.armed, reset.resume_ns, reset.detail = True, 1000, "reset after: force limit on floor 1"
+    reset = replace(tripped, armed=True, resume_ns=1000, detail="reset after: force limit on floor 1")
     out = s.on_verdict(reset)
     assert kinds(out) == ["Issue"]
     again = out[0]
@@ -137,7 +135,7 @@ def test_trip_after_the_step_end_was_verified_keeps_that_step(cfg):
     lock = Interlock()
     s.on_verdict(verdict(lock, 0, *sample(0)))
     both = verdict(lock, TICKS, *sample(1))  # verified, then the AC tripped, before the PDTC heard either
-    both.armed, both.trips, both.detail = False, 1, "e-stop: test"
+    both = replace(both, armed=False, trips=1, detail="e-stop: test")
     out = s.on_verdict(both)
     assert kinds(out) == ["Integrated", "Hold"] and out[0].step == 1  # step 1 completes; the PDTC then holds
 
@@ -188,8 +186,7 @@ def test_resume_after_a_crash_goes_on_exactly_as_the_uninterrupted_stepper(cfg):
     s = stepper(cfg, interlocked=True)
     s.restore(ck)
     assert s.advance() == [] and s.on_verdict(lock) == []  # waits for take_up
-    at_ac = copy.deepcopy(verdict(lock, 3 * TICKS, *sample(3)))
-    at_ac.command_ns = 3 * TICKS
+    at_ac = replace(verdict(lock, 3 * TICKS, *sample(3)), command_ns=3 * TICKS)
     in_progress, again = s.take_up(at_ac)
     assert in_progress and isinstance(again, Issue) and again.step == 4
     np.testing.assert_array_equal(again.d_next, ref_out[3][1].d_next)
@@ -202,8 +199,7 @@ def test_resume_after_a_crash_goes_on_exactly_as_the_uninterrupted_stepper(cfg):
     # ... and it was verified while no PDTC listened: the verdict carries the sample
     s = stepper(cfg, interlocked=True)
     s.restore(ck)
-    seen = verdict(lock, 4 * TICKS, *sample(4))
-    seen.command_ns = 3 * TICKS
+    seen = replace(verdict(lock, 4 * TICKS, *sample(4)), command_ns=3 * TICKS)
     assert s.take_up(seen)[0]
     out = s.advance()
     assert kinds(out) == ["Integrated", "Issue"] and out[0].step == 4
@@ -212,8 +208,7 @@ def test_resume_after_a_crash_goes_on_exactly_as_the_uninterrupted_stepper(cfg):
     # the command of step 4 never reached the AC: it is issued, following the same sample
     s = stepper(cfg, interlocked=True)
     s.restore(ck)
-    before = verdict(lock, 3 * TICKS, *sample(3))
-    before.command_ns = 2 * TICKS
+    before = replace(verdict(lock, 3 * TICKS, *sample(3)), command_ns=2 * TICKS)
     assert s.take_up(before) == (False, None)
     out = s.advance()
     assert kinds(out) == ["Issue"] and out[0].follows == 3 * TICKS and out[0].step == 4
@@ -310,12 +305,11 @@ def test_client_step_abandoned_at_a_trip_runs_again_after_the_reset_without_the_
     d2 = np.array([3e-3, 4e-3])
     issued = s.command(d2)[0]
     tripped = verdict(lock, TICKS, *sample(1))
-    tripped.armed, tripped.trips, tripped.detail, tripped.resume_ns = False, 1, "e-stop: test", -1
+    tripped = replace(tripped, armed=False, trips=1, detail="e-stop: test", resume_ns=-1)
     out = s.on_verdict(tripped)
     assert kinds(out) == ["Abandoned", "Hold"] and out[0] == Abandoned("step 2", 1)
     assert not s.awaits_command()  # the client's step 2 is not complete: its getForce waits
-    reset = copy.deepcopy(tripped)
-    reset.armed, reset.resume_ns, reset.detail = True, 1000, "reset after: e-stop: test"
+    reset = replace(tripped, armed=True, resume_ns=1000, detail="reset after: e-stop: test")
     out = s.on_verdict(reset)
     assert kinds(out) == ["Issue"] and out[0].step == 2 and out[0].follows == 1000
     np.testing.assert_array_equal(out[0].d_prev, issued.d_prev)
@@ -335,66 +329,71 @@ def test_sequencer_ramps_then_holds_and_waits_at_the_step_boundary(seq, cfg):
     sched = assembly.make_schedule(cfg)
     assert seq.target(0) is None  # no command yet
     d0, d1 = np.zeros(2), np.array([1e-3, 2e-3])
-    assert seq.accept(0, 0, d0, d1) == "accepted" and seq.lock.command_ns == 0
+    out = seq.on_command(0, d0, d1)  # accepted: the interlock state says so
+    assert kinds(out) == ["InterlockChanged"] and out[0].lock.command_ns == 0 == seq.lock.command_ns
     for j in range(TICKS):
         np.testing.assert_array_equal(seq.target(j), sched.command(d0, d1, j))
     np.testing.assert_array_equal(seq.target(sched.ramp_ticks), d1)  # the hold
     assert seq.target(TICKS) is None  # the step is over: the sample at TICKS ends it
     # a command stamped later than its start is taken when its tick comes
     d2 = 2 * d1
-    seq.accept(TICKS, TICKS, d1, d2)
+    seq.on_command(TICKS, d1, d2)
     np.testing.assert_array_equal(seq.target(TICKS), sched.command(d1, d2, 0))
 
 
 def test_sequencer_verifies_each_step_end_once_and_trips_on_a_violation(seq):
     x, f = np.array([1e-3, 2e-3]), np.array([1e4, 1e4])
     d1 = x.copy()
-    seq.accept(0, 0, np.zeros(2), d1)
+    seq.on_command(0, np.zeros(2), d1)
     seq.target(0)
-    assert seq.verify_boundary(TICKS, TICKS, x, f) is True
-    assert seq.lock.checked_ns == TICKS and seq.lock.checked_x == [1e-3, 2e-3] and seq.lock.checked_trips == 0
+    out = seq.verify_step_end(TICKS, TICKS, x, f)
+    assert kinds(out) == ["InterlockChanged"] and out[0].lock == seq.lock
+    assert seq.lock.checked_ns == TICKS and seq.lock.checked_x == (1e-3, 2e-3) and seq.lock.checked_trips == 0
     np.testing.assert_array_equal(seq.guard.hold_position, d1)
-    assert seq.verify_boundary(TICKS, TICKS, x, f) is None  # once per boundary
-    assert seq.new_trip() is None
-    seq.accept(TICKS, TICKS, d1, 2 * d1)
+    assert seq.verify_step_end(TICKS, TICKS, x, f) == []  # once per boundary, and no trip
+    seq.on_command(TICKS, d1, 2 * d1)
     seq.target(TICKS)
     far = np.array([1e-3, 0.3])  # beyond the 0.2 m displacement limit on floor 2
-    assert seq.verify_boundary(2 * TICKS, 2 * TICKS, far, f) is False
-    trip = seq.new_trip()
-    assert trip.cause == "displacement" and trip.floor == 2
+    out = seq.verify_step_end(2 * TICKS, 2 * TICKS, far, f)
+    assert kinds(out) == ["Tripped"]
+    trip = out[0].trip
+    assert trip.cause == "displacement" and trip.floor == 2 and out[0].lock == seq.lock
     assert not seq.lock.armed and seq.lock.trips == 1 and seq.lock.checked_ns == TICKS and not seq.commands
-    assert seq.new_trip() is None  # reported once
-    assert seq.accept(2 * TICKS, 2 * TICKS, d1, d1) == "ignored"  # a tripped AC follows no command
+    assert seq.verify_step_end(2 * TICKS, 2 * TICKS, far, f) == []  # reported once
+    assert seq.on_command(2 * TICKS, d1, d1) == [] and seq.ignored_commands == 1  # a tripped AC follows no command
 
 
 def test_sequencer_ramps_to_hold_waits_for_reset_then_takes_commands_from_the_reset_on(seq, cfg):
     guard = seq.guard
     x, f = np.zeros(2), np.zeros(2)
     d1 = np.array([1e-3, 1.5e-3])  # (eq. (1) at x = 0: 45 mA, within the 80 mA limit)
-    assert seq.answer(0, 0, x, f) == (None, True)  # the start verified (hold position: zero)
-    seq.accept(0, 0, np.zeros(2), d1)
-    for k in range(100):
-        u, new = seq.answer(k, k, x, f)
-        assert u is not None and not new
-    seq.trip("estop", "e-stop: test", 100)
-    assert seq.new_trip().cause == "estop"
+    out = seq.on_sample(0, x, f, 0.0)
+    assert kinds(out) == ["InterlockChanged"] and out[0].lock.checked_ns == 0  # the start verified (hold position: 0)
+    out = seq.on_command(0, np.zeros(2), d1)
+    assert kinds(out) == ["Current", "InterlockChanged"] and out[0].stamp == 0  # the waiting sample answered first
+    for k in range(1, 100):
+        out = seq.on_sample(k, x, f, 0.0)
+        assert kinds(out) == ["Current"] and out[0].stamp == k
+    out = seq.trip("estop", "e-stop: test", 100)
+    assert kinds(out) == ["Tripped"] and out[0].trip.cause == "estop"
     held_from = guard.target.copy()
     ramp = guard.ramp.ramp_ticks
-    for k in range(100, 100 + ramp + seq.settle_ticks):
-        u, _ = seq.answer(k, k, x, f)
-        assert u is not None
+    held = 100 + ramp + seq.settle_ticks
+    for k in range(100, held):
+        assert kinds(seq.on_sample(k, x, f, 0.0)) == ["Current"]
     np.testing.assert_array_equal(guard.target, guard.hold_position)  # the target ramped to the hold position
     assert not np.array_equal(held_from, guard.hold_position)
-    assert seq.answer(500, 500, x, f) == (None, False)  # held: the lockstep waits for a reset
+    assert seq.on_sample(held, x, f, 0.0) == []  # held: the lockstep waits for a reset
     assert guard.reset_blockers(x, f) == []
-    was = seq.reset(600)
-    assert was == "e-stop: test" and seq.lock.armed and seq.lock.resume_ns == 600
-    assert seq.accept(599, 599, np.zeros(2), d1) == "ignored"  # sent before the reset
-    assert seq.answer(600, 600, x, f) == (None, True)  # the sample it resumes at, verified against the hold position
-    assert seq.accept(600, 600, guard.hold_position, d1) == "accepted"
-    u, _ = seq.answer(600, 600, x, f)
-    assert u is not None
-    assert seq.accept(601, 601, d1, d1, stale=True) == "stale"
+    out = seq.reset([], 0.0)
+    # cleared; the sample it resumes at is verified against the hold position
+    assert kinds(out) == ["Rearmed", "InterlockChanged", "Answer"] and out[0].was == "e-stop: test" and out[-1].ok
+    assert seq.lock.armed and seq.lock.resume_ns == held == seq.lock.checked_ns
+    assert seq.on_command(held - 1, np.zeros(2), d1) == [] and seq.ignored_commands == 1  # sent before the reset
+    out = seq.on_command(held, guard.hold_position, d1)
+    assert kinds(out) == ["Current", "InterlockChanged"] and out[0].stamp == held  # accepted
+    out = seq.on_command(held, d1, d1)  # too late: the AC is past its start
+    assert kinds(out) == ["Tripped"] and out[0].trip.cause == "watchdog" and "stale command" in out[0].trip.detail
 
 
 def test_reference_run_with_a_trip_ends_with_the_steps_completed_before_it(cfg):
@@ -403,8 +402,8 @@ def test_reference_run_with_a_trip_ends_with_the_steps_completed_before_it(cfg):
     from pdtm_ros.core.psd_test import run_realistic
 
     c = copy.deepcopy(cfg)
-    c.sections["pdtc"]["motion.duration"] = 0.3
-    c.sections["actuator_controller"]["limits.displacement"] = [3e-5, 3e-5]  # reached in step ~20
+    c = c.replace(pdtc={"motion.duration": 0.3})
+    c = c.replace(actuator_controller={"limits.displacement": [3e-5, 3e-5]})  # reached in step ~20
     test = assembly.make_test(c, "realistic")
     guard = assembly.make_guard(c, test.controller)
     hist = run_realistic(test, guard=guard)

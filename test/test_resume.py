@@ -68,13 +68,14 @@ def test_checkpoint_file_refuses_what_it_cannot_resume(tmp_path):
 
 
 def test_interlock_message_carries_the_verified_sample_exactly():
+    from pdtm_ros.core.step_protocol import Interlock
+    from pdtm_ros.ros.codecs import decode_interlock, encode_interlock
     from pdtm_ros.ros.servo_time import TickClock
-    from pdtm_ros.ros.safety import InterlockState
 
-    lock = InterlockState(checked_ns=123, command_ns=99, checked_x=[0.1 + 0.2, -1e-300], checked_f=[5.0e5 / 3, 0.0])
-    back = InterlockState.from_msg(lock.to_msg(TickClock(1024.0).stamp(0)))
-    assert back == lock
-    assert InterlockState.from_msg(InterlockState().to_msg(TickClock(1024.0).stamp(0))).checked_x == []
+    lock = Interlock(checked_ns=123, command_ns=99, checked_x=[0.1 + 0.2, -1e-300], checked_f=[5.0e5 / 3, 0.0])
+    back = decode_interlock(encode_interlock(lock, TickClock(1024.0).stamp(0)))
+    assert back == lock and back.checked_x == (0.1 + 0.2, -1e-300) and back.checked_f == (5.0e5 / 3, 0.0)
+    assert decode_interlock(encode_interlock(Interlock(), TickClock(1024.0).stamp(0))).checked_x == ()
 
 
 def _checkpoint_step(out) -> int:
@@ -243,9 +244,9 @@ def test_pdtc_resume_refuses_the_ideal_ac_and_a_foreign_checkpoint(tmp_path, ros
     checkpoint.write(ck, "not this test", step=1)
     for ac, needle in (("ideal", "needs the realistic AC"), ("realistic", "another test")):
         c = cfg.with_overrides(ac_mode=ac)
-        c.sections["pdtc"]["checkpoint"] = str(ck)
+        c = c.replace(pdtc={"checkpoint": str(ck)})
         params = tmp_path / f"{ac}.yaml"
-        c.sections["pdtc"]["resume"] = True
+        c = c.replace(pdtc={"resume": True})
         params.write_text(c.to_params_yaml())
         res = subprocess.run([sys.executable, "-m", "pdtm_ros.nodes.pdtc", "--ros-args", "--params-file",
                               str(params)], env=ros_env, capture_output=True, text=True, timeout=120)

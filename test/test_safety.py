@@ -42,10 +42,8 @@ RAMP, SETTLE = 128, 96  # trip_ramp_time 0.125 s and hold_time 0.09375 s at 1024
 def _quiet_config(duration: float = 3.0):
     """The shipped test, noise-free instruments (the hold's smoothness is then the law's, not the noise's)."""
     cfg = load_config(CONFIG)
-    cfg.sections["pdtc"]["motion.duration"] = duration
-    b = cfg.sections["building"]
-    b["displacement.sigma"], b["force.sigma"] = [0.0, 0.0], [0.0, 0.0]
-    return cfg
+    cfg = cfg.replace(pdtc={"motion.duration": duration})
+    return cfg.replace(building={"displacement.sigma": [0.0, 0.0], "force.sigma": [0.0, 0.0]})
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +76,7 @@ def test_each_limit_trips_on_the_first_sample_beyond_it_and_holds(quiet_referenc
     cfg0, ref = quiet_reference
     limit = 0.5 * _servo_quantity(ref.servo, name).max(axis=0)  # reached in the strong motion
     cfg = copy.deepcopy(cfg0)
-    cfg.sections["actuator_controller"][f"limits.{name}"] = limit.tolist()
+    cfg = cfg.replace(actuator_controller={f"limits.{name}": limit.tolist()})
     test = assembly.make_test(cfg, "realistic")
     guard = assembly.make_guard(cfg, test.controller)
     hist = run_realistic(test, guard=guard)
@@ -116,7 +114,7 @@ def test_each_limit_trips_on_the_first_sample_beyond_it_and_holds(quiet_referenc
 def test_armed_guard_changes_nothing():
     """With the shipped limits nothing trips: the guarded reference equals the bare one bit for bit."""
     cfg = load_config(CONFIG)
-    cfg.sections["pdtc"]["motion.duration"] = 1.0
+    cfg = cfg.replace(pdtc={"motion.duration": 1.0})
     bare = run_realistic(assembly.make_test(cfg, "realistic"))
     test = assembly.make_test(cfg, "realistic")
     guarded = run_realistic(test, guard=assembly.make_guard(cfg, test.controller))
@@ -527,7 +525,7 @@ def _config_with(tmp_path, **limits):
 def _a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
     path = _config_with(tmp_path, displacement=[3.0e-5, 3.0e-5])
     cfg = load_config(path)
-    cfg.sections["pdtc"]["motion.duration"] = 0.3
+    cfg = cfg.replace(pdtc={"motion.duration": 0.3})
     test = assembly.make_test(cfg, "realistic")
     ref = run_realistic(test, guard=assembly.make_guard(cfg, test.controller))
     assert ref.trip is not None and ref.trip.cause == "displacement"
@@ -646,11 +644,10 @@ def _rig_nodes(tmp_path, env, name, clock, duration=3.0):
     from pdtm_ros.launch.rig import RigRun
 
     cfg = load_config(stall_tolerant(tmp_path) if clock == "real" else CONFIG)
-    cfg.sections["pdtc"]["motion.duration"] = duration
+    cfg = cfg.replace(pdtc={"motion.duration": duration})
     cfg = cfg.with_overrides(clock_mode=clock, ac_mode="realistic", record=True)
     out = tmp_path / name
-    cfg.sections["recorder"]["output"] = str(out / "bag")
-    cfg.sections["recorder"]["use_sim_time"] = clock == "sim"
+    cfg = cfg.replace(recorder={"output": str(out / "bag"), "use_sim_time": clock == "sim"})
     run = RigRun(cfg, out, "realistic", clock, env)
     run.start()
     return run, out, [str(out), "--domain", env["ROS_DOMAIN_ID"]]  # (out: the operator token RigRun wrote)
@@ -767,7 +764,7 @@ def pdtc_node(tmp_path, ros_env):
     from pdtm_ros.nodes.pdtc import PdtcNode
 
     cfg = load_config(CONFIG)
-    cfg.sections["pdtc"]["motion.duration"] = 0.1
+    cfg = cfg.replace(pdtc={"motion.duration": 0.1})
     params = tmp_path / "params.yaml"
     params.write_text(cfg.to_params_yaml())
     rclpy.init(args=["--ros-args", "--params-file", str(params)])
@@ -778,10 +775,11 @@ def pdtc_node(tmp_path, ros_env):
 
 
 def _lock_msg(**kw):
-    from pdtm_ros.ros.safety import InterlockState
+    from pdtm_ros.core.step_protocol import Interlock
+    from pdtm_ros.ros.codecs import encode_interlock
     from pdtm_ros.ros.servo_time import TickClock
 
-    return InterlockState(**kw).to_msg(TickClock(1024.0).stamp(0))
+    return encode_interlock(Interlock(**kw), TickClock(1024.0).stamp(0))
 
 
 def _ns(k):

@@ -44,7 +44,7 @@ def test_study_writes_metrics_plot_and_variances(tmp_path):
 def test_noise_free_runs_have_no_error_variance():
     """With the noise switched off every run is the noise-free test: the study's error is exactly zero."""
     cfg = _with(load_config(CONFIG), noise=False)
-    cfg.sections["pdtc"]["motion.duration"] = 0.5
+    cfg = cfg.replace(pdtc={"motion.duration": 0.5})
     study = error_growth(cfg, runs=3, ac="realistic", buildings=("qhyst",), workers=1)
     assert np.all(study["buildings"]["qhyst"]["variance"] == 0.0)
 
@@ -74,7 +74,7 @@ def test_rig_study_equals_the_reference_study(batch_runs):
     assert not (out / "rig-runs").exists()  # each run's bag is removed once read
     var = np.load(out / "variance.npz")["qhyst_variance"]
     cfg = load_config(CONFIG)
-    cfg.sections["pdtc"]["motion.duration"] = 0.3
+    cfg = cfg.replace(pdtc={"motion.duration": 0.3})
     ref = error_growth(cfg, runs=2, seed=5, buildings=("qhyst",), workers=1)["buildings"]["qhyst"]["variance"]
     assert var.shape == ref.shape == (30, 2) and np.all(ref[-1] > 0)
     np.testing.assert_allclose(var, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
@@ -120,12 +120,8 @@ def test_bootstrap_ci_of_a_random_walk_and_of_white_noise():
 def _linear_cfg(path, damping=None, duration=3.0):
     """The config's elastic building, ideal instruments but the load cells' white noise (no quantisation)."""
     cfg = _with(load_config(path), "elastic")
-    p, b = cfg.sections["pdtc"], cfg.sections["building"]
-    if damping is not None:
-        p["damping_ratio"] = damping
-    p["motion.duration"] = duration
-    b["force.bits"] = b["displacement.bits"] = 0
-    return cfg
+    pdtc = {"motion.duration": duration} if damping is None else {"motion.duration": duration, "damping_ratio": damping}
+    return cfg.replace(pdtc=pdtc, building={"force.bits": 0, "displacement.bits": 0})
 
 
 def test_closed_form_slope_is_the_linear_models_growth():

@@ -31,7 +31,7 @@ def test_one_parameter_sweep_on_two_workers_refuses_a_point_that_breaks_conditio
         assert float(r["margin5_floor1"]) == pytest.approx(kh_gf / float(r["actuator_controller.gd"]), rel=1e-12)
         assert 0 < float(r["spectral_radius"]) < 1 and float(r["lab_time_s"]) == pytest.approx(49 * 160 / 1024)  # 0.5 s at T_e = 0.01 s: 49 steps
     # a point's figures are those of its own test, run here directly
-    cfg.sections["pdtc"]["motion.duration"] = 0.5
+    cfg = cfg.replace(pdtc={"motion.duration": 0.5})
     params = parse_params(["actuator_controller.gd=20:100:5"])
     pcfg, reason = point_config(cfg, params, (40.0,))
     assert reason == ""

@@ -171,7 +171,7 @@ time.sleep(30)
 
 
 def test_thread_usage_reads_each_threads_cpu_and_switches_by_kind():
-    """The launcher's test-phase profile (launch/rig.PhaseThreads) reads another process's threads from
+    """The launcher's test-phase profile (launch/profiling.PhaseThreads) reads another process's threads from
     /proc: the main thread is `main`, the others their name with digits as #; between two samples a thread
     born in between counts from zero, and the CPU lands on the thread that used it."""
     import subprocess

@@ -50,7 +50,7 @@ def test_front_is_monotone_feasible_reproducible_and_the_tuned_config_passes_che
         assert _num(r, "error_pct") == max(_num(r, f"rms_error_pct_floor{i}") for i in (1, 2))
     # a front point's figures are those of its own test, evaluated here again directly
     cfg = load_config(CONFIG)
-    cfg.sections["pdtc"]["motion.duration"] = 0.3
+    cfg = cfg.replace(pdtc={"motion.duration": 0.3})
     r = front[0]
     direct = evaluate_candidate(cfg, Schedule(int(r["ramp_ticks"]), int(r["hold_ticks"])),
                                 [_num(r, "gd_floor1"), _num(r, "gd_floor2")],

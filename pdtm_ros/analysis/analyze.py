@@ -317,3 +317,29 @@ def _summary(r: dict) -> str:
     lines += ["", "TI < 0: the measurement lags the command (damping removed); TI > 0: it leads.", ""]
     lines += [f"![{Path(f).stem}]({Path(f).name})" for f in r["figures"]]
     return "\n".join(lines) + "\n"
+
+
+def analyze_command(opts) -> int:
+    """`pdtm analyze RUN` with its options ``opts``: figures and tracking metrics, Figure 2 against a run."""
+    from pdtm_ros.io.bag import BagError
+    from pdtm_ros.params.config import ConfigError
+
+    out = Path(opts.out) if opts.out else Path(opts.run) / "analysis"
+    try:
+        run = load_run(opts.run)
+        against = load_run(opts.against) if opts.against else None
+        if opts.against_reference:
+            against = against_reference(run, out)
+            print(f"pdtm analyze: ran the ideal-AC reference of the test ({len(against.hist.d) - 1} steps) "
+                  f"-> {out / 'reference-ideal'}")
+    except (BagError, OSError, KeyError) as exc:
+        raise ConfigError(f"{exc}") from None
+    result = analyze(run, out, against)
+    for t in result["tracking"]:
+        print(f"pdtm analyze: floor {t['floor']}: J1 {1e3 * t['J1_delay_s']:.1f} ms, J2 {t['J2_rms_pct']:.2f} %, "
+              f"J3 {t['J3_peak_pct']:.2f} %, TI {t['TI_m2']:.2e} m² ({t['basis']})")
+    for g in result.get("global_errors", []):
+        print(f"pdtm analyze: floor {g['floor']} against {result['against']}: RMS error {g['rms_error_pct']:.2f} %, "
+              f"peak error {g['peak_error_pct']:.2f} %")
+    print(f"pdtm analyze: wrote {out / 'metrics.json'}, {out / 'summary.md'} and {len(result['figures'])} figures")
+    return 0

@@ -17,7 +17,8 @@ import numpy as np
 from pdtm_ros.io.bag import BagError, bag_metadata, custom_data, deserialize, find_bag, read_messages
 from pdtm_ros.params.config import LabConfig
 from pdtm_ros.core.faults import FaultPlan
-from pdtm_ros.interfaces import T_COMMAND, T_DIAGNOSTICS, T_INTERLOCK, T_STATUS, faultable_topics
+from pdtm_ros.interfaces import (LATE_TICKS, STROKE_EXCEEDED_TICKS, T_COMMAND, T_DIAGNOSTICS, T_INTERLOCK, T_STATUS,
+                                 VALVE_SATURATED_TICKS, faultable_topics)
 from pdtm_ros.params.assembly import make_fault_plan
 
 ERROR = 2
@@ -75,8 +76,8 @@ def report(out: Path, plan: FaultPlan, result: dict, cfg: LabConfig) -> dict:
     final = statuses[-1] if statuses else {"status": "unknown", "step": 0, "detail": "no status from the pdtc"}
     reports = result.get("node_reports", {})
     effects = {f"{node}: {k}": v for node, rep in reports.items() for k, v in rep.items()
-               if k.startswith("fault-dropped") or k in ("valve saturated ticks", "stroke exceeded ticks",
-                                                          "late ticks", "ticks waiting for actuator forces")
+               if k.startswith("fault-dropped") or k in (VALVE_SATURATED_TICKS, STROKE_EXCEEDED_TICKS, LATE_TICKS,
+                                                          "ticks waiting for actuator forces")
                and str(v) not in ("0", "0.0")}
     rehearsal = {
         "faults": [f.describe() for f in plan.faults],
@@ -142,3 +143,34 @@ def _plot(path: Path, bag: Path, cfg: LabConfig, plan: FaultPlan, events: list[d
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
     tmp.replace(path)
+
+
+def rehearse_command(cfg, opts, out: Path) -> int:
+    """`pdtm rehearse` with its options ``opts``: the rig under the fault plan, then the report, told."""
+    import sys
+
+    from pdtm_ros.launch.rig import RigSpec, run_rig
+
+    plan = load_plan(cfg, opts.faults, opts.clock, opts.ac)
+    cfg = cfg.replace(fault_plan=str(Path(opts.faults).resolve()))
+    code, result = run_rig(RigSpec(cfg, out, opts.ac, opts.clock, quiet=opts.quiet, timeout=opts.timeout,
+                                   hold_timeout=opts.hold_timeout))
+    if not find_bag_in(out):
+        print(f"pdtm rehearse: ABORTED before a bag was written: {result.get('reason')}", file=sys.stderr)
+        return code or 1
+    r = report(out, plan, result, cfg)
+    print(f"pdtm rehearse: {len(plan.faults)} faults; test {'completed' if r['completed'] else 'DID NOT COMPLETE'} "
+          f"({r['steps_completed']}/{r['steps']} steps: {r['outcome']})")
+    for e in r["interlocks"]:
+        print(f"  t = {e['t_s']:8.3f} s  {e['node']}: {e['cause']}")
+    if not r["interlocks"]:
+        print("  no interlock fired")
+    print(f"pdtm rehearse: report in {out / 'rehearsal.md'} (+ .json, .png); bag in {out / 'bag'}")
+    return 0 if r["completed"] else 1
+
+
+def find_bag_in(out: Path) -> bool:
+    from pdtm_ros.io.bag import find_bag
+
+    bag = find_bag(out)
+    return bag is not None and (bag / "metadata.yaml").is_file()

@@ -162,3 +162,17 @@ def run_tasks(tasks: list[Task], client, store: TaskStore | None = None,
         client.cancel(list(futures))
         raise
     return [done[k] for k in keys]
+
+
+def command_store(opts, out: Path, manifest: dict) -> TaskStore:
+    """The partial results of a study or sweep in OUT/tasks (``opts.resume``, ``--resume OUT``: continue them)."""
+    return TaskStore(out / "tasks", manifest, resume=bool(opts.resume))
+
+
+def command_out(opts, kind: str) -> Path:
+    """A study's or sweep's output directory: ``--resume OUT``, ``--out`` or bags/KIND-<time>."""
+    import time
+
+    if opts.resume:
+        return Path(opts.resume)
+    return Path(opts.out) if opts.out else Path("bags") / f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}"

@@ -16,7 +16,6 @@ reference bit for bit, so both studies give the same variances.
 """
 from __future__ import annotations
 
-import copy
 import json
 import shutil
 import subprocess
@@ -25,22 +24,21 @@ from pathlib import Path
 
 import numpy as np
 
-from pdtm_ros.params.config import LabConfig
+from pdtm_ros.params.config import ConfigError, LabConfig
 from pdtm_ros.core.error_growth import WINDOWS, envelope, growth_report, period_steps
 from pdtm_ros.core.metrics import power_law_fit
 
 
 def _with(cfg: LabConfig, hysteresis: str | None = None, seed: int | None = None, noise: bool = True) -> LabConfig:
-    new = copy.deepcopy(cfg)
-    b = new.sections["building"]
+    b = {}
     if hysteresis:
-        b["hysteresis"] = [hysteresis] * new.n_floors
+        b["hysteresis"] = [hysteresis] * cfg.n_floors
     if seed is not None:
         b["noise_seed"] = int(seed)
     if not noise:
-        b["displacement.sigma"] = [0.0] * new.n_floors
-        b["force.sigma"] = [0.0] * new.n_floors
-    return new
+        b["displacement.sigma"] = [0.0] * cfg.n_floors
+        b["force.sigma"] = [0.0] * cfg.n_floors
+    return cfg.replace(building=b)
 
 
 class StudyError(RuntimeError):
@@ -65,7 +63,7 @@ def _rig_displacements(cfg: LabConfig, ac: str, out: Path) -> np.ndarray:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     params = out.with_name(out.name + ".yaml")
-    params.write_text(_portable(cfg).to_params_yaml())
+    params.write_text(_portable(cfg).to_params_yaml(launch_keys=False))
     proc = subprocess.run([sys.executable, "-m", "pdtm_ros.cli", "rig", str(params), "--out", str(out), "--ac", ac,
                            "--clock", "sim", "--quiet"], capture_output=True, text=True)
     if proc.returncode:
@@ -83,17 +81,13 @@ def _portable(cfg: LabConfig) -> LabConfig:
     src = cfg.sections["pdtc"]["motion.source"]
     if src in ("el_centro", "kanai_tajimi") or Path(src).is_absolute():
         return cfg
-    new = copy.deepcopy(cfg)
-    new.sections["pdtc"]["motion.source"] = str((Path(cfg.path).parent / src).resolve())
-    return new
+    return cfg.replace(pdtc={"motion.source": str((Path(cfg.path).parent / src).resolve())})
 
 
 def warm_up(cfg: LabConfig, ac: str) -> None:
     """Load the compiled kernels in this process (a two-step test): the local cluster's workers are
     forked from it and start with them loaded."""
-    short = copy.deepcopy(cfg)
-    short.sections["pdtc"]["motion.duration"] = 2 * cfg.shared["time_step"]
-    _displacements(short, ac)
+    _displacements(cfg.replace(pdtc={"motion.duration": 2 * cfg.shared["time_step"]}), ac)
 
 
 def study_tasks(cfg: LabConfig, runs: int, seed: int, ac: str, buildings: tuple[str, ...],
@@ -214,3 +208,51 @@ def write_study(study: dict, out_dir: Path, dt: float) -> dict:
     np.savez_compressed(out_dir / "variance.npz", **arrays)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return metrics
+
+
+def study_command(cfg: LabConfig, opts) -> int:
+    """`pdtm study error-growth` with its options ``opts``: runs, metrics.json and its figures, told."""
+    from tqdm import tqdm
+
+    from pdtm_ros.analysis.runner import command_out, command_store
+
+    if opts.runs < 2:
+        raise ConfigError(f"--runs {opts.runs}: the study needs at least 2 runs")
+    kinds = ("qhyst", "elastic") if opts.building == "both" else (opts.building,)
+    out = command_out(opts, "error-growth")
+    store = command_store(opts, out, {"study": "error-growth", "params": cfg.to_params_yaml(), "runs": opts.runs,
+                                      "seed": opts.seed, "ac": opts.ac, "buildings": list(kinds), "rig": opts.rig})
+    bar = tqdm(total=(opts.runs + 1) * len(kinds), unit="run", desc="error growth" + (" (rig)" if opts.rig else ""),
+               disable=opts.quiet)
+    try:
+        study = error_growth(cfg, opts.runs, opts.seed, opts.ac, kinds, workers=opts.workers, progress=bar.update,
+                             rig_dir=out / "rig-runs" if opts.rig else None, scheduler=opts.scheduler, store=store)
+    except StudyError as exc:
+        print(f"pdtm study: ABORTED: {exc}; the runs done are kept: continue with --resume {out}", file=sys.stderr)
+        return 1
+    finally:
+        bar.close()
+    if opts.rig:
+        (out / "rig-runs").rmdir()  # every run's directory was removed once read
+    metrics = write_study(study, out, cfg.shared["time_step"])
+    for kind, res in metrics["buildings"].items():
+        fits = ", ".join(f"floor {f['floor']}: " + (f"p = {f['p']:.2f} (R² {f['r2']:.3f})" if f["p"] is not None
+                                                     else f["note"]) for f in res["fit"])
+        print(f"pdtm study: {kind} building, var ~ n^p: {fits}")
+        print(f"pdtm study: {kind} building, envelope p [95 % CI]: {growth_line(res['growth'])}")
+    print(f"pdtm study: wrote {out / 'metrics.json'}, {out / 'error_growth.png'}, {out / 'variance.npz'} "
+          f"(each run's result in {out / 'tasks'})")
+    return 0
+
+
+def growth_line(growth: dict) -> str:
+    """The study protocol's p with its CI per window and floor, on one line."""
+    def one(f):
+        if f["p"] is None:
+            return f"floor {f['floor']}: -"
+        lo, hi = f["p_ci"]
+        ci = f" [{lo:.2f}, {hi:.2f}]" if lo is not None else ""
+        return f"floor {f['floor']}: {f['p']:.2f}{ci}"
+
+    return "; ".join(f"{w} (n >= {growth[w][0]['n0']}) " + ", ".join(one(f) for f in growth[w])
+                     for w in ("late", "whole"))

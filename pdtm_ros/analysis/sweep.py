@@ -114,8 +114,8 @@ def point_config(cfg: LabConfig, params: list[Param], point: tuple[float, ...]) 
     stability, condition (5) and the sampled loop (`pdtm check`'s rules)."""
     from pdtm_ros.params import assembly
 
-    shared = copy.deepcopy(cfg.shared)
-    sections = copy.deepcopy(cfg.sections)
+    shared = copy.deepcopy(dict(cfg.shared))
+    sections = {k: copy.deepcopy(dict(v)) for k, v in cfg.sections.items()}
     for p, v in zip(params, point):
         if isinstance(v, (list, tuple)):  # a per-floor key with a value per floor
             val = [float(x) for x in v]
@@ -299,3 +299,38 @@ def _extent(values) -> list[float]:
     v = np.asarray(values, dtype=float)
     half = 0.5 * (v[1] - v[0]) if len(v) > 1 else max(abs(v[0]) * 0.05, 0.5)
     return [float(v[0] - half), float(v[-1] + half)]
+
+
+def sweep_command(cfg: LabConfig, opts) -> int:
+    """`pdtm sweep` with its options ``opts``: the grid's points as Dask tasks, sweep.csv / .json / .png."""
+    from tqdm import tqdm
+
+    from pdtm_ros.analysis.runner import command_out, command_store
+
+    params = parse_params(opts.param or [])
+    out = command_out(opts, "sweep")
+    meta = {"config": str(cfg.path), "ac": opts.ac, "floors": cfg.n_floors, "params_file": cfg.to_params_yaml()}
+    store = command_store(opts, out, {"sweep": [[p.key, list(p.values)] for p in params], "ac": opts.ac,
+                                      "params": meta["params_file"]})
+    if opts.metric not in METRICS:
+        raise ConfigError(f"--metric {opts.metric}: use one of {', '.join(METRICS)}")
+    bar = None
+
+    def on_points(points, tasks):
+        nonlocal bar
+        refused = [p for p in points if p["status"] != "ok"]
+        print(f"pdtm sweep: {len(points)} points, {len(refused)} refused, {len(tasks)} to run")
+        for p in refused:
+            print(f"pdtm sweep:   refused {p['values']}: {p['reason']}")
+        bar = tqdm(total=len(tasks), unit="point", desc="sweep", disable=opts.quiet)
+
+    try:
+        points = run_sweep(cfg, params, opts.ac, opts.scheduler, opts.workers, store,
+                           progress=lambda k: bar.update(k), on_points=on_points)
+    finally:
+        if bar is not None:
+            bar.close()
+    files = write_sweep(points, params, opts.metric, out, meta)
+    print(f"pdtm sweep: wrote {', '.join(str(f) for f in files)}" + ("" if len(params) <= 2 else
+                                                                        " (no plot for more than two parameters)"))
+    return 0

@@ -130,7 +130,7 @@ class LiveRig:
 
         from pdtm_ros.console.feed import ServoFeed
         from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS
-        from pdtm_ros.ros.servo_cdr import JointStateWire
+        from pdtm_ros.ros.codecs import JointStateWire
 
         self.rclpy = rclpy
         rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
@@ -160,17 +160,16 @@ class LiveRig:
             self.starts.sort(key=lambda s: s[0])
 
     def _on_status(self, msg) -> None:
-        st = msg.status[0]
-        vals = {kv.key: kv.value for kv in st.values}
-        step = int(vals.get("step", 0))
-        self.status = {"status": st.message, "step": step, "steps": int(vals.get("steps", 0)),
-                       "detail": vals.get("detail", "")}
-        self.progress.append((time.monotonic(), step))
+        from pdtm_ros.ros.codecs import decode_test_status
+
+        st = decode_test_status(msg)
+        self.status = {"status": st.status, "step": st.step, "steps": st.steps, "detail": st.detail}
+        self.progress.append((time.monotonic(), st.step))
 
     def _on_interlock(self, msg) -> None:
-        from pdtm_ros.ros.safety import InterlockState
+        from pdtm_ros.ros.codecs import decode_interlock
 
-        lock = InterlockState.from_msg(msg)
+        lock = decode_interlock(msg)
         if lock is not None:
             self.interlock = {"state": "armed" if lock.armed else "tripped", "trips": lock.trips,
                               "detail": lock.detail, "trip": lock.trip}

@@ -56,7 +56,7 @@ def _events(bag: Path) -> list[dict]:
     """The bag's interlock changes and PDTC status messages, each at its lab time (the bag's time stamp:
     sim clock, the newest tick recorded before it; real clock, from the first message on)."""
     from pdtm_ros.io.bag import deserialize, read_messages
-    from pdtm_ros.ros.safety import InterlockState
+    from pdtm_ros.ros.codecs import decode_interlock, decode_test_status
 
     out, t0 = [], None
     for topic, t_ns, raw in read_messages(bag, ["/pdtm/interlock", "/pdtc/status"]):
@@ -64,13 +64,12 @@ def _events(bag: Path) -> list[dict]:
         t0 = t_ns if t0 is None else t0
         when = t_ns * 1e-9 if t0 < 10**15 else (t_ns - t0) * 1e-9  # (a real-clock bag is stamped by the wall clock)
         if topic == "/pdtm/interlock":
-            lock = InterlockState.from_msg(msg)
+            lock = decode_interlock(msg)
             if lock is not None:
                 out.append({"t": when, "kind": "interlock", "state": "armed" if lock.armed else "tripped",
                             "trips": lock.trips, "detail": lock.detail, "trip": lock.trip})
         else:
-            st = msg.status[0]
-            vals = {kv.key: kv.value for kv in st.values}
-            out.append({"t": when, "kind": "status", "status": st.message, "step": int(vals.get("step", 0)),
-                        "steps": int(vals.get("steps", 0)), "detail": vals.get("detail", "")})
+            st = decode_test_status(msg)
+            out.append({"t": when, "kind": "status", "status": st.status, "step": st.step, "steps": st.steps,
+                        "detail": st.detail})
     return out

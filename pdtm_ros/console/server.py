@@ -214,7 +214,7 @@ def open_console(path: Path) -> tuple[Console, object]:
     """The console of ``path``: live when it is the output directory of a running rig, else its record
     (a finished rig run, a bag, a `pdtm simulate` output).  (console, live source or None)"""
     from pdtm_ros.launch.operator import DOMAIN_FILE, operator_token
-    from pdtm_ros.launch.rig import _launcher_of
+    from pdtm_ros.launch.resume import launcher_of as _launcher_of
     from pdtm_ros.params.config import ConfigError
 
     path = Path(path)

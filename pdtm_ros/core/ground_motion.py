@@ -32,6 +32,8 @@ from typing import Any, Mapping, Optional, Union
 
 import numpy as np
 
+from pdtm_ros.core.motion_keys import KT_DURATION, MOTION_KEYS, SOURCES
+
 __all__ = [
     "G",
     "GroundMotionError",
@@ -601,13 +603,11 @@ def kanai_tajimi(
 # Config
 # --------------------------------------------------------------------------- #
 
-_CONFIG_KEYS = ("source", "component", "units", "dt", "scale", "duration", "seed", "pga")
-# Keys that only make sense for some sources (a value of None is always accepted).
-_KEYS_FOR = {
-    "el_centro": {"component"},
-    "kanai_tajimi": {"dt", "seed", "pga"},
-    "file": {"units", "dt"},
-}
+_CONFIG_KEYS = tuple(MOTION_KEYS)
+# Keys that only make sense for some sources (a value of None is always accepted); through this function a
+# Kanai-Tajimi record also takes ``dt``, its generation step (a params file's motion.dt is a file's).
+_KEYS_FOR = {src: {k for k, e in MOTION_KEYS.items() if e.sources == (src,)} | ({"dt"} if src == "kanai_tajimi" else set())
+             for src in SOURCES}
 
 
 def load_from_config(spec: Optional[Mapping[str, Any]], dt_target: Optional[float] = None) -> GroundMotion:
@@ -630,7 +630,7 @@ def load_from_config(spec: Optional[Mapping[str, Any]], dt_target: Optional[floa
             raise GroundMotionError(
                 f"unknown ground-motion config key {key!r}; allowed: {', '.join(_CONFIG_KEYS)}"
             )
-    source = spec.get("source") or "el_centro"
+    source = spec.get("source") or MOTION_KEYS["source"].default
     source_s = str(source).strip()
     kind = source_s.lower() if source_s.lower() in ("el_centro", "kanai_tajimi") else "file"
     for key in ("component", "units", "dt", "seed", "pga"):
@@ -651,12 +651,12 @@ def load_from_config(spec: Optional[Mapping[str, Any]], dt_target: Optional[floa
 
     if kind == "el_centro":
         comp = spec.get("component")
-        gm = el_centro("180" if comp is None else comp)
+        gm = el_centro(MOTION_KEYS["component"].default if comp is None else comp)
     elif kind == "kanai_tajimi":
         kt_dt = spec.get("dt")
         if kt_dt is None:
             kt_dt = dt_target if dt_target is not None else 0.01
-        kwargs: dict = {"duration": duration or 20.0, "dt": kt_dt}
+        kwargs: dict = {"duration": duration or KT_DURATION, "dt": kt_dt}
         if spec.get("seed") is not None:
             kwargs["seed"] = spec["seed"]
         if spec.get("pga") is not None:

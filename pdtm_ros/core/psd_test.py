@@ -38,7 +38,8 @@ from pdtm_ros.core.ground_motion import GroundMotion
 from pdtm_ros.core.instruments import Instruments
 from pdtm_ros.core.integrators import PsDIntegrator
 from pdtm_ros.core.plant import EmulatedPlant
-from pdtm_ros.core.step_protocol import AcSequencer, Integrated, Issue, PdtcStepper
+from pdtm_ros.core.ac_sequencer import AcSequencer
+from pdtm_ros.core.step_protocol import Integrated, Issue, PdtcStepper
 from pdtm_ros.core.steps import RAMP_SHAPES, RunHistory, StepSchedule  # noqa: F401 (part of this module's API)
 
 
@@ -142,7 +143,7 @@ def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
     The step-level protocol is the rig's: a :class:`~pdtm_ros.core.step_protocol.PdtcStepper` issues each
     command and integrates each end-of-step sample (stamps: servo ticks); the servo ticks of a step are one
     block between them.  ``guard`` (a :class:`pdtm_ros.core.interlocks.ServoGuard`) takes the place of the
-    bare eq. (1), as in the AC node, with the AC's :class:`~pdtm_ros.core.step_protocol.AcSequencer`: every
+    bare eq. (1), as in the AC node, with the AC's :class:`~pdtm_ros.core.ac_sequencer.AcSequencer`: every
     tick is checked against the limits and the sample that ends each step is verified before the PDTC
     integrates it (the PDTC takes it from the verdict, as in the sim rig).  On a trip the hold law runs, as
     the sim rig's AC runs it, until the hold position is reached and held for the step's hold ticks; the run
@@ -173,9 +174,7 @@ def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
         if seq is None:
             actions = stepper.on_sample(k, x_m, f_m)
         else:
-            if guard.trip is None:
-                seq.verify_boundary(k, k, x_m, f_m)
-            seq.new_trip()
+            seq.verify_step_end(k, k, x_m, f_m)  # (or the trip, if it tripped)
             actions = stepper.on_verdict(seq.lock)
         issue = None
         for act in actions:
@@ -190,7 +189,7 @@ def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
             break
         d_prev, d_next = issue.d_prev, issue.d_next
         if seq is not None:
-            seq.accept(issue.follows, k, d_prev, d_next)
+            seq.on_command(issue.follows, d_prev, d_next)  # it starts at tick k (the sample it follows)
             seq.target(k)  # the step's command is the active one
         # the servo ticks of one PsD step (ramp + hold), in one compiled call
         ran, code = fused.run(sched.ticks, d_prev, d_next, sched.fractions, guard is not None, servo, k)

@@ -4,10 +4,9 @@ samples, verdicts and operator events and return actions instead of publishing.
 :class:`PdtcStepper` is the PsD test controller's side: it integrates eq. (2) from the end-of-step sample
 (:class:`~pdtm_ros.core.integrators.PsDIntegrator`), issues the command of the next step, abandons a step
 the interlock tripped during, holds between steps (operator pause, watchdog, e-stop, a tripped interlock)
-and takes up a checkpoint after a crash.  :class:`AcSequencer` is the actuator controller's side: which
-command is active at a servo tick, the verification of the sample that ends a step (the verdict the PDTC
-waits for), trips and the reset.  The AC's per-tick law with its limits is
-:class:`~pdtm_ros.core.interlocks.ServoGuard`; the sequencer only decides what it is asked to do.
+and takes up a checkpoint after a crash.  The actuator controller's side (which command is active at a
+servo tick, the verdict on the sample that ends a step, trips and the reset) is
+:class:`~pdtm_ros.core.ac_sequencer.AcSequencer`; :class:`Interlock` is what the AC tells the PDTC.
 
 The rig nodes (``nodes/pdtc.py``, ``nodes/actuator_controller.py``) move messages in and out of these
 objects; the single-process reference (:func:`pdtm_ros.core.psd_test.run_ideal`, ``run_realistic``)
@@ -43,9 +42,14 @@ import numpy as np
 RECENT = 1024  # DAQ samples the PDTC keeps (the start after a trip before the first step may need a past one)
 
 
-@dataclass
+@dataclass(frozen=True)
 class Interlock:
-    """The AC's interlock state as /pdtm/interlock carries it (stamps: ns of the DAQ samples, or ticks)."""
+    """The AC's interlock state, what /pdtm/interlock carries (stamps: ns of the DAQ samples, or ticks).
+
+    The one type of it: the AC's :class:`~pdtm_ros.core.ac_sequencer.AcSequencer` makes a new one at each
+    change (:func:`dataclasses.replace`), the PDTC's stepper reads it, and its message form (a
+    DiagnosticArray) is the codec's (:mod:`pdtm_ros.ros.codecs`).  The verified sample is kept as tuples of
+    floats (lists given are taken as such)."""
 
     armed: bool = True
     trips: int = 0  # trips since the AC started
@@ -53,10 +57,14 @@ class Interlock:
     checked_trips: int = 0  # trips counted when it was verified
     resume_ns: int = -1  # after a reset: sim, the sample the next command starts at; real, the newest sample
     command_ns: int = -1  # the stamp the newest command the AC accepted follows
-    checked_x: list = field(default_factory=list)  # the verified sample checked_ns: displacements, m
-    checked_f: list = field(default_factory=list)  # ... and forces, N
+    checked_x: tuple = ()  # the verified sample checked_ns: displacements, m
+    checked_f: tuple = ()  # ... and forces, N
     detail: str = ""  # one line: the trip, or what the interlock is doing
-    trip: dict = field(default_factory=dict)  # core Trip.report() of the latest trip
+    trip: dict = field(default_factory=dict)  # core Trip.report() of the latest trip (read only)
+
+    def __post_init__(self):
+        for name in ("checked_x", "checked_f"):
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
 
 
 # -- the PDTC's actions ------------------------------------------------------------------------------
@@ -111,6 +119,27 @@ class Done:
 
     steps: int
     why: str = ""
+
+
+@dataclass(frozen=True)
+class Answer:
+    """The answer to an operator request (the PDTC's pause and resume, the AC's reset): granted or not,
+    and what to tell the operator.  Always the last action of the request."""
+
+    ok: bool
+    message: str
+
+
+@dataclass(frozen=True)
+class OperatorPause:
+    """The operator asked for a pause (the first time since the last resume); the hold itself is a :class:`Hold`."""
+
+
+@dataclass(frozen=True)
+class Resumed:
+    """The PDTC goes on after a hold for ``was`` (what the hold was)."""
+
+    was: str
 
 
 class PdtcStepper:
@@ -182,6 +211,27 @@ class PdtcStepper:
         if not self.sim_clock and not self.issued:
             self.next_follows = None  # time went on: the next command follows the newest sample
         return was, self.advance()
+
+    def operator_pause(self) -> list:
+        """/pdtm/pause (the caller checked the test is not over): hold after the step in progress."""
+        first = "operator" not in self.paused
+        out = self.pause("operator", "operator pause") + ([OperatorPause()] if first else [])
+        if self.issued:
+            return out + [Answer(True, f"pausing: step {self.step + 1}/{self.steps} is in progress, the PDTC holds "
+                                       "after it")]
+        return out + [Answer(True, f"paused after step {self.step}/{self.steps}")]
+
+    def operator_resume(self, silent: str | None = None) -> list:
+        """/pdtm/resume: go on, unless the interlock is tripped or (``silent``: which) a peer is silent."""
+        lock = self.lock
+        if self.interlocked and lock is not None and not lock.armed:
+            return [Answer(False, f"resume refused: the interlock is tripped ({lock.detail}); pdtm reset first")]
+        if silent:
+            return [Answer(False, f"resume refused: {silent}")]
+        if not self.paused:
+            return [Answer(True, f"not paused (step {self.step}/{self.steps})")]
+        was, out = self.resume()
+        return [Resumed(was), *out, Answer(True, f"resumed after step {self.step}/{self.steps} (was: {was})")]
 
     def held(self) -> str | None:
         """Why the PDTC holds between steps (None: it goes on)."""
@@ -358,112 +408,3 @@ class PdtcStepper:
             self.next_follows = follows if self.sim_clock else None
         self.resumed = None
         return in_progress, again
-
-
-# -- the AC's side ----------------------------------------------------------------------------------
-class AcSequencer:
-    """Which command the AC follows at each servo tick, the verdict on each step's end sample, trips and
-    the reset; the per-tick law is the ``guard``'s (:class:`~pdtm_ros.core.interlocks.ServoGuard`).
-
-    ``when`` is a servo tick (sim clock, and the reference) or a time in s (real clock, ``h`` s per tick).
-    ``settle_ticks``: after a trip the hold is held this long, then a lockstep waits for a reset."""
-
-    def __init__(self, guard, schedule, sim_clock: bool = True, h: float = 1.0, settle_ticks: int | None = None,
-                 lock: Interlock | None = None):
-        self.guard, self.schedule = guard, schedule
-        self.sim_clock, self.h = sim_clock, h
-        self.settle_ticks = schedule.hold_ticks if settle_ticks is None else settle_ticks
-        self.lock = Interlock() if lock is None else lock  # what the AC publishes
-        self.commands: deque = deque()  # (start tick or time, d_prev, d_next)
-        self.active = None
-        self.verified = False  # the sample that ends the active step (or starts the test) has been verified
-        self.min_start = -1  # commands stamped earlier are from before the last reset (dropped)
-        self._reported_trips = 0
-
-    def accept(self, stamp: int, start, d_prev, d_next, stale: bool = False) -> str:
-        """A command following the sample ``stamp``, starting at ``start``: 'ignored' (a step abandoned at a
-        trip, or sent before the last reset), 'stale' (it came too late: the caller trips the AC) or
-        'accepted'."""
-        if self.guard.trip is not None or stamp < self.min_start:
-            return "ignored"
-        if stale:
-            return "stale"
-        self.commands.append((start, d_prev, d_next))
-        self.lock.command_ns = stamp
-        return "accepted"
-
-    def target(self, when) -> np.ndarray | None:
-        """Command (m) at ``when``; None if the step's command is not there yet (a step boundary)."""
-        while self.commands and self.commands[0][0] <= when:
-            self.active = self.commands.popleft()
-            self.verified = False
-        if self.active is None:
-            return None
-        start, d_prev, d_next = self.active
-        j = when - start if self.sim_clock else int(round((when - start) / self.h))
-        if j >= self.schedule.ticks:
-            return None
-        return self.schedule.command(d_prev, d_next, j)
-
-    def verify_boundary(self, stamp: int, tick: int, x, f) -> bool | None:
-        """Once per step boundary: the sample (x m, f N) that ends the active step, against the step's command
-        (at the start: the hold position).  True: a new verdict (``lock.checked_*``: publish it); None:
-        verified before; False: it tripped (:meth:`new_trip`)."""
-        if self.verified:
-            return None
-        self.verified = True
-        d = self.active[2] if self.active is not None else self.guard.hold_position
-        if self.guard.verify(x, f, d, tick):
-            self.lock.checked_ns, self.lock.checked_trips = stamp, self.guard.trips
-            self.lock.checked_x, self.lock.checked_f = [float(v) for v in x], [float(v) for v in f]
-            return True
-        return False
-
-    def answer(self, stamp: int, tick: int, x, f) -> tuple[np.ndarray | None, bool]:
-        """Sim clock: (the current (A) for the sample at ``tick`` in its turn, or None: the lockstep waits for
-        the next command, or for a reset once the hold is held; a new verdict on a step's end: publish it)."""
-        g = self.guard
-        while True:
-            if g.trip is None:
-                d = self.target(tick)
-                if d is None:
-                    ok = self.verify_boundary(stamp, tick, x, f)
-                    if ok is not False:
-                        return None, ok is True
-                    continue  # it tripped on this sample: the hold answers it
-            elif g.hold_done(self.settle_ticks):
-                return None, False  # held: the lockstep waits for a reset
-            else:
-                d = None
-            return g.current(x, f, d, tick), False
-
-    def trip(self, cause: str, detail: str, tick: int) -> None:
-        """Trip from outside the servo law (e-stop, watchdog); the first cause is kept."""
-        self.guard.trip_now(cause, detail, tick)
-
-    def new_trip(self):
-        """The guard's trip not reported yet (its Trip; the commands queued are void), or None."""
-        g = self.guard
-        if g.trips == self._reported_trips:
-            return None
-        self._reported_trips = g.trips
-        self.commands.clear()
-        trip = g.trip
-        self.lock.armed, self.lock.trips, self.lock.resume_ns = False, g.trips, -1
-        self.lock.detail, self.lock.trip = trip.detail, trip.report()
-        return trip
-
-    def reset(self, resume: int, active_from=None) -> str:
-        """Clear the trip (the caller checked nothing stands in the way): the next command ramps from the
-        hold position and starts at (sim) / follows (real) the sample ``resume``; ``active_from`` (real
-        clock): hold the hold position from then until a command.  Returns what the trip was."""
-        g = self.guard
-        was = g.trip.detail
-        g.reset()
-        self.commands.clear()
-        hp = g.hold_position
-        self.active = None if active_from is None else (active_from, hp, hp)
-        self.min_start = resume
-        self.verified = False
-        self.lock.armed, self.lock.resume_ns, self.lock.detail = True, resume, f"reset after: {was}"
-        return was

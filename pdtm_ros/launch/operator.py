@@ -179,18 +179,17 @@ class Operator:
     def status(self) -> list[str]:
         """Lines: the PDTC's test status and the AC's interlock, as the rig has them now."""
         from pdtm_ros.interfaces import T_INTERLOCK, T_STATUS
-        from pdtm_ros.ros.safety import InterlockState
+        from pdtm_ros.ros.codecs import decode_interlock, decode_test_status
 
         lines = []
         status = self.latched(T_STATUS)
         if status:
-            st = status[-1].status[0]
-            vals = {kv.key: kv.value for kv in st.values}
-            lines.append(f"pdtc: {st.message}, step {vals.get('step')}/{vals.get('steps')}: {vals.get('detail', '')}")
+            st = decode_test_status(status[-1])
+            lines.append(f"pdtc: {st.status}, step {st.step}/{st.steps}: {st.detail}")
         else:
             raise OperatorError(f"no PDTC status on ROS_DOMAIN_ID {self.domain} within {self.timeout:g} s: "
                                 "is the rig running?")
-        locks = [s for s in (InterlockState.from_msg(m) for m in self.latched(T_INTERLOCK)) if s]
+        locks = [s for s in (decode_interlock(m) for m in self.latched(T_INTERLOCK)) if s]
         if locks:
             lock = locks[-1]
             lines.append(f"interlock: {'armed' if lock.armed else 'TRIPPED'}, {lock.trips} trip(s)"
@@ -203,21 +202,20 @@ class Operator:
         from std_msgs.msg import String
 
         from pdtm_ros.interfaces import T_ESTOP, T_INTERLOCK, T_STATUS
+        from pdtm_ros.ros.codecs import decode_interlock, decode_test_status
         from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS
-        from pdtm_ros.ros.safety import InterlockState
 
         locks: list = []  # the interlock's states in order (the latched history first)
         paused: list[str] = []
 
         def on_status(msg):
-            st = msg.status[0]
-            detail = {kv.key: kv.value for kv in st.values}.get("detail", "")
-            if st.message == "paused" and "e-stop" in detail:
-                paused.append(detail)
+            st = decode_test_status(msg)
+            if st.status == "paused" and "e-stop" in st.detail:
+                paused.append(st.detail)
 
         pub = self.node.create_publisher(String, T_ESTOP, STEP_QOS)
         self.node.create_subscription(DiagnosticArray, T_INTERLOCK,
-                                      lambda m: locks.append(InterlockState.from_msg(m)), LATCHED_QOS)
+                                      lambda m: locks.append(decode_interlock(m)), LATCHED_QOS)
         self.node.create_subscription(DiagnosticArray, T_STATUS, on_status, LATCHED_QOS)
         def heard_by_a_controller() -> bool:  # (the recorder listens too; the e-stop is for the AC / PDTC)
             return any(i.node_name in ("actuator_controller", "pdtc")
@@ -247,3 +245,25 @@ class Operator:
         if paused:
             return f"the PDTC holds: {paused[-1]}"
         return f"interlock tripped: {locks[-1].detail}"
+
+
+def operator_command(opts) -> int:
+    """`pdtm pause | resume | reset | estop | status` with its options ``opts``: one request to a running rig."""
+    import sys
+
+    domain = rig_domain(opts.run, opts.domain)
+    token = operator_token(opts.run) if opts.command in ("pause", "resume", "reset") else None
+    op = Operator(domain, opts.timeout)
+    try:
+        ok, message = op.act(opts.command, token, getattr(opts, "reason", ""))
+    except OperatorError as exc:
+        print(f"pdtm {opts.command}: error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        op.close()
+    if opts.command == "status":
+        message = "\n".join(f"pdtm status: {line}" for line in message.splitlines())
+        print(message)
+        return 0
+    print(f"pdtm {opts.command}: {message}", file=sys.stdout if ok else sys.stderr)
+    return 0 if ok else 1

@@ -84,3 +84,22 @@ def replay(bag: Path, rate: float = 1.0, topics: list[str] | None = None, loop: 
         node.destroy_node()
         rclpy.shutdown()
     return sent, played
+
+
+def replay_command(opts) -> int:
+    """`pdtm replay BAG` with its options ``opts``, a progress bar and a summary."""
+    from tqdm import tqdm
+
+    from pdtm_ros.io.bag import BagError, find_bag
+    from pdtm_ros.params.config import ConfigError
+
+    bag = find_bag(Path(opts.bag)) or Path(opts.bag)
+    bar = tqdm(unit="msg", desc=f"replay x{opts.rate:g}", disable=opts.quiet, mininterval=0.5)
+    try:
+        sent, played = replay(bag, opts.rate, opts.topics, opts.loop, opts.clock, opts.delay, progress=bar.update)
+    except (BagError, ValueError) as exc:
+        raise ConfigError(str(exc)) from None
+    finally:
+        bar.close()
+    print(f"pdtm replay: {sent} messages republished from {bag} in {played:.3f} s")
+    return 0

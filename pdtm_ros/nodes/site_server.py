@@ -100,7 +100,7 @@ class SiteServerNode(PdtcNode):
         super().__init__()
         full = load_config(_params_file(sys.argv))
         m, _c, k = assembly.pdtc_matrices(self.cfg)
-        self.checkpoint_path = None  # the client holds the test's state: no restart from a checkpoint
+        self.restart.path = None  # the client holds the test's state: no restart from a checkpoint
         # the PDTC's step protocol with the client in the integrator's place (in place of PdtcNode's own)
         self.stepper = PdtcStepper(ClientIntegrator(self.n, self.cfg.shared["time_step"]), _Record(self.motion.accel),
                                    self.n, self._end_of_step_ns, self.interlocked, self.sim, client=True)

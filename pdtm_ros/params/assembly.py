@@ -21,6 +21,7 @@ import numpy as np
 
 from pdtm_ros.params.config import ConfigError, LabConfig
 from pdtm_ros.core.ground_motion import GroundMotion, GroundMotionError, load_from_config
+from pdtm_ros.core.motion_keys import MOTION_KEYS, SOURCES
 from pdtm_ros.core.integrators import UnstableTimeStepError, make_integrator, numerical_damping
 from pdtm_ros.core.structure import shear_stiffness
 
@@ -113,11 +114,8 @@ def make_integrator_from(cfg: LabConfig):
         raise ConfigError(f"{cfg.path}: /**.time_step: {exc}") from None
 
 
-_MOTION_KEYS = {
-    "el_centro": ("component", "scale", "duration"),
-    "kanai_tajimi": ("seed", "pga", "scale", "duration"),
-    "file": ("units", "dt", "scale", "duration"),
-}
+# the pdtc.motion.* keys each kind of source takes (core/motion_keys.py, the one table of them)
+_MOTION_KEYS = {src: tuple(k for k, e in MOTION_KEYS.items() if k != "source" and src in e.sources) for src in SOURCES}
 
 
 def make_motion(cfg: LabConfig, override: dict | None = None) -> GroundMotion:
@@ -205,6 +203,13 @@ def check_loop(cfg: LabConfig, design: LoopDesign | None = None) -> LoopDesign:
         for section in ("hydraulic_actuators", "hardware_bridge"):  # the ROS plant's valves, the lab device's
             check_valve_hold(cfg, section)
     return design
+
+
+def check_startable(cfg: LabConfig, ac: str) -> None:
+    """Refuse a test whose T_e is unstable or (realistic AC) whose gains break (5) or the loop."""
+    make_integrator_from(cfg)
+    if ac == "realistic":
+        check_loop(cfg)
 
 
 def make_fault_plan(cfg: LabConfig, n_floors: int, topics=None, path: str | None = None) -> FaultPlan:

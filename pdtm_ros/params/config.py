@@ -14,7 +14,9 @@ Layout (``ros2 run ... --ros-args --params-file FILE`` reads the same file)::
 
 Nested mappings are ROS parameter namespaces (``motion.source``).  Every key is
 validated on load; a violation raises :class:`ConfigError` whose one-line
-message names the key and the rule.  Units are SI (KEY_DOCS; docs/configuration.md).
+message names the key and the rule.  Every key's SI unit, meaning and who sets it are in
+:data:`~pdtm_ros.params.schema.SCHEMA` (docs/configuration.md is generated from it).  A :class:`LabConfig` is frozen: a changed
+config is a new one, :meth:`LabConfig.replace`, validated again.
 """
 from __future__ import annotations
 
@@ -22,14 +24,15 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import yaml
 
 from pdtm_ros.interfaces import rig_topic_specs
+# (the schema's names are the config's too: pdtm_ros.params.config.SCHEMA, LAUNCH_ONLY, ...)
+from pdtm_ros.params.schema import (_B, _F, _I, _L, _S, _SV, _USER_KEY, _V, LAUNCH_ONLY, LAUNCHER, NODES,  # noqa: F401
+                                    SCHEMA, SHARED, USER, Key, launch_only_keys)
 
-NODES = ("pdtc", "actuator_controller", "hydraulic_actuators", "building", "recorder", "hardware_bridge")
-SHARED = "/**"
 # interlock limits of the AC that must stay within what the actuators can do: limit key -> actuator key
 _LIMIT_CAPS = {"limits.displacement": ("stroke", "m"), "limits.force": ("f_max", "N"), "limits.current": ("u_max", "A")}
 
@@ -37,213 +40,6 @@ _LIMIT_CAPS = {"limits.displacement": ("stroke", "m"), "limits.force": ("f_max",
 class ConfigError(ValueError):
     """A configuration value is missing, unknown or breaks a rule."""
 
-
-# Schema: key -> (kind, rule, default). kind: 'float', 'int', 'str', 'bool', 'vec' (one per floor),
-# 'strvec', 'list'. rule: 'pos', 'nonneg', 'any', or a tuple of choices. default None = required.
-_F, _I, _S, _B, _V, _SV, _L = "float", "int", "str", "bool", "vec", "strvec", "list"
-SCHEMA: dict[str, dict[str, tuple]] = {
-    SHARED: {
-        "servo_rate_hz": (_F, "pos", 1024.0),
-        "time_step": (_F, "pos", None),
-        "ramp_time": (_F, "pos", None),
-        "hold_time": (_F, "nonneg", None),
-        "ramp_shape": (_S, ("cosine", "linear"), "cosine"),
-        "clock_mode": (_S, ("sim", "real"), "sim"),
-        "ac_mode": (_S, ("ideal", "realistic"), "realistic"),
-        "use_sim_time": (_B, "any", False),
-        "record": (_B, "any", False),
-        # the topics the rig's recorder records, as every writer must know them (it waits for the recorder's
-        # reader on each before tick 0): pdtm rig sets it from recorder.topics; [] = every rig topic
-        "record_topics": (_L, "any", []),
-        "peer_timeout": (_F, "pos", 60.0),
-        "fault_plan": (_S, "any", ""),
-        "heartbeat_timeout": (_F, "pos", 2.0),
-    },
-    "pdtc": {
-        "integrator": (_S, ("explicit_newmark", "alpha_os", "alpha_os_tp"), "explicit_newmark"),
-        "alpha": (_F, "pos", 2.0 / 3.0),
-        "mass": (_V, "pos", None),
-        "story_stiffness": (_V, "pos", None),
-        "damping_ratio": (_F, "nonneg", 0.05),
-        "damping_kind": (_S, ("rayleigh", "modal"), "rayleigh"),
-        "motion.source": (_S, "any", "el_centro"),
-        "motion.component": (_S, ("180", "270"), "180"),
-        "motion.units": (_S, ("g", "m/s2"), "g"),
-        "motion.dt": (_F, "nonneg", 0.0),
-        "motion.scale": (_F, "pos", 1.0),
-        "motion.duration": (_F, "nonneg", 0.0),
-        "motion.seed": (_I, "nonneg", 0),
-        "motion.pga": (_F, "pos", 3.0),
-        "checkpoint": (_S, "any", ""),  # file the PDTC rewrites after every step ('' = none)
-        "resume": (_B, "any", False),  # start from that file (pdtm rig --resume)
-    },
-    "actuator_controller": {
-        "gd": (_V, "any", None),
-        "gf": (_V, "any", None),
-        "kh": (_V, "pos", None),
-        "limits.displacement": (_V, "pos", None),
-        "limits.force": (_V, "pos", None),
-        "limits.tracking_error": (_V, "pos", None),
-        "limits.current": (_V, "pos", None),
-        "trip_ramp_time": (_F, "pos", 0.125),
-        "watchdog.daq_periods": (_I, "pos", 1024),
-        "watchdog.command_timeout": (_F, "pos", 1.0),
-        "watchdog.peers": (_L, "any", []),
-    },
-    "hydraulic_actuators": {
-        "kh": (_V, "pos", None),
-        "kq": (_V, "pos", None),
-        "u_max": (_V, "pos", None),
-        "valve_tau": (_V, "nonneg", None),
-        "leakage": (_V, "nonneg", None),
-        "f_max": (_V, "pos", None),
-        "stroke": (_V, "pos", None),
-        "current_lag_max": (_F, "nonneg", 0.002),
-        "current_wait_max": (_F, "pos", 0.02),
-    },
-    "building": {
-        "mass": (_V, "pos", None),
-        "story_stiffness": (_V, "pos", None),
-        "yield_force": (_V, "pos", None),
-        "post_yield_ratio": (_V, "nonneg", None),
-        "hysteresis": (_SV, ("elastic", "bilinear", "qhyst"), None),
-        "damping_ratio": (_F, "nonneg", 0.02),
-        "noise_seed": (_I, "nonneg", 0),
-        "displacement.sigma": (_V, "nonneg", None),
-        "displacement.bias": (_V, "any", None),
-        "displacement.range": (_V, "pos", None),
-        "displacement.bits": (_I, "nonneg", 16),
-        "force.sigma": (_V, "nonneg", None),
-        "force.bias": (_V, "any", None),
-        "force.range": (_V, "pos", None),
-        "force.bits": (_I, "nonneg", 16),
-    },
-    "recorder": {
-        "topics": (_L, "any", []),
-        "output": (_S, "any", "bags/rig"),
-    },
-    # the link to a lab device (docs/hardware.md); the device reads this section too
-    "hardware_bridge": {
-        "link": (_S, ("tcp", "udp"), "tcp"),
-        "host": (_S, "any", "127.0.0.1"),
-        "port": (_I, "nonneg", 0),
-        "floors": (_I, "nonneg", 0),
-        "resend_timeout": (_F, "pos", 0.02),
-        "link_timeout": (_F, "pos", 10.0),
-        "drop_every": (_I, "nonneg", 0),
-        "current_lag_max": (_F, "nonneg", 0.002),
-        "current_wait_max": (_F, "pos", 0.02),
-    },
-}
-
-
-# What each key of SCHEMA means, for the generated configuration reference (docs/configuration.md, written by
-# ``python scripts/docs_reference.py``): key -> (SI unit, who sets it, one line). LAUNCHER: ``pdtm rig`` /
-# ``rehearse`` / ``site`` write the key into the params file they hand the nodes (from their options); a node
-# started by hand takes it from its file like any other key. Validation does not read this table.
-USER, LAUNCHER = "user", "launcher"
-KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
-    SHARED: {
-        "servo_rate_hz": ("Hz", USER, "rate of the DAQ, the AC's servo loop and the emulated plant"),
-        "time_step": ("s", USER, "T_e: earthquake time per PsD step"),
-        "ramp_time": ("s", USER, "lab time of each step's ramp to the new command, a whole number of servo periods"),
-        "hold_time": ("s", USER, "lab time the command is held before the PDTC reads the DAQ, whole servo periods"),
-        "ramp_shape": ("–", USER, "shape of the ramp from d_n to d_{n+1}"),
-        "clock_mode": ("–", LAUNCHER, "sim: deterministic lockstep on the servo tick; real: the wall clock "
-                       "(pdtm rig --clock)"),
-        "ac_mode": ("–", LAUNCHER, "realistic: the AC closes the servo loop; ideal: each command is imposed "
-                    "exactly (pdtm rig --ac)"),
-        "use_sim_time": ("–", LAUNCHER, "rclpy's own parameter; the launcher sets it for the sim-clock recorder"),
-        "record": ("–", LAUNCHER, "a recorder is part of the rig: every writer waits for its readers too"),
-        "record_topics": ("–", LAUNCHER, "the topics the recorder records, copied from recorder.topics "
-                          "(empty: every rig topic)"),
-        "peer_timeout": ("s", USER, "how long a node waits for its peers' readers and writers at start-up"),
-        "fault_plan": ("–", LAUNCHER, "a rehearsal's fault plan YAML (pdtm rehearse --faults; empty: none)"),
-        "heartbeat_timeout": ("s", USER, "a watched node silent this long trips the AC and pauses the PDTC"),
-    },
-    "pdtc": {
-        "integrator": ("–", USER, "the PsD integration scheme of eq. (2) (alpha_os: OpenSees AlphaOS, "
-                       "alpha_os_tp: AlphaOS_TP)"),
-        "alpha": ("–", USER, "α of the alpha-OS schemes, in [2/3, 1]"),
-        "mass": ("kg", USER, "numerical floor masses M, one per floor"),
-        "story_stiffness": ("N/m", USER, "the PDTC's estimate of the initial story stiffnesses K"),
-        "damping_ratio": ("–", USER, "numerical viscous damping ratio C of the PsD equation"),
-        "damping_kind": ("–", USER, "rayleigh (on modes 1 and n) or modal damping"),
-        "motion.source": ("–", USER, "el_centro, kanai_tajimi, or a .AT2 / CSV / text ground-motion file"),
-        "motion.component": ("–", USER, "El Centro 1940 component (PEER RSN6)"),
-        "motion.units": ("–", USER, "units of a ground-motion file's accelerations"),
-        "motion.dt": ("s", USER, "sample interval of a file that does not state one (0: from the file)"),
-        "motion.scale": ("–", USER, "scale factor on the record's accelerations"),
-        "motion.duration": ("s", USER, "length of the record tested (0: all of it)"),
-        "motion.seed": ("–", USER, "seed of the Kanai-Tajimi synthetic record"),
-        "motion.pga": ("m/s²", USER, "peak ground acceleration of the Kanai-Tajimi record"),
-        "checkpoint": ("–", LAUNCHER, "file the PDTC rewrites after every completed step (empty: none)"),
-        "resume": ("–", LAUNCHER, "start from that checkpoint after a crash (pdtm rig --resume)"),
-    },
-    "actuator_controller": {
-        "gd": ("A/m", USER, "displacement gain G^d of eq. (1), per floor"),
-        "gf": ("A/N", USER, "force gain G^f of eq. (1), per floor"),
-        "kh": ("N/m", USER, "the actuators' hydraulic stiffness K_h, for the condition (5) check; equals "
-               "hydraulic_actuators.kh"),
-        "limits.displacement": ("m", USER, "interlock: trip beyond this |x| measured, within the actuators' stroke"),
-        "limits.force": ("N", USER, "interlock: trip beyond this |f| measured, within the actuators' f_max"),
-        "limits.tracking_error": ("m", USER, "interlock: trip beyond this |d − x|, d the command tracked"),
-        "limits.current": ("A", USER, "interlock: trip beyond this |u| of the AC's output, within u_max"),
-        "trip_ramp_time": ("s", USER, "after a trip the target ramps to the last completed step's command in this time"),
-        "watchdog.daq_periods": ("servo periods", USER, "real clock: no accepted DAQ sample for this long trips the AC"),
-        "watchdog.command_timeout": ("s", USER, "real clock: the next step's command this late (or this stale) trips "
-                                     "the AC"),
-        "watchdog.peers": ("–", USER, "nodes whose heartbeats the AC watches (empty: every node heard from when the "
-                           "test starts, but the recorder)"),
-    },
-    "hydraulic_actuators": {
-        "kh": ("N/m", USER, "hydraulic stiffness K_h of eq. (3)"),
-        "kq": ("(m/s)/A", USER, "current influence K_q of eq. (3)"),
-        "u_max": ("A", USER, "rated servo-valve current (the current saturates there)"),
-        "valve_tau": ("s", USER, "servo-valve first-order lag"),
-        "leakage": ("(m/s)/N", USER, "piston leakage coefficient (acts as force feedback)"),
-        "f_max": ("N", USER, "force capacity (relief valves)"),
-        "stroke": ("m", USER, "half stroke: |x| beyond it is counted as a stroke excess"),
-        "current_lag_max": ("s", USER, "real clock: the valves wait rather than hold a current that answers a "
-                            "sample older than this (0: never wait)"),
-        "current_wait_max": ("s", USER, "real clock: the longest a servo interval waits for that fresher current "
-                             "before it runs on the one held"),
-    },
-    "building": {
-        "mass": ("kg", USER, "the specimen's floor masses"),
-        "story_stiffness": ("N/m", USER, "the specimen's initial story stiffnesses"),
-        "yield_force": ("N", USER, "story yield shears"),
-        "post_yield_ratio": ("–", USER, "post-yield stiffness over initial stiffness, per story"),
-        "hysteresis": ("–", USER, "story force-deformation law, per story"),
-        "damping_ratio": ("–", USER, "the specimen's own (physical) Rayleigh damping ratio"),
-        "noise_seed": ("–", USER, "seed of the instruments' noise"),
-        "displacement.sigma": ("m", USER, "displacement transducers' noise standard deviation"),
-        "displacement.bias": ("m", USER, "displacement transducers' constant offset"),
-        "displacement.range": ("m", USER, "displacement transducers' full scale, ±"),
-        "displacement.bits": ("–", USER, "A/D resolution of the displacement channels over ±range (0: none)"),
-        "force.sigma": ("N", USER, "load cells' noise standard deviation"),
-        "force.bias": ("N", USER, "load cells' constant offset"),
-        "force.range": ("N", USER, "load cells' full scale, ±"),
-        "force.bits": ("–", USER, "A/D resolution of the force channels over ±range (0: none)"),
-    },
-    "recorder": {
-        "topics": ("–", USER, "topics to record (empty: all; the result's own topics are always recorded)"),
-        "output": ("–", LAUNCHER, "the bag directory (pdtm rig: OUT/bag)"),
-    },
-    "hardware_bridge": {
-        "link": ("–", LAUNCHER, "the link to the lab device (pdtm rig --link)"),
-        "host": ("–", USER, "the device's address"),
-        "port": ("–", LAUNCHER, "the device's port (pdtm rig --plant bridge picks a free one)"),
-        "floors": ("–", LAUNCHER, "floors the device must have (0: any)"),
-        "resend_timeout": ("s", USER, "UDP, sim clock: resend a frame whose answer has not come in this time"),
-        "link_timeout": ("s", USER, "no answer (sim) or no sample (real) for this long: the link has failed"),
-        "drop_every": ("–", USER, "UDP fault injection: each end drops every Nth datagram it would send (0: none)"),
-        "current_lag_max": ("s", USER, "real clock: the device waits rather than run past the sample its newest "
-                            "current answers by more than this"),
-        "current_wait_max": ("s", USER, "real clock: the longest a device tick waits for that fresher current "
-                             "before it runs on the one held"),
-    },
-}
 
 class _RosYamlLoader(yaml.SafeLoader):
     """YAML as ROS 2 reads a params file: ``1e-3`` and ``5E+6`` are numbers (PyYAML's YAML 1.1
@@ -267,13 +63,30 @@ def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-@dataclass
+class _Frozen(dict):
+    """A section of a :class:`LabConfig`: a dict that refuses changes (a changed config is ``cfg.replace(...)``)."""
+
+    def _refuse(self, *_args, **_kwargs):
+        raise TypeError("a LabConfig is frozen: make a changed one with cfg.replace(...)")
+
+    __setitem__ = __delitem__ = update = pop = popitem = clear = setdefault = __ior__ = _refuse
+
+    def __reduce__(self):  # (copy, deepcopy, pickle: a Dask task's config)
+        return _Frozen, (dict(self),)
+
+
+@dataclass(frozen=True)
 class LabConfig:
-    """Validated parameters: ``sections[node][key]`` with shared keys merged into every node."""
+    """Validated parameters: ``sections[node][key]`` with shared keys merged into every node.  Frozen (its
+    mappings too): :meth:`replace` gives a changed, validated copy."""
 
     path: str
-    shared: dict[str, Any]
-    sections: dict[str, dict[str, Any]]
+    shared: Mapping[str, Any]
+    sections: Mapping[str, Mapping[str, Any]]
+
+    def __post_init__(self):
+        object.__setattr__(self, "shared", _Frozen(self.shared))
+        object.__setattr__(self, "sections", _Frozen({k: _Frozen(v) for k, v in self.sections.items()}))
 
     @property
     def n_floors(self) -> int:
@@ -285,17 +98,36 @@ class LabConfig:
         merged.update(self.sections.get(name, {}))
         return merged
 
-    def with_overrides(self, **shared) -> "LabConfig":
-        new_shared = dict(self.shared)
-        new_shared.update({k: v for k, v in shared.items() if v is not None})
-        return validate(self.path, new_shared, {k: dict(v) for k, v in self.sections.items()})
+    def replace(self, **changes) -> "LabConfig":
+        """A new config, validated again: a shared key by its name (``ramp_time=0.05``), a node's keys by the
+        section's name (``pdtc={"motion.duration": 0.5}``: the keys given change, the others stay).  The
+        launch-only keys too (what the launcher passes).  This one is left as it is."""
+        shared = dict(self.shared)
+        sections = {k: dict(v) for k, v in self.sections.items()}
+        for name, value in changes.items():
+            if name in NODES:
+                if not isinstance(value, Mapping):
+                    raise TypeError(f"replace({name}=...): the section's keys to change, as a mapping")
+                sections.setdefault(name, {}).update(value)
+            else:
+                shared[name] = value
+        only = None if set(NODES) <= set(sections) else tuple(sections)
+        return validate(self.path, shared, sections, only=only)
 
-    def to_params_yaml(self) -> str:
-        """The config as a ROS 2 params file (what the rig hands to every node)."""
-        doc = {SHARED: {"ros__parameters": _nest(self.shared)}}
+    def with_overrides(self, **shared) -> "LabConfig":
+        """:meth:`replace` of shared keys, those given as None left as they are."""
+        return self.replace(**{k: v for k, v in shared.items() if v is not None})
+
+    def to_params_yaml(self, launch_keys: bool = True) -> str:
+        """The config as a ROS 2 params file (what the rig hands to every node); ``launch_keys`` False: a test's
+        config, without the keys only the launcher sets (a file for a pdtm command)."""
+        def keep(section: str, d: Mapping) -> dict:
+            return {k: v for k, v in d.items() if launch_keys or SCHEMA[section].get(k, _USER_KEY).who != LAUNCH_ONLY}
+
+        doc = {SHARED: {"ros__parameters": _nest(keep(SHARED, self.shared))}}
         for name in NODES:
             if name in self.sections:
-                doc[name] = {"ros__parameters": _nest(self.sections[name])}
+                doc[name] = {"ros__parameters": _nest(keep(name, self.sections[name]))}
         return yaml.safe_dump(doc, sort_keys=False)
 
 
@@ -314,16 +146,26 @@ def _nest(flat: dict[str, Any]) -> dict:
 
 
 def load_config(path: str | Path) -> LabConfig:
-    """Read and validate a params file; raises ConfigError with a one-line message."""
+    """Read and validate a params file as the nodes read it (launch-only keys allowed); raises ConfigError with
+    a one-line message."""
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{path}: no such config file (try config/two_story_qhyst.yaml)")
     return parse_params(p.read_text(), str(path))
 
 
-def parse_params(text: str, source: str, partial: bool = False) -> LabConfig:
+def load_test_config(path: str | Path) -> LabConfig:
+    """Read and validate a test's config as a ``pdtm`` command takes it: the user's schema, without the keys
+    only the launcher sets (:data:`LAUNCH_ONLY`: a ConfigError names the option that sets it)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{path}: no such config file (try config/two_story_qhyst.yaml)")
+    return parse_params(p.read_text(), str(path), user=True)
+
+
+def parse_params(text: str, source: str, partial: bool = False, user: bool = False) -> LabConfig:
     """Validate a params file's text.  ``partial``: only the sections it has (e.g. the parameters a
-    single node published on /pdtm/test_parameters)."""
+    single node published on /pdtm/test_parameters).  ``user``: a test's config (see load_test_config)."""
     try:
         doc = yaml.load(text, Loader=_RosYamlLoader)
     except yaml.YAMLError as exc:
@@ -340,6 +182,12 @@ def parse_params(text: str, source: str, partial: bool = False) -> LabConfig:
         if not isinstance(body, dict) or set(body) != {"ros__parameters"}:
             raise ConfigError(f"{source}: section {node!r} must contain exactly 'ros__parameters'")
         params = _flatten(body["ros__parameters"] or {})
+        if user:
+            for key in params:
+                entry = SCHEMA[node].get(key)
+                if entry is not None and entry.who == LAUNCH_ONLY:
+                    raise ConfigError(f"{source}: {node}.{key}: set by the launcher, not by the test's config "
+                                      f"({entry.doc}); remove it from the file")
         if node == SHARED:
             shared = params
         else:
@@ -364,9 +212,9 @@ def _check_number(where: str, v: Any, kind: str, rule) -> float | int:
 def _floor_count(sections: dict) -> int | None:
     """Number of floors: the length of the first per-floor vector found (building.mass first)."""
     for node in ("building", "pdtc", "actuator_controller", "hydraulic_actuators"):
-        for key, (kind, _rule, _default) in SCHEMA[node].items():
+        for key, entry in SCHEMA[node].items():
             v = sections.get(node, {}).get(key)
-            if kind == _V and isinstance(v, list) and v:
+            if entry.kind == _V and isinstance(v, list) and v:
                 return len(v)
     return None
 
@@ -381,7 +229,7 @@ def validate(path: str, shared: dict, sections: dict, only: tuple[str, ...] | No
     for node in wanted:
         sections.setdefault(node, {})
     n = _floor_count(sections)
-    needs_floors = any(kind in (_V, _SV) for node in wanted for (kind, _r, _d) in SCHEMA[node].values())
+    needs_floors = any(e.kind in (_V, _SV) for node in wanted for e in SCHEMA[node].values())
     if not n and needs_floors:
         raise ConfigError(f"{path}: building.mass: required, a list with one floor mass (kg) per floor")
     checked: dict[str, dict[str, Any]] = {}
@@ -396,7 +244,7 @@ def validate(path: str, shared: dict, sections: dict, only: tuple[str, ...] | No
                 hint = ", ".join(sorted(schema))
                 raise ConfigError(f"{path}: {node}.{key}: unknown key (known: {hint})")
         out = {}
-        for key, (kind, rule, default) in schema.items():
+        for key, (kind, rule, default, *_doc) in schema.items():
             where = f"{path}: {node}.{key}"
             if key not in given:
                 if default is None:

@@ -64,3 +64,16 @@ def write_outputs(out_dir: Path, result: dict, hist: RunHistory | None = None) -
                 np.savez(fh, **hist.arrays())  # uncompressed: noisy floats shrink ~40 %, at ~2 s of CPU
         write_atomic(out_dir / "history.npz", save_npz)
     write_text_atomic(out_dir / "result.json", json.dumps(result, indent=2) + "\n")
+
+
+def peak_mm(result: dict) -> str:
+    """The result's peak floor displacements, '[a, b] mm'."""
+    return "[" + ", ".join(f"{p * 1000:.2f}" for p in result["peak_displacement"]) + "] mm"
+
+
+def drops_warning(result: dict) -> str | None:
+    """The warning line of a rig result whose recorder missed messages (None: it missed none)."""
+    drops = json.loads(result.get("dropped_messages") or "{}")
+    if drops:
+        return f"pdtm: WARNING: MESSAGES DROPPED between publisher and recorder (published - recorded): {drops}"
+    return None

@@ -1,4 +1,4 @@
-"""Safety plumbing of the controller nodes: the interlock state, heartbeats, operator services.
+"""Safety plumbing of the controller nodes: heartbeats, watchdogs, operator services.
 
 | name | type | what |
 |---|---|---|
@@ -16,14 +16,9 @@ and ROS wheels cannot build a custom one.  A request without the token is answer
 "not authorized: ...", counted (``operator requests refused`` in the node's ``/diagnostics``) and logged.
 An e-stop (a topic) needs no token: anyone may stop a test.
 
-The interlock message also tells the PDTC which steps are complete: ``checked_ns`` is the stamp of the
-last DAQ sample the AC verified at the end of a step (within every limit), ``checked_x``/``checked_f``
-that sample's displacements (m) and forces (N), ``checked_trips`` the AC's trip count at that moment,
-``command_ns`` the stamp the AC's newest accepted command follows (published on each).  A PDTC
-restarted after a crash learns from these whether its last command reached the AC and takes the
-verified sample it missed (``pdtm rig --resume``).  The PDTC integrates a step's end sample only when it is covered by such a
-verdict given in the same trip epoch as the step's command: never a measurement taken after a trip,
-whatever order the messages arrive in.
+The interlock's state is :class:`pdtm_ros.core.step_protocol.Interlock`; its message form, with what it tells
+the PDTC (which steps are complete; after a crash, whether the last command reached the AC), is
+:mod:`pdtm_ros.ros.codecs`'s.
 """
 from __future__ import annotations
 
@@ -32,48 +27,14 @@ import os
 import time
 from typing import Callable
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from diagnostic_msgs.srv import AddDiagnostics
 from std_msgs.msg import String
 
-from pdtm_ros.core.step_protocol import Interlock
 from pdtm_ros.ros.message_checks import Rejects
 from pdtm_ros.interfaces import T_HEARTBEAT, TOKEN_ENV
 from pdtm_ros.ros.qos import STEP_QOS
 
 OperatorRequest = AddDiagnostics  # the operator services' type: request ``load_namespace`` = the operator token
-INTERLOCK_NAME = "actuator_controller/interlock"
-_INT_KEYS = ("trips", "checked_ns", "checked_trips", "resume_ns", "command_ns")
-_VEC_KEYS = ("checked_x", "checked_f")
-
-
-class InterlockState(Interlock):
-    """What /pdtm/interlock carries (the fields: :class:`pdtm_ros.core.step_protocol.Interlock`; stamps in ns
-    of the DAQ samples' time stamps), to and from its DiagnosticArray."""
-
-    def to_msg(self, stamp) -> DiagnosticArray:
-        st = DiagnosticStatus(level=bytes([0 if self.armed else 2]), name=INTERLOCK_NAME,
-                              message="armed" if self.armed else f"tripped: {self.detail}", hardware_id="pdtm_ros")
-        vals = {"state": "armed" if self.armed else "tripped", "detail": self.detail}
-        vals.update({k: str(getattr(self, k)) for k in _INT_KEYS})
-        vals.update({k: ",".join(repr(float(v)) for v in getattr(self, k)) for k in _VEC_KEYS})
-        vals.update({f"trip {k}": v for k, v in self.trip.items()})
-        st.values = [KeyValue(key=k, value=v) for k, v in vals.items()]
-        arr = DiagnosticArray(status=[st])
-        arr.header.stamp = stamp
-        return arr
-
-    @classmethod
-    def from_msg(cls, msg: DiagnosticArray) -> "InterlockState | None":
-        for st in msg.status:
-            if st.name != INTERLOCK_NAME:
-                continue
-            vals = {kv.key: kv.value for kv in st.values}
-            return cls(armed=vals.get("state") == "armed", detail=vals.get("detail", ""),
-                       trip={k[5:]: v for k, v in vals.items() if k.startswith("trip ")},
-                       **{k: int(vals.get(k, -1)) for k in _INT_KEYS},
-                       **{k: [float(v) for v in vals[k].split(",")] if vals.get(k) else [] for k in _VEC_KEYS})
-        return None
 
 
 class HeartbeatMonitor:
@@ -117,6 +78,13 @@ class HeartbeatMonitor:
 
     def describe(self, silent: list[tuple[str, float]]) -> str:
         return ", ".join(f"no heartbeat from {p} for {age:.2f} s (limit {self.timeout:g} s)" for p, age in silent)
+
+    def overdue(self) -> tuple[float, str] | None:
+        """(s the longest silence is past the timeout, what) of the silent watched nodes, or None."""
+        silent = self.silent()
+        if not silent:
+            return None
+        return max(age for _p, age in silent) - self.timeout, self.describe(silent)
 
 
 class WatchdogTimer:

@@ -1,4 +1,5 @@
-"""Fast path for the servo-rate messages: CDR bytes of a fixed-layout JointState or Clock.
+"""Fast path for the servo-rate messages: CDR bytes of a fixed-layout JointState or Clock (the codecs of
+every other message, and these from one place: :mod:`pdtm_ros.ros.codecs`).
 
 At 1–2 kHz the rig's cost is rclpy's conversion between Python message
 objects and CDR, not physics (bench/bench_dds.py).  The rig's servo messages
@@ -92,7 +93,7 @@ class JointStateWire:
         buf = self._template[:]
         _STAMP.pack_into(buf, 4, *divmod(stamp_ns, 1_000_000_000))
         for field, values in (("position", position), ("velocity", velocity), ("effort", effort)):
-            if values is not None:  # (Python floats: struct takes them ~3x faster than numpy scalars)
+            if values is not None:  # (struct packs Python floats faster than numpy scalars)
                 self._vec.pack_into(buf, self._at[field], *(values.tolist() if isinstance(values, np.ndarray)
                                                             else values))
         return bytes(buf)
