@@ -25,18 +25,21 @@ os.environ.update(localhost_profile_env(dict(os.environ)))
 # --------------------------------------------------------------------------- the machine's stalls
 # This VM stalls now and then (50 ms to 1.2 s seen): every process stands still, or one does while the others
 # run on. A real-clock test that is not about a watchdog rides out a stall of up to STALL_S s: it runs its rig
-# on stall_tolerant(config), whose watchdogs wait longer than that, and whose emulated plant waits that long
-# for the AC's next current instead of running on a stale one (its lab time runs slower meanwhile, as
-# always when it waits: hydraulic_actuators.current_wait_max). Nothing of the physics changes.
+# on stall_tolerant(config), whose watchdogs wait longer than that, and (unless it rehearses lost or late DAQ
+# samples) whose emulated plant waits that long for the AC's next current instead of running on a stale one
+# (its lab time runs slower meanwhile, as always when it waits: hydraulic_actuators.current_wait_max). Nothing
+# of the physics changes.
 STALL_S = 2.0
 
 
-def stall_tolerant(tmp_path: Path, config: Path = CONFIG, **shared) -> Path:
+def stall_tolerant(tmp_path: Path, config: Path = CONFIG, plant_waits: bool = True, **shared) -> Path:
     """A copy of ``config`` (``shared``: /** parameters to set too) whose watchdogs outlast a stall of
     STALL_S s: the next step's command may be 1.5 STALL_S s late, the DAQ silent 2 STALL_S s, heartbeats 2.5 STALL_S s
     (the shipped order: a dead PDTC is a late command, a dead building a stale DAQ, before either is a missing
-    heartbeat); the emulated plant
-    and the lab device wait STALL_S s at most for a fresher valve current."""
+    heartbeat).  ``plant_waits``: the emulated plant and the lab device wait STALL_S s at most for a fresher
+    valve current.  Not for a fault plan that delays or drops DAQ samples: a sample the AC never got is never
+    answered, and a plant that waited that long for the answer would fall behind the AC's command ramp, which
+    runs on the wall clock (its shipped 20 ms bound keeps them together)."""
     doc = yaml.safe_load(Path(config).read_text())
     top = doc["/**"]["ros__parameters"]
     top.update(shared)
@@ -44,7 +47,7 @@ def stall_tolerant(tmp_path: Path, config: Path = CONFIG, **shared) -> Path:
     rate = float(top.get("servo_rate_hz", 1024.0))
     ac = doc["actuator_controller"]["ros__parameters"].setdefault("watchdog", {})
     ac["daq_periods"], ac["command_timeout"] = int(2.0 * STALL_S * rate), 1.5 * STALL_S
-    for section in ("hydraulic_actuators", "hardware_bridge"):
+    for section in ("hydraulic_actuators", "hardware_bridge") if plant_waits else ():
         doc.setdefault(section, {}).setdefault("ros__parameters", {})["current_wait_max"] = STALL_S
     out = tmp_path / f"stall-tolerant-{Path(config).name}"
     out.write_text(yaml.safe_dump(doc))

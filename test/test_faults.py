@@ -114,7 +114,7 @@ def test_rehearsal_on_the_rig_reports_faults_and_completion(tmp_path, ros_env):
         {"kind": "sensor", "channel": "force", "floor": 1, "mode": "bias", "value": 2000.0, "start": 0.2}]}))
     out = tmp_path / "reh"
     # a tripped rehearsal holds until an operator acts: --timeout ends it, and the test fails saying why
-    cfg = stall_tolerant(tmp_path)
+    cfg = stall_tolerant(tmp_path, plant_waits=False)  # (the plan drops DAQ samples)
     proc = pdtm("rehearse", cfg, "--faults", faults, "--duration", "0.2", "--out", out, "--quiet", "--timeout", 150,
                 env=ros_env, timeout=240)
     assert proc.returncode == 0, proc.stderr + proc.stdout
