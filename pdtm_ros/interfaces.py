@@ -28,6 +28,9 @@ T_READY = "/pdtm/ready"
 T_INTERLOCK = "/pdtm/interlock"
 T_ESTOP = "/pdtm/estop"
 T_HEARTBEAT = "/pdtm/heartbeat"
+# the lab's ROS node names (what a rig's graph holds besides the operator's and the live views' nodes)
+LAB_NODES = ("recorder", "building", "hydraulic_actuators", "actuator_controller", "pdtc", "hardware_bridge",
+             "site_server")
 # Services (diagnostic_msgs/AddDiagnostics carrying the operator token): the AC's reset, the PDTC's pause and resume
 S_RESET, S_PAUSE, S_RESUME = "/pdtm/reset", "/pdtm/pause", "/pdtm/resume"
 TOKEN_ENV = "PDTM_OPERATOR_TOKEN_FILE"  # names the rig's operator token file (RUN/operator_token) to every node

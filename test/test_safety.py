@@ -858,12 +858,12 @@ def test_real_clock_valves_run_on_the_held_current_when_no_current_comes(tmp_pat
         names = ["floor_1", "floor_2"]
         for k in (1, 2, 3):  # x_1..x_3: intervals 0, 1 run on the zero current held (answer to sample -1)
             node.on_position(_daq_bytes(names, [1e-4 * k, 2e-4 * k], [], k))  # (a position)
-        assert node.published.get(T_FORCE, 0) == 2 and node.waiting is not None and node.hold.waits == 1
+        assert node.published.get(T_FORCE, 0) == 2 and node.valves.waiting is not None and node.valves.hold.waits == 1
         assert 0.0 < node.attend() <= ValveHold.WAIT_MAX  # the loop wakes when the wait is up
         assert node.published[T_FORCE] == 2
         time.sleep(ValveHold.WAIT_MAX + 0.005)
         node.attend()
-        assert node.published[T_FORCE] == 3 and node.waiting is None and node.hold.gave_up == 1
+        assert node.published[T_FORCE] == 3 and node.valves.waiting is None and node.valves.hold.gave_up == 1
         node.destroy_node()
     finally:
         rclpy.shutdown()

@@ -1,12 +1,13 @@
 """The servo loop's timing figures and its stall rule, without ROS: a fixed-size duration record
-(whole-test percentiles with constant memory) and the real-clock plant's catch-up window."""
+(whole-test percentiles with constant memory), the real-clock plant's catch-up window, the lab device's
+loop that never re-bases, and the sim clock's lockstep (core/servo_driver.py)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from pdtm_ros.ros import servo_time as timing
-from pdtm_ros.ros.servo_time import CATCH_UP_PERIODS, Durations, RealTimeLoop
+from pdtm_ros.core import servo_driver as timing
+from pdtm_ros.core.servo_driver import CATCH_UP_PERIODS, DeadlineLoop, Durations, Lockstep, OutOfStep
 
 
 def test_durations_percentiles_are_within_one_bin_of_the_exact_ones_in_constant_memory():
@@ -25,17 +26,13 @@ def test_durations_percentiles_are_within_one_bin_of_the_exact_ones_in_constant_
     assert Durations().percentile(99) == 0.0 and Durations().mean() == 0.0
 
 
-class _Node:
-    stop_reason = None
-
-
-def _plant_loop(monkeypatch, rate: float, stall_s: float) -> RealTimeLoop:
+def _plant_loop(monkeypatch, rate: float, stall_s: float, **options) -> DeadlineLoop:
     """A free-running loop at ``rate`` Hz on a fake monotonic clock that runs 10 ticks, stalls for
     ``stall_s`` s, then polls until it is on its deadline again."""
     clock = [100.0]
     monkeypatch.setattr(timing.time, "monotonic", lambda: clock[0])
     ran: list[int] = []
-    loop = RealTimeLoop(_Node(), 1.0 / rate, ran.append)
+    loop = DeadlineLoop(1.0 / rate, ran.append, **options)
     loop.start(0)
     for _ in range(10):
         loop.poll()
@@ -65,6 +62,41 @@ def test_a_stall_past_the_window_moves_the_grid_on_and_reports_the_lab_time_lost
     assert loop.stamp_ns(loop.k) == round((loop.k + loop.shift) * 1e9 / rate)  # the DAQ stamps stay on the grid
 
 
+@pytest.mark.parametrize("rate", [1024.0, 2048.0])
+def test_the_lab_devices_loop_never_re_bases_it_catches_up_every_tick(monkeypatch, rate):
+    """The lab device's option (hil/device.py): no catch-up window; the ticks of a long stall all run, back
+    to back, each late one counted, and the grid stays where it was."""
+    loop = _plant_loop(monkeypatch, rate, 0.1, rebase_after=None)
+    rep = loop.report()
+    assert rep["stalls past the catch-up window"] == 0 and loop.shift == 0
+    assert loop.k == 11 + int(0.1 * rate)  # every tick of the stall run
+    assert rep["late ticks"] >= int(0.1 * rate) - 1
+
+
+def test_a_stop_ends_a_poll_between_two_ticks(monkeypatch):
+    clock, ran = [100.0], []
+    monkeypatch.setattr(timing.time, "monotonic", lambda: clock[0])
+    loop = DeadlineLoop(1.0 / 1024, lambda k: ran.append(k), stopped=lambda: len(ran) >= 3)
+    loop.start(0)
+    clock[0] += 3 * loop.h  # ticks 0-3 due (within the catch-up window)
+    loop.poll()
+    assert ran == [0, 1, 2] and loop.k == 3
+
+
+def test_the_lockstep_runs_each_tick_when_its_inputs_are_in_and_refuses_one_out_of_order():
+    ran = []
+    step = Lockstep(1024.0, lambda k: ran.append(k) or True)
+    assert not step.running and step.time_to_next() == float("inf") and step.report() == {}
+    assert step.inputs_in(0) is True and step.inputs_in(1) is True and ran == [0, 1]
+    with pytest.raises(OutOfStep) as exc:
+        step.inputs_in(3)
+    assert (exc.value.k, exc.value.due) == (3, 2) and ran == [0, 1]
+    assert step.stamp_ns(1024) == 1_000_000_000 and step.stamp_ns(3) == round(3e9 / 1024)
+    jumps = Lockstep(1024.0, ran.append, in_order=False)  # (an ideal AC's step ends)
+    jumps.inputs_in(160)
+    assert ran[-1] == 160
+
+
 def test_a_tick_waiting_for_its_inputs_sleeps_until_an_event_and_is_counted_once(monkeypatch):
     """The plant's tick k needs the actuator forces at x_k: until they are in, the spin loop must sleep on
     its messages (time_to_next inf), not poll at full speed, and the tick counts once however often it is
@@ -77,7 +109,7 @@ def test_a_tick_waiting_for_its_inputs_sleeps_until_an_event_and_is_counted_once
         if not inputs_in[0]:
             return False
         ran.append(k)
-    loop = RealTimeLoop(_Node(), 1.0 / 1024, tick)
+    loop = DeadlineLoop(1.0 / 1024, tick)
     loop.start(0)
     loop.poll()
     assert ran == [0] and 0 < loop.time_to_next() <= loop.h

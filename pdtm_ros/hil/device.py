@@ -16,7 +16,8 @@ answer to sample k, or k = -1 with zero currents before its first one) drives
 the plant from tick k+1 to k+2 and is answered by DAQ sample k+2.  A CURRENT
 that comes again (a UDP resend) is answered again from a cache, never applied
 twice.  Real clock: after START the device samples and steps on its own
-servo-rate deadlines (never skipping, late ticks counted), holding the newest
+servo-rate deadlines (the servo driver's deadline loop, :class:`pdtm_ros.core.servo_driver.DeadlineLoop`:
+never skipping, never re-basing, late ticks counted), holding the newest
 current it has (zero-order hold), and sends every DAQ sample unasked; it waits
 (counted) rather than run more than ``hardware_bridge.current_lag_max`` (s, at the
 servo rate a number of ticks) ahead of the newest current, so it never runs open-loop through a stall of the controllers.
@@ -31,6 +32,7 @@ import time
 
 import numpy as np
 
+from pdtm_ros.core.servo_driver import DeadlineLoop
 from pdtm_ros.params import assembly
 from pdtm_ros.params.config import ConfigError, LabConfig, load_config
 from pdtm_ros.hil.link import (CLOCKS, REPORT_FIELDS, FrameError, Link, LinkError, MsgType, accept, expect_values,
@@ -93,14 +95,16 @@ class Device:
         self.n = self.plant.n
         self.rejected = 0
         self.resent = 0
-        self.late = 0
         self.hold = assembly.valve_hold(cfg, "hardware_bridge")  # real clock
+        # real clock: every tick caught up, none skipped, the grid never moved (the hold waits instead of an open
+        # loop); in sim it never starts (no late ticks)
+        self.loop = DeadlineLoop(1.0 / self.rate, self.tick, rebase_after=None, stopped=lambda: self.stopping)
         self.stopping = False  # set by SIGINT / SIGTERM
 
     def report(self) -> list[float]:
         acts = self.plant.actuators
-        return [self.plant.ticks, acts.saturated_ticks, acts.stroke_exceeded, self.late, self.hold.waits, self.rejected,
-                self.resent, self.link.dropped]
+        return [self.plant.ticks, acts.saturated_ticks, acts.stroke_exceeded, self.loop.late, self.hold.waits,
+                self.rejected, self.resent, self.link.dropped]
 
     def next_frame(self, timeout: float | None):
         """The next well-formed frame (None on timeout). Over UDP a malformed datagram is logged,
@@ -198,39 +202,37 @@ class Device:
 
     # -- real clock: the device's own servo-rate deadlines ---------------------------------------
     def realtime(self) -> int:
-        """Tick k at ``t0 + k h``: advance with the newest current held, sample, send DAQ k.  The emulated
-        plant never runs open-loop through a stall of the controllers: a tick whose newest current answers
-        a sample more than ``current_lag_max`` (in ticks) older than the last one sent waits for a fresher current
-        (counted, :class:`pdtm_ros.core.plant.ValveHold`), so the lab time then runs slower than the wall
-        clock."""
-        plant, link = self.plant, self.link
-        h = 1.0 / self.rate
-        t0 = time.monotonic()
-        k = 0
-        last = t0
-        hold = self.hold
+        """Tick k at ``t0 + k h`` (:meth:`tick`, run by the deadline loop), the bridge's frames read while
+        no tick is due."""
+        loop, last = self.loop, time.monotonic()
+        loop.start()
         while not self.stopping:
-            now = time.monotonic()
-            due = t0 + k * h
-            if now >= due:
-                if k == 0 or hold.ready(k - 1, now):  # (tick k ends the interval k-1)
-                    if k > 0:
-                        plant.step(hold.u)
-                    link.send(MsgType.DAQ, k, hold.answered, plant.sample())
-                    if now - due > h:
-                        self.late += 1
-                    k += 1
-                    continue
-            until = due if hold.deadline() is None else hold.deadline()  # (a tick waiting for a fresher current)
-            frame = self.next_frame(max(until - now, 0.0))
+            loop.poll()
+            held = self.hold.deadline()  # (a tick waiting for a fresher current: until it gives up)
+            wait = loop.time_to_next() if held is None else held - time.monotonic()
+            frame = self.next_frame(max(wait, 0.0))
             if frame is None:
                 if time.monotonic() - last > self.link_timeout:
-                    raise LinkError(f"no frame from the bridge for {self.link_timeout:g} s (tick {k})")
+                    raise LinkError(f"no frame from the bridge for {self.link_timeout:g} s (tick {loop.k})")
                 continue
             last = time.monotonic()
-            if self.take_realtime(frame, k):
+            if self.take_realtime(frame, loop.k):
                 return self.stop()
         return 0
+
+    def tick(self, k: int) -> bool:
+        """Real clock, tick k: advance with the newest current held, sample, send DAQ k.  The emulated
+        plant never runs open-loop through a stall of the controllers: a tick whose newest current answers
+        a sample more than ``current_lag_max`` (in ticks) older than the last one sent waits for a fresher
+        current (False: counted, :class:`pdtm_ros.core.plant.ValveHold`), so the lab time then runs slower
+        than the wall clock."""
+        hold = self.hold
+        if k > 0:  # (tick k ends the interval k-1)
+            if not hold.ready(k - 1, self.loop.now):
+                return False
+            self.plant.step(hold.u)
+        self.link.send(MsgType.DAQ, k, hold.answered, self.plant.sample())
+        return True
 
     def take_realtime(self, frame, k: int) -> bool:
         """Real clock: a frame from the bridge; True if it is STOP."""

@@ -12,6 +12,7 @@ is not mistaken for a complete one.
 from __future__ import annotations
 
 import struct
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -198,6 +199,33 @@ def stamp_ns(raw: bytes) -> int:
     """header.stamp (ns) of a CDR message whose first field is a std_msgs/Header (little endian)."""
     sec, nsec = struct.unpack_from("<iI", raw, 4)
     return sec * 1_000_000_000 + nsec
+
+
+class TickTime:
+    """A recorder's bag time stamps in sim clock: a servo message's tick time (:func:`stamp_ns`:
+    header.stamp, or /clock's time: the same place in the CDR bytes); one that arrives by callback gets the
+    newest tick time recorded (``take_queued()`` records the servo messages before it first)."""
+
+    def __init__(self, take_queued):
+        self.take_queued, self.now_ns = take_queued, 0
+
+    of = staticmethod(lambda data, info: stamp_ns(data))
+
+    def recorded(self, t: int) -> None:
+        self.now_ns = max(self.now_ns, t)
+
+    def receive_ns(self) -> int:
+        self.take_queued()
+        return self.now_ns
+
+
+class ReceiveTime:
+    """A recorder's bag time stamps in real clock: a servo message's DDS reception time; one that arrives
+    by callback, the system clock's."""
+
+    of = staticmethod(lambda data, info: info["received_timestamp"])
+    recorded = staticmethod(lambda t: None)
+    receive_ns = staticmethod(time.time_ns)
 
 
 def custom_data(path: Path) -> dict:

@@ -27,9 +27,11 @@ class RigWatcher:
         from rclpy.experimental import EventsExecutor
 
         from pdtm_ros.interfaces import T_DIAGNOSTICS, T_INTERLOCK, T_STATUS
+        from pdtm_ros.ros.codecs import decode_interlock, decode_test_status
         from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS
 
         self.rclpy = rclpy
+        self._decode_status, self._decode_interlock = decode_test_status, decode_interlock
         rclpy.init(args=[], signal_handler_options=rclpy.SignalHandlerOptions.NO)
         self.node = rclpy.create_node("pdtm_rig_watcher")
         self.status = "starting"
@@ -51,25 +53,26 @@ class RigWatcher:
         self.executor.add_node(self.node)
 
     def _on_status(self, msg) -> None:
-        st = msg.status[0]
-        vals = {kv.key: kv.value for kv in st.values}
-        if st.message == "paused" or self.status == "paused" and st.message != "paused":
-            self.events.append(f"PDTC {st.message}: {vals.get('detail', '')}")
-        self.status = st.message
-        self.step, self.steps = int(vals.get("step", 0)), int(vals.get("steps", 0))
+        st = self._decode_status(msg)
+        if st.status == "paused" or self.status == "paused" and st.status != "paused":
+            self.events.append(f"PDTC {st.status}: {st.detail}")
+        self.status = st.status
+        self.step, self.steps = st.step, st.steps
         if self.first_step is None and self.step >= 1:
             self.first_step = (time.monotonic(), self.step)
-        if st.message == "done" and self.done_at is None:
+        if st.status == "done" and self.done_at is None:
             self.done_at = time.monotonic()
-        self.detail = vals.get("detail", "")
+        self.detail = st.detail
         self.site_ready = self.site_ready or self.detail == SITE_READY
 
     def _on_interlock(self, msg) -> None:
-        st = msg.status[0]
-        state = "armed" if st.message == "armed" else "tripped"
+        lock = self._decode_interlock(msg)
+        if lock is None:
+            return
+        state = "armed" if lock.armed else "tripped"
         if state != self._interlock:
-            detail = {kv.key: kv.value for kv in st.values}.get("detail", "")
-            self.events.append(f"INTERLOCK TRIPPED: {detail}" if state == "tripped" else f"interlock {detail}")
+            self.events.append(f"INTERLOCK TRIPPED: {lock.detail}" if state == "tripped"
+                               else f"interlock {lock.detail}")
         self._interlock = state
 
     def _on_diag(self, msg) -> None:

@@ -8,11 +8,13 @@ checks condition (5) ``Kh Gf > Gd > 0`` at start and refuses to run if it fails.
 The step protocol (which command is active, the verdict on each step's end sample, trips, watchdogs,
 the reset) is :class:`~pdtm_ros.core.ac_sequencer.AcSequencer`'s, read there; the per-tick law with its
 limits is :class:`~pdtm_ros.core.interlocks.ServoGuard`'s.  This node moves messages in and out of them
-and carries out the actions they return.  Sim clock: each DAQ sample is answered in its turn (lockstep).
-Real clock: a loop on absolute deadlines at the servo rate, phase-locked to the DAQ's sampling grid: tick
-k runs when sample k arrives, at the latest half a period after it is due (its transport budget; then on
-the newest sample), and skips the ticks a stall made it miss (counted late); it measures its loop period
-and the closure latency (DAQ sample time → current out).  Watchdogs: heartbeats of the peers (both
+and carries out the actions they return.  The clock mode is a strategy chosen once (:class:`_Lockstep`,
+:class:`_Deadlines`) around the servo driver (:mod:`pdtm_ros.core.servo_driver`).  Sim clock: each DAQ
+sample is answered in its turn (lockstep).  Real clock: a loop on absolute deadlines at the servo rate,
+phase-locked to the DAQ's sampling grid: tick k runs when sample k arrives, at the latest half a period
+after it is due (its transport budget; then on the newest sample), and skips the ticks a stall made it
+miss (counted late); it measures its loop period and the closure latency (DAQ sample time → current
+out).  Watchdogs: heartbeats of the peers (both
 clocks); real clock only, a stale DAQ and a late command.  ``/pdtm/reset`` (with the operator token,
 :mod:`pdtm_ros.ros.safety`) clears a trip once no cause remains.  Malformed messages are refused at the
 boundary (:mod:`pdtm_ros.ros.message_checks`).
@@ -29,6 +31,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from pdtm_ros.core.ac_sequencer import AcSequencer, Current, InterlockChanged, Rearmed, Tripped, ValvesClosing
 from pdtm_ros.core.controller import condition5_violation
+from pdtm_ros.core.servo_driver import Durations
 from pdtm_ros.core.warm_up import warm_up
 from pdtm_ros.interfaces import (S_RESET, STATUS_ABORTED, STATUS_DONE, STATUS_RUNNING, T_COMMAND, T_CURRENT, T_DAQ,
                                  T_ESTOP, T_INTERLOCK, T_STATUS)
@@ -40,9 +43,53 @@ from pdtm_ros.ros.message_checks import JointStateGate, TrajectoryGate
 from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS
 from pdtm_ros.ros.runner import run_node
 from pdtm_ros.ros.safety import HeartbeatMonitor, SafetyReporting, WatchdogTimer
-from pdtm_ros.ros.servo_time import Durations, RealTimeLoop
 
 WATCH_PERIOD = 0.05  # s between watchdog checks
+
+
+class _Lockstep:
+    """Sim clock: the sequencer answers each DAQ sample in its turn; no deadlines, no loop figures."""
+
+    def __init__(self, node: "ActuatorControllerNode"):
+        self.seq, self.loop = node.seq, node.servo_driver()
+
+    def tick_now(self) -> int:
+        return self.seq.next_tick  # (the next sample the AC answers)
+
+    def closed(self, stamp: int) -> None:
+        pass
+
+    def figures(self) -> dict:
+        return {}
+
+
+class _Deadlines:
+    """Real clock: ticks on the DAQ's sampling grid, on each sample's arrival, at the latest half a period
+    after it is due (its transport budget), from the first sample on (DeadlineLoop.follow); the loop period
+    and the closure latency measured."""
+
+    def __init__(self, node: "ActuatorControllerNode"):
+        self.node, self.seq = node, node.seq
+        self.loop = node.servo_driver(node.real_tick, offset=0.5 * node.ticks.h, catch_up=False)
+        self.latency, self.periods, self._last_out = Durations(), Durations(), None
+
+    def tick_now(self) -> int:
+        return self.loop.k
+
+    def closed(self, stamp: int) -> None:
+        """A current went out for the sample ``stamp``: the closure latency and the loop period."""
+        now = time.monotonic()
+        self.latency.add((self.node.now_ns() - stamp) * 1e-9)
+        if self._last_out is not None:
+            self.periods.add(now - self._last_out)
+        self._last_out = now
+
+    def figures(self) -> dict:
+        return {**self.loop.report(), "closure latency p50 s": self.latency.percentile(50),
+                "closure latency p99 s": self.latency.percentile(99), "loop period mean s": self.periods.mean(),
+                "loop period p50 s": self.periods.percentile(50), "loop period p99 s": self.periods.percentile(99),
+                "ticks waiting for a command": self.seq.waiting_ticks,
+                "ticks without a new DAQ sample": self.seq.repeated_samples}
 
 
 class ActuatorControllerNode(SafetyReporting, LabNode):
@@ -77,18 +124,14 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         # sim clock: a silent PDTC only stalls the lockstep at the next step boundary, where no lab time
         # passes; the AC waits there (no trip, no hold ticks) for it or a restarted one (pdtm rig --resume)
         self.heartbeats = HeartbeatMonitor(self, p["watchdog.peers"], self.cfg.shared["heartbeat_timeout"],
-                                           unwatched=("pdtc",) if self.sim else ())
+                                           unwatched=("pdtc",) if self.sim else (),
+                                           graph=((T_DAQ, T_COMMAND), (T_CURRENT,)))
         self.operator_services({S_RESET: self.on_reset})
         self.watchdog = WatchdogTimer(self, WATCH_PERIOD, self.watch)
         self.daq_gap = 0.0  # the longest time without a DAQ sample so far, s
         self.pdtc_status = ""
-        self.latency = Durations()
-        self.periods = Durations()
-        self._last_out = None
-        if not self.sim:
-            # ticks on the DAQ's sampling grid: on each sample's arrival, at the latest half a period after
-            # it is due (its transport budget); from the first sample on (RealTimeLoop.follow)
-            self.loop = RealTimeLoop(self, self.ticks.h, self.real_tick, offset=0.5 * self.ticks.h, catch_up=False)
+        self.mode = (_Lockstep if self.sim else _Deadlines)(self)
+        self.loop = self.mode.loop
 
     def start(self) -> None:
         self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_CURRENT))], [(self.sub_daq, 1), (self.sub_cmd, 1)],
@@ -113,8 +156,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         now = time.monotonic()
         if self.seq.latest_t is not None and now - self.seq.latest_t > self.daq_gap:
             self.daq_gap = now - self.seq.latest_t
-        if self.loop is not None:
-            self.loop.follow(got[0], now)
+        self.loop.follow(got[0], now)
         self.act(self.seq.on_sample(*got, now))
 
     def on_estop(self, msg: String) -> None:
@@ -142,9 +184,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
 
     def tick_now(self) -> int:
         """The servo tick a trip from outside takes effect at (the next sample the AC answers)."""
-        if self.sim:
-            return self.seq.next_tick
-        return self.loop.k if self.loop is not None else 0
+        return self.mode.tick_now()
 
     # -- the sequencer's actions --------------------------------------------------------------------
     def act(self, actions) -> None:
@@ -152,8 +192,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         for a in actions:
             if isinstance(a, Current):
                 self.send(self.pub, self.current_wire.encode(a.stamp, effort=a.u), T_CURRENT)
-                if self.loop is not None:
-                    self.closed(a.stamp)
+                self.mode.closed(a.stamp)
             elif isinstance(a, InterlockChanged):
                 self.publish_interlock(a.lock)
             elif isinstance(a, Tripped):
@@ -167,14 +206,6 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
                 self.diagnostics(0, f"interlock reset (was: {a.was})", self.figures())
             elif isinstance(a, ValvesClosing):
                 self.get_logger().error(f"{a.detail} while tripped: the valve currents ramp to zero")
-
-    def closed(self, stamp: int) -> None:
-        """Real clock: a current went out for the sample ``stamp``: the closure latency and the loop period."""
-        now = time.monotonic()
-        self.latency.add((self.now_ns() - stamp) * 1e-9)
-        if self._last_out is not None:
-            self.periods.add(now - self._last_out)
-        self._last_out = now
 
     def publish_interlock(self, lock) -> None:
         self.send(self.pub_interlock, encode_interlock(lock, self.now_stamp()), T_INTERLOCK)
@@ -193,15 +224,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         if g.trip is not None:
             rep.update({"trip cause": g.trip.cause, "trip tick": g.trip.tick, "trip detail": g.trip.detail})
         rep.update(self.rejects.figures())
-        if self.loop is not None:
-            rep.update(self.loop.report())
-            rep.update({"closure latency p50 s": self.latency.percentile(50),
-                        "closure latency p99 s": self.latency.percentile(99),
-                        "loop period mean s": self.periods.mean(),
-                        "loop period p50 s": self.periods.percentile(50),
-                        "loop period p99 s": self.periods.percentile(99),
-                        "ticks waiting for a command": seq.waiting_ticks,
-                        "ticks without a new DAQ sample": seq.repeated_samples})
+        rep.update(self.mode.figures())
         return rep
 
 

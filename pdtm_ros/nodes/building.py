@@ -8,7 +8,8 @@ effort = load cells in N), the piston positions the actuators are attached to
 (``/building/true_state``: position m, velocity m/s, effort = restoring force
 F(x) in N).  In sim mode it is the rig's clock master: it publishes
 ``/clock`` and starts tick k+1 when the actuator forces of tick k+1 arrive.
-With ``ac_mode: ideal`` it imposes each PsD command exactly.
+With ``ac_mode: ideal`` it imposes each PsD command exactly.  Its tick is run by the servo driver of its
+clock mode (:mod:`pdtm_ros.core.servo_driver`: the lockstep, or deadlines in real clock).
 """
 from __future__ import annotations
 
@@ -20,12 +21,12 @@ from trajectory_msgs.msg import JointTrajectory
 from pdtm_ros.params import assembly
 from pdtm_ros.core.building import SpecimenDynamics
 from pdtm_ros.core.plant import PlantSpecimen
+from pdtm_ros.core.servo_driver import OutOfStep
 from pdtm_ros.interfaces import (T_CLOCK, T_COMMAND, T_DAQ, T_FORCE, T_POSITION, T_TRUE_STATE, daq_readers,
                                  required_peers)
 from pdtm_ros.ros.lab_node import LabNode, as_array
 from pdtm_ros.ros.qos import STEP_QOS
 from pdtm_ros.ros.runner import run_node
-from pdtm_ros.ros.servo_time import RealTimeLoop
 from pdtm_ros.core.warm_up import warm_up
 from pdtm_ros.ros.ready import ReadyPeers
 from pdtm_ros.ros.servo_cdr import ClockWire, JointStateWire
@@ -62,13 +63,12 @@ class BuildingNode(LabNode):
             self.sub = self.create_subscription(JointTrajectory, T_COMMAND, self.on_command, STEP_QOS)
             self.step_ticks = assembly.make_schedule(cfg).ticks
             self.imposed = np.zeros(self.n)
-            tick_fn = self.real_tick_ideal
+            tick_fn = self.tick_ideal
         else:
             self.pub_pos = self.create_publisher(JointState, T_POSITION, self.servo_qos)
             self.sub = self.create_subscription(JointState, T_FORCE, self.on_force, self.servo_qos, raw=True)
-            tick_fn = self.real_tick
-        if not self.sim:
-            self.loop = RealTimeLoop(self, self.ticks.h, tick_fn)
+            tick_fn = self.tick
+        self.loop = self.servo_driver(tick_fn, in_order=not self.ideal)  # (an ideal AC's ticks jump by steps)
         warm_up(self.n, self.ticks.h, self.building, self.instruments)  # tick 0 does not pay for loading them
 
     def start(self) -> None:
@@ -82,13 +82,12 @@ class BuildingNode(LabNode):
         self.wait_for_peers(pubs, [(self.sub, 1)], timeout=self.peer_timeout)
         self.ready.wait(peers, self.peer_timeout)
         self.get_logger().info(f"peers ready ({', '.join(sorted(peers))}): tick 0")
-        if self.loop is not None:  # real clock: tick 0 is now; the DAQ stamps its samples on this grid
-            self.loop.start(self.now_ns())
+        self.loop.start(self.now_ns())  # real clock: tick 0 is now; the DAQ stamps its samples on this grid
         if self.ideal:
             self.restoring = self.building.impose(self.imposed)
             self.publish_sample(0, self.imposed, self.restoring)
-        elif self.sim:
-            self.publish_tick()
+        else:
+            self.loop.inputs_in(0)  # sim: tick 0 now (real: at its deadline)
 
     # -- realistic AC: the servo-rate plant ------------------------------------------------------
     def publish_tick(self) -> None:
@@ -109,7 +108,7 @@ class BuildingNode(LabNode):
     def stamp_of(self, k: int) -> int:
         """Stamp (ns) of tick k: k / servo rate (sim clock), or its deadline on the real-clock loop's grid in
         ROS time (a DAQ stamps a sample with its sampling clock's time, not with when it got out)."""
-        return self.ticks.stamp_ns(k) if self.sim else self.loop.stamp_ns(k)
+        return self.loop.stamp_ns(k)
 
     def daq_message(self, stamp_ns: int, x_true, f_true) -> bytes:
         """DAQ reading of the transducers (x_true, m) and load cells (f_true, N), as CDR bytes."""
@@ -132,20 +131,16 @@ class BuildingNode(LabNode):
         """Step 5: the actuator forces at x_{k+1} finish the specimen's step."""
         msg = self.force_wire.decode(data)
         self.force[:] = msg.effort
-        if not self.sim:
-            self.force_fresh = True
-            return
-        k = self.ticks.tick_of_ns(msg.stamp_ns)
-        if k != self.k + 1:
-            self.abort(f"actuator forces for tick {k} arrived while tick {self.k + 1} was due")
-            return
-        self.plant.settle(self.force)
-        self.k = k
-        self.publish_tick()
+        self.force_fresh = True
+        try:
+            self.loop.inputs_in(self.ticks.tick_of_ns(msg.stamp_ns))  # sim: the tick the forces are for, now
+        except OutOfStep as exc:
+            self.abort(f"actuator forces for tick {exc.k} arrived while tick {exc.due} was due")
 
-    def real_tick(self, k: int) -> bool:
-        """Real clock: tick k at its deadline.  The specimen never runs ahead of its actuators: if the
-        forces for x_k are not in yet, the tick waits for them (counted) instead of using stale ones."""
+    def tick(self, k: int) -> bool:
+        """Tick k: the lockstep runs it when the forces for x_k are in, the real clock at its deadline.  The
+        specimen never runs ahead of its actuators: if the forces for x_k are not in yet, the tick waits
+        for them (counted) instead of using stale ones."""
         if k > 0:
             if not self.force_fresh:
                 return False  # (the loop counts the tick as waiting and sleeps until the next message)
@@ -159,18 +154,16 @@ class BuildingNode(LabNode):
     def on_command(self, msg: JointTrajectory) -> None:
         self.imposed = as_array(msg.points[-1].positions)
         self.restoring = self.building.impose(self.imposed)
-        if self.sim:
-            self.k = self.ticks.tick_of(msg.header.stamp) + self.step_ticks
-            self.publish_sample(self.k, self.imposed, self.restoring)
+        self.loop.inputs_in(self.ticks.tick_of(msg.header.stamp) + self.step_ticks)  # sim: the step's end sample
 
-    def real_tick_ideal(self, k: int) -> None:
+    def tick_ideal(self, k: int) -> None:
         self.k = k
         self.publish_sample(k, self.imposed, self.restoring)
 
     def figures(self) -> dict:
         rep = super().figures()
         rep.update({"ticks": self.k, "DAQ readings": self.instruments.readings})
-        if self.loop is not None:
+        if self.loop.deadlines:
             rep.update(self.loop.report())
             rep["ticks waiting for actuator forces"] = self.loop.waited
         return rep

@@ -15,7 +15,8 @@ tick: then the position waits for a fresher current (counted), so an AC held up 
 valves hold a stale current past the loop's delay margin
 (:class:`pdtm_ros.core.plant.ValveHold`, as in the lab device), for at most
 ``current_wait_max`` (default 20 ms; then on what it holds, whether or not a current comes: DAQ samples lost
-on the way, an AC gone).
+on the way, an AC gone).  The node follows the specimen's tick in both clocks (each position is the
+building's tick); the clock mode is a strategy chosen once: :class:`_PairedValves` or :class:`_HeldValves`.
 """
 from __future__ import annotations
 
@@ -28,12 +29,110 @@ from sensor_msgs.msg import JointState
 from pdtm_ros.params import assembly
 from pdtm_ros.core.faults import TopicFaults
 from pdtm_ros.core.plant import PlantActuators
+from pdtm_ros.core.servo_driver import Durations
 from pdtm_ros.interfaces import T_CURRENT, T_FORCE, T_POSITION
 from pdtm_ros.ros.lab_node import LabNode
 from pdtm_ros.ros.runner import run_node
-from pdtm_ros.ros.servo_time import Durations
 from pdtm_ros.core.warm_up import warm_up
 from pdtm_ros.ros.servo_cdr import JointStateWire, Sample
+
+
+class _PairedValves:
+    """Sim clock: tick k pairs x_{k+1} with the current of DAQ sample k-1 (zero current at tick 0)."""
+
+    def __init__(self, node: "HydraulicActuatorsNode"):
+        self.node, self.ticks = node, node.ticks
+        self.currents: deque = deque()
+        self.positions: deque = deque()
+
+    def on_current(self, msg: Sample) -> None:
+        self.currents.append(msg)
+        self.advance()
+
+    def on_position(self, msg: Sample) -> None:
+        self.positions.append(msg)
+        self.advance()
+
+    def advance(self) -> None:
+        while self.positions:
+            k = self.ticks.tick_of_ns(self.positions[0].stamp_ns) - 1
+            if k == 0:
+                u = np.zeros(self.node.n)
+            else:
+                if not self.currents:
+                    return
+                ku = self.ticks.tick_of_ns(self.currents[0].stamp_ns)
+                if ku != k - 1:
+                    self.node.abort(f"valve current of DAQ sample {ku} arrived when tick {k} needed sample {k - 1}")
+                    return
+                u = self.currents.popleft().effort
+            self.node.step(u, self.positions.popleft())
+
+    def attend(self, wait: float) -> float:
+        return wait
+
+    def figures(self) -> dict:
+        return {}
+
+
+class _HeldValves:
+    """Real clock: the valves' hold of the newest current (ValveHold); the stamp (ns) of tick 0 on the DAQ's
+    grid, the tick of the last position answered (x_j: interval j is next), a position waiting for a
+    fresher current and how long such waits took."""
+
+    def __init__(self, node: "HydraulicActuatorsNode"):
+        self.node, self.ticks = node, node.ticks
+        lag_max = assembly.valve_hold_ticks(node.cfg, "hydraulic_actuators")
+        if lag_max and TopicFaults(node.fault_plan, T_CURRENT):
+            lag_max = 0  # a rehearsal of late or lost valve currents: their effect on the loop is the point
+            node.get_logger().info(f"the fault plan delays or drops {T_CURRENT}: the valves hold the newest "
+                                   "current however old (no current_lag_max)")
+        self.hold = assembly.valve_hold(node.cfg, "hydraulic_actuators", lag_max)
+        self.tick0_ns = None
+        self.interval = None
+        self.waiting: Sample | None = None
+        self.wait_s = Durations()
+
+    def on_current(self, msg: Sample) -> None:
+        if self.tick0_ns is None:
+            return  # (no position yet: the valves hold zero)
+        self.hold.take(self.grid_tick(msg.stamp_ns), msg.effort)
+        self.release_waiting()
+
+    def on_position(self, msg: Sample) -> None:
+        if self.tick0_ns is None:  # x_1, tick 0's: the grid starts
+            self.tick0_ns, self.interval = msg.stamp_ns - round(self.ticks.h * 1e9), 0
+        if self.hold.ready(self.interval, time.monotonic()):
+            self.step(msg)
+        else:
+            self.waiting = msg
+
+    def release_waiting(self) -> None:
+        """Step the position waiting for a fresher current once the hold lets it run (a fresher current
+        came, or it waited ``ValveHold.wait_max``)."""
+        if self.waiting is not None and self.hold.ready(self.interval, time.monotonic()):
+            self.wait_s.add(self.hold.waited)
+            pos, self.waiting = self.waiting, None
+            self.step(pos)
+
+    def step(self, pos: Sample) -> None:
+        self.interval = self.grid_tick(pos.stamp_ns)  # x_{j+1}: interval j+1 is next
+        self.node.step(self.hold.u, pos)
+
+    def grid_tick(self, stamp_ns: int) -> int:
+        """The tick of a stamp on the DAQ's grid (tick 0 the plant's first)."""
+        return round((stamp_ns - self.tick0_ns) * 1e-9 * self.ticks.rate)
+
+    def attend(self, wait: float) -> float:
+        """A position that has waited its limit runs on the current held even if no current comes at all
+        (an AC gone)."""
+        self.release_waiting()
+        deadline = self.hold.deadline()
+        return wait if deadline is None else min(wait, deadline - time.monotonic())
+
+    def figures(self) -> dict:
+        return {"waits for a fresher current": self.hold.waits, "waits given up": self.hold.gave_up,
+                "wait for a current p99 s": self.wait_s.percentile(99), "wait for a current max s": self.wait_s.max}
 
 
 class HydraulicActuatorsNode(LabNode):
@@ -51,23 +150,8 @@ class HydraulicActuatorsNode(LabNode):
         self.current_wire = JointStateWire(self.names, ("effort",))
         self.position_wire = JointStateWire(self.names, ("position",))
         self.force_wire = JointStateWire(self.names, ("position", "effort"))
-        self.currents: deque = deque()
-        self.positions: deque = deque()
         self.k = 0
-        # real clock: the valves' hold of the newest current; the stamp (ns) of tick 0 on the DAQ's grid, the tick
-        # of the last position answered (x_j: interval j is next), a position waiting for a fresher current and
-        # how long such waits took
-        lag_max = assembly.valve_hold_ticks(self.cfg, "hydraulic_actuators")
-        if lag_max and TopicFaults(self.fault_plan, T_CURRENT):
-            lag_max = 0  # a rehearsal of late or lost valve currents: their effect on the loop is the point
-            if not self.sim:
-                self.get_logger().info(f"the fault plan delays or drops {T_CURRENT}: the valves hold the newest "
-                                       "current however old (no current_lag_max)")
-        self.hold = assembly.valve_hold(self.cfg, "hydraulic_actuators", lag_max)
-        self.tick0_ns = None
-        self.interval = None
-        self.waiting: Sample | None = None
-        self.wait_s = Durations()
+        self.valves = (_PairedValves if self.sim else _HeldValves)(self)
         warm_up(self.n, self.ticks.h, self.actuators)  # load the compiled kernel before tick 0
 
     def start(self) -> None:
@@ -75,68 +159,16 @@ class HydraulicActuatorsNode(LabNode):
                             self.peer_timeout)
 
     def on_current(self, data: bytes) -> None:
-        msg = self.current_wire.decode(data)
-        if self.sim:
-            self.currents.append(msg)
-            self.advance()
-            return
-        if self.tick0_ns is None:
-            return  # (no position yet: the valves hold zero)
-        self.hold.take(self.grid_tick(msg.stamp_ns), msg.effort)
-        self.release_waiting()
-
-    def release_waiting(self) -> None:
-        """Real clock: step the position waiting for a fresher current once the hold lets it run (a fresher
-        current came, or it waited ``ValveHold.wait_max``)."""
-        if self.waiting is not None and self.hold.ready(self.interval, time.monotonic()):
-            self.wait_s.add(self.hold.waited)
-            pos, self.waiting = self.waiting, None
-            self.step(self.hold.u, pos)
-
-    def attend(self) -> float:
-        """The spin loop's wake-up: a position that has waited its limit runs on the current held even if
-        no current comes at all (an AC gone)."""
-        wait = super().attend()
-        self.release_waiting()
-        deadline = self.hold.deadline()
-        return wait if deadline is None else min(wait, deadline - time.monotonic())
+        self.valves.on_current(self.current_wire.decode(data))
 
     def on_position(self, data: bytes) -> None:
-        msg = self.position_wire.decode(data)
-        if self.sim:
-            self.positions.append(msg)
-            self.advance()
-            return
-        if self.tick0_ns is None:  # x_1, tick 0's: the grid starts
-            self.tick0_ns, self.interval = msg.stamp_ns - round(self.ticks.h * 1e9), 0
-        if self.hold.ready(self.interval, time.monotonic()):
-            self.step(self.hold.u, msg)
-        else:
-            self.waiting = msg
+        self.valves.on_position(self.position_wire.decode(data))
 
-    def grid_tick(self, stamp_ns: int) -> int:
-        """Real clock: the tick of a stamp on the DAQ's grid (tick 0 the plant's first)."""
-        return round((stamp_ns - self.tick0_ns) * 1e-9 * self.ticks.rate)
-
-    def advance(self) -> None:
-        """Sim: tick k pairs x_{k+1} with the current of DAQ sample k-1 (zero current at tick 0)."""
-        while self.positions:
-            k = self.ticks.tick_of_ns(self.positions[0].stamp_ns) - 1
-            if k == 0:
-                u = np.zeros(self.n)
-            else:
-                if not self.currents:
-                    return
-                ku = self.ticks.tick_of_ns(self.currents[0].stamp_ns)
-                if ku != k - 1:
-                    self.abort(f"valve current of DAQ sample {ku} arrived when tick {k} needed sample {k - 1}")
-                    return
-                u = self.currents.popleft().effort
-            self.step(u, self.positions.popleft())
+    def attend(self) -> float:
+        """The spin loop's wake-up, and the valves' (a position waiting for a fresher current)."""
+        return self.valves.attend(super().attend())
 
     def step(self, u: np.ndarray, pos: Sample) -> None:
-        if self.tick0_ns is not None:
-            self.interval = self.grid_tick(pos.stamp_ns)  # x_{j+1}: interval j+1 is next
         x = pos.position
         force = self.plant.actuate(u, x)
         self.send(self.pub, self.force_wire.encode(pos.stamp_ns, position=x, effort=force), T_FORCE)
@@ -145,11 +177,7 @@ class HydraulicActuatorsNode(LabNode):
     def figures(self) -> dict:
         rep = super().figures()
         rep.update({"ticks": self.k, "valve saturated ticks": self.actuators.saturated_ticks,
-                    "stroke exceeded ticks": self.actuators.stroke_exceeded})
-        if not self.sim:
-            rep.update({"waits for a fresher current": self.hold.waits, "waits given up": self.hold.gave_up,
-                        "wait for a current p99 s":
-                        self.wait_s.percentile(99), "wait for a current max s": self.wait_s.max})
+                    "stroke exceeded ticks": self.actuators.stroke_exceeded, **self.valves.figures()})
         return rep
 
 

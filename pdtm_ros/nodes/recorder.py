@@ -4,12 +4,12 @@ CDR bytes are stored as received (raw subscriptions).  The servo-rate streams
 (one message per servo tick: DAQ, currents, forces, positions, true state,
 /clock) are read by :class:`PolledReader` s and taken in batches every
 POLL_PERIOD s instead of one executor callback each (the recorder is not in any
-loop: no need to wake it per message; in the sim rig this took its CPU from a
-quarter of a core to a sixth).
-Time stamps of the bag: a servo message's own tick time in sim mode (its
-header stamp, /clock's time — what ``use_sim_time`` would read at its receipt in
-the lockstep), the DDS reception time in real mode; the other topics arrive by
-callback and get the newest sim time (sim) or the system clock (real).  On
+loop: no need to wake it per message).
+Time stamps of the bag (a strategy chosen once, :class:`~pdtm_ros.io.bag.TickTime` or
+:class:`~pdtm_ros.io.bag.ReceiveTime`): a servo message's own tick time in sim mode (its header stamp,
+/clock's time — what ``use_sim_time`` would read at its receipt in the lockstep), the DDS reception time
+in real mode; the other topics arrive by callback and get the newest sim time (sim) or the system clock
+(real).  On
 stop it closes the bag with, in its custom data, the test's status
 (completed / aborted and why), the count of messages recorded per topic and
 the count each publisher reported in its final /diagnostics; any difference
@@ -40,11 +40,12 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import String
 
-from pdtm_ros.io.bag import T_PARAMS_FILE, BagWriter, TopicInfo, stamp_ns
+from pdtm_ros.io.bag import T_PARAMS_FILE, BagWriter, ReceiveTime, TickTime, TopicInfo, stamp_ns
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from pdtm_ros.interfaces import (SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_HEARTBEAT, T_PSD_STATE,
                                   T_STATUS, live_decimation, live_topic, recorded_topics)
+from pdtm_ros.ros.codecs import decode_test_status
 from pdtm_ros.ros.lab_node import LabNode, Stopped
 from pdtm_ros.ros.publishing import PeerError, PolledReader, msg_class
 from pdtm_ros.ros.qos import LATCHED_QOS, LIVE_QOS, rig_topics
@@ -66,7 +67,7 @@ class RecorderNode(LabNode):
         available = rig_topics(self.cfg)
         wanted = recorded_topics(self.cfg)  # (each one the rig carries: node_config checked it)
         self.bag = BagWriter(Path(p["output"]))
-        self.sim_now_ns = 0  # sim clock: the newest servo tick time recorded (ns)
+        self.bag_time = TickTime(self.take_polled) if self.sim else ReceiveTime()
         self.subs = []
         self.polled: list[PolledReader] = []
         self.live = {}  # servo topic -> publisher of its decimated copy for live views
@@ -97,14 +98,13 @@ class RecorderNode(LabNode):
         """Record what waits in the servo-rate readers, in time order, and republish its live ticks on the
         live topics that have a reader; sim: the newest tick time read becomes the time stamp of the topics
         that arrive by callback."""
-        batch = []
+        batch, time_of = [], self.bag_time.of
         for reader in self.polled:
             topic = reader.topic_name
             live = self.live[topic]
             live = live if live.get_subscription_count() else None
             for data, info in reader.take_all():
-                # sim: the tick's time, header.stamp (or /clock's time: the same place in the CDR bytes)
-                batch.append((stamp_ns(data) if self.sim else info["received_timestamp"], topic, data, live))
+                batch.append((time_of(data, info), topic, data, live))
         if not batch:
             return
         batch.sort(key=lambda item: item[0])
@@ -114,29 +114,19 @@ class RecorderNode(LabNode):
             if live is not None and tick_of(stamp_ns(data)) % every == 0:
                 live.publish(data)
                 self.live_published += 1
-        if self.sim:
-            self.sim_now_ns = max(self.sim_now_ns, batch[-1][0])
+        self.bag_time.recorded(batch[-1][0])
 
     def figures(self) -> dict:
         return {**super().figures(), "live samples republished": self.live_published}
 
-    def receive_time_ns(self) -> int:
-        """Receive time stamp of a message that arrives by callback: the newest servo tick time recorded
-        (sim clock; the servo messages before it are recorded first) or the system clock (real clock), ns."""
-        if self.sim:
-            self.take_polled()
-            return self.sim_now_ns
-        return time.time_ns()
-
     def _writer_for(self, topic: str):
         add = self.bag.add
-        now = self.receive_time_ns
+        now = self.bag_time.receive_ns  # (ns)
         if topic == T_STATUS:
             def cb(data):
                 add(topic, data, now())
-                st = deserialize_message(data, DiagnosticArray).status[0]
-                detail = {kv.key: kv.value for kv in st.values}.get("detail", "")
-                self.test_status = (st.message, detail)
+                st = decode_test_status(deserialize_message(data, DiagnosticArray))
+                self.test_status = (st.status, st.detail)
         elif topic == T_DIAGNOSTICS:
             def cb(data):
                 add(topic, data, now())
@@ -170,7 +160,7 @@ class RecorderNode(LabNode):
             return
         self.bag.add_topic(TopicInfo(T_PARAMS_FILE, "std_msgs/msg/String", True, True, LATCHED_QOS.depth))
         for f in files:
-            self.bag.add(T_PARAMS_FILE, serialize_message(String(data=Path(f).read_text())), self.receive_time_ns())
+            self.bag.add(T_PARAMS_FILE, serialize_message(String(data=Path(f).read_text())), self.bag_time.receive_ns())
 
     def start(self) -> None:
         try:

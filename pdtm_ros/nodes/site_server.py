@@ -84,6 +84,7 @@ class _SocketPoll:
     """The node's loop hook (run_node reads the socket after each executor spin of at most POLL_S)."""
 
     running = True
+    deadlines = True  # (a loop on the wall clock: PDTM_RT applies to its process, as to a real-clock servo loop's)
 
     def __init__(self, node: "SiteServerNode"):
         self.node = node

@@ -17,13 +17,14 @@ from rclpy.node import Node
 from std_msgs.msg import String
 
 from pdtm_ros.core.faults import FaultPlan
+from pdtm_ros.core.servo_driver import DeadlineLoop, Lockstep, driver_for
 from pdtm_ros.params.assembly import make_fault_plan
 from pdtm_ros.interfaces import (HEARTBEAT_PERIOD, T_DIAGNOSTICS, T_HEARTBEAT, T_READY, floor_names, faultable_topics,
                                  recorder_reads)
 from pdtm_ros.ros.node_log import NodeLogger
 from pdtm_ros.ros.publishing import PeerError, Publishing
 from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS, servo_qos
-from pdtm_ros.ros.servo_time import RealTimeLoop, TickClock
+from pdtm_ros.ros.servo_time import TickClock
 from pdtm_ros.params.config import LabConfig, node_config
 
 
@@ -60,7 +61,7 @@ class LabNode(Publishing, Node):
         self.stop_reason: str | None = None
         self.failed = False
         self.peer_timeout = float(self.cfg.shared["peer_timeout"])
-        self.loop: RealTimeLoop | None = None
+        self.loop: Lockstep | DeadlineLoop | None = None  # a servo role's driver (servo_driver), the spin loop's to poll
         self.fault_plan = self._load_fault_plan()
         self.t_start = time.monotonic()
 
@@ -78,6 +79,13 @@ class LabNode(Publishing, Node):
     def lab_time(self) -> float:
         """s since this node started its test (real clock: the lab time fault windows refer to)."""
         return time.monotonic() - self.t_start
+
+    def servo_driver(self, tick=None, **options) -> Lockstep | DeadlineLoop:
+        """This node's servo loop in its clock mode, chosen here once: the lockstep (sim) or the deadline loop
+        (real, ``options`` of :class:`~pdtm_ros.core.servo_driver.DeadlineLoop`), calling ``tick(k)``; a stop
+        ends a real-clock poll between two ticks."""
+        return driver_for(self.cfg.shared["clock_mode"], self.ticks.rate, tick,
+                          stopped=lambda: self.stop_reason is not None, **options)
 
     def start(self) -> None:
         """Wait for peers, announce readiness; subclasses extend it."""

@@ -109,7 +109,7 @@ def _realtime(nodes: list[LabNode]) -> None:
     loop thread and the DDS threads that wake it; those DDS makes later inherit them), or its loop thread
     alone (``loop``); never the recorder's."""
     spec = os.environ.get(RT_ENV, "")
-    if not spec or not any(node.loop is not None for node in nodes):
+    if not spec or not any(node.loop is not None and node.loop.deadlines for node in nodes):
         return
     log = nodes[0].get_logger()
     try:

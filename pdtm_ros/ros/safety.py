@@ -1,12 +1,8 @@
 """Safety plumbing of the controller nodes: heartbeats, watchdogs, operator services.
 
-| name | type | what |
-|---|---|---|
-| ``/pdtm/interlock`` | diagnostic_msgs/DiagnosticArray, latched | the AC's interlock: on every change, every accepted command and every step end |
-| ``/pdtm/estop`` | std_msgs/String | an e-stop with its reason (momentary: the trip stays until a reset) |
-| ``/pdtm/heartbeat`` | std_msgs/String | every node's name every 0.1 s (:class:`~.common.LabNode`) |
-| ``/pdtm/reset`` | diagnostic_msgs/AddDiagnostics, AC | clear a trip once no cause remains (operator token) |
-| ``/pdtm/pause``, ``/pdtm/resume`` | diagnostic_msgs/AddDiagnostics, PDTC | hold between PsD steps / go on (operator token) |
+The safety topics (``/pdtm/interlock``, ``/pdtm/estop``, ``/pdtm/heartbeat``) and the operator services
+(``/pdtm/reset``, ``/pdtm/pause``, ``/pdtm/resume``), with their types, QoS and rates, are in the
+contract's tables, docs/hardware.md ("Topics", "Services"; checked by test/test_contract.py).
 
 Operator authorization: the three services carry the rig's operator token (a random per-run secret the
 launcher writes to ``RUN/operator_token``, mode 0600, and names to every node in ``PDTM_OPERATOR_TOKEN_FILE``)
@@ -31,7 +27,7 @@ from diagnostic_msgs.srv import AddDiagnostics
 from std_msgs.msg import String
 
 from pdtm_ros.ros.message_checks import Rejects
-from pdtm_ros.interfaces import T_HEARTBEAT, TOKEN_ENV
+from pdtm_ros.interfaces import LAB_NODES, T_HEARTBEAT, TOKEN_ENV
 from pdtm_ros.ros.qos import STEP_QOS
 
 OperatorRequest = AddDiagnostics  # the operator services' type: request ``load_namespace`` = the operator token
@@ -39,15 +35,21 @@ OperatorRequest = AddDiagnostics  # the operator services' type: request ``load_
 
 class HeartbeatMonitor:
     """The last heartbeat (monotonic s) of each watched node; :meth:`silent` lists those that stopped.
-    ``peers`` empty: every other node heard from when :meth:`arm` is called (the test starts — by then
-    the whole rig has been up and beating: the building starts tick 0 only when all are ready), but the
-    recorder, which is off the loop and runs at a low priority."""
+    ``peers`` empty: when :meth:`arm` is called (the test starts), every other node heard from by then and
+    every node at the other end of the ``graph`` topics (``(published topics, subscribed topics)``: the nodes
+    that publish what this node reads, those that read what it publishes; by then the graph has them all,
+    the building starts tick 0 only when every node is ready, but on a loaded machine a peer's first
+    heartbeat may still be on its way), but the recorder, which is off the loop and runs at a low priority.
+    A peer not heard from yet counts from the arming."""
 
-    def __init__(self, node, peers, timeout: float, unwatched=()):
+    def __init__(self, node, peers, timeout: float, unwatched=(),
+                 graph: tuple[tuple[str, ...], tuple[str, ...]] = ((), ())):
+        self.node = node
         self.timeout = float(timeout)
         self.own = node.get_name()
         self.unwatched = {self.own, "recorder", *unwatched}  # not watched when the peers are automatic
         self.auto = not peers
+        self.graph = graph
         self.peers = set(peers)
         self.seen: dict[str, float] = {}
         self.armed_at: float | None = None
@@ -62,7 +64,15 @@ class HeartbeatMonitor:
         if self.armed_at is None:
             self.armed_at = time.monotonic()
             if self.auto:
-                self.peers = set(self.seen) - self.unwatched
+                self.peers = (set(self.seen) | self._graph_peers()) - self.unwatched
+
+    def _graph_peers(self) -> set[str]:
+        """The lab's nodes at the other end of the ``graph`` topics now (the ROS graph; a live view or a probe
+        reading a servo topic is not a peer)."""
+        reads, writes = self.graph
+        infos = [i for t in reads for i in self.node.get_publishers_info_by_topic(t)]
+        infos += [i for t in writes for i in self.node.get_subscriptions_info_by_topic(t)]
+        return {i.node_name for i in infos} & set(LAB_NODES)
 
     def forget(self, name: str) -> None:
         self.peers.discard(name)
