@@ -322,19 +322,24 @@ def project_processes(marker: str) -> list[str]:
 # --------------------------------------------------------------------------- what a test leaves behind
 # A process of the project's (a node, a rig, a site, the console, Chromium, a Dask scheduler or worker) that a
 # test started and that outlives it fails that test, and is killed. Processes that were there before the test
-# (a module's browser, say) and their children are not the test's.
+# (a module's browser, say) and their children are not the test's; nor is a process of another test session
+# (another checkout's suite on the same machine): each session marks the environment its processes inherit.
+SESSION_MARK = f"PDTM_TEST_SESSION={os.getpid()}"
+os.environ["PDTM_TEST_SESSION"] = str(os.getpid())
 LEFTOVER_MARKERS = ("pdtm_ros", "pdtm ", "lab_container", "lab_device", "opensees_hybrid", "chromium", "chromedriver",
                     "dask", "distributed", "multiprocessing.spawn", "multiprocessing-fork")
 LEFTOVER_GRACE_S = 20.0  # a process told to stop may take this long (a bag to finalise, DDS to leave)
 
 
 def _processes() -> dict[int, tuple[int, str]]:
-    """pid -> (parent pid, command line) of every process but this one."""
+    """pid -> (parent pid, command line) of every process of this test session but this one."""
     out = {}
     for d in Path("/proc").iterdir():
         if not d.name.isdigit() or int(d.name) == os.getpid():
             continue
         try:
+            if SESSION_MARK.encode() not in (d / "environ").read_bytes().split(b"\0"):
+                continue
             cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
             ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
         except (OSError, ValueError, IndexError):
