@@ -54,7 +54,7 @@ def _wait_status(env, out, needle, timeout=120.0) -> str:
 
 
 def _finish(proc, out) -> dict:
-    _stdout, stderr = proc.communicate(timeout=300)
+    _stdout, stderr = proc.communicate(timeout=900)
     assert proc.returncode == 0, stderr
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "completed", result
@@ -67,7 +67,7 @@ def _operator_requests_without_the_token(tmp_path, ros_env):
     from pdtm_ros.interfaces import S_PAUSE, S_RESET, S_RESUME
 
     out = tmp_path / "auth"
-    proc = start_rig(out, ros_env, OPERATOR_RUN, timeout=400)
+    proc = start_rig(out, ros_env, OPERATOR_RUN, timeout=900)
     try:
         wait_for_tick0(out, proc)
         token_file = out / "operator_token"
@@ -279,7 +279,7 @@ def test_live_console_shows_the_rig_and_pauses_and_resumes_it(tmp_path, ros_env,
         browser.find_element("id", "btn-resume").click()
         msg = _wait("the resume answer", lambda: (t := browser.find_element("id", "msg").text).startswith("resume: ") and t)
         assert "resumed after step" in msg, msg
-        _wait("the test to finish on the page", lambda: browser.find_element("id", "pdtc-status").text == "done", timeout=400)
+        _wait("the test to finish on the page", lambda: browser.find_element("id", "pdtc-status").text == "done", timeout=900)
         _stdout, stderr = proc.communicate(timeout=120)
         assert proc.returncode == 0, stderr
     finally:

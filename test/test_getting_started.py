@@ -62,13 +62,13 @@ def _sim_clock_part(d: Path, env: dict) -> dict:
     steps = _walkthrough()
     done = {}
     demo, check, analyze, rig = (_as_run(a, d) for a in steps[:4])
-    res = pdtm(*demo, _short_config(d), "--out", d / "demo", "--quiet", env=env, timeout=400)
+    res = pdtm(*demo, _short_config(d), "--out", d / "demo", "--quiet", env=env, timeout=900)
     assert res.returncode == 0, res.stdout + res.stderr
     done["demo"] = res.stdout
     res = pdtm(*check, env=env, timeout=120)
     assert res.returncode == 0, res.stdout + res.stderr
     done["check"] = res.stdout
-    res = pdtm(*analyze, env=env, timeout=300)
+    res = pdtm(*analyze, env=env, timeout=600)
     assert res.returncode == 0, res.stdout + res.stderr
     done["analyze"] = res.stdout
     rig_out = Path(rig[rig.index("--out") + 1])

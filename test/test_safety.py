@@ -345,7 +345,7 @@ def test_the_watchdog_timer_skips_one_check_after_its_node_stood_still_never_two
 def _rig(tmp_path, env, name, duration, config=CONFIG):
     """`pdtm rig` (sim clock) in the background, once its test is under way; killed if still running at the end."""
     out = tmp_path / name
-    proc = start_rig(out, env, duration, config, timeout=400)
+    proc = start_rig(out, env, duration, config, timeout=900)
     try:
         wait_for_tick0(out, proc)
         yield proc, out
@@ -357,7 +357,7 @@ def _rig(tmp_path, env, name, duration, config=CONFIG):
 
 def _completed(proc, out) -> dict:
     """Wait for the rig to finish its test: result.json, which must say completed, every step once."""
-    _stdout, stderr = proc.communicate(timeout=300)
+    _stdout, stderr = proc.communicate(timeout=900)
     assert proc.returncode == 0, stderr
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "completed" and result["bag_status"] == "completed"

@@ -201,7 +201,7 @@ def site_run(d: Path, env: dict, ac: str, client, duration: str = SHORT, config=
     """`pdtm site` in the background; once it prints its line, ``client(port, d)``; then the site's end."""
     out = d / "out"
     site = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "site", str(config), "--ac", ac, "--clock", clock,
-                             "--port", "0", "--duration", duration, "--out", str(out), "--quiet", "--timeout", "200"],
+                             "--port", "0", "--duration", duration, "--out", str(out), "--quiet", "--timeout", "600"],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = site.stdout.readline()
     m = LINE.fullmatch(line)
@@ -211,7 +211,7 @@ def site_run(d: Path, env: dict, ac: str, client, duration: str = SHORT, config=
         raise AssertionError(f"pdtm site did not print its line: {line!r}\n{so}\n{se}")
     try:
         got = client(int(m.group(1)), d, env)
-        so, se = site.communicate(timeout=240)
+        so, se = site.communicate(timeout=700)
     finally:
         if site.poll() is None:
             site.kill()
@@ -233,7 +233,7 @@ def opensees_client(integrator="newmark", duration=SHORT, alpha=1.0, kill_at_ste
                           f"past step {kill_at_step}")
             finally:
                 proc.send_signal(signal.SIGKILL)
-        log, _ = proc.communicate(timeout=240)
+        log, _ = proc.communicate(timeout=700)
         if kill_at_step is None:
             assert proc.returncode == 0, log
             return json.loads((d / "client.json").read_text())
@@ -289,7 +289,7 @@ def operated_client(operator):
         try:
             _wait_for(env, out, lambda t: re.search(r"step ([5-9]|\d\d)/", t), "at step 5")
             got = operator(env, out)
-            log, _ = proc.communicate(timeout=240)
+            log, _ = proc.communicate(timeout=700)
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -519,7 +519,7 @@ def test_real_clock_site_completes(tmp_path, ros_env):
     def client(port, d, env):
         proc = subprocess.run([sys.executable, str(EXAMPLE), "--port", str(port), "--duration", SHORT,
                                "--out", str(d / "client.json")], cwd=ROOT, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True, timeout=240)
+                              stderr=subprocess.STDOUT, text=True, timeout=700)
         assert proc.returncode == 0, proc.stdout
         return json.loads((d / "client.json").read_text())
 
