@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import (CONFIG, ROOT, SHORT, assert_integrates_measured_forces, batch_run, batch_scenario, pdtm,
-                      project_processes, stall_tolerant)
+from conftest import (CONFIG, ROOT, SHORT, STALL_S, assert_integrates_measured_forces, batch_run, batch_scenario,
+                      pdtm, project_processes, stall_tolerant)
 from pdtm_ros.hil import link as L
 from pdtm_ros.io.bag import custom_data
 from pdtm_ros.records.history import history_from_bag
@@ -31,7 +31,12 @@ KEYS = ("d", "v", "a", "d_cmd", "x_meas", "f_meas", "x_true", "r_true", "t", "ag
 
 
 def _config(tmp_path, **bridge) -> str:
+    """The shipped test through the link (``bridge``: hardware_bridge parameters).  Its heartbeat watchdog is
+    widened to outlast a stall (conftest.STALL_S): in sim clock the bridge waits for the device's answer to
+    each current inside its executor (UDP resends included), so on a loaded machine its heartbeat came 2.04 s
+    late; these tests are about the link's exactness, the watchdog's own tests are test_safety's."""
     doc = yaml.safe_load(CONFIG.read_text())
+    doc["/**"]["ros__parameters"]["heartbeat_timeout"] = 2.5 * STALL_S
     doc["hardware_bridge"] = {"ros__parameters": bridge}
     path = tmp_path / "bridge.yaml"
     path.write_text(yaml.safe_dump(doc))
@@ -49,7 +54,7 @@ def _bridge_rig(tmp_path, env, link, cfg=CONFIG, clock="sim", duration=SHORT):
 
 
 # the module's sim-clock rigs, run with the session's other batch runs (conftest.batch_run)
-batch_run("bridge-tcp")(lambda d: _bridge_rig_args(d / "out", "tcp"))
+batch_run("bridge-tcp")(lambda d: _bridge_rig_args(d / "out", "tcp", _config(d, link="tcp")))
 # UDP with every 40th datagram of each end dropped: the resends must keep the lockstep exact
 batch_run("bridge-udp", cost=1.4)(lambda d: _bridge_rig_args(d / "out", "udp",
                                                             _config(d, link="udp", drop_every=40)))

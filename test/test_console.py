@@ -37,7 +37,7 @@ def _raw_call(env, service: str, token: str) -> str:
 
 
 def _status(env, out) -> str:
-    res = pdtm("status", out, env=env, timeout=60)
+    res = pdtm("status", out, "--timeout", 60, env=env, timeout=120)  # (a loaded machine joins DDS slowly)
     assert res.returncode == 0, res.stderr
     return res.stdout
 

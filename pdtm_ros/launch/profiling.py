@@ -1,6 +1,7 @@
 """Where each node process's CPU goes in the test phase, by thread (the launcher samples /proc while the test runs)."""
 from __future__ import annotations
 
+import math
 import time
 from typing import TYPE_CHECKING
 
@@ -59,7 +60,7 @@ class PhaseThreads:
             t1, after = self.last[name]
             if t1 <= t0:
                 continue
-            entry = {"window_s": round(t1 - t0, 3)}
+            entry = {"window_s": math.floor((t1 - t0) * 1000) / 1000}  # (ms, down: within the phase)
             if ticks_per_s:
                 entry["servo_ticks"] = round((t1 - t0) * ticks_per_s)
             entry["threads"] = usage_by_kind(before, after)
