@@ -45,7 +45,7 @@ actuator_controller:
       daq_periods: 1024            # real clock: no DAQ sample for this many servo periods (1 s)
       command_timeout: 1.0         # real clock: the next step's command this late, s
       # peers: [building, hydraulic_actuators, pdtc]  # heartbeats watched, both clocks (/**.heartbeat_timeout);
-                                   # left out: every node heard from when the test starts but the recorder
+                                   # left out: every node heard from, or on the AC's topics, at the test's start but the recorder
 hydraulic_actuators:
   ros__parameters:
     kh: [1.2e+9, 1.2e+9]           # hydraulic stiffness K_h, N/m (29x the building's largest, 4.2e7)

@@ -95,7 +95,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "watchdog.command_timeout": _u(_F, "pos", 1.0, "s", "real clock: the next step's command this late (or this "
                                        "stale) trips the AC"),
         "watchdog.peers": _u(_L, "any", [], "–", "nodes whose heartbeats the AC watches (empty: every node heard "
-                             "from when the test starts, but the recorder)"),
+                             "from when the test starts or on its topics' other end, but the recorder)"),
     },
     "hydraulic_actuators": {
         "kh": _u(_V, "pos", None, "N/m", "hydraulic stiffness K_h of eq. (3)"),
