@@ -7,8 +7,9 @@
 1. the machine's own timing noise: bare deadline loops at 1024 and 2048 Hz in one process (late-tick
    fraction, lag p99), and the load average (the machine is shared);
 2. sim clock, realistic AC: servo ticks per second in the test phase with the plant composed (the default,
-   target >= 4096) against ``--compose none`` (and ``all``, and the composed plant with Fast DDS's
-   intra-process delivery instead of the direct hand-off), rig/reference wall time, CPU share per process,
+   target >= 4096) and with its compiled loop (``--servo compiled``, target >= 6000) against ``--compose
+   none`` (and ``all``, and the composed plant with Fast DDS's intra-process delivery instead of the direct
+   hand-off), rig/reference wall time, CPU share per process,
    and where it goes: each process's CPU per servo tick of the test phase by thread (the main thread: the
    executor, the nodes' Python, their DDS writes; Fast DDS's receiver and event threads) and its context
    switches per tick (result.json ``test_phase_threads``);
@@ -87,12 +88,12 @@ def load() -> str:
 
 
 def rig(cfg: Path, out: Path, clock: str, duration: float, plant: str = "ros", compose: str = "plant",
-        delivery: str = "handoff", rt: str = "", timeout: float = 900.0) -> dict:
+        delivery: str = "handoff", rt: str = "", timeout: float = 900.0, servo: str = "python") -> dict:
     """result.json of a `pdtm rig`; a real-clock rig that trips (its PDTC holds for an operator) is aborted at
     ``timeout`` s and its result returned with the reason (``status`` != completed), a sim rig must complete."""
     env = {"PDTM_CONTAINER_DELIVERY": delivery, **({"PDTM_RT": rt} if rt else {})}
     proc = pdtm("rig", cfg, "--clock", clock, "--duration", duration, "--out", out, "--quiet", "--plant", plant,
-                "--compose", compose, "--timeout", timeout, env=env)
+                "--compose", compose, "--servo", servo, "--timeout", timeout, env=env)
     result = out / "result.json"
     if proc.returncode and (clock == "sim" or not result.is_file()):
         raise SystemExit(f"rig failed:\n{proc.stdout}\n{proc.stderr}")
@@ -172,11 +173,14 @@ def sim_part(args, tmp: Path, figs: Figures) -> None:
     print(f"\n2. sim clock, realistic AC, recorder on, {args.duration:g} s of El Centro; reference run "
           f"{ref_result['wall_time_s']:.2f} s")
     rate_of = {}
-    for compose in ("plant", "none", "all", "plant/dds"):
-        # plant/dds: the composed plant with Fast DDS's intra-process delivery instead of the hand-off
-        mode, _, delivery = compose.partition("/")
-        sim = rig(CONFIG, tmp / f"sim-{mode}-{delivery or 'handoff'}", "sim", args.duration, compose=mode,
-                  delivery=delivery or "handoff")
+    for compose in ("plant", "plant/compiled", "none", "all", "plant/dds"):
+        # plant/compiled: the composed plant's compiled loop (--servo compiled); plant/dds: the composed plant
+        # with Fast DDS's intra-process delivery instead of the hand-off
+        mode, _, variant = compose.partition("/")
+        servo = "compiled" if variant == "compiled" else "python"
+        delivery = "dds" if variant == "dds" else "handoff"
+        sim = rig(CONFIG, tmp / f"sim-{mode}-{variant or 'python'}", "sim", args.duration, compose=mode,
+                  delivery=delivery, servo=servo)
         test_wall = float(sim["node_reports"]["pdtc"]["wall time s"])
         ticks = sim["servo_ticks"]
         rate_of[compose] = ticks / test_wall
@@ -188,6 +192,8 @@ def sim_part(args, tmp: Path, figs: Figures) -> None:
                  ("reference run", ticks / ref_result["wall_time_s"]))
         for line in tick_cost_lines(sim):
             print(f"      {line}")
+    print(f"   composed plant, compiled loop / Python path: {rate_of['plant/compiled'] / rate_of['plant']:.2f}x "
+          f"(target >= 6000 ticks/s: {'met' if rate_of['plant/compiled'] >= 6000 else 'NOT met'})")
     print(f"   composed plant / one process per node: {rate_of['plant'] / rate_of['none']:.2f}x; hand-off / "
           f"Fast DDS intra-process: {rate_of['plant'] / rate_of['plant/dds']:.2f}x; "
           f"target 4096 ticks/s with the plant composed: {'met' if rate_of['plant'] >= 4096 else 'NOT met'}")

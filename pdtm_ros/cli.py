@@ -7,11 +7,11 @@ exit code 2, with nothing written.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
-from pdtm_ros.console.paths import tcp_port
 from pdtm_ros.params.config import ConfigError, LabConfig, load_test_config
 
 DEFAULT_CONFIG = "config/two_story_qhyst.yaml"
@@ -82,18 +82,25 @@ def cmd_simulate(args) -> int:
     """Single-process reference run of the whole PsD test."""
     from pdtm_ros.analysis.simulate import simulate_command
 
-    return simulate_command(_config_with_motion(args), args, _out_dir(args, "simulate"))
+    cfg, motion = _config_and_motion(args)
+    return simulate_command(cfg, args, _out_dir(args, "simulate"), motion)
 
-def _config_with_motion(args) -> LabConfig:
-    """The config with the CLI's ground-motion overrides written into pdtc.motion.* (validated)."""
+
+def _config_and_motion(args) -> tuple:
+    """(config, its ground motion): the config with the CLI's ground-motion overrides written into
+    pdtc.motion.* (validated), and the motion it gives (resampled to T_e)."""
     from pdtm_ros.params import assembly
 
     cfg = _load(args)
     over = _motion_override(args)
     if over:
         cfg = cfg.replace(pdtc={f"motion.{key}": val for key, val in over.items()})
-    assembly.make_motion(cfg)  # unreadable motion files fail here, before anything starts
-    return cfg
+    return cfg, assembly.make_motion(cfg)  # unreadable motion files fail here, before anything starts
+
+
+def _config_with_motion(args) -> LabConfig:
+    """The config of :func:`_config_and_motion` (its motion checked)."""
+    return _config_and_motion(args)[0]
 
 
 def _check_startable(cfg: LabConfig, ac: str) -> None:
@@ -113,7 +120,7 @@ def cmd_rig(args) -> int:
     out = _out_dir(args, "rig")
     code, result = run_rig(RigSpec(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout,
                                    hosts=tuple(args.host or ()), host_shm=args.host_shm, plant=args.plant,
-                                   link=args.link, pdtc_wait=args.pdtc_wait, compose=args.compose,
+                                   link=args.link, pdtc_wait=args.pdtc_wait, compose=args.compose, servo=args.servo,
                                    console=None if args.console is None else (args.bind, args.console),
                                    foxglove=args.foxglove))
     if code:
@@ -146,7 +153,7 @@ def cmd_site(args) -> int:
     port = listener.getsockname()[1]
     try:
         code, result = run_rig(RigSpec(cfg, out, args.ac, args.clock, quiet=args.quiet, timeout=args.timeout,
-                                       site=listener, on_ready=lambda: print(f"pdtm site: listening on "
+                                       servo=args.servo, site=listener, on_ready=lambda: print(f"pdtm site: listening on "
                                                                              f"127.0.0.1:{port}", flush=True)))
     finally:
         listener.close()
@@ -266,50 +273,49 @@ def cmd_console(args) -> int:
     return serve(Path(args.run), args.bind, args.port)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="pdtm", description="pdtm_ros: rehearse a pseudo-dynamic structural test.")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+def _add_config(sp) -> None:
+    sp.add_argument("config", nargs="?", default=default_config_path(),
+                    help=f"ROS 2 params file of the test (default: {DEFAULT_CONFIG})")
 
-    def add_config(sp):
-        sp.add_argument("config", nargs="?", default=default_config_path(),
-                        help=f"ROS 2 params file of the test (default: {DEFAULT_CONFIG})")
 
-    def add_motion(sp):
-        sp.add_argument("--motion", help="ground motion: .AT2, CSV/text file, 'el_centro' or 'kanai_tajimi'")
-        sp.add_argument("--units", choices=["g", "m/s2"], help="acceleration units of a CSV/text motion")
-        sp.add_argument("--scale", type=float, help="scale factor on the ground acceleration")
-        sp.add_argument("--dt", type=float, help="time step (s) of a one-column motion file")
-        sp.add_argument("--duration", type=float, help="test only the first DURATION s of the record")
-        sp.add_argument("--ac", choices=["ideal", "realistic"], default="realistic",
-                        help="actuator controller: ideal (command imposed exactly) or realistic (servo loop)")
-        sp.add_argument("--out", help="output directory (default bags/<kind>-<ac>-<time>)")
-        sp.add_argument("--quiet", action="store_true", help="no progress bar")
+def _add_motion(sp) -> None:
+    sp.add_argument("--motion", help="ground motion: .AT2, CSV/text file, 'el_centro' or 'kanai_tajimi'")
+    sp.add_argument("--units", choices=["g", "m/s2"], help="acceleration units of a CSV/text motion")
+    sp.add_argument("--scale", type=float, help="scale factor on the ground acceleration")
+    sp.add_argument("--dt", type=float, help="time step (s) of a one-column motion file")
+    sp.add_argument("--duration", type=float, help="test only the first DURATION s of the record")
+    sp.add_argument("--ac", choices=["ideal", "realistic"], default="realistic",
+                    help="actuator controller: ideal (command imposed exactly) or realistic (servo loop)")
+    sp.add_argument("--out", help="output directory (default bags/<kind>-<ac>-<time>)")
+    sp.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    def add_dask(sp):
-        sp.add_argument("--scheduler", metavar="tcp://HOST:PORT",
-                        help="run the tests on this existing Dask cluster (default: a local cluster of this machine)")
-        sp.add_argument("--workers", type=int, metavar="N",
-                        help="worker processes of the local cluster (default: one per core)")
-        sp.add_argument("--resume", metavar="OUT",
-                        help="continue the stopped run whose output directory is OUT (same options): only the "
-                             "tests not yet done are run")
 
-    sp = sub.add_parser("demo", help="main job: the default test on the rig, checked against the reference run")
-    add_config(sp)
+def _add_dask(sp) -> None:
+    sp.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                    help="run the tests on this existing Dask cluster (default: a local cluster of this machine)")
+    sp.add_argument("--workers", type=int, metavar="N",
+                    help="worker processes of the local cluster (default: one per core)")
+    sp.add_argument("--resume", metavar="OUT",
+                    help="continue the stopped run whose output directory is OUT (same options): only the "
+                         "tests not yet done are run")
+
+
+def _args_demo(sp) -> None:
+    _add_config(sp)
     sp.add_argument("--out", help="output directory (default bags/demo-<time>)")
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
-    sp.set_defaults(func=cmd_demo)
 
-    sp = sub.add_parser("check", help="design analysis of the AC gains: conditions (5), (6), eigenvalues")
-    add_config(sp)
-    sp.set_defaults(func=cmd_check)
 
-    sp = sub.add_parser("simulate", help="single-process reference run of the whole PsD test")
-    add_config(sp)
-    add_motion(sp)
-    sp.set_defaults(func=cmd_simulate)
+def _args_check(sp) -> None:
+    _add_config(sp)
 
-    sp = sub.add_parser("analyze", help="figures and tracking metrics of a rig bag or a simulate output")
+
+def _args_simulate(sp) -> None:
+    _add_config(sp)
+    _add_motion(sp)
+
+
+def _args_analyze(sp) -> None:
     sp.add_argument("run", help="a `pdtm rig` output or bag directory, or a `pdtm simulate` output directory")
     versus = sp.add_mutually_exclusive_group()
     versus.add_argument("--against", help="a second run (e.g. the ideal-AC test): Figure 2 and global errors")
@@ -317,9 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="run the single-process ideal-AC reference of RUN's own test and compare with it "
                              "(Figure 2 and global errors; the reference goes to OUT/reference-ideal)")
     sp.add_argument("--out", help="output directory (default RUN/analysis)")
-    sp.set_defaults(func=cmd_analyze)
 
-    sp = sub.add_parser("replay", help="republish a bag's messages with their recorded timing")
+
+def _args_replay(sp) -> None:
     sp.add_argument("bag", help="a bag directory (or a `pdtm rig` output directory)")
     sp.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
     sp.add_argument("--topics", nargs="+", help="only these topics (default: all but /clock with --clock)")
@@ -327,17 +333,17 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--clock", action="store_true", help="publish /clock from the bag's receive times")
     sp.add_argument("--delay", type=float, default=1.0, help="s to wait for subscribers before playing (1)")
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
-    sp.set_defaults(func=cmd_replay)
 
-    sp = sub.add_parser("bag", help="bag maintenance: `pdtm bag repair DIR` after a recorder was killed")
+
+def _args_bag(sp) -> None:
     sp.add_argument("action", choices=["repair"])
     sp.add_argument("bag", help="the bag directory (with the .mcap file)")
-    sp.set_defaults(func=cmd_bag_repair)
 
-    sp = sub.add_parser("study", help="error-growth Monte Carlo over measurement-noise seeds (reference run)")
+
+def _args_study(sp) -> None:
     sp.add_argument("kind", choices=["error-growth"], help="the study to run")
-    add_config(sp)
-    add_motion(sp)
+    _add_config(sp)
+    _add_motion(sp)
     sp.add_argument("--runs", type=int, default=100, help="Monte Carlo runs per building (default 100)")
     sp.add_argument("--seed", type=int, default=0, help="first noise seed (runs use seed, seed+1, ...)")
     sp.add_argument("--building", choices=["qhyst", "elastic", "both"], default="both",
@@ -345,13 +351,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--rig", action="store_true",
                     help="run every test on the sim-clock rig (its processes as `pdtm rig` starts them), one after "
                          "the other, instead of the single-process reference: slow, keep --duration short")
-    add_dask(sp)
-    sp.set_defaults(func=cmd_study)
+    _add_dask(sp)
 
-    sp = sub.add_parser("sweep", help="the reference test over a grid of parameters (Dask tasks): errors, "
-                                      "tracking, lab time, (5), (6), spectral radius per point")
-    add_config(sp)
-    add_motion(sp)
+
+def _args_sweep(sp) -> None:
+    _add_config(sp)
+    _add_motion(sp)
     sp.add_argument("--param", action="append", metavar="KEY=START:STOP:COUNT",
                     help="a swept parameter, e.g. actuator_controller.gd=10:60:11 or /**.hold_time=0.05:0.15:5 "
                          "(COUNT values, ends included; a per-floor key gets the value on every floor); repeat "
@@ -359,13 +364,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--metric", default="rms_error_pct",
                     help="what the plot shows: rms_error_pct (default), peak_error_pct, tracking_error_peak, "
                          "lab_time_s, margin5, ratio6, spectral_radius")
-    add_dask(sp)
-    sp.set_defaults(func=cmd_sweep)
+    _add_dask(sp)
 
-    sp = sub.add_parser("tune", help="gain design: Pareto front of lab time against accuracy over the AC gains "
-                                     "and the step schedule (Dask tasks)")
-    add_config(sp)
-    add_motion(sp)
+
+def _args_tune(sp) -> None:
+    _add_config(sp)
+    _add_motion(sp)
     sp.add_argument("--objective", choices=["time", "error"], default="time",
                     help="the chosen point: time (default) the shortest test within --max-error; error the most "
                          "accurate within --max-step-time")
@@ -392,11 +396,18 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run the tests on this existing Dask cluster (default: a local cluster of this machine)")
     sp.add_argument("--workers", type=int, metavar="N",
                     help="worker processes of the local cluster (default: one per core)")
-    sp.set_defaults(func=cmd_tune)
 
-    sp = sub.add_parser("rehearse", help="a test on the rig under a fault plan: interlocks fired, completion")
-    add_config(sp)
-    add_motion(sp)
+
+def _add_servo(sp) -> None:
+    sp.add_argument("--servo", choices=["python", "compiled"], default="python",
+                    help="python (default): every servo tick on the nodes' Python path; compiled: the composed "
+                         "plant's ticks in a compiled loop on rcl (sim clock, realistic AC, no fault plan; "
+                         "docs/rig.md)")
+
+
+def _args_rehearse(sp) -> None:
+    _add_config(sp)
+    _add_motion(sp)
     sp.add_argument("--faults", required=True, help="fault plan YAML (see pdtm_ros/core/faults.py)")
     sp.add_argument("--hold-timeout", type=float, default=30.0, metavar="S",
                     help="a rehearsal has no operator: end it (not completed) once the PDTC has held S s, e.g. on a "
@@ -404,11 +415,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--clock", choices=["sim", "real"], default="real",
                     help="real (default: faults on the signal paths need it) or sim (sensor/actuator faults only)")
     sp.add_argument("--timeout", type=float, help="stop the rehearsal after TIMEOUT s of wall time")
-    sp.set_defaults(func=cmd_rehearse)
+    _add_servo(sp)
 
-    sp = sub.add_parser("rig", help="the distributed rig: every lab node as its own ROS 2 process, with a bag")
-    add_config(sp)
-    add_motion(sp)
+
+def _args_rig(sp) -> None:
+    from pdtm_ros.console.paths import tcp_port
+
+    _add_config(sp)
+    _add_motion(sp)
     sp.add_argument("--clock", choices=["sim", "real"], default="sim",
                     help="sim: deterministic lockstep on /clock; real: wall clock at the servo rate")
     sp.add_argument("--timeout", type=float, help="abort the rig after TIMEOUT s of wall time")
@@ -425,6 +439,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="which lab nodes share an OS process (a lab_container, one executor): plant (default) "
                          "building + hydraulic_actuators; none: one process per node; all: every node but the "
                          "recorder (see the README's compose modes)")
+    _add_servo(sp)
     sp.add_argument("--resume", metavar="RUN",
                     help="the PDTC of the running rig with output RUN died: start it again from its checkpoint "
                          "(same test, same bag) and follow the test to its end")
@@ -438,50 +453,100 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--foxglove", nargs="?", type=tcp_port, const=8765, metavar="PORT",
                     help="stream the rig's topics to Foxglove (foxglove-sdk WebSocket server on 127.0.0.1:PORT, "
                          "default 8765; layout config/foxglove/pdtm.json)")
-    sp.set_defaults(func=cmd_rig)
 
-    sp = sub.add_parser("site", help="the lab as an OpenSees genericClient site: the rig with a TCP server "
-                                     "in the PDTC's place")
-    add_config(sp)
-    add_motion(sp)
+
+def _args_site(sp) -> None:
+    from pdtm_ros.console.paths import tcp_port
+
+    _add_config(sp)
+    _add_motion(sp)
     sp.add_argument("--port", type=tcp_port, default=0, help="TCP port on 127.0.0.1 (0, the default: any free one; "
                                                          "printed once the site is ready)")
     sp.add_argument("--clock", choices=["sim", "real"], default="sim",
                     help="sim: deterministic lockstep; real: wall clock at the servo rate")
     sp.add_argument("--timeout", type=float, help="abort after TIMEOUT s of wall time")
-    sp.set_defaults(func=cmd_site)
+    _add_servo(sp)
 
-    sp = sub.add_parser("console", help="the operator console in a browser: a running rig live (with Pause, "
-                                        "Resume, E-stop, Reset), or a finished run / bag with a time slider")
-    from pdtm_ros.console.paths import add_arguments as add_console_arguments
-    add_console_arguments(sp)
-    sp.set_defaults(func=cmd_console)
 
-    sp = sub.add_parser("dds-profile", help="Fast DDS profile of one host of a multi-host rig (no multicast)")
+def _args_console(sp) -> None:
+    from pdtm_ros.console.paths import add_arguments
+
+    add_arguments(sp)
+
+
+def _args_dds_profile(sp) -> None:
     sp.add_argument("--address", required=True, help="this host's IPv4 address (UDP is bound to it only)")
     sp.add_argument("--peer", action="append", required=True, help="another host's IPv4 address (repeat)")
     sp.add_argument("--shm", action="store_true",
                     help="also shared memory between this host's own processes (real machines only)")
     sp.add_argument("--out", help="write the XML to this file (default: standard output)")
-    sp.set_defaults(func=cmd_dds_profile)
 
-    for name, text in (("pause", "hold a running rig's test after the step in progress (PDTC)"),
-                       ("resume", "go on after a pause (refused while the interlock is tripped)"),
-                       ("reset", "clear the AC's interlock trip once its cause is gone; the test then resumes"),
-                       ("estop", "emergency stop: trip the AC's interlock (the AC holds, the PDTC pauses)"),
-                       ("status", "the PDTC's test status and the interlock's state")):
-        sp = sub.add_parser(name, help=text)
-        sp.add_argument("run", nargs="?", help="the rig's output directory (it holds ros_domain_id)")
-        sp.add_argument("--domain", type=int, help="the rig's ROS_DOMAIN_ID instead of RUN")
-        sp.add_argument("--timeout", type=float, default=10.0, help="s to wait for the rig's answer (10)")
-        if name == "estop":
-            sp.add_argument("--reason", default="operator e-stop", help="why (shown on /diagnostics)")
-        sp.set_defaults(func=cmd_operator)
+
+def _args_operator(sp, estop: bool = False) -> None:
+    sp.add_argument("run", nargs="?", help="the rig's output directory (it holds ros_domain_id)")
+    sp.add_argument("--domain", type=int, help="the rig's ROS_DOMAIN_ID instead of RUN")
+    sp.add_argument("--timeout", type=float, default=10.0, help="s to wait for the rig's answer (10)")
+    if estop:
+        sp.add_argument("--reason", default="operator e-stop", help="why (shown on /diagnostics)")
+
+
+# every subcommand: its help, the function that adds its arguments, the function that runs it
+COMMANDS = {
+    "demo": ("main job: the default test on the rig, checked against the reference run", _args_demo, cmd_demo),
+    "check": ("design analysis of the AC gains: conditions (5), (6), eigenvalues", _args_check, cmd_check),
+    "simulate": ("single-process reference run of the whole PsD test", _args_simulate, cmd_simulate),
+    "analyze": ("figures and tracking metrics of a rig bag or a simulate output", _args_analyze, cmd_analyze),
+    "replay": ("republish a bag's messages with their recorded timing", _args_replay, cmd_replay),
+    "bag": ("bag maintenance: `pdtm bag repair DIR` after a recorder was killed", _args_bag, cmd_bag_repair),
+    "study": ("error-growth Monte Carlo over measurement-noise seeds (reference run)", _args_study, cmd_study),
+    "sweep": ("the reference test over a grid of parameters (Dask tasks): errors, "
+              "tracking, lab time, (5), (6), spectral radius per point", _args_sweep, cmd_sweep),
+    "tune": ("gain design: Pareto front of lab time against accuracy over the AC gains "
+             "and the step schedule (Dask tasks)", _args_tune, cmd_tune),
+    "rehearse": ("a test on the rig under a fault plan: interlocks fired, completion", _args_rehearse,
+                 cmd_rehearse),
+    "rig": ("the distributed rig: every lab node as its own ROS 2 process, with a bag", _args_rig, cmd_rig),
+    "site": ("the lab as an OpenSees genericClient site: the rig with a TCP server "
+             "in the PDTC's place", _args_site, cmd_site),
+    "console": ("the operator console in a browser: a running rig live (with Pause, "
+                "Resume, E-stop, Reset), or a finished run / bag with a time slider", _args_console, cmd_console),
+    "dds-profile": ("Fast DDS profile of one host of a multi-host rig (no multicast)", _args_dds_profile,
+                    cmd_dds_profile),
+    "pause": ("hold a running rig's test after the step in progress (PDTC)", _args_operator, cmd_operator),
+    "resume": ("go on after a pause (refused while the interlock is tripped)", _args_operator, cmd_operator),
+    "reset": ("clear the AC's interlock trip once its cause is gone; the test then resumes", _args_operator,
+              cmd_operator),
+    "estop": ("emergency stop: trip the AC's interlock (the AC holds, the PDTC pauses)",
+              lambda sp: _args_operator(sp, estop=True), cmd_operator),
+    "status": ("the PDTC's test status and the interlock's state", _args_operator, cmd_operator),
+}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The `pdtm` parser, every subcommand in it; ``command``: that one only (what `pdtm COMMAND ...` parses:
+    the other subcommands' parsers are not built)."""
+    p = argparse.ArgumentParser(prog="pdtm", description="pdtm_ros: rehearse a pseudo-dynamic structural test.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (text, add_arguments, func) in COMMANDS.items():
+        if command is None or name == command:
+            sp = sub.add_parser(name, help=text)
+            add_arguments(sp)
+            sp.set_defaults(func=func)
     return p
 
 
+# commands that compute in this one process, on matrices the size of a few floors: BLAS's worker threads serve them
+# nothing, and numpy's OpenBLAS starts its threads when numpy is imported (they spin a while waiting for work, on a
+# core the command could use); one thread gives the same numbers (a matrix this small is never split among threads)
+ONE_BLAS_THREAD = ("simulate", "check")
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = argv[0] if argv and argv[0] in COMMANDS else None
+    if command in ONE_BLAS_THREAD and "numpy" not in sys.modules:  # (the user's own setting wins)
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    args = build_parser(command).parse_args(argv)
     try:
         return args.func(args)
     except ConfigError as exc:

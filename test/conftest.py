@@ -248,9 +248,10 @@ for _ac in ("ideal", "realistic"):  # the shipped test's SHORT sim rig (test_rig
                                                 "--out", d / "out", "--quiet", "--timeout", 210))
 
 
-def start_rig(out, env, duration, config=CONFIG, clock="sim", timeout=None) -> subprocess.Popen:
-    """`pdtm rig` in the background (output to ``out``)."""
+def start_rig(out, env, duration, config=CONFIG, clock="sim", timeout=None, servo="python") -> subprocess.Popen:
+    """`pdtm rig` in the background (output to ``out``), its servo ticks on the ``servo`` path."""
     extra = ["--timeout", str(timeout)] if timeout is not None else []
+    extra += ["--servo", servo]
     return subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", str(config), "--duration", duration,
                              "--clock", clock, "--out", str(out), "--quiet", *extra], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -89,6 +89,26 @@ def test_help_lists_the_commands(tmp_path):
     assert "usage: pdtm" in proc.stdout
 
 
+def test_a_commands_own_parser_is_the_full_parsers_subcommand():
+    """`pdtm COMMAND ...` builds the parser of that subcommand only (cli.main): the same arguments, defaults and
+    help as the full parser's (docs/cli.md), every other subcommand left out."""
+    import argparse
+
+    from pdtm_ros.cli import COMMANDS, build_parser
+
+    def subcommands(parser):
+        action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        return action.choices
+
+    full = subcommands(build_parser())
+    assert list(full) == list(COMMANDS)
+    for name in COMMANDS:
+        own = subcommands(build_parser(name))
+        assert list(own) == [name]
+        assert own[name].format_help() == full[name].format_help(), name
+        assert own[name].get_default("func") is full[name].get_default("func"), name
+
+
 def test_no_command_is_a_usage_error(tmp_path):
     proc = pdtm(cwd=tmp_path)
     assert proc.returncode == 2

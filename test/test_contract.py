@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from conftest import CONFIG, ROOT, batch_scenario, wait_for_tick0
+from pdtm_ros.interfaces import SERVO_ENV
 
 pytestmark = pytest.mark.filterwarnings("ignore:module 'sre_:DeprecationWarning")
 
@@ -157,7 +158,7 @@ def test_controllers_import_nothing_of_the_plant(node):
 def test_the_scan_sees_a_plant_import():
     """The same scan finds the plant where it is imported (so the test above can fail)."""
     assert "pdtm_ros.core.building" in import_closure("pdtm_ros.nodes.building")
-    assert {"pdtm_ros.core.actuator", "pdtm_ros.core.hysteresis"} <= import_closure("pdtm_ros.core.psd_test")
+    assert {"pdtm_ros.core.actuator", "pdtm_ros.core.hysteresis"} <= import_closure("pdtm_ros.core.plant")
 
 
 RUN_BOTH = r"""
@@ -428,16 +429,19 @@ def _graphs_in_every_compose_mode(tmp_path, clock: str) -> dict:
     from pdtm_ros.params.config import load_config
 
     graphs = {}
-    for mode in COMPOSE_MODES:
+    # sim clock: also the composed plant on its compiled servo loop (ros/compiled: rclpy's endpoints, rcl's calls)
+    for mode in (*COMPOSE_MODES, *(("plant/compiled",) if clock == "sim" else ())):
         env, domain = _domain_env()
+        if mode == "plant/compiled":
+            env = {**env, SERVO_ENV: "compiled"}
         cfg = load_config(CONFIG).with_overrides(clock_mode=clock, ac_mode="realistic", record=True)
         cfg = cfg.replace(pdtc={"motion.duration": 10.0})  # the test must outlast the look at the graph
-        out = tmp_path / mode
+        out = tmp_path / mode.replace("/", "-")
         cfg = cfg.replace(recorder={"output": str(out / "bag")})
-        run = RigRun(cfg, out, "realistic", clock, env, compose=mode)
+        run = RigRun(cfg, out, "realistic", clock, env, compose=mode.split("/")[0])
         try:
             run.start()
-            assert len(run.procs) == {"none": 5, "plant": 4, "all": 2}[mode], run.procs
+            assert len(run.procs) == {"none": 5, "plant": 4, "all": 2}[mode.split("/")[0]], run.procs
             graphs[mode] = _settled_graph(env, clock, cfg, graphs.get("plant"))
             # and every node found its peers (a reader the graph shows but a container's hand-off did not link
             # leaves a writer waiting for it): the test got under way
@@ -451,7 +455,7 @@ def _graphs_in_every_compose_mode(tmp_path, clock: str) -> dict:
 
 
 # sim clock: the graph does not depend on the machine's load, so the three rigs run in the session's batch
-batch_scenario("graph-every-compose-mode-sim", cost=3.0)(
+batch_scenario("graph-every-compose-mode-sim", cost=4.0)(
     lambda d, _env: _graphs_in_every_compose_mode(d, "sim"))
 
 
@@ -460,11 +464,12 @@ batch_scenario("graph-every-compose-mode-sim", cost=3.0)(
 def test_rig_graph_is_the_same_in_every_compose_mode(tmp_path, batch_runs, clock):
     """`pdtm rig --compose plant|none|all` puts nodes into fewer processes; what the graph shows of each node
     (name, topics with types, each endpoint's reliability, durability, history and depth, services, clients)
-    must not change."""
+    must not change; nor with the composed plant on its compiled servo loop (sim clock)."""
     from pdtm_ros.launch.rig import COMPOSE_MODES
 
     graphs = batch_runs["graph-every-compose-mode-sim"] if clock == "sim" else \
         _graphs_in_every_compose_mode(tmp_path, clock)
-    for mode in COMPOSE_MODES[1:]:
+    assert set(graphs) == {*COMPOSE_MODES, *(("plant/compiled",) if clock == "sim" else ())}
+    for mode in [m for m in graphs if m != "plant"]:
         for n in RIG_NODES:
             assert graphs[mode][n] == graphs["plant"][n], f"{n}: --compose {mode} differs from --compose plant"

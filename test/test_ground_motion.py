@@ -166,6 +166,23 @@ def test_non_numeric_token_names_line(tmp_path):
         read_at2(p)
 
 
+def test_non_finite_token_names_line(tmp_path):
+    vals = [0.001 * i for i in range(15)]
+    vals[11] = "nan"  # third data line = file line 7
+    p = _write_at2(tmp_path / "nan.AT2", vals)
+    with pytest.raises(GroundMotionError, match=r"line 7: non-finite value 'nan'"):
+        read_at2(p)
+
+
+@pytest.mark.parametrize("path", _shipped_at2(), ids=lambda p: p.name)
+def test_at2_values_read_at_once_are_those_read_line_by_line(path):
+    """read_at2 reads every value in one pass; the line-by-line reader (which names a bad value's line)
+    gives the same floats, bit for bit."""
+    lines = path.read_text(encoding="latin-1").splitlines()
+    by_line = np.asarray(gmod._at2_values(lines, path), dtype=np.float64) * gmod._at2_unit_factor(lines[2], path)
+    assert read_at2(path).accel.tobytes() == by_line.tobytes()
+
+
 def test_empty_and_headerless_at2(tmp_path):
     empty = tmp_path / "empty.AT2"
     empty.write_text("")

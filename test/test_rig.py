@@ -163,9 +163,9 @@ def test_real_clock_rig_completes_and_integrates_the_measured_forces(tmp_path, r
     assert_integrates_measured_forces(out, cfg)
 
 
-def _start_rig(tmp_path, env, name, duration="3"):
+def _start_rig(tmp_path, env, name, duration="3", servo="python"):
     out = tmp_path / name
-    return start_rig(out, env, duration), out
+    return start_rig(out, env, duration, servo=servo), out
 
 
 def _wait_for_steps(out, proc, timeout=120.0):
@@ -177,9 +177,9 @@ def _wait_for_steps(out, proc, timeout=120.0):
 _node_pid = node_pid  # (conftest: its own process or the lab_container hosting it)
 
 
-@batch_scenario("rig-killed-node", cost=1.0)
-def _killed_node_stops_the_rig(tmp_path, ros_env):
-    proc, out = _start_rig(tmp_path, ros_env, "killed")
+def _killed_node_stops_the_rig(tmp_path, ros_env, servo="python"):
+    """SIGKILL of the process hosting hydraulic_actuators mid-test (``servo``: its ticks' path)."""
+    proc, out = _start_rig(tmp_path, ros_env, "killed", servo=servo)
     try:
         _wait_for_steps(out, proc)
         container = _node_pid(out, "hydraulic_actuators")
@@ -207,16 +207,24 @@ def _killed_node_stops_the_rig(tmp_path, ros_env):
     return stderr, result
 
 
-@pytest.mark.batch_runs("rig-killed-node")
-def test_killed_node_stops_the_rig(batch_runs):
-    batch_runs["rig-killed-node"]  # the scenario above, in the session's batch
+batch_scenario("rig-killed-node", cost=1.0)(_killed_node_stops_the_rig)
+# the composed plant's compiled loop killed inside its wait on rcl (ros/compiled/plant_loop.py)
+batch_scenario("rig-killed-node-compiled", cost=1.0)(lambda d, env: _killed_node_stops_the_rig(d, env, "compiled"))
 
 
-@pytest.mark.batch_runs("rig-killed-node")
-def test_killed_container_stops_the_rig_and_names_its_nodes(batch_runs):
+@pytest.mark.batch_runs("rig-killed-node", "rig-killed-node-compiled")
+@pytest.mark.parametrize("job", ["rig-killed-node", "rig-killed-node-compiled"])
+def test_killed_node_stops_the_rig(batch_runs, job):
+    batch_runs[job]  # the scenario above, in the session's batch
+
+
+@pytest.mark.batch_runs("rig-killed-node", "rig-killed-node-compiled")
+@pytest.mark.parametrize("job", ["rig-killed-node", "rig-killed-node-compiled"])
+def test_killed_container_stops_the_rig_and_names_its_nodes(batch_runs, job):
     """The default rig composes the plant: killing hydraulic_actuators (above) killed its container, with
-    the building in it; the launcher names the process, every node it hosted, and shows its last log lines."""
-    stderr, result = batch_runs["rig-killed-node"]
+    the building in it; the launcher names the process, every node it hosted, and shows its last log lines
+    (on either servo path)."""
+    stderr, result = batch_runs[job]
     said = "process 'plant' (nodes building, hydraulic_actuators) died (exit code -9)"
     assert said in stderr and said in result["reason"], stderr
     assert "last lines of" in result["reason"] and "plant.log" in result["reason"]

@@ -1,7 +1,9 @@
 """Each `pdtm` command loads only what it needs (issues 13 and 33): `pdtm simulate` no matplotlib, rclpy or
 Dask, and scipy only as numba's own import (its version check; not scipy's linear algebra, which numba's
 BLAS probe would load); `pdtm --help`, `pdtm check` and the ideal-AC reference run no numba at all (their
-kernels run as plain Python, to the same bits); `pdtm analyze` no ROS."""
+kernels run as plain Python, to the same bits), the ideal-AC run nothing of the servo loop and no tqdm (a run
+that short shows no bar); `pdtm analyze` no ROS."""
+import os
 import subprocess
 import sys
 
@@ -85,12 +87,58 @@ def test_help_and_check_load_no_numba_scipy_ros_dask_or_plotting(args, sign):
     assert not _packages(modules, HEAVY), _packages(modules, HEAVY)
 
 
-def test_the_ideal_reference_run_loads_no_numba(tmp_path):
-    """`pdtm simulate --ac ideal`: the integrator and the hysteresis kernels (plain Python), nothing compiled;
-    --quiet: no progress bar, no tqdm either."""
-    modules = _imported("simulate", CONFIG, "--ac", "ideal", "--duration", "0.2", "--out", tmp_path / "s", "--quiet")
-    assert {"pdtm_ros.core.integrators", "pdtm_ros.core.hysteresis"} <= set(modules)
+# what the realistic AC's servo loop and the rig need and the ideal run does not: the servo loop's parts, the topic
+# tables, importlib.resources (the El Centro record is a file of an installed package)
+SERVO_LOOP_ONLY = ("pdtm_ros.core.actuator", "pdtm_ros.core.controller", "pdtm_ros.core.plant",
+                   "pdtm_ros.core.ac_sequencer", "pdtm_ros.core.faults", "pdtm_ros.core.fused_servo",
+                   "pdtm_ros.interfaces", "importlib.resources")
+
+
+@pytest.mark.parametrize("quiet", [("--quiet",), ()], ids=["quiet", "bar"])
+def test_the_ideal_reference_run_loads_no_numba(tmp_path, quiet):
+    """`pdtm simulate --ac ideal`: the integrator and the hysteresis kernels (plain Python), nothing compiled,
+    nothing of the servo loop; no tqdm either, with --quiet (no bar) or without (a run this short is over
+    before its bar would appear, analysis.simulate.BAR_DELAY_S)."""
+    modules = _imported("simulate", CONFIG, "--ac", "ideal", "--duration", "0.2", "--out", tmp_path / "s", *quiet)
+    assert {"pdtm_ros.core.integrators", "pdtm_ros.core.hysteresis", "pdtm_ros.core.step_protocol"} <= set(modules)
     assert not _packages(modules, HEAVY + ("tqdm",)), _packages(modules, HEAVY + ("tqdm",))
+    assert not set(modules) & set(SERVO_LOOP_ONLY), sorted(set(modules) & set(SERVO_LOOP_ONLY))
+
+
+@pytest.mark.parametrize("user", [None, "2"])
+def test_simulate_runs_on_one_blas_thread_unless_the_user_chose(tmp_path, user):
+    """`pdtm simulate` (and `pdtm check`) sets OPENBLAS_NUM_THREADS=1 before numpy is imported (cli.ONE_BLAS_THREAD);
+    a value the user set is kept."""
+    code = ("import os, sys\nfrom pdtm_ros.cli import main\n"
+            "rc = main(sys.argv[1:])\nimport numpy\nprint(rc, os.environ.get('OPENBLAS_NUM_THREADS'))\n")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if user is not None:
+        env["OPENBLAS_NUM_THREADS"] = user
+    proc = subprocess.run([sys.executable, "-c", code, "simulate", str(CONFIG), "--ac", "ideal", "--duration", "0.2",
+                           "--out", str(tmp_path / "s"), "--quiet"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.splitlines()[-1] == f"0 {user or 1}"
+
+
+def test_the_progress_bar_appears_once_the_run_has_lasted_its_delay(monkeypatch, capsys):
+    """simulate's bar (tqdm's ``delay``, tqdm imported only then): none before BAR_DELAY_S s of run, then
+    a bar from the step reached to the end."""
+    from pdtm_ros.analysis import simulate
+
+    monkeypatch.setattr(simulate, "BAR_DELAY_S", 3600.0)
+    progress, close = simulate.progress_bar(100, "probe")
+    for n in range(1, 101):
+        progress(n)
+    close()
+    assert "probe" not in capsys.readouterr().err
+    monkeypatch.setattr(simulate, "BAR_DELAY_S", 0.0)
+    progress, close = simulate.progress_bar(100, "probe")
+    for n in range(1, 101):
+        progress(n)
+    close()
+    err = capsys.readouterr().err
+    assert "probe" in err and "100/100" in err, err
 
 
 def test_the_realistic_run_loads_numba_but_not_scipys_linear_algebra(tmp_path):

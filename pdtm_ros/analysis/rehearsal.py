@@ -154,7 +154,7 @@ def rehearse_command(cfg, opts, out: Path) -> int:
     plan = load_plan(cfg, opts.faults, opts.clock, opts.ac)
     cfg = cfg.replace(fault_plan=str(Path(opts.faults).resolve()))
     code, result = run_rig(RigSpec(cfg, out, opts.ac, opts.clock, quiet=opts.quiet, timeout=opts.timeout,
-                                   hold_timeout=opts.hold_timeout))
+                                   hold_timeout=opts.hold_timeout, servo=opts.servo))
     if not find_bag_in(out):
         print(f"pdtm rehearse: ABORTED before a bag was written: {result.get('reason')}", file=sys.stderr)
         return code or 1

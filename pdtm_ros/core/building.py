@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pdtm_ros.core.jit_cache import njit
+from pdtm_ros.core.jit_cache import njit, plain_rows
 
 from pdtm_ros.core.hysteresis import StorySpring, initial_state, spring_trial
 from pdtm_ros.core.structure import natural_frequencies, rayleigh_damping, shear_stiffness
@@ -90,6 +90,19 @@ class ShearBuilding:
         self.committed = np.array([initial_state(s.kind, s.params[0], s.params[1]) for s in springs])
         self.trial = self.committed.copy()
         self._force = np.zeros(self.n)
+        self._views = None  # the arrays as the plain kernels take them (:meth:`_plain_views`)
+
+    def __getstate__(self):  # (copy, deepcopy, pickle: a memoryview is not copied; the copy makes its own)
+        return {**self.__dict__, "_views": None}
+
+    def _plain_views(self) -> tuple:
+        """(kinds, params, committed, trial, force) for :func:`restoring_force`: the building's arrays as the
+        plain kernel takes them (memoryviews, the 2-D ones row by row, :func:`.jit_cache.plain_rows`), read
+        and written in place."""
+        if self._views is None:
+            self._views = (memoryview(self.kinds), plain_rows(self.params), plain_rows(self.committed),
+                           plain_rows(self.trial), memoryview(self._force))
+        return self._views
 
     @property
     def omega(self) -> np.ndarray:
@@ -102,12 +115,21 @@ class ShearBuilding:
     def trial_force(self, x, plain: bool = False) -> np.ndarray:
         """Restoring force F(x) (N) at trial floor displacements x (m); nothing committed.  ``plain``: the
         kernels as plain Python (the same numbers without loading numba, :mod:`.jit_cache`)."""
-        (restoring_force.plain if plain else restoring_force)(self.kinds, self.params, self.committed, self.trial,
-                                                              np.asarray(x, dtype=float), self._force)
+        x = np.asarray(x, dtype=float)
+        if plain:
+            k, p, c, t, f = self._plain_views()
+            restoring_force.plain(k, p, c, t, memoryview(x), f)
+        else:
+            restoring_force(self.kinds, self.params, self.committed, self.trial, x, self._force)
         return self._force.copy()
 
     def commit(self, plain: bool = False) -> None:
-        (commit_states.plain if plain else commit_states)(self.committed, self.trial)
+        """Trial state to committed (``plain``: numpy's copy of the array, what :func:`commit_states` does
+        item by item in the compiled loops)."""
+        if plain:
+            self.committed[:, :] = self.trial
+        else:
+            commit_states(self.committed, self.trial)
 
     def revert(self) -> None:
         self.trial[:, :] = self.committed

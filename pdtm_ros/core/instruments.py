@@ -66,6 +66,7 @@ class Instruments:
         self._lsb_f = self._lsb(force)
         self.x = np.zeros(self.n)
         self.f = np.zeros(self.n)
+        self._views = None  # read_args() for the plain kernel (:meth:`_plain_views`)
 
     @staticmethod
     def _lsb(spec: ChannelSpec) -> np.ndarray:
@@ -77,6 +78,15 @@ class Instruments:
         """The channels' constants and output arrays, in :func:`read_channels`' order after ``noise``."""
         d, f = self.disp, self.force
         return (d.sigma, d.bias, d.range, self._lsb_d, f.sigma, f.bias, f.range, self._lsb_f, self.x, self.f)
+
+    def _plain_views(self) -> tuple:
+        """:meth:`read_args` as memoryviews (the plain kernel's fastest form of the same arrays)."""
+        if self._views is None:
+            self._views = tuple(memoryview(a) for a in self.read_args())
+        return self._views
+
+    def __getstate__(self):  # (copy, deepcopy, pickle: a memoryview is not copied; the copy makes its own)
+        return {**self.__dict__, "_views": None}
 
     def noise_rows(self, m: int) -> np.ndarray:
         """The noise rows (m, 2n) of the next m readings, not yet consumed (:meth:`consume`).  Blocks
@@ -98,5 +108,9 @@ class Instruments:
         kernel as plain Python (the same numbers without loading numba, :mod:`.jit_cache`)."""
         row = self.noise_rows(1)[0]
         self.consume(1)
-        (read_channels.plain if plain else read_channels)(x_true, f_true, row, *self.read_args())
+        if plain:  # the arrays as memoryviews: the kernel reads and writes them as Python floats
+            x_true, f_true = np.asarray(x_true, dtype=float), np.asarray(f_true, dtype=float)
+            read_channels.plain(memoryview(x_true), memoryview(f_true), memoryview(row), *self._plain_views())
+        else:
+            read_channels(x_true, f_true, row, *self.read_args())
         return self.x, self.f

@@ -76,7 +76,11 @@ class PsDState:
 
 
 class PsDIntegrator:
-    """Common step interface: ``start(r0, ag0)``, then per step ``predict(ag_next)`` → impose → ``correct(r)``."""
+    """Common step interface: ``start(r0, ag0)``, then per step ``predict(ag_next)`` → impose → ``correct(r)``.
+
+    A step's products of a matrix and a vector are written ``A.dot(x)``: numpy makes the BLAS call of
+    ``A @ x`` (the same bits) without the ufunc machinery around it, a good part of a step's cost at a
+    few floors."""
 
     name = "base"
 
@@ -86,11 +90,12 @@ class PsDIntegrator:
         self.K = np.asarray(k, dtype=float)
         self.dt = float(dt)
         self.iota = np.ones(len(self.M)) if iota is None else np.asarray(iota, dtype=float)
+        self._m_iota = -self.M @ self.iota  # -M iota (kg): the load of a unit ground acceleration
         self.state: PsDState | None = None
 
     def load(self, ag: float) -> np.ndarray:
         """Effective earthquake force P = -M iota z'' (N) for ground acceleration ag (m/s^2)."""
-        return -self.M @ self.iota * ag
+        return self._m_iota * ag
 
     def start(self, r0: np.ndarray, ag0: float) -> PsDState:
         """Initial state at rest with the measured force r0 (N) and ground acceleration ag0 (m/s^2)."""
@@ -171,9 +176,9 @@ class ExplicitNewmark(PsDIntegrator):
     def correct(self, r_meas: np.ndarray) -> PsDState:
         s, T = self.state, self.dt
         p = self.load(self._ag_next)
-        a_next = self._lhs_inv @ (p - r_meas - self.C @ (s.v + 0.5 * T * s.a))
+        a_next = self._lhs_inv.dot(p - r_meas - self.C.dot(s.v + 0.5 * T * s.a))
         v_next = s.v + 0.5 * T * (s.a + a_next)
-        self.state = PsDState(s.n + 1, self._d_next, v_next, a_next, np.asarray(r_meas, float).copy())
+        self.state = PsDState(s.n + 1, self._d_next, v_next, a_next, np.array(r_meas, dtype=float))
         return self.state
 
 
@@ -220,7 +225,7 @@ class _AlphaOSBase(PsDIntegrator):
         s, T, b, g = self.state, self.dt, self.beta, self.gamma
         r_meas = np.asarray(r_meas, float)
         p_next = self.load(self._ag_next)
-        inc = -self._df_inv @ self._residual(r_meas, p_next)
+        inc = (-self._df_inv).dot(self._residual(r_meas, p_next))
         d_next = self._d_pred + inc
         v_next = self._v_pred + g * inc / (b * T)
         a_next = inc / (b * T * T)
@@ -252,8 +257,8 @@ class AlphaOSTP(_AlphaOSBase):
 
     def _residual(self, r_meas, p_next):
         s, al = self.state, self.alpha
-        return (al * (self.C @ self._v_pred + r_meas - p_next)
-                + (1.0 - al) * (self.C @ s.v + self._r_prev + self.K @ (s.d - self._d_pred_prev) - self._p_prev))
+        return (al * (self.C.dot(self._v_pred) + r_meas - p_next)
+                + (1.0 - al) * (self.C.dot(s.v) + self._r_prev + self.K.dot(s.d - self._d_pred_prev) - self._p_prev))
 
 
 class AlphaOS(_AlphaOSBase):
@@ -280,8 +285,8 @@ class AlphaOS(_AlphaOSBase):
 
     def _residual(self, r_meas, p_next):
         s, al = self.state, self.alpha
-        return (self.C @ ((1.0 - al) * s.v + al * self._v_pred) + r_meas
-                + (1.0 - al) * self.K @ (s.d - self._d_pred_prev) - ((1.0 - al) * self._p_prev + al * p_next))
+        return (self.C.dot((1.0 - al) * s.v + al * self._v_pred) + r_meas
+                + ((1.0 - al) * self.K).dot(s.d - self._d_pred_prev) - ((1.0 - al) * self._p_prev + al * p_next))
 
 
 INTEGRATORS = {"explicit_newmark": ExplicitNewmark, "alpha_os": AlphaOS, "alpha_os_tp": AlphaOSTP}

@@ -3,7 +3,10 @@
 :func:`njit` (the decorator of every core kernel) wraps a function in a :class:`Kernel` and imports
 nothing: calling the kernel runs numba's compiled function, numba being imported and the kernel
 compiled (or loaded from the on-disk cache) at the first such call; :attr:`Kernel.plain` runs the same
-source as plain Python, on the same arrays, its callee kernels plain too.  The two perform the same
+source as plain Python, on the same arrays, its callee kernels plain too.  Its callers hand it the arrays
+as memoryviews (the 2-D ones that a kernel takes row by row as lists of rows, :func:`plain_rows`): an item
+is then read as a Python float and written in place, in a fraction of the time of a numpy scalar, and
+Python's float arithmetic is the same IEEE double arithmetic.  The two perform the same
 IEEE operations in the same order (numba compiles without fast-math, so without FMA contraction or
 reassociation; the kernels take square roots with ``math.sqrt`` and round with ``np.rint``, which
 round as numba's ``llvm.sqrt`` and ``llvm.rint`` do), so they give the same bits.  A path that calls the
@@ -15,28 +18,32 @@ its own source file only, but a compiled kernel carries the code of every kernel
 servo loop inlines the building's, the actuators', the instruments' and the AC's kernels).  Edited
 there, such a callee would leave a stale kernel in the cache -- and a reference run that no longer
 equals the rig.  The locator installed with numba stamps every cached core function with a digest of
-all of ``pdtm_ros/core/*.py`` instead.  (It subclasses a class of ``numba.core.caching``, an internal
-module: numba is pinned in requirements.txt.)
+all of ``pdtm_ros/core/*.py`` instead; so is every cached function of the compiled servo path
+(``pdtm_ros/ros/compiled``), whose loops call the core's kernels, stamped with that folder as well.  (It
+subclasses a class of ``numba.core.caching``, an internal module: numba is pinned in requirements.txt.)
 """
 from __future__ import annotations
 
 import functools
-import hashlib
 import sys
 import threading
 import types
 from pathlib import Path
 
 CORE = Path(__file__).resolve().parent
+STAMPED = (CORE, CORE.parent / "ros" / "compiled")  # folders whose cached kernels carry the core's code
 _numba = None  # the numba module, once a kernel has run compiled in this process
 _loading = threading.Lock()  # (a node's threads may call their first compiled kernels at once)
 
 
 def _core_digest() -> bytes:
+    import hashlib  # (numba's path only)
+
     h = hashlib.sha256()
-    for path in sorted(CORE.glob("*.py")):
-        h.update(path.name.encode())
-        h.update(path.read_bytes())
+    for folder in STAMPED:
+        for path in sorted(folder.glob("*.py")):
+            h.update(f"{folder.name}/{path.name}".encode())
+            h.update(path.read_bytes())
     return h.digest()
 
 
@@ -88,8 +95,8 @@ def _load():
         _restore(absent)
 
     class CoreCacheLocator(caching.InTreeCacheLocator):
-        """In-tree cache (``__pycache__``) for functions defined in pdtm_ros/core, stamped with the whole
-        core."""
+        """In-tree cache (``__pycache__``) for functions defined in the STAMPED folders, stamped with all
+        of them."""
 
         _digest: bytes | None = None
 
@@ -100,7 +107,7 @@ def _load():
 
         @classmethod
         def from_function(cls, py_func, py_file):
-            if Path(py_file).resolve().parent != CORE:
+            if Path(py_file).resolve().parent not in STAMPED:
                 return None
             return super().from_function(py_func, py_file)
 
@@ -149,9 +156,15 @@ class Kernel:
         return self._plain
 
 
+def plain_rows(a) -> list:
+    """The rows of the 2-D array ``a`` as memoryviews, for a plain kernel that takes ``a[i]`` (a 2-D
+    memoryview indexes items, ``a[i, q]``, but has no row views); each reads and writes ``a`` in place."""
+    return [memoryview(row) for row in a]
+
+
 def njit(**options):
     """``@njit(cache=True, ...)``: numba's decorator, deferred (see the module doc); the options are numba's."""
     return lambda py_func: Kernel(py_func, options)
 
 
-__all__ = ["njit", "Kernel", "load_numba"]
+__all__ = ["njit", "Kernel", "load_numba", "plain_rows"]

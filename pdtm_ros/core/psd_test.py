@@ -27,20 +27,20 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from pdtm_ros.core.actuator import HydraulicActuators
-from pdtm_ros.core.building import ShearBuilding, SpecimenDynamics
-from pdtm_ros.core.controller import ActuatorController
-from pdtm_ros.core.ground_motion import GroundMotion
-from pdtm_ros.core.instruments import Instruments
-from pdtm_ros.core.integrators import PsDIntegrator
-from pdtm_ros.core.plant import EmulatedPlant
-from pdtm_ros.core.ac_sequencer import AcSequencer
 from pdtm_ros.core.step_protocol import Integrated, Issue, PdtcStepper
 from pdtm_ros.core.steps import RAMP_SHAPES, RunHistory, StepSchedule  # noqa: F401 (part of this module's API)
+
+if TYPE_CHECKING:  # the servo loop's parts are imported where the realistic AC builds them: the ideal run needs none
+    from pdtm_ros.core.actuator import HydraulicActuators
+    from pdtm_ros.core.building import ShearBuilding, SpecimenDynamics
+    from pdtm_ros.core.controller import ActuatorController
+    from pdtm_ros.core.ground_motion import GroundMotion
+    from pdtm_ros.core.instruments import Instruments
+    from pdtm_ros.core.integrators import PsDIntegrator
 
 
 class ServoLoop:
@@ -49,6 +49,8 @@ class ServoLoop:
 
     def __init__(self, specimen: SpecimenDynamics, actuators: HydraulicActuators,
                  controller: ActuatorController, instruments: Instruments):
+        from pdtm_ros.core.plant import EmulatedPlant
+
         self.plant = EmulatedPlant.build(specimen, actuators, instruments)
         self.specimen = specimen
         self.actuators = actuators
@@ -93,6 +95,8 @@ class PsDTest:
         return self.motion.npts - 1
 
     def servo_loop(self) -> ServoLoop:
+        from pdtm_ros.core.building import SpecimenDynamics
+
         specimen = SpecimenDynamics(self.building, 1.0 / self.servo_rate_hz)
         return ServoLoop(specimen, self.actuators, self.controller, self.instruments)
 
@@ -118,19 +122,20 @@ def run_ideal(test: PsDTest, progress: Callable[[int], None] | None = None) -> R
     ag = test.motion.accel
     hist = _new_history(test.steps, b.n, ag, integ.dt)
     stepper = PdtcStepper(integ, ag, b.n, lambda k: k + 1, interlocked=False, checkpoints=False)
+    impose, read, on_sample = b.impose, ins.read, stepper.on_sample  # (once, not at every step)
     d = np.zeros(b.n)
-    r = b.impose(d, plain=True)
+    r = impose(d, plain=True)
     k = 0
     while not stepper.done:
-        x_m, f_m = ins.read(d, r, plain=True)
-        for act in stepper.on_sample(k, x_m.copy(), f_m.copy()):
+        x_m, f_m = read(d, r, plain=True)
+        for act in on_sample(k, x_m.copy(), f_m.copy()):
             if isinstance(act, Integrated):
                 _store(hist, act.step, act.state, act.d_cmd, act.x, act.f, act.d_cmd, r)
                 if progress and not act.first:
                     progress(act.step)
             elif isinstance(act, Issue):
                 d = act.d_next
-                r = b.impose(d, plain=True)
+                r = impose(d, plain=True)
         k += 1
     return hist
 
@@ -148,6 +153,7 @@ def run_realistic(test: PsDTest, progress: Callable[[int], None] | None = None,
     integrates it (the PDTC takes it from the verdict, as in the sim rig).  On a trip the hold law runs, as
     the sim rig's AC runs it, until the hold position is reached and held for the step's hold ticks; the run
     then ends with the steps completed before the trip (``hist.trip`` says why)."""
+    from pdtm_ros.core.ac_sequencer import AcSequencer
     from pdtm_ros.core.fused_servo import SERVO_KEYS, FusedServo
 
     loop = test.servo_loop()

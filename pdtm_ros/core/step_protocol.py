@@ -235,6 +235,8 @@ class PdtcStepper:
 
     def held(self) -> str | None:
         """Why the PDTC holds between steps (None: it goes on)."""
+        if not self.paused and not self.interlocked:
+            return None
         why = list(self.paused.values())
         if self.interlocked and self.lock is not None and not self.lock.armed:
             why.append(f"interlock tripped: {self.lock.detail}")

@@ -27,6 +27,7 @@ import os
 import sys
 import time
 
+from pdtm_ros.interfaces import SERVO_ENV
 from pdtm_ros.io.files import write_text_atomic
 from pdtm_ros.launch.domain import free_domain, release_domain, ros_environment, write_domain
 from pdtm_ros.launch.processes import NodeProcess, RigRun
@@ -46,7 +47,7 @@ def run_rig(spec: RigSpec) -> tuple[int, dict]:
     """Run the rig of ``spec`` to the end; returns (exit code, result dict). result.json is written in
     ``spec.out``; ``spec.cfg`` is left as it was."""
     out = spec.out
-    env = ros_environment()
+    env = {**ros_environment(), SERVO_ENV: spec.servo}
     cfg, device_socket = rig_config(spec)
     run = RigRun(cfg, out, spec.ac, spec.clock, env, plant=spec.plant, compose=spec.compose,
                  device_socket=device_socket, controller=spec.controller, site_socket=spec.site)

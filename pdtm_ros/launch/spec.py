@@ -10,10 +10,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from pdtm_ros.interfaces import PLANT_TOPICS, RESULT_TOPICS, recorded_topics
+from pdtm_ros.interfaces import PLANT_TOPICS, RESULT_TOPICS, SERVO_PATHS, recorded_topics
 from pdtm_ros.launch.resume import CHECKPOINT_FILE
 from pdtm_ros.launch.topology import rig_processes
 from pdtm_ros.params.config import ConfigError, LabConfig
+from pdtm_ros.ros.compiled import unsupported
 from pdtm_ros.platform.scheduling import RT_ENV, realtime_options
 
 
@@ -32,7 +33,9 @@ class RigSpec:
     (bind address, port) of a `pdtm console` of the rig, started with it (its URL with the operator token is
     printed); ``foxglove``: the port of a Foxglove WebSocket bridge of the rig's topics (127.0.0.1).  Both run
     off the loop (nice 10) and end with the rig; neither one's death stops the test.  ``compose``: which
-    nodes share a process (:func:`~.topology.rig_processes`)."""
+    nodes share a process (:func:`~.topology.rig_processes`).  ``servo``: ``compiled`` runs the composed
+    plant's servo ticks in its compiled loop (:mod:`pdtm_ros.ros.compiled`), ``python`` on the nodes' Python
+    path."""
 
     cfg: LabConfig
     out: Path
@@ -51,6 +54,7 @@ class RigSpec:
     console: tuple[str, int] | None = None
     foxglove: int | None = None
     compose: str = "plant"
+    servo: str = "python"
 
     def __post_init__(self):
         object.__setattr__(self, "out", Path(self.out))
@@ -83,6 +87,15 @@ class RigSpec:
         for bad, why in refused:
             if bad:
                 raise ConfigError(why)
+        if self.servo not in SERVO_PATHS:
+            raise ConfigError(f"--servo {self.servo!r}: choose one of {', '.join(SERVO_PATHS)}")
+        if self.servo == "compiled":
+            plant = next((nodes for _name, nodes in rig_processes(self.ac, self.plant, self.compose, self.controller)
+                          if "building" in nodes), ())
+            shared = {"clock_mode": self.clock, "ac_mode": self.ac, "fault_plan": self.cfg.shared["fault_plan"]}
+            why = unsupported(shared, plant)
+            if why:
+                raise ConfigError(f"--servo compiled: {why}")
 
     @property
     def controller(self) -> str:

@@ -86,6 +86,8 @@ class BuildingNode(LabNode):
         if self.ideal:
             self.restoring = self.building.impose(self.imposed)
             self.publish_sample(0, self.imposed, self.restoring)
+        elif self.compiled is not None:
+            self.compiled.start()  # the composed plant's compiled loop: tick 0 now, and every tick after it
         else:
             self.loop.inputs_in(0)  # sim: tick 0 now (real: at its deadline)
 

@@ -28,7 +28,6 @@ from typing import Any, Mapping
 
 import yaml
 
-from pdtm_ros.interfaces import rig_topic_specs
 # (the schema's names are the config's too: pdtm_ros.params.config.SCHEMA, LAUNCH_ONLY, ...)
 from pdtm_ros.params.schema import (_B, _F, _I, _L, _S, _SV, _USER_KEY, _V, LAUNCH_ONLY, LAUNCHER, NODES,  # noqa: F401
                                     SCHEMA, SHARED, USER, Key, launch_only_keys)
@@ -41,9 +40,10 @@ class ConfigError(ValueError):
     """A configuration value is missing, unknown or breaks a rule."""
 
 
-class _RosYamlLoader(yaml.SafeLoader):
+class _RosYamlLoader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):
     """YAML as ROS 2 reads a params file: ``1e-3`` and ``5E+6`` are numbers (PyYAML's YAML 1.1
-    rules would make them strings)."""
+    rules would make them strings).  libyaml's parser when PyYAML has it (``CSafeLoader``: the same
+    documents, the same constructor and resolvers, parsed in C), else PyYAML's own."""
 
 
 _RosYamlLoader.add_implicit_resolver(
@@ -300,6 +300,8 @@ def _cross_checks(cfg: LabConfig) -> None:
     sec = cfg.sections
     chosen = sec.get("recorder", {}).get("topics")
     if chosen:
+        from pdtm_ros.interfaces import rig_topic_specs
+
         available = rig_topic_specs(cfg)
         unknown = [t for t in chosen if t not in available]
         if unknown:

@@ -64,6 +64,7 @@ class LabNode(Publishing, Node):
         self.loop: Lockstep | DeadlineLoop | None = None  # a servo role's driver (servo_driver), the spin loop's to poll
         self.fault_plan = self._load_fault_plan()
         self.t_start = time.monotonic()
+        self.compiled = None  # the compiled servo loop that runs this node's ticks (ros/compiled), if one does
 
     def _load_fault_plan(self) -> FaultPlan:
         path = self.cfg.shared["fault_plan"]
@@ -90,9 +91,18 @@ class LabNode(Publishing, Node):
     def start(self) -> None:
         """Wait for peers, announce readiness; subclasses extend it."""
 
+    def attend(self) -> float:
+        """The work of :meth:`Publishing.attend`; and a compiled servo loop that ended by itself ends the
+        node with its reason."""
+        if self.compiled is not None and self.stop_reason is None and (why := self.compiled.failure()):
+            self.abort(why)
+        return super().attend()
+
     def shutdown(self) -> None:
         """Publish the final report on /diagnostics (what was published, timing figures) and make sure
-        the readers have it before the node goes away."""
+        the readers have it before the node goes away (a compiled servo loop stopped first)."""
+        if self.compiled is not None:
+            self.compiled.stop()
         deadline = time.monotonic() + 3.0  # first let the readers (the recorder) take what is still in flight
         for pub in self.publishers:
             if pub is not self._diag_pub and time.monotonic() < deadline:
@@ -146,6 +156,8 @@ class LabNode(Publishing, Node):
     def figures(self) -> dict:
         """Figures so far, for /diagnostics (counts of what was published, timing): every second while
         the node runs, and once more when it stops."""
+        if self.compiled is not None:
+            self.compiled.sync()
         figures = self.publishing_figures()
         figures[PROCESS_CPU] = round(time.process_time(), 3)  # (a container's nodes: their process's, each)
         return figures

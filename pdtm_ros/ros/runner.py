@@ -62,6 +62,7 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     code = 0
     factory = factories[0]
+    compiled = None
     try:
         for factory in factories:
             nodes.append(factory())
@@ -69,6 +70,7 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
                 profile.unlink(missing_ok=True)  # gone now, so that a killed container leaves no file behind
             if signals:
                 raise Stopped(f"signal {signals[0]}")
+        compiled = _compiled_loop(nodes, handoff)
         executor = EventsExecutor()
         if handoff:
             executor = LocalDelivery(executor)
@@ -94,6 +96,8 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         code = 3
     finally:
+        if compiled is not None:
+            compiled.close()
         for node in nodes:
             node.destroy_node()
         if rclpy.ok():
@@ -101,6 +105,36 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
         if profile is not None:
             profile.unlink(missing_ok=True)
     return code
+
+
+def _compiled_loop(nodes: list[LabNode], handoff: bool):
+    """The compiled servo loop of this process's nodes if ``PDTM_SERVO=compiled`` asks for one (None: the Python
+    path; so for nodes that have no compiled loop); ConfigError if the plant's nodes are here but these nodes,
+    their config or this rclpy cannot run it (ros/compiled)."""
+    from pdtm_ros.interfaces import SERVO_ENV
+    from pdtm_ros.ros.compiled import PLANT_NODES, servo_path, unsupported
+
+    try:
+        if servo_path() != "compiled":
+            return None
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    from pdtm_ros.ros.compiled.plant_loop import CompiledPlant
+    from pdtm_ros.ros.rcl_direct import RclMismatch
+
+    names = [node.get_name() for node in nodes]
+    if not PLANT_NODES & set(names):
+        return None  # (no compiled loop of this process's nodes yet: their Python path)
+    why = unsupported(nodes[0].cfg.shared, names)
+    if why is None and not handoff:
+        why = "the composed plant's compiled loop needs the container's direct hand-off (PDTM_CONTAINER_DELIVERY=handoff)"
+    if why:
+        raise ConfigError(f"{SERVO_ENV}=compiled: {why}")
+    by_name = {node.get_name(): node for node in nodes}
+    try:
+        return CompiledPlant(by_name["building"], by_name["hydraulic_actuators"])
+    except RclMismatch as exc:
+        raise ConfigError(f"{SERVO_ENV}=compiled: {exc}") from None
 
 
 def _realtime(nodes: list[LabNode]) -> None:
