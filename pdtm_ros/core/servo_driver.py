@@ -27,8 +27,14 @@ CATCH_UP_PERIODS = 4  # a plant this many servo periods behind its deadline re-b
 
 
 def tick_ns(k: int, rate_hz: float) -> int:
-    """Time (ns) of servo tick k on a grid that starts at 0: ``k / rate``."""
+    """Time (ns) of servo tick k on a grid that starts at 0: ``k / rate``.  (Plain Python that numba also
+    compiles, to the same integers: the compiled servo path's stamps, pdtm_ros/ros/compiled.)"""
     return int(round(k * 1e9 / rate_hz))
+
+
+def tick_of_ns(stamp_ns: int, rate_hz: float) -> int:
+    """The servo tick of a stamp (ns) on that grid (the nearest)."""
+    return int(round(stamp_ns * rate_hz / 1e9))
 
 
 class Durations:

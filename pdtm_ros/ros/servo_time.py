@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from builtin_interfaces.msg import Time
 
-from pdtm_ros.core.servo_driver import tick_ns
+from pdtm_ros.core.servo_driver import tick_ns, tick_of_ns
 
 
 class TickClock:
@@ -21,7 +21,7 @@ class TickClock:
         return self.time_of_ns(self.stamp_ns(k))
 
     def tick_of_ns(self, stamp_ns: int) -> int:
-        return int(round(stamp_ns * self.rate / 1e9))
+        return tick_of_ns(stamp_ns, self.rate)
 
     @staticmethod
     def time_of_ns(stamp_ns: int) -> Time:

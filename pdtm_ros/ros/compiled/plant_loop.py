@@ -33,6 +33,7 @@ import numba
 import numpy as np
 from rclpy.guard_condition import GuardCondition
 
+from pdtm_ros.core import servo_driver
 from pdtm_ros.core.actuator import actuator_step
 from pdtm_ros.core.building import specimen_correct, specimen_predict
 from pdtm_ros.core.instruments import read_channels
@@ -55,16 +56,9 @@ STATUS_WORDS = PUBLISHED + len(PUBLISHERS)
 OK, STOPPED, OUT_OF_TURN, LAYOUT, RCL_ERROR, READER_STUCK = 0, 1, 2, 3, 4, 5
 
 
-@numba.njit(nogil=True, cache=True)
-def tick_ns(k, rate):
-    """Stamp (ns) of tick k: ``round(k / rate)`` in ns, as :func:`pdtm_ros.core.servo_driver.tick_ns`."""
-    return np.int64(round(k * 1e9 / rate))
-
-
-@numba.njit(nogil=True, cache=True)
-def tick_of_ns(stamp_ns, rate):
-    """The tick of a stamp (ns), as :meth:`pdtm_ros.ros.servo_time.TickClock.tick_of_ns`."""
-    return np.int64(round(stamp_ns * rate / 1e9))
+# the servo grid's tick <-> stamp (ns) rules of the Python path, compiled from their one source
+tick_ns = numba.njit(nogil=True, cache=True)(servo_driver.tick_ns)
+tick_of_ns = numba.njit(nogil=True, cache=True)(servo_driver.tick_of_ns)
 
 
 @numba.njit(nogil=True, cache=True)
