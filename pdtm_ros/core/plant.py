@@ -93,6 +93,14 @@ class PlantActuators:
         return self.model.force
 
 
+def current_out_of_turn(answered: int, k: int) -> str | None:
+    """Sim clock's pairing rule: tick k (k >= 1) takes the AC's answer to DAQ sample k-1; the reason a
+    current answering sample ``answered`` breaks it (None: it does not)."""
+    if answered == k - 1:
+        return None
+    return f"valve current of DAQ sample {answered} arrived when tick {k} needed sample {k - 1}"
+
+
 class ValveHold:
     """Real clock: the valves' zero-order hold of the AC's newest current, and when the emulated plant waits.
 

@@ -28,7 +28,7 @@ from sensor_msgs.msg import JointState
 
 from pdtm_ros.params import assembly
 from pdtm_ros.core.faults import TopicFaults
-from pdtm_ros.core.plant import PlantActuators
+from pdtm_ros.core.plant import PlantActuators, current_out_of_turn
 from pdtm_ros.core.servo_driver import Durations
 from pdtm_ros.interfaces import T_CURRENT, T_FORCE, T_POSITION
 from pdtm_ros.ros.compiled import servo_path
@@ -62,9 +62,9 @@ class _PairedValves:
             else:
                 if not self.currents:
                     return
-                ku = self.ticks.tick_of_ns(self.currents[0].stamp_ns)
-                if ku != k - 1:
-                    self.node.abort(f"valve current of DAQ sample {ku} arrived when tick {k} needed sample {k - 1}")
+                why = current_out_of_turn(self.ticks.tick_of_ns(self.currents[0].stamp_ns), k)
+                if why:
+                    self.node.abort(why)
                     return
                 u = self.currents.popleft().effort
             self.node.step(u, self.positions.popleft())

@@ -37,6 +37,7 @@ from pdtm_ros.core import servo_driver
 from pdtm_ros.core.actuator import actuator_step
 from pdtm_ros.core.building import specimen_correct, specimen_predict
 from pdtm_ros.core.instruments import read_channels
+from pdtm_ros.core.plant import current_out_of_turn
 from pdtm_ros.core.jit_cache import load_numba
 from pdtm_ros.ros import rcl_direct as rcl
 from pdtm_ros.ros.compiled import cdr
@@ -267,7 +268,7 @@ class CompiledPlant:
         if self.error is not None:
             return f"the compiled plant loop failed at tick {k}: {type(self.error).__name__}: {self.error}"
         return {
-            OUT_OF_TURN: f"valve current of DAQ sample {detail} arrived when tick {k} needed sample {k - 1}",
+            OUT_OF_TURN: current_out_of_turn(detail, k),
             LAYOUT: f"a valve current at tick {k} is not the AC's JointState layout (joint names "
                     f"{self.building.names}, effort only): the compiled plant loop reads no other; run --servo python",
             RCL_ERROR: f"the compiled plant loop: rcl returned {detail} at tick {k}",
