@@ -278,14 +278,7 @@ def wait(ws, subs, timeout_ns):
     set at address ``ws`` (made for at least ``subs.size`` subscriptions): rcl_wait_set_clear, one
     rcl_wait_set_add_subscription each, rcl_wait with ``timeout_ns``.  The return code of the first call
     that failed, else rcl_wait's (RCL_RET_OK: see :func:`subscription_ready`; RCL_RET_TIMEOUT)."""
-    ret = _ext_wait_set_clear(ws)
-    if ret != 0:
-        return ret
-    for i in range(subs.size):
-        ret = _ext_add_subscription(ws, subs[i], 0)
-        if ret != 0:
-            return ret
-    return _ext_wait(ws, timeout_ns)
+    return wait_guarded(ws, subs, np.zeros(0, dtype=np.uint64), timeout_ns)
 
 
 @numba.njit(nogil=True, cache=True)
