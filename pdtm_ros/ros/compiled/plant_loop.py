@@ -88,12 +88,11 @@ def _encode_send(pub, msg, lay, stamp, p, v, e, status, which, tries, scratch):
 
 
 @numba.njit(nogil=True, cache=True)
-def _take_current(io, current_lay, u, status, stop, rate, want):
+def _take_current(io, current_lay, u, status, stop, rate, want, scratch):
     """The AC's current answering DAQ sample ``want`` into ``u`` (A): take the oldest message, waiting for
     one (woken by the guard condition on a stop).  False: stop, or a code in ``status``."""
     ws, subs, guards, msg_in, info = io[0], io[1], io[2], io[3], io[4]
     template, mask, offsets = current_lay
-    scratch = np.zeros(1)
     while True:
         ret = rcl.take(subs[0], msg_in, info)
         if ret == 0:
@@ -144,6 +143,7 @@ def plant_block(ticks, io, pubs, lays, rate, tries, spec, act, daq, noise, u, x_
     dx = np.zeros(n)
     none = np.zeros(0)
     scratch = np.zeros(1)
+    truth_x, truth_v, truth_f = np.zeros(n), np.zeros(n), np.zeros(n)  # the true state of tick k
     for j in range(ticks):
         k = status[K]
         if k > 0:  # 5. the specimen takes f_k at x_k
@@ -155,7 +155,7 @@ def plant_block(ticks, io, pubs, lays, rate, tries, spec, act, daq, noise, u, x_
         # 3. predict x_{k+1}; out go the position, the DAQ sample, the true state, /clock
         for i in range(n):
             x_prev[i] = x[i]
-        truth_x, truth_v, truth_f = x.copy(), v.copy(), restoring.copy()
+            truth_x[i], truth_v[i], truth_f[i] = x[i], v[i], restoring[i]
         specimen_predict(h, x, v, a)
         if not _encode_send(pubs[0], msg_out, lays[0], stamp_next, x, none, none, status, 0, tries, scratch):
             return j
@@ -169,7 +169,7 @@ def plant_block(ticks, io, pubs, lays, rate, tries, spec, act, daq, noise, u, x_
         if k == 0:
             for i in range(n):
                 u[i] = 0.0
-        elif not _take_current(io, lays[5], u, status, stop, rate, k - 1):
+        elif not _take_current(io, lays[5], u, status, stop, rate, k - 1, scratch):
             return j
         for i in range(n):
             dx[i] = x[i] - x_pist[i]
