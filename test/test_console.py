@@ -131,7 +131,10 @@ import urllib.request  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 ARTIFACTS = Path(os.environ.get("PDTM_TEST_ARTIFACTS", ROOT / "bags" / "test-artifacts"))
-CONSOLE_RUN = "1.0"  # s of El Centro: 99 PsD steps, time to look, pause and resume from the page
+CONSOLE_RUN = "1.0"  # s of El Centro: 99 PsD steps (the Foxglove bridge's rig, stopped once it has its samples)
+# the live console's rig: 299 steps, so that the page's pause lands mid-test (with 99 steps the browser's checks
+# once took the whole test phase: the pause came at step 98/99 and the test ended instead of holding)
+LIVE_RUN = "3.0"
 _finished: dict = {}  # the live test's run, for the record test
 
 
@@ -218,7 +221,7 @@ def _shot(driver, name) -> Path:
 
 def test_live_console_shows_the_rig_and_pauses_and_resumes_it(tmp_path, ros_env, browser):
     out = tmp_path / "console"
-    proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", "--duration", CONSOLE_RUN, "--clock", "sim",
+    proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "rig", "--duration", LIVE_RUN, "--clock", "sim",
                              "--out", str(out), "--quiet", "--timeout", "500", "--console"], cwd=ROOT, env=ros_env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -263,7 +266,7 @@ def test_live_console_shows_the_rig_and_pauses_and_resumes_it(tmp_path, ros_env,
         nodes = browser.find_element("id", "nodes").text
         assert all(n in nodes for n in ("actuator_controller", "building", "pdtc", "hydraulic_actuators")), nodes
         assert "operator requests refused" in browser.find_element("id", "counts").text
-        # Pause: the PDTC holds (pdtm status says so), the page shows it (at once: 99 steps end in seconds)
+        # Pause: the PDTC holds (pdtm status says so), the page shows it (at once: the steps go on meanwhile)
         browser.find_element("id", "btn-pause").click()
         msg = _wait("the pause answer", lambda: (t := browser.find_element("id", "msg").text).startswith("pause: ") and t)
         assert "REFUSED" not in msg and ("paused after step" in msg or "pausing" in msg), msg
