@@ -263,8 +263,9 @@ def test_live_console_shows_the_rig_and_pauses_and_resumes_it(tmp_path, ros_env,
         assert _js(browser, "window.pdtmConsole.charts.current.data[1].filter(v => v !== null).length") > 0
         assert drawn0 >= 0 and len(browser.find_elements("css selector", "#charts canvas")) >= 5
         assert "ARMED" in browser.find_element("id", "interlock-state").text
-        nodes = browser.find_element("id", "nodes").text
-        assert all(n in nodes for n in ("actuator_controller", "building", "pdtc", "hydraulic_actuators")), nodes
+        # every lab node on the page (it lists the nodes as their first reports reach it: wait for the last one)
+        _wait("every lab node on the page", lambda: all(n in browser.find_element("id", "nodes").text for n in (
+            "actuator_controller", "building", "pdtc", "hydraulic_actuators")))
         assert "operator requests refused" in browser.find_element("id", "counts").text
         # Pause: the PDTC holds (pdtm status says so), the page shows it (at once: the steps go on meanwhile)
         browser.find_element("id", "btn-pause").click()

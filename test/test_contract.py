@@ -407,10 +407,11 @@ def test_parameter_table_is_the_schema():
 RIG_NODES = ("recorder", "building", "hydraulic_actuators", "actuator_controller", "pdtc")
 
 
-def _settled_graph(env, clock: str, cfg, expected=None, timeout=120.0):
+def _settled_graph(env, clock: str, cfg, expected=None, timeout=300.0):
     """The rig nodes' graph once it is complete: the recorder reads every rig topic (a node's endpoints
     appear over seconds on a busy machine, so a graph stable for a second may still be partial), and, given
-    ``expected``, until it equals it (or ``timeout`` s: the last one, for the assertion to show)."""
+    ``expected``, until it equals it (or ``timeout`` s: the last one, for the assertion to show).  The timeout
+    is a hang guard: with two CPU hogs beside the suite one mode's graph had not settled in 120 s."""
     from pdtm_ros.ros.qos import rig_topics
 
     deadline = time.monotonic() + timeout
