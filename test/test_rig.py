@@ -79,7 +79,9 @@ def _equals_reference(run, reference, ac) -> tuple[dict, dict]:
             assert 0 < entry["window_s"] <= result["test_phase_s"]
             rate = result["test_phase_ticks_per_s"]  # (window_s is rounded to 1 ms)
             assert entry["servo_ticks"] == pytest.approx(entry["window_s"] * rate, abs=1 + 1e-3 * rate)
-        assert threads[plant]["threads"]["main"]["cpu_s"] > 0
+        # the plant's ticks cost CPU on some thread of it: the main thread on the python servo path, the loop's
+        # own thread on the compiled one (whose main thread may use less than /proc's 10 ms a clock tick)
+        assert sum(use["cpu_s"] for use in threads[plant]["threads"].values()) > 0
     hist = history_from_bag(out / "bag", 2, 1024.0)
     assert len(hist.d) == len(ref["d"]) == ref_result["steps"] + 1
     for key in ("d", "v", "a", "d_cmd", "x_meas", "f_meas", "x_true", "r_true", "t", "ag"):
