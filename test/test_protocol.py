@@ -414,3 +414,69 @@ def test_reference_run_with_a_trip_ends_with_the_steps_completed_before_it(cfg):
     # the tick that tripped is the hold's first; the hold runs its ramp and the step's hold ticks
     assert len(hist.servo["t"]) == hist.trip.tick + guard.ramp.ramp_ticks + test.schedule.hold_ticks
     np.testing.assert_array_equal(hist.servo["d_cmd"][-1], guard.hold_position)
+
+
+def _answers(cfg, outside: bool) -> list:
+    """The AC's answers to made-up DAQ samples that cross the displacement limit mid-step: every sample through
+    the sequencer (``on_sample``, the Python path), or (``outside``) the ticks it hands out (``block``) answered
+    with the core kernels and reported back (``answered``), as the compiled AC loop does; each step's command
+    sent on its boundary's verdict, until the hold is done.  Returns (the answers, how many ticks were answered
+    outside)."""
+    from pdtm_ros.core.ac_sequencer import Current, Tripped
+    from pdtm_ros.core.controller import ac_current
+    from pdtm_ros.core.interlocks import checked_current
+    from pdtm_ros.core.steps import command_point
+
+    c = copy.deepcopy(cfg).replace(actuator_controller={"limits.displacement": [3e-4, 0.2]})
+    g = assembly.make_guard(c)
+    seq = AcSequencer(g, assembly.make_schedule(c))
+    rate = np.array([1e-6, 2e-6])  # m per tick: floor 1 reaches its limit in the second step
+
+    def sample(k):
+        return k, rate * k, np.array([1e2, -5e1]) * (k % 7)
+
+    out, answered_outside = [], 0
+
+    def record(actions):
+        out.extend((a.stamp, a.u) if isinstance(a, Current) else (a.trip.report(),) for a in actions
+                   if isinstance(a, (Current, Tripped)))
+
+    k = 0
+    while k < 4 * TICKS:
+        block = seq.block(k) if outside else None
+        if block is None:
+            record(seq.on_sample(*sample(k), 0.0))
+            if seq.samples and g.trip is not None:
+                break  # held: the lockstep waits for a reset
+            if seq.samples:  # the step's end verified: the next command
+                record(seq.on_command(k, seq.active[2] if seq.active else g.hold_position, rate * (k + TICKS)))
+            k = seq.next_tick
+            continue
+        ticks, j0, d_from, d_to, frac, armed = block
+        d, code, ran = np.zeros(2), 0, 0
+        for j in range(ticks):
+            _stamp, x, f = sample(k + j)
+            command_point(d_from, d_to, frac, j0 + j, d)
+            if armed:
+                code = checked_current(g.gd, g.gf, x, f, d, g.u, g.lim)
+                if code:
+                    break
+            else:
+                ac_current(g.gd, g.gf, x, f, d, g.u)
+            out.append((k + j, g.u.tolist()))
+            ran += 1
+        last = k + ran if code else k + ran - 1
+        record(seq.answered(ran, d.copy(), sample(last) if last >= k else None, 0.0, code))
+        answered_outside += ran
+        k = seq.next_tick
+    return out, answered_outside
+
+
+def test_ticks_answered_outside_the_sequencer_are_its_own_answers(cfg):
+    """The compiled AC loop's protocol (block / answered): the same currents, bit for bit, the same trip on the
+    same sample mid-step, and the same hold as the sequencer answering every sample."""
+    (python, none), (outside, ticks) = _answers(cfg, False), _answers(cfg, True)
+    assert none == 0 and ticks > 2 * TICKS  # (all but the steps' first samples, in the hold too)
+    trips = [a[0] for a in python if len(a) == 1]
+    assert len(trips) == 1 and trips[0]["cause"] == "displacement" and int(trips[0]["tick"]) % TICKS, trips
+    assert outside == python

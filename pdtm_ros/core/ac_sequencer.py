@@ -288,6 +288,51 @@ class AcSequencer:
                             trip=trip.report())
         return [Tripped(trip, self.lock)]
 
+    # -- sim clock: ticks answered outside (the AC's compiled loop, ros/compiled/ac_loop.py) ------------
+    def block(self, k: int) -> tuple | None:
+        """Sim: the servo ticks from tick ``k`` (the next to answer, no sample queued) that need nothing of
+        the sequencer, each answered on its own sample by eq. (1) outside it: ``(ticks, j0, d_from, d_to,
+        fractions, armed)``, ticks ``j0, j0 + 1, ...`` of a command from ``d_from`` to ``d_to`` (m) along
+        ``fractions`` (:func:`~pdtm_ros.core.steps.command_point`), with the limits checked
+        (:func:`~pdtm_ros.core.interlocks.checked_current`; ``armed``: the active step's ticks left) or not
+        (tripped: the hold law's ramp and settle ticks left).  None: sample k is the sequencer's
+        (:meth:`on_sample`: a step boundary, or the hold done).  Then :meth:`answered`."""
+        g = self.guard
+        if g.trip is None:
+            if self.target(k) is None:
+                return None
+            start, d_prev, d_next = self.active
+            ticks = self.schedule.ticks - (k - start)
+            if self.commands:  # (a command queued for a tick inside this step takes over there)
+                ticks = min(ticks, self.commands[0][0] - k)
+            return ticks, k - start, d_prev, d_next, self.schedule.fractions, True
+        left = g.hold_left(self.settle_ticks)
+        if not g.feedback or left <= 0:
+            return None
+        hold_from, hold_to, fractions = g.hold_ramp()
+        return left, 0, hold_from, hold_to, fractions, False
+
+    def answered(self, ticks: int, d, sample, now: float, code: int = 0) -> list:
+        """Sim: ``ticks`` samples from :attr:`next_tick` on were answered outside as :meth:`block` said, the
+        last with command ``d`` (m); ``sample`` (stamp, x m, f N; None: none taken) is the newest sample
+        taken, at ``now``.  ``code``: the limit ``checked_current`` reported on that sample, the one after
+        them (not answered; ``d`` its command, the guard's output its current): the guard trips on it and
+        the hold answers it, as in :meth:`on_sample`.  Returns the actions (the :class:`Tripped`)."""
+        g = self.guard
+        if sample is not None:
+            self.latest, self.latest_t = sample, now
+        if ticks:
+            if g.trip is None:
+                g.armed_ticks(ticks, d)
+            else:
+                g.held(ticks, d)
+            self.next_tick += ticks
+        if not code:
+            return []
+        g.tick = self.next_tick
+        g.trip_on_limit(code, sample[1], sample[2], d)
+        return self._reported()
+
     # -- inside -----------------------------------------------------------------------------------
     def _verify(self, stamp: int, tick: int, x, f) -> list:
         """Once per step boundary: a new verdict (or nothing: verified before, or it tripped)."""

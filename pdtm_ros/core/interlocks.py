@@ -222,9 +222,14 @@ class ServoGuard:
         self._hold_j = 0
 
     # -- state ------------------------------------------------------------------------------------
+    def hold_left(self, settle_ticks: int = 0) -> int:
+        """Ticks of the hold law still to run until the target has been at the hold position for
+        ``settle_ticks`` (<= 0: done)."""
+        return self.ramp.ramp_ticks + settle_ticks - self._hold_j
+
     def hold_done(self, settle_ticks: int = 0) -> bool:
         """Tripped, holding with feedback, the target at the hold position for ``settle_ticks`` more."""
-        return self.trip is not None and self.feedback and self._hold_j >= self.ramp.ramp_ticks + settle_ticks
+        return self.trip is not None and self.feedback and self.hold_left(settle_ticks) <= 0
 
     def reset_blockers(self, x, f) -> list[str]:
         """What still stands in the way of a reset (empty: it may be cleared); (x, f) the newest sample."""
