@@ -37,7 +37,7 @@ TOKEN_ENV = "PDTM_OPERATOR_TOKEN_FILE"  # names the rig's operator token file (R
 TOKEN_FILE = "operator_token"  # in the rig's output directory: the operator token, mode 0600
 CONSOLE_URL_FILE = "console.url"  # RUN/console.url (0600): the browser console's URL with the operator token
 
-# the servo path of the processes that have a compiled servo loop (the composed plant: ros/compiled/plant_loop.py)
+# the servo path of the processes that have a compiled servo loop (the composed plant, the AC alone: ros/compiled)
 SERVO_ENV, SERVO_PATHS = "PDTM_SERVO", ("python", "compiled")
 HEARTBEAT_PERIOD = 0.1  # s between a node's heartbeats (ros/safety.py watches them)
 # one message per servo tick, each stamped with its tick's time (header.stamp, or /clock's own time)

@@ -165,6 +165,21 @@ def batch_scenario(name: str, cost: float = 1.0):
     return register
 
 
+def per_servo_path(name: str) -> tuple[str, str]:
+    """The batch jobs of :func:`batch_scenario_per_servo_path` ``name``: (the Python servo path's, the compiled one's)."""
+    return name, f"{name}-compiled"
+
+
+def batch_scenario_per_servo_path(name: str, cost: float = 1.0):
+    """Register ``scenario(dir, env, servo)`` as two batch jobs (:func:`per_servo_path`): ``servo`` python and
+    compiled (``pdtm rig --servo``)."""
+    def register(scenario):
+        for job, servo in zip(per_servo_path(name), ("python", "compiled")):
+            batch_scenario(job, cost)(lambda d, env, servo=servo: scenario(d, env, servo))
+        return scenario
+    return register
+
+
 def batch_run(name: str, timeout: float = 240, cost: float = 1.0):
     """Register ``make(dir)`` as the batch run ``name``: it writes what the `pdtm` command needs into ``dir``
     and returns its arguments (``--out`` inside ``dir``); the job's outcome is (CompletedProcess, out)."""

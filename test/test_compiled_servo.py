@@ -1,31 +1,49 @@
-"""The compiled servo path (issue 30): the composed plant's servo ticks in one nopython loop on rcl
-(pdtm_ros/ros/compiled), against the nodes' Python path — real rclpy, real processes, `pdtm rig --servo`."""
+"""The compiled servo path (issue 30): the composed plant's servo ticks and the AC's, each process's in one
+nopython loop on rcl (pdtm_ros/ros/compiled), against the nodes' Python path — real rclpy, real processes,
+`pdtm rig --servo`."""
+import json
+
 import pytest
 
 from conftest import CONFIG, SHORT, batch_run, pdtm
 from pdtm_ros.io.bag import read_messages
 from pdtm_ros.interfaces import SERVO_TOPICS, T_PSD_STATE
+from pdtm_ros.ros.lab_node import SERVO_LOOP
 from test_rig import _equals_reference
 
 batch_run("rig-realistic-compiled")(lambda d: (
     "rig", CONFIG, "--duration", SHORT, "--ac", "realistic", "--clock", "sim", "--servo", "compiled",
     "--out", d / "out", "--quiet", "--timeout", 210))
+batch_run("rig-realistic-none-compiled")(lambda d: (
+    "rig", CONFIG, "--duration", SHORT, "--ac", "realistic", "--clock", "sim", "--servo", "compiled",
+    "--compose", "none", "--out", d / "out", "--quiet", "--timeout", 210))
+COMPILED = {"rig-realistic-compiled": {"plant", "actuator_controller"},  # the processes with a compiled loop
+            "rig-realistic-none-compiled": {"actuator_controller"}}
 
 
-@pytest.mark.batch_runs("rig-realistic-compiled")
-def test_the_compiled_plant_loop_equals_the_reference(batch_runs, reference):
-    """The composed plant ticked by the compiled loop gives the reference run's numbers, every tick."""
-    ref_result, counts = _equals_reference(batch_runs["rig-realistic-compiled"], reference, "realistic")
+@pytest.mark.batch_runs(*COMPILED)
+@pytest.mark.parametrize("job", list(COMPILED))
+def test_the_compiled_loops_equal_the_reference(batch_runs, reference, job):
+    """The AC and the composed plant (--compose plant), or the AC alone (--compose none: the building and the
+    actuators on their Python path), ticked by their compiled loops, give the reference run's numbers, every
+    tick."""
+    ref_result, counts = _equals_reference(batch_runs[job], reference, "realistic")
     ticks = ref_result["steps"] * (ref_result["ramp_ticks"] + ref_result["hold_ticks"])
     assert counts["/ac/valve_current"] == ticks
     assert ticks + 1 <= counts["/daq/measurement"] <= ticks + 2
+    result = json.loads((batch_runs[job][1] / "result.json").read_text())
+    compiled = {process for process, nodes in result["processes"].items()
+                if all(result["node_reports"][n].get(SERVO_LOOP) for n in nodes)}
+    assert compiled == COMPILED[job], result["node_reports"]
+    assert result["node_reports"]["actuator_controller"]["published /ac/valve_current"] == str(ticks)
 
 
-@pytest.mark.batch_runs("rig-realistic", "rig-realistic-compiled")
-def test_both_servo_paths_record_the_same_bytes(batch_runs):
+@pytest.mark.batch_runs("rig-realistic", *COMPILED)
+@pytest.mark.parametrize("job", list(COMPILED))
+def test_both_servo_paths_record_the_same_bytes(batch_runs, job):
     """Every servo message and every PsD state of the compiled path's bag is, byte for byte and in order, the
     Python path's (sim clock: the same test gives the same messages whatever runs the ticks)."""
-    bags = [batch_runs[name][1] / "bag" for name in ("rig-realistic", "rig-realistic-compiled")]
+    bags = [batch_runs[name][1] / "bag" for name in ("rig-realistic", job)]
     for topic in (*SERVO_TOPICS, T_PSD_STATE):
         python, compiled = ([raw for _t, _time, raw in read_messages(bag, [topic])] for bag in bags)
         assert len(python) > 29, topic  # (at least one message a PsD step on each)
@@ -35,9 +53,9 @@ def test_both_servo_paths_record_the_same_bytes(batch_runs):
 
 @pytest.mark.parametrize("extra, why", [
     (("--clock", "real"), "sim clock only"),
-    (("--compose", "none"), "runs the composed plant"),
-    (("--ac", "ideal"), "needs the realistic AC"),
-    (("--faults", "SENSOR_PLAN", "--clock", "sim"), "injects no faults"),
+    (("--compose", "all"), "--compose all"),
+    (("--ac", "ideal"), "need the realistic AC"),
+    (("--faults", "SENSOR_PLAN", "--clock", "sim"), "inject no faults"),
 ])
 def test_what_the_compiled_loop_cannot_run_is_refused_before_anything_starts(tmp_path, extra, why):
     out = tmp_path / "out"

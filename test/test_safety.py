@@ -25,8 +25,8 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import (CONFIG, OPERATOR_RUN, ROOT, batch_scenario, pdtm, project_processes, stall_tolerant, start_rig,
-                      wait_for_tick0)
+from conftest import (CONFIG, OPERATOR_RUN, ROOT, batch_scenario, batch_scenario_per_servo_path, per_servo_path, pdtm,
+                      project_processes, stall_tolerant, start_rig, wait_for_tick0)
 from pdtm_ros.params import assembly
 from pdtm_ros.io.bag import custom_data, deserialize, read_messages
 from pdtm_ros.params.config import ConfigError, load_config
@@ -342,10 +342,10 @@ def test_the_watchdog_timer_skips_one_check_after_its_node_stood_still_never_two
 # --------------------------------------------------------------------------- the rig: real node processes
 
 @contextlib.contextmanager
-def _rig(tmp_path, env, name, duration, config=CONFIG):
+def _rig(tmp_path, env, name, duration, config=CONFIG, servo="python"):
     """`pdtm rig` (sim clock) in the background, once its test is under way; killed if still running at the end."""
     out = tmp_path / name
-    proc = start_rig(out, env, duration, config, timeout=900)
+    proc = start_rig(out, env, duration, config, timeout=900, servo=servo)
     try:
         wait_for_tick0(out, proc)
         yield proc, out
@@ -480,9 +480,10 @@ def test_pause_and_resume_end_exactly_as_an_uninterrupted_run(batch_runs):
     batch_runs["safety-pause"]  # the scenario above, in the session's batch
 
 
-@batch_scenario("safety-estop", cost=2.0)
-def _estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
-    with _rig(tmp_path, ros_env, "estop", OPERATOR_RUN) as (proc, out):
+# the compiled AC loop: the e-stop returns it to Python mid-block, the reset is served on its thread
+@batch_scenario_per_servo_path("safety-estop", cost=2.0)
+def _estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env, servo):
+    with _rig(tmp_path, ros_env, "estop", OPERATOR_RUN, servo=servo) as (proc, out):
         res = pdtm("estop", out, "--reason", "rehearsal", env=ros_env, timeout=60)
         assert res.returncode == 0 and "interlock tripped: e-stop: rehearsal" in res.stdout, res.stdout + res.stderr
         text = _wait_status(ros_env, [out], "pdtc: paused")
@@ -508,9 +509,10 @@ def _estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
     assert du[k_trip - 1: k_trip + RAMP + SETTLE].max() <= 3 * normal  # no step change of current
 
 
-@pytest.mark.batch_runs("safety-estop")
-def test_estop_trips_the_rig_holds_and_a_reset_resumes_it(batch_runs):
-    batch_runs["safety-estop"]  # the scenario above, in the session's batch
+@pytest.mark.batch_runs(*per_servo_path("safety-estop"))
+@pytest.mark.parametrize("job", per_servo_path("safety-estop"))
+def test_estop_trips_the_rig_holds_and_a_reset_resumes_it(batch_runs, job):
+    batch_runs[job]  # the scenario above, in the session's batch
 
 
 def _config_with(tmp_path, **limits):
@@ -521,15 +523,16 @@ def _config_with(tmp_path, **limits):
     return path
 
 
-@batch_scenario("safety-limit", cost=1.4)
-def _a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
+# the AC's (and the composed plant's) compiled loops: the trip inside a compiled block, the hold's ticks compiled
+@batch_scenario_per_servo_path("safety-limit", cost=1.4)
+def _a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env, servo):
     path = _config_with(tmp_path, displacement=[3.0e-5, 3.0e-5])
     cfg = load_config(path)
     cfg = cfg.replace(pdtc={"motion.duration": 0.3})
     test = assembly.make_test(cfg, "realistic")
     ref = run_realistic(test, guard=assembly.make_guard(cfg, test.controller))
     assert ref.trip is not None and ref.trip.cause == "displacement"
-    with _rig(tmp_path, ros_env, "limit", "0.3", config=path) as (proc, out):
+    with _rig(tmp_path, ros_env, "limit", "0.3", config=path, servo=servo) as (proc, out):
         text = _wait_status(ros_env, [out], "interlock: TRIPPED")
         assert "displacement limit on floor" in text
         _wait_status(ros_env, [out], "pdtc: paused")
@@ -546,14 +549,17 @@ def _a_limit_trips_the_rig_as_it_trips_the_reference(tmp_path, ros_env):
     np.testing.assert_array_equal(u, ref.servo["u"])
     assert _steps_in_bag(out / "bag") == list(range(len(ref.d)))
     assert project_processes(str(out)) == []
+    return trips[0]
 
 
-@pytest.mark.batch_runs("safety-limit")
-def test_a_limit_trips_the_rig_as_it_trips_the_reference(batch_runs):
+@pytest.mark.batch_runs(*per_servo_path("safety-limit"))
+@pytest.mark.parametrize("job", per_servo_path("safety-limit"))
+def test_a_limit_trips_the_rig_as_it_trips_the_reference(batch_runs, job):
     """A displacement limit the 0.3 s test crosses: the sim rig's AC trips on the same sample as the
     reference with the same guard, holds with the same currents, bit for bit, and the PDTC pauses
-    with the steps completed before the trip."""
-    batch_runs["safety-limit"]  # the scenario above, in the session's batch
+    with the steps completed before the trip; on either servo path, with the same trip report."""
+    trip = batch_runs[job]  # the scenario above, in the session's batch
+    assert trip == batch_runs[per_servo_path("safety-limit")[0]]
 
 
 _INJECT = textwrap.dedent("""

@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pdtm_ros.interfaces import SERVO_ENV
 from pdtm_ros.io.files import write_text_atomic
 from pdtm_ros.launch.profiling import PhaseThreads
 from pdtm_ros.launch.resume import CHECKPOINT_FILE, LOST_FILE
@@ -20,6 +21,7 @@ from pdtm_ros.launch.topology import rig_processes
 from pdtm_ros.params.config import ConfigError, LabConfig
 from pdtm_ros.platform.dds import remove_dead_shm
 from pdtm_ros.platform.scheduling import stat_cpu_seconds
+from pdtm_ros.ros.compiled import process_servo_path
 
 # Processes off the servo loop's critical path run at a lower CPU priority, as a lab's logging PC would: on a
 # small machine they must not steal the core the building -> AC -> actuators chain needs.  The recorder only in
@@ -162,6 +164,8 @@ class RigRun:
             if node != name:
                 (log.parent / f"{node}.log").symlink_to(log.name)
         env, host = self.env, self.host_of(nodes[0])
+        if SERVO_ENV in env:  # compiled only where a compiled loop runs this process's nodes (ros/compiled)
+            env = {**env, SERVO_ENV: process_servo_path(nodes, env[SERVO_ENV])}
         if host is not None:
             cmd, env = host.command(cmd), host.env(self.env)
         fds = ()

@@ -33,9 +33,9 @@ class RigSpec:
     (bind address, port) of a `pdtm console` of the rig, started with it (its URL with the operator token is
     printed); ``foxglove``: the port of a Foxglove WebSocket bridge of the rig's topics (127.0.0.1).  Both run
     off the loop (nice 10) and end with the rig; neither one's death stops the test.  ``compose``: which
-    nodes share a process (:func:`~.topology.rig_processes`).  ``servo``: ``compiled`` runs the composed
-    plant's servo ticks in its compiled loop (:mod:`pdtm_ros.ros.compiled`), ``python`` on the nodes' Python
-    path."""
+    nodes share a process (:func:`~.topology.rig_processes`).  ``servo``: ``compiled`` runs the servo ticks of
+    each process that has a compiled loop in it (the composed plant, the AC alone: :mod:`pdtm_ros.ros.compiled`),
+    ``python`` on the nodes' Python path."""
 
     cfg: LabConfig
     out: Path
@@ -90,10 +90,9 @@ class RigSpec:
         if self.servo not in SERVO_PATHS:
             raise ConfigError(f"--servo {self.servo!r}: choose one of {', '.join(SERVO_PATHS)}")
         if self.servo == "compiled":
-            plant = next((nodes for _name, nodes in rig_processes(self.ac, self.plant, self.compose, self.controller)
-                          if "building" in nodes), ())
+            processes = [nodes for _name, nodes in rig_processes(self.ac, self.plant, self.compose, self.controller)]
             shared = {"clock_mode": self.clock, "ac_mode": self.ac, "fault_plan": self.cfg.shared["fault_plan"]}
-            why = unsupported(shared, plant)
+            why = unsupported(shared, processes)
             if why:
                 raise ConfigError(f"--servo compiled: {why}")
 

@@ -17,7 +17,10 @@ miss (counted late); it measures its loop period and the closure latency (DAQ sa
 out).  Watchdogs: heartbeats of the peers (both
 clocks); real clock only, a stale DAQ and a late command.  ``/pdtm/reset`` (with the operator token,
 :mod:`pdtm_ros.ros.safety`) clears a trip once no cause remains.  Malformed messages are refused at the
-boundary (:mod:`pdtm_ros.ros.message_checks`).
+boundary (:mod:`pdtm_ros.ros.message_checks`).  With ``--servo compiled`` (sim clock, the node alone in its
+process) the compiled AC loop (:mod:`pdtm_ros.ros.compiled.ac_loop`) answers the DAQ samples the sequencer
+hands out and gives this node the others (:meth:`ActuatorControllerNode.on_sample`); the events that touch
+the sequencer run on its thread (:meth:`ActuatorControllerNode.protocol`).
 """
 from __future__ import annotations
 
@@ -114,7 +117,7 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.pub = self.create_publisher(JointState, T_CURRENT, self.servo_qos)
         self.pub_interlock = self.create_publisher(DiagnosticArray, T_INTERLOCK, LATCHED_QOS)
         # servo messages as CDR bytes (ros/servo_cdr.py)
-        self.sub_daq = self.create_subscription(JointState, T_DAQ, self.on_daq, self.servo_qos, raw=True)
+        self.sub_daq = self.servo_subscription(JointState, T_DAQ, self.on_daq)  # (or the compiled AC loop's)
         self.daq_wire = JointStateWire(self.names, ("position", "effort"))
         self.current_wire = JointStateWire(self.names, ("effort",))
         self.inject_faults_on(T_CURRENT)
@@ -137,9 +140,22 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_CURRENT))], [(self.sub_daq, 1), (self.sub_cmd, 1)],
                             self.peer_timeout)
         self.publish_interlock(self.seq.lock)
+        if self.compiled is not None:
+            self.compiled.start()  # the compiled AC loop answers the DAQ samples from now on
 
     # -- inputs -----------------------------------------------------------------------------------
+    def protocol(self, fn, wait: bool = False, interrupt: bool = True):
+        """Run ``fn()``, an event that touches the sequencer or the guard: here, or on the compiled AC loop's
+        thread, between two of its ticks (:meth:`CompiledAc.call`; ``wait``: for its result, ``interrupt``:
+        at once)."""
+        if self.compiled is None:
+            return fn()
+        return self.compiled.call(fn, wait, interrupt)
+
     def on_command(self, msg: JointTrajectory) -> None:
+        self.protocol(lambda: self.command(msg), interrupt=False)
+
+    def command(self, msg: JointTrajectory) -> None:
         ends = command_ends(msg, self.names)
         if ends is not None and self.seq.resent(*ends):
             return  # the same command again (a restarted PDTC's re-send): already taken
@@ -149,18 +165,22 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
 
     def on_daq(self, data: bytes) -> None:
         got = self.daq_gate.accept(self.daq_wire.decode(data))
-        if got is None:
-            return
+        if got is not None:
+            self.on_sample(*got)
+
+    def on_sample(self, stamp: int, x, f) -> None:
+        """A DAQ sample (stamp ns, x m, f N) accepted; the compiled AC loop hands over those the sequencer sees."""
         if self.seq.latest is None:
             self.heartbeats.arm()  # the test is under way
         now = time.monotonic()
         if self.seq.latest_t is not None and now - self.seq.latest_t > self.daq_gap:
             self.daq_gap = now - self.seq.latest_t
-        self.loop.follow(got[0], now)
-        self.act(self.seq.on_sample(*got, now))
+        self.loop.follow(stamp, now)
+        self.act(self.seq.on_sample(stamp, x, f, now))
 
     def on_estop(self, msg: String) -> None:
-        self.act(self.seq.trip("estop", f"e-stop: {msg.data or 'no reason given'}", self.tick_now()))
+        detail = f"e-stop: {msg.data or 'no reason given'}"
+        self.protocol(lambda: self.act(self.seq.trip("estop", detail, self.tick_now())))
 
     def on_pdtc_status(self, msg: DiagnosticArray) -> None:
         self.pdtc_status = decode_test_status(msg).status
@@ -171,16 +191,22 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.act(self.seq.tick(k, time.monotonic()))
 
     def watch(self) -> None:
-        """Watchdogs, every WATCH_PERIOD s (the sequencer's rules)."""
-        self.act(self.seq.watch(time.monotonic(), self.heartbeats.overdue(), self.pdtc_status == STATUS_RUNNING,
-                                self.tick_now()))
+        """Watchdogs, every WATCH_PERIOD s (the sequencer's rules; a silent peer's at once)."""
+        now, silent, running = time.monotonic(), self.heartbeats.overdue(), self.pdtc_status == STATUS_RUNNING
+        self.protocol(lambda: self.act(self.seq.watch(now, silent, running, self.tick_now())),
+                      interrupt=silent is not None)
 
     def on_reset(self) -> tuple[bool, str]:
         """/pdtm/reset: clear the trip if no cause remains; the next command ramps from the hold position."""
         silent = self.heartbeats.silent()
-        actions = self.seq.reset([self.heartbeats.describe(silent)] if silent else [], time.monotonic())
-        self.act(actions)
-        return actions[-1].ok, actions[-1].message  # (the Answer)
+        blockers = [self.heartbeats.describe(silent)] if silent else []
+
+        def reset() -> tuple[bool, str]:
+            actions = self.seq.reset(blockers, time.monotonic())
+            self.act(actions)
+            return actions[-1].ok, actions[-1].message  # (the Answer)
+
+        return self.protocol(reset, wait=True)
 
     def tick_now(self) -> int:
         """The servo tick a trip from outside takes effect at (the next sample the AC answers)."""

@@ -31,7 +31,6 @@ from pdtm_ros.core.faults import TopicFaults
 from pdtm_ros.core.plant import PlantActuators, current_out_of_turn
 from pdtm_ros.core.servo_driver import Durations
 from pdtm_ros.interfaces import T_CURRENT, T_FORCE, T_POSITION
-from pdtm_ros.ros.compiled import servo_path
 from pdtm_ros.ros.lab_node import LabNode
 from pdtm_ros.ros.runner import run_node
 from pdtm_ros.core.warm_up import warm_up
@@ -146,12 +145,7 @@ class HydraulicActuatorsNode(LabNode):
         self.actuators = self.plant.model
         self.pub = self.create_publisher(JointState, T_FORCE, self.servo_qos)
         # servo messages as CDR bytes (ros/servo_cdr.py)
-        if servo_path() == "compiled":  # the composed plant's compiled loop takes the currents (ros/compiled)
-            from pdtm_ros.ros.rcl_direct import create_loop_subscription
-
-            self.sub_u = create_loop_subscription(self, JointState, T_CURRENT, self.servo_qos)
-        else:
-            self.sub_u = self.create_subscription(JointState, T_CURRENT, self.on_current, self.servo_qos, raw=True)
+        self.sub_u = self.servo_subscription(JointState, T_CURRENT, self.on_current)  # (or the compiled plant's)
         self.sub_x = self.create_subscription(JointState, T_POSITION, self.on_position, self.servo_qos, raw=True)
         self.current_wire = JointStateWire(self.names, ("effort",))
         self.position_wire = JointStateWire(self.names, ("position",))

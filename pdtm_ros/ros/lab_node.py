@@ -33,6 +33,7 @@ class Stopped(Exception):
 
 
 PROCESS_CPU = "process CPU s"  # a node's figure: user + system CPU time of its process, every thread, s
+SERVO_LOOP = "servo loop"  # a node's figure: the compiled loop that runs its servo ticks (ros/compiled), if one does
 
 
 class LabNode(Publishing, Node):
@@ -72,6 +73,19 @@ class LabNode(Publishing, Node):
             return FaultPlan([])
         # (the bridge learns n from its parameters)
         return make_fault_plan(self.cfg, self.n, faultable_topics(self.cfg), path)
+
+    def servo_subscription(self, msg_type, topic: str, callback):
+        """A servo topic's subscription of CDR bytes: the executor's, calling ``callback(data)``, or, when
+        ``PDTM_SERVO=compiled`` (the launcher sets it only where a compiled loop runs the process's nodes), the
+        compiled loop's alone (:func:`pdtm_ros.ros.rcl_direct.create_loop_subscription`: the same topic, type
+        and QoS in the graph, never taken from by the executor)."""
+        from pdtm_ros.ros.compiled import servo_path
+
+        if servo_path() == "compiled":
+            from pdtm_ros.ros.rcl_direct import create_loop_subscription
+
+            return create_loop_subscription(self, msg_type, topic, self.servo_qos)
+        return self.create_subscription(msg_type, topic, callback, self.servo_qos, raw=True)
 
     def recorder_reads(self, topic: str) -> int:
         """1 if the rig's recorder reads ``topic`` (a reader to wait for), else 0 (interfaces.recorder_reads)."""
@@ -160,6 +174,8 @@ class LabNode(Publishing, Node):
             self.compiled.sync()
         figures = self.publishing_figures()
         figures[PROCESS_CPU] = round(time.process_time(), 3)  # (a container's nodes: their process's, each)
+        if self.compiled is not None:
+            figures[SERVO_LOOP] = self.compiled.name
         return figures
 
     def stop(self, reason: str) -> None:

@@ -109,30 +109,37 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
 
 def _compiled_loop(nodes: list[LabNode], handoff: bool):
     """The compiled servo loop of this process's nodes if ``PDTM_SERVO=compiled`` asks for one (None: the Python
-    path; so for nodes that have no compiled loop); ConfigError if the plant's nodes are here but these nodes,
-    their config or this rclpy cannot run it (ros/compiled)."""
+    path, so for nodes that tick at no servo rate); ConfigError if servo nodes are here but no compiled loop
+    runs them together, or their config or this rclpy cannot run it (ros/compiled)."""
     from pdtm_ros.interfaces import SERVO_ENV
-    from pdtm_ros.ros.compiled import PLANT_NODES, servo_path, unsupported
+    from pdtm_ros.ros.compiled import loop_of, no_loop, servo_path, unsupported
 
     try:
         if servo_path() != "compiled":
             return None
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    from pdtm_ros.ros.compiled.plant_loop import CompiledPlant
     from pdtm_ros.ros.rcl_direct import RclMismatch
 
     names = [node.get_name() for node in nodes]
-    if not PLANT_NODES & set(names):
-        return None  # (no compiled loop of this process's nodes yet: their Python path)
-    why = unsupported(nodes[0].cfg.shared, names)
-    if why is None and not handoff:
+    loop = loop_of(names)
+    why = no_loop(names)
+    if loop is None and why is None:
+        return None  # (nodes that tick at no servo rate: their Python path)
+    why = why or unsupported(nodes[0].cfg.shared, [names])
+    if why is None and loop == "plant" and not handoff:
         why = "the composed plant's compiled loop needs the container's direct hand-off (PDTM_CONTAINER_DELIVERY=handoff)"
     if why:
         raise ConfigError(f"{SERVO_ENV}=compiled: {why}")
     by_name = {node.get_name(): node for node in nodes}
     try:
-        return CompiledPlant(by_name["building"], by_name["hydraulic_actuators"])
+        if loop == "plant":
+            from pdtm_ros.ros.compiled.plant_loop import CompiledPlant
+
+            return CompiledPlant(by_name["building"], by_name["hydraulic_actuators"])
+        from pdtm_ros.ros.compiled.ac_loop import CompiledAc
+
+        return CompiledAc(by_name["actuator_controller"])
     except RclMismatch as exc:
         raise ConfigError(f"{SERVO_ENV}=compiled: {exc}") from None
 

@@ -5,8 +5,15 @@
   check of the library versions and struct layouts it assumes;
 * :mod:`.cdr` — the servo messages' CDR bytes written and read in compiled code (the layouts of
   :class:`pdtm_ros.ros.servo_cdr.JointStateWire`, byte for byte);
+* :mod:`.servo_io` — what every loop does on rcl (publish with the back-pressure rule, take in turn), their
+  status words, and the Python side they share (rcl objects, thread, failure);
 * :mod:`.plant_loop` — the composed plant's servo loop (the ``building`` and ``hydraulic_actuators``
-  nodes of one process), on the core's kernels (:mod:`pdtm_ros.core.fused_servo` inlines the same ones).
+  nodes of one process), on the core's kernels (:mod:`pdtm_ros.core.fused_servo` inlines the same ones);
+* :mod:`.ac_loop` — the actuator controller's servo loop (the node alone in its process), on the same
+  kernels, its step protocol left to :class:`~pdtm_ros.core.ac_sequencer.AcSequencer`.
+
+``PDTM_SERVO`` is per process: the launcher gives ``compiled`` to the processes whose nodes have a compiled
+loop (:func:`loop_of`) and ``python`` to the others (:func:`process_servo_path`).
 """
 from __future__ import annotations
 
@@ -15,6 +22,9 @@ import os
 from pdtm_ros.interfaces import SERVO_ENV, SERVO_PATHS
 
 PLANT_NODES = frozenset(("building", "hydraulic_actuators"))  # the nodes the compiled plant loop runs
+AC_NODES = frozenset(("actuator_controller",))  # the node the compiled AC loop runs
+LOOPS = {PLANT_NODES: "plant", AC_NODES: "ac"}  # a process's nodes -> its compiled loop
+SERVO_NODES = PLANT_NODES | AC_NODES  # the nodes that tick at the servo rate
 
 
 def servo_path(env=None) -> str:
@@ -25,17 +35,48 @@ def servo_path(env=None) -> str:
     return value
 
 
-def unsupported(shared: dict, nodes) -> str | None:
-    """Why a process hosting ``nodes`` (names) with the shared parameters ``shared`` (clock_mode, ac_mode,
-    fault_plan) cannot run a compiled servo loop (None: it can).  Today's one: the composed plant's, in sim
-    clock, with the realistic AC and no fault plan (the faults run on the Python path)."""
+def loop_of(nodes) -> str | None:
+    """The compiled loop of a process hosting ``nodes`` (names): 'plant' (building and hydraulic_actuators),
+    'ac' (the actuator_controller alone), or None (none: its nodes run their Python path)."""
+    return LOOPS.get(frozenset(nodes))
+
+
+def process_servo_path(nodes, asked: str) -> str:
+    """``PDTM_SERVO`` of a rig's process hosting ``nodes`` when the rig asks for ``asked``: compiled only where
+    a compiled loop runs them (:func:`loop_of`)."""
+    return "compiled" if asked == "compiled" and loop_of(nodes) else "python"
+
+
+def no_loop(nodes) -> str | None:
+    """Why a process hosting ``nodes`` cannot be given ``PDTM_SERVO=compiled`` (None: it can): servo nodes that
+    no compiled loop runs together."""
+    if not SERVO_NODES & set(nodes) or loop_of(nodes):
+        return None
+    return (f"no compiled servo loop runs {', '.join(nodes)} in one process (the compiled loops run the composed "
+            "plant, building and hydraulic_actuators, and the actuator_controller alone)")
+
+
+def unsupported(shared: dict, processes) -> str | None:
+    """Why a rig whose processes host ``processes`` (tuples of node names), with the shared parameters ``shared``
+    (clock_mode, ac_mode, fault_plan), cannot run ``--servo compiled`` (None: it can).  The compiled loops run
+    in sim clock, with the realistic AC and no fault plan (the faults run on the Python path); each runs the
+    nodes of one process (:func:`loop_of`): the AC alone in its process and the composed plant; a building or
+    hydraulic_actuators alone in its process runs its Python path (``--compose none``)."""
     if shared["clock_mode"] != "sim":
-        return "the compiled plant loop runs in sim clock only; real clock runs the Python path (--servo python)"
+        return "the compiled servo loops run in sim clock only; real clock runs the Python path (--servo python)"
     if shared["ac_mode"] != "realistic":
-        return "the compiled plant loop needs the realistic AC (the ideal AC has no servo-rate plant)"
+        return "the compiled servo loops need the realistic AC (the ideal AC has no servo-rate loop)"
     if shared["fault_plan"]:
-        return "the compiled plant loop injects no faults; a fault plan runs on the Python path (--servo python)"
-    if set(nodes) != PLANT_NODES:
-        return (f"the compiled servo loop runs the composed plant (building and hydraulic_actuators in one "
-                f"process: --compose plant), not {', '.join(nodes) or 'no node'}")
+        return "the compiled servo loops inject no faults; a fault plan runs on the Python path (--servo python)"
+    processes = [tuple(nodes) for nodes in processes]
+    if any("hardware_bridge" in nodes for nodes in processes):
+        return ("the compiled servo loops are not run against the hardware bridge yet (--plant bridge): use "
+                "--servo python")
+    for nodes in processes:
+        if no_loop(nodes) and not set(nodes) < PLANT_NODES:
+            return (f"{no_loop(nodes)}: the AC and the plant in one process (--compose all) need a fused loop, "
+                    "not there yet; use --compose plant or none")
+    if not any(loop_of(nodes) for nodes in processes):
+        return ("no process of this rig has a compiled servo loop (the composed plant, building and "
+                f"hydraulic_actuators, or the actuator_controller alone), not {processes}")
     return None

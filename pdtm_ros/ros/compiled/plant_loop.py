@@ -149,6 +149,9 @@ class CompiledPlant(CompiledLoop):
                      sp.restoring, sp.scratch)
         self.act = (act.valve, act.force, act.phi, act.gam, act.p.u_max, act.p.f_max, act.p.stroke)
         self.daq = ins.read_args()
+        # the loop loaded now (numba's cache, or a first compile), not at tick 0: a block of no ticks runs none
+        plant_block(0, self.io, self.pubs, self.lays, self.rate, self.tries, self.spec, self.act, self.daq,
+                    np.zeros((0, 2 * building.n)), self.u, self.x_pist, self.status, self.flags)
 
     def _run(self) -> None:
         ins, status = self.building.instruments, self.status
