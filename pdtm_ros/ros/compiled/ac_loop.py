@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import queue
 import threading
-import time
 
 import numba
 import numpy as np
@@ -40,13 +39,15 @@ from pdtm_ros.core.steps import command_point
 from pdtm_ros.ros import rcl_direct as rcl
 from pdtm_ros.ros.compiled import cdr
 from pdtm_ros.ros.compiled.servo_io import (BLOCKED, CODE, FIRST_FREE, K, LAYOUT, OK, OUT_OF_TURN, STOPPED,
-                                            CompiledLoop, encode_send, layout, take_in_turn)
+                                            CompiledLoop, encode_send, layout, monotonic_ns, take_in_turn)
 
 # status words (after servo_io's K, CODE, DETAIL, BLOCKED)
 STAMP = FIRST_FREE  # the stamp (ns) of the sample in hand or of the last one answered
 HAVE = FIRST_FREE + 1  # 1: a sample is in hand, taken and not answered
 LIMIT = FIRST_FREE + 2  # the first_violation code of the sample in hand (0: none)
-PUBLISHED = FIRST_FREE + 3  # valve currents published
+TAKEN_NS = FIRST_FREE + 3  # when the newest sample was taken (time.monotonic's clock, ns)
+GAP_NS = FIRST_FREE + 4  # the longest time between two samples taken so far (ns)
+PUBLISHED = FIRST_FREE + 5  # valve currents published
 STATUS_WORDS = PUBLISHED + 1
 NOT_FINITE = 6  # a code of this loop: a DAQ value that is NaN or inf
 # stop flags: servo_io's stop, and a request to return to Python (an event to serve)
@@ -56,9 +57,10 @@ ANSWER_WAIT_S = 10.0  # how long a service waits for the loop's thread to serve 
 
 
 @numba.njit(nogil=True, cache=True)
-def _take_sample(io, daq_lay, x, f, status, flags, rate, scratch):
+def _take_sample(io, daq_lay, x, f, status, flags, rate, scratch, ts):
     """The DAQ sample of tick ``status[K]`` into ``x`` (m) and ``f`` (N), its stamp (ns) into ``status[STAMP]``
-    (at once if one is in hand).  False: a stop flag, or a code in ``status``."""
+    (at once if one is in hand), when it was taken into ``status[TAKEN_NS]`` (``ts``: int64[2]).  False: a stop
+    flag, or a code in ``status``."""
     if status[HAVE]:
         return True
     if not take_in_turn(io, daq_lay, status, flags, rate, status[K]):
@@ -72,13 +74,17 @@ def _take_sample(io, daq_lay, x, f, status, flags, rate, scratch):
             return False
     status[STAMP] = cdr.get_stamp(data)
     status[HAVE] = 1
+    now = monotonic_ns(ts)
+    if status[TAKEN_NS] > 0 and now - status[TAKEN_NS] > status[GAP_NS]:
+        status[GAP_NS] = now - status[TAKEN_NS]
+    status[TAKEN_NS] = now
     return True
 
 
 @numba.njit(nogil=True, cache=True)
 def take_sample(io, daq_lay, x, f, status, flags, rate):
     """:func:`_take_sample` from Python: the sample the sequencer is to see."""
-    return _take_sample(io, daq_lay, x, f, status, flags, rate, np.zeros(1))
+    return _take_sample(io, daq_lay, x, f, status, flags, rate, np.zeros(1), np.zeros(2, dtype=np.int64))
 
 
 @numba.njit(nogil=True, cache=True)
@@ -96,13 +102,14 @@ def ac_block(ticks, j0, d_from, d_to, frac, armed, gd, gf, lim, u, x, f, d, io, 
     flag (servo_io) or a code in ``status``."""
     none = np.zeros(0)
     scratch = np.zeros(1)
+    ts = np.zeros(2, dtype=np.int64)
     for j in range(ticks):
         if flags[STOP]:
             status[CODE] = STOPPED
             return j
         if flags[REQUEST]:
             return j
-        if not _take_sample(io, lays[0], x, f, status, flags, rate, scratch):
+        if not _take_sample(io, lays[0], x, f, status, flags, rate, scratch, ts):
             return j
         command_point(d_from, d_to, frac, j0 + j, d)
         if armed:
@@ -243,7 +250,7 @@ class CompiledAc(CompiledLoop):
                            self.io, self.pubs[0], self.lays, self.rate, self.tries, status, flags)
             taken = ran > 0 or status[HAVE]
             sample = (int(status[STAMP]), self.x.copy(), self.f.copy()) if taken else None
-            self.ac.act(seq.answered(ran, self.d.copy(), sample, time.monotonic(), int(status[LIMIT])))
+            self.ac.act(seq.answered(ran, self.d.copy(), sample, status[TAKEN_NS] * 1e-9, int(status[LIMIT])))
 
     def _failure(self, code: int, detail: int, k: int) -> str:
         names = self.ac.names
@@ -261,12 +268,13 @@ class CompiledAc(CompiledLoop):
         super().stop()
 
     def sync(self) -> None:
-        """The loop's counters into the node's figures (the currents published, publishes blocked); from the
-        executor's thread (the figures every second) and from the loop's (a trip's report)."""
+        """The loop's counters into the node's figures (the currents published, publishes blocked, the longest
+        DAQ gap); from the executor's thread (the figures every second) and from the loop's (a trip's report)."""
         with self._sync_lock:
             s = self.status.copy()
             a, topic = self.ac, self.topics[0]
             a.published[topic] = a.published.get(topic, 0) + int(s[PUBLISHED] - self._synced[PUBLISHED])
             a.blocked_publishes += int(s[BLOCKED] - self._synced[BLOCKED])
+            a.daq_gap = max(a.daq_gap, s[GAP_NS] * 1e-9)
             self._synced = s
 

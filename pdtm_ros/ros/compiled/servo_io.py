@@ -36,9 +36,21 @@ FIRST_FREE = 4
 # codes (status[CODE])
 OK, STOPPED, OUT_OF_TURN, LAYOUT, RCL_ERROR, READER_STUCK = 0, 1, 2, 3, 4, 5
 
+CLOCK_MONOTONIC = 1  # (linux/time.h: the clock of Python's time.monotonic)
+_ext_clock_gettime = numba.types.ExternalFunction("clock_gettime", numba.types.int32(numba.types.int32,
+                                                                                    numba.types.uintp))
+
 # the servo grid's tick <-> stamp (ns) rules of the Python path, compiled from their one source
 tick_ns = numba.njit(nogil=True, cache=True)(servo_driver.tick_ns)
 tick_of_ns = numba.njit(nogil=True, cache=True)(servo_driver.tick_of_ns)
+
+
+@numba.njit(nogil=True, cache=True)
+def monotonic_ns(ts):
+    """libc's clock_gettime(CLOCK_MONOTONIC) in ns, the clock of Python's ``time.monotonic`` (``ts``: int64[2],
+    the ``struct timespec`` it fills)."""
+    _ext_clock_gettime(CLOCK_MONOTONIC, ts.ctypes.data)
+    return ts[0] * 1_000_000_000 + ts[1]
 
 
 def publish_tries(peer_timeout: float) -> int:
