@@ -164,10 +164,10 @@ class RigRun:
             if node != name:
                 (log.parent / f"{node}.log").symlink_to(log.name)
         env, host = self.env, self.host_of(nodes[0])
-        if SERVO_ENV in env:  # compiled only where a compiled loop runs this process's nodes (ros/compiled)
-            env = {**env, SERVO_ENV: process_servo_path(nodes, env[SERVO_ENV])}
         if host is not None:
             cmd, env = host.command(cmd), host.env(self.env)
+        if SERVO_ENV in env:  # compiled only where a compiled loop runs this process's nodes (ros/compiled)
+            env = {**env, SERVO_ENV: process_servo_path(nodes, env[SERVO_ENV])}
         fds = ()
         if name == "lab_device":  # not a ROS node: it serves the socket bound for it
             fds = (self.device_socket.fileno(),)
