@@ -430,7 +430,8 @@ def _graphs_in_every_compose_mode(tmp_path, clock: str) -> dict:
     from pdtm_ros.params.config import load_config
 
     graphs = {}
-    # sim clock: also the composed plant on its compiled servo loop (ros/compiled: rclpy's endpoints, rcl's calls)
+    # sim clock: also the compiled servo loops, the composed plant's and the AC's (ros/compiled: rclpy's endpoints,
+    # rcl's calls)
     for mode in (*COMPOSE_MODES, *(("plant/compiled",) if clock == "sim" else ())):
         env, domain = _domain_env()
         if mode == "plant/compiled":
@@ -465,7 +466,7 @@ batch_scenario("graph-every-compose-mode-sim", cost=4.0)(
 def test_rig_graph_is_the_same_in_every_compose_mode(tmp_path, batch_runs, clock):
     """`pdtm rig --compose plant|none|all` puts nodes into fewer processes; what the graph shows of each node
     (name, topics with types, each endpoint's reliability, durability, history and depth, services, clients)
-    must not change; nor with the composed plant on its compiled servo loop (sim clock)."""
+    must not change; nor with the composed plant and the AC on their compiled servo loops (sim clock)."""
     from pdtm_ros.launch.rig import COMPOSE_MODES
 
     graphs = batch_runs["graph-every-compose-mode-sim"] if clock == "sim" else \
