@@ -52,50 +52,6 @@ def first_message() -> bytes:
     return wire().encode(0, position=(0.0, 0.5), velocity=(0.1, 0.2), effort=(10.0, 20.0))
 
 
-def _compiled_ping_pong():
-    import numba
-    import numpy as np
-
-    from pdtm_ros.ros import rcl_direct as rd
-    from pdtm_ros.core.jit_cache import load_numba
-    from pdtm_ros.ros.compiled import cdr
-
-    load_numba()  # (cdr's kernels are typed as their compiled functions inside this loop)
-
-    OK, TIMEOUT, EMPTY = rd.RCL_RET_OK, rd.RCL_RET_TIMEOUT, rd.RCL_RET_SUBSCRIPTION_TAKE_FAILED
-
-    @numba.njit(nogil=True, cache=True)
-    def ping_pong(ws, subs, pub, msg, info, n, offset, starts, stop):
-        """Answer n messages of subs[0] (position[0] + 1 each) on pub; ``starts``: send msg first, and do
-        not answer the n-th.  The count, or -(rcl code)."""
-        scratch = np.zeros(1)
-        if starts:
-            while rd.publish(pub, msg) != OK:
-                rd.reset_error()
-        got = 0
-        while got < n and stop[0] == 0:
-            ret = rd.wait(ws, subs, 100_000_000)
-            if ret == TIMEOUT:
-                continue
-            if ret != OK:
-                return -ret
-            while got < n:
-                ret = rd.take(subs[0], msg, info)
-                if ret == EMPTY:
-                    break
-                if ret != OK:
-                    return -ret
-                got += 1
-                cdr.add_f64s(rd.message_bytes(msg), offset, 1.0, scratch)
-                if starts and got == n:
-                    break
-                while rd.publish(pub, msg) != OK:  # (a full reliable history refuses a sample: offer it again)
-                    rd.reset_error()
-        return got
-
-    return ping_pong
-
-
 def peer(kind: str, role: str, round_trips: int) -> None:
     """One end ('a' starts) of the ping-pong, compiled or in rclpy; prints ``END {json}``."""
     import numpy as np
@@ -119,14 +75,16 @@ def peer(kind: str, role: str, round_trips: int) -> None:
     count, last = [0], [b""]
     if kind == "compiled":
         from pdtm_ros.ros import rcl_direct as rd
+        from pdtm_ros.ros.compiled.echo import echo_loop
 
         rd.check(node=node)
         sub = rd.create_loop_subscription(node, JointState, in_topic, qos)
         ws, msg, info = rd.WaitSet([sub]), rd.SerializedMessage(4096, data=data), rd.MessageInfo()
         stop = np.zeros(1, dtype=np.int64)
-        ping_pong = _compiled_ping_pong()
-        ping_pong(ws.address, ws.subscriptions, pub.handle.pointer, msg.address, info.address, 0, offset,
-                  False, stop)  # (compiled or loaded from the cache now, not in the timed part)
+        sequence = np.zeros(round_trips, dtype=np.uint64)
+        ping_pong = echo_loop()  # (pdtm_ros/ros/compiled/echo.py: +1 on position[0] of each message)
+        ping_pong(ws.address, ws.subscriptions, pub.handle.pointer, msg.address, info.address, 0, offset, 1.0,
+                  False, stop, sequence)  # (compiled or loaded from the cache now, not in the timed part)
     else:
         f64 = struct.Struct("<d")
 
@@ -150,7 +108,7 @@ def peer(kind: str, role: str, round_trips: int) -> None:
 
     def loop():
         result.append(ping_pong(ws.address, ws.subscriptions, pub.handle.pointer, msg.address, info.address,
-                                round_trips, offset, role == "a", stop))
+                                round_trips, offset, 1.0, role == "a", stop, sequence))
         end.append((time.monotonic(), time.process_time(), thread_usage()))  # (at once, and while this thread lives)
 
     threads0, t0, c0 = thread_usage(), time.monotonic(), time.process_time()

@@ -71,48 +71,6 @@ def ros(domain):
 
 
 # ------------------------------------------------------------------------------------ the compiled loop
-def _echo_loop():
-    """The compiled echo loop (built when first needed)."""
-    import numba
-
-    from pdtm_ros.ros import rcl_direct as rd
-    from pdtm_ros.core.jit_cache import load_numba
-    from pdtm_ros.ros.compiled import cdr
-
-    load_numba()  # (cdr's kernels are typed as their compiled functions inside this loop)
-
-    OK, TIMEOUT, EMPTY = rd.RCL_RET_OK, rd.RCL_RET_TIMEOUT, rd.RCL_RET_SUBSCRIPTION_TAKE_FAILED
-
-    @numba.njit(nogil=True, cache=True)
-    def echo(ws, subs, pub, msg, info, n, offset, delta, stop, sequence):
-        """Take up to n messages from subs[0]; add ``delta`` to the float64 at byte ``offset``; publish each
-        back.  ``sequence[k]``: the publication sequence number of message k.  The count, or -(code)."""
-        scratch = np.zeros(1)
-        got = 0
-        while got < n and stop[0] == 0:
-            ret = rd.wait(ws, subs, 50_000_000)
-            if ret == TIMEOUT:
-                continue
-            if ret != OK:
-                return -ret
-            if not rd.subscription_ready(ws, 0):
-                continue
-            while got < n:
-                ret = rd.take(subs[0], msg, info)
-                if ret == EMPTY:
-                    break
-                if ret != OK:
-                    return -ret
-                cdr.add_f64s(rd.message_bytes(msg), offset, delta, scratch)
-                sequence[got] = rd.u64_pointer(info)[rd.INFO_PUBLICATION_SEQUENCE]  # (rmw_message_info_t's)
-                while rd.publish(pub, msg) != OK:  # (a full reliable history refuses a sample: offer it again)
-                    rd.reset_error()
-                got += 1
-        return got
-
-    return echo
-
-
 class Loop:
     """The compiled side: ``LOOP_NODE`` with a loop subscription on CMD (and, ``control``, an ordinary raw
     subscription of the executor's on CMD too) and a publisher on ECHO, spun by an EventsExecutor in this
@@ -124,6 +82,7 @@ class Loop:
         from sensor_msgs.msg import JointState
 
         from pdtm_ros.ros import rcl_direct as rd
+        from pdtm_ros.ros.compiled.echo import echo_loop
         from pdtm_ros.ros.servo_cdr import FIELDS, JointStateWire
 
         self.rd, self.ctx = rd, ctx
@@ -146,11 +105,11 @@ class Loop:
         self.stop = np.zeros(1, dtype=np.int64)
         self.sequence = np.zeros(N, dtype=np.uint64)
         self.result: list = []
-        self.echo = _echo_loop()
+        self.echo = echo_loop()  # (pdtm_ros/ros/compiled/echo.py)
 
     def start(self, n: int = N) -> None:
         args = (self.ws.address, self.ws.subscriptions, self.pub.handle.pointer, self.msg.address,
-                self.info.address, n, self.offset, DELTA, self.stop, self.sequence)
+                self.info.address, n, self.offset, DELTA, False, self.stop, self.sequence)
         self.thread = threading.Thread(target=lambda: self.result.append(self.echo(*args)), daemon=True)
         self.thread.start()
 
