@@ -1,7 +1,7 @@
 """The servo ticks of one PsD step in one compiled call: the reference run's inner loop.
 
 :func:`servo_ticks` runs ``ticks`` servo ticks (the tick of :mod:`.psd_test`, steps 1-5) without
-returning to Python: the ramp command ``d(j)`` (:func:`.steps.ramp_point`), the AC's eq. (1)
+returning to Python: the ramp command ``d(j)`` (:func:`.steps.step_command`), the AC's eq. (1)
 (:func:`.controller.ac_current`, or :func:`.interlocks.checked_current` with the interlock limits),
 the specimen's explicit-Newmark predictor (:func:`.building.specimen_predict`), the ZOH actuators of
 eq. (3) (:func:`.actuator.actuator_step`), the specimen's correction with the story hysteresis
@@ -28,7 +28,7 @@ from pdtm_ros.core.building import specimen_correct, specimen_predict
 from pdtm_ros.core.controller import ac_current
 from pdtm_ros.core.instruments import read_channels
 from pdtm_ros.core.interlocks import checked_current
-from pdtm_ros.core.steps import ramp_point
+from pdtm_ros.core.steps import step_command
 
 # rows of the servo-history array (ticks along axis 1); run_realistic names them
 SERVO_KEYS = ("d_cmd", "x_meas", "f_meas", "u", "x_true", "f_true")
@@ -56,14 +56,8 @@ def servo_ticks(ticks, d_from, d_to, frac, check,
     """
     n = x.shape[0]
     keep = servo.shape[1] > 0
-    ramp = frac.shape[0]
     for j in range(ticks):
-        # the command of this tick (the AC's ramp)
-        if j + 1 >= ramp:
-            for i in range(n):
-                d[i] = d_to[i]
-        else:
-            ramp_point(d_from, d_to, frac[j], d)
+        step_command(d_from, d_to, frac, j, d)  # the command of this tick (the AC's ramp)
         # 2. eq. (1) on the sample of this tick (and the interlock check)
         if check:
             code = checked_current(gd, gf, x_m, f_m, d, u_ac, lim)

@@ -23,6 +23,17 @@ def ramp_point(d_prev, d_next, fraction, out):
         out[i] = d_prev[i] + (d_next[i] - d_prev[i]) * fraction
 
 
+@njit(cache=True, inline="always")
+def step_command(d_prev, d_next, fractions, j, out):
+    """The AC's command at tick ``j`` (0-based) of a step from ``d_prev`` to ``d_next`` (m), into ``out``: the
+    ramp's point ``fractions[j]`` of the way, ``d_next`` itself from the ramp's last tick on (the hold)."""
+    if j + 1 >= fractions.shape[0]:
+        for i in range(out.shape[0]):
+            out[i] = d_next[i]
+    else:
+        ramp_point(d_prev, d_next, fractions[j], out)
+
+
 @dataclass(frozen=True)
 class StepSchedule:
     """Ramp and hold of each PsD step, in servo ticks.
@@ -49,11 +60,9 @@ class StepSchedule:
         return self.ramp_ticks + self.hold_ticks
 
     def command(self, d_prev: np.ndarray, d_next: np.ndarray, j: int) -> np.ndarray:
-        """Command (m) at tick j (0-based) of a step from d_prev to d_next."""
-        if j + 1 >= self.ramp_ticks:
-            return d_next
+        """Command (m) at tick j (0-based) of a step from d_prev to d_next (:func:`step_command`)."""
         out = np.empty(len(d_next))
-        ramp_point(np.asarray(d_prev, dtype=float), np.asarray(d_next, dtype=float), self._fractions[j], out)
+        step_command(np.asarray(d_prev, dtype=float), np.asarray(d_next, dtype=float), self._fractions, j, out)
         return out
 
     @property
