@@ -35,7 +35,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -68,8 +68,9 @@ class Interlock:
 
 
 # -- the PDTC's actions ------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Issue:
+# (the two of every step, Issue and Integrated, are named tuples: as immutable as a frozen dataclass and made
+# in a fraction of its time, which the ideal AC's reference run pays at each of its thousands of steps)
+class Issue(NamedTuple):
     """Send the command of step ``step``: a ramp from ``d_prev`` to ``d_next`` (m), then hold, following
     the sample stamped ``follows``."""
 
@@ -79,8 +80,7 @@ class Issue:
     follows: int
 
 
-@dataclass(frozen=True)
-class Integrated:
+class Integrated(NamedTuple):
     """The end sample of step ``step`` (0: the first sample, the start) was integrated: ``state`` (d m, v m/s,
     a m/s^2) from the measured force ``f`` (N) of the sample (``stamp``, ``x`` m) that ended the step to
     command ``d_cmd`` (m).  ``checkpoint``: what a restarted PDTC needs (None once the test is done, and from a
