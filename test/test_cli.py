@@ -450,18 +450,19 @@ def test_rig_refuses_a_bad_pdtm_rt_before_anything_starts(tmp_path):
 
 
 def test_rig_warns_that_real_time_threads_at_2048_hz_on_two_cpus_starve_the_pdtc(tmp_path):
-    """All of a loop process's threads under SCHED_FIFO at 2048 Hz on a 2-core machine can starve the rest and
-    trip the AC's command watchdog (docs/rig.md, real time): the launcher says so and names ',loop'.  Checked
-    before anything starts (here a non-empty --out ends the run there, exit 2)."""
+    """All of a loop process's threads under SCHED_FIFO (``,all``) at 2048 Hz on a 2-core machine can starve the
+    rest and trip the AC's command watchdog (docs/rig.md, real time): the launcher says so and names ',all';
+    the default (the loop threads alone) is not warned of.  Checked before anything starts (here a non-empty
+    --out ends the run there, exit 2)."""
     cfg = write_config(tmp_path, lambda d: d["/**"]["ros__parameters"].update(servo_rate_hz=2048.0), "cfg.yaml")
     out = tmp_path / "out"
     out.mkdir()
     (out / "keep").write_text("")
-    warned = "warning: PDTM_RT=fifo:50 at 2048 Hz"
-    for rt, warns in (("fifo:50", (os.cpu_count() or 1) <= 2), ("fifo:50,loop", False)):
+    for rt, warns in (("fifo:50,all", (os.cpu_count() or 1) <= 2), ("fifo:50", False), ("fifo:50,loop", False)):
+        warned = f"warning: PDTM_RT={rt} at 2048 Hz"
         proc = pdtm("rig", cfg, "--clock", "real", "--out", out, cwd=tmp_path, env={"PDTM_RT": rt})
         assert proc.returncode == 2 and "exists and is not empty" in proc.stderr, proc.stderr
-        assert (warned in proc.stderr and "add ',loop' to PDTM_RT" in proc.stderr) == warns, proc.stderr
+        assert (warned in proc.stderr and "drop ',all' from PDTM_RT" in proc.stderr) == warns, proc.stderr
     assert sorted(p.name for p in out.iterdir()) == ["keep"]
 
 

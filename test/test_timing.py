@@ -131,10 +131,13 @@ def test_pdtm_rt_options_parse_and_refuse_what_is_not_one():
 
     assert realtime_options("fifo:50, mlock,cpus:0+1,loop") == {"fifo": 50, "mlock": True, "cpus": {0, 1},
                                                                 "loop": True}
+    assert realtime_options("fifo:50,all") == {"fifo": 50, "all": True}
     assert realtime_options("") == {}
-    for bad in ("fifo:0", "fifo:100", "fifo", "cpus:", "loop:1", "rr:5"):
+    for bad in ("fifo:0", "fifo:100", "fifo", "cpus:", "loop:1", "all:2", "rr:5"):
         with pytest.raises(ValueError, match="use fifo:PRIORITY"):
             realtime_options(bad)
+    with pytest.raises(ValueError, match="'all' .* and 'loop' .* contradict"):
+        realtime_options("fifo:50,all,loop")
 
 
 def _may_set_fifo(tid: int) -> bool:

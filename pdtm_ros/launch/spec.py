@@ -106,10 +106,10 @@ class RigSpec:
 def realtime_warning(rt: dict, cfg: LabConfig, clock: str) -> str | None:
     """What to tell before the start: real-time threads that can starve the rest of a small machine."""
     rate = float(cfg.shared["servo_rate_hz"])
-    if clock == "real" and "fifo" in rt and not rt.get("loop") and rate > 1024 and (os.cpu_count() or 1) <= 2:
+    if clock == "real" and "fifo" in rt and rt.get("all") and rate > 1024 and (os.cpu_count() or 1) <= 2:
         return (f"{RT_ENV}={os.environ[RT_ENV]} at {rate:g} Hz on {os.cpu_count()} CPUs: the AC's and the plant's "
-                "real-time threads can leave the PDTC and the recorder no CPU (the AC's watchdogs trip); add "
-                f"',loop' to {RT_ENV} to give the loop threads alone real-time priority")
+                "real-time threads can leave the PDTC and the recorder no CPU (the AC's watchdogs trip); drop "
+                f"',all' from {RT_ENV} to give the loop threads alone real-time priority (the default)")
     return None
 
 

@@ -1,14 +1,13 @@
 """Opt-in real-time settings for a node process with a servo loop (no ROS imports: the launcher checks them).
 
 ``PDTM_RT=fifo:50,mlock,cpus:1 pdtm rig --clock real ...``: every node process that runs a real-clock servo
-loop (the AC, the plant) puts its threads under SCHED_FIFO at that priority, locks its memory
-(mlockall) and pins its threads to those CPUs; the recorder and the PDTC are left alone, so the recorder
-stays fed.  All its threads, not the loop thread alone: the loop sleeps until a DDS thread of the process
-(Fast DDS's shared-memory or UDP receiver, its event thread) hands it the sample it waits for, so a
-SCHED_FIFO loop behind a normal-priority receiver waits its turn behind every other process anyway.
-``loop`` restricts the settings to the loop thread (the DDS threads stay at normal priority): on a machine
-the loops nearly fill (2 cores at 2048 Hz), real-time DDS threads leave the PDTC and the recorder too little
-time, and the AC's watchdogs trip.  Needs CAP_SYS_NICE / CAP_IPC_LOCK (root, or ``ulimit -r`` / ``-l``);
+loop (the AC, the plant) puts its servo loop's thread under SCHED_FIFO at that priority, locks its memory
+(mlockall) and pins the thread to those CPUs; the recorder and the PDTC are left alone, so the recorder
+stays fed.  The loop thread alone, never the rest of the process: on a machine the loops nearly fill (2
+cores at 2048 Hz), real-time DDS and executor threads leave the PDTC and the recorder too little time, and
+the AC's watchdogs trip.  ``all`` gives the settings to every thread of the process instead (the loop
+sleeps until a DDS thread of the process, Fast DDS's shared-memory or UDP receiver, hands it its sample,
+and a normal-priority receiver waits behind every other process): for a machine with cores to spare.  Needs CAP_SYS_NICE / CAP_IPC_LOCK (root, or ``ulimit -r`` / ``-l``);
 what the OS refuses is logged and skipped.  On a 2-core machine shared with other work a SCHED_FIFO loop can
 starve everything else on its core: pin the two loops to different CPUs or leave this off.
 
@@ -28,19 +27,23 @@ RT_ENV = "PDTM_RT"  # opt-in real-time settings of a node process with a servo l
 
 def realtime_options(spec: str) -> dict:
     """Parse ``PDTM_RT``: comma-separated ``fifo:PRIORITY`` (SCHED_FIFO, 1-99), ``mlock`` (mlockall: no page
-    faults in the loop), ``cpus:A[+B...]`` (CPU affinity), ``loop`` (the loop thread only, not every thread
-    of the process).  ValueError names a bad item."""
+    faults in the loop), ``cpus:A[+B...]`` (CPU affinity), ``all`` (every thread of the process, not the loop
+    thread alone), ``loop`` (the loop thread alone: the default, accepted as written).  ValueError names a
+    bad item."""
     opts: dict = {}
     for item in (i.strip() for i in spec.split(",") if i.strip()):
         key, _, value = item.partition(":")
         if key == "fifo" and value.isdigit() and 1 <= int(value) <= 99:
             opts["fifo"] = int(value)
-        elif key in ("mlock", "loop") and not value:
+        elif key in ("mlock", "loop", "all") and not value:
             opts[key] = True
         elif key == "cpus" and value and all(c.isdigit() for c in value.split("+")):
             opts["cpus"] = {int(c) for c in value.split("+")}
         else:
-            raise ValueError(f"{RT_ENV}: {item!r}: use fifo:PRIORITY (1-99), mlock, cpus:A+B, loop")
+            raise ValueError(f"{RT_ENV}: {item!r}: use fifo:PRIORITY (1-99), mlock, cpus:A+B, all, loop")
+    if opts.get("all") and opts.get("loop"):
+        raise ValueError(f"{RT_ENV}: 'all' (every thread of the process) and 'loop' (its loop thread alone) "
+                         "contradict each other: keep one")
     return opts
 
 

@@ -139,16 +139,16 @@ def _compiled_loop(nodes: list[LabNode], handoff: bool):
 
 def _realtime(nodes: list[LabNode]) -> None:
     """Opt-in (``PDTM_RT``, see :func:`pdtm_ros.platform.scheduling.realtime_options`): SCHED_FIFO, mlockall, CPU
-    affinity for every thread of a process whose nodes run a real-clock servo loop (the AC, the plant: its
-    loop thread and the DDS threads that wake it; those DDS makes later inherit them), or its loop thread
-    alone (``loop``); never the recorder's."""
+    affinity for the loop thread of a process whose nodes run a real-clock servo loop (the AC, the plant: this
+    thread, which polls the deadline loop), or for every thread of it (``all``: the DDS threads that wake the
+    loop too; those DDS makes later inherit them); never the recorder's."""
     spec = os.environ.get(RT_ENV, "")
     if not spec or not any(node.loop is not None and node.loop.deadlines for node in nodes):
         return
     log = nodes[0].get_logger()
     try:
         opts = realtime_options(spec)
-        done = apply_realtime(opts, log.warning, None if opts.get("loop") else process_threads())
+        done = apply_realtime(opts, log.warning, process_threads() if opts.get("all") else None)
     except ValueError as exc:
         log.warning(str(exc))
         return
