@@ -217,14 +217,16 @@ class Figure:
 
 
 LATE_TICKS = "late ticks"  # every servo loop's count of ticks that missed their deadline
+OVER_BUDGET = "windows over the CPU budget"  # a real-clock loop's count of windows it yielded in (servo_driver)
 VALVE_SATURATED_TICKS = "valve saturated ticks"
 STROKE_EXCEEDED_TICKS = "stroke exceeded ticks"
 PLANT_FIGURES = tuple(Figure(k, f"plant_{f}") for k, f in (
     ("late fraction", "late_fraction"), ("tick lateness p99 s", "tick_lateness_p99_s"),
-    ("lab time lag s", "lab_time_lag_s"), ("lab/wall ratio", "lab_wall_ratio")))  # the building's
-AC_FIGURES = tuple(Figure(k, f"ac_{k.replace(' ', '_')}") for k in (
+    ("lab time lag s", "lab_time_lag_s"), ("lab/wall ratio", "lab_wall_ratio"))) + (
+    Figure(OVER_BUDGET, "plant_windows_over_budget", int),)  # the building's
+AC_FIGURES = (tuple(Figure(k, f"ac_{k.replace(' ', '_')}") for k in (
     LATE_TICKS, "late fraction", "closure latency p50 s", "closure latency p99 s", "loop period mean s",
-    "loop period p50 s", "loop period p99 s"))  # the actuator_controller's
+    "loop period p50 s", "loop period p99 s"))) + (Figure(OVER_BUDGET, "ac_windows_over_budget", int),)  # the AC's
 BRIDGE_FIGURES = tuple(Figure(k, k.replace(" ", "_")) for k in (
     "round trip p50 s", "round trip p99 s", "round trips", "resends", "frames rejected", "device late ticks",
     "device waits for a current"))  # the hardware_bridge's (result["bridge"])

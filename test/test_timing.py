@@ -73,6 +73,50 @@ def test_the_lab_devices_loop_never_re_bases_it_catches_up_every_tick(monkeypatc
     assert rep["late ticks"] >= int(0.1 * rate) - 1
 
 
+def _costly_loop(monkeypatch, cost_periods: float, behind_periods: int, **options):
+    """A free-running 2048 Hz loop on a fake clock whose every tick takes ``cost_periods`` periods of the loop
+    thread's CPU (and of wall time), polled once ``behind_periods`` periods after its start."""
+    clock, cpu, ran = [100.0], [5.0], []
+    monkeypatch.setattr(timing.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(timing.time, "thread_time", lambda: cpu[0])
+    loop = DeadlineLoop(1.0 / 2048, None, rebase_after=None, **options)
+
+    def tick(k):
+        ran.append(k)
+        clock[0] += cost_periods * loop.h
+        cpu[0] += cost_periods * loop.h
+    loop.fn = tick
+    loop.start(0)
+    clock[0] += behind_periods * loop.h
+    loop.poll()
+    return loop, ran, clock
+
+
+def test_a_loop_that_falls_behind_yields_when_its_cpu_budget_is_spent(monkeypatch):
+    """Ticks that cost 0.9 of a period each, 40 periods behind: the poll runs ticks until they have taken more
+    than BUDGET_SHARE of the window's BUDGET_WINDOW_S of CPU, then returns and the loop sleeps to the
+    window's end, however many ticks are still due (a SCHED_FIFO loop must not hold its core); the next
+    window gets a new budget."""
+    loop, ran, clock = _costly_loop(monkeypatch, 0.9, 40)
+    cost = 0.9 * loop.h
+    spent = int(timing.BUDGET_SHARE * timing.BUDGET_WINDOW_S / cost) + 1  # the first tick past the budget
+    assert ran == list(range(spent)) and loop.throttled == 1
+    assert loop.time_to_next() == pytest.approx(timing.BUDGET_WINDOW_S - spent * cost, abs=1e-12)
+    loop.poll()  # (woken before the window's end by another event: still asleep)
+    assert len(ran) == spent
+    clock[0] = loop.resume_at  # the window is over
+    loop.poll()
+    assert ran == list(range(2 * spent)) and loop.throttled == 2
+    assert loop.report()["windows over the CPU budget"] == 2
+
+
+def test_a_loop_within_its_budget_catches_up_every_due_tick(monkeypatch):
+    """Ticks of 0.1 period: the ticks a short stall left due all run in one poll, no window cut short."""
+    loop, ran, _clock = _costly_loop(monkeypatch, 0.1, 3)
+    assert loop.k == len(ran) == 4 and loop.throttled == 0  # ticks 0-3 due at 3 periods; tick 4 at 3.4 not yet
+    assert 0 < loop.time_to_next() <= loop.h  # back on its deadlines
+
+
 def test_a_stop_ends_a_poll_between_two_ticks(monkeypatch):
     clock, ran = [100.0], []
     monkeypatch.setattr(timing.time, "monotonic", lambda: clock[0])

@@ -24,6 +24,8 @@ from typing import Callable
 CATCH_UP_PERIODS = 4  # a plant this many servo periods behind its deadline re-bases its grid instead of catching up
 # (the burst of ticks a catch-up runs is an open loop on one held current: a window of 20 periods at 2048 Hz
 # tripped the force limit in short rigs, 4 periods did not)
+BUDGET_WINDOW_S = 0.010  # s: the window over which a real-clock loop's CPU budget is counted
+BUDGET_SHARE = 0.6  # of each window, the CPU time (the loop thread's) its ticks may take; then it sleeps
 
 
 def tick_ns(k: int, rate_hz: float) -> int:
@@ -148,15 +150,28 @@ class DeadlineLoop:
     once in ``waited``, its lateness counts) and is tried again at the next :meth:`poll`; meanwhile
     :meth:`time_to_next` is inf, so that the spin loop sleeps until an event brings them.  ``now`` is the
     monotonic time at which :meth:`poll` found the tick it runs due.
+
+    A loop that falls behind yields: a CPU budget.  Its ticks may take ``budget`` (:data:`BUDGET_SHARE`) of
+    each ``window`` s (:data:`BUDGET_WINDOW_S`) of the loop thread's CPU time; a poll that spends it returns
+    and the loop sleeps to the window's end (:meth:`time_to_next`), however many ticks are due, so that the
+    executor, the DDS threads, the watchdogs' publishers and the other processes still run (a loop under
+    SCHED_FIFO would otherwise hold its core for as long as it is behind).  The ticks it could not run are
+    late, and the behind-schedule rules above apply to them.  ``throttled`` counts the windows cut short.
     """
 
     deadlines = True
 
     def __init__(self, period: float, tick: Callable[[int], object], offset: float = 0.0, catch_up: bool = True,
-                 rebase_after: int | None = CATCH_UP_PERIODS, stopped: Callable[[], bool] | None = None):
+                 rebase_after: int | None = CATCH_UP_PERIODS, stopped: Callable[[], bool] | None = None,
+                 budget: float = BUDGET_SHARE, window: float = BUDGET_WINDOW_S):
         self.h, self.fn = period, tick
         self.offset, self.catch_up, self.rebase_after = offset, catch_up, rebase_after
         self.stopped = stopped or (lambda: False)
+        self.budget, self.window = budget, window
+        self.window_start = -math.inf  # monotonic s at which the budget's window began
+        self.window_cpu = 0.0  # the loop thread's CPU s in its ticks since then
+        self.resume_at = None  # monotonic s: the budget of the window is spent, the loop sleeps until then
+        self.throttled = 0  # windows whose budget the ticks spent
         self.sampled = -1  # a following loop: the index of the newest sample in
         self.skipped = 0  # catch_up=False: ticks not run after a stall
         self.shift = 0  # free-running loop: grid periods given up to stalls (tick k is due at t0 + (k + shift) h)
@@ -213,11 +228,20 @@ class DeadlineLoop:
         only an event can bring (the spin loop then sleeps until one comes instead of polling)."""
         if self.waiting:
             return math.inf
+        if self.resume_at is not None:
+            return self.resume_at - time.monotonic()
         return self.deadline(self.k) - time.monotonic()
 
     def poll(self) -> None:
-        """Run every tick that is due (see the class doc for a tick that waits and for a stall)."""
+        """Run every tick that is due, within the CPU budget (see the class doc for a tick that waits, a
+        stall and the budget)."""
         now = time.monotonic()
+        if self.resume_at is not None:
+            if now < self.resume_at:
+                return
+            self.resume_at = None
+        if now - self.window_start >= self.window:
+            self.window_start, self.window_cpu = now, 0.0
         while not self.stopped() and (now >= self.deadline(self.k) or self.k <= self.sampled):
             lag = now - self.deadline(self.k)
             if not self.catch_up and lag > self.h:
@@ -232,7 +256,10 @@ class DeadlineLoop:
                 self.stalls += 1
                 lag -= behind * self.h
             self.now = now
-            if self.fn(self.k) is False:
+            cpu = time.thread_time()
+            ran = self.fn(self.k)
+            self.window_cpu += time.thread_time() - cpu
+            if ran is False:
                 if not self.waiting:
                     self.waiting, self.waited = True, self.waited + 1
                 return
@@ -244,16 +271,23 @@ class DeadlineLoop:
             self.k += 1
             self.t_last = now
             now = time.monotonic()
+            if self.window_cpu > self.budget * self.window:  # the window's budget is spent: sleep to its end
+                self.throttled += 1
+                self.resume_at = self.window_start + self.window
+                return
+            if now - self.window_start >= self.window:
+                self.window_start, self.window_cpu = now, 0.0
 
     def report(self) -> dict:
-        """Ticks run, late ticks, tick lateness, stalls, and lab time against the wall clock over the ticks
+        """Ticks run, late ticks, tick lateness, windows over the CPU budget, stalls, and lab time against the wall clock over the ticks
         run: ``lab time lag s`` (wall time since tick 0 minus lab time at the last tick: its lateness and
         the lab time lost to stalls) and ``lab/wall ratio`` (lab time of the ticks run over the wall time
         they took)."""
         lag = self.lateness
         report = {"servo ticks": self.k, "late ticks": self.late, "late fraction": self.late / max(self.k, 1),
                   "tick lateness p50 s": lag.percentile(50), "tick lateness p99 s": lag.percentile(99),
-                  "tick lateness max s": lag.max}
+                  "tick lateness max s": lag.max,
+                  "windows over the CPU budget": self.throttled}  # (interfaces.OVER_BUDGET)
         if self.catch_up:
             report.update({"stalls past the catch-up window": self.stalls,
                            "lab time lost to stalls s": self.shift * self.h})
