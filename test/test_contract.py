@@ -222,6 +222,56 @@ def test_controllers_run_on_the_contract_alone(tmp_path, ros_env):
 
 # --------------------------------------------------------------------------- topics, via the graph API
 
+class _Probe:
+    """A node of its own DDS participant in the domain of ``ros_env`` that looks at the graph (``with``)."""
+
+    def __init__(self, ros_env):
+        self.domain = int(ros_env["ROS_DOMAIN_ID"])
+
+    def __enter__(self):
+        import rclpy
+
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=self.domain)
+        self.node = rclpy.create_node("contract_probe", context=self.ctx, start_parameter_services=False)
+        return self
+
+    def __exit__(self, *exc):
+        self.ctx.try_shutdown()
+
+    def snapshot(self, names, full_qos: bool) -> dict | None:
+        """{node: (publishers, subscribers, services, clients, {(topic, 'pub'|'sub'): QoS})} as the probe knows
+        the graph now; None while one of ``names`` is not in it."""
+        probe = self.node
+        present = {n for n, _ns in probe.get_node_names_and_namespaces()}
+        if not set(names) <= present:
+            return None
+        snap = {}
+        for n in names:
+            pubs = {t: tuple(ty) for t, ty in probe.get_publisher_names_and_types_by_node(n, "/")}
+            subs = {t: tuple(ty) for t, ty in probe.get_subscriber_names_and_types_by_node(n, "/")}
+            srvs = {s: tuple(ty) for s, ty in probe.get_service_names_and_types_by_node(n, "/")}
+            clients = {s for s, _ in probe.get_client_names_and_types_by_node(n, "/")}
+            qos = {}
+            for t in pubs:
+                for info in probe.get_publishers_info_by_topic(t):
+                    if info.node_name == n:
+                        qos[(t, "pub")] = _qos_of(info.qos_profile, full_qos)
+            for t in subs:
+                for info in probe.get_subscriptions_info_by_topic(t):
+                    if info.node_name == n:
+                        qos[(t, "sub")] = _qos_of(info.qos_profile, full_qos)
+            snap[n] = (pubs, subs, srvs, clients, qos)
+        return snap
+
+
+def _complete(snap: dict, columns: dict[str, str | None], clock: str) -> bool:
+    """Every endpoint of ``snap`` has its QoS, and each node has the endpoints its column of the doc's table
+    requires (None: no requirement)."""
+    return all(len(s[4]) == len(s[0]) + len(s[1]) and (columns[n] is None or _has_required(s, columns[n], clock))
+               for n, s in snap.items())
+
+
 def _graph(ros_env, columns: dict[str, str | None], clock: str, timeout=60.0, full_qos=False):
     """{node: (publishers, subscribers, services, clients, {(topic, 'pub'|'sub'): (reliability, durability)})},
     publishers, subscribers and services as {name: (type, ...)}, clients as a set of names,
@@ -229,43 +279,16 @@ def _graph(ros_env, columns: dict[str, str | None], clock: str, timeout=60.0, fu
     start-up, which takes seconds) and they stay the same for a second.  A column None: no required endpoints
     (nodes outside the doc's table); ``full_qos``: each endpoint's QoS also with its history and depth."""
     names = list(columns)
-    import rclpy
-
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=int(ros_env["ROS_DOMAIN_ID"]))
-    try:
-        probe = rclpy.create_node("contract_probe", context=ctx, start_parameter_services=False)
+    with _Probe(ros_env) as probe:
         deadline = time.monotonic() + timeout
         last = None
         while time.monotonic() < deadline:
             time.sleep(1.0)
-            present = {n for n, _ns in probe.get_node_names_and_namespaces()}
-            if not set(names) <= present:
-                continue
-            snap = {}
-            for n in names:
-                pubs = {t: tuple(ty) for t, ty in probe.get_publisher_names_and_types_by_node(n, "/")}
-                subs = {t: tuple(ty) for t, ty in probe.get_subscriber_names_and_types_by_node(n, "/")}
-                srvs = {s: tuple(ty) for s, ty in probe.get_service_names_and_types_by_node(n, "/")}
-                clients = {s for s, _ in probe.get_client_names_and_types_by_node(n, "/")}
-                qos = {}
-                for t in pubs:
-                    for info in probe.get_publishers_info_by_topic(t):
-                        if info.node_name == n:
-                            qos[(t, "pub")] = _qos_of(info.qos_profile, full_qos)
-                for t in subs:
-                    for info in probe.get_subscriptions_info_by_topic(t):
-                        if info.node_name == n:
-                            qos[(t, "sub")] = _qos_of(info.qos_profile, full_qos)
-                snap[n] = (pubs, subs, srvs, clients, qos)
-            if snap == last and all(len(s[4]) == len(s[0]) + len(s[1]) and
-                                    (columns[n] is None or _has_required(s, columns[n], clock))
-                                    for n, s in snap.items()):
+            snap = probe.snapshot(names, full_qos)
+            if snap is not None and snap == last and _complete(snap, columns, clock):
                 return snap
             last = snap
         raise AssertionError(f"the graph of {names} did not settle within {timeout:.0f} s: {last}")
-    finally:
-        ctx.try_shutdown()
 
 
 def _qos_of(profile, full: bool) -> tuple:
@@ -408,19 +431,27 @@ RIG_NODES = ("recorder", "building", "hydraulic_actuators", "actuator_controller
 
 
 def _settled_graph(env, clock: str, cfg, expected=None, timeout=300.0):
-    """The rig nodes' graph once it is complete: the recorder reads every rig topic (a node's endpoints
-    appear over seconds on a busy machine, so a graph stable for a second may still be partial), and, given
-    ``expected``, until it equals it (or ``timeout`` s: the last one, for the assertion to show).  The timeout
-    is a hang guard: with two CPU hogs beside the suite one mode's graph had not settled in 120 s."""
+    """The rig nodes' graph once it is complete: the controllers have their columns' endpoints, the recorder
+    reads every rig topic, the graph has stayed the same for a second (a node's endpoints appear over seconds
+    on a busy machine) and, given ``expected``, it equals it (or ``timeout`` s: the last one, for the assertion
+    to show).  One probe throughout: what it has discovered only grows, where a new probe at each try starts
+    from nothing (with CPU hogs beside the suite, probes made one after another each saw the compose-all
+    container's AC without its own endpoints for 300 s).  The timeout is a hang guard."""
     from pdtm_ros.ros.qos import rig_topics
 
-    deadline = time.monotonic() + timeout
-    while True:
-        graph = _graph(env, {n: None for n in RIG_NODES}, clock, full_qos=True, timeout=timeout)
-        complete = set(rig_topics(cfg)) <= set(graph["recorder"][1])
-        if complete and (expected is None or graph == expected) or time.monotonic() > deadline:
-            return graph
-        time.sleep(1.0)
+    columns = {n: (n if n in CONTROLLERS else None) for n in RIG_NODES}
+    with _Probe(env) as probe:
+        deadline = time.monotonic() + timeout
+        last = None
+        while True:
+            time.sleep(1.0)
+            graph = probe.snapshot(RIG_NODES, full_qos=True)
+            settled = graph is not None and graph == last and _complete(graph, columns, clock) and \
+                set(rig_topics(cfg)) <= set(graph["recorder"][1])
+            if settled and (expected is None or graph == expected) or time.monotonic() > deadline:
+                assert graph is not None, f"not every rig node in the graph within {timeout:.0f} s"
+                return graph
+            last = graph
 
 
 def _graphs_in_every_compose_mode(tmp_path, clock: str) -> dict:
