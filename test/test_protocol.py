@@ -425,7 +425,7 @@ def _answers(cfg, outside: bool) -> list:
     from pdtm_ros.core.ac_sequencer import Current, Tripped
     from pdtm_ros.core.controller import ac_current
     from pdtm_ros.core.interlocks import checked_current
-    from pdtm_ros.core.steps import command_point
+    from pdtm_ros.core.steps import step_command
 
     c = copy.deepcopy(cfg).replace(actuator_controller={"limits.displacement": [3e-4, 0.2]})
     g = assembly.make_guard(c)
@@ -456,7 +456,7 @@ def _answers(cfg, outside: bool) -> list:
         d, code, ran = np.zeros(2), 0, 0
         for j in range(ticks):
             _stamp, x, f = sample(k + j)
-            command_point(d_from, d_to, frac, j0 + j, d)
+            step_command(d_from, d_to, frac, j0 + j, d)
             if armed:
                 code = checked_current(g.gd, g.gf, x, f, d, g.u, g.lim)
                 if code:

@@ -293,7 +293,7 @@ class AcSequencer:
         """Sim: the servo ticks from tick ``k`` (the next to answer, no sample queued) that need nothing of
         the sequencer, each answered on its own sample by eq. (1) outside it: ``(ticks, j0, d_from, d_to,
         fractions, armed)``, ticks ``j0, j0 + 1, ...`` of a command from ``d_from`` to ``d_to`` (m) along
-        ``fractions`` (:func:`~pdtm_ros.core.steps.command_point`), with the limits checked
+        ``fractions`` (:func:`~pdtm_ros.core.steps.step_command`), with the limits checked
         (:func:`~pdtm_ros.core.interlocks.checked_current`; ``armed``: the active step's ticks left) or not
         (tripped: the hold law's ramp and settle ticks left).  None: sample k is the sequencer's
         (:meth:`on_sample`: a step boundary, or the hold done).  Then :meth:`answered`."""

@@ -24,10 +24,9 @@ def ramp_point(d_prev, d_next, fraction, out):
 
 
 @njit(cache=True, inline="always")
-def command_point(d_prev, d_next, fractions, j, out):
-    """The command (m, into ``out``) at tick ``j`` (0-based) of a step from ``d_prev`` to ``d_next`` whose ramp
-    goes ``fractions[j]`` of the way at tick j (:attr:`StepSchedule.fractions`, the last one 1): the ramp's
-    point (:func:`ramp_point`), and ``d_next`` from the ramp's last tick on (the hold)."""
+def step_command(d_prev, d_next, fractions, j, out):
+    """The AC's command at tick ``j`` (0-based) of a step from ``d_prev`` to ``d_next`` (m), into ``out``: the
+    ramp's point ``fractions[j]`` of the way, ``d_next`` itself from the ramp's last tick on (the hold)."""
     if j + 1 >= fractions.shape[0]:
         for i in range(out.shape[0]):
             out[i] = d_next[i]
@@ -61,9 +60,9 @@ class StepSchedule:
         return self.ramp_ticks + self.hold_ticks
 
     def command(self, d_prev: np.ndarray, d_next: np.ndarray, j: int) -> np.ndarray:
-        """Command (m) at tick j (0-based) of a step from d_prev to d_next (:func:`command_point`)."""
+        """Command (m) at tick j (0-based) of a step from d_prev to d_next (:func:`step_command`)."""
         out = np.empty(len(d_next))
-        command_point(np.asarray(d_prev, dtype=float), np.asarray(d_next, dtype=float), self._fractions, j, out)
+        step_command(np.asarray(d_prev, dtype=float), np.asarray(d_next, dtype=float), self._fractions, j, out)
         return out
 
     @property

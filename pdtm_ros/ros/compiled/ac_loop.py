@@ -7,7 +7,7 @@ with the same core kernels in the same order, so the bags are equal to the bit:
 
 1. the DAQ sample of tick k (x_k m, f_k N), taken from ``/daq/measurement`` (the subscription only this loop
    reads, :func:`pdtm_ros.ros.rcl_direct.create_loop_subscription`), in turn and of the DAQ's layout;
-2. the command d_k of the step's ramp + hold (:func:`~pdtm_ros.core.steps.command_point`);
+2. the command d_k of the step's ramp + hold (:func:`~pdtm_ros.core.steps.step_command`);
 3. eq. (1) with the interlock limits checked (:func:`~pdtm_ros.core.interlocks.checked_current`), or, tripped,
    eq. (1) on the hold law's target ramp (:func:`~pdtm_ros.core.controller.ac_current`);
 4. the valve current u_k published on ``/ac/valve_current``, stamped with sample k's stamp.
@@ -35,7 +35,7 @@ import numpy as np
 
 from pdtm_ros.core.controller import ac_current
 from pdtm_ros.core.interlocks import checked_current
-from pdtm_ros.core.steps import command_point
+from pdtm_ros.core.steps import step_command
 from pdtm_ros.ros import rcl_direct as rcl
 from pdtm_ros.ros.compiled import cdr
 from pdtm_ros.ros.compiled.servo_io import (BLOCKED, CODE, FIRST_FREE, K, LAYOUT, OK, OUT_OF_TURN, STOPPED,
@@ -92,7 +92,7 @@ def ac_block(ticks, j0, d_from, d_to, frac, armed, gd, gf, lim, u, x, f, d, io, 
              flags):
     """Answer up to ``ticks`` DAQ samples from tick ``status[K]`` (see the module doc); returns those answered.
 
-    The command of the i-th is ``command_point(d_from, d_to, frac, j0 + i)`` (m, into ``d``); ``armed``:
+    The command of the i-th is ``step_command(d_from, d_to, frac, j0 + i)`` (m, into ``d``); ``armed``:
     eq. (1) with the limits ``lim`` checked (``gd`` A/m, ``gf`` A/N; the first exceeded stops the block before
     that sample is answered, its code in ``status[LIMIT]``, the sample in hand), else eq. (1) alone (the
     hold law).  ``u`` (A): the guard's output; ``x`` (m), ``f`` (N): the sample.  ``io``: (wait set,
@@ -111,7 +111,7 @@ def ac_block(ticks, j0, d_from, d_to, frac, armed, gd, gf, lim, u, x, f, d, io, 
             return j
         if not _take_sample(io, lays[0], x, f, status, flags, rate, scratch, ts):
             return j
-        command_point(d_from, d_to, frac, j0 + j, d)
+        step_command(d_from, d_to, frac, j0 + j, d)
         if armed:
             code = checked_current(gd, gf, x, f, d, u, lim)
             if code != 0:
