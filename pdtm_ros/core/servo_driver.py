@@ -240,9 +240,9 @@ class DeadlineLoop:
             if now < self.resume_at:
                 return
             self.resume_at = None
-        if now - self.window_start >= self.window:
-            self.window_start, self.window_cpu = now, 0.0
         while not self.stopped() and (now >= self.deadline(self.k) or self.k <= self.sampled):
+            if now - self.window_start >= self.window:  # the budget's window is over: a new one from now
+                self.window_start, self.window_cpu = now, 0.0
             lag = now - self.deadline(self.k)
             if not self.catch_up and lag > self.h:
                 behind = int(lag / self.h)
@@ -275,14 +275,12 @@ class DeadlineLoop:
                 self.throttled += 1
                 self.resume_at = self.window_start + self.window
                 return
-            if now - self.window_start >= self.window:
-                self.window_start, self.window_cpu = now, 0.0
 
     def report(self) -> dict:
-        """Ticks run, late ticks, tick lateness, windows over the CPU budget, stalls, and lab time against the wall clock over the ticks
-        run: ``lab time lag s`` (wall time since tick 0 minus lab time at the last tick: its lateness and
-        the lab time lost to stalls) and ``lab/wall ratio`` (lab time of the ticks run over the wall time
-        they took)."""
+        """Ticks run, late ticks, tick lateness, windows over the CPU budget, stalls, and lab time against the
+        wall clock over the ticks run: ``lab time lag s`` (wall time since tick 0 minus lab time at the last
+        tick: its lateness and the lab time lost to stalls) and ``lab/wall ratio`` (lab time of the ticks run
+        over the wall time they took)."""
         lag = self.lateness
         report = {"servo ticks": self.k, "late ticks": self.late, "late fraction": self.late / max(self.k, 1),
                   "tick lateness p50 s": lag.percentile(50), "tick lateness p99 s": lag.percentile(99),

@@ -7,9 +7,10 @@ stays fed.  The loop thread alone, never the rest of the process: on a machine t
 cores at 2048 Hz), real-time DDS and executor threads leave the PDTC and the recorder too little time, and
 the AC's watchdogs trip.  ``all`` gives the settings to every thread of the process instead (the loop
 sleeps until a DDS thread of the process, Fast DDS's shared-memory or UDP receiver, hands it its sample,
-and a normal-priority receiver waits behind every other process): for a machine with cores to spare.  Needs CAP_SYS_NICE / CAP_IPC_LOCK (root, or ``ulimit -r`` / ``-l``);
-what the OS refuses is logged and skipped.  On a 2-core machine shared with other work a SCHED_FIFO loop can
-starve everything else on its core: pin the two loops to different CPUs or leave this off.
+and a normal-priority receiver waits behind every other process): for a machine with cores to spare.
+Needs CAP_SYS_NICE / CAP_IPC_LOCK (root, or ``ulimit -r`` / ``-l``); what the OS refuses is logged and
+skipped.  On a 2-core machine shared with other work a SCHED_FIFO loop can starve everything else on its
+core: pin the two loops to different CPUs or leave this off.
 
 What a process's threads use (:func:`thread_usage`: CPU time and context switches of each, from /proc) is read
 here too: the launcher reports it for the test phase (``result.json`` ``test_phase_threads``), the DDS

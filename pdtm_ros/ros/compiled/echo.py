@@ -5,9 +5,10 @@ executor never takes from its subscription.
 """
 from __future__ import annotations
 
-_echo = None
+import functools
 
 
+@functools.cache
 def echo_loop():
     """The compiled echo (numba is loaded and the loop compiled, or loaded from its cache, at the first call):
 
@@ -16,9 +17,6 @@ def echo_loop():
     keeps its publication sequence number in ``sequence[k]`` and publishes it on ``pub``, until
     ``stop[0]`` is set.  ``starts``: the loop sends ``msg`` first and does not answer the n-th message (the
     side that starts a ping-pong).  Returns the count taken, or -(rcl's code) of a failed call."""
-    global _echo
-    if _echo is not None:
-        return _echo
     import numba
     import numpy as np
 
@@ -59,5 +57,4 @@ def echo_loop():
                     rd.reset_error()
         return got
 
-    _echo = echo
     return echo
