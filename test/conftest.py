@@ -1,8 +1,12 @@
 """Shared fixtures: every test process that touches ROS stays on this machine, in its own DDS domain."""
+import atexit
 import json
 import os
+import re
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -12,7 +16,7 @@ import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
-CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
+SHIPPED_CONFIG = ROOT / "config" / "two_story_qhyst.yaml"
 
 from pdtm_ros.platform.dds import localhost_profile_env
 from pdtm_ros.launch.rig import free_domain, release_domain
@@ -30,6 +34,30 @@ os.environ.update(localhost_profile_env(dict(os.environ)))
 # (its lab time runs slower meanwhile, as always when it waits: hydraulic_actuators.current_wait_max). Nothing
 # of the physics changes.
 STALL_S = 2.0
+SUITE_HEARTBEAT_S = 2.5 * STALL_S  # the heartbeat limit of every rig the suite runs (CONFIG, stall_tolerant)
+
+
+def _suite_config() -> Path:
+    """The shipped test as the suite runs it (``CONFIG``): the shipped file, byte for byte, but for its
+    heartbeat limit (``/**.heartbeat_timeout``), widened from the shipped 2 s to SUITE_HEARTBEAT_S.  Every
+    sim-clock rig of the suite (the batch runs 3 at a time on 2 cores) watches its peers' heartbeats on the
+    wall clock, so one process stalled for about 2 s while the others run on would trip the AC or pause the
+    PDTC, and the rig would hold until its hang guard: with this limit it rides out a stall of STALL_S s.
+    Nothing else changes (the heartbeat is no part of the physics: `pdtm simulate` does not read it), so a
+    rig on CONFIG still equals `pdtm simulate CONFIG` bit for bit.  The tests of the heartbeat watchdog
+    itself read the limit from CONFIG.  The shipped file is SHIPPED_CONFIG (the demo and the walk-through
+    run it as a user does)."""
+    text = SHIPPED_CONFIG.read_text()
+    line = re.search(r"^( +heartbeat_timeout: )2\.0( .*)?$", text, re.M)
+    assert line is not None, f"{SHIPPED_CONFIG}: no 'heartbeat_timeout: 2.0' line to widen for the suite"
+    folder = Path(tempfile.mkdtemp(prefix="pdtm-suite-config-"))
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    out = folder / SHIPPED_CONFIG.name
+    out.write_text(text[:line.start()] + f"{line.group(1)}{SUITE_HEARTBEAT_S}{line.group(2) or ''}" + text[line.end():])
+    return out
+
+
+CONFIG = _suite_config()
 
 
 def stall_tolerant(tmp_path: Path, config: Path = CONFIG, plant_waits: bool = True, **shared) -> Path:
@@ -43,7 +71,7 @@ def stall_tolerant(tmp_path: Path, config: Path = CONFIG, plant_waits: bool = Tr
     doc = yaml.safe_load(Path(config).read_text())
     top = doc["/**"]["ros__parameters"]
     top.update(shared)
-    top["heartbeat_timeout"] = 2.5 * STALL_S
+    top["heartbeat_timeout"] = SUITE_HEARTBEAT_S
     rate = float(top.get("servo_rate_hz", 1024.0))
     ac = doc["actuator_controller"]["ros__parameters"].setdefault("watchdog", {})
     ac["daq_periods"], ac["command_timeout"] = int(2.0 * STALL_S * rate), 1.5 * STALL_S
@@ -207,12 +235,27 @@ class BatchRuns:
             finally:
                 self.took[n] = (start, time.monotonic() - self.t0)
 
+        before = set(_processes())
         try:
             with ThreadPoolExecutor(max_workers=BATCH_JOBS) as pool:
                 self.done.update(zip(todo, pool.map(job, todo)))
         finally:
             for _env, domain in envs.values():
                 release_domain(domain)
+        self._no_process_left(before, todo)
+
+    def _no_process_left(self, before: set[int], names: list[str]) -> None:
+        """No project process the jobs ``names`` started outlives them (as no_process_left checks a test): a
+        process left running is killed, and fails the job whose directory its command line names (every job
+        of the batch if it names none), as the scenario's own failure would."""
+        left = _kill_leftovers(before)
+        named = {n: {pid: cmd for pid, cmd in left.items() if re.search(re.escape(str(self.base / n)) + r"(/|\s|$)", cmd)}
+                 for n in names}
+        unnamed = {pid: cmd for pid, cmd in left.items() if not any(pid in own for own in named.values())}
+        for n in names:
+            mine = {**named[n], **unnamed}
+            if mine and not isinstance(self.done.get(n), BaseException):
+                self.done[n] = AssertionError(f"batch job {n} left processes running (killed now): {_described(mine)}")
 
     def __getitem__(self, name: str):
         self.run([name])
@@ -271,6 +314,31 @@ def wait_for_tick0(out, proc, timeout=150.0) -> None:
     pytest.fail("rig did not start its test in time")
 
 
+def checkpoint_step(out) -> int:
+    """The PsD step of the checkpoint the rig's PDTC last wrote into ``out`` (it rewrites it after every
+    completed step: launch/resume.py), -1 before its first."""
+    from pdtm_ros.launch.resume import CHECKPOINT_FILE
+
+    try:
+        return json.loads((Path(out) / CHECKPOINT_FILE).read_text())["step"]
+    except (OSError, ValueError):
+        return -1
+
+
+def wait_for_step(out, proc, step: int, timeout: float = 300.0) -> None:
+    """Block until the rig ``proc`` writing into ``out`` has completed PsD step ``step`` (its PDTC's
+    checkpoint says so); ``timeout`` is a hang guard."""
+    wait_for_tick0(out, proc, timeout)
+    deadline = time.monotonic() + timeout
+    while checkpoint_step(out) < step:
+        if proc.poll() is not None:
+            pytest.fail(f"rig ended before step {step}: {proc.communicate()}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail(f"the rig did not reach step {step} in {timeout:g} s (at {checkpoint_step(out)})")
+        time.sleep(0.05)
+
+
 def operate(env, *where, check=False) -> tuple[str, str | None]:
     """What the operator of a real-clock rig does on one look at ``pdtm status``: reset a tripped interlock,
     resume a PDTC a watchdog paused.  ``check``: a `pdtm status` that fails (it does while no PDTC is there)
@@ -283,6 +351,21 @@ def operate(env, *where, check=False) -> tuple[str, str | None]:
     if "pdtc: paused" in text:
         return text, pdtm("resume", *where, env=env, timeout=60).stdout.strip()
     return text, None
+
+
+HOLD_RAMP_GUARD_S = 120.0  # a hang guard: a sim rig's 128-tick hold ramp ends in well under 1 s of its lab time
+
+
+def reset_after_the_hold_ramp(*where, env) -> subprocess.CompletedProcess:
+    """`pdtm reset WHERE` as an operator gives it after an e-stop or a trip: a reset refused because the
+    interlock's hold ramp is still in progress ("hold ramp in progress") is given again, until it is answered
+    otherwise (HOLD_RAMP_GUARD_S s at most: a hang guard, not a time the test relies on).  The last answer."""
+    deadline = time.monotonic() + HOLD_RAMP_GUARD_S
+    res = pdtm("reset", *where, env=env, timeout=60)
+    while res.returncode != 0 and "hold ramp in progress" in res.stderr and time.monotonic() < deadline:
+        time.sleep(0.5)
+        res = pdtm("reset", *where, env=env, timeout=60)
+    return res
 
 
 def node_pid(out, node) -> int:
@@ -366,11 +449,8 @@ def _leftovers(before: set[int]) -> dict[int, str]:
             and "resource_tracker" not in cmd and "pytest" not in cmd}
 
 
-@pytest.fixture(autouse=True)
-def no_process_left(request):
-    """After each test: no project process it started still runs (waits LEFTOVER_GRACE_S for them to end)."""
-    before = set(_processes())
-    yield
+def _kill_leftovers(before: set[int]) -> dict[int, str]:
+    """The project processes started since ``before`` (pids) that still run LEFTOVER_GRACE_S s on: killed now."""
     deadline = time.monotonic() + LEFTOVER_GRACE_S
     left = _leftovers(before)
     while left and time.monotonic() < deadline:
@@ -381,8 +461,21 @@ def no_process_left(request):
             os.kill(pid, 9)
         except OSError:
             pass
-    assert not left, f"{request.node.nodeid} left processes running (killed now): " + \
-        "; ".join(f"{pid}: {cmd[:200]}" for pid, cmd in sorted(left.items()))
+    return left
+
+
+def _described(left: dict[int, str]) -> str:
+    return "; ".join(f"{pid}: {cmd[:200]}" for pid, cmd in sorted(left.items()))
+
+
+@pytest.fixture(autouse=True)
+def no_process_left(request):
+    """After each test: no project process it started still runs (waits LEFTOVER_GRACE_S for them to end).
+    (The session's batch jobs run before any test's look: BatchRuns.run makes the same check of its own.)"""
+    before = set(_processes())
+    yield
+    left = _kill_leftovers(before)
+    assert not left, f"{request.node.nodeid} left processes running (killed now): {_described(left)}"
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -233,7 +233,7 @@ def test_actuator_controller_refuses_condition_5(prefix, node_env, tmp_path):
             pytest.fail(f"actuator_controller with Gd > Kh*Gf still running after {BAD_EXIT_S} s:\n"
                         f"{out.read_text()}")
         log = out.read_text(errors="replace")
-        assert code > 0, f"exit code {code}:\n{log}"
+        assert code == 2, f"exit code {code} (a bad parameter: exit 2, docs/hardware.md):\n{log}"
         assert "condition (5)" in log, log
         assert "floor 1" in log, log
     finally:

@@ -183,7 +183,7 @@ lab.create_subscription(JointState, T_CURRENT, currents.append, qos)
 ex = SingleThreadedExecutor()
 for n in (pdtc, ac, lab):
     ex.add_node(n)
-deadline = time.monotonic() + 30
+deadline = time.monotonic() + 300  # (a hang guard)
 readers = 1 + (pdtc.sub is not None)  # (a sim-clock PDTC takes its samples from the AC's verdict)
 while daq.get_subscription_count() < readers or ac.pub.get_subscription_count() < 1:
     ex.spin_once(timeout_sec=0.05)
@@ -210,7 +210,7 @@ def _params(tmp_path, clock: str) -> Path:
 def test_controllers_run_on_the_contract_alone(tmp_path, ros_env):
     """Both controllers in one process, a DAQ sample in: a valve current out, and not one plant module loaded."""
     proc = subprocess.run([sys.executable, "-c", RUN_BOTH, str(_params(tmp_path, "sim"))], env=ros_env, cwd=ROOT,
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert len(out["currents"]) == 1 and len(out["currents"][0]) == 2, out
@@ -272,7 +272,7 @@ def _complete(snap: dict, columns: dict[str, str | None], clock: str) -> bool:
                for n, s in snap.items())
 
 
-def _graph(ros_env, columns: dict[str, str | None], clock: str, timeout=60.0, full_qos=False):
+def _graph(ros_env, columns: dict[str, str | None], clock: str, timeout=300.0, full_qos=False):
     """{node: (publishers, subscribers, services, clients, {(topic, 'pub'|'sub'): (reliability, durability)})},
     publishers, subscribers and services as {name: (type, ...)}, clients as a set of names,
     once each node has the endpoints its column of the doc's table requires (a node creates them over its

@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import CONFIG, ROOT, batch_scenario, pdtm, stall_tolerant
+from conftest import CONFIG, ROOT, batch_scenario, pdtm, reset_after_the_hold_ramp, stall_tolerant
 from test_docs import _command_lines
 
 PAGE = ROOT / "docs" / "getting-started.md"
@@ -82,12 +82,8 @@ def _sim_clock_part(d: Path, env: dict) -> dict:
         done["page"] = urllib.request.urlopen((rig_out / "console.url").read_text().strip(), timeout=30).status
         answers = {}
         for args in (_as_run(a, d) for a in steps[4:4 + len(OPERATOR)]):
-            res = pdtm(*args, env=env, timeout=60)
-            for _ in range(20):  # a reset during the e-stop's hold ramp is refused: the operator tries again
-                if args[0] != "reset" or res.returncode == 0 or "hold ramp in progress" not in res.stderr:
-                    break
-                time.sleep(0.5)
-                res = pdtm(*args, env=env, timeout=60)
+            # (a reset during the e-stop's hold ramp is refused: the operator gives it again)
+            res = reset_after_the_hold_ramp(*args[1:], env=env) if args[0] == "reset" else pdtm(*args, env=env, timeout=60)
             answers[args[0]] = (res.returncode, res.stdout + res.stderr)
         # "clear the trip once its cause is gone, then resume"
         answers["resume after the reset"] = (lambda r: (r.returncode, r.stdout + r.stderr))(

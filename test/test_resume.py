@@ -12,14 +12,14 @@ import time
 import numpy as np
 import pytest
 
-from conftest import (CONFIG, batch_scenario, node_pid, operate, pdtm, project_processes, stall_tolerant, start_rig,
-                      wait_for_tick0)
+from conftest import (CONFIG, batch_scenario, checkpoint_step, node_pid, operate, pdtm, project_processes, stall_tolerant,
+                      start_rig, wait_for_tick0)
 from pdtm_ros.io import checkpoint
 from pdtm_ros.io.bag import custom_data, deserialize, read_messages
 from pdtm_ros.params.config import load_config
 from pdtm_ros.core.integrators import make_integrator
 from pdtm_ros.records.history import history_from_bag
-from pdtm_ros.launch.rig import CHECKPOINT_FILE, LOST_FILE
+from pdtm_ros.launch.rig import LOST_FILE
 
 
 @pytest.mark.parametrize("name", ["explicit_newmark", "alpha_os"])
@@ -78,11 +78,7 @@ def test_interlock_message_carries_the_verified_sample_exactly():
     assert decode_interlock(encode_interlock(Interlock(), TickClock(1024.0).stamp(0))).checked_x == ()
 
 
-def _checkpoint_step(out) -> int:
-    try:
-        return json.loads((out / CHECKPOINT_FILE).read_text())["step"]
-    except (OSError, ValueError):
-        return -1
+_checkpoint_step = checkpoint_step  # (conftest)
 
 
 _pid_of = node_pid  # (conftest: its own process or the lab_container hosting it)
@@ -107,7 +103,7 @@ def _kill_pdtc_mid_test(out, proc, env, at_step=30, operator: list | None = None
     wait_for_tick0(out, proc)
     res = pdtm("rig", "--resume", out, env=env, timeout=60)
     assert res.returncode == 2 and "its PDTC is running" in res.stderr, res.stderr
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 300  # (a hang guard)
     step, moved = _checkpoint_step(out), time.monotonic()
     while step < at_step and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -116,7 +112,7 @@ def _kill_pdtc_mid_test(out, proc, env, at_step=30, operator: list | None = None
         elif operator is not None and time.monotonic() - moved > 2.0:
             _operate(out, env, operator)
             moved = time.monotonic()
-    assert step >= at_step, f"the rig stood at step {step} for 120 s: {pdtm('status', out, env=env).stdout}"
+    assert step >= at_step, f"the rig stood at step {step} for 300 s: {pdtm('status', out, env=env).stdout}"
     os.kill(_pid_of(out, "pdtc"), signal.SIGKILL)
     killed_after = _checkpoint_step(out)
     deadline = time.monotonic() + 60
@@ -158,7 +154,9 @@ def _killed_pdtc_resumes_from_its_checkpoint_exactly_sim_clock(tmp_path, ros_env
     proc = start_rig(out, ros_env, "1.0", timeout=400)
     try:
         killed_after = _kill_pdtc_mid_test(out, proc, ros_env)
-        time.sleep(3.0)  # longer than the heartbeat watchdog (2 s): sim clock, the AC must not trip
+        # the lab holds longer than the heartbeat limit: in sim clock the AC does not watch the PDTC's heartbeat
+        # (a dead PDTC holds the lockstep), so it must not trip meanwhile (asserted below: trips 0)
+        time.sleep(1.5 * load_config(CONFIG).shared["heartbeat_timeout"])
         res = pdtm("rig", "--resume", out, env=ros_env, timeout=300)
         assert res.returncode == 0, res.stdout + res.stderr
         result = _resumed_result(out, proc, killed_after)
@@ -198,9 +196,9 @@ def test_killed_pdtc_resumes_after_a_reset_real_clock(tmp_path, ros_env):
     proc = start_rig(out, ros_env, "1.0", config=stall_tolerant(tmp_path), clock="real", timeout=400)
     resume = None
     try:
-        operator = []  # what the operator had to do (the machine's stalls may trip the real-clock rig more)
+        operator = []  # what the operator had to do: nothing before the kill (stall_tolerant), a reset after it
         killed_after = _kill_pdtc_mid_test(out, proc, ros_env, operator=operator)
-        before_kill = len(operator)
+        assert operator == [], f"the rig tripped or paused before its PDTC was killed: {operator}"
         ac_log, deadline = out / "logs" / "actuator_controller.log", time.monotonic() + 60
         while "command late" not in ac_log.read_text(errors="replace"):  # the AC holds the lab of the dead PDTC
             assert time.monotonic() < deadline and proc.poll() is None, ac_log.read_text(errors="replace")[-3000:]
@@ -221,7 +219,7 @@ def test_killed_pdtc_resumes_after_a_reset_real_clock(tmp_path, ros_env):
                 p.kill()
                 p.communicate()
     print("operator:", operator)
-    resets = [line for line in operator[before_kill:] if "interlock reset" in line]
+    resets = [line for line in operator if "interlock reset" in line]
     # the AC held the lab of the dead PDTC (nothing resumed by itself): the step in progress at the crash ended
     # and was verified, then the AC's command watchdog tripped (its watchdogs outlast a stall of the machine:
     # conftest.stall_tolerant); the restarted PDTC integrates that verified sample

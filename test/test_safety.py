@@ -733,7 +733,8 @@ def _killed_nodes_trip_the_heartbeat_watchdogs_sim_clock(tmp_path, ros_env):
         _wait_status(ros_env, where, "pdtc: running, step")
         _kill(run, "building")
         text = _wait_status(ros_env, where, "interlock: TRIPPED", timeout=60)
-        assert "no heartbeat from building for" in text and "(limit 2 s)" in text, text
+        limit = load_config(CONFIG).shared["heartbeat_timeout"]  # (the suite's: conftest.SUITE_HEARTBEAT_S)
+        assert "no heartbeat from building for" in text and f"(limit {limit:g} s)" in text, text
         text = _wait_status(ros_env, where, "pdtc: paused")
         assert "interlock tripped: no heartbeat from building" in text
         _kill(run, "actuator_controller")

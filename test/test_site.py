@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import CONFIG, ROOT, SHORT, batch_scenario, pdtm, stall_tolerant
+from conftest import CONFIG, ROOT, SHORT, batch_scenario, pdtm, reset_after_the_hold_ramp, stall_tolerant
 from pdtm_ros.hil.generic_client_site import (ID_BYTES, ClientIntegrator, GenericClientProtocol, Refused,
                                               SiteConnection, expected_id, min_data_size)
 from pdtm_ros.io.bag import custom_data
@@ -311,11 +311,7 @@ def estop_and_reset(env, out) -> dict:
     estop = pdtm("estop", out, "--reason", "site rehearsal", env=env, timeout=60)
     held = _wait_for(env, out, lambda t: "pdtc: paused" in t, "paused")
     resume = pdtm("resume", out, env=env, timeout=60)
-    for _ in range(10):  # the hold ramp lasts 128 ticks: a reset before its end is refused
-        reset = pdtm("reset", out, env=env, timeout=60)
-        if reset.returncode == 0 or "hold ramp in progress" not in reset.stderr:
-            break
-        time.sleep(1.0)
+    reset = reset_after_the_hold_ramp(out, env=env)
     return {"estop": estop.stdout + estop.stderr, "held": held, "resume": (resume.returncode, resume.stderr),
             "reset": (reset.returncode, reset.stdout + reset.stderr)}
 

@@ -97,11 +97,13 @@ SERVO_LOOP_ONLY = ("pdtm_ros.core.actuator", "pdtm_ros.core.controller", "pdtm_r
 @pytest.mark.parametrize("quiet", [("--quiet",), ()], ids=["quiet", "bar"])
 def test_the_ideal_reference_run_loads_no_numba(tmp_path, quiet):
     """`pdtm simulate --ac ideal`: the integrator and the hysteresis kernels (plain Python), nothing compiled,
-    nothing of the servo loop; no tqdm either, with --quiet (no bar) or without (a run this short is over
-    before its bar would appear, analysis.simulate.BAR_DELAY_S)."""
+    nothing of the servo loop, with --quiet (then no tqdm either: no bar) or without.  (Without --quiet,
+    whether tqdm is loaded depends on how long the run lasted on this machine, analysis.simulate.BAR_DELAY_S:
+    the rule itself is the test below, on a chosen delay.)"""
     modules = _imported("simulate", CONFIG, "--ac", "ideal", "--duration", "0.2", "--out", tmp_path / "s", *quiet)
     assert {"pdtm_ros.core.integrators", "pdtm_ros.core.hysteresis", "pdtm_ros.core.step_protocol"} <= set(modules)
-    assert not _packages(modules, HEAVY + ("tqdm",)), _packages(modules, HEAVY + ("tqdm",))
+    heavy = HEAVY + (("tqdm",) if quiet else ())
+    assert not _packages(modules, heavy), _packages(modules, heavy)
     assert not set(modules) & set(SERVO_LOOP_ONLY), sorted(set(modules) & set(SERVO_LOOP_ONLY))
 
 

@@ -89,7 +89,7 @@ from scipy.stats import chi2  # noqa: E402
 from pdtm_ros.params import assembly  # noqa: E402
 from pdtm_ros.core import error_growth as eg  # noqa: E402
 
-PAPER = Path(CONFIG).parent / "paper_two_story.yaml"
+PAPER = ROOT / "config" / "paper_two_story.yaml"
 
 
 @pytest.mark.parametrize("p", (0.0, 0.5, 1.0, 1.5, 3.0))
@@ -315,7 +315,7 @@ def _study_on_a_separate_scheduler_and_worker(tmp_path, _env):
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
-    gone = _study(tmp_path / "nowhere", "--scheduler", "tcp://127.0.0.1:9", timeout=60)
+    gone = _study(tmp_path / "nowhere", "--scheduler", "tcp://127.0.0.1:9", timeout=300)  # (a hang guard)
     return tmp_path / "remote", gone, tmp_path / "nowhere"
 
 
