@@ -6,6 +6,7 @@ import pytest
 
 from conftest import CONFIG, pdtm, pdtm_all
 from pdtm_ros.analysis.analyze import load_run
+from pdtm_ros.params.config import load_config
 
 
 @pytest.fixture(scope="module")
@@ -32,6 +33,51 @@ def _tracking_metrics_here(x_d, x_m, dt) -> dict:
             "TI_m2": 0.5 * (trapezoid(x_m, x_d) - trapezoid(x_d, x_m))}
 
 
+def _global_errors_here(reference, response) -> dict:
+    """The global RMS and peak errors of a floor's PDTC displacement against a reference run (%), as
+    docs/outputs.md names them (J4-J9 of the vRTHS benchmark, shared/reference/facts.md): RMS(e)/RMS(ref) is
+    the ratio of the vectors' 2-norms over the common steps, and the peaks'."""
+    n = min(len(reference), len(response))
+    ref, e = reference[:n], response[:n] - reference[:n]
+    return {"rms_error_pct": 100 * np.linalg.norm(e) / np.linalg.norm(ref),
+            "peak_error_pct": 100 * np.abs(e).max() / np.abs(ref).max()}
+
+
+def _energy_here(hist, pdtc) -> dict:
+    """The PsD equation's energy balance at the end of the run (J), from docs/outputs.md, computed here with
+    scipy from the history and the config's pdtc section: input -∫(M ι a_g)·dd, kinetic ½vᵀMv, damping
+    ∫(C v)·dd with C Rayleigh damping of modes 1 and n (ratio ζ), restoring ∫r·dd of the measured force (each
+    integral by the trapezoidal rule over the steps, floor by floor); the balance error and its peak relative
+    to the peak input; the restoring work per story split into the recoverable ½V²/k (story shear V, the
+    PDTC's story stiffness k) and the hysteretic rest."""
+    from scipy.integrate import cumulative_trapezoid
+    from scipy.linalg import eigh
+
+    d, v, ag, r = hist["d"], hist["v"], hist["ag"], hist["f_meas"]
+    m = np.diag(pdtc["mass"])
+    k1, k2 = pdtc["story_stiffness"]
+    k = np.array([[k1 + k2, -k2], [-k2, k2]])
+    w = np.sqrt(eigh(k, m, eigvals_only=True))  # rad/s, ascending
+    zeta = pdtc["damping_ratio"]
+    c = 2 * zeta * w[0] * w[-1] / (w[0] + w[-1]) * m + 2 * zeta / (w[0] + w[-1]) * k
+
+    def work(force):  # J, at every step
+        return sum(cumulative_trapezoid(force[:, i], d[:, i], initial=0.0) for i in range(d.shape[1]))
+
+    e_in, e_d, e_r = work(-np.outer(ag, m @ np.ones(2))), work(v @ c.T), work(r)
+    e_k = 0.5 * np.array([vn @ m @ vn for vn in v])
+    err = e_in - (e_k + e_d + e_r)
+    drift = np.column_stack([d[:, 0], d[:, 1] - d[:, 0]])
+    shear = np.column_stack([r[:, 0] + r[:, 1], r[:, 1]])
+    story_work = np.array([cumulative_trapezoid(shear[:, j], drift[:, j], initial=0.0)[-1] for j in range(2)])
+    recoverable = 0.5 * shear[-1] ** 2 / np.array([k1, k2])
+    return {"input": e_in[-1], "kinetic": e_k[-1], "damping": e_d[-1], "restoring": e_r[-1], "error": err[-1],
+            "relative_error": np.abs(err).max() / np.abs(e_in).max(), "recoverable": recoverable.sum(),
+            "hysteretic": (story_work - recoverable).sum(), "scale": np.abs(e_in).max(),
+            "stories": [{"story": j + 1, "restoring": story_work[j], "recoverable": recoverable[j],
+                         "hysteretic": story_work[j] - recoverable[j]} for j in range(2)]}
+
+
 def test_analyze_simulate_output_against_ideal(runs):
     base, out = runs
     dest = base / "an-sim"
@@ -48,9 +94,25 @@ def test_analyze_simulate_output_against_ideal(runs):
         for key in ("J2_rms_pct", "J3_peak_pct", "TI_m2"):
             assert t[key] == pytest.approx(expected[key], rel=1e-9), key
         assert t["TI_m2"] < 0  # a lag: damping removed
-    assert all(g["rms_error_pct"] > 0 for g in metrics["global_errors"])
+    with np.load(out["sim-realistic"] / "history.npz") as z, np.load(out["sim-ideal"] / "history.npz") as ideal:
+        hist, d_ideal = {k: z[k] for k in ("d", "v", "ag", "f_meas")}, ideal["d"]
+    assert [g["floor"] for g in metrics["global_errors"]] == [1, 2]
+    for i, g in enumerate(metrics["global_errors"]):
+        expected = _global_errors_here(d_ideal[:, i], hist["d"][:, i])
+        for key in ("rms_error_pct", "peak_error_pct"):
+            assert g[key] == pytest.approx(expected[key], rel=1e-9), (g["floor"], key)
     energy = metrics["energy"]
-    assert energy["input"] > 0 and energy["damping"] > 0
+    expected = _energy_here(hist, load_config(CONFIG).sections["pdtc"])
+    tol = 1e-9 * expected["scale"]  # J: the terms' rounding, relative to the peak input energy
+    for key in ("input", "kinetic", "damping", "restoring", "error", "recoverable", "hysteretic"):
+        assert energy[key] == pytest.approx(expected[key], rel=1e-9, abs=tol), key
+    assert energy["relative_error"] == pytest.approx(expected["relative_error"], rel=1e-6, abs=1e-12)
+    assert energy["hysteretic_of_peak_input"] == pytest.approx(expected["hysteretic"] / expected["scale"], rel=1e-9,
+                                                               abs=1e-12)
+    for got, want in zip(energy["stories"], expected["stories"], strict=True):
+        assert got["story"] == want["story"]
+        for key in ("restoring", "recoverable", "hysteretic"):
+            assert got[key] == pytest.approx(want[key], rel=1e-9, abs=tol), (got["story"], key)
     assert energy["relative_error"] < 0.01  # the PsD equation's energy balance closes within 1 %
     for name in ("displacement_tracking", "hysteresis", "valve_currents", "figure2", "energy"):
         assert (dest / f"{name}.png").stat().st_size > 10_000

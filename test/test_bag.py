@@ -146,7 +146,25 @@ def _recorder_killed_mid_test_leaves_a_repairable_bag(tmp_path, ros_env):
     pdtm("bag", "repair", bag, check=True)
     assert custom_data(bag)["pdtm.status"] == "aborted"
     hist = history_from_bag(bag, 2, 1024.0)
-    assert len(hist.d) > 5 and np.isfinite(hist.d).all()
+    # what the repaired bag keeps is the start of the test as the sim rig ran it, which is `pdtm simulate`'s
+    # run of the same config and motion (bit for bit; 1e-9 as test_rig): steps 0..n-1, none lost in between
+    ref_out = tmp_path / "reference"
+    pdtm("simulate", CONFIG, "--duration", "3", "--out", ref_out, "--quiet", check=True)
+    with np.load(ref_out / "history.npz") as z:
+        ref = {k: z[k] for k in z.files}
+    n = len(hist.d)
+    assert 5 < n < len(ref["d"]), (n, len(ref["d"]))  # more than the 5 steps seen on disk; not the whole test
+    for key in ("t", "ag", "d", "v", "a", "d_cmd", "x_meas", "f_meas"):
+        scale = max(np.abs(ref[key]).max(), 1e-300)
+        assert np.abs(getattr(hist, key) - ref[key][:n]).max() <= 1e-9 * scale, key
+    # the specimen's true state (/building/true_state, a servo-rate topic recorded apart) for the steps whose
+    # tick reached the file: those steps first, the same numbers
+    have = ~np.isnan(hist.x_true).any(axis=1)
+    m = int(have.sum())
+    assert m > 0 and have[:m].all(), have
+    for key in ("x_true", "r_true"):
+        scale = max(np.abs(ref[key]).max(), 1e-300)
+        assert np.abs(getattr(hist, key)[:m] - ref[key][:m]).max() <= 1e-9 * scale, key
     shutil.rmtree(out)
 
 
@@ -171,15 +189,17 @@ def test_replay_republishes_recorded_bytes_with_timing(tmp_path, ros_env):
         got = []
         node.create_subscription(JointState, "/daq/measurement", lambda m: got.append(m.effort[0]),
                                  QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE), raw=False)
+        # --delay: the replay's wait for discovery before it plays (a volatile topic keeps nothing for a late
+        # reader): the localhost announcements take 1.5-3 s to come fast (fastdds_localhost.xml), plus a stall
         proc = subprocess.Popen([sys.executable, "-m", "pdtm_ros.cli", "replay", str(tmp_path / "bag"),
-                                 "--rate", "0.5", "--delay", "5", "--quiet"], cwd=ROOT, env=ros_env,
+                                 "--rate", "0.5", "--delay", "10", "--quiet"], cwd=ROOT, env=ros_env,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + 60
-        while proc.poll() is None and time.monotonic() < deadline:
+        # take every message, however long this process stood still while the replay ran (its reader's
+        # history holds them); 120 s and a failed replay only end a hang
+        deadline = time.monotonic() + 120
+        while len(got) < 300 and time.monotonic() < deadline and proc.poll() in (None, 0):
             rclpy.spin_once(node, timeout_sec=0.05)
-        for _ in range(40):
-            rclpy.spin_once(node, timeout_sec=0.05)
-        out, err = proc.communicate(timeout=10)
+        out, err = proc.communicate(timeout=120)
         node.destroy_node()
     finally:
         rclpy.shutdown()

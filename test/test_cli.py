@@ -122,7 +122,29 @@ def test_simulate_help_lists_options(tmp_path):
         assert opt in proc.stdout, opt
 
 
+def _condition6_here(doc: dict) -> float:
+    """Condition (6) of the paper, Gf K << Gd, as the ratio ||Gd^-1 Gf K||_2 `pdtm check` prints
+    (core/loop_design.py), computed here from the config: the gains of the AC and K the shear building's
+    initial stiffness matrix from its story stiffnesses; the 2-norm is the largest singular value (scipy)."""
+    from scipy.linalg import svdvals
+
+    ac = doc["actuator_controller"]["ros__parameters"]
+    ks = doc["building"]["ros__parameters"]["story_stiffness"]
+    n = len(ks)
+    k = np.zeros((n, n))
+    for j, kj in enumerate(ks):  # story j joins floor j-1 (the ground for j = 0) and floor j
+        k[j, j] += kj
+        if j > 0:
+            k[j - 1, j - 1] += kj
+            k[j - 1, j] -= kj
+            k[j, j - 1] -= kj
+    return float(svdvals(np.asarray(ac["gf"])[:, None] / np.asarray(ac["gd"])[:, None] * k).max())
+
+
 def test_check_shipped_config(tmp_path):
+    from pdtm_ros.params import assembly
+    from pdtm_ros.params.config import load_config
+
     proc = pdtm("check", SHIPPED, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     out = proc.stdout
@@ -130,7 +152,11 @@ def test_check_shipped_config(tmp_path):
     line5 = next(ln for ln in out.splitlines() if ln.startswith("condition (5)"))
     assert line5.rstrip().endswith("met")
     line6 = next(ln for ln in out.splitlines() if ln.startswith("condition (6)"))
-    assert 0.0 < float(line6.rsplit(":", 1)[1]) < 1.0
+    printed = line6.rsplit(":", 1)[1].strip()
+    # at the printed precision (4 decimals): the ratio computed here, and the project's loop design's
+    ratio = _condition6_here(yaml.safe_load(SHIPPED.read_text()))
+    assert printed == f"{ratio:.4f}" == f"{assembly.loop_design(load_config(SHIPPED)).condition6_ratio:.4f}", printed
+    assert ratio < 1.0  # (<< 1 wanted)
     assert "stable" in out and "UNSTABLE" not in out
     assert proc.stderr == ""
 
@@ -206,7 +232,7 @@ def test_simulate_writes_result_json(runs, ac):
     assert res["dt"] == 0.01
     assert res["steps"] == 199  # 2 s at T_e = 0.01 s: 200 points
     assert res["servo_rate_hz"] == 1024.0
-    assert res["wall_time_s"] > 0
+    assert isinstance(res["wall_time_s"], float)  # (its value is the machine's)
     m = res["motion"]
     assert {"name", "npts", "dt", "pga"} <= set(m)
     assert "El Centro" in m["name"]

@@ -15,6 +15,8 @@ import pytest
 from conftest import OPERATOR_RUN, ROOT, batch_scenario, pdtm, start_rig, wait_for_tick0
 from pdtm_ros.interfaces import live_decimation
 
+RESET_HANG_S = 120.0  # s: a hang guard for a reset refused while the hold ramp runs (a 128-tick sim-clock ramp)
+
 _CALL = """
 import sys
 from pdtm_ros.launch.operator import Operator
@@ -78,8 +80,8 @@ def _operator_requests_without_the_token(tmp_path, ros_env):
         res = pdtm("estop", out, "--reason", "auth test", env=ros_env, timeout=60)
         assert res.returncode == 0 and "interlock tripped: e-stop: auth test" in res.stdout, res.stdout + res.stderr
         _wait_status(ros_env, out, "pdtc: paused")
-        time.sleep(1.0)  # the hold ramp (128 ticks) is over: a reset with the token would now clear the trip
-        # no token, a wrong one: "not authorized", and the interlock stays tripped
+        # no token, a wrong one: "not authorized", and the interlock stays tripped (the token is checked before
+        # the service's handler runs, ros/safety.operator_service: refused so whether or not the hold ramp is over)
         for token_sent in ("", "x" * len(token)):
             answer = _raw_call(ros_env, S_RESET, token_sent)
             assert answer.startswith("REFUSED /pdtm/reset not authorized:"), answer
@@ -91,12 +93,14 @@ def _operator_requests_without_the_token(tmp_path, ros_env):
         # to its end before the resume below (the PDTC would be gone: nothing would answer /pdtm/resume)
         answer = _raw_call(ros_env, S_PAUSE, token)
         assert answer.startswith("OK "), answer
-        # pdtm reads the token from RUN: reset and resume go through
-        for _ in range(10):
+        # pdtm reads the token from RUN: reset and resume go through (a reset before the end of the hold ramp,
+        # 128 ticks, is refused "hold ramp in progress": asked again until it is over; RESET_HANG_S a hang guard)
+        deadline = time.monotonic() + RESET_HANG_S
+        while True:
             res = pdtm("reset", out, env=ros_env, timeout=60)
-            if res.returncode == 0 or "hold ramp in progress" not in res.stderr:
+            if res.returncode == 0 or "hold ramp in progress" not in res.stderr or time.monotonic() > deadline:
                 break
-            time.sleep(1.0)
+            time.sleep(0.5)
         assert res.returncode == 0 and "interlock reset" in res.stdout, res.stdout + res.stderr
         answer = _raw_call(ros_env, S_RESUME, token)
         assert answer.startswith("OK "), answer
@@ -252,16 +256,18 @@ def test_live_console_shows_the_rig_and_pauses_and_resumes_it(tmp_path, ros_env,
                           and browser.find_element("id", "step").text))
         _wait("servo samples on the page", lambda: _js(browser, "window.pdtmConsole.t.length") > 0)
         newest0 = _js(browser, "window.pdtmConsole.t[window.pdtmConsole.t.length - 1]")
-        drawn0 = _js(browser, "window.pdtmConsole.charts.floor[0].data[0].length")
         _wait("the step counter to move", lambda: int(browser.find_element("id", "step").text) > step0 + 3)
         # newer samples come (the live view keeps a window of them: their count stops growing once it is full);
         # they follow the step counter by the recorder's and the page's batches
         _wait("newer samples on the page",
               lambda: _js(browser, "window.pdtmConsole.t[window.pdtmConsole.t.length - 1]") > newest0)
-        assert _js(browser, "window.pdtmConsole.charts.floor[0].data[0].length") > 0
+        # and the charts are redrawn from them: the floor chart's newest point is one of those newer samples
+        _wait("the charts to draw the newer samples",
+              lambda: _js(browser, f"(d => d.length > 0 && d[d.length - 1] > {float(newest0)!r})"
+                                   "(window.pdtmConsole.charts.floor[0].data[0])"))
         assert _js(browser, "window.pdtmConsole.charts.hyst.data[1][0].length") > 0  # the hysteresis loop has points
         assert _js(browser, "window.pdtmConsole.charts.current.data[1].filter(v => v !== null).length") > 0
-        assert drawn0 >= 0 and len(browser.find_elements("css selector", "#charts canvas")) >= 5
+        assert len(browser.find_elements("css selector", "#charts canvas")) >= 5
         assert "ARMED" in browser.find_element("id", "interlock-state").text
         # every lab node on the page (it lists the nodes as their first reports reach it: wait for the last one)
         _wait("every lab node on the page", lambda: all(n in browser.find_element("id", "nodes").text for n in (

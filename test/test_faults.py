@@ -1,6 +1,5 @@
 """Fault plans (core/faults.py): reading them, and what each fault does to a sample, a limit, a message."""
 import json
-import time
 
 import numpy as np
 import pytest
@@ -9,6 +8,7 @@ from conftest import assert_integrates_measured_forces, pdtm, stall_tolerant
 
 from pdtm_ros.core.actuator import ActuatorParams
 from pdtm_ros.core.faults import ActuatorFaults, FaultPlan, FaultPlanError, SensorFaults, TopicFaults
+from pdtm_ros.io.bag import custom_data
 
 TOPICS = ["/daq/measurement", "/ac/valve_current", "/pdtc/command"]
 
@@ -103,29 +103,92 @@ def test_actuator_faults_lower_limits_and_restore_them(tmp_path):
     assert params.f_max.tolist() == [5e5, 5e5] and params.u_max.tolist() == [0.02, 0.1]
 
 
+REHEARSAL_HANG_S = 600  # s: `pdtm rehearse --timeout` in the rig tests below, a hang guard only
+
+
+def _rehearse(cfg, faults, out, env, *extra):
+    return pdtm("rehearse", cfg, "--faults", faults, "--duration", "0.2", "--out", out, "--quiet",
+                "--timeout", REHEARSAL_HANG_S, *extra, env=env, timeout=REHEARSAL_HANG_S + 300)
+
+
+def _assert_bag_integrates_measured_forces(out, config, steps: int) -> None:
+    """conftest.assert_integrates_measured_forces for a run that may have ended before its last step (its
+    result.json then still gives the motion's steps): the bag holds ``steps`` PsD steps after the start, and
+    the PDTC's displacements are eq. (2) replayed on the bag's measured forces, the same floats."""
+    from pdtm_ros.params import assembly
+    from pdtm_ros.params.config import load_config
+    from pdtm_ros.records.history import history_from_bag
+
+    cfg = load_config(config)
+    h = history_from_bag(out / "bag", cfg.n_floors, cfg.shared["servo_rate_hz"])
+    assert len(h.t) == steps + 1, (len(h.t), steps)
+    integ = assembly.make_integrator_from(cfg)
+    integ.start(h.f_meas[0], h.ag[0])
+    for n in range(len(h.t) - 1):
+        np.testing.assert_array_equal(integ.predict(h.ag[n + 1]), h.d[n + 1], err_msg=f"step {n + 1}")
+        integ.correct(h.f_meas[n + 1])
+
+
 def test_rehearsal_on_the_rig_reports_faults_and_completion(tmp_path, ros_env):
-    """Real clock, a short motion: lost DAQ samples and a biased load cell are injected, counted by the
-    building, none is mistaken for a recording drop, the report says the test completed, and the PDTC
-    integrated the (biased) measured forces it got.  No operator resets a rehearsal: its watchdogs ride out
-    this machine's stalls (conftest.stall_tolerant), so that only the fault plan acts on it."""
+    """Real clock, a short motion, a biased load cell from 0.2 s of lab time (a fault of the plant's
+    transducers, not of the signal path): the report says the test completed with every step, nothing is
+    counted as a recording drop, and the PDTC integrated the (biased) measured forces it got.  No operator
+    resets a rehearsal: its watchdogs ride out this machine's stalls, and the emulated plant waits through an
+    AC's stall for its next current (conftest.stall_tolerant, plant_waits: the plan loses no DAQ sample, so
+    every sample is answered), so that only the fault plan acts on it.  The signal-path faults that rule out
+    the plant's wait (lost DAQ samples) are counted in the test below."""
     faults = tmp_path / "faults.yaml"
     faults.write_text(yaml.safe_dump({"seed": 2, "faults": [
-        {"kind": "drop", "topic": "/daq/measurement", "rate": 0.05},
         {"kind": "sensor", "channel": "force", "floor": 1, "mode": "bias", "value": 2000.0, "start": 0.2}]}))
     out = tmp_path / "reh"
-    # a tripped rehearsal holds until an operator acts: --timeout ends it, and the test fails saying why
-    cfg = stall_tolerant(tmp_path, plant_waits=False)  # (the plan drops DAQ samples)
-    proc = pdtm("rehearse", cfg, "--faults", faults, "--duration", "0.2", "--out", out, "--quiet", "--timeout", 150,
-                env=ros_env, timeout=240)
+    cfg = stall_tolerant(tmp_path)
+    proc = _rehearse(cfg, faults, out, ros_env)
     assert proc.returncode == 0, proc.stderr + proc.stdout
     r = json.loads((out / "rehearsal.json").read_text())
     assert r["completed"] and r["steps_completed"] == r["steps"] == 19
-    assert r["faults"][0].startswith("drop on /daq/measurement")
-    assert int(r["fault_effects"]["building: fault-dropped /daq/measurement"]) > 0
+    assert r["faults"] == ["force floor 1: bias 2000, from 0.2 s"], r["faults"]
     result = json.loads((out / "result.json").read_text())
+    assert result["status"] == "completed" and result["bag_status"] == "completed"
+    assert result["node_reports"]["actuator_controller"]["trips"] == "0"
     assert result["dropped_messages"] in ("{}", {}), result["dropped_messages"]
     assert (out / "rehearsal.png").stat().st_size > 10_000 and "COMPLETED" in (out / "rehearsal.md").read_text()
     assert_integrates_measured_forces(out, cfg)
+
+
+def test_a_rehearsal_that_drops_daq_samples_counts_each_as_its_plan_draws_it(tmp_path, ros_env):
+    """Real clock, 5 % of the DAQ samples lost on the way (a signal-path fault): the building counts each one it
+    drops, exactly as the plan's seeded generator draws them (fault i: its own generator, seeded [seed, i];
+    one draw per sample it sends, lost below the rate), and none is mistaken for a recording drop (the
+    recorder has every sample the building did publish).  Whether the test completes is not asserted: the
+    plant cannot wait for an answer to a sample the AC never got (conftest.stall_tolerant, plant_waits=False),
+    so a stall of the AC alone may trip an interlock; the rehearsal then holds and ends after its hold
+    timeout.  Either way the exit code, the report and the bag agree: every step the PDTC completed is in the
+    bag, integrated from the measured forces (the test above asserts completion, on a plan the plant waits
+    through)."""
+    seed, rate = 2, 0.05
+    faults = tmp_path / "faults.yaml"
+    faults.write_text(yaml.safe_dump({"seed": seed, "faults": [
+        {"kind": "drop", "topic": "/daq/measurement", "rate": rate}]}))
+    out = tmp_path / "reh"
+    cfg = stall_tolerant(tmp_path, plant_waits=False)  # (the plan drops DAQ samples)
+    proc = _rehearse(cfg, faults, out, ros_env, "--hold-timeout", 5)
+    r = json.loads((out / "rehearsal.json").read_text())
+    assert proc.returncode == (0 if r["completed"] else 1), proc.stderr + proc.stdout
+    md = (out / "rehearsal.md").read_text()
+    assert ("COMPLETED" if r["completed"] else "DID NOT COMPLETE") in md and (out / "rehearsal.png").is_file()
+    assert r["steps"] == 19 and r["faults"] == ["drop on /daq/measurement: 5.0% lost, from 0 s"], r
+    result = json.loads((out / "result.json").read_text())
+    building = result["node_reports"]["building"]
+    dropped = int(building.get("fault-dropped /daq/measurement", 0))
+    sent = int(building["published /daq/measurement"]) + dropped  # the samples it tried to send
+    expected = int((np.random.default_rng([seed, 0]).random(sent) < rate).sum())
+    assert sent > 0 and dropped == expected, (dropped, expected, sent)
+    assert int(r["fault_effects"].get("building: fault-dropped /daq/measurement", 0)) == dropped, r["fault_effects"]
+    # the bag (whose custom data an aborted result.json does not copy): every sample the building published
+    meta = custom_data(out / "bag")
+    assert json.loads(meta["pdtm.recorded_counts"])["/daq/measurement"] == int(building["published /daq/measurement"])
+    assert json.loads(meta["pdtm.dropped"]) == {}, meta["pdtm.dropped"]
+    _assert_bag_integrates_measured_forces(out, cfg, r["steps_completed"])
 
 
 def test_a_tripped_rehearsal_ends_after_its_hold_timeout_and_says_why(tmp_path, ros_env):
@@ -141,15 +204,16 @@ def test_a_tripped_rehearsal_ends_after_its_hold_timeout_and_says_why(tmp_path, 
     faults.write_text(yaml.safe_dump({"seed": 1, "faults": [
         {"kind": "sensor", "channel": "force", "floor": 1, "mode": "bias", "value": 2000.0}]}))
     out = tmp_path / "reh"
-    t0 = time.monotonic()
     proc = pdtm("rehearse", config, "--faults", faults, "--clock", "sim", "--duration", "0.3", "--out", out,
-                "--quiet", "--hold-timeout", 3, "--timeout", 150, env=ros_env, timeout=240)
+                "--quiet", "--hold-timeout", 3, "--timeout", REHEARSAL_HANG_S, env=ros_env,
+                timeout=REHEARSAL_HANG_S + 300)
     assert proc.returncode == 1, proc.stderr + proc.stdout
     assert "DID NOT COMPLETE" in proc.stdout and "displacement limit" in proc.stdout, proc.stdout
     r = json.loads((out / "rehearsal.json").read_text())
     assert not r["completed"] and r["steps_completed"] < r["steps"]
+    # ended by the hold timeout (not by --timeout, a hang guard)
     assert json.loads((out / "result.json").read_text())["reason"].startswith("the PDTC held for 3 s")
-    assert r["bag_status"] == "aborted" and time.monotonic() - t0 < 140  # ended by the hold timeout
+    assert r["bag_status"] == "aborted"
 
 
 def test_rehearsal_refuses_a_bad_plan_before_starting(tmp_path, ros_env):

@@ -34,6 +34,11 @@ def test_container_profile_adds_the_property_and_keeps_the_rest():
     assert len(_ignore_props(container_profile(None))) == 1  # no profile of the user's: one of its own
 
 
+# Hang guards of the scripts below (s), nested: the listener outlasts the talker's waits for its reader, for its
+# own deliveries and for the reader's acknowledgements, one after another.
+HANG_S = 120
+LISTENER_HANG_S = 4 * HANG_S
+
 # A process that takes ``{count}`` Strings on ``{topic}`` (QoS ``{qos}``) and prints them.
 LISTENER_SCRIPT = textwrap.dedent("""
     import sys, time, rclpy
@@ -46,12 +51,12 @@ LISTENER_SCRIPT = textwrap.dedent("""
     node.create_subscription(String, "{topic}", lambda m: got.append(m.data), {qos})
     ex = EventsExecutor(); ex.add_node(node)
     print("ready", flush=True)
-    end = time.monotonic() + 30
+    end = time.monotonic() + {hang}
     while time.monotonic() < end and len(got) < {count}:
         ex.spin_once(timeout_sec=0.05)
     print("remote", got, flush=True)
 """)
-LISTENER = LISTENER_SCRIPT.format(topic="/handoff_test", qos="10", count=5)
+LISTENER = LISTENER_SCRIPT.format(topic="/handoff_test", qos="10", count=5, hang=LISTENER_HANG_S)
 
 CONTAINER = textwrap.dedent("""
     import os, sys, time
@@ -60,6 +65,7 @@ CONTAINER = textwrap.dedent("""
     keep_dds_local()
     profile = use_container_profile(os.environ, os.getpid())
     import rclpy
+    from rclpy.duration import Duration
     from rclpy.experimental import EventsExecutor
     from rclpy.qos import QoSProfile
     from rclpy.node import Node
@@ -81,19 +87,20 @@ CONTAINER = textwrap.dedent("""
     ex = LocalDelivery(EventsExecutor())
     ex.link([a, b, c])
     ex.add_node(a); ex.add_node(b); ex.add_node(c)
-    end = time.monotonic() + 30
+    end = time.monotonic() + {hang}
     while pub.get_subscription_count() < 1 and time.monotonic() < end:  # the other process's reader
         ex.spin_once(timeout_sec=0.05)
     print("matched", pub.get_subscription_count(), len(pub.local_readers), flush=True)
     for i in range(5):  # ready CDR bytes (a servo message) and message objects, alternately
         pub.publish(serialize_message(String(data=str(i))) if i % 2 else String(data=str(i)))
-    end = time.monotonic() + 2
-    while time.monotonic() < end:
+    end = time.monotonic() + {hang}  # until both siblings have had the 5 (one hand-off each), or a hang
+    while (len(got) < 5 or ex.handed < 10) and time.monotonic() < end:
         ex.spin_once(timeout_sec=0.05)
+    print("acked", pub.wait_for_all_acked(Duration(seconds={hang})), flush=True)  # the other process's reader
     print("sibling", got, ex.handed, flush=True)
     print("polled", [deserialize_message(d, String).data for d, _info in polled.take_all()], polled.take_all(),
           flush=True)
-""")
+""").format(hang=HANG_S)
 
 
 def _talk(env: dict, listener_script: str, talker_script: str) -> tuple[str, str]:
@@ -103,9 +110,9 @@ def _talk(env: dict, listener_script: str, talker_script: str) -> tuple[str, str
     try:
         assert listener.stdout.readline().strip() == "ready"
         talker = subprocess.run([sys.executable, "-c", talker_script], env=env, capture_output=True, text=True,
-                                timeout=90)
+                                timeout=LISTENER_HANG_S + 60)
         assert talker.returncode == 0, talker.stderr
-        out, _ = listener.communicate(timeout=60)
+        out, _ = listener.communicate(timeout=LISTENER_HANG_S + 60)
         return talker.stdout, out
     finally:
         listener.kill()
@@ -117,6 +124,7 @@ def test_siblings_get_each_message_once_by_hand_off_and_others_by_dds(ros_env):
     # DDS matched the other process's reader only (the siblings' are ignored), the hand-off has the siblings:
     # a subscription, and a polled reader (taken in a batch, as the real-clock PDTC takes the DAQ)
     assert "matched 1 2" in lines, container
+    assert "acked True" in lines, container  # the other process's reader acknowledged all 5 before the talker left
     assert "sibling ['0', '1', '2', '3', '4'] 10" in lines, container  # once each, in order
     assert "polled ['0', '1', '2', '3', '4'] []" in lines, container
     assert "remote ['0', '1', '2', '3', '4']" in out, out
@@ -126,6 +134,7 @@ def test_siblings_get_each_message_once_by_hand_off_and_others_by_dds(ros_env):
 # (a servo rate). bench/bench_nack.py runs the same pair and counts the writer's event-thread wake-ups.
 PACED_WRITER = textwrap.dedent("""
     import time, rclpy
+    from rclpy.duration import Duration
     from rclpy.experimental import EventsExecutor
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import String
@@ -135,16 +144,17 @@ PACED_WRITER = textwrap.dedent("""
     qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
     pub = node.create_publisher(String, "/nack_test", qos)
     ex = EventsExecutor(); ex.add_node(node)
-    end = time.monotonic() + 30
+    end = time.monotonic() + {hang}
     while pub.get_subscription_count() < 1 and time.monotonic() < end:
         ex.spin_once(timeout_sec=0.05)
     for i in range({count}):
         pub.publish(String(data=str(i)))
-        time.sleep(0.0005)
-    print("sent", {count}, flush=True)
+        time.sleep(0.0005)  # (the pace of the samples, not a wait for anything)
+    # the reader has every sample before the writer leaves (a hang guard only)
+    print("sent", {count}, "acked", pub.wait_for_all_acked(Duration(seconds={hang})), flush=True)
 """)
 PACED_READER = LISTENER_SCRIPT.format(
-    topic="/nack_test", count=300,
+    topic="/nack_test", count=300, hang=LISTENER_HANG_S,
     qos="QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)")
 
 NACK_SUPPRESSION_NS = 10_000_000  # the rig's writers: 10 ms (Fast DDS's default: 0)
@@ -179,12 +189,12 @@ def test_every_rig_profile_suppresses_nacks_and_fast_dds_reads_it(ros_env):
                                 stderr=subprocess.PIPE, text=True)
     try:
         assert listener.stdout.readline().strip() == "ready"
-        writer = subprocess.run([sys.executable, "-c", PACED_WRITER.format(count=300)], env=env, capture_output=True,
-                                text=True, timeout=90)
-        out, err = listener.communicate(timeout=60)
+        writer = subprocess.run([sys.executable, "-c", PACED_WRITER.format(count=300, hang=HANG_S)], env=env,
+                                capture_output=True, text=True, timeout=LISTENER_HANG_S + 60)
+        out, err = listener.communicate(timeout=LISTENER_HANG_S + 60)
     finally:
         listener.kill()
-    assert writer.returncode == 0 and "sent 300" in writer.stdout, writer.stderr
+    assert writer.returncode == 0 and "sent 300 acked True" in writer.stdout, writer.stdout + writer.stderr
     for text in (writer.stderr, err):
         assert "XMLPARSER" not in text and "Error" not in text, text
     assert f"remote {[str(i) for i in range(300)]}" in out, out[-300:]

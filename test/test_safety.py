@@ -25,8 +25,8 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import (CONFIG, OPERATOR_RUN, ROOT, batch_scenario, pdtm, project_processes, stall_tolerant, start_rig,
-                      wait_for_tick0)
+from conftest import (CONFIG, OPERATOR_RUN, ROOT, assert_integrates_measured_forces, batch_scenario, pdtm,
+                      project_processes, stall_tolerant, start_rig, wait_for_tick0)
 from pdtm_ros.params import assembly
 from pdtm_ros.io.bag import custom_data, deserialize, read_messages
 from pdtm_ros.params.config import ConfigError, load_config
@@ -35,6 +35,7 @@ from pdtm_ros.core.psd_test import run_realistic
 from pdtm_ros.records.history import history_from_bag
 
 RAMP, SETTLE = 128, 96  # trip_ramp_time 0.125 s and hold_time 0.09375 s at 1024 Hz
+RESET_HANG_S = 120.0  # s: a hang guard for a reset refused while the hold ramp runs (a 128-tick sim-clock ramp)
 
 
 # --------------------------------------------------------------------------- core: limits and the hold
@@ -489,15 +490,20 @@ def _estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
         assert "interlock: TRIPPED, 1 trip(s): e-stop: rehearsal" in text and "interlock tripped" in text, text
         res = pdtm("resume", out, env=ros_env, timeout=60)
         assert res.returncode == 1 and "pdtm reset first" in res.stderr  # nothing resumes without a reset
-        for _ in range(5):  # the hold ramp lasts 128 ticks: a reset before its end is refused
+        # the hold ramp lasts 128 ticks: a reset before its end is refused, "hold ramp in progress"; asked
+        # again until it is over (RESET_HANG_S: a hang guard only)
+        deadline = time.monotonic() + RESET_HANG_S
+        while True:
             res = pdtm("reset", out, env=ros_env, timeout=60)
-            if res.returncode == 0 or "hold ramp in progress" not in res.stderr:
+            if res.returncode == 0 or "hold ramp in progress" not in res.stderr or time.monotonic() > deadline:
                 break
-            time.sleep(1.0)
+            time.sleep(0.5)
         assert res.returncode == 0 and "interlock reset" in res.stdout, res.stdout + res.stderr
         result = _completed(proc, out)  # the abandoned step ran again, once
     assert result["node_reports"]["actuator_controller"]["trips"] == "1"
-    assert np.isfinite(history_from_bag(out / "bag", 2, 1024.0).d).all()
+    # what a rig guarantees, tripped and reset or not: every step in the bag, eq. (2) integrated from the
+    # measured forces (the same floats), the DAQ within the transducer's error
+    assert_integrates_measured_forces(out, CONFIG)
     trips = [s for s in _interlock_states(out / "bag") if s["state"] == "tripped"]
     assert trips and trips[0]["trip cause"] == "estop" and trips[0]["detail"] == "e-stop: rehearsal"
     k_trip = int(trips[0]["trip tick"])
@@ -557,24 +563,30 @@ def test_a_limit_trips_the_rig_as_it_trips_the_reference(batch_runs):
 
 
 _INJECT = textwrap.dedent("""
-    import pathlib, sys, time
+    import sys, time
     from pdtm_ros.ros.qos import LATCHED_QOS, servo_qos  # (and localhost-only DDS, as the rig's)
+    from pdtm_ros.ros.codecs import decode_interlock
     import rclpy
     from builtin_interfaces.msg import Time
+    from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
     rclpy.init()
     node = rclpy.create_node("bad_data_injector")
     daq = node.create_publisher(JointState, "/daq/measurement", servo_qos(True))
     cmd = node.create_publisher(JointTrajectory, "/pdtc/command", LATCHED_QOS)
-    log = pathlib.Path(sys.argv[1])  # the rig's building log: started with the rig, this waits for its tick 0
-    end = time.monotonic() + 150
-    while not (log.exists() and "tick 0" in log.read_text(errors="replace")):
+    # started with the rig, this waits until the AC has verified the end of step 1 (an interlock message
+    # with checked_ns > 0, the stamp of tick 160's sample): the AC has then taken DAQ samples 0..160, and
+    # the stamp-0 sample below is behind its last one (300 s: a hang guard only)
+    checked = []
+    node.create_subscription(DiagnosticArray, "/pdtm/interlock",
+                             lambda m: checked.append(getattr(decode_interlock(m), "checked_ns", -1)), LATCHED_QOS)
+    end = time.monotonic() + 300
+    while not any(ns > 0 for ns in checked):
         if time.monotonic() > end:
-            sys.exit("the rig did not start its test in time")
-        time.sleep(0.05)
-    time.sleep(1.0)  # under way: the stamp-0 sample is then behind every node's last one
-    end = time.monotonic() + 30
+            sys.exit(f"the AC verified no step in time: {checked[-5:]}")
+        rclpy.spin_once(node, timeout_sec=0.1)
+    end = time.monotonic() + 120  # (a hang guard)
     # the DAQ's readers: the AC and the recorder (a sim-clock PDTC reads the AC's verdicts, not the DAQ)
     while (daq.get_subscription_count() < 2 or cmd.get_subscription_count() < 2) and time.monotonic() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
@@ -608,12 +620,13 @@ _INJECT = textwrap.dedent("""
 
 @batch_scenario("safety-bad-data", cost=1.4)
 def _bad_data_on_the_wire_is_refused_counted_and_changes_nothing(tmp_path, ros_env):
-    # the injector starts with the rig (its own start-up then overlaps the rig's) and sends 1 s into the test
-    inj = subprocess.Popen([sys.executable, "-c", _INJECT, str(tmp_path / "bad-data" / "logs" / "building.log")],
-                           env=ros_env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # the injector starts with the rig (its own start-up then overlaps the rig's) and sends once the AC has
+    # verified step 1 of 99
+    inj = subprocess.Popen([sys.executable, "-c", _INJECT], env=ros_env, cwd=ROOT, stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
     try:
         with _rig(tmp_path, ros_env, "bad-data", OPERATOR_RUN) as (proc, out):
-            stdout, stderr = inj.communicate(timeout=90)
+            stdout, stderr = inj.communicate(timeout=600)
             assert inj.returncode == 0 and "injected 2 2" in stdout, stdout + stderr
             result = _completed(proc, out)
     finally:
@@ -839,16 +852,22 @@ def test_pdtc_pause_holds_between_steps_and_resumes_where_it_stopped(pdtc_node):
     assert not ok and "pdtm reset first" in message
 
 
-def test_real_clock_valves_run_on_the_held_current_when_no_current_comes(tmp_path, ros_env):
+def test_real_clock_valves_run_on_the_held_current_when_no_current_comes(tmp_path, ros_env, monkeypatch):
     """A real HydraulicActuatorsNode (real clock) driven by calling its callbacks: a position whose current
     is too stale waits for a fresher one (ValveHold), but when the AC sends none at all (gone), the spin
-    loop's wake-up (``attend``) steps it on the current held once it has waited its limit."""
+    loop's wake-up (``attend``) steps it on the current held once it has waited its limit.  The valves'
+    clock (the node module's ``time.monotonic``) is a fake one the test moves: the wait's window is 20 ms."""
+    from types import SimpleNamespace
+
     import rclpy
 
     from pdtm_ros.core.plant import ValveHold
     from pdtm_ros.interfaces import T_FORCE
+    from pdtm_ros.nodes import hydraulic_actuators
     from pdtm_ros.nodes.hydraulic_actuators import HydraulicActuatorsNode
 
+    now = [1000.0]
+    monkeypatch.setattr(hydraulic_actuators, "time", SimpleNamespace(monotonic=lambda: now[0]))
     cfg = load_config(CONFIG).with_overrides(clock_mode="real")
     params = tmp_path / "params.yaml"
     params.write_text(cfg.to_params_yaml())
@@ -859,11 +878,15 @@ def test_real_clock_valves_run_on_the_held_current_when_no_current_comes(tmp_pat
         for k in (1, 2, 3):  # x_1..x_3: intervals 0, 1 run on the zero current held (answer to sample -1)
             node.on_position(_daq_bytes(names, [1e-4 * k, 2e-4 * k], [], k))  # (a position)
         assert node.published.get(T_FORCE, 0) == 2 and node.valves.waiting is not None and node.valves.hold.waits == 1
-        assert 0.0 < node.attend() <= ValveHold.WAIT_MAX  # the loop wakes when the wait is up
-        assert node.published[T_FORCE] == 2
-        time.sleep(ValveHold.WAIT_MAX + 0.005)
+        assert node.valves.hold.wait_max == ValveHold.WAIT_MAX  # the shipped config's: the default
+        assert node.attend() == pytest.approx(ValveHold.WAIT_MAX)  # the loop wakes when the wait is up
+        now[0] += 0.75 * ValveHold.WAIT_MAX  # not yet: still waiting, the wake-up nearer
+        assert node.attend() == pytest.approx(0.25 * ValveHold.WAIT_MAX) and node.published[T_FORCE] == 2
+        assert node.valves.waiting is not None and node.valves.hold.gave_up == 0
+        now[0] += 0.5 * ValveHold.WAIT_MAX  # past the limit, no current came: on the current held
         node.attend()
         assert node.published[T_FORCE] == 3 and node.valves.waiting is None and node.valves.hold.gave_up == 1
+        assert node.valves.hold.waited == pytest.approx(1.25 * ValveHold.WAIT_MAX)
         node.destroy_node()
     finally:
         rclpy.shutdown()

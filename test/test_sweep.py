@@ -15,6 +15,19 @@ def _rows(path):
         return list(csv.DictReader(fh))
 
 
+def _sampled_spectral_radius(cfg, gd: float) -> float:
+    """max |eig| of the servo-rate loop as the emulator samples it (core/loop_design.sampled_loop: the AC one
+    period behind, the exchange once per tick) for the specimen, actuators and force gain of ``cfg`` and the
+    displacement gain ``gd`` on every floor, at the config's servo rate."""
+    from pdtm_ros.core.loop_design import sampled_loop
+    from pdtm_ros.params import assembly
+
+    b, a = assembly.make_building(cfg), assembly.actuator_params(cfg)
+    gf = cfg.sections["actuator_controller"]["gf"]
+    ad, _bd = sampled_loop(b.M, b.C, b.K, a, [gd] * cfg.n_floors, gf, 1.0 / cfg.shared["servo_rate_hz"])
+    return float(np.abs(np.linalg.eigvals(ad)).max())
+
+
 def test_one_parameter_sweep_on_two_workers_refuses_a_point_that_breaks_condition_5(tmp_path):
     out = tmp_path / "gd"
     proc = pdtm("sweep", CONFIG, "--param", "actuator_controller.gd=20:100:5", "--duration", 0.5, "--workers", 2,
@@ -28,8 +41,11 @@ def test_one_parameter_sweep_on_two_workers_refuses_a_point_that_breaks_conditio
     cfg = load_config(CONFIG)
     kh_gf = cfg.sections["hydraulic_actuators"]["kh"][0] * cfg.sections["actuator_controller"]["gf"][0]
     for r in rows[:4]:
-        assert float(r["margin5_floor1"]) == pytest.approx(kh_gf / float(r["actuator_controller.gd"]), rel=1e-12)
-        assert 0 < float(r["spectral_radius"]) < 1 and float(r["lab_time_s"]) == pytest.approx(49 * 160 / 1024)  # 0.5 s at T_e = 0.01 s: 49 steps
+        gd = float(r["actuator_controller.gd"])
+        assert float(r["margin5_floor1"]) == pytest.approx(kh_gf / gd, rel=1e-12)
+        # the spectral radius of the emulated servo-rate loop with the point's gain, computed here (as test_plant)
+        assert float(r["spectral_radius"]) == pytest.approx(_sampled_spectral_radius(cfg, gd), rel=1e-12), gd
+        assert float(r["lab_time_s"]) == pytest.approx(49 * 160 / 1024)  # 0.5 s at T_e = 0.01 s: 49 steps
     # a point's figures are those of its own test, run here directly
     cfg = cfg.replace(pdtc={"motion.duration": 0.5})
     params = parse_params(["actuator_controller.gd=20:100:5"])
