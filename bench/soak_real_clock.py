@@ -3,8 +3,8 @@
     .venv/bin/python bench/soak_real_clock.py [--rounds N] [--extra TEST ...] [--json FILE]
 
 Each round runs, in one pytest process, the real-clock rigs of the suite that no operator attends: the
-default rig and the 2048 Hz rig (`test_rig.py`), the rig through the TCP link (`test_bridge.py`), the two
-kill tests (`test_safety.py`) and the fault rehearsal with 5 % DAQ drops (`test_faults.py`).  Rounds follow
+default rig at 1024 and 2048 Hz (`test_rig.py`), the rig through the TCP link (`test_bridge.py`), the two
+kill tests (`test_safety.py`) and the two fault rehearsals, a biased load cell and 5 % DAQ drops (`test_faults.py`).  Rounds follow
 one another until ``--rounds`` are done (default 20); the summary says how many passed and, for a round that
 failed, where its pytest output is.  The machine is shared: say the load average with the result (it is
 printed per round).  Not a test, and a long one: every round starts several real-clock rigs.
@@ -23,12 +23,12 @@ from benchjson import Figures, add_json_argument
 
 ROOT = Path(__file__).resolve().parent.parent
 TESTS = (
-    "test/test_rig.py::test_real_clock_rig_completes_at_servo_rate",
-    "test/test_rig.py::test_real_clock_rig_at_2048_hz_completes",
-    "test/test_bridge.py::test_real_clock_rig_through_tcp_completes",
+    "test/test_rig.py::test_real_clock_rig_completes_and_integrates_the_measured_forces",
+    "test/test_bridge.py::test_real_clock_rig_through_tcp_completes_and_integrates_the_measured_forces",
     "test/test_safety.py::test_a_killed_building_trips_the_daq_watchdog_and_pauses_the_pdtc_real_clock",
     "test/test_safety.py::test_a_daq_lost_while_tripped_ramps_the_currents_down_and_says_so_real_clock",
     "test/test_faults.py::test_rehearsal_on_the_rig_reports_faults_and_completion",
+    "test/test_faults.py::test_a_rehearsal_that_drops_daq_samples_counts_each_as_its_plan_draws_it",
 )
 
 

@@ -82,18 +82,21 @@ def stall_tolerant(tmp_path: Path, config: Path = CONFIG, plant_waits: bool = Tr
     return out
 
 
-def assert_integrates_measured_forces(out: Path, config: Path) -> None:
-    """What a rig guarantees on any clock and any load: its bag holds every PsD step, and the PDTC's
-    displacements are eq. (2) integrated step by step from the *measured* forces of the bag (the integrator
-    replayed on them gives the same floats), and the DAQ's displacements are the specimen's within the
-    transducer's error (6 sigma and a quantum: pdtm_ros.core.instruments)."""
+def assert_integrates_measured_forces(out: Path, config: Path, steps: int | None = None) -> None:
+    """What a rig guarantees on any clock and any load: its bag holds every PsD step (``steps`` of them, for
+    a run that may have ended early; else the whole test's, from result.json), and the PDTC's displacements
+    are eq. (2) integrated step by step from the *measured* forces of the bag (the integrator replayed on
+    them gives the same floats), and the DAQ's displacements are the specimen's within the transducer's error
+    (6 sigma and a quantum: pdtm_ros.core.instruments)."""
     from pdtm_ros.records.history import history_from_bag
     from pdtm_ros.params import assembly
     from pdtm_ros.params.config import load_config
 
     cfg = load_config(config)
     h = history_from_bag(out / "bag", cfg.n_floors, cfg.shared["servo_rate_hz"])
-    assert len(h.t) == json.loads((out / "result.json").read_text())["steps"] + 1
+    if steps is None:
+        steps = json.loads((out / "result.json").read_text())["steps"]
+    assert len(h.t) == steps + 1, (len(h.t), steps)
     integ = assembly.make_integrator_from(cfg)
     integ.start(h.f_meas[0], h.ag[0])
     for n in range(len(h.t) - 1):

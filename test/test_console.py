@@ -12,10 +12,8 @@ import time
 
 import pytest
 
-from conftest import OPERATOR_RUN, ROOT, batch_scenario, pdtm, start_rig, wait_for_tick0
+from conftest import OPERATOR_RUN, ROOT, batch_scenario, pdtm, reset_after_the_hold_ramp, start_rig, wait_for_tick0
 from pdtm_ros.interfaces import live_decimation
-
-RESET_HANG_S = 120.0  # s: a hang guard for a reset refused while the hold ramp runs (a 128-tick sim-clock ramp)
 
 _CALL = """
 import sys
@@ -94,13 +92,8 @@ def _operator_requests_without_the_token(tmp_path, ros_env):
         answer = _raw_call(ros_env, S_PAUSE, token)
         assert answer.startswith("OK "), answer
         # pdtm reads the token from RUN: reset and resume go through (a reset before the end of the hold ramp,
-        # 128 ticks, is refused "hold ramp in progress": asked again until it is over; RESET_HANG_S a hang guard)
-        deadline = time.monotonic() + RESET_HANG_S
-        while True:
-            res = pdtm("reset", out, env=ros_env, timeout=60)
-            if res.returncode == 0 or "hold ramp in progress" not in res.stderr or time.monotonic() > deadline:
-                break
-            time.sleep(0.5)
+        # 128 ticks, is refused "hold ramp in progress": given again until it is over)
+        res = reset_after_the_hold_ramp(out, env=ros_env)
         assert res.returncode == 0 and "interlock reset" in res.stdout, res.stdout + res.stderr
         answer = _raw_call(ros_env, S_RESUME, token)
         assert answer.startswith("OK "), answer

@@ -111,24 +111,6 @@ def _rehearse(cfg, faults, out, env, *extra):
                 "--timeout", REHEARSAL_HANG_S, *extra, env=env, timeout=REHEARSAL_HANG_S + 300)
 
 
-def _assert_bag_integrates_measured_forces(out, config, steps: int) -> None:
-    """conftest.assert_integrates_measured_forces for a run that may have ended before its last step (its
-    result.json then still gives the motion's steps): the bag holds ``steps`` PsD steps after the start, and
-    the PDTC's displacements are eq. (2) replayed on the bag's measured forces, the same floats."""
-    from pdtm_ros.params import assembly
-    from pdtm_ros.params.config import load_config
-    from pdtm_ros.records.history import history_from_bag
-
-    cfg = load_config(config)
-    h = history_from_bag(out / "bag", cfg.n_floors, cfg.shared["servo_rate_hz"])
-    assert len(h.t) == steps + 1, (len(h.t), steps)
-    integ = assembly.make_integrator_from(cfg)
-    integ.start(h.f_meas[0], h.ag[0])
-    for n in range(len(h.t) - 1):
-        np.testing.assert_array_equal(integ.predict(h.ag[n + 1]), h.d[n + 1], err_msg=f"step {n + 1}")
-        integ.correct(h.f_meas[n + 1])
-
-
 def test_rehearsal_on_the_rig_reports_faults_and_completion(tmp_path, ros_env):
     """Real clock, a short motion, a biased load cell from 0.2 s of lab time (a fault of the plant's
     transducers, not of the signal path): the report says the test completed with every step, nothing is
@@ -188,7 +170,7 @@ def test_a_rehearsal_that_drops_daq_samples_counts_each_as_its_plan_draws_it(tmp
     meta = custom_data(out / "bag")
     assert json.loads(meta["pdtm.recorded_counts"])["/daq/measurement"] == int(building["published /daq/measurement"])
     assert json.loads(meta["pdtm.dropped"]) == {}, meta["pdtm.dropped"]
-    _assert_bag_integrates_measured_forces(out, cfg, r["steps_completed"])
+    assert_integrates_measured_forces(out, cfg, r["steps_completed"])
 
 
 def test_a_tripped_rehearsal_ends_after_its_hold_timeout_and_says_why(tmp_path, ros_env):

@@ -26,7 +26,7 @@ import pytest
 import yaml
 
 from conftest import (CONFIG, OPERATOR_RUN, ROOT, assert_integrates_measured_forces, batch_scenario, pdtm,
-                      project_processes, stall_tolerant, start_rig, wait_for_tick0)
+                      project_processes, reset_after_the_hold_ramp, stall_tolerant, start_rig, wait_for_tick0)
 from pdtm_ros.params import assembly
 from pdtm_ros.io.bag import custom_data, deserialize, read_messages
 from pdtm_ros.params.config import ConfigError, load_config
@@ -35,7 +35,6 @@ from pdtm_ros.core.psd_test import run_realistic
 from pdtm_ros.records.history import history_from_bag
 
 RAMP, SETTLE = 128, 96  # trip_ramp_time 0.125 s and hold_time 0.09375 s at 1024 Hz
-RESET_HANG_S = 120.0  # s: a hang guard for a reset refused while the hold ramp runs (a 128-tick sim-clock ramp)
 
 
 # --------------------------------------------------------------------------- core: limits and the hold
@@ -490,14 +489,9 @@ def _estop_trips_the_rig_holds_and_a_reset_resumes_it(tmp_path, ros_env):
         assert "interlock: TRIPPED, 1 trip(s): e-stop: rehearsal" in text and "interlock tripped" in text, text
         res = pdtm("resume", out, env=ros_env, timeout=60)
         assert res.returncode == 1 and "pdtm reset first" in res.stderr  # nothing resumes without a reset
-        # the hold ramp lasts 128 ticks: a reset before its end is refused, "hold ramp in progress"; asked
-        # again until it is over (RESET_HANG_S: a hang guard only)
-        deadline = time.monotonic() + RESET_HANG_S
-        while True:
-            res = pdtm("reset", out, env=ros_env, timeout=60)
-            if res.returncode == 0 or "hold ramp in progress" not in res.stderr or time.monotonic() > deadline:
-                break
-            time.sleep(0.5)
+        # the hold ramp lasts 128 ticks: a reset before its end is refused, "hold ramp in progress"; given
+        # again until it is over
+        res = reset_after_the_hold_ramp(out, env=ros_env)
         assert res.returncode == 0 and "interlock reset" in res.stdout, res.stdout + res.stderr
         result = _completed(proc, out)  # the abandoned step ran again, once
     assert result["node_reports"]["actuator_controller"]["trips"] == "1"
