@@ -24,6 +24,7 @@ nav:
   - Multi-host: multihost.md
   - Safety and the operator: safety.md
   - Hardware: hardware.md
+  - Lifecycle design: lifecycle-design.md
   - Tuning, studies, sweeps: studies.md
   - Outputs: outputs.md
   - Validation: validation.md

@@ -35,6 +35,23 @@ LAB_NODES = ("recorder", "building", "hydraulic_actuators", "actuator_controller
 S_RESET, S_PAUSE, S_RESUME = "/pdtm/reset", "/pdtm/pause", "/pdtm/resume"
 TOKEN_ENV = "PDTM_OPERATOR_TOKEN_FILE"  # names the rig's operator token file (RUN/operator_token) to every node
 TOKEN_FILE = "operator_token"  # in the rig's output directory: the operator token, mode 0600
+# Managed nodes (docs/lifecycle-design.md): every lab node's standard lifecycle services ("~/" = "/<node>/"),
+# its transition topic, the transitions that need the operator token, and who drives them
+LIFECYCLE_SERVICES = {"change_state": "lifecycle_msgs/srv/ChangeState", "get_state": "lifecycle_msgs/srv/GetState",
+                      "get_available_states": "lifecycle_msgs/srv/GetAvailableStates",
+                      "get_available_transitions": "lifecycle_msgs/srv/GetAvailableTransitions",
+                      "get_transition_graph": "lifecycle_msgs/srv/GetAvailableTransitions"}
+LIFECYCLE_TOPIC = "transition_event"  # ~/transition_event, lifecycle_msgs/msg/TransitionEvent
+TRANSITIONS = ("configure", "activate", "deactivate", "cleanup", "shutdown")
+TOKEN_TRANSITIONS = ("activate", "deactivate", "cleanup")  # they change the test: the operator token, as /pdtm/reset
+LIFECYCLE_ENV, LIFECYCLE_DRIVES = "PDTM_LIFECYCLE", ("self", "external")  # self: the runner configures and activates
+
+
+def lifecycle_name(node: str, name: str) -> str:
+    """The full name of ``node``'s lifecycle service or topic ``name`` (``/pdtc/change_state``)."""
+    return f"/{node}/{name}"
+
+
 CONSOLE_URL_FILE = "console.url"  # RUN/console.url (0600): the browser console's URL with the operator token
 
 # the servo path of the processes that have a compiled servo loop (the composed plant: ros/compiled/plant_loop.py)

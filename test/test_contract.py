@@ -380,10 +380,10 @@ def test_every_rig_topic_of_the_controllers_is_in_the_table():
 def test_qos_table_is_the_code():
     from rclpy.qos import HistoryPolicy
 
-    from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS, servo_qos
+    from pdtm_ros.ros.qos import LATCHED_QOS, LIFECYCLE_QOS, STEP_QOS, servo_qos
 
     code = {"servo (sim clock)": servo_qos(True), "servo (real clock)": servo_qos(False), "step": STEP_QOS,
-            "latched": LATCHED_QOS}
+            "latched": LATCHED_QOS, "lifecycle": LIFECYCLE_QOS}
     profiles = qos_profiles()
     assert set(profiles) == set(code)
     for name, q in code.items():

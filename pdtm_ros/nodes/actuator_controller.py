@@ -3,7 +3,7 @@
 Inputs: the PDTC's step command (``/pdtc/command``, a ramp + hold trajectory) and the DAQ
 (``/daq/measurement``).  Output: servo-valve currents (``/ac/valve_current``, JointState effort in A,
 stamped with the DAQ sample they answer) and the interlock state (``/pdtm/interlock``, latched).  It
-checks condition (5) ``Kh Gf > Gd > 0`` at start and refuses to run if it fails.
+checks condition (5) ``Kh Gf > Gd > 0`` when it is configured and refuses (stays unconfigured) if it fails.
 
 The step protocol (which command is active, the verdict on each step's end sample, trips, watchdogs,
 the reset) is :class:`~pdtm_ros.core.ac_sequencer.AcSequencer`'s, read there; the per-tick law with its
@@ -97,6 +97,10 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
 
     def __init__(self):
         super().__init__("actuator_controller")
+
+    def configure(self) -> None:
+        """Condition (5) first (a refusal: the AC stays unconfigured), then the controller, its guard and
+        sequencer, the endpoints and the watchdogs."""
         p = self.params()
         wrong = condition5_violation(*(np.asarray(p[k], dtype=float) for k in ("kh", "gd", "gf")))
         if wrong:
@@ -133,8 +137,8 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.mode = (_Lockstep if self.sim else _Deadlines)(self)
         self.loop = self.mode.loop
 
-    def start(self) -> None:
-        self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_CURRENT))], [(self.sub_daq, 1), (self.sub_cmd, 1)],
+    def start(self):
+        yield from self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_CURRENT))], [(self.sub_daq, 1), (self.sub_cmd, 1)],
                             self.peer_timeout)
         self.publish_interlock(self.seq.lock)
 

@@ -37,6 +37,8 @@ class BuildingNode(LabNode):
 
     def __init__(self):
         super().__init__("building")
+
+    def configure(self) -> None:
         cfg = self.cfg
         self.ideal = cfg.shared["ac_mode"] == "ideal"
         self.building = assembly.make_building(cfg)
@@ -71,7 +73,7 @@ class BuildingNode(LabNode):
         self.loop = self.servo_driver(tick_fn, in_order=not self.ideal)  # (an ideal AC's ticks jump by steps)
         warm_up(self.n, self.ticks.h, self.building, self.instruments)  # tick 0 does not pay for loading them
 
-    def start(self) -> None:
+    def start(self):
         """Wait until every reader and peer is there, then sample tick 0 (and start the clock)."""
         peers = required_peers(self.cfg)
         pubs = [(self.pub_daq, daq_readers(self.cfg)), (self.pub_true, self.recorder_reads(T_TRUE_STATE))]
@@ -79,8 +81,8 @@ class BuildingNode(LabNode):
             pubs.append((self.pub_pos, 1 + self.recorder_reads(T_POSITION)))
         if self.pub_clock is not None:  # the recorder's /clock reader, or it misses the first ticks' time
             pubs.append((self.pub_clock, self.recorder_reads(T_CLOCK)))
-        self.wait_for_peers(pubs, [(self.sub, 1)], timeout=self.peer_timeout)
-        self.ready.wait(peers, self.peer_timeout)
+        yield from self.wait_for_peers(pubs, [(self.sub, 1)], timeout=self.peer_timeout)
+        yield from self.ready.wait(peers, self.peer_timeout)
         self.get_logger().info(f"peers ready ({', '.join(sorted(peers))}): tick 0")
         self.loop.start(self.now_ns())  # real clock: tick 0 is now; the DAQ stamps its samples on this grid
         if self.ideal:

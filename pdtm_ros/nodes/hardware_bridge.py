@@ -46,6 +46,8 @@ class HardwareBridgeNode(LabNode):
 
     def __init__(self):
         super().__init__("hardware_bridge")
+
+    def configure(self) -> None:
         p = self.params()
         if self.cfg.shared["ac_mode"] != "realistic":
             raise ConfigError("hardware_bridge: ac_mode ideal has no servo loop to bridge; use ac_mode realistic")
@@ -63,14 +65,14 @@ class HardwareBridgeNode(LabNode):
         self.truth = False
 
     # -- start-up: link handshake, ROS peers, then tick 0 ------------------------------------------
-    def start(self) -> None:
+    def start(self):
         self.open_link()
         pubs = [(self.pub_daq, daq_readers(self.cfg)), (self.pub_true, self.recorder_reads(T_TRUE_STATE))]
         if self.pub_clock is not None:  # the recorder's /clock reader, or it misses the first ticks' time
             pubs.append((self.pub_clock, self.recorder_reads(T_CLOCK)))
-        self.wait_for_peers(pubs, [(self.sub, 1)], timeout=self.peer_timeout)
+        yield from self.wait_for_peers(pubs, [(self.sub, 1)], timeout=self.peer_timeout)
         peers = required_peers(self.cfg) - {"hydraulic_actuators"}
-        self.ready.wait(peers, self.peer_timeout)
+        yield from self.ready.wait(peers, self.peer_timeout)
         self.get_logger().info(f"peers ready ({', '.join(sorted(peers))}): tick 0 over {self.kind}://"
                                f"{self.host}:{self.port}")
         if self.sim:

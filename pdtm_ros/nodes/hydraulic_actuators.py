@@ -141,6 +141,8 @@ class HydraulicActuatorsNode(LabNode):
 
     def __init__(self):
         super().__init__("hydraulic_actuators")
+
+    def configure(self) -> None:
         # the actuators' half of the emulated plant (core/plant.py); the specimen's half is the building node's
         self.plant = PlantActuators(assembly.make_actuators(self.cfg), self.fault_plan)
         self.actuators = self.plant.model
@@ -160,8 +162,8 @@ class HydraulicActuatorsNode(LabNode):
         self.valves = (_PairedValves if self.sim else _HeldValves)(self)
         warm_up(self.n, self.ticks.h, self.actuators)  # load the compiled kernel before tick 0
 
-    def start(self) -> None:
-        self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_FORCE))], [(self.sub_u, 1), (self.sub_x, 1)],
+    def start(self):
+        yield from self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_FORCE))], [(self.sub_u, 1), (self.sub_x, 1)],
                             self.peer_timeout)
 
     def on_current(self, data: bytes) -> None:

@@ -49,6 +49,8 @@ class PdtcNode(Restartable, SafetyReporting, LabNode):
 
     def __init__(self):
         super().__init__("pdtc")
+
+    def configure(self) -> None:
         cfg = self.cfg
         self.schedule = assembly.make_schedule(cfg)
         self.motion = assembly.make_motion(cfg)
@@ -89,9 +91,9 @@ class PdtcNode(Restartable, SafetyReporting, LabNode):
     def step(self) -> int:
         return self.stepper.step
 
-    def start(self) -> None:
+    def start(self):
         self.pub_params.publish(String(data=self.cfg.to_params_yaml()))
-        self.wait_for_peers([(self.pub_cmd, 1 + self.recorder_reads(T_COMMAND)),
+        yield from self.wait_for_peers([(self.pub_cmd, 1 + self.recorder_reads(T_COMMAND)),
                              (self.pub_state, self.recorder_reads(T_PSD_STATE))],
                             [(self.sub, 1)] if self.sub is not None else [], self.peer_timeout)
         self.publish_status(STATUS_RUNNING, "waiting for the first DAQ sample" if self.stepper.resumed is None else

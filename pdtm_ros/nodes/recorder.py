@@ -63,6 +63,8 @@ class RecorderNode(LabNode):
 
     def __init__(self):
         super().__init__("recorder")
+
+    def configure(self) -> None:
         p = self.params()
         available = rig_topics(self.cfg)
         wanted = recorded_topics(self.cfg)  # (each one the rig carries: node_config checked it)
@@ -162,9 +164,9 @@ class RecorderNode(LabNode):
         for f in files:
             self.bag.add(T_PARAMS_FILE, serialize_message(String(data=Path(f).read_text())), self.bag_time.receive_ns())
 
-    def start(self) -> None:
+    def start(self):
         try:
-            self.wait_for_peers([], [(s, 1) for s in self.subs if s.topic_name not in ON_DEMAND], self.peer_timeout)
+            yield from self.wait_for_peers([], [(s, 1) for s in self.subs if s.topic_name not in ON_DEMAND], self.peer_timeout)
         except (Stopped, PeerError) as exc:
             self.stop_reason = self.stop_reason or f"{exc}"
             self._close()

@@ -97,8 +97,8 @@ class _SocketPoll:
 
 
 class SiteServerNode(PdtcNode):
-    def __init__(self):
-        super().__init__()
+    def configure(self) -> None:
+        super().configure()
         full = load_config(_params_file(sys.argv))
         m, _c, k = assembly.pdtc_matrices(self.cfg)
         self.restart.path = None  # the client holds the test's state: no restart from a checkpoint

@@ -1,31 +1,57 @@
-"""The base of the lab's nodes: validated parameters, heartbeat, status on /diagnostics, a stoppable spin.
+"""The base of the lab's nodes: a managed (lifecycle) node with validated parameters, heartbeat, status on
+/diagnostics, a stoppable spin.
 
 Nodes are thin adapters: they turn messages into numpy arrays, call the core (:mod:`pdtm_ros.core`) exactly
 as the single-process reference does, and turn the results back into messages.  A node runs alone in its
 process (:func:`pdtm_ros.ros.runner.run_node`) or with others in a container (``lab_container``).
+
+Every lab node is a ROS 2 managed node (rclpy's ``LifecycleNodeMixin``: the standard ``~/change_state``,
+``~/get_state`` ... services and ``~/transition_event``; docs/lifecycle-design.md).  The transitions' logic is
+here, once; a node fills two hooks: :meth:`LabNode.configure` (its models, buffers, endpoints; a ConfigError
+is a refusal: FAILURE with the reason, the node stays unconfigured) and :meth:`LabNode.start` (its start-up
+checks, a generator: the activation, advanced by the spin loop outside every callback; each ``yield`` gives
+the s to spin before the next look).  Driven by itself (``PDTM_LIFECYCLE`` unset or ``self``) a node is
+configured when it is made, as before managed nodes, and the runner activates it.
 """
 from __future__ import annotations
 
+import gc
+import os
 import time
-from typing import Callable
+import traceback
+from typing import Callable, Iterator
 
 import numpy as np
 import rclpy.duration
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.lifecycle import LifecycleNodeMixin, TransitionCallbackReturn
 from rclpy.node import Node
 from std_msgs.msg import String
 
 from pdtm_ros.core.faults import FaultPlan
 from pdtm_ros.core.servo_driver import DeadlineLoop, Lockstep, driver_for
 from pdtm_ros.params.assembly import make_fault_plan
-from pdtm_ros.interfaces import (HEARTBEAT_PERIOD, T_DIAGNOSTICS, T_HEARTBEAT, T_READY, floor_names, faultable_topics,
-                                 recorder_reads)
+from pdtm_ros.interfaces import (HEARTBEAT_PERIOD, LIFECYCLE_DRIVES, LIFECYCLE_ENV, T_DIAGNOSTICS, T_HEARTBEAT,
+                                 T_READY, floor_names, faultable_topics, recorder_reads)
 from pdtm_ros.ros.node_log import NodeLogger
 from pdtm_ros.ros.publishing import PeerError, Publishing
 from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS, servo_qos
+from pdtm_ros.ros.safety import OperatorAuthority, guard_transitions
 from pdtm_ros.ros.servo_time import TickClock
-from pdtm_ros.params.config import LabConfig, node_config
+from pdtm_ros.params.config import ConfigError, LabConfig, node_config
+
+SUCCESS, FAILURE, ERROR = (TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE,
+                           TransitionCallbackReturn.ERROR)
+
+
+def lifecycle_drive() -> str:
+    """Who drives the lab nodes' transitions in this process: ``self`` (the runner) or ``external`` (the
+    launcher or the operator, by the standard services); ConfigError for another value of PDTM_LIFECYCLE."""
+    drive = os.environ.get(LIFECYCLE_ENV, "") or "self"
+    if drive not in LIFECYCLE_DRIVES:
+        raise ConfigError(f"{LIFECYCLE_ENV}={drive!r}: choose {' or '.join(LIFECYCLE_DRIVES)} (unset: self)")
+    return drive
 
 
 class Stopped(Exception):
@@ -35,36 +61,146 @@ class Stopped(Exception):
 PROCESS_CPU = "process CPU s"  # a node's figure: user + system CPU time of its process, every thread, s
 
 
-class LabNode(Publishing, Node):
-    """Base of the rig nodes: validated parameters, status on /diagnostics, a stoppable spin loop."""
+class LabNode(Publishing, LifecycleNodeMixin, Node):
+    """Base of the rig nodes: a managed node (the transitions, once, for every node), validated parameters,
+    status on /diagnostics, a stoppable spin loop."""
 
     section = ""
 
     def __init__(self, name: str):
-        super().__init__(name, automatically_declare_parameters_from_overrides=True)
+        Node.__init__(self, name, automatically_declare_parameters_from_overrides=True)
+        LifecycleNodeMixin.__init__(self)
         self._logger = NodeLogger(self.get_logger().name)  # (rclpy's looks up its caller on every message: ros/node_log.py)
-        # the parameters given to this node (params file, /** and its own section), not rclpy's built-ins
-        params = {name: p.value for name, p in self._parameter_overrides.items()
-                  if name not in ("use_sim_time", "start_type_description_service")}
-        self.cfg: LabConfig = node_config(self.section, params, f"node {name} parameters")
-        self.n = self.cfg.n_floors  # 0 for the recorder, which needs no floor count
-        self.names = floor_names(self.n)
-        self.sim = self.cfg.shared["clock_mode"] == "sim"
-        self.ticks = TickClock(self.cfg.shared["servo_rate_hz"])
-        self.servo_qos = servo_qos(self.sim)
+        self.stop_reason: str | None = None
+        self.failed = False
+        self.configured = False  # on_configure succeeded (and no cleanup since)
+        self.refusal: str | None = None  # why the last transition was refused or failed, for the operator
+        self.activation: Iterator | None = None  # the pending activation (start()'s steps), the spin loop's to advance
+        self.activated = False  # an activation ran to its end: the node announced itself ready
+        self.loop: Lockstep | DeadlineLoop | None = None  # a servo role's driver (servo_driver), the spin loop's to poll
+        self.compiled = None  # the compiled servo loop that runs this node's ticks (ros/compiled), if one does
+        self.fault_plan = FaultPlan([])  # (configure loads the plan's)
+        self.peer_timeout = 0.0  # (configure: the parameter's)
+        self.t_start = time.monotonic()
         self._init_publishing()
         self._diag_pub = self.create_publisher(DiagnosticArray, T_DIAGNOSTICS, STEP_QOS)
         self._ready_pub = self.create_publisher(String, T_READY, LATCHED_QOS)
         beat, beat_pub = String(data=name), self.create_publisher(String, T_HEARTBEAT, STEP_QOS)
         self._beat = lambda: self._timed_publish(beat_pub, beat, T_HEARTBEAT)
         self.create_timer(HEARTBEAT_PERIOD, self._beat)  # the watchdogs' sign of life
-        self.stop_reason: str | None = None
-        self.failed = False
+        self.authority = OperatorAuthority(self)  # who may reset, pause, resume, and change the node's state
+        guard_transitions(self, self.authority)
+        if lifecycle_drive() == "self":  # made = configured, as before managed nodes; a refusal raises
+            self.bring_up_step("configure")
+
+    # -- the managed node's transitions (rclpy calls them, from ~/change_state or trigger_*) --------------------
+    def _configure_base(self) -> None:
+        """What every node configures: its parameters (the params file, /** and its own section, not rclpy's
+        built-ins) validated, the clock mode, the tick clock, the servo QoS, the fault plan."""
+        params = {name: p.value for name, p in self._parameter_overrides.items()
+                  if name not in ("use_sim_time", "start_type_description_service")}
+        self.cfg: LabConfig = node_config(self.section, params, f"node {self.get_name()} parameters")
+        self.n = self.cfg.n_floors  # 0 for the recorder, which needs no floor count
+        self.names = floor_names(self.n)
+        self.sim = self.cfg.shared["clock_mode"] == "sim"
+        self.ticks = TickClock(self.cfg.shared["servo_rate_hz"])
+        self.servo_qos = servo_qos(self.sim)
         self.peer_timeout = float(self.cfg.shared["peer_timeout"])
-        self.loop: Lockstep | DeadlineLoop | None = None  # a servo role's driver (servo_driver), the spin loop's to poll
         self.fault_plan = self._load_fault_plan()
+
+    def configure(self) -> None:
+        """The node's own configuration (models, buffers, endpoints, checks): raise ConfigError to refuse."""
+
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        """unconfigured -> inactive: :meth:`_configure_base`, then :meth:`configure`.  A ConfigError answers
+        FAILURE (the node stays unconfigured), any other error ERROR (ErrorProcessing, then unconfigured); the
+        reason on the log and on /diagnostics either way."""
+        try:
+            self._configure_base()
+            self.configure()
+        except ConfigError as exc:
+            return self._refuse("configure", str(exc))
+        except Exception as exc:  # noqa: BLE001 - rclpy would swallow it: the reason must reach the operator
+            self.get_logger().error("".join(traceback.format_exception(exc)))
+            self._configure_error = exc
+            return self._refuse("configure", f"{type(exc).__name__}: {exc}", ERROR)
+        self.configured, self.refusal = True, None
+        return super().on_configure(state)
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        """inactive -> active: the managed entities on, and :meth:`start` becomes the pending activation (it
+        never waits here, inside a service callback: the spin loop advances it)."""
+        if self.stop_reason is not None:
+            return self._refuse("activate", f"the node is stopping ({self.stop_reason})")
+        if self.activated:
+            return self._refuse("activate", "resuming a test after deactivate is not there yet (issue 32, phase 2); "
+                                            "shut the rig down and start it again")
+        self.activation = self._activation()
+        return super().on_activate(state)
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        """active -> inactive: the hold (phase 2); refused until then, with the reason."""
+        return self._refuse("deactivate", "holding a test by deactivate is not there yet (issue 32, phase 2); "
+                                          "use pdtm pause (the PDTC) or the e-stop")
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        """inactive -> unconfigured: releasing what configure made (phase 2); refused until then."""
+        return self._refuse("cleanup", "releasing a configured node is not there yet (issue 32, phase 2); "
+                                       "shut the node down (pdtm lifecycle RUN NODE shutdown) and start it again")
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        """Any state -> finalized: the node's usual stop (its final report; the process then exits 0)."""
+        self.stop(f"lifecycle shutdown from {state.label}")
+        return super().on_shutdown(state)
+
+    def on_error(self, state) -> TransitionCallbackReturn:
+        """ErrorProcessing -> unconfigured: what failed is on the log and on /diagnostics already."""
+        self.configured = False
+        return SUCCESS
+
+    def _refuse(self, transition: str, why: str, code=FAILURE) -> TransitionCallbackReturn:
+        self.refusal = f"{transition} refused: {why}"
+        self.get_logger().error(self.refusal)
+        self.diagnostics(2, self.refusal, {**self.report_figures(), "refusal": why})
+        return code
+
+    def bring_up_step(self, transition: str) -> None:
+        """Take ``transition`` (configure | activate) on this node's own account, outside every callback: a
+        refusal raises ConfigError with the reason (exit 2), an error in configure itself raises that error."""
+        got = getattr(self, f"trigger_{transition}")()
+        if got == SUCCESS:
+            return
+        error = getattr(self, "_configure_error", None)
+        if error is not None:
+            raise error
+        raise ConfigError(self.refusal or f"{self.get_name()}: {transition} failed")
+
+    def _activation(self) -> Iterator[float]:
+        """The activation: :meth:`start`'s steps, then the node is ready (the handshake's /pdtm/ready)."""
+        yield from self.start() or ()
         self.t_start = time.monotonic()
-        self.compiled = None  # the compiled servo loop that runs this node's ticks (ros/compiled), if one does
+        gc.freeze()  # what start-up built (rclpy, numba, the models) is never scanned again by the collector
+        self.activated = True
+        self.announce_ready()
+
+    def advance_activation(self) -> float | None:
+        """One step of the pending activation (the spin loop's, never inside a callback): s to spin before
+        the next step, or None once no activation is pending."""
+        if self.activation is None:
+            return None
+        try:
+            return next(self.activation)
+        except StopIteration:
+            self.activation = None
+            return None
+
+    def state_label(self) -> str:
+        """The lifecycle state's label now (unconfigured, inactive, active, finalized, or a transition's)."""
+        return self._state_machine.current_state[1]
+
+    def report_figures(self) -> dict:
+        """The node's figures once configured (:meth:`figures`), else the base's (what exists before)."""
+        return self.figures() if self.configured else LabNode.figures(self)
 
     def _load_fault_plan(self) -> FaultPlan:
         path = self.cfg.shared["fault_plan"]
@@ -88,8 +224,11 @@ class LabNode(Publishing, Node):
         return driver_for(self.cfg.shared["clock_mode"], self.ticks.rate, tick,
                           stopped=lambda: self.stop_reason is not None, **options)
 
-    def start(self) -> None:
-        """Wait for peers, announce readiness; subclasses extend it."""
+    def start(self) -> Iterator[float]:
+        """The node's start-up checks, a generator (the activation; :meth:`advance_activation`): ``yield s`` to
+        be looked at again after s of spinning; subclasses wait for their peers here (``yield from
+        self.wait_for_peers(...)``).  When it ends the node announces itself ready."""
+        yield from ()
 
     def attend(self) -> float:
         """The work of :meth:`Publishing.attend`; and a compiled servo loop that ended by itself ends the
@@ -110,7 +249,7 @@ class LabNode(Publishing, Node):
                 if not pub.wait_for_all_acked(timeout=left):
                     self.get_logger().warning(f"{pub.topic_name}: not acknowledged by every reader within 3 s")
         level = 2 if self.failed else 0
-        self.diagnostics(level, f"stopped: {self.stop_reason}", self.figures())
+        self.diagnostics(level, f"stopped: {self.stop_reason}", self.report_figures())
         if not self._diag_pub.wait_for_all_acked(timeout=rclpy.duration.Duration(seconds=0.5)):
             # usual when a reader has already left (nodes stop one after the other); the recorder,
             # which stops last, compares the counts and reports any message it did not get
@@ -131,7 +270,8 @@ class LabNode(Publishing, Node):
         self.failed = True
         self.stop(reason)
 
-    def wait_until(self, predicate: Callable[[], bool], timeout: float, describe: Callable[[], str]) -> None:
+    def wait_until(self, predicate: Callable[[], bool], timeout: float, describe: Callable[[], str]) -> Iterator[float]:
+        """Steps of an activation until ``predicate()`` (PeerError after ``timeout`` s, saying ``describe()``)."""
         deadline = time.monotonic() + timeout
         while not predicate():
             if self.stop_reason is not None:
@@ -139,12 +279,13 @@ class LabNode(Publishing, Node):
             if time.monotonic() > deadline:
                 raise PeerError(f"{self.get_name()}: {describe()} after {timeout:.0f} s; start every rig node "
                                 "(pdtm rig starts them all) with the same ROS_DOMAIN_ID")
-            self.spin_for(0.02)
+            yield 0.02
 
     def params(self) -> dict:
         return self.cfg.node(self.section)
 
     def diagnostics(self, level: int, message: str, values: dict) -> None:
+        values = {**values, "operator requests refused": self.authority.refused}
         st = DiagnosticStatus(level=bytes([level]), name=self.get_name(), message=message,
                               hardware_id="pdtm_ros")
         st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
@@ -165,8 +306,8 @@ class LabNode(Publishing, Node):
     def stop(self, reason: str) -> None:
         self.stop_reason = reason
 
-    def wait_for_peers(self, publishers, subscriptions, timeout: float) -> None:
-        """Block until every (publisher, wanted subscriber count) and (subscription, wanted publisher count)
+    def wait_for_peers(self, publishers, subscriptions, timeout: float) -> Iterator[float]:
+        """Steps of an activation until every (publisher, wanted subscriber count) and (subscription, wanted publisher count)
         is matched; ConfigError-style message naming what is missing after ``timeout`` s."""
         deadline = time.monotonic() + timeout
         next_note = time.monotonic() + 10.0
@@ -185,7 +326,7 @@ class LabNode(Publishing, Node):
                 raise PeerError(f"{self.get_name()}: peers missing after {timeout:.0f} s: {', '.join(missing)}; "
                                 "start the other rig nodes (pdtm rig starts them all) with the same "
                                 "ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE")
-            self.spin_for(0.05)
+            yield 0.05
 
     def spin_for(self, seconds: float) -> None:
         end = time.monotonic() + seconds

@@ -21,6 +21,7 @@ def servo_qos(sim: bool) -> QoSProfile:
 
 STEP_QOS = qos_profile(STEP)
 LATCHED_QOS = qos_profile(LATCHED)
+LIFECYCLE_QOS = QoSProfile(depth=10)  # rcl_lifecycle's ~/transition_event writer: rcl's default (reliable, volatile)
 LIVE_QOS = qos_profile(LIVE)  # the recorder's copies for live views
 LIVE_DIRECT_QOS = qos_profile(LIVE_DIRECT)  # a live view's own servo readers (no recorder)
 

@@ -21,7 +21,8 @@ class ReadyPeers:
         self.seen: set[str] = set()
         node.create_subscription(String, T_READY, lambda m: self.seen.add(m.data), LATCHED_QOS)
 
-    def wait(self, peers: set[str], timeout: float) -> None:
-        """Block until every node in ``peers`` is ready (PeerError after ``timeout`` s, naming those missing)."""
-        self.node.wait_until(lambda: peers <= self.seen, timeout,
+    def wait(self, peers: set[str], timeout: float):
+        """Steps of the clock master's activation until every node in ``peers`` is ready (PeerError after
+        ``timeout`` s, naming those missing)."""
+        yield from self.node.wait_until(lambda: peers <= self.seen, timeout,
                              lambda: f"nodes not ready: {', '.join(sorted(peers - self.seen))}")

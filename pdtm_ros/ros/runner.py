@@ -5,7 +5,6 @@ called here before ``rclpy.init``, not as a side effect of an import).
 """
 from __future__ import annotations
 
-import gc
 import os
 import signal
 import sys
@@ -18,7 +17,8 @@ from rclpy.experimental import EventsExecutor
 
 from pdtm_ros.platform.dds import keep_dds_local
 from pdtm_ros.ros.intra_process import LocalDelivery, handoff_wanted, use_container_profile
-from pdtm_ros.ros.lab_node import LabNode, Stopped
+from pdtm_ros.interfaces import LIFECYCLE_ENV
+from pdtm_ros.ros.lab_node import LabNode, Stopped, lifecycle_drive
 from pdtm_ros.ros.publishing import PeerError
 from pdtm_ros.platform.scheduling import RT_ENV, apply_realtime, process_threads, realtime_options
 from pdtm_ros.params.config import ConfigError
@@ -64,6 +64,11 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
     factory = factories[0]
     compiled = None
     try:
+        external = lifecycle_drive() == "external"
+        if external and len(factories) > 1:
+            raise ConfigError(f"{LIFECYCLE_ENV}=external: one node per process for now (a container links its "
+                              "nodes' endpoints once they are configured: issue 32, phase 2); unset it or run "
+                              "each node alone")
         for factory in factories:
             nodes.append(factory())
             if profile is not None:  # read once, when the first node made the process's DDS participant:
@@ -78,11 +83,10 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
         for node in nodes:
             executor.add_node(node)
             node.executor_ = executor
-        for node in nodes:
-            node.start()
-            node.t_start = time.monotonic()
-            gc.freeze()  # what start-up built (rclpy, numba, the models) is never scanned again by the collector
-            node.announce_ready()
+        for node in nodes if not external else ():  # the bring-up on the nodes' own account, in order
+            node.bring_up_step("activate")
+            while (step := node.advance_activation()) is not None:  # (outside every callback)
+                node.spin_for(step)
         _realtime(nodes)
         _spin(nodes, executor)
         code = 1 if any(node.failed for node in nodes) else 0
@@ -164,7 +168,7 @@ def _spin(nodes: list[LabNode], executor) -> None:
     while True:
         stopped = [node for node in live if node.stop_reason is not None]
         for node in stopped:
-            node.shutdown()
+            node.shutdown() if node.configured else LabNode.shutdown(node)  # (a node never configured: the base's)
             node.get_logger().info(f"stopped: {node.stop_reason}")
             executor.remove_node(node)
             live.remove(node)
@@ -175,10 +179,11 @@ def _spin(nodes: list[LabNode], executor) -> None:
             return
         if time.monotonic() >= next_report:
             for node in live:
-                node.diagnostics(0, "running", node.figures())
+                node.diagnostics(0, "running" if node.activated else node.state_label(), node.report_figures())
             next_report += 1.0
         try:
-            wait = min(min(node.attend() for node in live), 0.05)
+            steps = [step for node in live if (step := node.advance_activation()) is not None]  # driven from outside
+            wait = min([node.attend() for node in live if node.configured] + steps + [0.05])
             loops = [node.loop for node in live if node.loop is not None and node.loop.running]
             if loops:
                 executor.spin_once(timeout_sec=min(max(min(lp.time_to_next() for lp in loops), 0.0), wait, 0.05))

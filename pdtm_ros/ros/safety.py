@@ -4,7 +4,8 @@ The safety topics (``/pdtm/interlock``, ``/pdtm/estop``, ``/pdtm/heartbeat``) an
 (``/pdtm/reset``, ``/pdtm/pause``, ``/pdtm/resume``), with their types, QoS and rates, are in the
 contract's tables, docs/hardware.md ("Topics", "Services"; checked by test/test_contract.py).
 
-Operator authorization: the three services carry the rig's operator token (a random per-run secret the
+Operator authorization: the three services (and the lifecycle transitions that change the test, in their
+request's label: :func:`guard_transitions`) carry the rig's operator token (a random per-run secret the
 launcher writes to ``RUN/operator_token``, mode 0600, and names to every node in ``PDTM_OPERATOR_TOKEN_FILE``)
 in the request's one string field; ``diagnostic_msgs/srv/AddDiagnostics`` is the carrier because it is the
 standard service with exactly that shape (``string load_namespace`` → ``bool success``, ``string message``)
@@ -167,6 +168,19 @@ class OperatorAuthority:
         return None
 
 
+def authorize(node, authority: OperatorAuthority, name: str, token: str, figures=None) -> str | None:
+    """None if ``token`` authorizes the request ``name`` (an operator service, or a lifecycle transition); else
+    the answer's message "NAME not authorized: why", the refusal counted (``authority.refused``), logged and on
+    ``node``'s /diagnostics at once (with ``figures()``, the node's figures by default)."""
+    why = authority.refusal(token)
+    if why is None:
+        return None
+    authority.refused += 1
+    node.get_logger().warning(f"refused {name} (#{authority.refused}): not authorized: {why}")
+    node.diagnostics(1, f"refused {name}: not authorized", {**(figures or node.figures)(), "detail": why})
+    return f"{name} not authorized: {why}"
+
+
 REQUEST_ID_SEP = "\n"  # the operator's client sends "TOKEN\nREQUEST-ID": a request sent again gets its first answer
 ANSWERS_KEPT = 64  # answers remembered by request id, per service
 
@@ -185,28 +199,75 @@ def operator_service(node, name: str, handler: Callable[[], tuple[bool, str]], a
     and nothing runs or is counted twice: a client whose answer DDS lost sends the same request again (a
     server may answer before it has matched the client's reply reader; under load that took longer than
     rmw_fastrtps waits for it, and the answer was gone)."""
-    answered: dict[str, tuple[bool, str]] = {}
+    answers = Answers()
 
     def serve(request, response):
         token, request_id = split_request(request.load_namespace)
-        if request_id is not None and request_id in answered:
-            response.success, response.message = answered[request_id]
-            return response
-        why = authority.refusal(token)
-        if why is None:
-            response.success, response.message = handler()
-        else:
-            authority.refused += 1
-            response.success, response.message = False, f"{name} not authorized: {why}"
-            node.get_logger().warning(f"refused {name} (#{authority.refused}): not authorized: {why}")
-            node.diagnostics(1, f"refused {name}: not authorized", {**node.figures(), "detail": why})
-        if request_id is not None:
-            answered[request_id] = (response.success, response.message)
-            while len(answered) > ANSWERS_KEPT:
-                answered.pop(next(iter(answered)))
+
+        def answer():
+            refused = authorize(node, authority, name, token)
+            return handler() if refused is None else (False, refused)
+
+        response.success, response.message = answers.once(request_id, answer)
         return response
 
     return node.create_service(OperatorRequest, name, serve)
+
+
+class Answers:
+    """The answers of an operator service by request id (the last ANSWERS_KEPT): a request sent again is
+    answered as the first time, and nothing runs or is counted twice."""
+
+    def __init__(self):
+        self.answered: dict[str, tuple] = {}
+
+    def once(self, request_id: str | None, answer: Callable[[], tuple]) -> tuple:
+        if request_id is not None and request_id in self.answered:
+            return self.answered[request_id]
+        got = answer()
+        if request_id is not None:
+            self.answered[request_id] = got
+            while len(self.answered) > ANSWERS_KEPT:
+                self.answered.pop(next(iter(self.answered)))
+        return got
+
+
+def transition_request(label: str) -> tuple[str, str, str | None]:
+    """(transition label, token, request id or None) of a lifecycle ``ChangeState`` request's
+    ``transition.label``: ``"activate\nTOKEN\nREQUEST-ID"`` from pdtm's operator; a standard client's label
+    (or an empty one: it names the transition by id) carries no token."""
+    name, sep, rest = label.partition(REQUEST_ID_SEP)
+    return (name, *split_request(rest)) if sep else (name, "", None)
+
+
+def guard_transitions(node, authority: OperatorAuthority) -> None:
+    """Put the operator token in front of ``node``'s standard ``~/change_state`` (rclpy's lifecycle service):
+    the transitions that change the test (interfaces.TOKEN_TRANSITIONS) need the rig's token in the request's
+    label (:func:`transition_request`), checked, counted and reported by ``authority`` as the operator
+    services' requests are; the others (configure, shutdown) need none, as an e-stop.  A request sent again
+    with the same request id gets its first answer (:class:`Answers`)."""
+    from pdtm_ros.interfaces import TOKEN_TRANSITIONS
+
+    service = node._service_change_state
+    standard = service.callback  # rclpy's: the transition by label or id, and its callbacks
+    graph = {t[0]: t[1] for t in node._state_machine.transition_graph}  # transition id -> label
+    answers = Answers()
+
+    def serve(request, response):
+        name, token, request_id = transition_request(request.transition.label)
+
+        def answer() -> tuple[bool]:
+            transition = name or graph.get(request.transition.id, "")
+            if transition in TOKEN_TRANSITIONS and authorize(node, authority, f"{node.get_name()} {transition}", token,
+                                                             node.report_figures):
+                return (False,)
+            request.transition.label = name
+            return (bool(standard(request, response).success),)
+
+        (response.success,) = answers.once(request_id, answer)
+        return response
+
+    service.callback = serve
 
 
 class SafetyReporting:
@@ -220,8 +281,8 @@ class SafetyReporting:
         return self.rejects
 
     def operator_services(self, handlers: dict[str, Callable[[], tuple[bool, str]]]) -> None:
-        """The operator services this node offers ({service name: handler}), behind the operator token."""
-        self.authority = OperatorAuthority(self)
+        """The operator services this node offers ({service name: handler}), behind the node's operator token
+        (``self.authority``, LabNode's: the same that guards its lifecycle transitions)."""
         for name, handler in handlers.items():
             operator_service(self, name, handler, self.authority)
 
@@ -234,9 +295,6 @@ class SafetyReporting:
         return None
 
     def diagnostics(self, level: int, message: str, values: dict) -> None:
-        authority = getattr(self, "authority", None)
-        if authority is not None:
-            values = {**values, "operator requests refused": authority.refused}
         if message == "running":
             held = self.trouble()
             if held:
