@@ -482,6 +482,23 @@ def _args_dds_profile(sp) -> None:
     sp.add_argument("--out", help="write the XML to this file (default: standard output)")
 
 
+def cmd_lifecycle(args) -> int:
+    """pdtm lifecycle RUN [NODE] [TRANSITION|get]: the standard lifecycle services of a rig's node."""
+    from pdtm_ros.launch.operator import lifecycle_command
+
+    return lifecycle_command(args)
+
+
+def _args_lifecycle(sp) -> None:
+    sp.add_argument("run", help="the rig's output directory (it holds ros_domain_id and operator_token)")
+    sp.add_argument("node", nargs="?", help="a lab node (pdtc, actuator_controller, building, ...); "
+                                            "without it: every lab node's state")
+    sp.add_argument("transition", nargs="?", help="configure | activate | deactivate | cleanup | shutdown | get "
+                                                  "(default get); activate, deactivate, cleanup need the token")
+    sp.add_argument("--domain", type=int, help="the rig's ROS_DOMAIN_ID instead of RUN's")
+    sp.add_argument("--timeout", type=float, default=10.0, help="s to wait for the node's answer (10)")
+
+
 def _args_operator(sp, estop: bool = False) -> None:
     sp.add_argument("run", nargs="?", help="the rig's output directory (it holds ros_domain_id)")
     sp.add_argument("--domain", type=int, help="the rig's ROS_DOMAIN_ID instead of RUN")
@@ -519,6 +536,8 @@ COMMANDS = {
     "estop": ("emergency stop: trip the AC's interlock (the AC holds, the PDTC pauses)",
               lambda sp: _args_operator(sp, estop=True), cmd_operator),
     "status": ("the PDTC's test status and the interlock's state", _args_operator, cmd_operator),
+    "lifecycle": ("a rig node's managed-node state, or one transition (configure, activate, ...) by the "
+                  "standard lifecycle services", _args_lifecycle, cmd_lifecycle),
 }
 
 

@@ -1,10 +1,10 @@
-"""The operator's commands for a running rig: ``pdtm pause | resume | reset | estop | status``.
+"""The operator's commands for a running rig: ``pdtm pause | resume | reset | estop | status | lifecycle``.
 
 Each is a small rclpy client in the rig's DDS domain (read from ``OUT/ros_domain_id``, which
 ``pdtm rig`` writes, or given with ``--domain`` / ``ROS_DOMAIN_ID``), with the rig's conventions:
 localhost discovery and the loopback-only Fast DDS profile unless the user set them.  Pause, resume and
-reset carry the rig's operator token (``OUT/operator_token``, see :mod:`pdtm_ros.ros.safety`); an e-stop
-and a status need none.
+reset carry the rig's operator token (``OUT/operator_token``, see :mod:`pdtm_ros.ros.safety`), and so do the
+lifecycle transitions that change the test (activate, deactivate, cleanup); an e-stop and a status need none.
 """
 from __future__ import annotations
 
@@ -143,9 +143,14 @@ class Operator:
         if not self.spin_until(client.service_is_ready, self.timeout):
             raise OperatorError(f"nothing answers {service} on ROS_DOMAIN_ID {self.domain} within {self.timeout:g} s: "
                                 "is the rig running (and, for reset, with the realistic AC)?")
-        # the same request (token and a request id) again every RESEND s until one is answered: DDS may lose an
-        # answer (ros/safety.operator_service), and the rig answers a request sent again as it did the first
-        request = OperatorRequest.Request(load_namespace=f"{token}{REQUEST_ID_SEP}{uuid.uuid4().hex}")
+        res = self.request(client, service,
+                           OperatorRequest.Request(load_namespace=f"{token}{REQUEST_ID_SEP}{uuid.uuid4().hex}"))
+        return res.success, res.message
+
+    def request(self, client, service: str, request):
+        """``request``'s answer from ``client``'s service (ready): the same request (its token and request id)
+        again every RESEND s until one is answered: DDS may lose an answer (ros/safety.operator_service), and
+        the rig answers a request sent again as it did the first."""
         futures = []
 
         def answer():
@@ -157,8 +162,75 @@ class Operator:
                 raise OperatorError(f"{service} did not answer within {self.timeout:g} s")
             futures.append(client.call_async(request))
             self.spin_until(lambda: answer() is not None, min(RESEND, max(end - time.monotonic(), 0.0)))
-        res = answer()
-        return res.success, res.message
+        return answer()
+
+    # -- managed nodes: the standard lifecycle services (docs/lifecycle-design.md) ----------------------------
+    def lifecycle_client(self, srv_type, node: str, name: str):
+        """A ready client of ``node``'s lifecycle service ``name``; NodeMissing if nothing answers in time."""
+        from pdtm_ros.interfaces import lifecycle_name
+
+        service = lifecycle_name(node, name)
+        client = self.node.create_client(srv_type, service)
+        if not self.spin_until(client.service_is_ready, self.timeout):
+            raise NodeMissing(f"no node '{node}' answers {service} on ROS_DOMAIN_ID {self.domain} within "
+                              f"{self.timeout:g} s: is the rig running it? (pdtm lifecycle RUN lists the lab's "
+                              "nodes there and their states)")
+        return client
+
+    def lifecycle_state(self, node: str) -> str:
+        """``node``'s state now (its ~/get_state)."""
+        from lifecycle_msgs.srv import GetState
+
+        client = self.lifecycle_client(GetState, node, "get_state")
+        return self.request(client, f"/{node}/get_state", GetState.Request()).current_state.label
+
+    def lifecycle_states(self) -> list[tuple[str, str]]:
+        """(node, state) of every lab node in the rig's graph; NodeMissing if there is none."""
+        from pdtm_ros.interfaces import LAB_NODES
+
+        def present():
+            return [n for n in LAB_NODES if n in {name for name, _ns in self.node.get_node_names_and_namespaces()}]
+
+        if not self.spin_until(lambda: bool(present()), self.timeout):
+            raise NodeMissing(f"no lab node on ROS_DOMAIN_ID {self.domain} within {self.timeout:g} s: is the rig "
+                              "running? (pdtm rig writes RUN/ros_domain_id)")
+        self.spin_until(lambda: False, 0.5)  # (the rest of the graph)
+        return [(n, self.lifecycle_state(n)) for n in present()]
+
+    def lifecycle(self, node: str, transition: str, token: str | None) -> tuple[bool, str]:
+        """Ask ``node`` for ``transition`` by its ~/change_state (``token``: the operator's, in the request's
+        label, for the transitions that need it): (success, one line: the state it is in now, or why it
+        refused: the node's reason from its /diagnostics)."""
+        from diagnostic_msgs.msg import DiagnosticArray
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+
+        from pdtm_ros.interfaces import T_DIAGNOSTICS
+        from pdtm_ros.ros.qos import STEP_QOS
+        from pdtm_ros.ros.safety import REQUEST_ID_SEP
+
+        heard: list = []  # the node's /diagnostics statuses: its reason when it refuses
+        sub = self.node.create_subscription(
+            DiagnosticArray, T_DIAGNOSTICS, lambda m: heard.extend(st for st in m.status if st.name == node), STEP_QOS)
+        client = self.lifecycle_client(ChangeState, node, "change_state")
+        self.spin_until(lambda: bool(heard), self.timeout)  # (its reports reach this reader: one refusal will too)
+        before = len(heard)
+        label = f"{transition}{REQUEST_ID_SEP}{token}{REQUEST_ID_SEP}{uuid.uuid4().hex}" if token else transition
+        ok = self.request(client, f"/{node}/change_state",
+                          ChangeState.Request(transition=Transition(label=label))).success
+
+        def reason():
+            return next((st.message for st in heard[before:] if "refused" in st.message), None)
+
+        if not ok:
+            self.spin_until(lambda: reason() is not None, self.timeout)
+        self.node.destroy_subscription(sub)
+        if ok and transition == "shutdown":  # (finalized, the node stops and leaves the graph)
+            return True, f"{node}: shutdown done; {node} stops"
+        state = self.lifecycle_state(node)
+        if ok:
+            return True, f"{node}: {transition} done; {node} is {state}"
+        return False, f"{node}: {reason() or transition + ' refused'}; {node} is {state}"
 
     def latched(self, topic: str, settle: float = 0.3) -> list:
         """The messages a latched DiagnosticArray topic holds: its history arrives as one burst once the
@@ -245,6 +317,49 @@ class Operator:
         if paused:
             return f"the PDTC holds: {paused[-1]}"
         return f"interlock tripped: {locks[-1].detail}"
+
+
+class NodeMissing(OperatorError):
+    """The node asked for is not in the rig's graph (a user error: exit 2)."""
+
+
+def lifecycle_command(opts) -> int:
+    """`pdtm lifecycle RUN [NODE] [TRANSITION|get]`: a lab node's state, or one transition by the standard
+    lifecycle services; without NODE every lab node's state.  Exit 0 done, 1 refused, 2 no such run or node."""
+    import sys
+
+    from pdtm_ros.interfaces import LAB_NODES, TOKEN_TRANSITIONS, TRANSITIONS
+
+    if opts.node is not None and opts.node not in LAB_NODES:
+        raise ConfigError(f"no lab node '{opts.node}'; choose from {', '.join(LAB_NODES)}")
+    transition = opts.transition or "get"
+    if transition not in (*TRANSITIONS, "get"):
+        raise ConfigError(f"{transition!r} is no transition; choose from {', '.join(TRANSITIONS)} "
+                          "or get")
+    if opts.node is None and transition != "get":
+        raise ConfigError(f"{transition} needs a NODE (pdtm lifecycle RUN NODE {transition})")
+    domain = rig_domain(opts.run, opts.domain)
+    token = operator_token(opts.run) if transition in TOKEN_TRANSITIONS else None
+    op = Operator(domain, opts.timeout)
+    try:
+        if opts.node is None:
+            lines = [f"{n}: {state}" for n, state in op.lifecycle_states()]
+            ok, message = True, "\n".join(lines)
+        elif transition == "get":
+            ok, message = True, f"{opts.node}: {op.lifecycle_state(opts.node)}"
+        else:
+            ok, message = op.lifecycle(opts.node, transition, token)
+    except NodeMissing as exc:
+        print(f"pdtm lifecycle: error: {exc}", file=sys.stderr)
+        return 2
+    except OperatorError as exc:
+        print(f"pdtm lifecycle: error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        op.close()
+    for line in message.splitlines():
+        print(f"pdtm lifecycle: {line}", file=sys.stdout if ok else sys.stderr)
+    return 0 if ok else 1
 
 
 def operator_command(opts) -> int:
