@@ -27,7 +27,7 @@ from pdtm_ros.params.config import ConfigError
 def run_node(factory: Callable[[], LabNode], args=None) -> int:
     """Create the node, spin it with an EventsExecutor until it stops; exit code 0 on a clean stop.
 
-    SIGINT/SIGTERM stop the node after the current callback.  Bad parameters
+    SIGINT/SIGTERM stop the node after the current callback.  Bad parameters (a refused configure)
     exit with code 2, missing peers with 3, an error inside a callback with 1
     (the reason on the log and on /diagnostics).
     """
@@ -39,7 +39,9 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
     its name, parameters, topics and QoS; they are started in the order given (the clock master last: it
     starts tick 0 once the others have announced themselves ready) and spun together.  A node that stops
     by itself (done, or failed) stops its siblings, as a crash of the process would; the exit code is 1
-    if any node failed."""
+    if any node failed.  The nodes are managed nodes (ros/lab_node.py): made = configured, then each is
+    activated here and its activation driven to its end, outside every callback; with PDTM_LIFECYCLE=external
+    the node waits for its transitions by its lifecycle services, and the spin loop advances its activation."""
     keep_dds_local()
     try:
         handoff = len(factories) > 1 and handoff_wanted()

@@ -4,14 +4,15 @@ The safety topics (``/pdtm/interlock``, ``/pdtm/estop``, ``/pdtm/heartbeat``) an
 (``/pdtm/reset``, ``/pdtm/pause``, ``/pdtm/resume``), with their types, QoS and rates, are in the
 contract's tables, docs/hardware.md ("Topics", "Services"; checked by test/test_contract.py).
 
-Operator authorization: the three services (and the lifecycle transitions that change the test, in their
-request's label: :func:`guard_transitions`) carry the rig's operator token (a random per-run secret the
+Operator authorization: the three services carry the rig's operator token (a random per-run secret the
 launcher writes to ``RUN/operator_token``, mode 0600, and names to every node in ``PDTM_OPERATOR_TOKEN_FILE``)
 in the request's one string field; ``diagnostic_msgs/srv/AddDiagnostics`` is the carrier because it is the
 standard service with exactly that shape (``string load_namespace`` → ``bool success``, ``string message``)
 and ROS wheels cannot build a custom one.  A request without the token is answered ``success = false``,
 "not authorized: ...", counted (``operator requests refused`` in the node's ``/diagnostics``) and logged.
-An e-stop (a topic) needs no token: anyone may stop a test.
+An e-stop (a topic) needs no token: anyone may stop a test.  The lifecycle transitions that change the test
+(activate, deactivate, cleanup) carry the token in their request's label and are checked, counted and
+reported the same way (:func:`guard_transitions`, :func:`authorize`).
 
 The interlock's state is :class:`pdtm_ros.core.step_protocol.Interlock`; its message form, with what it tells
 the PDTC (which steps are complete; after a crash, whether the last command reached the AC), is
