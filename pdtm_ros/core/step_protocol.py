@@ -39,6 +39,7 @@ from typing import Callable
 
 import numpy as np
 
+PAUSE_REASONS = {"operator": "operator pause", "lifecycle": "deactivated (lifecycle)"}  # the holds' reasons
 RECENT = 1024  # DAQ samples the PDTC keeps (the start after a trip before the first step may need a past one)
 
 
@@ -212,10 +213,11 @@ class PdtcStepper:
             self.next_follows = None  # time went on: the next command follows the newest sample
         return was, self.advance()
 
-    def operator_pause(self) -> list:
-        """/pdtm/pause (the caller checked the test is not over): hold after the step in progress."""
-        first = "operator" not in self.paused
-        out = self.pause("operator", "operator pause") + ([OperatorPause()] if first else [])
+    def operator_pause(self, key: str = "operator") -> list:
+        """/pdtm/pause (the caller checked the test is not over): hold after the step in progress.  ``key``
+        "lifecycle": the same hold for a deactivate (the PDTC node's), named so in the hold's reason."""
+        first = key not in self.paused
+        out = self.pause(key, PAUSE_REASONS[key]) + ([OperatorPause()] if first else [])
         if self.issued:
             return out + [Answer(True, f"pausing: step {self.step + 1}/{self.steps} is in progress, the PDTC holds "
                                        "after it")]

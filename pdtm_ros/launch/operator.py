@@ -109,6 +109,9 @@ class Operator:
                     os.environ[var] = str(LOCALHOST_PROFILE)
         self.executor = EventsExecutor()
         self.executor.add_node(self.node)
+        self._clients: dict = {}  # service name -> client (lifecycle_client)
+        self.meanwhile = None  # () -> None: what the process does too while it waits (the launcher's watcher)
+        self._diagnostics: dict | None = None  # node -> its /diagnostics statuses (heard)
 
     def close(self) -> None:
         self.node.destroy_node()
@@ -133,6 +136,8 @@ class Operator:
             if time.monotonic() > end:
                 return False
             self.executor.spin_once(timeout_sec=0.05)
+            if self.meanwhile is not None:
+                self.meanwhile()
         return True
 
     def call(self, service: str, token: str) -> tuple[bool, str]:
@@ -147,10 +152,11 @@ class Operator:
                            OperatorRequest.Request(load_namespace=f"{token}{REQUEST_ID_SEP}{uuid.uuid4().hex}"))
         return res.success, res.message
 
-    def request(self, client, service: str, request):
+    def request(self, client, service: str, request, gone=None):
         """``request``'s answer from ``client``'s service (ready): the same request (its token and request id)
         again every RESEND s until one is answered: DDS may lose an answer (ros/safety.operator_service), and
-        the rig answers a request sent again as it did the first."""
+        the rig answers a request sent again as it did the first.  None once ``gone()`` (the server's process
+        ended: a shutdown's answer may go with it)."""
         futures = []
 
         def answer():
@@ -158,31 +164,39 @@ class Operator:
 
         end = time.monotonic() + self.timeout
         while answer() is None:
+            if gone is not None and gone():
+                return None
             if time.monotonic() > end:
                 raise OperatorError(f"{service} did not answer within {self.timeout:g} s")
             futures.append(client.call_async(request))
-            self.spin_until(lambda: answer() is not None, min(RESEND, max(end - time.monotonic(), 0.0)))
+            self.spin_until(lambda: answer() is not None or (gone is not None and gone()),
+                            min(RESEND, max(end - time.monotonic(), 0.0)))
         return answer()
 
     # -- managed nodes: the standard lifecycle services (docs/lifecycle-design.md) ----------------------------
-    def lifecycle_client(self, srv_type, node: str, name: str):
-        """A ready client of ``node``'s lifecycle service ``name``; NodeMissing if nothing answers in time."""
+    def lifecycle_client(self, srv_type, node: str, name: str, gone=None):
+        """A ready client of ``node``'s lifecycle service ``name`` (made once); NodeMissing if nothing answers
+        in time, or once ``gone()``."""
         from pdtm_ros.interfaces import lifecycle_name
 
         service = lifecycle_name(node, name)
-        client = self.node.create_client(srv_type, service)
-        if not self.spin_until(client.service_is_ready, self.timeout):
+        client = self._clients.get(service)
+        if client is None:
+            client = self._clients[service] = self.node.create_client(srv_type, service)
+        if not self.spin_until(lambda: client.service_is_ready() or (gone is not None and gone()), self.timeout) \
+                or not client.service_is_ready():
             raise NodeMissing(f"no node '{node}' answers {service} on ROS_DOMAIN_ID {self.domain} within "
                               f"{self.timeout:g} s: is the rig running it? (pdtm lifecycle RUN lists the lab's "
                               "nodes there and their states)")
         return client
 
-    def lifecycle_state(self, node: str) -> str:
+    def lifecycle_state(self, node: str, gone=None) -> str:
         """``node``'s state now (its ~/get_state)."""
         from lifecycle_msgs.srv import GetState
 
-        client = self.lifecycle_client(GetState, node, "get_state")
-        return self.request(client, f"/{node}/get_state", GetState.Request()).current_state.label
+        client = self.lifecycle_client(GetState, node, "get_state", gone)
+        got = self.request(client, f"/{node}/get_state", GetState.Request(), gone)
+        return "finalized" if got is None else got.current_state.label
 
     def lifecycle_states(self) -> list[tuple[str, str]]:
         """(node, state) of every lab node in the rig's graph; NodeMissing if there is none."""
@@ -197,37 +211,46 @@ class Operator:
         self.spin_until(lambda: False, 0.5)  # (the rest of the graph)
         return [(n, self.lifecycle_state(n)) for n in present()]
 
-    def lifecycle(self, node: str, transition: str, token: str | None) -> tuple[bool, str]:
+    def heard(self, node: str) -> list:
+        """``node``'s /diagnostics statuses heard so far (one reader for every node, made at the first call)."""
+        if self._diagnostics is None:
+            from diagnostic_msgs.msg import DiagnosticArray
+
+            from pdtm_ros.interfaces import T_DIAGNOSTICS
+            from pdtm_ros.ros.qos import STEP_QOS
+
+            self._diagnostics = {}
+            self.node.create_subscription(DiagnosticArray, T_DIAGNOSTICS, lambda m: [
+                self._diagnostics.setdefault(st.name, []).append(st) for st in m.status], STEP_QOS)
+        return self._diagnostics.setdefault(node, [])
+
+    def lifecycle(self, node: str, transition: str, token: str | None, gone=None) -> tuple[bool, str]:
         """Ask ``node`` for ``transition`` by its ~/change_state (``token``: the operator's, in the request's
-        label, for the transitions that need it): (success, one line: the state it is in now, or why it
-        refused: the node's reason from its /diagnostics)."""
-        from diagnostic_msgs.msg import DiagnosticArray
+        label with a request id, for the transitions that need it; the launcher gives it for every one):
+        (success, one line: the state it is in now, or why it refused: the node's reason from its
+        /diagnostics).  ``gone()``: the node's process ended (a shutdown's answer may go with it)."""
         from lifecycle_msgs.msg import Transition
         from lifecycle_msgs.srv import ChangeState
 
-        from pdtm_ros.interfaces import T_DIAGNOSTICS
-        from pdtm_ros.ros.qos import STEP_QOS
         from pdtm_ros.ros.safety import REQUEST_ID_SEP
 
-        heard: list = []  # the node's /diagnostics statuses: its reason when it refuses
-        sub = self.node.create_subscription(
-            DiagnosticArray, T_DIAGNOSTICS, lambda m: heard.extend(st for st in m.status if st.name == node), STEP_QOS)
-        client = self.lifecycle_client(ChangeState, node, "change_state")
+        heard = self.heard(node)  # its reason when it refuses
+        client = self.lifecycle_client(ChangeState, node, "change_state", gone)
         self.spin_until(lambda: bool(heard), self.timeout)  # (its reports reach this reader: one refusal will too)
         before = len(heard)
         label = f"{transition}{REQUEST_ID_SEP}{token}{REQUEST_ID_SEP}{uuid.uuid4().hex}" if token else transition
-        ok = self.request(client, f"/{node}/change_state",
-                          ChangeState.Request(transition=Transition(label=label))).success
+        got = self.request(client, f"/{node}/change_state", ChangeState.Request(transition=Transition(label=label)),
+                           gone)
+        ok = got is None and transition == "shutdown" or got is not None and got.success
 
         def reason():
             return next((st.message for st in heard[before:] if "refused" in st.message), None)
 
         if not ok:
             self.spin_until(lambda: reason() is not None, self.timeout)
-        self.node.destroy_subscription(sub)
         if ok and transition == "shutdown":  # (finalized, the node stops and leaves the graph)
             return True, f"{node}: shutdown done; {node} stops"
-        state = self.lifecycle_state(node)
+        state = self.lifecycle_state(node, gone)
         if ok:
             return True, f"{node}: {transition} done; {node} is {state}"
         return False, f"{node}: {reason() or transition + ' refused'}; {node} is {state}"

@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pdtm_ros.interfaces import LIFECYCLE_ENV
 from pdtm_ros.io.files import write_text_atomic
 from pdtm_ros.launch.profiling import PhaseThreads
 from pdtm_ros.launch.resume import CHECKPOINT_FILE, LOST_FILE
@@ -105,6 +106,9 @@ class RigRun:
     device_socket: socket.socket | None = None  # --plant bridge: the lab device's bound socket
     failure: str | None = None
     interrupted: str | None = None
+    refused: str | None = None  # a node refused its configure (or another transition of the bring-up): exit 2
+    lifecycle: list = field(default_factory=list)  # the launcher's transitions: [node, transition, state after]
+    driven: bool = False  # the launcher drives the nodes' lifecycle (launch/bringup.py): PDTM_LIFECYCLE=external
     cpu: dict[str, float] = field(default_factory=dict)  # CPU s of each node process still there at the end
     pdtc_lost: float | None = None  # monotonic s since the PDTC died (waiting for pdtm rig --resume)
     pdtc_restarts: int = 0
@@ -145,6 +149,8 @@ class RigRun:
         self.started_at = time.time()
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.env = {**self.env, TOKEN_ENV: str(write_token(self.out))}  # the nodes' operator authorization
+        if self.driven:  # each node waits, unconfigured, for the launcher's transitions
+            self.env[LIFECYCLE_ENV] = "external"
         self.params_file().write_text(self.cfg.to_params_yaml())
         for name, nodes in self.processes():
             self._spawn(name, self.out / "logs" / f"{name}.log", nodes=nodes)
@@ -152,7 +158,8 @@ class RigRun:
             if sock is not None:
                 sock.close()  # the device / the site_server holds it now
 
-    def _spawn(self, name: str, log: Path, ros_args: tuple = (), nodes: tuple[str, ...] = ()) -> None:
+    def _spawn(self, name: str, log: Path, ros_args: tuple = (), nodes: tuple[str, ...] = (),
+               env: dict | None = None) -> None:
         fh = open(log, "wb")
         nodes = nodes or (name,)
         module = [f"pdtm_ros.nodes.{name}"] if nodes == (name,) else \
@@ -161,9 +168,9 @@ class RigRun:
         for node in nodes:  # a container's log holds its nodes' lines: logs/<node>.log points at it
             if node != name:
                 (log.parent / f"{node}.log").symlink_to(log.name)
-        env, host = self.env, self.host_of(nodes[0])
+        env, host = env or self.env, self.host_of(nodes[0])
         if host is not None:
-            cmd, env = host.command(cmd), host.env(self.env)
+            cmd, env = host.command(cmd), host.env(env)
         fds = ()
         if name == "lab_device":  # not a ROS node: it serves the socket bound for it
             fds = (self.device_socket.fileno(),)
@@ -195,8 +202,9 @@ class RigRun:
         self.pdtc_restarts += 1
         resume = self.out / "params.resume.yaml"  # after params.yaml: its pdtc.resume wins
         resume.write_text("pdtc:\n  ros__parameters:\n    resume: true\n")
+        # it brings itself up (configure, activate) while the lab holds, as every node did before managed nodes
         self._spawn("pdtc", self.out / "logs" / f"pdtc.restart-{self.pdtc_restarts}.log",
-                    ("--params-file", str(resume)))
+                    ("--params-file", str(resume)), env={**self.env, LIFECYCLE_ENV: "self"})
         self.pdtc_lost = None
         (self.out / LOST_FILE).unlink(missing_ok=True)
 

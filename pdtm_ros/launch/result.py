@@ -26,13 +26,16 @@ def run_result(run, spec, wall: float, test_wall: float, reports: dict, phase) -
     placement = {ns: {"address": h.address, "nodes": h.nodes, "dds_profile": str(h.profile)}
                  for ns, h in run.hosts.items()}
     extra = {"hosts": placement} if placement else {}
+    if run.lifecycle:  # the launcher's drive of the nodes' lifecycle (launch/bringup.py), in its order
+        extra["lifecycle"] = run.lifecycle
     if run.shm_removed:  # (a killed node's, a PDTC that died and was resumed, or another rig's dead process)
         extra["dead_shm_removed"] = run.shm_removed
-    if run.failure or run.interrupted:
-        result = {"status": "aborted", "reason": run.failure or run.interrupted, "ac": spec.ac, "clock": spec.clock,
-                  "bag": str(run.bag_path), "wall_time_s": wall, "node_reports": reports, **extra}
+    if run.refused or run.failure or run.interrupted:
+        result = {"status": "aborted", "reason": run.refused or run.failure or run.interrupted, "ac": spec.ac,
+                  "clock": spec.clock, "bag": str(run.bag_path), "wall_time_s": wall, "node_reports": reports,
+                  **extra}
         finish(spec.out, result)
-        return 1, result
+        return (2 if run.refused else 1), result  # (a refusal: what the user gave was wrong, as a bad parameter)
     result = rig_result(run.cfg, run.bag_path, spec.ac, spec.clock, wall, reports, phase, site=spec.site is not None)
     result["compose"] = spec.compose
     result["processes"] = {name: list(p.nodes) for name, p in run.procs.items()}

@@ -19,7 +19,8 @@ into the same bag (see nodes/pdtc.py).  Any other node dying still stops the rig
 The parts: :mod:`.spec` (the validated :class:`RigSpec` and the nodes' config), :mod:`.topology` (nodes and
 processes), :mod:`.domain` (the DDS domain and environment), :mod:`.processes` (spawning, stopping),
 :mod:`.profiling` (threads in the test phase), :mod:`.supervisor` (the watcher and the supervisor),
-:mod:`.sidecars` (console, Foxglove), :mod:`.resume` (the SIGUSR1 protocol), :mod:`.result` (result.json).
+:mod:`.sidecars` (console, Foxglove), :mod:`.resume` (the SIGUSR1 protocol), :mod:`.result` (result.json),
+:mod:`.bringup` (the nodes' lifecycle in the lab's order: configure, activate, and the shutdown at the end).
 """
 from __future__ import annotations
 
@@ -29,18 +30,31 @@ import time
 
 from pdtm_ros.interfaces import SERVO_ENV
 from pdtm_ros.io.files import write_text_atomic
+from pdtm_ros.launch.bringup import BringUpError, LabDrive, Refused
 from pdtm_ros.launch.domain import free_domain, release_domain, ros_environment, write_domain
 from pdtm_ros.launch.processes import NodeProcess, RigRun
 from pdtm_ros.launch.result import rig_result, run_result
 from pdtm_ros.launch.resume import CHECKPOINT_FILE, LAUNCHER_FILE, LOST_FILE, LauncherSignals, request_resume
 from pdtm_ros.launch.sidecars import sidecar_news, start_sidecars, stop_sidecars
 from pdtm_ros.launch.spec import RigSpec, rig_config
-from pdtm_ros.launch.supervisor import RigSupervisor, make_watcher
+from pdtm_ros.launch.supervisor import Outcome, RigSupervisor, make_watcher
 from pdtm_ros.launch.topology import COMPOSE_MODES, rig_nodes, rig_processes
 
 __all__ = ["CHECKPOINT_FILE", "COMPOSE_MODES", "LOST_FILE", "NodeProcess", "RigRun", "RigSpec", "free_domain",
            "release_domain", "request_resume", "rig_nodes", "rig_processes", "rig_result", "ros_environment",
            "run_rig"]
+
+
+def bring_up(drive: LabDrive, run: RigRun) -> Outcome | None:
+    """The launcher's drive of the bring-up (:mod:`.bringup`): None once every node is active, else how the
+    run ends (a node's refusal: the rig does not start)."""
+    try:
+        drive.bring_up()
+    except Refused as exc:
+        return Outcome("refused", f"the rig did not start: {exc}")
+    except BringUpError as exc:
+        return Outcome("interrupted" if drive.interrupted() else "failed", f"the rig did not start: {exc}")
+    return None
 
 
 def run_rig(spec: RigSpec) -> tuple[int, dict]:
@@ -64,6 +78,8 @@ def run_rig(spec: RigSpec) -> tuple[int, dict]:
     signals = LauncherSignals()
     watcher, sidecars, phase, reports = None, {}, None, {}
     t0 = time.monotonic()
+    drive, outcome = None, None
+    run.driven = not spec.hosts  # (a multi-host rig's nodes bring themselves up: its watcher is in a namespace)
     try:
         watcher = make_watcher(run)  # first, so that it has discovered the nodes before a short test ends
         run.start()
@@ -71,7 +87,9 @@ def run_rig(spec: RigSpec) -> tuple[int, dict]:
         sup = RigSupervisor(run, watcher, signals.stop, signals.resume, quiet=spec.quiet, timeout=spec.timeout,
                             pdtc_wait=spec.pdtc_wait, hold_timeout=spec.hold_timeout, t0=t0,
                             news=lambda: sidecar_news(run, sidecars), on_ready=spec.on_ready)
-        outcome = None
+        if run.driven:
+            drive = LabDrive(run, float(cfg.shared["peer_timeout"]), lambda: bool(signals.stop), sup.sample)
+            outcome = bring_up(drive, run)
         while outcome is None:
             outcome = sup.poll()
         sup.close()
@@ -79,9 +97,15 @@ def run_rig(spec: RigSpec) -> tuple[int, dict]:
             run.interrupted = outcome.reason
         elif outcome.kind == "failed":
             run.failure = outcome.reason
+        elif outcome.kind == "refused":
+            run.refused = outcome.reason
     finally:
         test_wall = time.monotonic() - t0
         run.cpu = {n: c for n, p in run.procs.items() if (c := p.cpu_seconds()) is not None}
+        if drive is not None:
+            if outcome is not None and outcome.kind == "done":
+                drive.tear_down()  # the lifecycle's shutdown, in the reverse order; the signals take what is left
+            drive.close()
         run.stop_all()
         stop_sidecars(sidecars)
         (out / LOST_FILE).unlink(missing_ok=True)

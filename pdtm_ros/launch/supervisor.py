@@ -122,12 +122,17 @@ class RigSupervisor:
     def say(self, text: str) -> None:
         self.bar.write(f"pdtm rig: {text}", file=sys.stderr)
 
-    def poll(self) -> Outcome | None:
-        self.watcher.spin(0.1)
+    def sample(self, spin: float = 0.01) -> None:
+        """Spin the watcher ``spin`` s and take what the result needs of the processes now (their CPU, the
+        threads in the test phase); also between the launcher's requests of the bring-up (launch/bringup.py)."""
+        self.watcher.spin(spin)
         for p in self.run.procs.values():
             p.sample_cpu()
         w = self.watcher
         self.run.threads.sample(self.run.procs, w.first_step is not None and w.done_at is None, w.done_at)
+
+    def poll(self) -> Outcome | None:
+        self.sample(0.1)
         self._progress()
         if self.on_ready is not None and self.watcher.site_ready:
             self.on_ready()

@@ -136,14 +136,34 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.pdtc_status = ""
         self.mode = (_Lockstep if self.sim else _Deadlines)(self)
         self.loop = self.mode.loop
+        self.held: list | None = None  # deactivated: the PDTC's commands that came meanwhile, taken at activate
 
     def start(self):
         yield from self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_CURRENT))], [(self.sub_daq, 1), (self.sub_cmd, 1)],
                             self.peer_timeout)
         self.publish_interlock(self.seq.lock)
 
+    # -- the lifecycle's hold ----------------------------------------------------------------------
+    def hold(self) -> str | None:
+        """Deactivate: the servo loop stays closed on the last target (the step in progress runs to its end
+        and holds there, as after any step) and no new command is taken until activate."""
+        self.held = []
+        self.get_logger().info("deactivated: holding the last target, the servo loop closed; commands wait "
+                               "for activate")
+        return None
+
+    def go_on(self) -> str | None:
+        """Activate after a hold: the commands that came meanwhile, in their order, as if they came now."""
+        waiting, self.held = self.held or [], None
+        for msg in waiting:
+            self.on_command(msg)
+        return None
+
     # -- inputs -----------------------------------------------------------------------------------
     def on_command(self, msg: JointTrajectory) -> None:
+        if self.held is not None:
+            self.held.append(msg)  # (inactive: taken at activate)
+            return
         ends = command_ends(msg, self.names)
         if ends is not None and self.seq.resent(*ends):
             return  # the same command again (a restarted PDTC's re-send): already taken
@@ -176,8 +196,8 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
 
     def watch(self) -> None:
         """Watchdogs, every WATCH_PERIOD s (the sequencer's rules)."""
-        self.act(self.seq.watch(time.monotonic(), self.heartbeats.overdue(), self.pdtc_status == STATUS_RUNNING,
-                                self.tick_now()))
+        running = self.pdtc_status == STATUS_RUNNING and self.held is None  # (inactive: no command is late)
+        self.act(self.seq.watch(time.monotonic(), self.heartbeats.overdue(), running, self.tick_now()))
 
     def on_reset(self) -> tuple[bool, str]:
         """/pdtm/reset: clear the trip if no cause remains; the next command ramps from the hold position."""

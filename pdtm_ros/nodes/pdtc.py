@@ -38,6 +38,7 @@ from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS
 from pdtm_ros.ros.runner import run_node
 from pdtm_ros.ros.safety import HeartbeatMonitor, SafetyReporting, WatchdogTimer
 
+LIFECYCLE_HOLD = "lifecycle"  # the stepper's pause key of a deactivated PDTC
 DAQ_TAKE_PERIOD = 0.02  # s: real clock with the AC, the PDTC takes the DAQ samples waiting this often at least
 
 
@@ -184,18 +185,36 @@ class PdtcNode(Restartable, SafetyReporting, LabNode):
         return follows_ns + int((self.schedule.ticks - 0.5) * self.ticks.h * 1e9)
 
     # -- operator ---------------------------------------------------------------------------------
-    def on_pause(self) -> tuple[bool, str]:
+    def on_pause(self, key: str = "operator") -> tuple[bool, str]:
+        """/pdtm/pause (``key`` "lifecycle": deactivate, the same hold after the step in progress)."""
         if self.stepper.done or self.stop_reason is not None:
             return False, "pause refused: the test is over"
         self.take_daq()
-        return self.answer(self.stepper.operator_pause())
+        return self.answer(self.stepper.operator_pause(key))
 
     def on_resume(self) -> tuple[bool, str]:
         if self.stop_reason is not None:
             return False, "resume refused: the test is over"
+        if LIFECYCLE_HOLD in self.stepper.paused:
+            return False, "resume refused: the PDTC is inactive (deactivated); activate it (pdtm lifecycle RUN pdtc " \
+                          "activate)"
+        return self._resume()
+
+    def _resume(self) -> tuple[bool, str]:
         silent = self.heartbeats.overdue() if self.heartbeats is not None else None
         self.take_daq()  # real clock: the next command follows the newest sample
         return self.answer(self.stepper.operator_resume(silent and silent[1]))
+
+    # -- the lifecycle's hold: the operator's pause and resume, from deactivate and activate -------------------
+    def hold(self) -> str | None:
+        """Deactivate: hold after the step in progress (the operator's pause); why not, if refused."""
+        ok, message = self.on_pause(LIFECYCLE_HOLD)
+        return None if ok else message
+
+    def go_on(self) -> str | None:
+        """Activate after a hold: resume (refused while the interlock is tripped or a peer is silent)."""
+        ok, message = self._resume()  # (refused: every hold stays, the lifecycle's too: inactive)
+        return None if ok else message
 
     def answer(self, actions) -> tuple[bool, str]:
         self.act(actions)
@@ -230,7 +249,8 @@ class PdtcNode(Restartable, SafetyReporting, LabNode):
         why = self.stepper.held()
         if why is None:
             return None
-        return (1 if set(self.stepper.paused) == {"operator"} else 2), f"paused: {why}"
+        return (1 if set(self.stepper.paused) <= {"operator", LIFECYCLE_HOLD} and self.stepper.paused else 2), \
+            f"paused: {why}"
 
     def figures(self) -> dict:
         rep = super().figures()

@@ -77,6 +77,8 @@ class LabNode(Publishing, LifecycleNodeMixin, Node):
         self.refusal: str | None = None  # why the last transition was refused or failed, for the operator
         self.activation: Iterator | None = None  # the pending activation (start()'s steps), the spin loop's to advance
         self.activated = False  # an activation ran to its end: the node announced itself ready
+        self.when_configured: Callable[[], None] | None = None  # the process's, once configure() succeeded (runner)
+        self._was_configured = False  # configured once: its entities exist (a second configure would double them)
         self.loop: Lockstep | DeadlineLoop | None = None  # a servo role's driver (servo_driver), the spin loop's to poll
         self.compiled = None  # the compiled servo loop that runs this node's ticks (ros/compiled), if one does
         self.fault_plan = FaultPlan([])  # (configure loads the plan's)
@@ -115,38 +117,70 @@ class LabNode(Publishing, LifecycleNodeMixin, Node):
         """unconfigured -> inactive: :meth:`_configure_base`, then :meth:`configure`.  A ConfigError answers
         FAILURE (the node stays unconfigured), any other error ERROR (ErrorProcessing, then unconfigured); the
         reason on the log and on /diagnostics either way."""
+        if self._was_configured:
+            return self._refuse("configure", "this node was configured before and has not released what that made "
+                                             "(cleanup is not there yet); shut it down and start it again")
         try:
             self._configure_base()
             self.configure()
+            self._was_configured = self.configured = True
+            if self.when_configured is not None:
+                self.when_configured()  # (a container's: its nodes' hand-off and compiled loop, once all are)
         except ConfigError as exc:
+            self.configured = False
             return self._refuse("configure", str(exc))
         except Exception as exc:  # noqa: BLE001 - rclpy would swallow it: the reason must reach the operator
+            self.configured = False
             self.get_logger().error("".join(traceback.format_exception(exc)))
             self._configure_error = exc
             return self._refuse("configure", f"{type(exc).__name__}: {exc}", ERROR)
-        self.configured, self.refusal = True, None
+        self.refusal = None
         return super().on_configure(state)
 
     def on_activate(self, state) -> TransitionCallbackReturn:
-        """inactive -> active: the managed entities on, and :meth:`start` becomes the pending activation (it
-        never waits here, inside a service callback: the spin loop advances it)."""
+        """inactive -> active: the managed entities on, and the first time :meth:`start` becomes the pending
+        activation (it never waits here, inside a service callback: the spin loop advances it); after a
+        deactivate, the node's :meth:`go_on` (the AC takes commands again, the PDTC resumes)."""
         if self.stop_reason is not None:
             return self._refuse("activate", f"the node is stopping ({self.stop_reason})")
         if self.activated:
-            return self._refuse("activate", "resuming a test after deactivate is not there yet (issue 32, phase 2); "
-                                            "shut the rig down and start it again")
-        self.activation = self._activation()
+            why = self.go_on()
+            if why is not None:
+                return self._refuse("activate", why)
+        else:
+            self.activation = self._activation()
         return super().on_activate(state)
 
     def on_deactivate(self, state) -> TransitionCallbackReturn:
-        """active -> inactive: the hold (phase 2); refused until then, with the reason."""
-        return self._refuse("deactivate", "holding a test by deactivate is not there yet (issue 32, phase 2); "
-                                          "use pdtm pause (the PDTC) or the e-stop")
+        """active -> inactive: the node's :meth:`hold` (the AC holds the last target with the loop closed, the
+        PDTC holds after the step in progress); refused, with the reason, by a node that has no hold or while
+        its start-up checks run.  A failed node's is the way to ErrorProcessing (:meth:`error_processing`)."""
+        if self.failed:
+            return ERROR
+        if not self.activated:
+            return self._refuse("deactivate", "its start-up checks are still running; wait until the test is "
+                                              "under way, or shut it down")
+        why = self.hold()
+        if why is not None:
+            return self._refuse("deactivate", why)
+        return super().on_deactivate(state)
+
+    def hold(self) -> str | None:
+        """Deactivate: hold (None) or why not.  A node without a hold of its own refuses."""
+        return (f"{self.get_name()} has no hold of its own; deactivate the pdtc (it holds after the step in "
+                "progress) and the actuator_controller (it holds the specimen)")
+
+    def go_on(self) -> str | None:
+        """Activate after a deactivate: go on from the hold (None) or why not."""
+        return None
 
     def on_cleanup(self, state) -> TransitionCallbackReturn:
-        """inactive -> unconfigured: releasing what configure made (phase 2); refused until then."""
-        return self._refuse("cleanup", "releasing a configured node is not there yet (issue 32, phase 2); "
-                                       "shut the node down (pdtm lifecycle RUN NODE shutdown) and start it again")
+        """inactive -> unconfigured: releasing what configure made is not there yet: refused, with the
+        reason; a failed node's is the way to ErrorProcessing (:meth:`error_processing`)."""
+        if self.failed:
+            return ERROR
+        return self._refuse("cleanup", "releasing a configured node is not there yet; shut the node down "
+                                       "(pdtm lifecycle RUN NODE shutdown) and start it again")
 
     def on_shutdown(self, state) -> TransitionCallbackReturn:
         """Any state -> finalized: the node's usual stop (its final report; the process then exits 0)."""
@@ -154,9 +188,25 @@ class LabNode(Publishing, LifecycleNodeMixin, Node):
         return super().on_shutdown(state)
 
     def on_error(self, state) -> TransitionCallbackReturn:
-        """ErrorProcessing -> unconfigured: what failed is on the log and on /diagnostics already."""
+        """ErrorProcessing -> unconfigured: what failed is on the log already; /diagnostics says it once more
+        with the node's figures (the AC's: the interlock's trip cause, if it tripped)."""
+        why = self.stop_reason if self.failed else self.refusal
+        self.diagnostics(2, f"error processing: {why}", {**self.report_figures(), "error": why})
         self.configured = False
         return SUCCESS
+
+    def error_processing(self) -> None:
+        """A node that failed while configured (an error in its servo loop or a callback, a peer missing at
+        its activation, a compiled loop that ended by itself) takes the standard way to unconfigured:
+        ErrorProcessing by the transition out of its state (deactivate from active, cleanup from inactive,
+        which answer ERROR once it failed), then :meth:`on_error`.  From the spin loop, outside callbacks."""
+        state = self.state_label()
+        trigger = {"active": self.trigger_deactivate, "inactive": self.trigger_cleanup}.get(state)
+        if trigger is not None:
+            try:
+                trigger()
+            except Exception as exc:  # noqa: BLE001 - the node stops all the same; say why it did not go there
+                self.get_logger().error(f"error processing from {state} failed: {type(exc).__name__}: {exc}")
 
     def _refuse(self, transition: str, why: str, code=FAILURE) -> TransitionCallbackReturn:
         self.refusal = f"{transition} refused: {why}"

@@ -17,7 +17,6 @@ from rclpy.experimental import EventsExecutor
 
 from pdtm_ros.platform.dds import keep_dds_local
 from pdtm_ros.ros.intra_process import LocalDelivery, handoff_wanted, use_container_profile
-from pdtm_ros.interfaces import LIFECYCLE_ENV
 from pdtm_ros.ros.lab_node import LabNode, Stopped, lifecycle_drive
 from pdtm_ros.ros.publishing import PeerError
 from pdtm_ros.platform.scheduling import RT_ENV, apply_realtime, process_threads, realtime_options
@@ -41,7 +40,9 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
     by itself (done, or failed) stops its siblings, as a crash of the process would; the exit code is 1
     if any node failed.  The nodes are managed nodes (ros/lab_node.py): made = configured, then each is
     activated here and its activation driven to its end, outside every callback; with PDTM_LIFECYCLE=external
-    the node waits for its transitions by its lifecycle services, and the spin loop advances its activation."""
+    each node waits for its transitions by its lifecycle services (the launcher's drive, launch/bringup.py),
+    the spin loop advances its activation, and a container links its nodes' hand-off and builds its compiled
+    loop when the last of them is configured."""
     keep_dds_local()
     try:
         handoff = len(factories) > 1 and handoff_wanted()
@@ -64,24 +65,31 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     code = 0
     factory = factories[0]
-    compiled = None
+    assembled: list = []  # the compiled servo loop (or None), once the process's nodes are assembled
     try:
         external = lifecycle_drive() == "external"
-        if external and len(factories) > 1:
-            raise ConfigError(f"{LIFECYCLE_ENV}=external: one node per process for now (a container links its "
-                              "nodes' endpoints once they are configured: issue 32, phase 2); unset it or run "
-                              "each node alone")
+        executor = EventsExecutor()
+        if handoff:
+            executor = LocalDelivery(executor)
+
+        def assemble() -> None:
+            """Once every node of the process is configured (their endpoints exist): the container's direct
+            hand-off linked and its compiled servo loop built; a ConfigError refuses the last configure."""
+            if assembled or len(nodes) < len(factories) or not all(node.configured for node in nodes):
+                return
+            assembled.append(_compiled_loop(nodes, handoff))
+            if handoff:
+                executor.link(nodes)
+
         for factory in factories:
             nodes.append(factory())
+            nodes[-1].when_configured = assemble  # (external: its configure, by ~/change_state, assembles)
             if profile is not None:  # read once, when the first node made the process's DDS participant:
                 profile.unlink(missing_ok=True)  # gone now, so that a killed container leaves no file behind
             if signals:
                 raise Stopped(f"signal {signals[0]}")
-        compiled = _compiled_loop(nodes, handoff)
-        executor = EventsExecutor()
-        if handoff:
-            executor = LocalDelivery(executor)
-            executor.link(nodes)
+        if not external:
+            assemble()  # (self-driven: each node configured itself when it was made)
         for node in nodes:
             executor.add_node(node)
             node.executor_ = executor
@@ -102,8 +110,8 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         code = 3
     finally:
-        if compiled is not None:
-            compiled.close()
+        if assembled and assembled[0] is not None:
+            assembled[0].close()
         for node in nodes:
             node.destroy_node()
         if rclpy.ok():
@@ -170,7 +178,10 @@ def _spin(nodes: list[LabNode], executor) -> None:
     while True:
         stopped = [node for node in live if node.stop_reason is not None]
         for node in stopped:
-            node.shutdown() if node.configured else LabNode.shutdown(node)  # (a node never configured: the base's)
+            configured = node.configured
+            if node.failed:
+                node.error_processing()  # ErrorProcessing -> unconfigured, the reason on /diagnostics
+            node.shutdown() if configured else LabNode.shutdown(node)  # (a node never configured: the base's)
             node.get_logger().info(f"stopped: {node.stop_reason}")
             executor.remove_node(node)
             live.remove(node)
