@@ -4,13 +4,18 @@ by them (launch/bringup.py).
 
 * a node whose gains break eq. (5) refuses configure, says why, and stays unconfigured (its own process);
 * activate without the operator token is refused, changes nothing and is counted;
+* cleanup: refused without the token (counted); with it the node releases what configure made and is
+  unconfigured, and a new configure reads the parameters as they are now (one set meanwhile);
+* the recorder cleaned up closes its bag as aborted and is configured again only into a new directory;
 * `pdtm lifecycle` against a run or a node that is not there: one line, exit 2;
 * the launcher's bring-up (configure all, then activate in the lab's order) and tear-down (shutdown in the
-  reverse order) of a sim-clock rig: the reference run's numbers, bit for bit;
+  reverse order) of a sim-clock rig: the reference run's numbers, bit for bit; and with the AC and the PDTC
+  cleaned up and configured again before the activations (the plant's container refuses its cleanup), bit
+  for bit too;
 * a rig whose AC's gains break (5): the AC refuses configure, the rig does not start (exit 2, the reason, no
   completed bag, nothing activated);
-* deactivate mid-test (the PDTC, then the AC) holds the specimen, activate resumes: bit for bit the
-  uninterrupted run.
+* deactivate mid-test (the PDTC, then the AC) holds the specimen, cleanup of the held AC is refused,
+  activate resumes: bit for bit the uninterrupted run.
 """
 import json
 import signal
@@ -168,6 +173,118 @@ def test_activate_without_the_token_is_refused_and_counted(tmp_path, ros_env):
         _shut_down(proc, run, ros_env)
 
 
+def _set_parameter(ctx_node, executor, node: str, name: str, values: list[float]) -> None:
+    """``node``'s parameter ``name`` (a double array) set to ``values`` by its standard parameter service,
+    as `ros2 param set` does."""
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    client = ctx_node.create_client(SetParameters, f"/{node}/set_parameters")
+    assert client.wait_for_service(timeout_sec=60.0)
+    future = client.call_async(SetParameters.Request(parameters=[
+        Parameter(name, Parameter.Type.DOUBLE_ARRAY, values).to_parameter_msg()]))
+    executor.spin_until_future_complete(future, timeout_sec=60.0)
+    assert future.done() and [r.successful for r in future.result().results] == [True], future.result()
+    ctx_node.destroy_client(client)
+
+
+def test_cleanup_needs_the_token_releases_and_a_new_configure_reads_the_parameters_as_they_are_now(tmp_path, ros_env):
+    """An inactive AC: cleanup without the token is refused and counted; with it the AC is unconfigured; a
+    force gain set meanwhile (by the standard parameter service) that breaks (5) makes the next configure
+    refuse with the reason computed from it; the shipped gain set back, configure succeeds (what the first
+    configure made was released: nothing is made twice, nothing refuses)."""
+    import rclpy
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+    from rclpy.executors import SingleThreadedExecutor
+
+    run = _run_dir(tmp_path, ros_env)
+    params = _params(tmp_path)
+    gf = yaml.safe_load(params.read_text())[AC]["ros__parameters"]["gf"]
+    proc = _start_node(tmp_path, ros_env, run, params)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(ros_env["ROS_DOMAIN_ID"]))
+    try:
+        got = _lifecycle(run, ros_env, AC, "configure")
+        assert got.returncode == 0, got.stdout + got.stderr
+        client_node = rclpy.create_node("lifecycle_probe", context=ctx, start_parameter_services=False)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(client_node)
+        client = client_node.create_client(ChangeState, f"/{AC}/change_state")
+        assert client.wait_for_service(timeout_sec=60.0)
+        future = client.call_async(ChangeState.Request(transition=Transition(id=Transition.TRANSITION_CLEANUP)))
+        executor.spin_until_future_complete(future, timeout_sec=60.0)
+        assert future.done() and future.result().success is False
+        assert _diagnostics_of(client_node, executor, AC, "operator requests refused", "1")
+        assert _lifecycle(run, ros_env, AC).stdout.strip() == f"pdtm lifecycle: {AC}: inactive"
+        assert f"refused {AC} cleanup (#1): not authorized: the request carries no operator token" in \
+            (tmp_path / f"{AC}.log").read_text()
+
+        got = _lifecycle(run, ros_env, AC, "cleanup")
+        assert got.returncode == 0 and got.stdout.strip() == f"pdtm lifecycle: {AC}: cleanup done; {AC} is " \
+                                                             "unconfigured", got.stdout + got.stderr
+        _set_parameter(client_node, executor, AC, "gf", [GF_BAD, *gf[1:]])
+        got = _lifecycle(run, ros_env, AC, "configure")
+        assert got.returncode == 1, got.stdout + got.stderr
+        line = got.stderr.strip()
+        assert f"configure refused: {AC}.gd/gf: condition (5) Kh*Gf > Gd > 0 fails on floor 1 " \
+               f"(Kh*Gf = {KH * GF_BAD:.4g} A/m, Gd = {GD:.4g} A/m)" in line, line
+        assert line.endswith(f"{AC} is unconfigured"), line
+        _set_parameter(client_node, executor, AC, "gf", gf)
+        got = _lifecycle(run, ros_env, AC, "configure")
+        assert got.returncode == 0 and got.stdout.strip() == f"pdtm lifecycle: {AC}: configure done; {AC} is " \
+                                                             "inactive", got.stdout + got.stderr
+        assert proc.poll() is None
+    finally:
+        ctx.try_shutdown()
+        _shut_down(proc, run, ros_env)
+
+
+def test_a_recorder_cleaned_up_closes_its_bag_as_aborted_and_needs_a_new_directory(tmp_path):
+    """In process: the recorder configured (its bag opened), cleaned up: the bag is closed as aborted (never
+    complete); configured again into the same directory it refuses, with what to do; its output set to a new
+    directory, it configures, and a second bag is opened there."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from pdtm_ros.io.bag import custom_data
+    from pdtm_ros.nodes.recorder import RecorderNode
+    from pdtm_ros.params.config import load_config
+
+    first, second = tmp_path / "bag", tmp_path / "bag-2"
+    cfg = load_config(CONFIG).with_overrides(clock_mode="sim", record=True).replace(recorder={"output": str(first)})
+    params = tmp_path / "params.yaml"
+    params.write_text(cfg.to_params_yaml())
+    rclpy.init(args=["--ros-args", "--params-file", str(params)])
+    try:
+        node = RecorderNode()  # (self-driven: configured when made)
+        assert node.state_label() == "inactive" and first.is_dir()
+        node.trigger_cleanup()
+        assert node.state_label() == "unconfigured"
+        data = custom_data(first)
+        assert data["pdtm.status"] == "aborted", data
+        assert "recorder stopped by its cleanup (lifecycle), before the test started" in data["pdtm.reason"], data
+        node.trigger_configure()
+        assert node.state_label() == "unconfigured"
+        assert node.refusal == (f"configure refused: recorder.output: {first} exists already, and a bag is never "
+                                "overwritten (a bag a cleanup closed stays there, aborted); set the recorder's "
+                                "output parameter to a new directory (ros2 param set /recorder output DIR) and "
+                                "configure it again"), node.refusal
+        node.set_parameters([Parameter("output", value=str(second))])
+        node.trigger_configure()
+        assert node.state_label() == "inactive" and second.is_dir() and node.bag.path == second
+        executor = SingleThreadedExecutor()  # its usual stop, as the spin loop gives it (runner._spin)
+        executor.add_node(node)
+        node.executor_ = executor
+        node.trigger_shutdown()
+        node.shutdown()
+        assert custom_data(second)["pdtm.status"] == "aborted"  # (stopped before any test)
+        node.destroy_node()
+    finally:
+        rclpy.shutdown()
+
+
 @pytest.mark.parametrize("what", ["no-node", "no-run"])
 def test_lifecycle_against_what_is_not_there_is_one_line_exit_2(tmp_path, ros_env, what):
     run = _run_dir(tmp_path, ros_env) if what == "no-node" else tmp_path / "never-ran"
@@ -215,6 +332,64 @@ def test_the_launcher_brings_a_sim_rig_up_and_down_by_the_lifecycle_services_bit
     assert result["lifecycle"] == CONFIGURED + ACTIVATED + SHUT_DOWN
     for node in ("recorder", "building", "hydraulic_actuators", AC):  # each stopped by its shutdown transition
         assert "stopped: lifecycle shutdown from active" in (out / "logs" / f"{node}.log").read_text(), node
+    _bit_for_bit(out, reference(SHORT, "realistic")[2])
+    assert project_processes(str(out)) == []
+
+
+RIG_CYCLED = """import json, sys
+from pathlib import Path
+from pdtm_ros.launch import rig
+from pdtm_ros.launch.bringup import LabDrive
+from pdtm_ros.params.config import load_config
+
+
+class CycledDrive(LabDrive):
+    # the lab's bring-up, with a cleanup of the plant's building asked once every node is configured (its
+    # answer kept in argv[3]), and the AC and the PDTC cleaned up and configured again before the activations
+    def bring_up(self):
+        for node in self.nodes:
+            self.transition(node, "configure", "inactive")
+        answer = self.op.lifecycle("building", "cleanup", self.token, self.gone("building"))
+        Path(sys.argv[3]).write_text(json.dumps(answer))
+        for node in ("actuator_controller", "pdtc"):
+            self.transition(node, "cleanup", "unconfigured")
+            self.transition(node, "configure", "inactive")
+        for node in self.nodes:
+            self.transition(node, "activate", "active")
+
+
+rig.LabDrive = CycledDrive
+cfg = load_config(sys.argv[1]).replace(pdtc={"motion.duration": float(sys.argv[4])})
+code, result = rig.run_rig(rig.RigSpec(cfg, Path(sys.argv[2]), quiet=True, timeout=570))
+raise SystemExit(code)
+"""
+
+
+def test_a_rig_whose_ac_and_pdtc_were_cleaned_up_and_configured_again_runs_bit_for_bit(tmp_path, ros_env, reference):
+    """The launcher's library call with its bring-up changed: every node configured, the AC and the PDTC
+    cleaned up and configured again, then the activations: the test runs to its end and gives the reference
+    run's history exactly.  The plant's container (the default --compose plant) refuses the cleanup of its
+    building, with what to do: it linked its nodes' direct hand-off when the last of them was configured."""
+    from pdtm_ros.io.bag import custom_data
+
+    out, answer = tmp_path / "cycled", tmp_path / "building-cleanup.json"
+    got = subprocess.run([sys.executable, "-c", RIG_CYCLED, str(CONFIG), str(out), str(answer), SHORT],
+                         env=ros_env, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert got.returncode == 0, got.stdout + got.stderr
+    result = json.loads((out / "result.json").read_text())
+    assert result["status"] == "completed" and custom_data(out / "bag")["pdtm.status"] == "completed"
+    cycled = [[n, t, s] for n in (AC, "pdtc") for t, s in (("cleanup", "unconfigured"), ("configure", "inactive"))]
+    assert result["lifecycle"] == CONFIGURED + cycled + ACTIVATED + SHUT_DOWN
+    ok, line = json.loads(answer.read_text())
+    assert not ok and line == ("building: cleanup refused: building runs in a container that built the direct "
+                               "hand-off between its nodes on its nodes' endpoints when the last of them was "
+                               "configured, which cleanup does not undo; to configure building anew, shut the "
+                               "container's nodes down (pdtm lifecycle RUN building shutdown) and start them "
+                               "again, or run it in a process of its own (pdtm rig --compose none); building is "
+                               "inactive"), line
+    for node in (AC, "pdtc"):
+        log = (out / "logs" / f"{node}.log").read_text()
+        assert "cleaned up: what configure made is released; the node is unconfigured" in log, node
     _bit_for_bit(out, reference(SHORT, "realistic")[2])
     assert project_processes(str(out)) == []
 
@@ -277,6 +452,9 @@ def test_deactivate_mid_test_holds_the_specimen_and_activate_resumes_bit_for_bit
         assert f"pdtm lifecycle: {AC}: inactive" in states and "pdtm lifecycle: pdtc: inactive" in states, states
         assert "pdtm lifecycle: building: active" in states, states
         assert f"holding after step {held}/" in _status_until(out, ros_env, "pdtc: paused")  # no step meanwhile
+        got = _lifecycle(out, ros_env, AC, "cleanup")  # the held AC holds the specimen: not released
+        assert got.returncode == 1 and f"cleanup refused: the test has started on {AC} (it was activated)" in \
+            got.stderr and got.stderr.strip().endswith(f"{AC} is inactive"), got.stdout + got.stderr
         for node in (AC, "pdtc"):
             got = _lifecycle(out, ros_env, node, "activate")
             assert got.returncode == 0 and got.stdout.strip().endswith(f"{node} is active"), got.stdout + got.stderr
@@ -329,3 +507,4 @@ def test_a_failed_node_goes_through_error_processing_to_unconfigured_with_the_tr
         node.destroy_node()
     finally:
         rclpy.shutdown()
+

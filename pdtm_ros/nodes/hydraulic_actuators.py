@@ -166,6 +166,14 @@ class HydraulicActuatorsNode(LabNode):
         yield from self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_FORCE))], [(self.sub_u, 1), (self.sub_x, 1)],
                             self.peer_timeout)
 
+    def release(self) -> None:
+        """Cleanup: the compiled loop's subscription of the currents, which the node's lists (so the base's
+        release) do not hold (rcl_direct.create_loop_subscription)."""
+        if all(self.sub_u is not sub for sub in self.subscriptions):
+            from pdtm_ros.ros.rcl_direct import destroy_loop_subscription
+
+            destroy_loop_subscription(self, self.sub_u)
+
     def on_current(self, data: bytes) -> None:
         self.valves.on_current(self.current_wire.decode(data))
 

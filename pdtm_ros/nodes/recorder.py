@@ -28,6 +28,9 @@ servo stream it records it republishes every ``interfaces.live_decimation``-th t
 1024 Hz), the received CDR bytes unchanged, on ``interfaces.live_topic(topic)`` (``/pdtm/live/...``, best
 effort, in time order, batch by batch), and only while that topic has a reader: with no live view it costs
 one subscriber count per topic and batch.  The live topics are not recorded (the bag holds what they copy).
+
+A recorder cleaned up (the lifecycle's cleanup, before the test started) closes its bag as aborted; configured
+again it needs a new ``output`` directory (a bag is never overwritten).
 """
 from __future__ import annotations
 
@@ -45,6 +48,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from pdtm_ros.interfaces import (SERVO_TOPICS, T_COMMAND, T_DIAGNOSTICS, T_ESTOP, T_HEARTBEAT, T_PSD_STATE,
                                   T_STATUS, live_decimation, live_topic, recorded_topics)
+from pdtm_ros.params.config import ConfigError
 from pdtm_ros.ros.codecs import decode_test_status
 from pdtm_ros.ros.lab_node import LabNode, Stopped
 from pdtm_ros.ros.publishing import PeerError, PolledReader, msg_class
@@ -68,6 +72,10 @@ class RecorderNode(LabNode):
         p = self.params()
         available = rig_topics(self.cfg)
         wanted = recorded_topics(self.cfg)  # (each one the rig carries: node_config checked it)
+        if Path(p["output"]).exists():
+            raise ConfigError(f"recorder.output: {p['output']} exists already, and a bag is never overwritten (a bag "
+                              "a cleanup closed stays there, aborted); set the recorder's output parameter to a new "
+                              "directory (ros2 param set /recorder output DIR) and configure it again")
         self.bag = BagWriter(Path(p["output"]))
         self.bag_time = TickTime(self.take_polled) if self.sim else ReceiveTime()
         self.subs = []
@@ -164,6 +172,13 @@ class RecorderNode(LabNode):
         for f in files:
             self.bag.add(T_PARAMS_FILE, serialize_message(String(data=Path(f).read_text())), self.bag_time.receive_ns())
 
+    def release(self) -> None:
+        """Cleanup (before the test started: the recorder was never activated): what waits in its readers is
+        recorded, and the bag is closed as aborted, whatever status it heard: a bag closed by a cleanup never
+        claims a completed test."""
+        self.take_polled()
+        self._close(cleaned_up=True)
+
     def start(self):
         try:
             yield from self.wait_for_peers([], [(s, 1) for s in self.subs if s.topic_name not in ON_DEMAND], self.peer_timeout)
@@ -200,9 +215,11 @@ class RecorderNode(LabNode):
         self._close()
         super().shutdown()
 
-    def _close(self) -> None:
+    def _close(self, cleaned_up: bool = False) -> None:
+        """Close the bag with the test's status (``cleaned_up``: aborted, by the recorder's cleanup)."""
         status, detail = self.test_status
-        completed = status == "done"
+        completed = status == "done" and not cleaned_up
+        stopped_by = "its cleanup (lifecycle), before the test started" if cleaned_up else self.stop_reason
         published: dict[str, int] = {}
         for counts in self.reported.values():
             for topic, n in counts.items():
@@ -214,7 +231,7 @@ class RecorderNode(LabNode):
             self.get_logger().error(f"MESSAGES DROPPED (published - recorded): {drops}")
         self.bag.close({
             "pdtm.status": "completed" if completed else "aborted",
-            "pdtm.reason": detail if completed else f"{status}: {detail}; recorder stopped by {self.stop_reason}",
+            "pdtm.reason": detail if completed else f"{status}: {detail}; recorder stopped by {stopped_by}",
             "pdtm.recorded_counts": json.dumps(recorded),
             "pdtm.published_counts": json.dumps(published),
             "pdtm.dropped": json.dumps(drops),

@@ -214,6 +214,12 @@ class SiteServerNode(PdtcNode):
                         "step round trip p99 s": float(np.percentile(rt, 99)), "step round trips": len(rt)})
         return rep
 
+    def release(self) -> str | None:
+        """Cleanup is refused: configure took the genericClient's listening socket (the one ``pdtm site``
+        handed the node, or the port it bound), and a configure after a cleanup could not take it again."""
+        return ("the site server's listening socket for the genericClient was taken by its configure and cannot "
+                "be taken again; shut the node down (pdtm lifecycle RUN pdtc shutdown) and start pdtm site again")
+
     def shutdown(self) -> None:
         self.conn.close()
         super().shutdown()

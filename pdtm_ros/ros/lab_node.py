@@ -7,14 +7,17 @@ process (:func:`pdtm_ros.ros.runner.run_node`) or with others in a container (``
 
 Every lab node is a ROS 2 managed node (rclpy's ``LifecycleNodeMixin``: the standard ``~/change_state``,
 ``~/get_state`` ... services and ``~/transition_event``; docs/lifecycle-design.md).  The transitions' logic is
-here, once; a node fills two hooks: :meth:`LabNode.configure` (its models, buffers, endpoints; a ConfigError
-is a refusal: FAILURE with the reason, the node stays unconfigured) and :meth:`LabNode.start` (its start-up
+here, once; a node fills hooks: :meth:`LabNode.configure` (its models, buffers, endpoints; a ConfigError
+is a refusal: FAILURE with the reason, the node stays unconfigured), :meth:`LabNode.start` (its start-up
 checks, a generator: the activation, advanced by the spin loop outside every callback; each ``yield`` gives
-the s to spin before the next look).  Driven by itself (``PDTM_LIFECYCLE`` unset or ``self``) a node is
+the s to spin before the next look), :meth:`LabNode.hold` / :meth:`LabNode.go_on` (deactivate, activate
+again) and :meth:`LabNode.release` (cleanup: what configure made beyond its ROS entities, which the base
+records and destroys itself).  Driven by itself (``PDTM_LIFECYCLE`` unset or ``self``) a node is
 configured when it is made, as before managed nodes, and the runner activates it.
 """
 from __future__ import annotations
 
+import array
 import gc
 import os
 import time
@@ -60,6 +63,11 @@ class Stopped(Exception):
 
 PROCESS_CPU = "process CPU s"  # a node's figure: user + system CPU time of its process, every thread, s
 
+# what configure makes on the node that cleanup destroys: rclpy's lists of the node's entities (and the raw
+# readers no executor sees, publishing.PolledReader)
+ENTITY_KINDS = ("publishers", "subscriptions", "timers", "services", "clients", "guards", "waitables",
+                "polled_readers")
+
 
 class LabNode(Publishing, LifecycleNodeMixin, Node):
     """Base of the rig nodes: a managed node (the transitions, once, for every node), validated parameters,
@@ -78,7 +86,9 @@ class LabNode(Publishing, LifecycleNodeMixin, Node):
         self.activation: Iterator | None = None  # the pending activation (start()'s steps), the spin loop's to advance
         self.activated = False  # an activation ran to its end: the node announced itself ready
         self.when_configured: Callable[[], None] | None = None  # the process's, once configure() succeeded (runner)
-        self._was_configured = False  # configured once: its entities exist (a second configure would double them)
+        self.assembled: str | None = None  # what its container built on the nodes' endpoints (runner.assemble)
+        self._made: dict[str, list] | None = None  # the entities configure made, until cleanup destroys them
+        self._configure_error: Exception | None = None  # an error (not a refusal) of the last configure
         self.loop: Lockstep | DeadlineLoop | None = None  # a servo role's driver (servo_driver), the spin loop's to poll
         self.compiled = None  # the compiled servo loop that runs this node's ticks (ros/compiled), if one does
         self.fault_plan = FaultPlan([])  # (configure loads the plan's)
@@ -97,9 +107,11 @@ class LabNode(Publishing, LifecycleNodeMixin, Node):
 
     # -- the managed node's transitions (rclpy calls them, from ~/change_state or trigger_*) --------------------
     def _configure_base(self) -> None:
-        """What every node configures: its parameters (the params file, /** and its own section, not rclpy's
-        built-ins) validated, the clock mode, the tick clock, the servo QoS, the fault plan."""
-        params = {name: p.value for name, p in self._parameter_overrides.items()
+        """What every node configures: its parameters validated (their values now: the params file's, /** and
+        its own section, or as set since, e.g. by ``ros2 param set`` before a configure after a cleanup; not
+        rclpy's built-ins), the clock mode, the tick clock, the servo QoS, the fault plan."""
+        params = {name: list(p.value) if isinstance(p.value, array.array) else p.value  # (one set by the service)
+                  for name, p in self._parameters.items()
                   if name not in ("use_sim_time", "start_type_description_service")}
         self.cfg: LabConfig = node_config(self.section, params, f"node {self.get_name()} parameters")
         self.n = self.cfg.n_floors  # 0 for the recorder, which needs no floor count
@@ -114,28 +126,70 @@ class LabNode(Publishing, LifecycleNodeMixin, Node):
         """The node's own configuration (models, buffers, endpoints, checks): raise ConfigError to refuse."""
 
     def on_configure(self, state) -> TransitionCallbackReturn:
-        """unconfigured -> inactive: :meth:`_configure_base`, then :meth:`configure`.  A ConfigError answers
-        FAILURE (the node stays unconfigured), any other error ERROR (ErrorProcessing, then unconfigured); the
-        reason on the log and on /diagnostics either way."""
-        if self._was_configured:
-            return self._refuse("configure", "this node was configured before and has not released what that made "
-                                             "(cleanup is not there yet); shut it down and start it again")
+        """unconfigured -> inactive: :meth:`_configure_base`, then :meth:`configure`; the entities they made
+        are recorded, for cleanup to destroy.  A ConfigError answers FAILURE, any other error ERROR
+        (ErrorProcessing, then unconfigured); either way the reason goes on the log and on /diagnostics, what
+        was made so far is destroyed and the node is unconfigured, as it was (it may be configured again)."""
+        self._configure_error = None
+        if self.stop_reason is not None:
+            return self._refuse("configure", f"the node is stopping ({self.stop_reason})")
+        if self._made is not None:
+            return self._refuse("configure", "this node still holds what its last configure made (it failed and "
+                                             "went through ErrorProcessing, which releases nothing); start it again")
+        before = self._entities()
         try:
             self._configure_base()
             self.configure()
-            self._was_configured = self.configured = True
+            self.configured = True
+            self._made = self._entities_since(before)
             if self.when_configured is not None:
                 self.when_configured()  # (a container's: its nodes' hand-off and compiled loop, once all are)
-        except ConfigError as exc:
-            self.configured = False
-            return self._refuse("configure", str(exc))
         except Exception as exc:  # noqa: BLE001 - rclpy would swallow it: the reason must reach the operator
-            self.configured = False
+            self.configured, self._made = False, None
+            self._destroy(self._entities_since(before))
+            if isinstance(exc, ConfigError):
+                return self._refuse("configure", str(exc))
             self.get_logger().error("".join(traceback.format_exception(exc)))
             self._configure_error = exc
             return self._refuse("configure", f"{type(exc).__name__}: {exc}", ERROR)
         self.refusal = None
         return super().on_configure(state)
+
+    def _entities(self) -> dict[str, list]:
+        """The node's entities now, by kind (ENTITY_KINDS)."""
+        return {kind: list(getattr(self, kind, ())) for kind in ENTITY_KINDS}
+
+    def _entities_since(self, before: dict[str, list]) -> dict[str, list]:
+        """The entities the node has now that it did not have in ``before`` (an :meth:`_entities`)."""
+        now, made = self._entities(), {}
+        for kind in ENTITY_KINDS:
+            had = {id(e) for e in before[kind]}
+            made[kind] = [e for e in now[kind] if id(e) not in had]
+        return made
+
+    def _destroy(self, made: dict[str, list]) -> None:
+        """Destroy the entities ``made`` (by kind), through rclpy's ``destroy_*`` (the executor drops them at
+        its next update); a lifecycle publisher leaves the node's managed entities first."""
+        for pub in made["publishers"]:
+            self._managed_entities.discard(pub)
+            self.destroy_publisher(pub)
+        for sub in made["subscriptions"]:
+            self.destroy_subscription(sub)
+        for timer in made["timers"]:
+            self.destroy_timer(timer)
+        for service in made["services"]:
+            self.destroy_service(service)
+        for client in made["clients"]:
+            self.destroy_client(client)
+        for guard in made["guards"]:
+            self.destroy_guard_condition(guard)
+        live = list(self.waitables)  # (a destroyed publisher's or subscription's event handlers went with it)
+        for waitable in made["waitables"]:
+            if any(waitable is w for w in live):
+                self.remove_waitable(waitable)
+        for reader in made["polled_readers"]:
+            reader.destroy()
+            self.polled_readers.remove(reader)
 
     def on_activate(self, state) -> TransitionCallbackReturn:
         """inactive -> active: the managed entities on, and the first time :meth:`start` becomes the pending
@@ -175,12 +229,47 @@ class LabNode(Publishing, LifecycleNodeMixin, Node):
         return None
 
     def on_cleanup(self, state) -> TransitionCallbackReturn:
-        """inactive -> unconfigured: releasing what configure made is not there yet: refused, with the
-        reason; a failed node's is the way to ErrorProcessing (:meth:`error_processing`)."""
+        """inactive -> unconfigured: release what configure made: the node's :meth:`release` (what it holds
+        beyond its ROS entities), then every entity configure made is destroyed and the node is as it was
+        made; configured again, it is the node a first configure gives.  Only before the test started on the
+        node (never activated): after that it holds a test in progress (the AC holds the specimen with its
+        servo loop closed, the PDTC a step, the recorder the test's bag) and releasing it would drop that
+        test, so it is refused, with the reason; refused too on a container's node once its process built on
+        its endpoints (``assembled``), and by a node whose :meth:`release` says why not.  A failed node's
+        cleanup is the way to ErrorProcessing (:meth:`error_processing`)."""
         if self.failed:
             return ERROR
-        return self._refuse("cleanup", "releasing a configured node is not there yet; shut the node down "
-                                       "(pdtm lifecycle RUN NODE shutdown) and start it again")
+        name = self.get_name()
+        if self.activated:
+            return self._refuse("cleanup", f"the test has started on {name} (it was activated), and it holds the "
+                                           "test in progress (the actuator_controller holds the specimen with its "
+                                           "servo loop closed, the pdtc its step, the recorder the test's bag): "
+                                           "releasing it would drop the test; activate it to go on, or shut it "
+                                           f"down to end the test (pdtm lifecycle RUN {name} shutdown)")
+        if self.assembled is not None:
+            return self._refuse("cleanup", f"{name} runs in a container that built {self.assembled} on its "
+                                           "nodes' endpoints when the last of them was configured, which cleanup "
+                                           f"does not undo; to configure {name} anew, shut the container's nodes "
+                                           f"down (pdtm lifecycle RUN {name} shutdown) and start them again, or "
+                                           "run it in a process of its own (pdtm rig --compose none)")
+        why = self.release()
+        if why is not None:
+            return self._refuse("cleanup", why)
+        made, self._made = self._made or {kind: [] for kind in ENTITY_KINDS}, None
+        self._destroy(made)
+        self.configured = False
+        self.loop, self.compiled, self.activation = None, None, None
+        self.fault_plan = FaultPlan([])
+        self._init_publishing()  # (counts and injected faults: the next configure's, from nothing)
+        self.refusal = None
+        self.get_logger().info("cleaned up: what configure made is released; the node is unconfigured")
+        return super().on_cleanup(state)
+
+    def release(self) -> str | None:
+        """Cleanup, before the node's entities are destroyed: release what configure made beyond them (the
+        recorder closes its bag as aborted) and return None, or return why this node cannot be cleaned up,
+        having released nothing."""
+        return None
 
     def on_shutdown(self, state) -> TransitionCallbackReturn:
         """Any state -> finalized: the node's usual stop (its final report; the process then exits 0)."""

@@ -74,12 +74,17 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
 
         def assemble() -> None:
             """Once every node of the process is configured (their endpoints exist): the container's direct
-            hand-off linked and its compiled servo loop built; a ConfigError refuses the last configure."""
+            hand-off linked and its compiled servo loop built; a ConfigError refuses the last configure.  What
+            was built is each node's ``assembled`` (its cleanup is refused then: it does not undo them)."""
             if assembled or len(nodes) < len(factories) or not all(node.configured for node in nodes):
                 return
             assembled.append(_compiled_loop(nodes, handoff))
             if handoff:
                 executor.link(nodes)
+            built = [what for what, made in (("the direct hand-off between its nodes", handoff),
+                                             ("the compiled plant loop", assembled[0] is not None)) if made]
+            for node in nodes:
+                node.assembled = " and ".join(built) or None
 
         for factory in factories:
             nodes.append(factory())
