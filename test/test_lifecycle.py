@@ -7,6 +7,7 @@ by them (launch/bringup.py).
 * cleanup: refused without the token (counted); with it the node releases what configure made and is
   unconfigured, and a new configure reads the parameters as they are now (one set meanwhile);
 * the recorder cleaned up closes its bag as aborted and is configured again only into a new directory;
+* an inactive plant publishes nothing on its servo streams (lifecycle publishers), an active one does;
 * `pdtm lifecycle` against a run or a node that is not there: one line, exit 2;
 * the launcher's bring-up (configure all, then activate in the lab's order) and tear-down (shutdown in the
   reverse order) of a sim-clock rig: the reference run's numbers, bit for bit; and with the AC and the PDTC
@@ -508,3 +509,93 @@ def test_a_failed_node_goes_through_error_processing_to_unconfigured_with_the_tr
     finally:
         rclpy.shutdown()
 
+
+def test_an_inactive_plant_publishes_nothing_on_its_servo_streams(tmp_path, ros_env):
+    """The plant's servo streams are lifecycle publishers.  In process: the building and hydraulic_actuators
+    configured (inactive), linked as their container links them; a reader in another DDS participant matched
+    to every stream.  Inactive, their per-tick publishing of tick 0 (what their servo loop calls) puts nothing
+    on the wire, hands nothing to the sibling and counts nothing; activated, ticks 0 and 1 publish one message
+    each on every stream, stamped on the servo grid (tick k at k / servo rate).  The streams are reliable and
+    in order per writer, so a message of the inactive tick would have come before the active ones."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+
+    from pdtm_ros.interfaces import T_CLOCK, T_DAQ, T_FORCE, T_POSITION, T_TRUE_STATE
+    from pdtm_ros.io.bag import stamp_ns
+    from pdtm_ros.nodes.building import BuildingNode
+    from pdtm_ros.nodes.hydraulic_actuators import HydraulicActuatorsNode
+    from pdtm_ros.ros.intra_process import LocalDelivery
+    from pdtm_ros.ros.qos import servo_qos
+
+    params = _params(tmp_path)
+    rate = yaml.safe_load(params.read_text())["/**"]["ros__parameters"]["servo_rate_hz"]
+
+    def tick(k: int) -> int:
+        return round(k * 1e9 / rate)
+
+    rclpy.init(args=["--ros-args", "--params-file", str(params)])
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(ros_env["ROS_DOMAIN_ID"]))
+    try:
+        building, actuators = BuildingNode(), HydraulicActuatorsNode()  # (self-driven: configured when made)
+        assert [node.state_label() for node in (building, actuators)] == ["inactive", "inactive"]
+        delivery = LocalDelivery(SingleThreadedExecutor())
+        delivery.link([building, actuators])  # the container's direct hand-off (runner.assemble)
+        pubs = {T_POSITION: building.pub_pos, T_DAQ: building.pub_daq, T_TRUE_STATE: building.pub_true,
+                T_CLOCK: building.pub_clock, T_FORCE: actuators.pub}
+        probe = rclpy.create_node("servo_probe", context=ctx, start_parameter_services=False)
+        got = {topic: [] for topic in pubs}
+        subs = {topic: probe.create_subscription(Clock if topic == T_CLOCK else JointState, topic,
+                                                 lambda data, t=topic: got[t].append(stamp_ns(bytes(data))),
+                                                 servo_qos(True), raw=True) for topic in pubs}
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(probe)
+
+        def matched() -> bool:  # every stream's writer matched to every reader the graph shows, the probe's too
+            for topic, pub in pubs.items():
+                readers = building.get_subscriptions_info_by_topic(topic)
+                if subs[topic].get_publisher_count() < 1 or "servo_probe" not in {r.node_name for r in readers} \
+                        or pub.get_subscription_count() < len(readers):
+                    return False
+            return True
+
+        deadline = time.monotonic() + 60.0
+        while not matched():
+            assert time.monotonic() < deadline, "the probe never matched the plant's servo streams"
+            executor.spin_once(timeout_sec=0.05)
+
+        def publish_tick(k: int) -> None:
+            """The plant's tick k, as its servo loop publishes it (sim lockstep): the building's x_{k+1}
+            (stamped tick k+1), DAQ sample k, true state and /clock; the actuators' force at x_{k+1}, from the
+            AC's current of DAQ sample k-1 (none at tick 0: zero current)."""
+            building.k = k
+            building.publish_tick()
+            if k > 0:
+                actuators.on_current(actuators.current_wire.encode(tick(k - 1), effort=np.zeros(building.n)))
+            actuators.on_position(actuators.position_wire.encode(tick(k + 1), position=building.specimen.x))
+
+        publish_tick(0)
+        assert not delivery.queue  # nothing handed to the sibling
+        assert building.published == {} and actuators.published == {}  # nothing counted
+        for node in (building, actuators):
+            node.trigger_activate()
+            assert node.state_label() == "active"
+        publish_tick(0)
+        publish_tick(1)
+        assert [sub.topic_name for sub, _msg in delivery.queue] == [T_POSITION, T_FORCE] * 2  # to the sibling
+        want = {T_POSITION: [tick(1), tick(2)], T_DAQ: [tick(0), tick(1)], T_TRUE_STATE: [tick(0), tick(1)],
+                T_CLOCK: [tick(0), tick(1)], T_FORCE: [tick(1), tick(2)]}
+        deadline = time.monotonic() + 60.0
+        while any(len(got[topic]) < len(stamps) for topic, stamps in want.items()):
+            assert time.monotonic() < deadline, f"the active plant's messages did not all arrive: {got}"
+            executor.spin_once(timeout_sec=0.05)
+        assert got == want  # (a message of the inactive tick 0 would have come first: a stamp twice)
+        assert building.published == {T_POSITION: 2, T_DAQ: 2, T_TRUE_STATE: 2, T_CLOCK: 2}
+        assert actuators.published == {T_FORCE: 2}
+        for node in (building, actuators, probe):
+            node.destroy_node()
+    finally:
+        ctx.try_shutdown()
+        rclpy.shutdown()

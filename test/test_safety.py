@@ -840,7 +840,7 @@ def test_pdtc_pause_holds_between_steps_and_resumes_where_it_stopped(pdtc_node):
 
 
 def test_real_clock_valves_run_on_the_held_current_when_no_current_comes(tmp_path, ros_env):
-    """A real HydraulicActuatorsNode (real clock) driven by calling its callbacks: a position whose current
+    """A real HydraulicActuatorsNode (real clock, active) driven by calling its callbacks: a position whose current
     is too stale waits for a fresher one (ValveHold), but when the AC sends none at all (gone), the spin
     loop's wake-up (``attend``) steps it on the current held once it has waited its limit."""
     import rclpy
@@ -854,7 +854,8 @@ def test_real_clock_valves_run_on_the_held_current_when_no_current_comes(tmp_pat
     params.write_text(cfg.to_params_yaml())
     rclpy.init(args=["--ros-args", "--params-file", str(params)])
     try:
-        node = HydraulicActuatorsNode()
+        node = HydraulicActuatorsNode()  # (self-driven: configured when made)
+        node.trigger_activate()  # active: its force stream publishes (a lifecycle publisher)
         names = ["floor_1", "floor_2"]
         for k in (1, 2, 3):  # x_1..x_3: intervals 0, 1 run on the zero current held (answer to sample -1)
             node.on_position(_daq_bytes(names, [1e-4 * k, 2e-4 * k], [], k))  # (a position)

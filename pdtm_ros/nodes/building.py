@@ -9,7 +9,9 @@ effort = load cells in N), the piston positions the actuators are attached to
 F(x) in N).  In sim mode it is the rig's clock master: it publishes
 ``/clock`` and starts tick k+1 when the actuator forces of tick k+1 arrive.
 With ``ac_mode: ideal`` it imposes each PsD command exactly.  Its tick is run by the servo driver of its
-clock mode (:mod:`pdtm_ros.core.servo_driver`: the lockstep, or deadlines in real clock).
+clock mode (:mod:`pdtm_ros.core.servo_driver`: the lockstep, or deadlines in real clock).  Its servo streams
+are lifecycle publishers (:meth:`~pdtm_ros.ros.lab_node.LabNode.create_servo_publisher`): until its activation
+the building publishes nothing on them.
 """
 from __future__ import annotations
 
@@ -49,9 +51,9 @@ class BuildingNode(LabNode):
         self.force = np.zeros(self.n)  # actuator forces acting now, N
         self.force_fresh = False
         self.k = 0
-        self.pub_daq = self.create_publisher(JointState, T_DAQ, self.servo_qos)
-        self.pub_true = self.create_publisher(JointState, T_TRUE_STATE, self.servo_qos)
-        self.pub_clock = self.create_publisher(Clock, T_CLOCK, self.servo_qos) if self.sim else None
+        self.pub_daq = self.create_servo_publisher(JointState, T_DAQ, self.servo_qos)
+        self.pub_true = self.create_servo_publisher(JointState, T_TRUE_STATE, self.servo_qos)
+        self.pub_clock = self.create_servo_publisher(Clock, T_CLOCK, self.servo_qos) if self.sim else None
         # servo messages go out as ready CDR bytes (ros/servo_cdr.py: far cheaper than message objects)
         self.daq_wire = JointStateWire(self.names, ("position", "effort"))
         self.true_wire = JointStateWire(self.names, ("position", "velocity", "effort"))
@@ -67,7 +69,7 @@ class BuildingNode(LabNode):
             self.imposed = np.zeros(self.n)
             tick_fn = self.tick_ideal
         else:
-            self.pub_pos = self.create_publisher(JointState, T_POSITION, self.servo_qos)
+            self.pub_pos = self.create_servo_publisher(JointState, T_POSITION, self.servo_qos)
             self.sub = self.create_subscription(JointState, T_FORCE, self.on_force, self.servo_qos, raw=True)
             tick_fn = self.tick
         self.loop = self.servo_driver(tick_fn, in_order=not self.ideal)  # (an ideal AC's ticks jump by steps)

@@ -20,7 +20,9 @@ sample that reflects it back in) is reported as p50/p99 on /diagnostics.
 Servo messages go out and come in as CDR bytes (:mod:`pdtm_ros.ros.servo_cdr`); the link's side of the
 session, which needs no ROS, is :class:`pdtm_ros.hil.bridge_session.BridgeSession`.  The fault
 plan's sensor and actuator faults are the device's to apply; topic faults on
-``/daq/measurement`` are refused (use ``drop_every`` on a UDP link instead).
+``/daq/measurement`` are refused (use ``drop_every`` on a UDP link instead).  Its servo streams are
+lifecycle publishers (:meth:`~pdtm_ros.ros.lab_node.LabNode.create_servo_publisher`): until its activation
+the bridge publishes nothing on them.
 """
 from __future__ import annotations
 
@@ -55,9 +57,9 @@ class HardwareBridgeNode(LabNode):
             raise ConfigError("hardware_bridge.port: 0; give the lab device's port (pdtm rig --plant bridge sets it)")
         self.kind, self.host, self.port = p["link"], p["host"], p["port"]
         self.resend_timeout, self.link_timeout = p["resend_timeout"], p["link_timeout"]
-        self.pub_daq = self.create_publisher(JointState, T_DAQ, self.servo_qos)
-        self.pub_true = self.create_publisher(JointState, T_TRUE_STATE, self.servo_qos)
-        self.pub_clock = self.create_publisher(Clock, T_CLOCK, self.servo_qos) if self.sim else None
+        self.pub_daq = self.create_servo_publisher(JointState, T_DAQ, self.servo_qos)
+        self.pub_true = self.create_servo_publisher(JointState, T_TRUE_STATE, self.servo_qos)
+        self.pub_clock = self.create_servo_publisher(Clock, T_CLOCK, self.servo_qos) if self.sim else None
         on_current = self.lockstep_current if self.sim else self.realtime_current  # (the clock mode's, chosen once)
         self.sub = self.create_subscription(JointState, T_CURRENT, on_current, self.servo_qos, raw=True)
         self.ready = ReadyPeers(self)
@@ -148,9 +150,11 @@ class HardwareBridgeNode(LabNode):
 
     def send_from_reader(self, pub, data: bytes, topic: str) -> None:
         """Real clock, the session's reader thread: publish at once (the DAQ carries no topic faults here, see
-        above) and count on the topic's own key, which only this thread writes."""
-        pub.publish(data)
-        self.published[topic] += 1
+        above) and count on the topic's own key, which only this thread writes (a servo stream's lifecycle
+        publisher of a node that is not active: nothing, as Publishing.send)."""
+        if pub.is_activated:
+            pub.publish(data)
+            self.published[topic] += 1
 
     def check_reader(self) -> None:
         if self.session.reader_error is not None:

@@ -17,6 +17,8 @@ valves hold a stale current past the loop's delay margin
 ``current_wait_max`` (default 20 ms; then on what it holds, whether or not a current comes: DAQ samples lost
 on the way, an AC gone).  The node follows the specimen's tick in both clocks (each position is the
 building's tick); the clock mode is a strategy chosen once: :class:`_PairedValves` or :class:`_HeldValves`.
+The force stream is a lifecycle publisher (:meth:`~pdtm_ros.ros.lab_node.LabNode.create_servo_publisher`):
+until the node's activation it publishes nothing.
 """
 from __future__ import annotations
 
@@ -146,7 +148,7 @@ class HydraulicActuatorsNode(LabNode):
         # the actuators' half of the emulated plant (core/plant.py); the specimen's half is the building node's
         self.plant = PlantActuators(assembly.make_actuators(self.cfg), self.fault_plan)
         self.actuators = self.plant.model
-        self.pub = self.create_publisher(JointState, T_FORCE, self.servo_qos)
+        self.pub = self.create_servo_publisher(JointState, T_FORCE, self.servo_qos)
         # servo messages as CDR bytes (ros/servo_cdr.py)
         if servo_path() == "compiled":  # the composed plant's compiled loop takes the currents (ros/compiled)
             from pdtm_ros.ros.rcl_direct import create_loop_subscription

@@ -104,12 +104,16 @@ class LocalDelivery:
                 local = readers.get(pub.topic_name)
                 if local:
                     pub.local_readers = list(local)
-                    pub.publish = self._handing(pub.publish, pub.local_readers)
+                    pub.publish = self._handing(pub, pub.local_readers)
 
-    def _handing(self, publish, subs):
-        queue = self.queue
+    def _handing(self, pub, subs):
+        """``pub``'s publish, handing each message to ``subs`` too; a lifecycle publisher (the plant's servo
+        streams) that is not enabled hands nothing, as it publishes nothing."""
+        queue, publish = self.queue, pub.publish
 
         def publish_and_hand(msg) -> None:
+            if not getattr(pub, "is_activated", True):  # (rclpy's own publishers have no lifecycle)
+                return
             publish(msg)
             for sub in subs:
                 queue.append((sub, msg))

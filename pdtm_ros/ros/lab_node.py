@@ -38,7 +38,7 @@ from pdtm_ros.params.assembly import make_fault_plan
 from pdtm_ros.interfaces import (HEARTBEAT_PERIOD, LIFECYCLE_DRIVES, LIFECYCLE_ENV, T_DIAGNOSTICS, T_HEARTBEAT,
                                  T_READY, floor_names, faultable_topics, recorder_reads)
 from pdtm_ros.ros.node_log import NodeLogger
-from pdtm_ros.ros.publishing import PeerError, Publishing
+from pdtm_ros.ros.publishing import LifecycleBytesPublisher, PeerError, Publishing
 from pdtm_ros.ros.qos import LATCHED_QOS, STEP_QOS, servo_qos
 from pdtm_ros.ros.safety import OperatorAuthority, guard_transitions
 from pdtm_ros.ros.servo_time import TickClock
@@ -123,7 +123,16 @@ class LabNode(Publishing, LifecycleNodeMixin, Node):
         self.fault_plan = self._load_fault_plan()
 
     def configure(self) -> None:
-        """The node's own configuration (models, buffers, endpoints, checks): raise ConfigError to refuse."""
+        """The node's own configuration (models, buffers, endpoints, checks): raise ConfigError to refuse.
+        Its publishers of a servo stream are :meth:`create_servo_publisher`'s."""
+
+    def create_servo_publisher(self, msg_type, topic: str, qos):
+        """A publisher of a per-tick servo stream of the plant: a lifecycle publisher (the node's managed
+        entity, :class:`~pdtm_ros.ros.publishing.LifecycleBytesPublisher`), so that the node publishes nothing
+        on it unless it is active; the same topic, type and QoS as a plain one (the graph does not change)."""
+        pub = self.create_publisher(msg_type, topic, qos, publisher_class=LifecycleBytesPublisher)
+        self.add_managed_entity(pub)
+        return pub
 
     def on_configure(self, state) -> TransitionCallbackReturn:
         """unconfigured -> inactive: :meth:`_configure_base`, then :meth:`configure`; the entities they made
@@ -282,6 +291,8 @@ class LabNode(Publishing, LifecycleNodeMixin, Node):
         why = self.stop_reason if self.failed else self.refusal
         self.diagnostics(2, f"error processing: {why}", {**self.report_figures(), "error": why})
         self.configured = False
+        for entity in self._managed_entities:  # (unconfigured: its lifecycle publishers publish nothing)
+            entity.on_deactivate(state)
         return SUCCESS
 
     def error_processing(self) -> None:

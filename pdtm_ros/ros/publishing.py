@@ -9,6 +9,8 @@ import time
 from builtin_interfaces.msg import Time
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.lifecycle import LifecyclePublisher
+from rclpy.lifecycle.managed_entity import SimpleManagedEntity
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile
@@ -32,6 +34,8 @@ class BytesPublisher(Publisher):
     thread, and a call on a destroyed publisher still fails (RCLError, where rclpy's raises InvalidHandle).
     A message object takes rclpy's path."""
 
+    is_activated = True  # (a plain publisher always publishes; a LifecycleBytesPublisher only while enabled)
+
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self._publish_bytes = self.handle.publish_raw
@@ -41,6 +45,23 @@ class BytesPublisher(Publisher):
             self._publish_bytes(msg)
         else:
             super().publish(msg)
+
+
+class LifecycleBytesPublisher(LifecyclePublisher, BytesPublisher):
+    """rclpy's LifecyclePublisher (a managed entity of its node: enabled by the node's activate, disabled by
+    its deactivate; disabled, ``publish`` drops the message) with :class:`BytesPublisher`'s path for ready
+    CDR bytes: the servo streams of the plant (``LabNode.create_servo_publisher``), so that an inactive
+    plant publishes nothing.  (rclpy's own LifecyclePublisher would take rclpy's slower path for bytes.)
+    The compiled plant loop publishes on the same publisher's rcl handle, below this gate: it runs from the
+    building's tick 0, after the activation, until the node stops (ros/compiled/plant_loop.py)."""
+
+    def __init__(self, *args, **kwargs):
+        SimpleManagedEntity.__init__(self)  # disabled until the node's activate
+        BytesPublisher.__init__(self, *args, **kwargs)
+
+    def publish(self, msg) -> None:
+        if self._enabled:
+            BytesPublisher.publish(self, msg)
 
 
 class Publishing:
@@ -77,7 +98,10 @@ class Publishing:
         Fast DDS's max_blocking_time (100 ms) and then fails: in lockstep that is back-pressure from a
         slow reader on a busy machine (or a dead one DDS still counts), not a fault, so the sample is
         offered again until the reader catches up or is dropped; only a reader stuck for
-        ``peer_timeout`` s stops the node."""
+        ``peer_timeout`` s stops the node.  A lifecycle publisher of a node that is not active publishes
+        nothing, and nothing is counted."""
+        if not pub.is_activated:
+            return
         if self.topic_faults and topic in self.topic_faults:
             delay = self.topic_faults[topic].delay(self.lab_time())
             if delay is None:  # lost on purpose: not published, counted apart
@@ -107,8 +131,9 @@ class Publishing:
         """Publish the messages a latency / jitter fault held back whose time has come; s to the next one."""
         while self._delayed and self._delayed[0][0] <= time.monotonic():
             _, _, pub, msg, topic = heapq.heappop(self._delayed)
-            pub.publish(msg)
-            self.published[topic] = self.published.get(topic, 0) + 1
+            if pub.is_activated:  # (a lifecycle publisher disabled meanwhile publishes nothing)
+                pub.publish(msg)
+                self.published[topic] = self.published.get(topic, 0) + 1
         return self._delayed[0][0] - time.monotonic() if self._delayed else 1.0
 
     def attend(self) -> float:
