@@ -3,7 +3,7 @@
 Inputs: the PDTC's step command (``/pdtc/command``, a ramp + hold trajectory) and the DAQ
 (``/daq/measurement``).  Output: servo-valve currents (``/ac/valve_current``, JointState effort in A,
 stamped with the DAQ sample they answer) and the interlock state (``/pdtm/interlock``, latched).  It
-checks condition (5) ``Kh Gf > Gd > 0`` at start and refuses to run if it fails.
+checks condition (5) ``Kh Gf > Gd > 0`` when it is configured and refuses (stays unconfigured) if it fails.
 
 The step protocol (which command is active, the verdict on each step's end sample, trips, watchdogs,
 the reset) is :class:`~pdtm_ros.core.ac_sequencer.AcSequencer`'s, read there; the per-tick law with its
@@ -97,6 +97,10 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
 
     def __init__(self):
         super().__init__("actuator_controller")
+
+    def configure(self) -> None:
+        """Condition (5) first (a refusal: the AC stays unconfigured), then the controller, its guard and
+        sequencer, the endpoints and the watchdogs."""
         p = self.params()
         wrong = condition5_violation(*(np.asarray(p[k], dtype=float) for k in ("kh", "gd", "gf")))
         if wrong:
@@ -132,14 +136,34 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.pdtc_status = ""
         self.mode = (_Lockstep if self.sim else _Deadlines)(self)
         self.loop = self.mode.loop
+        self.held: list | None = None  # deactivated: the PDTC's commands that came meanwhile, taken at activate
 
-    def start(self) -> None:
-        self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_CURRENT))], [(self.sub_daq, 1), (self.sub_cmd, 1)],
+    def start(self):
+        yield from self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_CURRENT))], [(self.sub_daq, 1), (self.sub_cmd, 1)],
                             self.peer_timeout)
         self.publish_interlock(self.seq.lock)
 
+    # -- the lifecycle's hold ----------------------------------------------------------------------
+    def hold(self) -> str | None:
+        """Deactivate: the servo loop stays closed on the last target (the step in progress runs to its end
+        and holds there, as after any step) and no new command is taken until activate."""
+        self.held = []
+        self.get_logger().info("deactivated: holding the last target, the servo loop closed; commands wait "
+                               "for activate")
+        return None
+
+    def go_on(self) -> str | None:
+        """Activate after a hold: the commands that came meanwhile, in their order, as if they came now."""
+        waiting, self.held = self.held or [], None
+        for msg in waiting:
+            self.on_command(msg)
+        return None
+
     # -- inputs -----------------------------------------------------------------------------------
     def on_command(self, msg: JointTrajectory) -> None:
+        if self.held is not None:
+            self.held.append(msg)  # (inactive: taken at activate)
+            return
         ends = command_ends(msg, self.names)
         if ends is not None and self.seq.resent(*ends):
             return  # the same command again (a restarted PDTC's re-send): already taken
@@ -172,8 +196,8 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
 
     def watch(self) -> None:
         """Watchdogs, every WATCH_PERIOD s (the sequencer's rules)."""
-        self.act(self.seq.watch(time.monotonic(), self.heartbeats.overdue(), self.pdtc_status == STATUS_RUNNING,
-                                self.tick_now()))
+        running = self.pdtc_status == STATUS_RUNNING and self.held is None  # (inactive: no command is late)
+        self.act(self.seq.watch(time.monotonic(), self.heartbeats.overdue(), running, self.tick_now()))
 
     def on_reset(self) -> tuple[bool, str]:
         """/pdtm/reset: clear the trip if no cause remains; the next command ramps from the hold position."""

@@ -17,6 +17,8 @@ valves hold a stale current past the loop's delay margin
 ``current_wait_max`` (default 20 ms; then on what it holds, whether or not a current comes: DAQ samples lost
 on the way, an AC gone).  The node follows the specimen's tick in both clocks (each position is the
 building's tick); the clock mode is a strategy chosen once: :class:`_PairedValves` or :class:`_HeldValves`.
+The force stream is a lifecycle publisher (:meth:`~pdtm_ros.ros.lab_node.LabNode.create_servo_publisher`):
+until the node's activation it publishes nothing.
 """
 from __future__ import annotations
 
@@ -141,10 +143,12 @@ class HydraulicActuatorsNode(LabNode):
 
     def __init__(self):
         super().__init__("hydraulic_actuators")
+
+    def configure(self) -> None:
         # the actuators' half of the emulated plant (core/plant.py); the specimen's half is the building node's
         self.plant = PlantActuators(assembly.make_actuators(self.cfg), self.fault_plan)
         self.actuators = self.plant.model
-        self.pub = self.create_publisher(JointState, T_FORCE, self.servo_qos)
+        self.pub = self.create_servo_publisher(JointState, T_FORCE, self.servo_qos)
         # servo messages as CDR bytes (ros/servo_cdr.py)
         if servo_path() == "compiled":  # the composed plant's compiled loop takes the currents (ros/compiled)
             from pdtm_ros.ros.rcl_direct import create_loop_subscription
@@ -160,9 +164,17 @@ class HydraulicActuatorsNode(LabNode):
         self.valves = (_PairedValves if self.sim else _HeldValves)(self)
         warm_up(self.n, self.ticks.h, self.actuators)  # load the compiled kernel before tick 0
 
-    def start(self) -> None:
-        self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_FORCE))], [(self.sub_u, 1), (self.sub_x, 1)],
+    def start(self):
+        yield from self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_FORCE))], [(self.sub_u, 1), (self.sub_x, 1)],
                             self.peer_timeout)
+
+    def release(self) -> None:
+        """Cleanup: the compiled loop's subscription of the currents, which the node's lists (so the base's
+        release) do not hold (rcl_direct.create_loop_subscription)."""
+        if all(self.sub_u is not sub for sub in self.subscriptions):
+            from pdtm_ros.ros.rcl_direct import destroy_loop_subscription
+
+            destroy_loop_subscription(self, self.sub_u)
 
     def on_current(self, data: bytes) -> None:
         self.valves.on_current(self.current_wire.decode(data))

@@ -97,8 +97,8 @@ class _SocketPoll:
 
 
 class SiteServerNode(PdtcNode):
-    def __init__(self):
-        super().__init__()
+    def configure(self) -> None:
+        super().configure()
         full = load_config(_params_file(sys.argv))
         m, _c, k = assembly.pdtc_matrices(self.cfg)
         self.restart.path = None  # the client holds the test's state: no restart from a checkpoint
@@ -213,6 +213,12 @@ class SiteServerNode(PdtcNode):
             rep.update({"step round trip p50 s": float(np.percentile(rt, 50)),
                         "step round trip p99 s": float(np.percentile(rt, 99)), "step round trips": len(rt)})
         return rep
+
+    def release(self) -> str | None:
+        """Cleanup is refused: configure took the genericClient's listening socket (the one ``pdtm site``
+        handed the node, or the port it bound), and a configure after a cleanup could not take it again."""
+        return ("the site server's listening socket for the genericClient was taken by its configure and cannot "
+                "be taken again; shut the node down (pdtm lifecycle RUN pdtc shutdown) and start pdtm site again")
 
     def shutdown(self) -> None:
         self.conn.close()
