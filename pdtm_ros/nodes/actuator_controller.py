@@ -3,7 +3,7 @@
 Inputs: the PDTC's step command (``/pdtc/command``, a ramp + hold trajectory) and the DAQ
 (``/daq/measurement``).  Output: servo-valve currents (``/ac/valve_current``, JointState effort in A,
 stamped with the DAQ sample they answer) and the interlock state (``/pdtm/interlock``, latched).  It
-checks condition (5) ``Kh Gf > Gd > 0`` at start and refuses to run if it fails.
+checks condition (5) ``Kh Gf > Gd > 0`` when it is configured and refuses (stays unconfigured) if it fails.
 
 The step protocol (which command is active, the verdict on each step's end sample, trips, watchdogs,
 the reset) is :class:`~pdtm_ros.core.ac_sequencer.AcSequencer`'s, read there; the per-tick law with its
@@ -100,6 +100,10 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
 
     def __init__(self):
         super().__init__("actuator_controller")
+
+    def configure(self) -> None:
+        """Condition (5) first (a refusal: the AC stays unconfigured), then the controller, its guard and
+        sequencer, the endpoints and the watchdogs."""
         p = self.params()
         wrong = condition5_violation(*(np.asarray(p[k], dtype=float) for k in ("kh", "gd", "gf")))
         if wrong:
@@ -135,13 +139,30 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         self.pdtc_status = ""
         self.mode = (_Lockstep if self.sim else _Deadlines)(self)
         self.loop = self.mode.loop
+        self.held: list | None = None  # deactivated: the PDTC's commands that came meanwhile, taken at activate
 
-    def start(self) -> None:
-        self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_CURRENT))], [(self.sub_daq, 1), (self.sub_cmd, 1)],
+    def start(self):
+        yield from self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_CURRENT))], [(self.sub_daq, 1), (self.sub_cmd, 1)],
                             self.peer_timeout)
         self.publish_interlock(self.seq.lock)
         if self.compiled is not None:
             self.compiled.start()  # the compiled AC loop answers the DAQ samples from now on
+
+    # -- the lifecycle's hold ----------------------------------------------------------------------
+    def hold(self) -> str | None:
+        """Deactivate: the servo loop stays closed on the last target (the step in progress runs to its end
+        and holds there, as after any step) and no new command is taken until activate."""
+        self.held = []
+        self.get_logger().info("deactivated: holding the last target, the servo loop closed; commands wait "
+                               "for activate")
+        return None
+
+    def go_on(self) -> str | None:
+        """Activate after a hold: the commands that came meanwhile, in their order, as if they came now."""
+        waiting, self.held = self.held or [], None
+        for msg in waiting:
+            self.on_command(msg)
+        return None
 
     # -- inputs -----------------------------------------------------------------------------------
     def protocol(self, fn, wait: bool = False, interrupt: bool = True):
@@ -153,6 +174,9 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
         return self.compiled.call(fn, wait, interrupt)
 
     def on_command(self, msg: JointTrajectory) -> None:
+        if self.held is not None:
+            self.held.append(msg)  # (inactive: taken at activate)
+            return
         self.protocol(lambda: self.command(msg), interrupt=False)
 
     def command(self, msg: JointTrajectory) -> None:
@@ -192,7 +216,8 @@ class ActuatorControllerNode(SafetyReporting, LabNode):
 
     def watch(self) -> None:
         """Watchdogs, every WATCH_PERIOD s (the sequencer's rules; a silent peer's at once)."""
-        now, silent, running = time.monotonic(), self.heartbeats.overdue(), self.pdtc_status == STATUS_RUNNING
+        now, silent = time.monotonic(), self.heartbeats.overdue()
+        running = self.pdtc_status == STATUS_RUNNING and self.held is None  # (inactive: no command is late)
         self.protocol(lambda: self.act(self.seq.watch(now, silent, running, self.tick_now())),
                       interrupt=silent is not None)
 

@@ -9,7 +9,9 @@ effort = load cells in N), the piston positions the actuators are attached to
 F(x) in N).  In sim mode it is the rig's clock master: it publishes
 ``/clock`` and starts tick k+1 when the actuator forces of tick k+1 arrive.
 With ``ac_mode: ideal`` it imposes each PsD command exactly.  Its tick is run by the servo driver of its
-clock mode (:mod:`pdtm_ros.core.servo_driver`: the lockstep, or deadlines in real clock).
+clock mode (:mod:`pdtm_ros.core.servo_driver`: the lockstep, or deadlines in real clock).  Its servo streams
+are lifecycle publishers (:meth:`~pdtm_ros.ros.lab_node.LabNode.create_servo_publisher`): until its activation
+the building publishes nothing on them.
 """
 from __future__ import annotations
 
@@ -37,6 +39,8 @@ class BuildingNode(LabNode):
 
     def __init__(self):
         super().__init__("building")
+
+    def configure(self) -> None:
         cfg = self.cfg
         self.ideal = cfg.shared["ac_mode"] == "ideal"
         self.building = assembly.make_building(cfg)
@@ -47,9 +51,9 @@ class BuildingNode(LabNode):
         self.force = np.zeros(self.n)  # actuator forces acting now, N
         self.force_fresh = False
         self.k = 0
-        self.pub_daq = self.create_publisher(JointState, T_DAQ, self.servo_qos)
-        self.pub_true = self.create_publisher(JointState, T_TRUE_STATE, self.servo_qos)
-        self.pub_clock = self.create_publisher(Clock, T_CLOCK, self.servo_qos) if self.sim else None
+        self.pub_daq = self.create_servo_publisher(JointState, T_DAQ, self.servo_qos)
+        self.pub_true = self.create_servo_publisher(JointState, T_TRUE_STATE, self.servo_qos)
+        self.pub_clock = self.create_servo_publisher(Clock, T_CLOCK, self.servo_qos) if self.sim else None
         # servo messages go out as ready CDR bytes (ros/servo_cdr.py: far cheaper than message objects)
         self.daq_wire = JointStateWire(self.names, ("position", "effort"))
         self.true_wire = JointStateWire(self.names, ("position", "velocity", "effort"))
@@ -65,13 +69,13 @@ class BuildingNode(LabNode):
             self.imposed = np.zeros(self.n)
             tick_fn = self.tick_ideal
         else:
-            self.pub_pos = self.create_publisher(JointState, T_POSITION, self.servo_qos)
+            self.pub_pos = self.create_servo_publisher(JointState, T_POSITION, self.servo_qos)
             self.sub = self.create_subscription(JointState, T_FORCE, self.on_force, self.servo_qos, raw=True)
             tick_fn = self.tick
         self.loop = self.servo_driver(tick_fn, in_order=not self.ideal)  # (an ideal AC's ticks jump by steps)
         warm_up(self.n, self.ticks.h, self.building, self.instruments)  # tick 0 does not pay for loading them
 
-    def start(self) -> None:
+    def start(self):
         """Wait until every reader and peer is there, then sample tick 0 (and start the clock)."""
         peers = required_peers(self.cfg)
         pubs = [(self.pub_daq, daq_readers(self.cfg)), (self.pub_true, self.recorder_reads(T_TRUE_STATE))]
@@ -79,8 +83,8 @@ class BuildingNode(LabNode):
             pubs.append((self.pub_pos, 1 + self.recorder_reads(T_POSITION)))
         if self.pub_clock is not None:  # the recorder's /clock reader, or it misses the first ticks' time
             pubs.append((self.pub_clock, self.recorder_reads(T_CLOCK)))
-        self.wait_for_peers(pubs, [(self.sub, 1)], timeout=self.peer_timeout)
-        self.ready.wait(peers, self.peer_timeout)
+        yield from self.wait_for_peers(pubs, [(self.sub, 1)], timeout=self.peer_timeout)
+        yield from self.ready.wait(peers, self.peer_timeout)
         self.get_logger().info(f"peers ready ({', '.join(sorted(peers))}): tick 0")
         self.loop.start(self.now_ns())  # real clock: tick 0 is now; the DAQ stamps its samples on this grid
         if self.ideal:

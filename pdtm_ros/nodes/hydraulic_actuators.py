@@ -17,6 +17,8 @@ valves hold a stale current past the loop's delay margin
 ``current_wait_max`` (default 20 ms; then on what it holds, whether or not a current comes: DAQ samples lost
 on the way, an AC gone).  The node follows the specimen's tick in both clocks (each position is the
 building's tick); the clock mode is a strategy chosen once: :class:`_PairedValves` or :class:`_HeldValves`.
+The force stream is a lifecycle publisher (:meth:`~pdtm_ros.ros.lab_node.LabNode.create_servo_publisher`):
+until the node's activation it publishes nothing.
 """
 from __future__ import annotations
 
@@ -140,10 +142,12 @@ class HydraulicActuatorsNode(LabNode):
 
     def __init__(self):
         super().__init__("hydraulic_actuators")
+
+    def configure(self) -> None:
         # the actuators' half of the emulated plant (core/plant.py); the specimen's half is the building node's
         self.plant = PlantActuators(assembly.make_actuators(self.cfg), self.fault_plan)
         self.actuators = self.plant.model
-        self.pub = self.create_publisher(JointState, T_FORCE, self.servo_qos)
+        self.pub = self.create_servo_publisher(JointState, T_FORCE, self.servo_qos)
         # servo messages as CDR bytes (ros/servo_cdr.py)
         self.sub_u = self.servo_subscription(JointState, T_CURRENT, self.on_current)  # (or the compiled plant's)
         self.sub_x = self.create_subscription(JointState, T_POSITION, self.on_position, self.servo_qos, raw=True)
@@ -154,8 +158,8 @@ class HydraulicActuatorsNode(LabNode):
         self.valves = (_PairedValves if self.sim else _HeldValves)(self)
         warm_up(self.n, self.ticks.h, self.actuators)  # load the compiled kernel before tick 0
 
-    def start(self) -> None:
-        self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_FORCE))], [(self.sub_u, 1), (self.sub_x, 1)],
+    def start(self):
+        yield from self.wait_for_peers([(self.pub, 1 + self.recorder_reads(T_FORCE))], [(self.sub_u, 1), (self.sub_x, 1)],
                             self.peer_timeout)
 
     def on_current(self, data: bytes) -> None:

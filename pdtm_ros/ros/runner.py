@@ -5,7 +5,6 @@ called here before ``rclpy.init``, not as a side effect of an import).
 """
 from __future__ import annotations
 
-import gc
 import os
 import signal
 import sys
@@ -18,7 +17,7 @@ from rclpy.experimental import EventsExecutor
 
 from pdtm_ros.platform.dds import keep_dds_local
 from pdtm_ros.ros.intra_process import LocalDelivery, handoff_wanted, use_container_profile
-from pdtm_ros.ros.lab_node import LabNode, Stopped
+from pdtm_ros.ros.lab_node import LabNode, Stopped, lifecycle_drive
 from pdtm_ros.ros.publishing import PeerError
 from pdtm_ros.platform.scheduling import RT_ENV, apply_realtime, process_threads, realtime_options
 from pdtm_ros.params.config import ConfigError
@@ -27,7 +26,7 @@ from pdtm_ros.params.config import ConfigError
 def run_node(factory: Callable[[], LabNode], args=None) -> int:
     """Create the node, spin it with an EventsExecutor until it stops; exit code 0 on a clean stop.
 
-    SIGINT/SIGTERM stop the node after the current callback.  Bad parameters
+    SIGINT/SIGTERM stop the node after the current callback.  Bad parameters (a refused configure)
     exit with code 2, missing peers with 3, an error inside a callback with 1
     (the reason on the log and on /diagnostics).
     """
@@ -39,7 +38,11 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
     its name, parameters, topics and QoS; they are started in the order given (the clock master last: it
     starts tick 0 once the others have announced themselves ready) and spun together.  A node that stops
     by itself (done, or failed) stops its siblings, as a crash of the process would; the exit code is 1
-    if any node failed."""
+    if any node failed.  The nodes are managed nodes (ros/lab_node.py): made = configured, then each is
+    activated here and its activation driven to its end, outside every callback; with PDTM_LIFECYCLE=external
+    each node waits for its transitions by its lifecycle services (the launcher's drive, launch/bringup.py),
+    the spin loop advances its activation, and a container links its nodes' hand-off and builds its compiled
+    loop when the last of them is configured."""
     keep_dds_local()
     try:
         handoff = len(factories) > 1 and handoff_wanted()
@@ -62,27 +65,57 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     code = 0
     factory = factories[0]
-    compiled = None
+    assembled: list = []  # the compiled servo loop (or None), once the process's nodes are assembled (until released)
     try:
+        external = lifecycle_drive() == "external"
+        executor = EventsExecutor()
+        if handoff:
+            executor = LocalDelivery(executor)
+
+        def assemble() -> None:
+            """Once every node of the process is configured (their endpoints exist): the container's direct
+            hand-off linked and its compiled servo loop built; a ConfigError refuses the last configure.  What
+            a container built is each node's ``assembled`` (its cleanup is refused then: it does not undo them);
+            a lone node's compiled loop (the AC's) stands on that node's endpoints alone: its cleanup releases
+            it (:func:`release`) and its next configure builds it anew."""
+            if assembled or len(nodes) < len(factories) or not all(node.configured for node in nodes):
+                return
+            assembled.append(_compiled_loop(nodes, handoff))
+            if handoff:
+                executor.link(nodes)
+            if len(nodes) == 1:
+                return  # (released by the node's cleanup)
+            built = ["the direct hand-off between its nodes"] if handoff else []
+            if assembled[0] is not None:
+                built.append(f"the {assembled[0].name}")  # (the compiled plant loop)
+            for node in nodes:
+                node.assembled = " and ".join(built) or None
+
+        def release() -> None:
+            """A lone node's cleanup (it was never activated: its compiled loop never started): the loop closed
+            before the node's endpoints are destroyed."""
+            if assembled and assembled[0] is not None:
+                assembled[0].close()
+            assembled.clear()
+
         for factory in factories:
             nodes.append(factory())
+            nodes[-1].when_configured = assemble  # (external: its configure, by ~/change_state, assembles)
+            if len(factories) == 1:
+                nodes[-1].when_released = release
             if profile is not None:  # read once, when the first node made the process's DDS participant:
                 profile.unlink(missing_ok=True)  # gone now, so that a killed container leaves no file behind
             if signals:
                 raise Stopped(f"signal {signals[0]}")
-        compiled = _compiled_loop(nodes, handoff)
-        executor = EventsExecutor()
-        if handoff:
-            executor = LocalDelivery(executor)
-            executor.link(nodes)
+        if not external:
+            assemble()  # (self-driven: each node configured itself when it was made)
         for node in nodes:
             executor.add_node(node)
             node.executor_ = executor
-        for node in nodes:
-            node.start()
-            node.t_start = time.monotonic()
-            gc.freeze()  # what start-up built (rclpy, numba, the models) is never scanned again by the collector
-            node.announce_ready()
+        for node in nodes if not external else ():  # the bring-up on the nodes' own account, in order
+            node.bring_up_step("activate")
+            while (step := node.advance_activation()) is not None:  # (outside every callback)
+                node.spin_for(step)
         _realtime(nodes)
         _spin(nodes, executor)
         code = 1 if any(node.failed for node in nodes) else 0
@@ -96,8 +129,8 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         code = 3
     finally:
-        if compiled is not None:
-            compiled.close()
+        if assembled and assembled[0] is not None:
+            assembled[0].close()
         for node in nodes:
             node.destroy_node()
         if rclpy.ok():
@@ -171,7 +204,10 @@ def _spin(nodes: list[LabNode], executor) -> None:
     while True:
         stopped = [node for node in live if node.stop_reason is not None]
         for node in stopped:
-            node.shutdown()
+            configured = node.configured
+            if node.failed:
+                node.error_processing()  # ErrorProcessing -> unconfigured, the reason on /diagnostics
+            node.shutdown() if configured else LabNode.shutdown(node)  # (a node never configured: the base's)
             node.get_logger().info(f"stopped: {node.stop_reason}")
             executor.remove_node(node)
             live.remove(node)
@@ -182,10 +218,11 @@ def _spin(nodes: list[LabNode], executor) -> None:
             return
         if time.monotonic() >= next_report:
             for node in live:
-                node.diagnostics(0, "running", node.figures())
+                node.diagnostics(0, "running" if node.activated else node.state_label(), node.report_figures())
             next_report += 1.0
         try:
-            wait = min(min(node.attend() for node in live), 0.05)
+            steps = [step for node in live if (step := node.advance_activation()) is not None]  # driven from outside
+            wait = min([node.attend() for node in live if node.configured] + steps + [0.05])
             loops = [node.loop for node in live if node.loop is not None and node.loop.running]
             if loops:
                 executor.spin_once(timeout_sec=min(max(min(lp.time_to_next() for lp in loops), 0.0), wait, 0.05))

@@ -144,9 +144,11 @@ class _Event:
 class CompiledAc(CompiledLoop):
     """The loop of this module for an ``actuator_controller`` node: it takes over the answers to its DAQ
     samples (its guard's arrays, its sequencer, its current publisher, its loop subscription of the DAQ) in a
-    thread of its own from :meth:`start` (the end of the node's start) to :meth:`stop`; :meth:`call` runs the
-    node's events that touch the sequencer on that thread; :meth:`sync` copies its counters into the node's
-    figures, :meth:`failure` says why it ended by itself."""
+    thread of its own from :meth:`start` (the end of the node's activation) to :meth:`stop` (a deactivate
+    leaves it running: the AC's hold keeps the loop closed); :meth:`call` runs the node's events that touch
+    the sequencer on that thread; :meth:`sync` copies its counters into the node's figures, :meth:`failure`
+    says why it ended by itself (the node then takes ErrorProcessing).  Built when the node is configured
+    (``runner.assemble``), closed by its cleanup before an activation (``LabNode.when_released``)."""
 
     name = "compiled AC loop"
 
