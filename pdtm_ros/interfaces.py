@@ -31,6 +31,13 @@ T_HEARTBEAT = "/pdtm/heartbeat"
 # the lab's ROS node names (what a rig's graph holds besides the operator's and the live views' nodes)
 LAB_NODES = ("recorder", "building", "hydraulic_actuators", "actuator_controller", "pdtc", "hardware_bridge",
              "site_server")
+# a rig node whose ROS node name is not its launch name: the site server is the PDTC to the graph (nodes/site_server.py)
+ROS_NODE_NAMES = {"site_server": "pdtc"}
+
+
+def ros_node_name(node: str) -> str:
+    """The ROS node name of the rig's node ``node`` (its launch and log name): its services are /<that>/..."""
+    return ROS_NODE_NAMES.get(node, node)
 # Services (diagnostic_msgs/AddDiagnostics carrying the operator token): the AC's reset, the PDTC's pause and resume
 S_RESET, S_PAUSE, S_RESUME = "/pdtm/reset", "/pdtm/pause", "/pdtm/resume"
 TOKEN_ENV = "PDTM_OPERATOR_TOKEN_FILE"  # names the rig's operator token file (RUN/operator_token) to every node

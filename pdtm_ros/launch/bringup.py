@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import subprocess
 
-from pdtm_ros.interfaces import LAB_NODES
+from pdtm_ros.interfaces import LAB_NODES, ros_node_name
 from pdtm_ros.launch.operator import NodeMissing, Operator, OperatorError, operator_token
 from pdtm_ros.launch.topology import rig_nodes
 
@@ -58,10 +58,10 @@ class LabDrive:
 
     def transition(self, node: str, transition: str, goal: str) -> None:
         """``node`` takes ``transition`` and is in state ``goal`` (its get_state); Refused, BringUpError."""
-        gone = self.gone(node)
+        gone, ros_name = self.gone(node), ros_node_name(node)
         try:
-            ok, line = self.op.lifecycle(node, transition, self.token, gone)
-            state = self.op.lifecycle_state(node, gone) if ok else "refused"
+            ok, line = self.op.lifecycle(ros_name, transition, self.token, gone)
+            state = self.op.lifecycle_state(ros_name, gone) if ok else "refused"
         except (NodeMissing, OperatorError) as exc:
             raise BringUpError(f"{transition} {node}: {exc}" + self._ended(node)) from None
         self.log.append([node, transition, state])
@@ -95,7 +95,7 @@ class LabDrive:
             if not p.alive():
                 continue  # (the PDTC when its test is done; a container that stopped with a sibling)
             try:
-                self.op.lifecycle(node, "shutdown", self.token, self.gone(node))
+                self.op.lifecycle(ros_node_name(node), "shutdown", self.token, self.gone(node))
             except OperatorError:
                 continue  # (the launcher's signals stop it)
             self.log.append([node, "shutdown", "finalized"])

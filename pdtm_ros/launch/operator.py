@@ -351,10 +351,11 @@ def lifecycle_command(opts) -> int:
     lifecycle services; without NODE every lab node's state.  Exit 0 done, 1 refused, 2 no such run or node."""
     import sys
 
-    from pdtm_ros.interfaces import LAB_NODES, TOKEN_TRANSITIONS, TRANSITIONS
+    from pdtm_ros.interfaces import LAB_NODES, TOKEN_TRANSITIONS, TRANSITIONS, ros_node_name
 
     if opts.node is not None and opts.node not in LAB_NODES:
         raise ConfigError(f"no lab node '{opts.node}'; choose from {', '.join(LAB_NODES)}")
+    node = None if opts.node is None else ros_node_name(opts.node)  # (site_server: the graph's pdtc)
     transition = opts.transition or "get"
     if transition not in (*TRANSITIONS, "get"):
         raise ConfigError(f"{transition!r} is no transition; choose from {', '.join(TRANSITIONS)} "
@@ -369,9 +370,9 @@ def lifecycle_command(opts) -> int:
             lines = [f"{n}: {state}" for n, state in op.lifecycle_states()]
             ok, message = True, "\n".join(lines)
         elif transition == "get":
-            ok, message = True, f"{opts.node}: {op.lifecycle_state(opts.node)}"
+            ok, message = True, f"{opts.node}: {op.lifecycle_state(node)}"
         else:
-            ok, message = op.lifecycle(opts.node, transition, token)
+            ok, message = op.lifecycle(node, transition, token)
     except NodeMissing as exc:
         print(f"pdtm lifecycle: error: {exc}", file=sys.stderr)
         return 2
