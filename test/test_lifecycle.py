@@ -29,7 +29,8 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, OPERATOR_RUN, ROOT, SHORT, pdtm, project_processes, start_rig, wait_for_tick0
+from conftest import (CONFIG, OPERATOR_RUN, ROOT, SHORT, batch_scenario, pdtm, project_processes, start_rig,
+                      wait_for_tick0)
 
 AC = "actuator_controller"
 KH, GD, GF_BAD = 1.2e9, 30.0, 2.0e-8  # floor 1: Kh Gf = 24 A/m < Gd = 30 A/m, so (5) Kh Gf > Gd > 0 fails
@@ -321,7 +322,8 @@ def _bit_for_bit(out: Path, ref_dir: Path) -> None:
             assert np.abs(getattr(hist, key) - ref[key]).max() == 0.0, key
 
 
-def test_the_launcher_brings_a_sim_rig_up_and_down_by_the_lifecycle_services_bit_for_bit(tmp_path, ros_env, reference):
+@batch_scenario("lifecycle-drive", cost=1.0)
+def _the_launcher_brings_a_sim_rig_up_and_down(tmp_path, ros_env) -> Path:
     from pdtm_ros.io.bag import custom_data
 
     out = tmp_path / "rig"
@@ -333,8 +335,15 @@ def test_the_launcher_brings_a_sim_rig_up_and_down_by_the_lifecycle_services_bit
     assert result["lifecycle"] == CONFIGURED + ACTIVATED + SHUT_DOWN
     for node in ("recorder", "building", "hydraulic_actuators", AC):  # each stopped by its shutdown transition
         assert "stopped: lifecycle shutdown from active" in (out / "logs" / f"{node}.log").read_text(), node
-    _bit_for_bit(out, reference(SHORT, "realistic")[2])
     assert project_processes(str(out)) == []
+    return out
+
+
+@pytest.mark.batch_runs("lifecycle-drive")
+def test_the_launcher_brings_a_sim_rig_up_and_down_by_the_lifecycle_services_bit_for_bit(batch_runs, reference):
+    """The scenario above (in the session's batch): the rig driven through configure, activate and shutdown
+    gives the reference run's history exactly."""
+    _bit_for_bit(batch_runs["lifecycle-drive"], reference(SHORT, "realistic")[2])
 
 
 RIG_CYCLED = """import json, sys
@@ -366,11 +375,8 @@ raise SystemExit(code)
 """
 
 
-def test_a_rig_whose_ac_and_pdtc_were_cleaned_up_and_configured_again_runs_bit_for_bit(tmp_path, ros_env, reference):
-    """The launcher's library call with its bring-up changed: every node configured, the AC and the PDTC
-    cleaned up and configured again, then the activations: the test runs to its end and gives the reference
-    run's history exactly.  The plant's container (the default --compose plant) refuses the cleanup of its
-    building, with what to do: it linked its nodes' direct hand-off when the last of them was configured."""
+@batch_scenario("lifecycle-cycled", cost=1.0)
+def _a_rig_whose_ac_and_pdtc_were_cleaned_up_and_configured_again(tmp_path, ros_env) -> Path:
     from pdtm_ros.io.bag import custom_data
 
     out, answer = tmp_path / "cycled", tmp_path / "building-cleanup.json"
@@ -391,8 +397,18 @@ def test_a_rig_whose_ac_and_pdtc_were_cleaned_up_and_configured_again_runs_bit_f
     for node in (AC, "pdtc"):
         log = (out / "logs" / f"{node}.log").read_text()
         assert "cleaned up: what configure made is released; the node is unconfigured" in log, node
-    _bit_for_bit(out, reference(SHORT, "realistic")[2])
     assert project_processes(str(out)) == []
+    return out
+
+
+@pytest.mark.batch_runs("lifecycle-cycled")
+def test_a_rig_whose_ac_and_pdtc_were_cleaned_up_and_configured_again_runs_bit_for_bit(batch_runs, reference):
+    """The launcher's library call with its bring-up changed (the scenario above, in the session's batch):
+    every node configured, the AC and the PDTC cleaned up and configured again, then the activations: the
+    test runs to its end and gives the reference run's history exactly.  The plant's container (the default
+    --compose plant) refuses the cleanup of its building, with what to do: it linked its nodes' direct
+    hand-off when the last of them was configured."""
+    _bit_for_bit(batch_runs["lifecycle-cycled"], reference(SHORT, "realistic")[2])
 
 
 RIG_OF = """import json, sys
@@ -406,10 +422,8 @@ raise SystemExit(code)
 """
 
 
-def test_a_rig_whose_ac_breaks_condition_5_does_not_start(tmp_path, ros_env):
-    """The launcher's library call (pdtm rig refuses (5) before it starts anything; a lab's driver may not): the
-    AC refuses its configure, the launcher stops there and says why, exit 2; the bag, opened by the configured
-    recorder, is closed as aborted; no node was activated."""
+@batch_scenario("lifecycle-refused", cost=0.5)
+def _a_rig_whose_ac_breaks_condition_5_does_not_start(tmp_path, ros_env) -> None:
     from pdtm_ros.io.bag import custom_data
 
     out = tmp_path / "refused"
@@ -426,11 +440,16 @@ def test_a_rig_whose_ac_breaks_condition_5_does_not_start(tmp_path, ros_env):
     assert project_processes(str(out)) == []
 
 
-def test_deactivate_mid_test_holds_the_specimen_and_activate_resumes_bit_for_bit(tmp_path, ros_env):
-    """The PDTC deactivated holds after the step in progress, the AC deactivated holds the specimen at that
-    step's target (the displacement measured there within the interlock's tracking limit of it); the
-    operator's resume cannot undo the PDTC's hold; activate (the AC, then the PDTC) resumes, and the test ends
-    as the uninterrupted run, bit for bit."""
+@pytest.mark.batch_runs("lifecycle-refused")
+def test_a_rig_whose_ac_breaks_condition_5_does_not_start(batch_runs):
+    """The launcher's library call (pdtm rig refuses (5) before it starts anything; a lab's driver may not): the
+    AC refuses its configure, the launcher stops there and says why, exit 2; the bag, opened by the configured
+    recorder, is closed as aborted; no node was activated (the scenario above, in the session's batch)."""
+    batch_runs["lifecycle-refused"]
+
+
+@batch_scenario("lifecycle-held", cost=2.0)
+def _deactivate_mid_test_holds_the_specimen_and_activate_resumes(tmp_path, ros_env) -> None:
     from pdtm_ros.params.config import load_config
     from pdtm_ros.records.history import history_from_bag
 
@@ -471,6 +490,15 @@ def test_deactivate_mid_test_holds_the_specimen_and_activate_resumes_bit_for_bit
     assert 0 < held < steps  # held mid-test
     limit = np.asarray(load_config(CONFIG).sections[AC]["limits.tracking_error"])
     assert np.all(np.abs(hist.x_meas[held] - hist.d_cmd[held]) <= limit)
+
+
+@pytest.mark.batch_runs("lifecycle-held")
+def test_deactivate_mid_test_holds_the_specimen_and_activate_resumes_bit_for_bit(batch_runs):
+    """The PDTC deactivated holds after the step in progress, the AC deactivated holds the specimen at that
+    step's target (the displacement measured there within the interlock's tracking limit of it); the
+    operator's resume cannot undo the PDTC's hold; activate (the AC, then the PDTC) resumes, and the test ends
+    as the uninterrupted run, bit for bit (the scenario above, in the session's batch)."""
+    batch_runs["lifecycle-held"]
 
 
 def _status_until(run: Path, env: dict, needle: str, tries: int = 120) -> str:

@@ -4,8 +4,9 @@ and the tear-down in the reverse order, by each node's standard lifecycle servic
 The node processes run with ``PDTM_LIFECYCLE=external``: each node waits unconfigured.  The launcher (one
 :class:`~pdtm_ros.launch.operator.Operator` in its process, with the rig's operator token) then
 
-1. configures every node, in the rig's order (the recorder, the plant, the AC, the PDTC): parameters, the AC's
-   eq. (5), buffers, endpoints; a refusal ends the bring-up with the node's reason (:class:`Refused`);
+1. configures every node (the requests sent at once, so the processes configure themselves side by side; the
+   answers read in the rig's order: the recorder, the plant, the AC, the PDTC): parameters, the AC's eq. (5),
+   buffers, endpoints; a refusal ends the bring-up with the node's reason (:class:`Refused`);
 2. activates the recorder (it must hear everything), then the plant (building and hydraulic_actuators, or the
    hardware bridge), then the AC, then the PDTC (or the site server).
 
@@ -58,22 +59,30 @@ class LabDrive:
 
     def transition(self, node: str, transition: str, goal: str) -> None:
         """``node`` takes ``transition`` and is in state ``goal`` (its get_state); Refused, BringUpError."""
-        gone, ros_name = self.gone(node), ros_node_name(node)
+        self.transitions([node], transition, goal)
+
+    def transitions(self, nodes: list[str], transition: str, goal: str) -> None:
+        """Every node of ``nodes`` takes ``transition`` (the requests sent at once: their processes work side
+        by side) and is in state ``goal`` (its get_state); the answers are checked in the order of ``nodes``,
+        the first refusal raising Refused, a node that did not answer or whose process ended BringUpError."""
+        gone = {node: self.gone(node) for node in nodes}
         try:
-            ok, line = self.op.lifecycle(ros_name, transition, self.token, gone)
-            state = self.op.lifecycle_state(ros_name, gone) if ok else "refused"
+            answers = self.op.lifecycle_all([(ros_node_name(n), gone[n]) for n in nodes], transition, self.token)
+            states = [self.op.lifecycle_state(ros_node_name(n), gone[n]) if ok else "refused"
+                      for n, (ok, _line) in zip(nodes, answers)]
         except (NodeMissing, OperatorError) as exc:
-            raise BringUpError(f"{transition} {node}: {exc}" + self._ended(node)) from None
-        self.log.append([node, transition, state])
-        if not ok:
-            raise Refused(line)
-        if state == "finalized" and transition == "activate" and self.run.process_of(node).popen.poll() == 0:
-            return  # (a short test that was over before the answer to get_state: the PDTC is done)
-        if gone():
-            raise BringUpError(f"{transition} {node}: " + ("the launcher was told to stop" if self.interrupted() else
-                                                           "its process ended" + self._ended(node)))
-        if state != goal:
-            raise BringUpError(f"{transition} {node}: {node} is {state}, not {goal}")
+            raise BringUpError(f"{transition} {', '.join(nodes)}: {exc}" + "".join(map(self._ended, nodes))) from None
+        for node, (ok, line), state in zip(nodes, answers, states):
+            self.log.append([node, transition, state])
+            if not ok:
+                raise Refused(line)
+            if state == "finalized" and transition == "activate" and self.run.process_of(node).popen.poll() == 0:
+                continue  # (a short test that was over before the answer to get_state: the PDTC is done)
+            if gone[node]():
+                raise BringUpError(f"{transition} {node}: " + ("the launcher was told to stop" if self.interrupted()
+                                                               else "its process ended" + self._ended(node)))
+            if state != goal:
+                raise BringUpError(f"{transition} {node}: {node} is {state}, not {goal}")
 
     def _ended(self, node: str) -> str:
         p = self.run.process_of(node)
@@ -81,9 +90,9 @@ class LabDrive:
                                     f"{p.log_path}:\n{p.tail(6)})"
 
     def bring_up(self) -> None:
-        """Configure every node, then activate them in the lab's order (module doc)."""
-        for node in self.nodes:
-            self.transition(node, "configure", "inactive")
+        """Configure every node (all at once: each process configures itself), then activate them one by
+        one in the lab's order (module doc)."""
+        self.transitions(self.nodes, "configure", "inactive")
         for node in self.nodes:
             self.transition(node, "activate", "active")
 

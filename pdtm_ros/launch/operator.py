@@ -157,21 +157,31 @@ class Operator:
         again every RESEND s until one is answered: DDS may lose an answer (ros/safety.operator_service), and
         the rig answers a request sent again as it did the first.  None once ``gone()`` (the server's process
         ended: a shutdown's answer may go with it)."""
-        futures = []
+        return self.requests([(client, service, request, gone)])[0]
 
-        def answer():
-            return next((f.result() for f in futures if f.done()), None)
+    def requests(self, calls: list) -> list:
+        """:meth:`request` of each of ``calls`` [(client, service, request, gone)], all sent before any answer
+        is awaited (their servers work on them side by side): the answers, in the order of ``calls``."""
+        futures: list[list] = [[] for _ in calls]
+
+        def answer(i):
+            return next((f.result() for f in futures[i] if f.done()), None)
+
+        def settled(i):
+            gone = calls[i][3]
+            return answer(i) is not None or (gone is not None and gone())
 
         end = time.monotonic() + self.timeout
-        while answer() is None:
-            if gone is not None and gone():
-                return None
+        while not all(settled(i) for i in range(len(calls))):
             if time.monotonic() > end:
-                raise OperatorError(f"{service} did not answer within {self.timeout:g} s")
-            futures.append(client.call_async(request))
-            self.spin_until(lambda: answer() is not None or (gone is not None and gone()),
+                late = ", ".join(calls[i][1] for i in range(len(calls)) if not settled(i))
+                raise OperatorError(f"{late} did not answer within {self.timeout:g} s")
+            for i, (client, _service, request, _gone) in enumerate(calls):
+                if not settled(i):
+                    futures[i].append(client.call_async(request))
+            self.spin_until(lambda: all(settled(i) for i in range(len(calls))),
                             min(RESEND, max(end - time.monotonic(), 0.0)))
-        return answer()
+        return [answer(i) for i in range(len(calls))]
 
     # -- managed nodes: the standard lifecycle services (docs/lifecycle-design.md) ----------------------------
     def lifecycle_client(self, srv_type, node: str, name: str, gone=None):
@@ -229,31 +239,44 @@ class Operator:
         label with a request id, for the transitions that need it; the launcher gives it for every one):
         (success, one line: the state it is in now, or why it refused: the node's reason from its
         /diagnostics).  ``gone()``: the node's process ended (a shutdown's answer may go with it)."""
+        return self.lifecycle_all([(node, gone)], transition, token)[0]
+
+    def lifecycle_all(self, nodes: list, transition: str, token: str | None) -> list[tuple[bool, str]]:
+        """:meth:`lifecycle` of each of ``nodes`` [(node, gone)], every request sent before any answer is
+        awaited (the nodes' processes take the transition side by side): the answers, in the order of
+        ``nodes``."""
         from lifecycle_msgs.msg import Transition
         from lifecycle_msgs.srv import ChangeState
 
         from pdtm_ros.ros.safety import REQUEST_ID_SEP
 
-        heard = self.heard(node)  # its reason when it refuses
-        client = self.lifecycle_client(ChangeState, node, "change_state", gone)
-        self.spin_until(lambda: bool(heard), self.timeout)  # (its reports reach this reader: one refusal will too)
-        before = len(heard)
-        label = f"{transition}{REQUEST_ID_SEP}{token}{REQUEST_ID_SEP}{uuid.uuid4().hex}" if token else transition
-        got = self.request(client, f"/{node}/change_state", ChangeState.Request(transition=Transition(label=label)),
-                           gone)
-        ok = got is None and transition == "shutdown" or got is not None and got.success
+        heard = [self.heard(node) for node, _gone in nodes]  # each node's reason when it refuses
+        clients = [self.lifecycle_client(ChangeState, node, "change_state", gone) for node, gone in nodes]
+        self.spin_until(lambda: all(heard), self.timeout)  # (their reports reach this reader: a refusal will too)
+        before = [len(h) for h in heard]
 
-        def reason():
-            return next((st.message for st in heard[before:] if "refused" in st.message), None)
+        def request():
+            label = f"{transition}{REQUEST_ID_SEP}{token}{REQUEST_ID_SEP}{uuid.uuid4().hex}" if token else transition
+            return ChangeState.Request(transition=Transition(label=label))
 
-        if not ok:
-            self.spin_until(lambda: reason() is not None, self.timeout)
-        if ok and transition == "shutdown":  # (finalized, the node stops and leaves the graph)
-            return True, f"{node}: shutdown done; {node} stops"
-        state = self.lifecycle_state(node, gone)
-        if ok:
-            return True, f"{node}: {transition} done; {node} is {state}"
-        return False, f"{node}: {reason() or transition + ' refused'}; {node} is {state}"
+        answers = self.requests([(client, f"/{node}/change_state", request(), gone)
+                                 for client, (node, gone) in zip(clients, nodes)])
+        out = []
+        for (node, gone), got, said, n0 in zip(nodes, answers, heard, before):
+            ok = got is None and transition == "shutdown" or got is not None and got.success
+
+            def reason(said=said, n0=n0):
+                return next((st.message for st in said[n0:] if "refused" in st.message), None)
+
+            if not ok:
+                self.spin_until(lambda: reason() is not None, self.timeout)
+            if ok and transition == "shutdown":  # (finalized, the node stops and leaves the graph)
+                out.append((True, f"{node}: shutdown done; {node} stops"))
+                continue
+            state = self.lifecycle_state(node, gone)
+            out.append((True, f"{node}: {transition} done; {node} is {state}") if ok else
+                       (False, f"{node}: {reason() or transition + ' refused'}; {node} is {state}"))
+        return out
 
     def latched(self, topic: str, settle: float = 0.3) -> list:
         """The messages a latched DiagnosticArray topic holds: its history arrives as one burst once the
