@@ -201,15 +201,22 @@ class Operator:
         return client
 
     def lifecycle_state(self, node: str, gone=None) -> str:
-        """``node``'s state now (its ~/get_state)."""
+        """``node``'s state now (its ~/get_state); ``finalized`` once ``gone()`` (its process ended meanwhile,
+        e.g. a short test over before the answer: it has left the graph)."""
         from lifecycle_msgs.srv import GetState
 
-        client = self.lifecycle_client(GetState, node, "get_state", gone)
+        try:
+            client = self.lifecycle_client(GetState, node, "get_state", gone)
+        except NodeMissing:
+            if gone is not None and gone():
+                return "finalized"
+            raise
         got = self.request(client, f"/{node}/get_state", GetState.Request(), gone)
         return "finalized" if got is None else got.current_state.label
 
-    def lifecycle_states(self) -> list[tuple[str, str]]:
-        """(node, state) of every lab node in the rig's graph; NodeMissing if there is none."""
+    def lifecycle_states(self, expected: list[str] = ()) -> list[tuple[str, str]]:
+        """(node, state) of every lab node in the rig's graph, once the ``expected`` ones (ROS names) are
+        there too (within the timeout); NodeMissing if there is none."""
         from pdtm_ros.interfaces import LAB_NODES
 
         def present():
@@ -218,7 +225,8 @@ class Operator:
         if not self.spin_until(lambda: bool(present()), self.timeout):
             raise NodeMissing(f"no lab node on ROS_DOMAIN_ID {self.domain} within {self.timeout:g} s: is the rig "
                               "running? (pdtm rig writes RUN/ros_domain_id)")
-        self.spin_until(lambda: False, 0.5)  # (the rest of the graph)
+        self.spin_until(lambda: set(expected) <= set(present()), self.timeout)  # (the rest of the graph)
+        self.spin_until(lambda: False, 0.5)
         return [(n, self.lifecycle_state(n)) for n in present()]
 
     def heard(self, node: str) -> list:
@@ -390,7 +398,10 @@ def lifecycle_command(opts) -> int:
     op = Operator(domain, opts.timeout)
     try:
         if opts.node is None:
-            lines = [f"{n}: {state}" for n, state in op.lifecycle_states()]
+            # the rig's nodes, by the logs it writes (RUN/logs/<node>.log): the listing waits for each of them
+            logs = Path(opts.run) / "logs"
+            expected = [ros_node_name(n) for n in LAB_NODES if (logs / f"{n}.log").is_file()]
+            lines = [f"{n}: {state}" for n, state in op.lifecycle_states(expected)]
             ok, message = True, "\n".join(lines)
         elif transition == "get":
             ok, message = True, f"{opts.node}: {op.lifecycle_state(node)}"
