@@ -139,8 +139,6 @@ def _diagnostics_of(ctx_node, executor, name: str, key: str, want: str, timeout:
 def test_activate_without_the_token_is_refused_and_counted(tmp_path, ros_env):
     import rclpy
     from lifecycle_msgs.msg import Transition
-    from lifecycle_msgs.srv import ChangeState
-    from rclpy.executors import SingleThreadedExecutor
 
     run = _run_dir(tmp_path, ros_env)
     other = _run_dir(tmp_path, ros_env, "another-rig")  # the same domain, another rig's token
@@ -152,14 +150,7 @@ def test_activate_without_the_token_is_refused_and_counted(tmp_path, ros_env):
         assert got.returncode == 0 and got.stdout.strip() == f"pdtm lifecycle: {AC}: configure done; {AC} is " \
                                                                "inactive", got.stdout + got.stderr
         # a standard client (as `ros2 lifecycle set`): the transition by id, no token
-        client_node = rclpy.create_node("lifecycle_probe", context=ctx, start_parameter_services=False)
-        executor = SingleThreadedExecutor(context=ctx)
-        executor.add_node(client_node)
-        client = client_node.create_client(ChangeState, f"/{AC}/change_state")
-        assert client.wait_for_service(timeout_sec=60.0)
-        future = client.call_async(ChangeState.Request(transition=Transition(id=Transition.TRANSITION_ACTIVATE)))
-        executor.spin_until_future_complete(future, timeout_sec=60.0)
-        assert future.done() and future.result().success is False
+        client_node, executor = _standard_transition(ctx, Transition.TRANSITION_ACTIVATE)
         assert _diagnostics_of(client_node, executor, AC, "operator requests refused", "1")
         # pdtm with another rig's token: refused, the reason in one line, counted
         wrong = _lifecycle(other, ros_env, AC, "activate")
@@ -173,6 +164,25 @@ def test_activate_without_the_token_is_refused_and_counted(tmp_path, ros_env):
     finally:
         ctx.try_shutdown()
         _shut_down(proc, run, ros_env)
+
+
+def _standard_transition(ctx, transition_id: int):
+    """The AC asked for transition ``transition_id`` by a standard client (as `ros2 lifecycle set`: the
+    transition by id, no token) in context ``ctx``, which refuses it: (the client's node, its executor)."""
+    import rclpy
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+    from rclpy.executors import SingleThreadedExecutor
+
+    client_node = rclpy.create_node("lifecycle_probe", context=ctx, start_parameter_services=False)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(client_node)
+    client = client_node.create_client(ChangeState, f"/{AC}/change_state")
+    assert client.wait_for_service(timeout_sec=60.0)
+    future = client.call_async(ChangeState.Request(transition=Transition(id=transition_id)))
+    executor.spin_until_future_complete(future, timeout_sec=60.0)
+    assert future.done() and future.result().success is False
+    return client_node, executor
 
 
 def _set_parameter(ctx_node, executor, node: str, name: str, values: list[float]) -> None:
@@ -197,8 +207,6 @@ def test_cleanup_needs_the_token_releases_and_a_new_configure_reads_the_paramete
     configure made was released: nothing is made twice, nothing refuses)."""
     import rclpy
     from lifecycle_msgs.msg import Transition
-    from lifecycle_msgs.srv import ChangeState
-    from rclpy.executors import SingleThreadedExecutor
 
     run = _run_dir(tmp_path, ros_env)
     params = _params(tmp_path)
@@ -209,14 +217,7 @@ def test_cleanup_needs_the_token_releases_and_a_new_configure_reads_the_paramete
     try:
         got = _lifecycle(run, ros_env, AC, "configure")
         assert got.returncode == 0, got.stdout + got.stderr
-        client_node = rclpy.create_node("lifecycle_probe", context=ctx, start_parameter_services=False)
-        executor = SingleThreadedExecutor(context=ctx)
-        executor.add_node(client_node)
-        client = client_node.create_client(ChangeState, f"/{AC}/change_state")
-        assert client.wait_for_service(timeout_sec=60.0)
-        future = client.call_async(ChangeState.Request(transition=Transition(id=Transition.TRANSITION_CLEANUP)))
-        executor.spin_until_future_complete(future, timeout_sec=60.0)
-        assert future.done() and future.result().success is False
+        client_node, executor = _standard_transition(ctx, Transition.TRANSITION_CLEANUP)
         assert _diagnostics_of(client_node, executor, AC, "operator requests refused", "1")
         assert _lifecycle(run, ros_env, AC).stdout.strip() == f"pdtm lifecycle: {AC}: inactive"
         assert f"refused {AC} cleanup (#1): not authorized: the request carries no operator token" in \
