@@ -68,12 +68,10 @@ class LabDrive:
         gone = {node: self.gone(node) for node in nodes}
         try:
             answers = self.op.lifecycle_all([(ros_node_name(n), gone[n]) for n in nodes], transition, self.token)
-            states = [self.op.lifecycle_state(ros_node_name(n), gone[n]) if ok else "refused"
-                      for n, (ok, _line) in zip(nodes, answers)]
         except (NodeMissing, OperatorError) as exc:
             raise BringUpError(f"{transition} {', '.join(nodes)}: {exc}" + "".join(map(self._ended, nodes))) from None
-        for node, (ok, line), state in zip(nodes, answers, states):
-            self.log.append([node, transition, state])
+        for node, (ok, line, state) in zip(nodes, answers):
+            self.log.append([node, transition, state if ok else "refused"])
             if not ok:
                 raise Refused(line)
             if state == "finalized" and transition == "activate" and self.run.process_of(node).popen.poll() == 0:

@@ -247,12 +247,13 @@ class Operator:
         label with a request id, for the transitions that need it; the launcher gives it for every one):
         (success, one line: the state it is in now, or why it refused: the node's reason from its
         /diagnostics).  ``gone()``: the node's process ended (a shutdown's answer may go with it)."""
-        return self.lifecycle_all([(node, gone)], transition, token)[0]
+        ok, line, _state = self.lifecycle_all([(node, gone)], transition, token)[0]
+        return ok, line
 
-    def lifecycle_all(self, nodes: list, transition: str, token: str | None) -> list[tuple[bool, str]]:
+    def lifecycle_all(self, nodes: list, transition: str, token: str | None) -> list[tuple[bool, str, str]]:
         """:meth:`lifecycle` of each of ``nodes`` [(node, gone)], every request sent before any answer is
-        awaited (the nodes' processes take the transition side by side): the answers, in the order of
-        ``nodes``."""
+        awaited (the nodes' processes take the transition side by side): (success, the line, the state the
+        node is in after it, by its get_state), in the order of ``nodes``."""
         from lifecycle_msgs.msg import Transition
         from lifecycle_msgs.srv import ChangeState
 
@@ -279,11 +280,11 @@ class Operator:
             if not ok:
                 self.spin_until(lambda: reason() is not None, self.timeout)
             if ok and transition == "shutdown":  # (finalized, the node stops and leaves the graph)
-                out.append((True, f"{node}: shutdown done; {node} stops"))
+                out.append((True, f"{node}: shutdown done; {node} stops", "finalized"))
                 continue
             state = self.lifecycle_state(node, gone)
-            out.append((True, f"{node}: {transition} done; {node} is {state}") if ok else
-                       (False, f"{node}: {reason() or transition + ' refused'}; {node} is {state}"))
+            out.append((True, f"{node}: {transition} done; {node} is {state}", state) if ok else
+                       (False, f"{node}: {reason() or transition + ' refused'}; {node} is {state}", state))
         return out
 
     def latched(self, topic: str, settle: float = 0.3) -> list:
