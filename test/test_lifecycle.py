@@ -16,7 +16,9 @@ by them (launch/bringup.py).
 * a rig whose AC's gains break (5): the AC refuses configure, the rig does not start (exit 2, the reason, no
   completed bag, nothing activated);
 * deactivate mid-test (the PDTC, then the AC) holds the specimen, cleanup of the held AC is refused,
-  activate resumes: bit for bit the uninterrupted run.
+  activate resumes: bit for bit the uninterrupted run;
+* the cleaned-up-and-configured-again rig and the deactivated one on both servo paths (``--servo python`` and
+  ``compiled``: the AC's compiled loop is built at configure, released by cleanup, and holds while inactive).
 """
 import json
 import signal
@@ -29,8 +31,8 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import (CONFIG, OPERATOR_RUN, ROOT, SHORT, batch_scenario, pdtm, project_processes, start_rig,
-                      wait_for_tick0)
+from conftest import (CONFIG, OPERATOR_RUN, ROOT, SHORT, batch_scenario, batch_scenario_per_servo_path, pdtm,
+                      per_servo_path, project_processes, start_rig, wait_for_tick0)
 
 AC = "actuator_controller"
 KH, GD, GF_BAD = 1.2e9, 30.0, 2.0e-8  # floor 1: Kh Gf = 24 A/m < Gd = 30 A/m, so (5) Kh Gf > Gd > 0 fails
@@ -371,17 +373,17 @@ class CycledDrive(LabDrive):
 
 rig.LabDrive = CycledDrive
 cfg = load_config(sys.argv[1]).replace(pdtc={"motion.duration": float(sys.argv[4])})
-code, result = rig.run_rig(rig.RigSpec(cfg, Path(sys.argv[2]), quiet=True, timeout=570))
+code, result = rig.run_rig(rig.RigSpec(cfg, Path(sys.argv[2]), quiet=True, timeout=570, servo=sys.argv[5]))
 raise SystemExit(code)
 """
 
 
-@batch_scenario("lifecycle-cycled", cost=1.0)
-def _a_rig_whose_ac_and_pdtc_were_cleaned_up_and_configured_again(tmp_path, ros_env) -> Path:
+@batch_scenario_per_servo_path("lifecycle-cycled", cost=1.0)
+def _a_rig_whose_ac_and_pdtc_were_cleaned_up_and_configured_again(tmp_path, ros_env, servo) -> Path:
     from pdtm_ros.io.bag import custom_data
 
     out, answer = tmp_path / "cycled", tmp_path / "building-cleanup.json"
-    got = subprocess.run([sys.executable, "-c", RIG_CYCLED, str(CONFIG), str(out), str(answer), SHORT],
+    got = subprocess.run([sys.executable, "-c", RIG_CYCLED, str(CONFIG), str(out), str(answer), SHORT, servo],
                          env=ros_env, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert got.returncode == 0, got.stdout + got.stderr
     result = json.loads((out / "result.json").read_text())
@@ -402,14 +404,16 @@ def _a_rig_whose_ac_and_pdtc_were_cleaned_up_and_configured_again(tmp_path, ros_
     return out
 
 
-@pytest.mark.batch_runs("lifecycle-cycled")
-def test_a_rig_whose_ac_and_pdtc_were_cleaned_up_and_configured_again_runs_bit_for_bit(batch_runs, reference):
+@pytest.mark.batch_runs(*per_servo_path("lifecycle-cycled"))
+@pytest.mark.parametrize("job", per_servo_path("lifecycle-cycled"))
+def test_a_rig_whose_ac_and_pdtc_were_cleaned_up_and_configured_again_runs_bit_for_bit(batch_runs, reference, job):
     """The launcher's library call with its bring-up changed (the scenario above, in the session's batch):
     every node configured, the AC and the PDTC cleaned up and configured again, then the activations: the
     test runs to its end and gives the reference run's history exactly.  The plant's container (the default
     --compose plant) refuses the cleanup of its building, with what to do: it linked its nodes' direct
-    hand-off when the last of them was configured."""
-    _bit_for_bit(batch_runs["lifecycle-cycled"], reference(SHORT, "realistic")[2])
+    hand-off when the last of them was configured.  On the compiled servo path the AC's loop, built at its
+    configure, is released by its cleanup and built anew by the second configure."""
+    _bit_for_bit(batch_runs[job], reference(SHORT, "realistic")[2])
 
 
 RIG_OF = """import json, sys
@@ -449,13 +453,13 @@ def test_a_rig_whose_ac_breaks_condition_5_does_not_start(batch_runs):
     batch_runs["lifecycle-refused"]
 
 
-@batch_scenario("lifecycle-held", cost=2.0)
-def _deactivate_mid_test_holds_the_specimen_and_activate_resumes(tmp_path, ros_env) -> None:
+@batch_scenario_per_servo_path("lifecycle-held", cost=2.0)
+def _deactivate_mid_test_holds_the_specimen_and_activate_resumes(tmp_path, ros_env, servo) -> None:
     from pdtm_ros.params.config import load_config
     from pdtm_ros.records.history import history_from_bag
 
     out = tmp_path / "held"
-    proc = start_rig(out, ros_env, OPERATOR_RUN, timeout=840)
+    proc = start_rig(out, ros_env, OPERATOR_RUN, timeout=840, servo=servo)
     try:
         wait_for_tick0(out, proc, timeout=600)
         got = _lifecycle(out, ros_env, "pdtc", "deactivate")
@@ -493,13 +497,15 @@ def _deactivate_mid_test_holds_the_specimen_and_activate_resumes(tmp_path, ros_e
     assert np.all(np.abs(hist.x_meas[held] - hist.d_cmd[held]) <= limit)
 
 
-@pytest.mark.batch_runs("lifecycle-held")
-def test_deactivate_mid_test_holds_the_specimen_and_activate_resumes_bit_for_bit(batch_runs):
+@pytest.mark.batch_runs(*per_servo_path("lifecycle-held"))
+@pytest.mark.parametrize("job", per_servo_path("lifecycle-held"))
+def test_deactivate_mid_test_holds_the_specimen_and_activate_resumes_bit_for_bit(batch_runs, job):
     """The PDTC deactivated holds after the step in progress, the AC deactivated holds the specimen at that
     step's target (the displacement measured there within the interlock's tracking limit of it); the
     operator's resume cannot undo the PDTC's hold; activate (the AC, then the PDTC) resumes, and the test ends
-    as the uninterrupted run, bit for bit (the scenario above, in the session's batch)."""
-    batch_runs["lifecycle-held"]
+    as the uninterrupted run, bit for bit (the scenario above, in the session's batch); on both servo paths,
+    the compiled AC's loop holding while its node is inactive."""
+    batch_runs[job]
 
 
 def _status_until(run: Path, env: dict, needle: str, tries: int = 120) -> str:
