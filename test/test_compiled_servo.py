@@ -8,6 +8,7 @@ import pytest
 from conftest import CONFIG, SHORT, batch_run, pdtm
 from pdtm_ros.io.bag import read_messages
 from pdtm_ros.interfaces import SERVO_TOPICS, T_PSD_STATE
+from pdtm_ros.nodes.recorder import SERVO_TAKE
 from pdtm_ros.ros.lab_node import SERVO_LOOP
 from test_rig import _equals_reference
 
@@ -36,16 +37,22 @@ def test_the_compiled_loops_equal_the_reference(batch_runs, reference, job):
                 if all(result["node_reports"][n].get(SERVO_LOOP) for n in nodes)}
     assert compiled == COMPILED[job], result["node_reports"]
     assert result["node_reports"]["actuator_controller"]["published /ac/valve_current"] == str(ticks)
+    assert result["node_reports"]["recorder"][SERVO_TAKE] == "compiled take"  # (its bag: the test below)
 
 
 @pytest.mark.batch_runs("rig-realistic", *COMPILED)
 @pytest.mark.parametrize("job", list(COMPILED))
 def test_both_servo_paths_record_the_same_bytes(batch_runs, job):
-    """Every servo message and every PsD state of the compiled path's bag is, byte for byte and in order, the
-    Python path's (sim clock: the same test gives the same messages whatever runs the ticks)."""
-    bags = [batch_runs[name][1] / "bag" for name in ("rig-realistic", job)]
+    """Every servo message and every PsD state of the compiled path's bag is, byte for byte, at the same bag
+    time and in order, the
+    Python path's (sim clock: the same test gives the same messages whatever runs the ticks, and whichever
+    take the recorder used: its Python path's in the first, the compiled one in the second)."""
+    runs = [batch_runs[name][1] for name in ("rig-realistic", job)]
+    takes = [json.loads((out / "result.json").read_text())["node_reports"]["recorder"][SERVO_TAKE] for out in runs]
+    assert takes == ["python", "compiled take"], takes
+    bags = [out / "bag" for out in runs]
     for topic in (*SERVO_TOPICS, T_PSD_STATE):
-        python, compiled = ([raw for _t, _time, raw in read_messages(bag, [topic])] for bag in bags)
+        python, compiled = ([(time, raw) for _t, time, raw in read_messages(bag, [topic])] for bag in bags)
         assert len(python) > 29, topic  # (at least one message a PsD step on each)
         assert len(compiled) == len(python), topic
         assert compiled == python, topic

@@ -131,8 +131,9 @@ class Loop:
         self.node.destroy_node()
 
 
-def start_peer(n: int, readers: int) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, __file__, "peer", str(n), str(readers)], cwd=ROOT,
+def start_peer(n: int, readers: int, echoes: bool = True) -> subprocess.Popen:
+    """The peer (below): ``n`` messages on CMD to ``readers`` readers, and ``echoes`` of them expected on ECHO."""
+    return subprocess.Popen([sys.executable, __file__, "peer", str(n), str(readers), str(int(echoes))], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
 
 
@@ -249,10 +250,65 @@ def test_the_executor_never_takes_from_the_loop_subscription(ros):
     assert g["cmd_subscribers"].count([LOOP_NODE, "sensor_msgs/msg/JointState", "RELIABLE", "VOLATILE"]) == 2
 
 
+def test_the_recorders_compiled_take_gives_each_reader_what_rclpy_takes_in_order(ros):
+    """The recorder's compiled take (ros/compiled/recorder_take.py) on two PolledReaders of CMD, with a ring
+    of 7 slots (so that it stops full and goes on where it stopped), beside a third reader that rclpy's
+    take_all empties: each reader's messages, oldest first, are the peer's n messages byte for byte (its
+    wire's encoding), each with its header stamp and a reception time taken between the peer's start and
+    the end of the take (the system clock's, as rclpy's info dict reports it)."""
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from sensor_msgs.msg import JointState
+
+    from pdtm_ros.ros.compiled import recorder_take as ring
+    from pdtm_ros.ros.publishing import PolledReader
+    from pdtm_ros.ros.servo_cdr import FIELDS, JointStateWire
+
+    wire = JointStateWire(NAMES, FIELDS)
+    want = [bytes(wire.encode(m["stamp_ns"], m["position"], m["velocity"], m["effort"])) for m in map(sent, range(N))]
+    node = rclpy.create_node(LOOP_NODE, context=ros)
+    node.create_publisher(JointState, ECHO, qos())  # (what the peer waits for besides the readers)
+    executor = EventsExecutor(context=ros)
+    executor.add_node(node)
+    readers = [PolledReader(node, JointState, CMD, qos()) for _ in range(3)]
+    take = ring.RingTake(readers[:2], ros)
+    take.slots = take.slots[:7]
+    got = {0: [], 1: []}
+    control = []
+    try:
+        t0 = time.time_ns()
+        proc = start_peer(N, readers=3, echoes=False)
+        deadline = time.monotonic() + 120  # (a hang guard)
+        while (len(control) < N or min(len(g) for g in got.values()) < N) and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+            control += [data for data, _info in readers[2].take_all()]
+            full = True
+            while full:
+                slots, data, full = take.take()
+                for row, raw in zip(slots.tolist(), data):
+                    got[row[ring.READER]].append((raw, row[ring.STAMP], row[ring.RECEIVED]))
+        t1 = time.time_ns()
+        peer_result(proc)
+    finally:
+        take.close()
+        for reader in readers:
+            reader.destroy()
+        executor.shutdown()
+        node.destroy_node()
+    assert control == want
+    for r, messages in got.items():
+        assert [raw for raw, _s, _t in messages] == want, r
+        assert [stamp for _r, stamp, _t in messages] == [sent(i)["stamp_ns"] for i in range(N)], r
+        received = [t for _r, _s, t in messages]
+        assert t0 <= received[0] and received == sorted(received) and received[-1] <= t1, (r, t0, received, t1)
+    assert take.taken == 2 * N
+
+
 # ------------------------------------------------------------------------------------------- the peer
-def peer(n: int, readers: int) -> None:
+def peer(n: int, readers: int, echoes_expected: bool = True) -> None:
     """Plain rclpy: wait for the loop node's readers and writer, send n messages on CMD, take the n echoes on
-    ECHO (raw, rclpy's deserializer), print them with what the graph shows of the loop node."""
+    ECHO (raw, rclpy's deserializer; none if not ``echoes_expected``), print them with what the graph shows of
+    the loop node."""
     import rclpy
     from rclpy.experimental import EventsExecutor
     from rclpy.serialization import deserialize_message
@@ -284,7 +340,7 @@ def peer(n: int, readers: int) -> None:
         m = sent(i)
         pub.publish(wire.encode(m["stamp_ns"], m["position"], m["velocity"], m["effort"]))
     t0 = time.monotonic()
-    while len(echoes) < n and time.monotonic() - t0 < 30:
+    while len(echoes) < n * echoes_expected and time.monotonic() - t0 < 30:
         executor.spin_once(timeout_sec=0.05)
     out = []
     for raw in echoes:
@@ -300,4 +356,4 @@ def peer(n: int, readers: int) -> None:
 
 if __name__ == "__main__":
     if sys.argv[1] == "peer":
-        peer(int(sys.argv[2]), int(sys.argv[3]))
+        peer(int(sys.argv[2]), int(sys.argv[3]), bool(int(sys.argv[4])))

@@ -209,6 +209,7 @@ class TickTime:
     def __init__(self, take_queued):
         self.take_queued, self.now_ns = take_queued, 0
 
+    by = "stamp"  # (the time a compiled take reads: ros/compiled/recorder_take.py)
     of = staticmethod(lambda data, info: stamp_ns(data))
 
     def recorded(self, t: int) -> None:
@@ -223,6 +224,7 @@ class ReceiveTime:
     """A recorder's bag time stamps in real clock: a servo message's DDS reception time; one that arrives
     by callback, the system clock's."""
 
+    by = "received"
     of = staticmethod(lambda data, info: info["received_timestamp"])
     recorded = staticmethod(lambda t: None)
     receive_ns = staticmethod(time.time_ns)

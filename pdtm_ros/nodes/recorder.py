@@ -31,6 +31,10 @@ one subscriber count per topic and batch.  The live topics are not recorded (the
 
 A recorder cleaned up (the lifecycle's cleanup, before the test started) closes its bag as aborted; configured
 again it needs a new ``output`` directory (a bag is never overwritten).
+
+With ``PDTM_SERVO=compiled`` (``pdtm rig --servo compiled``) the servo-rate readers are taken by one compiled
+call per batch (:mod:`pdtm_ros.ros.compiled.recorder_take`: the same messages, times and order, without an
+rclpy take per message); the bag is the Python path's.
 """
 from __future__ import annotations
 
@@ -39,6 +43,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import String
@@ -60,10 +65,12 @@ RESENDABLE = (T_PSD_STATE, T_COMMAND)  # a restarted PDTC re-sends these (nodes/
 ON_DEMAND = (T_ESTOP,)  # recorded when published; no writer to wait for at the start
 LIVENESS = (T_HEARTBEAT, T_DIAGNOSTICS)  # periodic while any node lives, the recorder's own beats among them
 POLL_PERIOD = 0.01  # s between batches taken from the servo-rate readers
+SERVO_TAKE = "servo take"  # a figure: what takes the servo-rate readers' messages (python, or the compiled take)
 
 
 class RecorderNode(LabNode):
     section = "recorder"
+    ring = None  # the compiled take of the servo-rate readers (configure), if PDTM_SERVO=compiled
 
     def __init__(self):
         super().__init__("recorder")
@@ -101,13 +108,32 @@ class RecorderNode(LabNode):
             else:
                 self.subs.append(self.create_subscription(msg_class(msgtype), topic, self._writer_for(topic),
                                                           reader_qos, raw=True))
+        self.ring = self._compiled_take()
         if self.polled:
             self.create_timer(POLL_PERIOD, self.take_polled)
+
+    def _compiled_take(self):
+        """The compiled take of the servo-rate readers if ``PDTM_SERVO=compiled`` (None: the Python path's)."""
+        from pdtm_ros.ros.compiled import servo_path
+
+        if not self.polled or servo_path() != "compiled":
+            return None
+        from pdtm_ros.interfaces import SERVO_ENV
+        from pdtm_ros.ros.compiled.recorder_take import RingTake
+        from pdtm_ros.ros.rcl_direct import RclMismatch
+
+        try:
+            return RingTake(self.polled, self.context)
+        except RclMismatch as exc:
+            raise ConfigError(f"{SERVO_ENV}=compiled: {exc}") from None
 
     def take_polled(self) -> None:
         """Record what waits in the servo-rate readers, in time order, and republish its live ticks on the
         live topics that have a reader; sim: the newest tick time read becomes the time stamp of the topics
         that arrive by callback."""
+        if self.ring is not None and not any(reader.handed for reader in self.polled):
+            self._take_ring()
+            return
         batch, time_of = [], self.bag_time.of
         for reader in self.polled:
             topic = reader.topic_name
@@ -126,8 +152,33 @@ class RecorderNode(LabNode):
                 self.live_published += 1
         self.bag_time.recorded(batch[-1][0])
 
+    def _take_ring(self) -> None:
+        """:meth:`take_polled` by the compiled take: its batches in the bag's time order (a stable sort of the
+        readers' messages, each reader's oldest first, as the Python path's sort), the live ticks republished."""
+        from pdtm_ros.ros.compiled import recorder_take as ring
+
+        column = ring.STAMP if self.bag_time.by == "stamp" else ring.RECEIVED
+        topics = [reader.topic_name for reader in self.polled]
+        lives = [self.live[topic] if self.live[topic].get_subscription_count() else None for topic in topics]
+        add, tick_of, every = self.bag.add, self.ticks.tick_of_ns, self.live_every
+        full = True
+        while full:
+            slots, data, full = self.ring.take()
+            if not data:
+                return
+            order = np.argsort(slots[:, column], kind="stable").tolist()
+            times, stamps, readers = (slots[:, c].tolist() for c in (column, ring.STAMP, ring.READER))
+            for i in order:
+                add(topics[readers[i]], data[i], times[i])
+                live = lives[readers[i]]
+                if live is not None and tick_of(stamps[i]) % every == 0:
+                    live.publish(data[i])
+                    self.live_published += 1
+            self.bag_time.recorded(times[order[-1]])
+
     def figures(self) -> dict:
-        return {**super().figures(), "live samples republished": self.live_published}
+        return {**super().figures(), "live samples republished": self.live_published,
+                SERVO_TAKE: "python" if self.ring is None else self.ring.name}
 
     def _writer_for(self, topic: str):
         add = self.bag.add
@@ -217,6 +268,8 @@ class RecorderNode(LabNode):
 
     def _close(self, cleaned_up: bool = False) -> None:
         """Close the bag with the test's status (``cleaned_up``: aborted, by the recorder's cleanup)."""
+        if self.ring is not None:  # (no take after the bag is closed; the readers' handles released)
+            self.ring.close()
         status, detail = self.test_status
         completed = status == "done" and not cleaned_up
         stopped_by = "its cleanup (lifecycle), before the test started" if cleaned_up else self.stop_reason

@@ -157,8 +157,8 @@ def _compiled_loop(nodes: list[LabNode], handoff: bool):
     names = [node.get_name() for node in nodes]
     loop = loop_of(names)
     why = no_loop(names)
-    if loop is None and why is None:
-        return None  # (nodes that tick at no servo rate: their Python path)
+    if loop in (None, "recorder") and why is None:
+        return None  # (nodes that tick at no servo rate: their Python path; the recorder makes its compiled take)
     why = why or unsupported(nodes[0].cfg.shared, [names])
     if why is None and loop == "plant" and not handoff:
         why = "the composed plant's compiled loop needs the container's direct hand-off (PDTM_CONTAINER_DELIVERY=handoff)"

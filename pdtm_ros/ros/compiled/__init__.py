@@ -10,7 +10,9 @@
 * :mod:`.plant_loop` — the composed plant's servo loop (the ``building`` and ``hydraulic_actuators``
   nodes of one process), on the core's kernels (:mod:`pdtm_ros.core.fused_servo` inlines the same ones);
 * :mod:`.ac_loop` — the actuator controller's servo loop (the node alone in its process), on the same
-  kernels, its step protocol left to :class:`~pdtm_ros.core.ac_sequencer.AcSequencer`.
+  kernels, its step protocol left to :class:`~pdtm_ros.core.ac_sequencer.AcSequencer`;
+* :mod:`.recorder_take` — the recorder's take of the servo streams (no loop: one compiled call per batch,
+  which the node makes itself).
 
 ``PDTM_SERVO`` is per process: the launcher gives ``compiled`` to the processes whose nodes have a compiled
 loop (:func:`loop_of`) and ``python`` to the others (:func:`process_servo_path`).
@@ -23,7 +25,8 @@ from pdtm_ros.interfaces import SERVO_ENV, SERVO_PATHS
 
 PLANT_NODES = frozenset(("building", "hydraulic_actuators"))  # the nodes the compiled plant loop runs
 AC_NODES = frozenset(("actuator_controller",))  # the node the compiled AC loop runs
-LOOPS = {PLANT_NODES: "plant", AC_NODES: "ac"}  # a process's nodes -> its compiled loop
+RECORDER_NODES = frozenset(("recorder",))  # the node whose servo-rate readers a compiled take empties
+LOOPS = {PLANT_NODES: "plant", AC_NODES: "ac", RECORDER_NODES: "recorder"}  # a process's nodes -> its compiled path
 SERVO_NODES = PLANT_NODES | AC_NODES  # the nodes that tick at the servo rate
 
 
@@ -37,7 +40,8 @@ def servo_path(env=None) -> str:
 
 def loop_of(nodes) -> str | None:
     """The compiled loop of a process hosting ``nodes`` (names): 'plant' (building and hydraulic_actuators),
-    'ac' (the actuator_controller alone), or None (none: its nodes run their Python path)."""
+    'ac' (the actuator_controller alone), 'recorder' (its compiled take), or None (none: its nodes run their
+    Python path)."""
     return LOOPS.get(frozenset(nodes))
 
 
