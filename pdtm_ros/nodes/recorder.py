@@ -116,8 +116,11 @@ class RecorderNode(LabNode):
         """The compiled take of the servo-rate readers if ``PDTM_SERVO=compiled`` (None: the Python path's)."""
         from pdtm_ros.ros.compiled import servo_path
 
-        if not self.polled or servo_path() != "compiled":
-            return None
+        try:
+            if not self.polled or servo_path() != "compiled":
+                return None
+        except ValueError as exc:  # (PDTM_SERVO neither python nor compiled: what to set)
+            raise ConfigError(str(exc)) from None
         from pdtm_ros.interfaces import SERVO_ENV
         from pdtm_ros.ros.compiled.recorder_take import RingTake
         from pdtm_ros.ros.rcl_direct import RclMismatch
