@@ -1,7 +1,8 @@
 """Benchmark of the recorder node: its CPU share at the rig's rates and the highest rate it records
 with zero drops (prints a table; not a test).
 
-    .venv/bin/python bench/bench_recorder.py [--seconds S] [--rates HZ ...] [--publishers N] [--nice N] [--json FILE]
+    .venv/bin/python bench/bench_recorder.py [--seconds S] [--rates HZ ...] [--publishers N] [--nice N]
+                                             [--servo python,compiled] [--json FILE]
 
 Publisher processes (this script with ``--publisher``; the streams shared among N of them) stream
 synthetic ``sensor_msgs/JointState``
@@ -15,7 +16,10 @@ node does, so the recorder's own accounting (metadata.yaml: recorded, published,
 prints.  The recorder's CPU share is its CPU time from the first message until it has taken the last
 one, divided by the streaming time (1.0 = one whole core).  The first rate, 1024 Hz, is the rig's full
 rate (the sim-clock rig runs ~1200 ticks/s and records /clock too).  DDS stays on this machine in a
-domain of its own (``pdtm_ros.launch.rig.ros_environment``).
+domain of its own (``pdtm_ros.launch.rig.ros_environment``).  ``--servo python,compiled`` records each rate
+with each of the recorder's takes in turn (``PDTM_SERVO``: its rclpy take per message, or its compiled take,
+:mod:`pdtm_ros.ros.compiled.recorder_take`), alternating which goes first, and prints the recorder's CPU per
+message and the compiled take's against the Python one's at the same rate.
 """
 from __future__ import annotations
 
@@ -114,18 +118,20 @@ def settle(pid: int, idle: float = 0.3, limit: float = 30.0) -> float:
     return last
 
 
-def one_rate(rate: float, seconds: float, publishers: int, nice: int, env: dict, tmp: Path) -> dict:
-    """Record the five streams at ``rate`` Hz each with a fresh recorder; the recorder's own counts."""
+def one_rate(rate: float, seconds: float, publishers: int, nice: int, env: dict, tmp: Path, take: str) -> dict:
+    """Record the five streams at ``rate`` Hz each with a fresh recorder taking them by ``take`` (PDTM_SERVO);
+    the recorder's own counts."""
+    from pdtm_ros.interfaces import SERVO_ENV
     from pdtm_ros.io.bag import custom_data
     from pdtm_ros.params.config import load_config
 
     cfg = load_config(CONFIG).with_overrides(clock_mode="real")
-    bag = tmp / f"bag-{int(rate)}"
+    bag = tmp / f"bag-{int(rate)}-{take}"
     cfg = cfg.replace(recorder={"topics": [*STREAMS, "/diagnostics"], "output": str(bag)})
-    params = tmp / f"params-{int(rate)}.yaml"
+    params = tmp / f"params-{int(rate)}-{take}.yaml"
     params.write_text(cfg.to_params_yaml())
     rec = subprocess.Popen([sys.executable, "-m", "pdtm_ros.nodes.recorder", "--ros-args", "--params-file",
-                            str(params)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+                            str(params)], env={**env, SERVO_ENV: take}, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
                            preexec_fn=lambda: os.nice(nice))
     topics = list(STREAMS)
     pubs = [subprocess.Popen([sys.executable, __file__, "--publisher", "--rate", str(rate), "--seconds", str(seconds),
@@ -161,7 +167,8 @@ def one_rate(rate: float, seconds: float, publishers: int, nice: int, env: dict,
     return {"rate": rate, "sent": sent, "reported": sum(published.get(t, 0) for t in STREAMS),
             "recorded": sum(recorded[t] for t in STREAMS), "dropped": sum(json.loads(meta["pdtm.dropped"]).values()),
             "msg_per_s": sent / secs, "recorder_cpu": (c1 - c0) / secs,
-            "publisher_cpu": max(b - a for a, b in zip(p0, p1)) / secs, "acked": all(st["acked"] for st in stats)}
+            "publisher_cpu": max(b - a for a, b in zip(p0, p1)) / secs, "acked": all(st["acked"] for st in stats),
+            "cpu_per_msg_us": 1e6 * (c1 - c0) / max(1, sent)}
 
 
 def main() -> None:
@@ -171,6 +178,8 @@ def main() -> None:
                     help="servo rates to try, Hz per stream (default 1024 ... 16384)")
     ap.add_argument("--publishers", type=int, default=1, help="publisher processes sharing the streams (1)")
     ap.add_argument("--nice", type=int, default=10, help="the recorder's nice value (the rig's: 10)")
+    ap.add_argument("--servo", default="python", metavar="P,P",
+                    help="the recorder's takes to measure, each rate with each (python, compiled; default python)")
     ap.add_argument("--publisher", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--rate", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--name", help=argparse.SUPPRESS)
@@ -188,19 +197,29 @@ def main() -> None:
     print(f"pdtm_ros recorder benchmark ({time.strftime('%Y-%m-%d %H:%M')}), {len(STREAMS)} servo streams, "
           f"{args.seconds:g} s per rate, {args.publishers} publisher process(es), recorder at nice {args.nice}, "
           f"domain {env['ROS_DOMAIN_ID']}, bags in {tmp}")
-    print("  rate/stream   msg/s sent   recorded/sent   dropped   recorder CPU   publisher CPU (busiest)")
+    takes = args.servo.split(",")
+    print("  rate/stream  take       msg/s sent   recorded/sent   dropped   recorder CPU   µs/msg   publisher CPU (busiest)")
     best = None
-    for rate in args.rates:
-        r = one_rate(rate, args.seconds, args.publishers, args.nice, env, tmp)
-        note = "" if r["acked"] and r["reported"] == r["sent"] else "  (publisher's counts not all delivered)"
-        print(f"  {rate:8.0f} Hz  {r['msg_per_s']:10.0f}   {r['recorded']:7d}/{r['sent']:<7d}  {r['dropped']:7d}"
-              f"   {100 * r['recorder_cpu']:9.0f} %   {100 * r['publisher_cpu']:10.0f} %{note}", flush=True)
-        figs.add(f"{rate:g} Hz per stream: messages/s recorded", r["recorded"] / args.seconds, "msg/s",
-                 ("sent", r["sent"] / args.seconds))
-        figs.add(f"{rate:g} Hz per stream: dropped", r["dropped"], "messages")
-        figs.add(f"{rate:g} Hz per stream: recorder CPU", 100 * r["recorder_cpu"], "% of a core")
-        if r["dropped"] == 0 and r["recorded"] == r["sent"]:
-            best = r
+    for n, rate in enumerate(args.rates):
+        per_take = {}
+        for take in (takes if n % 2 == 0 else takes[::-1]):  # (alternating which take goes first)
+            r = per_take[take] = one_rate(rate, args.seconds, args.publishers, args.nice, env, tmp, take)
+            note = "" if r["acked"] and r["reported"] == r["sent"] else "  (publisher's counts not all delivered)"
+            print(f"  {rate:8.0f} Hz  {take:9s} {r['msg_per_s']:10.0f}   {r['recorded']:7d}/{r['sent']:<7d}"
+                  f"  {r['dropped']:7d}   {100 * r['recorder_cpu']:9.0f} %   {r['cpu_per_msg_us']:6.2f}"
+                  f"   {100 * r['publisher_cpu']:10.0f} %{note}", flush=True)
+            label = f"{rate:g} Hz per stream" + ("" if len(takes) == 1 else f", {take} take")
+            figs.add(f"{label}: messages/s recorded", r["recorded"] / args.seconds, "msg/s",
+                     ("sent", r["sent"] / args.seconds))
+            figs.add(f"{label}: dropped", r["dropped"], "messages")
+            figs.add(f"{label}: recorder CPU", 100 * r["recorder_cpu"], "% of a core")
+            figs.add(f"{label}: recorder CPU per message", r["cpu_per_msg_us"], "µs")
+            if r["dropped"] == 0 and r["recorded"] == r["sent"] and take == takes[-1]:
+                best = r
+        if {"python", "compiled"} <= set(per_take):
+            ratio = per_take["compiled"]["cpu_per_msg_us"] / per_take["python"]["cpu_per_msg_us"]
+            print(f"  {rate:8.0f} Hz  compiled/python recorder CPU per message: {ratio:.2f}")
+            figs.add(f"{rate:g} Hz per stream: compiled/python recorder CPU per message", ratio, "ratio")
     if best is None:
         print("no rate was recorded without drops")
     else:

@@ -43,16 +43,20 @@ def test_the_compiled_loops_equal_the_reference(batch_runs, reference, job):
 @pytest.mark.batch_runs("rig-realistic", *COMPILED)
 @pytest.mark.parametrize("job", list(COMPILED))
 def test_both_servo_paths_record_the_same_bytes(batch_runs, job):
-    """Every servo message and every PsD state of the compiled path's bag is, byte for byte, at the same bag
-    time and in order, the
-    Python path's (sim clock: the same test gives the same messages whatever runs the ticks, and whichever
-    take the recorder used: its Python path's in the first, the compiled one in the second)."""
+    """Every servo message of the compiled path's bag is, byte for byte, at the same bag time (its tick) and in
+    order, the Python path's, and every PsD state is the Python path's byte for byte, in order (sim clock: the
+    same test gives the same messages whatever runs the ticks, and whichever take the recorder used: its
+    Python path's in the first, the compiled one in the second).  A PsD state's bag time is not compared: it
+    arrives by callback and gets the newest tick the recorder had taken then (io/bag.py TickTime), which
+    depends on how the recorder's executor was scheduled; two runs of one path differ there by a tick."""
     runs = [batch_runs[name][1] for name in ("rig-realistic", job)]
     takes = [json.loads((out / "result.json").read_text())["node_reports"]["recorder"][SERVO_TAKE] for out in runs]
     assert takes == ["python", "compiled take"], takes
     bags = [out / "bag" for out in runs]
     for topic in (*SERVO_TOPICS, T_PSD_STATE):
-        python, compiled = ([(time, raw) for _t, time, raw in read_messages(bag, [topic])] for bag in bags)
+        timed = topic != T_PSD_STATE
+        python, compiled = ([(time if timed else None, raw) for _t, time, raw in read_messages(bag, [topic])]
+                            for bag in bags)
         assert len(python) > 29, topic  # (at least one message a PsD step on each)
         assert len(compiled) == len(python), topic
         assert compiled == python, topic

@@ -391,8 +391,9 @@ def _a_rig_whose_ac_and_pdtc_were_cleaned_up_and_configured_again(tmp_path, ros_
     cycled = [[n, t, s] for n in (AC, "pdtc") for t, s in (("cleanup", "unconfigured"), ("configure", "inactive"))]
     assert result["lifecycle"] == CONFIGURED + cycled + ACTIVATED + SHUT_DOWN
     ok, line = json.loads(answer.read_text())
-    assert not ok and line == ("building: cleanup refused: building runs in a container that built the direct "
-                               "hand-off between its nodes on its nodes' endpoints when the last of them was "
+    built = "the direct hand-off between its nodes" + (" and the compiled plant loop" if servo == "compiled" else "")
+    assert not ok and line == (f"building: cleanup refused: building runs in a container that built {built} on "
+                               "its nodes' endpoints when the last of them was "
                                "configured, which cleanup does not undo; to configure building anew, shut the "
                                "container's nodes down (pdtm lifecycle RUN building shutdown) and start them "
                                "again, or run it in a process of its own (pdtm rig --compose none); building is "

@@ -163,21 +163,24 @@ class RecorderNode(LabNode):
         column = ring.STAMP if self.bag_time.by == "stamp" else ring.RECEIVED
         topics = [reader.topic_name for reader in self.polled]
         lives = [self.live[topic] if self.live[topic].get_subscription_count() else None for topic in topics]
+        parts, data, full = [], [], True
+        while full:  # (a ring that fills takes again: the whole batch is sorted at once, as the Python path's)
+            slots, more, full = self.ring.take()
+            parts.append(slots.copy())
+            data += more
+        if not data:
+            return
+        slots = np.concatenate(parts)
+        order = np.argsort(slots[:, column], kind="stable").tolist()
+        times, stamps, readers = (slots[:, c].tolist() for c in (column, ring.STAMP, ring.READER))
         add, tick_of, every = self.bag.add, self.ticks.tick_of_ns, self.live_every
-        full = True
-        while full:
-            slots, data, full = self.ring.take()
-            if not data:
-                return
-            order = np.argsort(slots[:, column], kind="stable").tolist()
-            times, stamps, readers = (slots[:, c].tolist() for c in (column, ring.STAMP, ring.READER))
-            for i in order:
-                add(topics[readers[i]], data[i], times[i])
-                live = lives[readers[i]]
-                if live is not None and tick_of(stamps[i]) % every == 0:
-                    live.publish(data[i])
-                    self.live_published += 1
-            self.bag_time.recorded(times[order[-1]])
+        for i in order:
+            add(topics[readers[i]], data[i], times[i])
+            live = lives[readers[i]]
+            if live is not None and tick_of(stamps[i]) % every == 0:
+                live.publish(data[i])
+                self.live_published += 1
+        self.bag_time.recorded(times[order[-1]])
 
     def figures(self) -> dict:
         return {**super().figures(), "live samples republished": self.live_published,
