@@ -2,14 +2,16 @@
 (not a test).
 
     .venv/bin/python bench/bench_rig.py [--duration S] [--real-duration S] [--more] [--real-compose M,M] [--json FILE]
-                                        [--rates R,R] [--rt SPEC] [--skip-sim]
+                                        [--rates R,R] [--rt SPEC] [--skip-sim] [--skip-real]
+                                        [--sim-compose M,M] [--repeat N]
 
 1. the machine's own timing noise: bare deadline loops at 1024 and 2048 Hz in one process (late-tick
    fraction, lag p99), and the load average (the machine is shared);
 2. sim clock, realistic AC: servo ticks per second in the test phase with the plant composed (the default,
    target >= 4096) and with its compiled loop (``--servo compiled``, target >= 6000) against ``--compose
    none`` (and ``all``, and the composed plant with Fast DDS's intra-process delivery instead of the direct
-   hand-off), rig/reference wall time, CPU share per process,
+   hand-off), rig/reference wall time, CPU share per process (``--sim-compose plant,plant/compiled`` picks
+   the modes; ``--repeat N`` runs them N times, each time in the other order, and prints each mode's median),
    and where it goes: each process's CPU per servo tick of the test phase by thread (the main thread: the
    executor, the nodes' Python, their DDS writes; Fast DDS's receiver and event threads) and its context
    switches per tick (result.json ``test_phase_threads``);
@@ -143,6 +145,10 @@ def main() -> None:
     ap.add_argument("--rates", default="1024,2048", metavar="R,R", help="servo rates of the real-clock runs")
     ap.add_argument("--rt", default="", metavar="SPEC", help="PDTM_RT of the real-clock runs and bare loops")
     ap.add_argument("--skip-sim", action="store_true", help="leave out part 2 (sim clock)")
+    ap.add_argument("--skip-real", action="store_true", help="leave out part 3 (real clock)")
+    ap.add_argument("--sim-compose", default="plant,plant/compiled,none,all,plant/dds", metavar="M,M",
+                    help="the sim rigs of part 2 (plant/compiled: --servo compiled; plant/dds: Fast DDS delivery)")
+    ap.add_argument("--repeat", type=int, default=1, help="part 2's rigs N times, alternating their order")
     add_json_argument(ap)
     args = ap.parse_args()
     figs = Figures("bench_rig", args)
@@ -159,7 +165,8 @@ def main() -> None:
     print(f"   {load()}")
     if not args.skip_sim:
         sim_part(args, tmp, figs)
-    real_part(args, tmp, base, figs)
+    if not args.skip_real:
+        real_part(args, tmp, base, figs)
     figs.write(args.json)
 
 
@@ -173,31 +180,37 @@ def sim_part(args, tmp: Path, figs: Figures) -> None:
     print(f"\n2. sim clock, realistic AC, recorder on, {args.duration:g} s of El Centro; reference run "
           f"{ref_result['wall_time_s']:.2f} s")
     rate_of = {}
-    for compose in ("plant", "plant/compiled", "none", "all", "plant/dds"):
-        # plant/compiled: the composed plant's compiled loop (--servo compiled); plant/dds: the composed plant
-        # with Fast DDS's intra-process delivery instead of the hand-off
-        mode, _, variant = compose.partition("/")
-        servo = "compiled" if variant == "compiled" else "python"
-        delivery = "dds" if variant == "dds" else "handoff"
-        sim = rig(CONFIG, tmp / f"sim-{mode}-{variant or 'python'}", "sim", args.duration, compose=mode,
-                  delivery=delivery, servo=servo)
-        test_wall = float(sim["node_reports"]["pdtc"]["wall time s"])
-        ticks = sim["servo_ticks"]
-        rate_of[compose] = ticks / test_wall
-        print(f"   --compose {compose:9s}: {ticks / test_wall:5.0f} servo ticks/s in the test phase ({test_wall:.1f} s; "
-              f"{ticks / sim['wall_time_s']:.0f} with start-up and shut-down), rig/reference "
-              f"{test_wall / ref_result['wall_time_s']:.0f}x, drops {sim['dropped_messages']}, {load()}")
-        print(f"      CPU share: {cpu_line(sim)}")
-        figs.add(f"sim rig, --compose {compose}: servo ticks/s (test phase)", ticks / test_wall, "ticks/s",
-                 ("reference run", ticks / ref_result["wall_time_s"]))
-        for line in tick_cost_lines(sim):
-            print(f"      {line}")
-    print(f"   composed plant, compiled loop / Python path: {rate_of['plant/compiled'] / rate_of['plant']:.2f}x "
-          f"(target >= 6000 ticks/s: {'met' if rate_of['plant/compiled'] >= 6000 else 'NOT met'})")
-    print(f"   composed plant / one process per node: {rate_of['plant'] / rate_of['none']:.2f}x; hand-off / "
-          f"Fast DDS intra-process: {rate_of['plant'] / rate_of['plant/dds']:.2f}x; "
-          f"target 4096 ticks/s with the plant composed: {'met' if rate_of['plant'] >= 4096 else 'NOT met'}")
-
+    modes = args.sim_compose.split(",")
+    for n in range(args.repeat):
+        for compose in (modes if n % 2 == 0 else modes[::-1]):
+            # plant/compiled: the composed plant's and the AC's compiled loops (--servo compiled); plant/dds: the
+            # composed plant with Fast DDS's intra-process delivery instead of the hand-off
+            mode, _, variant = compose.partition("/")
+            servo = "compiled" if variant == "compiled" else "python"
+            delivery = "dds" if variant == "dds" else "handoff"
+            sim = rig(CONFIG, tmp / f"sim-{mode}-{variant or 'python'}-{n}", "sim", args.duration, compose=mode,
+                      delivery=delivery, servo=servo)
+            test_wall = float(sim["node_reports"]["pdtc"]["wall time s"])
+            ticks = sim["servo_ticks"]
+            rate_of.setdefault(compose, []).append(ticks / test_wall)
+            print(f"   --compose {compose:9s}: {ticks / test_wall:5.0f} servo ticks/s in the test phase ({test_wall:.1f} s; "
+                  f"{ticks / sim['wall_time_s']:.0f} with start-up and shut-down), rig/reference "
+                  f"{test_wall / ref_result['wall_time_s']:.0f}x, drops {sim['dropped_messages']}, {load()}")
+            print(f"      CPU share: {cpu_line(sim)}")
+            figs.add(f"sim rig, --compose {compose}: servo ticks/s (test phase)", ticks / test_wall, "ticks/s",
+                     ("reference run", ticks / ref_result["wall_time_s"]))
+            for line in tick_cost_lines(sim):
+                print(f"      {line}")
+    rate_of = {compose: float(np.median(rates)) for compose, rates in rate_of.items()}
+    if args.repeat > 1:
+        print("   medians: " + ", ".join(f"{compose} {rate:.0f}" for compose, rate in rate_of.items()))
+    if {"plant", "plant/compiled"} <= set(rate_of):
+        print(f"   composed plant, compiled loops / Python path: {rate_of['plant/compiled'] / rate_of['plant']:.2f}x "
+              f"(target >= 6000 ticks/s: {'met' if rate_of['plant/compiled'] >= 6000 else 'NOT met'})")
+    if {"plant", "none", "plant/dds"} <= set(rate_of):
+        print(f"   composed plant / one process per node: {rate_of['plant'] / rate_of['none']:.2f}x; hand-off / "
+              f"Fast DDS intra-process: {rate_of['plant'] / rate_of['plant/dds']:.2f}x; "
+              f"target 4096 ticks/s with the plant composed: {'met' if rate_of['plant'] >= 4096 else 'NOT met'}")
 
 
 def real_part(args, tmp: Path, base: dict, figs: Figures) -> None:

@@ -401,8 +401,9 @@ def _args_tune(sp) -> None:
 def _add_servo(sp) -> None:
     sp.add_argument("--servo", choices=["python", "compiled"], default="python",
                     help="python (default): every servo tick on the nodes' Python path; compiled: the ticks of "
-                         "the AC (alone in its process) and of the composed plant in compiled loops on rcl (sim "
-                         "clock, realistic AC, no fault plan, --compose plant or none; docs/rig.md)")
+                         "the AC (alone in its process) and of the composed plant in compiled loops on rcl, and "
+                         "the recorder's take of them compiled (sim clock, no fault plan, --compose plant or none; "
+                         "docs/rig.md)")
 
 
 def _args_rehearse(sp) -> None:

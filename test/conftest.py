@@ -47,13 +47,20 @@ def _suite_config() -> Path:
     rig on CONFIG still equals `pdtm simulate CONFIG` bit for bit.  The tests of the heartbeat watchdog
     itself read the limit from CONFIG.  The shipped file is SHIPPED_CONFIG (the demo and the walk-through
     run it as a user does)."""
-    text = SHIPPED_CONFIG.read_text()
-    line = re.search(r"^( +heartbeat_timeout: )2\.0( .*)?$", text, re.M)
-    assert line is not None, f"{SHIPPED_CONFIG}: no 'heartbeat_timeout: 2.0' line to widen for the suite"
+    return config_with_line(SHIPPED_CONFIG, r"^( +heartbeat_timeout: )2\.0( .*)?$",
+                            lambda m: f"{m.group(1)}{SUITE_HEARTBEAT_S}{m.group(2) or ''}")
+
+
+def config_with_line(source: Path, pattern: str, rewrite) -> Path:
+    """``source`` byte for byte but for its one line matching ``pattern`` (a multiline regex), which
+    ``rewrite(match)`` replaces; written into a folder of its own under the same name, removed at exit."""
+    text = source.read_text()
+    line = re.search(pattern, text, re.M)
+    assert line is not None, f"{source}: no line matching {pattern!r} to rewrite"
     folder = Path(tempfile.mkdtemp(prefix="pdtm-suite-config-"))
     atexit.register(shutil.rmtree, folder, ignore_errors=True)
-    out = folder / SHIPPED_CONFIG.name
-    out.write_text(text[:line.start()] + f"{line.group(1)}{SUITE_HEARTBEAT_S}{line.group(2) or ''}" + text[line.end():])
+    out = folder / source.name
+    out.write_text(text[:line.start()] + rewrite(line) + text[line.end():])
     return out
 
 
@@ -156,16 +163,16 @@ def pdtm_all(*commands, check=False) -> list[subprocess.CompletedProcess]:
 
 @pytest.fixture(scope="session")
 def reference(tmp_path_factory):
-    """`pdtm simulate` of the shipped test, run once per (duration, ac) for the whole session:
-    ``reference(duration, ac)`` -> (history arrays, result.json, output dir); read-only for the tests."""
+    """`pdtm simulate` of the suite's test (or of ``config``), run once per (duration, ac, config) for the whole
+    session: ``reference(duration, ac)`` -> (history arrays, result.json, output dir); read-only for the tests."""
     base = tmp_path_factory.mktemp("reference")
     cache = {}
 
-    def get(duration=SHORT, ac="realistic"):
-        key = (str(duration), ac)
+    def get(duration=SHORT, ac="realistic", config=CONFIG):
+        key = (str(duration), ac, str(config))
         if key not in cache:
-            out = base / f"{ac}-{duration}"
-            pdtm("simulate", CONFIG, "--duration", duration, "--ac", ac, "--out", out, "--quiet", check=True)
+            out = base / f"{ac}-{duration}-{len(cache)}"
+            pdtm("simulate", config, "--duration", duration, "--ac", ac, "--out", out, "--quiet", check=True)
             with np.load(out / "history.npz") as z:
                 hist = {k: z[k] for k in z.files}
             cache[key] = (hist, json.loads((out / "result.json").read_text()), out)

@@ -3,23 +3,41 @@ nopython loop on rcl (pdtm_ros/ros/compiled), against the nodes' Python path —
 `pdtm rig --servo`."""
 import json
 
+import numpy as np
 import pytest
+import yaml
 
-from conftest import CONFIG, SHORT, batch_run, pdtm
-from pdtm_ros.io.bag import read_messages
+from conftest import CONFIG, SHORT, batch_run, config_with_line, pdtm
+from pdtm_ros.io.bag import bag_metadata, read_messages
 from pdtm_ros.interfaces import SERVO_TOPICS, T_PSD_STATE
 from pdtm_ros.nodes.recorder import SERVO_TAKE
 from pdtm_ros.ros.lab_node import SERVO_LOOP
+from pdtm_ros.records.history import history_from_bag
 from test_rig import _equals_reference
 
-batch_run("rig-realistic-compiled")(lambda d: (
-    "rig", CONFIG, "--duration", SHORT, "--ac", "realistic", "--clock", "sim", "--servo", "compiled",
-    "--out", d / "out", "--quiet", "--timeout", 210))
-batch_run("rig-realistic-none-compiled")(lambda d: (
-    "rig", CONFIG, "--duration", SHORT, "--ac", "realistic", "--clock", "sim", "--servo", "compiled",
-    "--compose", "none", "--out", d / "out", "--quiet", "--timeout", 210))
-COMPILED = {"rig-realistic-compiled": {"plant", "actuator_controller"},  # the processes with a compiled loop
-            "rig-realistic-none-compiled": {"actuator_controller"}}
+# The suite's test on a specimen that yields within SHORT: story yield shears of 300 and 150 N instead of 150
+# and 110 kN (yield drifts F_y / K_0 of 12.5 and 8.3 µm), so both Q-hyst stories leave their elastic branch
+# (test_the_yielding_specimen_yields_in_both_stories) and the hysteresis kernels run on both servo paths.
+YIELD_FORCE = (300.0, 150.0)
+YIELDING = config_with_line(CONFIG, r"^    yield_force: \[150\.0e\+3, 110\.0e\+3\](.*)$",
+                            lambda m: f"    yield_force: [{YIELD_FORCE[0]}, {YIELD_FORCE[1]}]{m.group(1)}")
+
+
+def _rig(config, ac, servo, *extra):
+    return lambda d: ("rig", config, "--duration", SHORT, "--ac", ac, "--clock", "sim", "--servo", servo, *extra,
+                      "--out", d / "out", "--quiet", "--timeout", 210)
+
+
+batch_run("rig-realistic-compiled")(_rig(CONFIG, "realistic", "compiled"))
+batch_run("rig-realistic-none-compiled")(_rig(CONFIG, "realistic", "compiled", "--compose", "none"))
+batch_run("rig-ideal-compiled")(_rig(CONFIG, "ideal", "compiled"))
+batch_run("rig-yielding")(_rig(YIELDING, "realistic", "python"))
+batch_run("rig-yielding-compiled")(_rig(YIELDING, "realistic", "compiled"))
+# each compiled job: (its config, AC, the Python path's job of the same test, the processes with a compiled loop)
+COMPILED = {"rig-realistic-compiled": (CONFIG, "realistic", "rig-realistic", {"plant", "actuator_controller"}),
+            "rig-realistic-none-compiled": (CONFIG, "realistic", "rig-realistic", {"actuator_controller"}),
+            "rig-ideal-compiled": (CONFIG, "ideal", "rig-ideal", set()),  # (no servo-rate loop: the recorder's take)
+            "rig-yielding-compiled": (YIELDING, "realistic", "rig-yielding", {"plant", "actuator_controller"})}
 
 
 @pytest.mark.batch_runs(*COMPILED)
@@ -27,20 +45,36 @@ COMPILED = {"rig-realistic-compiled": {"plant", "actuator_controller"},  # the p
 def test_the_compiled_loops_equal_the_reference(batch_runs, reference, job):
     """The AC and the composed plant (--compose plant), or the AC alone (--compose none: the building and the
     actuators on their Python path), ticked by their compiled loops, give the reference run's numbers, every
-    tick."""
-    ref_result, counts = _equals_reference(batch_runs[job], reference, "realistic")
-    ticks = ref_result["steps"] * (ref_result["ramp_ticks"] + ref_result["hold_ticks"])
-    assert counts["/ac/valve_current"] == ticks
-    assert ticks + 1 <= counts["/daq/measurement"] <= ticks + 2
+    tick; so does the ideal AC's rig, whose recorder alone takes compiled."""
+    config, ac, _python, loops = COMPILED[job]
+    ref_result, counts = _equals_reference(batch_runs[job], reference, ac, config)
     result = json.loads((batch_runs[job][1] / "result.json").read_text())
     compiled = {process for process, nodes in result["processes"].items()
                 if all(result["node_reports"][n].get(SERVO_LOOP) for n in nodes)}
-    assert compiled == COMPILED[job], result["node_reports"]
-    assert result["node_reports"]["actuator_controller"]["published /ac/valve_current"] == str(ticks)
+    assert compiled == loops, result["node_reports"]
     assert result["node_reports"]["recorder"][SERVO_TAKE] == "compiled take"  # (its bag: the test below)
+    if ac == "ideal":  # one DAQ sample a step, at the step's end (the building imposes each command)
+        assert counts["/daq/measurement"] >= ref_result["steps"]
+        return
+    ticks = ref_result["steps"] * (ref_result["ramp_ticks"] + ref_result["hold_ticks"])
+    assert counts["/ac/valve_current"] == ticks
+    assert ticks + 1 <= counts["/daq/measurement"] <= ticks + 2
+    assert result["node_reports"]["actuator_controller"]["published /ac/valve_current"] == str(ticks)
 
 
-@pytest.mark.batch_runs("rig-realistic", *COMPILED)
+@pytest.mark.batch_runs("rig-yielding-compiled")
+def test_the_yielding_specimen_yields_in_both_stories(batch_runs):
+    """The yielding test exercises the hysteresis: each story's drift, from the bag's true state, goes past its
+    yield drift F_y / K_0 (the building's parameters), so both paths' equality above covers yielding stories."""
+    doc = yaml.safe_load(YIELDING.read_text())["building"]["ros__parameters"]
+    assert tuple(doc["yield_force"]) == YIELD_FORCE
+    yield_drift = np.array(YIELD_FORCE) / np.array(doc["story_stiffness"])
+    x = history_from_bag(batch_runs["rig-yielding-compiled"][1] / "bag", 2, 1024.0).x_true
+    drift = np.abs(np.diff(np.column_stack([np.zeros(len(x)), x]), axis=1)).max(axis=0)
+    assert (drift > yield_drift).all(), (drift, yield_drift)
+
+
+@pytest.mark.batch_runs(*(job for entry in COMPILED.items() for job in (entry[0], entry[1][2])))
 @pytest.mark.parametrize("job", list(COMPILED))
 def test_both_servo_paths_record_the_same_bytes(batch_runs, job):
     """Every servo message of the compiled path's bag is, byte for byte, at the same bag time (its tick) and in
@@ -49,11 +83,14 @@ def test_both_servo_paths_record_the_same_bytes(batch_runs, job):
     Python path's in the first, the compiled one in the second).  A PsD state's bag time is not compared: it
     arrives by callback and gets the newest tick the recorder had taken then (io/bag.py TickTime), which
     depends on how the recorder's executor was scheduled; two runs of one path differ there by a tick."""
-    runs = [batch_runs[name][1] for name in ("rig-realistic", job)]
+    runs = [batch_runs[name][1] for name in (COMPILED[job][2], job)]
     takes = [json.loads((out / "result.json").read_text())["node_reports"]["recorder"][SERVO_TAKE] for out in runs]
     assert takes == ["python", "compiled take"], takes
     bags = [out / "bag" for out in runs]
-    for topic in (*SERVO_TOPICS, T_PSD_STATE):
+    recorded = {t["topic_metadata"]["name"] for t in bag_metadata(bags[0])["topics_with_message_count"]}
+    topics = [topic for topic in (*SERVO_TOPICS, T_PSD_STATE) if topic in recorded]
+    assert len(topics) == (4 if COMPILED[job][1] == "ideal" else 7), recorded  # (ideal: no current, no force)
+    for topic in topics:
         timed = topic != T_PSD_STATE
         python, compiled = ([(time if timed else None, raw) for _t, time, raw in read_messages(bag, [topic])]
                             for bag in bags)
@@ -65,7 +102,6 @@ def test_both_servo_paths_record_the_same_bytes(batch_runs, job):
 @pytest.mark.parametrize("extra, why", [
     (("--clock", "real"), "sim clock only"),
     (("--compose", "all"), "--compose all"),
-    (("--ac", "ideal"), "need the realistic AC"),
     (("--faults", "SENSOR_PLAN", "--clock", "sim"), "inject no faults"),
 ])
 def test_what_the_compiled_loop_cannot_run_is_refused_before_anything_starts(tmp_path, extra, why):

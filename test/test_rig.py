@@ -60,12 +60,12 @@ def test_sim_rig_equals_reference(batch_runs, reference, ac, mode):
         assert ticks + 1 <= counts["/daq/measurement"] <= ticks + 2
 
 
-def _equals_reference(run, reference, ac) -> tuple[dict, dict]:
-    """The sim rig ``run`` (batch outcome) completed, gave the reference run's numbers to 1e-9 and left no
-    process: (the reference's result, the bag's message count per topic)."""
+def _equals_reference(run, reference, ac, config=CONFIG) -> tuple[dict, dict]:
+    """The sim rig ``run`` (batch outcome) of ``config`` completed, gave the reference run's numbers to 1e-9
+    and left no process: (the reference's result, the bag's message count per topic)."""
     proc, out = run
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    ref, ref_result, _ = reference(SHORT, ac)
+    ref, ref_result, _ = reference(SHORT, ac, config)
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "completed" and result["bag_status"] == "completed"
     assert json.loads(result["dropped_messages"]) == {}
@@ -176,12 +176,12 @@ def _wait_for_steps(out, proc):
 _node_pid = node_pid  # (conftest: its own process or the lab_container hosting it)
 
 
-def _killed_node_stops_the_rig(tmp_path, ros_env, servo="python"):
-    """SIGKILL of the process hosting hydraulic_actuators mid-test (``servo``: its ticks' path)."""
+def _killed_node_stops_the_rig(tmp_path, ros_env, servo="python", node="hydraulic_actuators"):
+    """SIGKILL of the process hosting ``node`` mid-test (``servo``: its ticks' path)."""
     proc, out = _start_rig(tmp_path, ros_env, "killed", servo=servo)
     try:
         _wait_for_steps(out, proc)
-        container = _node_pid(out, "hydraulic_actuators")
+        container = _node_pid(out, node)
         shm = shm_held_by(container)
         assert shm  # (the container's participant: a segment and its ports)
         os.kill(container, signal.SIGKILL)
@@ -190,9 +190,9 @@ def _killed_node_stops_the_rig(tmp_path, ros_env, servo="python"):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 1  # (docs/rig.md: a crash of a node or a container stops the rig, exit 1)
-    assert "hydraulic_actuators" in stderr and "died" in stderr, stderr
+    assert node in stderr and "died" in stderr, stderr
     result = json.loads((out / "result.json").read_text())
-    assert result["status"] == "aborted" and "hydraulic_actuators" in result["reason"]
+    assert result["status"] == "aborted" and node in result["reason"]
     assert custom_data(out / "bag")["pdtm.status"] == "aborted"
     assert project_processes(str(out)) == []
     # the container's DDS profile went when its participant had read it: a SIGKILL leaves no file behind
@@ -211,10 +211,24 @@ batch_scenario("rig-killed-node", cost=1.0)(_killed_node_stops_the_rig)
 batch_scenario("rig-killed-node-compiled", cost=1.0)(lambda d, env: _killed_node_stops_the_rig(d, env, "compiled"))
 
 
-@pytest.mark.batch_runs("rig-killed-node", "rig-killed-node-compiled")
-@pytest.mark.parametrize("job", ["rig-killed-node", "rig-killed-node-compiled"])
+# the AC's compiled loop killed (its process holds the AC alone; its loop thread waits on rcl for a DAQ sample)
+batch_scenario("rig-killed-ac-compiled", cost=1.0)(
+    lambda d, env: _killed_node_stops_the_rig(d, env, "compiled", "actuator_controller"))
+KILLED = ["rig-killed-node", "rig-killed-node-compiled", "rig-killed-ac-compiled"]
+
+
+@pytest.mark.batch_runs(*KILLED)
+@pytest.mark.parametrize("job", KILLED)
 def test_killed_node_stops_the_rig(batch_runs, job):
     batch_runs[job]  # the scenario above, in the session's batch
+
+
+@pytest.mark.batch_runs("rig-killed-ac-compiled")
+def test_a_killed_compiled_ac_is_named_with_its_last_log_lines(batch_runs):
+    stderr, result = batch_runs["rig-killed-ac-compiled"]
+    said = "node 'actuator_controller' died (exit code -9)"
+    assert said in stderr and said in result["reason"], stderr
+    assert "last lines of" in result["reason"] and "actuator_controller.log" in result["reason"], result["reason"]
 
 
 @pytest.mark.batch_runs("rig-killed-node", "rig-killed-node-compiled")

@@ -63,13 +63,13 @@ def no_loop(nodes) -> str | None:
 def unsupported(shared: dict, processes) -> str | None:
     """Why a rig whose processes host ``processes`` (tuples of node names), with the shared parameters ``shared``
     (clock_mode, ac_mode, fault_plan), cannot run ``--servo compiled`` (None: it can).  The compiled loops run
-    in sim clock, with the realistic AC and no fault plan (the faults run on the Python path); each runs the
-    nodes of one process (:func:`loop_of`): the AC alone in its process and the composed plant; a building or
-    hydraulic_actuators alone in its process runs its Python path (``--compose none``)."""
+    in sim clock, with no fault plan (the faults run on the Python path); each runs the nodes of one process
+    (:func:`loop_of`): the AC alone in its process, the composed plant and the recorder's take; a building or
+    hydraulic_actuators alone in its process runs its Python path (``--compose none``).  The ideal AC has no
+    servo-rate loop (its building imposes each command once a step, alone in its process): its rig runs the
+    Python path but for the recorder's compiled take."""
     if shared["clock_mode"] != "sim":
         return "the compiled servo loops run in sim clock only; real clock runs the Python path (--servo python)"
-    if shared["ac_mode"] != "realistic":
-        return "the compiled servo loops need the realistic AC (the ideal AC has no servo-rate loop)"
     if shared["fault_plan"]:
         return "the compiled servo loops inject no faults; a fault plan runs on the Python path (--servo python)"
     processes = [tuple(nodes) for nodes in processes]
