@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import (CONFIG, SHORT, assert_integrates_measured_forces, batch_run, batch_scenario, node_pid, pdtm,
-                      project_processes, shm_held_by, stall_tolerant, start_rig, wait_for_step)
+from conftest import (CONFIG, ROOT, SHORT, assert_integrates_measured_forces, batch_run, batch_scenario, node_pid,
+                      pdtm, project_processes, shm_held_by, stall_tolerant, start_rig, wait_for_step)
 from pdtm_ros.io.bag import bag_metadata, custom_data
 from pdtm_ros.platform.dds import lock_held
 from pdtm_ros.ros.intra_process import container_profile_prefix
@@ -242,6 +242,46 @@ def test_killed_container_stops_the_rig_and_names_its_nodes(batch_runs, job):
     assert said in stderr and said in result["reason"], stderr
     assert "last lines of" in result["reason"] and "plant.log" in result["reason"]
     assert "[building]" in result["reason"] or "[hydraulic_actuators]" in result["reason"], result["reason"]
+
+
+STUCK_SHUTDOWN = """
+import os, signal, sys, time
+from pdtm_ros.ros import runner
+from pdtm_ros.nodes.building import BuildingNode
+
+runner.SHUTDOWN_LIMIT_S = 1.0
+
+
+class StuckBuilding(BuildingNode):
+    def destroy_node(self):  # a ROS shutdown that never ends (as a DDS participant's teardown might)
+        print("destroy_node: stuck", file=sys.stderr, flush=True)
+        time.sleep(3600)
+
+
+def stopped_at_once():
+    node = StuckBuilding()
+    os.kill(os.getpid(), signal.SIGTERM)  # (the launcher gone: PR_SET_PDEATHSIG's SIGTERM)
+    return node
+
+
+raise SystemExit(runner.run_node(stopped_at_once, ["building", "--ros-args", "--params-file", sys.argv[1]]))
+"""
+
+
+def test_a_node_process_whose_ros_shutdown_hangs_still_ends_and_says_so(ros_env):
+    """A node process never outlives its rig: stopped by SIGTERM, with its node's destruction stuck (here for
+    an hour), it exits SHUTDOWN_LIMIT_S after its node stopped (1 s here), with its exit code (0: a signal
+    before the test) and a line on stderr that says why (ros/runner.py)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", STUCK_SHUTDOWN, str(CONFIG)], cwd=ROOT, env=ros_env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert "stopped before the test started: signal SIGTERM" in proc.stderr and "destroy_node: stuck" in lines
+    assert lines[-1] == ("building: still not ended 1 s after its nodes stopped (its ROS shutdown is stuck); "
+                         "exiting now with code 0"), proc.stderr
 
 
 def test_the_shared_memory_of_dead_processes_goes_and_the_living_keep_theirs(tmp_path):

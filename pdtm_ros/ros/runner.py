@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import threading
 import time
 import traceback
 from typing import Callable
@@ -21,6 +22,9 @@ from pdtm_ros.ros.lab_node import LabNode, Stopped, lifecycle_drive
 from pdtm_ros.ros.publishing import PeerError
 from pdtm_ros.platform.scheduling import RT_ENV, apply_realtime, process_threads, realtime_options
 from pdtm_ros.params.config import ConfigError
+
+
+SHUTDOWN_LIMIT_S = 20.0  # s a node process may take to end once its nodes stopped, before it exits anyway
 
 
 def run_node(factory: Callable[[], LabNode], args=None) -> int:
@@ -129,6 +133,7 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         code = 3
     finally:
+        _exit_if_not_ended(code if sys.exc_info()[0] is None else 1, [node.get_name() for node in nodes])
         if assembled and assembled[0] is not None:
             assembled[0].close()
         for node in nodes:
@@ -138,6 +143,23 @@ def run_nodes(factories: list[Callable[[], LabNode]], args=None) -> int:
         if profile is not None:
             profile.unlink(missing_ok=True)
     return code
+
+
+def _exit_if_not_ended(code: int, names: list[str]) -> None:
+    """Once the process's nodes have stopped: if the process has not ended SHUTDOWN_LIMIT_S s later (its nodes'
+    destruction, rclpy's shutdown or the interpreter's exit stuck: a DDS participant's teardown, a thread that
+    never returns), say so on stderr (the process's log) and exit now with ``code``.  A node process must
+    never outlive its rig: a launcher killed outright leaves its nodes to their SIGTERM (PR_SET_PDEATHSIG),
+    and a process stuck after it would hold its DDS resources and its host's namespace.  The bag and every
+    result are written before the nodes stop, so nothing is lost by this exit."""
+    def exit_now() -> None:
+        print(f"{', '.join(names) or 'node process'}: still not ended {SHUTDOWN_LIMIT_S:g} s after its nodes "
+              f"stopped (its ROS shutdown is stuck); exiting now with code {code}", file=sys.stderr, flush=True)
+        os._exit(code)
+
+    timer = threading.Timer(SHUTDOWN_LIMIT_S, exit_now)
+    timer.daemon = True  # (it runs on while the interpreter's exit waits for other threads)
+    timer.start()
 
 
 def _compiled_loop(nodes: list[LabNode], handoff: bool):
