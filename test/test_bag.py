@@ -42,6 +42,7 @@ def test_round_trip_keeps_cdr_bytes_and_counts(tmp_path):
     w.close({"pdtm.status": "completed"})
     got = [bytes(raw) for _t, _ts, raw in read_messages(tmp_path / "bag", ["/daq/measurement"])]
     assert got == sent
+    assert list(read_messages(tmp_path / "bag", ["/actuators/force"])) == []  # a topic the bag does not hold
     meta = bag_metadata(tmp_path / "bag")
     assert meta["message_count"] == len(sent) and meta["storage_identifier"] == "mcap"
     assert custom_data(tmp_path / "bag")["pdtm.status"] == "completed"

@@ -21,7 +21,9 @@ import yaml
 from conftest import (CONFIG, ROOT, SHORT, STALL_S, assert_integrates_measured_forces, batch_run, batch_scenario,
                       pdtm, project_processes, stall_tolerant)
 from pdtm_ros.hil import link as L
-from pdtm_ros.io.bag import custom_data
+from pdtm_ros.interfaces import SERVO_TOPICS, T_CURRENT, T_DAQ, T_PSD_STATE
+from pdtm_ros.io.bag import bag_metadata, custom_data, read_messages
+from pdtm_ros.ros.lab_node import SERVO_LOOP
 from pdtm_ros.records.history import history_from_bag
 from test_contract import _graph, _params, _stop_nodes, check_node_against_table, doc_table
 
@@ -43,9 +45,9 @@ def _config(tmp_path, **bridge) -> str:
     return str(path)
 
 
-def _bridge_rig_args(out, link, cfg=CONFIG, clock="sim", duration=SHORT):
+def _bridge_rig_args(out, link, cfg=CONFIG, clock="sim", duration=SHORT, servo="python"):
     return ("rig", cfg, "--duration", duration, "--clock", clock, "--plant", "bridge", "--link", link, "--out", out,
-            "--quiet", "--timeout", 200)
+            "--quiet", "--timeout", 200, "--servo", servo)
 
 
 def _bridge_rig(tmp_path, env, link, cfg=CONFIG, clock="sim", duration=SHORT):
@@ -55,6 +57,9 @@ def _bridge_rig(tmp_path, env, link, cfg=CONFIG, clock="sim", duration=SHORT):
 
 # the module's sim-clock rigs, run with the session's other batch runs (conftest.batch_run)
 batch_run("bridge-tcp")(lambda d: _bridge_rig_args(d / "out", "tcp", _config(d, link="tcp")))
+# the AC's compiled loop against the bridge (the AC alone in its process; the bridge and the device as always)
+batch_run("bridge-tcp-compiled")(lambda d: _bridge_rig_args(d / "out", "tcp", _config(d, link="tcp"),
+                                                            servo="compiled"))
 # UDP with every 40th datagram of each end dropped: the resends must keep the lockstep exact
 batch_run("bridge-udp", cost=1.4)(lambda d: _bridge_rig_args(d / "out", "udp",
                                                             _config(d, link="udp", drop_every=40)))
@@ -79,10 +84,11 @@ for _plant in ("ros", "bridge"):
                                                            plant, "--out", d / "out", "--quiet", "--timeout", 200))
 
 
-@pytest.mark.batch_runs("bridge-tcp", "bridge-udp")
-@pytest.mark.parametrize("link", ["tcp", "udp"])
-def test_sim_rig_through_the_link_equals_the_reference(batch_runs, reference, link):
-    proc, out = batch_runs[f"bridge-{link}"]
+@pytest.mark.batch_runs("bridge-tcp", "bridge-udp", "bridge-tcp-compiled")
+@pytest.mark.parametrize("job", ["bridge-tcp", "bridge-udp", "bridge-tcp-compiled"])
+def test_sim_rig_through_the_link_equals_the_reference(batch_runs, reference, job):
+    link = job.split("-")[1]
+    proc, out = batch_runs[job]
     assert proc.returncode == 0, proc.stdout + proc.stderr
     ref, ref_result, _ = reference(SHORT, "realistic")
     result = json.loads((out / "result.json").read_text())
@@ -106,6 +112,24 @@ def test_sim_rig_through_the_link_equals_the_reference(batch_runs, reference, li
     assert "building" not in result["node_reports"] and "hydraulic_actuators" not in result["node_reports"]
     assert "round trip per tick" in proc.stdout, proc.stdout
     assert project_processes(str(out)) == []
+    assert rep.get(SERVO_LOOP) is None  # (the bridge ticks at the device's pace on its Python path)
+    assert result["node_reports"]["actuator_controller"].get(SERVO_LOOP) == (
+        "compiled AC loop" if job.endswith("-compiled") else None)
+
+
+@pytest.mark.batch_runs("bridge-tcp", "bridge-tcp-compiled")
+def test_the_compiled_ac_through_the_link_records_the_python_paths_bytes(batch_runs):
+    """Through the TCP link too, the AC's compiled loop gives the Python path's servo messages byte for byte, at
+    the same bag times and in order (test_compiled_servo's rule), and the PsD states' bytes in order."""
+    bags = [batch_runs[job][1] / "bag" for job in ("bridge-tcp", "bridge-tcp-compiled")]
+    recorded = {t["topic_metadata"]["name"] for t in bag_metadata(bags[0])["topics_with_message_count"]}
+    topics = [topic for topic in (*SERVO_TOPICS, T_PSD_STATE) if topic in recorded]
+    assert {T_DAQ, T_CURRENT, T_PSD_STATE} <= set(topics), recorded
+    for topic in topics:
+        timed = topic != T_PSD_STATE
+        python, compiled = ([(time if timed else None, raw) for _t, time, raw in read_messages(bag, [topic])]
+                            for bag in bags)
+        assert len(python) > 29 and compiled == python, topic
 
 
 @pytest.mark.batch_runs("faults-ros", "faults-bridge")

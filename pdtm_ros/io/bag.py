@@ -181,12 +181,15 @@ def bag_metadata(path: Path) -> dict:
 
 
 def read_messages(path: Path, topics: list[str]):
-    """Yield (topic, log_time_ns, cdr bytes) of the given topics, in log-time order."""
+    """Yield (topic, log_time_ns, cdr bytes) of the given topics, in log-time order (nothing for a topic the bag
+    does not hold)."""
     from rosbags.highlevel import AnyReader
 
     bag_metadata(path)  # a clear error (and the repair hint) for a bag that was never finalised
     with AnyReader([Path(path)], default_typestore=typestore()) as reader:
         conns = [c for c in reader.connections if c.topic in topics]
+        if not conns:
+            return  # (rosbags reads every connection when it is given none)
         for conn, t, raw in reader.messages(connections=conns):
             yield conn.topic, t, raw
 

@@ -65,7 +65,8 @@ def unsupported(shared: dict, processes) -> str | None:
     (clock_mode, ac_mode, fault_plan), cannot run ``--servo compiled`` (None: it can).  The compiled loops run
     in sim clock, with no fault plan (the faults run on the Python path); each runs the nodes of one process
     (:func:`loop_of`): the AC alone in its process, the composed plant and the recorder's take; a building or
-    hydraulic_actuators alone in its process runs its Python path (``--compose none``).  The ideal AC has no
+    hydraulic_actuators alone in its process runs its Python path (``--compose none``), as does the hardware
+    bridge (``--plant bridge``: it ticks at the lab device's pace).  The ideal AC has no
     servo-rate loop (its building imposes each command once a step, alone in its process): its rig runs the
     Python path but for the recorder's compiled take."""
     if shared["clock_mode"] != "sim":
@@ -73,9 +74,6 @@ def unsupported(shared: dict, processes) -> str | None:
     if shared["fault_plan"]:
         return "the compiled servo loops inject no faults; a fault plan runs on the Python path (--servo python)"
     processes = [tuple(nodes) for nodes in processes]
-    if any("hardware_bridge" in nodes for nodes in processes):
-        return ("the compiled servo loops are not run against the hardware bridge yet (--plant bridge): use "
-                "--servo python")
     for nodes in processes:
         if no_loop(nodes) and not set(nodes) < PLANT_NODES:
             return (f"{no_loop(nodes)}: the AC and the plant in one process (--compose all) need a fused loop, "
