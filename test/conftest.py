@@ -89,6 +89,27 @@ def stall_tolerant(tmp_path: Path, config: Path = CONFIG, plant_waits: bool = Tr
     return out
 
 
+def assert_same_servo_messages(python_bag: Path, compiled_bag: Path) -> list[str]:
+    """The compiled servo path's bag records the Python path's: every servo message byte for byte, at the same
+    bag time (its tick) and in order, and every PsD state byte for byte in order, on each of those topics the
+    Python path's bag holds (returned).  A PsD state's bag time is not compared: it arrives by callback and
+    gets the newest tick the recorder had taken then (io/bag.py TickTime), which depends on how the
+    recorder's executor was scheduled; two runs of one path differ there by a tick."""
+    from pdtm_ros.interfaces import SERVO_TOPICS, T_PSD_STATE
+    from pdtm_ros.io.bag import bag_metadata, read_messages
+
+    recorded = {t["topic_metadata"]["name"] for t in bag_metadata(python_bag)["topics_with_message_count"]}
+    topics = [topic for topic in (*SERVO_TOPICS, T_PSD_STATE) if topic in recorded]
+    for topic in topics:
+        timed = topic != T_PSD_STATE
+        python, compiled = ([(time if timed else None, raw) for _t, time, raw in read_messages(bag, [topic])]
+                            for bag in (python_bag, compiled_bag))
+        assert len(python) > 29, topic  # (at least one message a PsD step on each)
+        assert len(compiled) == len(python), topic
+        assert compiled == python, topic
+    return topics
+
+
 def assert_integrates_measured_forces(out: Path, config: Path, steps: int | None = None) -> None:
     """What a rig guarantees on any clock and any load: its bag holds every PsD step (``steps`` of them, for
     a run that may have ended early; else the whole test's, from result.json), and the PDTC's displacements

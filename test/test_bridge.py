@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import (CONFIG, ROOT, SHORT, STALL_S, assert_integrates_measured_forces, batch_run, batch_scenario,
-                      pdtm, project_processes, stall_tolerant)
+from conftest import (CONFIG, ROOT, SHORT, STALL_S, assert_integrates_measured_forces, assert_same_servo_messages,
+                      batch_run, batch_scenario, pdtm, project_processes, stall_tolerant)
 from pdtm_ros.hil import link as L
-from pdtm_ros.interfaces import SERVO_TOPICS, T_CURRENT, T_DAQ, T_PSD_STATE
-from pdtm_ros.io.bag import bag_metadata, custom_data, read_messages
+from pdtm_ros.interfaces import T_CURRENT, T_DAQ, T_PSD_STATE
+from pdtm_ros.io.bag import custom_data
 from pdtm_ros.ros.lab_node import SERVO_LOOP
 from pdtm_ros.records.history import history_from_bag
 from test_contract import _graph, _params, _stop_nodes, check_node_against_table, doc_table
@@ -119,17 +119,10 @@ def test_sim_rig_through_the_link_equals_the_reference(batch_runs, reference, jo
 
 @pytest.mark.batch_runs("bridge-tcp", "bridge-tcp-compiled")
 def test_the_compiled_ac_through_the_link_records_the_python_paths_bytes(batch_runs):
-    """Through the TCP link too, the AC's compiled loop gives the Python path's servo messages byte for byte, at
-    the same bag times and in order (test_compiled_servo's rule), and the PsD states' bytes in order."""
-    bags = [batch_runs[job][1] / "bag" for job in ("bridge-tcp", "bridge-tcp-compiled")]
-    recorded = {t["topic_metadata"]["name"] for t in bag_metadata(bags[0])["topics_with_message_count"]}
-    topics = [topic for topic in (*SERVO_TOPICS, T_PSD_STATE) if topic in recorded]
-    assert {T_DAQ, T_CURRENT, T_PSD_STATE} <= set(topics), recorded
-    for topic in topics:
-        timed = topic != T_PSD_STATE
-        python, compiled = ([(time if timed else None, raw) for _t, time, raw in read_messages(bag, [topic])]
-                            for bag in bags)
-        assert len(python) > 29 and compiled == python, topic
+    """Through the TCP link too, the AC's compiled loop gives the Python path's servo messages and PsD states
+    (conftest.assert_same_servo_messages)."""
+    topics = assert_same_servo_messages(*(batch_runs[job][1] / "bag" for job in ("bridge-tcp", "bridge-tcp-compiled")))
+    assert {T_DAQ, T_CURRENT, T_PSD_STATE} <= set(topics), topics
 
 
 @pytest.mark.batch_runs("faults-ros", "faults-bridge")

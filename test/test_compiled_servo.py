@@ -7,9 +7,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import CONFIG, SHORT, batch_run, config_with_line, pdtm
-from pdtm_ros.io.bag import bag_metadata, read_messages
-from pdtm_ros.interfaces import SERVO_TOPICS, T_PSD_STATE
+from conftest import CONFIG, SHORT, assert_same_servo_messages, batch_run, config_with_line, pdtm
 from pdtm_ros.nodes.recorder import SERVO_TAKE
 from pdtm_ros.ros.lab_node import SERVO_LOOP
 from pdtm_ros.records.history import history_from_bag
@@ -77,26 +75,15 @@ def test_the_yielding_specimen_yields_in_both_stories(batch_runs):
 @pytest.mark.batch_runs(*(job for entry in COMPILED.items() for job in (entry[0], entry[1][2])))
 @pytest.mark.parametrize("job", list(COMPILED))
 def test_both_servo_paths_record_the_same_bytes(batch_runs, job):
-    """Every servo message of the compiled path's bag is, byte for byte, at the same bag time (its tick) and in
-    order, the Python path's, and every PsD state is the Python path's byte for byte, in order (sim clock: the
-    same test gives the same messages whatever runs the ticks, and whichever take the recorder used: its
-    Python path's in the first, the compiled one in the second).  A PsD state's bag time is not compared: it
-    arrives by callback and gets the newest tick the recorder had taken then (io/bag.py TickTime), which
-    depends on how the recorder's executor was scheduled; two runs of one path differ there by a tick."""
+    """The compiled path's bag records the Python path's servo messages and PsD states
+    (conftest.assert_same_servo_messages: sim clock, the same test gives the same messages whatever runs the
+    ticks), whichever take the recorder used: its Python path's in the first, the compiled one in the
+    second."""
     runs = [batch_runs[name][1] for name in (COMPILED[job][2], job)]
     takes = [json.loads((out / "result.json").read_text())["node_reports"]["recorder"][SERVO_TAKE] for out in runs]
     assert takes == ["python", "compiled take"], takes
-    bags = [out / "bag" for out in runs]
-    recorded = {t["topic_metadata"]["name"] for t in bag_metadata(bags[0])["topics_with_message_count"]}
-    topics = [topic for topic in (*SERVO_TOPICS, T_PSD_STATE) if topic in recorded]
-    assert len(topics) == (4 if COMPILED[job][1] == "ideal" else 7), recorded  # (ideal: no current, no force)
-    for topic in topics:
-        timed = topic != T_PSD_STATE
-        python, compiled = ([(time if timed else None, raw) for _t, time, raw in read_messages(bag, [topic])]
-                            for bag in bags)
-        assert len(python) > 29, topic  # (at least one message a PsD step on each)
-        assert len(compiled) == len(python), topic
-        assert compiled == python, topic
+    topics = assert_same_servo_messages(*(out / "bag" for out in runs))
+    assert len(topics) == (4 if COMPILED[job][1] == "ideal" else 7), topics  # (ideal: no current, no force)
 
 
 @pytest.mark.parametrize("extra, why", [

@@ -11,6 +11,8 @@ batch scenarios, run alongside the other batch jobs.
 import json
 import os
 import signal
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path

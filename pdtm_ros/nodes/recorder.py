@@ -134,19 +134,17 @@ class RecorderNode(LabNode):
         """Record what waits in the servo-rate readers, in time order, and republish its live ticks on the
         live topics that have a reader; sim: the newest tick time read becomes the time stamp of the topics
         that arrive by callback."""
+        topics = [reader.topic_name for reader in self.polled]
+        lives = [self.live[topic] if self.live[topic].get_subscription_count() else None for topic in topics]
         if self.ring is not None and not any(reader.handed for reader in self.polled):
-            self._take_ring()
-            return
-        batch, time_of = [], self.bag_time.of
-        for reader in self.polled:
-            topic = reader.topic_name
-            live = self.live[topic]
-            live = live if live.get_subscription_count() else None
-            for data, info in reader.take_all():
-                batch.append((time_of(data, info), topic, data, live))
+            batch = self._ring_batch(topics, lives)
+        else:
+            time_of = self.bag_time.of
+            batch = [(time_of(data, info), topic, data, live)
+                     for reader, topic, live in zip(self.polled, topics, lives) for data, info in reader.take_all()]
+            batch.sort(key=lambda item: item[0])
         if not batch:
             return
-        batch.sort(key=lambda item: item[0])
         add, tick_of, every = self.bag.add, self.ticks.tick_of_ns, self.live_every
         for t, topic, data, live in batch:
             add(topic, data, t)
@@ -155,32 +153,25 @@ class RecorderNode(LabNode):
                 self.live_published += 1
         self.bag_time.recorded(batch[-1][0])
 
-    def _take_ring(self) -> None:
-        """:meth:`take_polled` by the compiled take: its batches in the bag's time order (a stable sort of the
-        readers' messages, each reader's oldest first, as the Python path's sort), the live ticks republished."""
+    def _ring_batch(self, topics: list[str], lives: list) -> list[tuple]:
+        """:meth:`take_polled`'s batch by the compiled take: (bag time, topic, CDR bytes, live publisher or
+        None) of every message waiting, in the bag's time order (a stable sort of the readers' messages, each
+        reader's oldest first, as the Python path's sort); a ring that fills is taken again and the whole batch
+        sorted at once."""
         from pdtm_ros.ros.compiled import recorder_take as ring
 
-        column = ring.STAMP if self.bag_time.by == "stamp" else ring.RECEIVED
-        topics = [reader.topic_name for reader in self.polled]
-        lives = [self.live[topic] if self.live[topic].get_subscription_count() else None for topic in topics]
         parts, data, full = [], [], True
-        while full:  # (a ring that fills takes again: the whole batch is sorted at once, as the Python path's)
+        while full:
             slots, more, full = self.ring.take()
             parts.append(slots.copy())
             data += more
         if not data:
-            return
+            return []
         slots = np.concatenate(parts)
-        order = np.argsort(slots[:, column], kind="stable").tolist()
-        times, stamps, readers = (slots[:, c].tolist() for c in (column, ring.STAMP, ring.READER))
-        add, tick_of, every = self.bag.add, self.ticks.tick_of_ns, self.live_every
-        for i in order:
-            add(topics[readers[i]], data[i], times[i])
-            live = lives[readers[i]]
-            if live is not None and tick_of(stamps[i]) % every == 0:
-                live.publish(data[i])
-                self.live_published += 1
-        self.bag_time.recorded(times[order[-1]])
+        column = slots[:, ring.STAMP if self.bag_time.by == "stamp" else ring.RECEIVED]
+        times, readers = column.tolist(), slots[:, ring.READER].tolist()
+        return [(times[i], topics[readers[i]], data[i], lives[readers[i]])
+                for i in np.argsort(column, kind="stable").tolist()]
 
     def figures(self) -> dict:
         return {**super().figures(), "live samples republished": self.live_published,

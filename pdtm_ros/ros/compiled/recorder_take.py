@@ -100,7 +100,6 @@ class RingTake:
         self.slots = np.zeros((SLOTS, SLOT_WORDS), dtype=np.int64)
         self.status = np.zeros(2, dtype=np.int64)
         self.taken = 0
-        self.batches = 0
         take_into_ring(self.subs[:0], self.msg.address, self.info.address, self.arena, self.slots[:0],
                        self.status)  # (numba's cache loaded or the kernel compiled now, not at the first batch)
 
@@ -121,7 +120,6 @@ class RingTake:
         arena = self.arena
         data = [arena[o:o + size].tobytes() for o, size in zip(slots[:, OFFSET].tolist(), slots[:, LENGTH].tolist())]
         self.taken += n
-        self.batches += n > 0
         return slots, data, code == FULL
 
     def close(self) -> None:
